@@ -1,0 +1,56 @@
+# safe_metarl: every entry point goes through this file. `make help` lists the targets.
+SHELL := /bin/bash
+PY_SYS ?= python3.11
+VENV   ?= .venv
+PY     := $(VENV)/bin/python
+PIP    := $(VENV)/bin/pip
+TORCH_VERSION ?= 2.13.0
+STAMP  := $(VENV)/.install-stamp
+ARGS   ?=
+
+.DEFAULT_GOAL := help
+
+help: ## list the targets
+	@grep -hE '^[a-zA-Z_-]+:.*?## ' $(MAKEFILE_LIST) | awk 'BEGIN {FS = ":.*?## "}; {printf "  \033[36m%-12s\033[0m %s\n", $$1, $$2}'
+
+$(STAMP): pyproject.toml
+	@test -x $(PY) || $(PY_SYS) -m venv $(VENV) || python3 -m venv $(VENV)
+	$(PIP) install -q --upgrade pip
+	# torch first, pinned: the CPU build on this machine's disk; an unpinned torch pulls CUDA wheels
+	$(PIP) install -q torch==$(TORCH_VERSION)
+	$(PIP) install -q -e '.[test]'
+	@touch $(STAMP)
+
+install: $(STAMP) ## create .venv and install the package with test extras (cheap when done)
+
+install-docs: $(STAMP) ## add the docs extras
+	$(PIP) install -q -e '.[docs]'
+
+train: install ## train the embedded default (cruise control, PPO + GRU) and print its evaluation row
+	$(PY) -m safe_metarl.train $(ARGS)
+
+test: install ## run the default (fast, CPU) test suite and lint
+	$(VENV)/bin/ruff check .
+	$(PY) -m pytest $(ARGS)
+
+test-slow: install ## run the slow tests too (short training runs)
+	$(PY) -m pytest -m "not gpu" $(ARGS)
+
+lint: install ## ruff check and format check
+	$(VENV)/bin/ruff check .
+	$(VENV)/bin/ruff format --check .
+
+format: install ## apply ruff's formatter and autofixes
+	$(VENV)/bin/ruff format .
+	$(VENV)/bin/ruff check --fix .
+
+bench: install ## run the benchmarks (python -m safe_metarl.bench)
+	$(PY) -m safe_metarl.bench $(ARGS)
+
+docs: install-docs ## build the docs site with --strict
+	$(VENV)/bin/mkdocs build --strict
+
+clean: ## remove build outputs and run directories (keeps .venv)
+	rm -rf build dist *.egg-info outputs multirun site .pytest_cache .ruff_cache
+
+.PHONY: help install install-docs train test test-slow lint format bench docs clean
