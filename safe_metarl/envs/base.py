@@ -1,0 +1,385 @@
+"""A batched TorchRL environment over any :class:`~safe_metarl.systems.base.ControlAffineSystem`.
+
+Everything a scenario shares lives here: hidden-parameter sampling (the paper's Eq. for
+``p_i ~ U[(1-δ)p̄, (1+δ)p̄]``), initial-state sampling, evaluation banks, state noise
+(additive Gaussian) and thrust noise (magnitude and direction errors, then saturation),
+float64 RK4 integration with substeps under a zero-order hold, min-max scaled observations,
+the paper's reward and termination, and partial resets through the ``"_reset"`` mask.
+
+The env's action is the *control* ``u`` (key :data:`safe_metarl.keys.CONTROL`); the
+:class:`~safe_metarl.transforms.safety_filter.SafetyFilter` transform maps the policy's
+class-K gains to it. When the filter reports a QP failure (key ``qp_status``) the episode
+terminates with the failure penalty, as the paper's ``P_fail``.
+
+All per-step work is batched over environments: no Python loop over envs.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torchrl.data import Bounded, Categorical, Composite, Unbounded
+from torchrl.envs import EnvBase
+
+from safe_metarl import keys
+from safe_metarl.systems.base import ControlAffineSystem
+
+
+@dataclass
+class RewardWeights:
+    """Weights of the paper's reward ``r_k = -w_u||u*|| - w_fail P_fail - w_h max(0, -h)``.
+
+    ``w_V`` scales the terminal CLF penalty ``P_V = min_j V(x_j)`` if that exceeds ``rho_V``;
+    ``w_cov`` rewards each newly inspected point (inspection only).
+    """
+
+    w_u: float = 1.0
+    w_fail: float = 100.0
+    w_h: float = 10.0
+    w_V: float = 1.0
+    rho_V: float = 1.0
+    w_cov: float = 0.0
+
+
+@dataclass
+class EvalBank:
+    """A fixed bank of evaluation cases: initial states ``(K, n)`` and parameters ``(K,)`` each."""
+
+    x0: torch.Tensor
+    params: dict[str, torch.Tensor]
+    seed: int
+
+    def __len__(self) -> int:
+        return self.x0.shape[0]
+
+
+@dataclass
+class NoiseModel:
+    """Standard deviations of the paper's Table 2. ``enabled=False`` switches all noise off."""
+
+    sigma_state: tuple[float, ...] = ()
+    sigma_u: float = 0.0  # relative thrust-magnitude error
+    sigma_gamma: float = 0.0  # in-plane thrust-direction error (rad)
+    sigma_beta: float = 0.0  # out-of-plane thrust-direction error (rad)
+    enabled: bool = True
+
+
+@dataclass
+class EnvSettings:
+    """Settings shared by every scenario; scenario classes provide the defaults."""
+
+    dt: float
+    horizon: int  # steps per episode
+    substeps: int = 10  # RK4 substeps per control step
+    obs_low: tuple[float, ...] = ()
+    obs_high: tuple[float, ...] = ()
+    init_low: tuple[float, ...] = ()
+    init_high: tuple[float, ...] = ()
+    randomize_params: bool = True
+    noise: NoiseModel = field(default_factory=NoiseModel)
+    reward: RewardWeights = field(default_factory=RewardWeights)
+
+
+class SafeControlEnv(EnvBase):
+    """Batched environment of a control-affine system with hidden parameters.
+
+    Subclasses set :attr:`system` and the default :class:`EnvSettings`; they may override
+    :meth:`sample_initial_state`, :meth:`observe` and :meth:`extra_reward`.
+
+    Args:
+        num_envs: batch size.
+        settings: scenario settings (see the subclass for defaults).
+        device: torch device.
+        seed: seed of the env's generator.
+        bank: optional :class:`EvalBank`; environment ``i`` then always resets to case
+            ``i`` of the bank (``num_envs`` must equal the bank size).
+    """
+
+    system: ControlAffineSystem
+    _batch_locked = True
+
+    def __init__(
+        self,
+        num_envs: int,
+        settings: EnvSettings,
+        device: str | torch.device = "cpu",
+        seed: int | None = None,
+        bank: EvalBank | None = None,
+    ):
+        if num_envs < 1:
+            raise ValueError(f"num_envs must be >= 1, got {num_envs}")
+        super().__init__(device=device, batch_size=torch.Size([num_envs]))
+        self.settings = settings
+        self.bank = bank
+        if bank is not None and len(bank) != num_envs:
+            raise ValueError(f"bank has {len(bank)} cases but num_envs={num_envs}; make them equal")
+        n, m = self.system.state_dim, self.system.control_dim
+        for name, val, want in (
+            ("obs_low", settings.obs_low, self.obs_dim),
+            ("obs_high", settings.obs_high, self.obs_dim),
+            ("init_low", settings.init_low, n),
+            ("init_high", settings.init_high, n),
+        ):
+            if len(val) != want:
+                raise ValueError(f"{self.system.name}: {name} needs {want} entries, got {val}")
+        if settings.noise.enabled and len(settings.noise.sigma_state) != n:
+            raise ValueError(f"{self.system.name}: sigma_state needs {n} entries")
+        f64 = dict(dtype=torch.float64, device=self.device)
+        self._obs_low = torch.tensor(settings.obs_low, **f64)
+        self._obs_high = torch.tensor(settings.obs_high, **f64)
+        self._init_low = torch.tensor(settings.init_low, **f64)
+        self._init_high = torch.tensor(settings.init_high, **f64)
+        self._sigma_x = torch.tensor(settings.noise.sigma_state or [0.0] * n, **f64)
+        self.rng = torch.Generator(device=self.device)
+        self.rng.manual_seed(0 if seed is None else seed)
+        B = num_envs
+        self._x = torch.zeros(B, n, **f64)
+        self._params = {k: torch.full((B,), v.nominal, **f64) for k, v in self.system.params.items()}
+        self._steps = torch.zeros(B, dtype=torch.int64, device=self.device)
+        self._min_V = torch.zeros(B, **f64)
+        self._make_specs(n, m)
+
+    # ---------------------------------------------------------------------------- specs
+    @property
+    def obs_dim(self) -> int:
+        return self.system.state_dim
+
+    def _make_specs(self, n: int, m: int) -> None:
+        B = self.batch_size
+        f64 = dict(dtype=torch.float64, device=self.device)
+        nb = self.system.n_barriers
+        params = Composite(
+            {k: Unbounded(shape=B, **f64) for k in self.system.params}, shape=B, device=self.device
+        )
+        self.observation_spec = Composite(
+            {
+                keys.OBS: Unbounded(shape=(*B, self.obs_dim), dtype=torch.float32, device=self.device),
+                keys.STATE: Unbounded(shape=(*B, n), **f64),
+                keys.STATE_MEASURED: Unbounded(shape=(*B, n), **f64),
+                keys.PARAMS: params,
+                keys.BARRIER_TRUE: Unbounded(shape=(*B, nb), **f64),
+                keys.CLF_TRUE: Unbounded(shape=(*B, 1), **f64),
+                keys.THRUST: Unbounded(shape=(*B, m), **f64),
+                keys.STEP_COUNT: Unbounded(shape=(*B, 1), dtype=torch.int64, device=self.device),
+            },
+            shape=B,
+        )
+        umax_hi = max(p.high for k, p in self.system.params.items() if k == "u_max")
+        self.full_action_spec = Composite(
+            {keys.CONTROL: Bounded(-umax_hi, umax_hi, shape=(*B, m), **f64)}, shape=B
+        )
+        self.reward_spec = Unbounded(shape=(*B, 1), dtype=torch.float32, device=self.device)
+        flag = dict(shape=(*B, 1), dtype=torch.bool, device=self.device)
+        self.full_done_spec = Composite(
+            {k: Categorical(2, **flag) for k in (keys.DONE, keys.TERMINATED, keys.TRUNCATED)},
+            shape=B,
+        )
+
+    # -------------------------------------------------------------------------- sampling
+    def _uniform(self, shape, low, high) -> torch.Tensor:
+        r = torch.rand(shape, generator=self.rng, dtype=torch.float64, device=self.device)
+        return low + (high - low) * r
+
+    def sample_params(self, n: int) -> dict[str, torch.Tensor]:
+        """Draw hidden parameters for ``n`` episodes: ``{name: (n,)}``."""
+        out = {}
+        for k, hp in self.system.params.items():
+            if self.settings.randomize_params and hp.delta > 0:
+                out[k] = self._uniform((n,), hp.low, hp.high)
+            else:
+                out[k] = torch.full((n,), hp.nominal, dtype=torch.float64, device=self.device)
+        return out
+
+    def sample_initial_state(self, n: int, params: dict[str, torch.Tensor]) -> torch.Tensor:
+        """Draw ``(n, state_dim)`` initial states, uniform over the ``init_low/high`` box."""
+        return self._uniform((n, self.system.state_dim), self._init_low, self._init_high)
+
+    def make_bank(self, size: int, seed: int) -> EvalBank:
+        """A reproducible bank of ``size`` cases from ``seed`` (independent of this env's RNG)."""
+        saved = self.rng.get_state()
+        self.rng.manual_seed(seed)
+        params = self.sample_params(size)
+        x0 = self.sample_initial_state(size, params)
+        self.rng.set_state(saved)
+        return EvalBank(x0=x0, params=params, seed=seed)
+
+    # ----------------------------------------------------------------------------- noise
+    def measure(self, x: torch.Tensor) -> torch.Tensor:
+        """The noisy state ``x^E = x + N(0, σ_x²)``: ``(B, n)``."""
+        if not self.settings.noise.enabled:
+            return x.clone()
+        noise = torch.randn(x.shape, generator=self.rng, dtype=x.dtype, device=x.device)
+        return x + noise * self._sigma_x
+
+    def actuate(self, u: torch.Tensor, params: dict[str, torch.Tensor]) -> torch.Tensor:
+        """Executed thrust: magnitude and direction errors of the paper, then saturation.
+
+        For ``m = 1`` only the magnitude error applies; for ``m = 2`` the in-plane angle
+        ``γ = atan2(u_x, u_y)``; for ``m = 3`` also the out-of-plane angle
+        ``β = asin(u_z / ||u||)``.
+        """
+        nz = self.settings.noise
+        if nz.enabled and (nz.sigma_u > 0 or nz.sigma_gamma > 0 or nz.sigma_beta > 0):
+            B, m = u.shape
+            mag = u.norm(dim=-1, keepdim=True)
+            du = torch.randn((B, 1), generator=self.rng, dtype=u.dtype, device=u.device)
+            if m == 1:
+                u = u * (1.0 + nz.sigma_u * du)
+            else:
+                dg = torch.randn((B,), generator=self.rng, dtype=u.dtype, device=u.device)
+                gamma = torch.atan2(u[:, 0], u[:, 1]) + nz.sigma_gamma * dg
+                mag_e = (mag * (1.0 + nz.sigma_u * du)).squeeze(-1)
+                if m == 2:
+                    u = mag_e[:, None] * torch.stack((torch.sin(gamma), torch.cos(gamma)), -1)
+                else:
+                    db = torch.randn((B,), generator=self.rng, dtype=u.dtype, device=u.device)
+                    ratio = (u[:, 2] / mag.squeeze(-1).clamp_min(1e-300)).clamp(-1.0, 1.0)
+                    beta = torch.asin(ratio) + nz.sigma_beta * db
+                    u = mag_e[:, None] * torch.stack(
+                        (
+                            torch.cos(beta) * torch.sin(gamma),
+                            torch.cos(beta) * torch.cos(gamma),
+                            torch.sin(beta),
+                        ),
+                        -1,
+                    )
+        return self.system.project_input(u, params)
+
+    # -------------------------------------------------------------------------- physics
+    def integrate(self, x: torch.Tensor, u: torch.Tensor, params, dt: float | None = None):
+        """RK4 over one control step under a zero-order hold, ``substeps`` stages."""
+        dt = self.settings.dt if dt is None else dt
+        n_sub = self.settings.substeps
+        h = dt / n_sub
+        dyn = self.system.dynamics
+        for _ in range(n_sub):
+            k1 = dyn(x, u, params)
+            k2 = dyn(x + 0.5 * h * k1, u, params)
+            k3 = dyn(x + 0.5 * h * k2, u, params)
+            k4 = dyn(x + h * k3, u, params)
+            x = x + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+        return x
+
+    # ----------------------------------------------------------------------- observation
+    def observe(self, x_meas: torch.Tensor) -> torch.Tensor:
+        """Min-max scaled observation ``2 (S - S_min) / (S_max - S_min) - 1`` (float32)."""
+        s = 2.0 * (x_meas - self._obs_low) / (self._obs_high - self._obs_low) - 1.0
+        return s.to(torch.float32)
+
+    def extra_reward(self, x_prev, x_next) -> torch.Tensor | None:
+        """Scenario-specific reward term (e.g. inspection coverage); ``(B,)`` or ``None``."""
+        return None
+
+    def _clf(self, x: torch.Tensor) -> torch.Tensor:
+        if not self.system.has_clf:
+            return torch.zeros(x.shape[0], dtype=x.dtype, device=x.device)
+        return self.system.clf(x, self._params)
+
+    def _observation_td(self, x_meas: torch.Tensor, thrust: torch.Tensor) -> dict:
+        x = self._x
+        return {
+            keys.OBS: self.observe(x_meas),
+            keys.STATE: x.clone(),
+            keys.STATE_MEASURED: x_meas,
+            keys.PARAMS: TensorDict(
+                {k: v.clone() for k, v in self._params.items()}, batch_size=self.batch_size
+            ),
+            keys.BARRIER_TRUE: self.system.barriers(x, self._params),
+            keys.CLF_TRUE: self._clf(x).unsqueeze(-1),
+            keys.THRUST: thrust,
+            keys.STEP_COUNT: self._steps.unsqueeze(-1).clone(),
+        }
+
+    # ----------------------------------------------------------------- EnvBase protocol
+    def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
+        B = self.batch_size[0]
+        mask = None
+        if tensordict is not None and "_reset" in tensordict.keys():
+            mask = tensordict.get("_reset").reshape(B)
+        if self.bank is not None:
+            new_p = {k: v.to(self.device) for k, v in self.bank.params.items()}
+            new_x = self.bank.x0.to(self.device)
+        else:
+            new_p = self.sample_params(B)
+            new_x = self.sample_initial_state(B, new_p)
+        if mask is None:
+            self._params = new_p
+            self._x = new_x
+            self._steps = torch.zeros_like(self._steps)
+        else:
+            self._params = {k: torch.where(mask, new_p[k], v) for k, v in self._params.items()}
+            self._x = torch.where(mask[:, None], new_x, self._x)
+            self._steps = torch.where(mask, torch.zeros_like(self._steps), self._steps)
+        V = self._clf(self._x)
+        self._min_V = V if mask is None else torch.where(mask, V, self._min_V)
+        self._on_reset(mask)
+        x_meas = self.measure(self._x)
+        thrust = torch.zeros(B, self.system.control_dim, dtype=torch.float64, device=self.device)
+        out = self._observation_td(x_meas, thrust)
+        done = torch.zeros(B, 1, dtype=torch.bool, device=self.device)
+        out.update({keys.DONE: done, keys.TERMINATED: done.clone(), keys.TRUNCATED: done.clone()})
+        return TensorDict(out, batch_size=self.batch_size, device=self.device)
+
+    def _on_reset(self, mask: torch.Tensor | None) -> None:
+        """Hook for scenario state (coverage, adversary) on (partial) resets."""
+
+    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        rw = self.settings.reward
+        u_cmd = tensordict.get(keys.CONTROL).to(torch.float64)
+        status = tensordict.get(keys.QP_STATUS, None)
+        fail = (
+            torch.zeros(self.batch_size, dtype=torch.bool, device=self.device)
+            if status is None
+            else status.reshape(self.batch_size) != 0
+        )
+        u_cmd = torch.where(torch.isfinite(u_cmd), u_cmd, torch.zeros_like(u_cmd))
+        thrust = self.actuate(u_cmd, self._params)
+        x_prev = self._x
+        self._x = self.integrate(x_prev, thrust, self._params)
+        self._steps = self._steps + 1
+        h = self.system.barriers(self._x, self._params)
+        V = self._clf(self._x)
+        self._min_V = torch.minimum(self._min_V, V)
+        nonfinite = ~torch.isfinite(self._x).all(-1)
+        unsafe = (h < 0).any(-1) | nonfinite
+        terminated = fail | unsafe
+        truncated = (self._steps >= self.settings.horizon) & ~terminated
+        reward = (
+            -rw.w_u * self.system.input_norm(u_cmd)
+            - rw.w_fail * fail.to(torch.float64)
+            - rw.w_h * torch.clamp(-h, min=0.0).nan_to_num(1e6).sum(-1)
+        )
+        if self.system.has_clf:
+            p_v = torch.where(self._min_V > rw.rho_V, self._min_V, torch.zeros_like(self._min_V))
+            reward = reward - rw.w_V * torch.where(truncated, p_v, torch.zeros_like(p_v))
+        extra = self.extra_reward(x_prev, self._x)
+        if extra is not None:
+            reward = reward + extra
+        x_meas = self.measure(self._x)
+        out = self._observation_td(x_meas, thrust)
+        out.update(
+            {
+                keys.REWARD: reward.to(torch.float32).unsqueeze(-1),
+                keys.DONE: (terminated | truncated).unsqueeze(-1),
+                keys.TERMINATED: terminated.unsqueeze(-1),
+                keys.TRUNCATED: truncated.unsqueeze(-1),
+            }
+        )
+        return TensorDict(out, batch_size=self.batch_size, device=self.device)
+
+    def _set_seed(self, seed: int | None) -> None:
+        self.rng.manual_seed(0 if seed is None else int(seed))
+
+    # ------------------------------------------------------------------------ helpers
+    @property
+    def episode_seconds(self) -> float:
+        return self.settings.dt * self.settings.horizon
+
+    def __repr__(self) -> str:
+        return (
+            f"{type(self).__name__}(num_envs={self.batch_size[0]}, dt={self.settings.dt}, "
+            f"horizon={self.settings.horizon}, noise={self.settings.noise.enabled})"
+        )
+

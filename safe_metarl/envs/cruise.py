@@ -1,0 +1,47 @@
+"""Cruise control as a batched TorchRL environment (see :mod:`safe_metarl.systems.cruise`).
+
+Defaults: ``dt = 0.1 s``, horizon 20 s (200 steps), initial state ``[d, v]`` uniform in
+``[90, 110] m x [18, 22] m/s`` around the paper's ``[100, 20]``, state noise ``σ_d = 2 m``,
+``σ_v = 0.5 m/s`` and a 10 % thrust-magnitude error (Table 2), observation ``[d, v]``
+scaled from ``[0, 150] m x [0, 35] m/s`` to ``[-1, 1]``.
+"""
+
+from __future__ import annotations
+
+from safe_metarl.envs.base import EnvSettings, NoiseModel, RewardWeights, SafeControlEnv
+from safe_metarl.systems.cruise import CruiseControl
+
+
+def default_settings(**overrides) -> EnvSettings:
+    """Cruise-control settings; keyword overrides replace fields of :class:`EnvSettings`."""
+    s = EnvSettings(
+        dt=0.1,
+        horizon=200,
+        substeps=10,
+        obs_low=(0.0, 0.0),
+        obs_high=(150.0, 35.0),
+        init_low=(90.0, 18.0),
+        init_high=(110.0, 22.0),
+        noise=NoiseModel(sigma_state=(2.0, 0.5), sigma_u=0.1),
+        reward=RewardWeights(w_u=1.0, w_fail=100.0, w_h=10.0, w_V=0.1, rho_V=1.0),
+    )
+    for k, v in overrides.items():
+        setattr(s, k, v)
+    return s
+
+
+class CruiseEnv(SafeControlEnv):
+    """Batched cruise-control environment.
+
+    Example:
+        >>> from safe_metarl.envs.cruise import CruiseEnv
+        >>> env = CruiseEnv(num_envs=4, seed=0)
+        >>> td = env.rollout(3)  # random controls, no safety filter
+        >>> td.shape
+        torch.Size([4, 3])
+    """
+
+    system = CruiseControl()
+
+    def __init__(self, num_envs: int = 1, settings: EnvSettings | None = None, **kwargs):
+        super().__init__(num_envs, settings or default_settings(), **kwargs)

@@ -1,0 +1,84 @@
+r"""Adaptive cruise control (Agrawal & Panagou 2021), the paper's 1-D didactic benchmark.
+
+A follower at speed :math:`v` keeps a headway :math:`d` to a lead vehicle moving at the
+constant speed :math:`v_0`:
+
+.. math::
+
+    \begin{bmatrix}\dot d \\ \dot v\end{bmatrix} =
+    \begin{bmatrix} v_0 - v \\ -F(v)/m \end{bmatrix} +
+    \begin{bmatrix} 0 \\ g_0 \end{bmatrix} u,
+    \qquad F(v) = 0.1 + 5 v + 0.25 v^2, \qquad |u| \le u_{\max},
+
+with :math:`u` in units of :math:`g_0 = 9.81\,\mathrm{m\,s^{-2}}`. Safety is a two-second-ish
+headway rule, :math:`h(x) = d - 1.8 v \ge 0`; the CLF drives the speed to the limit,
+:math:`V(x) = (v - v_{\max})^2`.
+
+Hidden parameters (Table 1 of the paper): mass 1650 kg ±20 %, :math:`u_{\max}` 0.25 ±20 %,
+:math:`v_{\max}` 24 m/s ±20 %, :math:`v_0` 13.89 m/s ±10 %.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+
+import torch
+from torch import Tensor
+
+from safe_metarl.systems.base import ControlAffineSystem, HiddenParam
+
+G0 = 9.81
+
+
+class CruiseControl(ControlAffineSystem):
+    """Cruise control: state ``[d, v]``, one control in units of ``g0``, one barrier, a CLF.
+
+    Example:
+        >>> import torch
+        >>> from safe_metarl.systems.cruise import CruiseControl
+        >>> sys = CruiseControl()
+        >>> p = sys.nominal_params(batch=2)
+        >>> x = torch.tensor([[100.0, 20.0], [50.0, 10.0]], dtype=torch.float64)
+        >>> sys.barriers(x, p).squeeze(-1)
+        tensor([64., 32.], dtype=torch.float64)
+    """
+
+    name = "cruise"
+    state_names = ("d", "v")
+    control_dim = 1
+    input_set = "box"
+    barrier_names = ("headway",)
+    has_clf = True
+    params = {
+        "mass": HiddenParam(1650.0, 0.2),
+        "u_max": HiddenParam(0.25, 0.2),
+        "v_max": HiddenParam(24.0, 0.2),
+        "v0": HiddenParam(13.89, 0.1),
+    }
+
+    def __init__(self, headway_time: float = 1.8, g0: float = G0):
+        self.headway_time = headway_time
+        self.g0 = g0
+
+    @staticmethod
+    def drag(v: Tensor) -> Tensor:
+        """Resistive force ``F(v) = 0.1 + 5 v + 0.25 v^2`` (N)."""
+        return 0.1 + 5.0 * v + 0.25 * v * v
+
+    def f(self, x: Tensor, p: Mapping[str, Tensor]) -> Tensor:
+        v = x[..., 1]
+        return torch.stack((p["v0"] - v, -self.drag(v) / p["mass"]), dim=-1)
+
+    def g(self, x: Tensor, p: Mapping[str, Tensor]) -> Tensor:
+        col = torch.zeros_like(x)
+        col[..., 1] = self.g0
+        return col.unsqueeze(-1)
+
+    def barriers(self, x: Tensor, p: Mapping[str, Tensor]) -> Tensor:
+        return (x[..., 0] - self.headway_time * x[..., 1]).unsqueeze(-1)
+
+    def clf(self, x: Tensor, p: Mapping[str, Tensor]) -> Tensor:
+        return (x[..., 1] - p["v_max"]) ** 2
+
+    def u_max(self, p: Mapping[str, Tensor]) -> Tensor:
+        return p["u_max"].unsqueeze(-1)

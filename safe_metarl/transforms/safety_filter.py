@@ -1,0 +1,287 @@
+r"""The ICCBF-QP safety filter as a TorchRL transform on the action path.
+
+The policy emits an action :math:`a \in [-1, 1]^{n_a}`; the filter decodes it into positive
+gains (log-uniformly over configured ranges), builds every barrier's ICCBF hierarchy at the
+*measured* state (:mod:`safe_metarl.safety.iccbf`), and solves one QP per environment
+(:mod:`safe_metarl.safety.qp`) for the control the base environment applies.
+
+Action layout, in order:
+
+1. for each barrier ``j``: ``θ_{j,0} .. θ_{j,N_j}`` (``N_j`` recursion gains, then the
+   gain of the final condition ``L_f b_N + L_g b_N u + θ_N b_N >= ν``);
+2. ``c_V`` if the system has a CLF;
+3. a nominal control ``u_nom = a * u_max`` (``m`` entries) if ``nominal_control`` is on
+   (inspection, where a learned nominal thrust replaces the CLF).
+
+What is stored: the raw ``"action"`` stays as the policy produced it (PPO's ratios need it).
+Next to it, under ``("next", ...)`` of each step, the filter writes the commanded control
+``"control"``, ``"qp_status"`` (:class:`~safe_metarl.safety.qp.QPStatus`), the decoded
+``"gains"``, the hierarchy values ``"iccbf"`` (``b_0..b_N`` of every barrier, flattened) and
+the margin ``"margin"``. A QP failure is a recorded status, never an exception; the env
+then terminates the episode with the failure penalty.
+
+``margin="none"`` enforces the plain sampled condition (``ν = 0``): no guarantee between
+samples. The DA time-sampled margin arrives with the safety-core work.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import torch
+from tensordict import TensorDictBase
+from torchrl.data import Bounded, Composite, Unbounded
+from torchrl.envs import Transform
+
+from safe_metarl import keys
+from safe_metarl.safety.iccbf import clf_lie_derivatives, iccbf_hierarchy
+from safe_metarl.safety.qp import QPProblem, make_qp_backend
+from safe_metarl.systems.base import ControlAffineSystem
+
+MARGINS = ("none",)
+PARAM_SOURCES = ("true", "nominal")
+
+
+class GainCodec:
+    """Maps actions in ``[-1, 1]`` to gains and back (log-uniform over ``[lo, hi]``).
+
+    Args:
+        system: the system (barrier count, CLF, control size).
+        orders: recursion depth ``N_j`` per barrier (an int applies to all barriers).
+        theta_range: ``(lo, hi)`` of every class-K gain ``θ``.
+        cv_range: ``(lo, hi)`` of the CLF gain ``c_V``.
+        nominal_control: whether the action ends with a nominal control.
+    """
+
+    def __init__(
+        self,
+        system: ControlAffineSystem,
+        orders: int | Sequence[int],
+        theta_range: Sequence[float] = (0.01, 10.0),
+        cv_range: Sequence[float] = (0.01, 10.0),
+        nominal_control: bool = False,
+    ):
+        nb = system.n_barriers
+        self.orders = [int(orders)] * nb if isinstance(orders, int) else [int(o) for o in orders]
+        if len(self.orders) != nb or min(self.orders) < 0:
+            raise ValueError(
+                f"{system.name}: iccbf order must be an int >= 0 or a list of {nb} such ints "
+                f"(one per barrier {system.barrier_names}), got {orders}"
+            )
+        for name, rng in (("theta_range", theta_range), ("cv_range", cv_range)):
+            if len(rng) != 2 or not 0 < rng[0] < rng[1]:
+                raise ValueError(f"{name} must be (lo, hi) with 0 < lo < hi, got {rng}")
+        self.theta_log = (math.log(theta_range[0]), math.log(theta_range[1]))
+        self.cv_log = (math.log(cv_range[0]), math.log(cv_range[1]))
+        self.has_clf = system.has_clf
+        self.nominal_control = nominal_control
+        self.m = system.control_dim
+        self.n_theta = sum(o + 1 for o in self.orders)
+
+    @property
+    def action_dim(self) -> int:
+        return self.n_theta + int(self.has_clf) + (self.m if self.nominal_control else 0)
+
+    @property
+    def gain_dim(self) -> int:
+        return self.n_theta + int(self.has_clf)
+
+    @staticmethod
+    def _to_log(a, lo_hi):
+        lo, hi = lo_hi
+        return torch.exp(lo + 0.5 * (a.clamp(-1.0, 1.0) + 1.0) * (hi - lo))
+
+    @staticmethod
+    def _from_log(g, lo_hi):
+        lo, hi = lo_hi
+        return 2.0 * (torch.log(g) - lo) / (hi - lo) - 1.0
+
+    def decode(self, action: torch.Tensor):
+        """``action (B, n_a)`` -> (per-barrier ``(B, N_j+1)`` gains, ``c_V (B,)`` or None,
+        ``u_nom`` fraction ``(B, m)`` or None), float64."""
+        a = action.to(torch.float64)
+        a = torch.where(torch.isfinite(a), a, torch.zeros_like(a))
+        thetas, i = [], 0
+        for o in self.orders:
+            thetas.append(self._to_log(a[:, i : i + o + 1], self.theta_log))
+            i += o + 1
+        cv = None
+        if self.has_clf:
+            cv = self._to_log(a[:, i], self.cv_log)
+            i += 1
+        u_frac = a[:, i : i + self.m].clamp(-1.0, 1.0) if self.nominal_control else None
+        return thetas, cv, u_frac
+
+    def encode(self, thetas: Sequence[Sequence[float]], cv: float | None = None) -> torch.Tensor:
+        """Fixed gains -> the action that decodes to them: ``(n_a,)`` float32 (zero u_nom)."""
+        if len(thetas) != len(self.orders) or any(
+            len(t) != o + 1 for t, o in zip(thetas, self.orders)
+        ):
+            raise ValueError(
+                f"fixed gains need {[o + 1 for o in self.orders]} values per barrier, got {thetas}"
+            )
+        parts = [self._from_log(torch.tensor(t, dtype=torch.float64), self.theta_log) for t in thetas]
+        if self.has_clf:
+            if cv is None:
+                raise ValueError("this system has a CLF: give the fixed c_V gain")
+            parts.append(self._from_log(torch.tensor([cv], dtype=torch.float64), self.cv_log))
+        if self.nominal_control:
+            parts.append(torch.zeros(self.m, dtype=torch.float64))
+        a = torch.cat(parts)
+        if (a.abs() > 1 + 1e-9).any():
+            raise ValueError(f"fixed gains {thetas}, c_V={cv} lie outside the configured ranges")
+        return a.to(torch.float32)
+
+
+class SafetyFilter(Transform):
+    """Class-K gains in, safe control out: the ICCBF-QP filter on the inverse path.
+
+    Args:
+        system: the scenario's :class:`ControlAffineSystem`.
+        orders: ICCBF recursion depth ``N`` per barrier.
+        theta_range, cv_range: gain ranges (see :class:`GainCodec`).
+        nominal_control: the action carries a nominal control (inspection).
+        qp: QP backend name (``"clarabel"``).
+        margin: ``"none"`` (plain sampled condition).
+        slack_weight: ``p`` of the CLF slack.
+        param_source: ``"true"`` (the episode's parameters, as the reference) or
+            ``"nominal"`` (the nominal parameters, for robustness studies).
+
+    Example:
+        >>> from torchrl.envs import TransformedEnv
+        >>> from safe_metarl.envs.cruise import CruiseEnv
+        >>> base = CruiseEnv(num_envs=2, seed=0)
+        >>> env = TransformedEnv(base, SafetyFilter(base.system, orders=2))
+        >>> td = env.rollout(3)
+        >>> td["next", "qp_status"].shape
+        torch.Size([2, 3, 1])
+    """
+
+    def __init__(
+        self,
+        system: ControlAffineSystem,
+        orders: int | Sequence[int] = 1,
+        theta_range: Sequence[float] = (0.01, 10.0),
+        cv_range: Sequence[float] = (0.01, 10.0),
+        nominal_control: bool = False,
+        qp: str = "clarabel",
+        margin: str = "none",
+        slack_weight: float = 100.0,
+        param_source: str = "true",
+    ):
+        if margin not in MARGINS:
+            raise ValueError(
+                f"unknown margin {margin!r}; valid choices: {list(MARGINS)} "
+                "(the DA time-sampled margin is not available yet)"
+            )
+        if param_source not in PARAM_SOURCES:
+            raise ValueError(f"param_source must be one of {PARAM_SOURCES}, got {param_source!r}")
+        super().__init__(
+            in_keys=[],
+            out_keys=[],
+            in_keys_inv=[keys.CONTROL],
+            out_keys_inv=[keys.ACTION],
+        )
+        self.system = system
+        self.codec = GainCodec(system, orders, theta_range, cv_range, nominal_control)
+        self.qp = make_qp_backend(qp)
+        self.margin = margin
+        self.slack_weight = float(slack_weight)
+        self.param_source = param_source
+        self._recorded = [keys.CONTROL, keys.QP_STATUS, keys.GAINS, keys.ICCBF, keys.MARGIN]
+
+    # ----------------------------------------------------------------------- the filter
+    def filter(self, action: torch.Tensor, x_meas: torch.Tensor, params) -> dict[str, torch.Tensor]:
+        """Compute the safe control for a batch: all tensors ``(B, ...)``.
+
+        Args:
+            action: ``(B, n_a)`` raw policy output in ``[-1, 1]``.
+            x_meas: ``(B, n)`` float64 measured state.
+            params: mapping of ``(B,)`` float64 physical parameters.
+
+        Returns:
+            ``{"control": (B, m), "qp_status": (B, 1), "gains": (B, n_g), "iccbf": (B, n_b),
+            "margin": (B, n_barriers)}``.
+        """
+        B = x_meas.shape[0]
+        if self.param_source == "nominal":
+            params = self.system.nominal_params(B, device=x_meas.device)
+        thetas, cv, u_frac = self.codec.decode(action)
+        res = iccbf_hierarchy(self.system, x_meas, params, [t[:, :-1] for t in thetas])
+        theta_N = torch.stack([t[:, -1] for t in thetas], dim=-1)  # (B, n_barriers)
+        nu = torch.zeros_like(res.b_N)
+        u_max = self.system.u_max(params)
+        u_nom = torch.zeros(B, self.system.control_dim, dtype=torch.float64, device=x_meas.device)
+        if u_frac is not None:
+            u_nom = u_frac * u_max
+        clf_a = clf_c = None
+        if cv is not None:
+            V, LfV, LgV = clf_lie_derivatives(self.system, x_meas, params)
+            clf_a, clf_c = LgV, -LfV - cv * V
+        problem = QPProblem(
+            G=res.Lg_bN,
+            lb=nu - res.Lf_bN - theta_N * res.b_N,
+            u_max=u_max,
+            input_set=self.system.input_set,
+            u_nom=u_nom,
+            clf_a=clf_a,
+            clf_c=clf_c,
+            slack_weight=self.slack_weight,
+        )
+        sol = self.qp.solve(problem)
+        gains = torch.cat([*thetas, *([cv[:, None]] if cv is not None else [])], dim=-1)
+        return {
+            keys.CONTROL: sol.u,
+            keys.QP_STATUS: sol.status.unsqueeze(-1),
+            keys.GAINS: gains.to(torch.float32),
+            keys.ICCBF: res.flat_values(),
+            keys.MARGIN: nu,
+        }
+
+    # ------------------------------------------------------------------ TorchRL protocol
+    def _inv_call(self, tensordict: TensorDictBase) -> TensorDictBase:
+        out = self.filter(
+            tensordict.get(keys.ACTION),
+            tensordict.get(keys.STATE_MEASURED),
+            tensordict.get(keys.PARAMS),
+        )
+        tensordict.update(out)
+        return tensordict
+
+    def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
+        for k in self._recorded:
+            next_tensordict.set(k, tensordict.get(k))
+        return next_tensordict
+
+    def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase):
+        specs = self._extra_specs(tensordict_reset.batch_size, tensordict_reset.device)
+        for k, spec in specs.items():
+            tensordict_reset.set(k, spec.zero())
+        return tensordict_reset
+
+    def _extra_specs(self, batch, device) -> dict:
+        f64 = dict(dtype=torch.float64, device=device)
+        n_b = sum(o + 1 for o in self.codec.orders)
+        return {
+            keys.CONTROL: Unbounded(shape=(*batch, self.system.control_dim), **f64),
+            keys.QP_STATUS: Unbounded(shape=(*batch, 1), dtype=torch.int64, device=device),
+            keys.GAINS: Unbounded(shape=(*batch, self.codec.gain_dim), dtype=torch.float32, device=device),
+            keys.ICCBF: Unbounded(shape=(*batch, n_b), **f64),
+            keys.MARGIN: Unbounded(shape=(*batch, self.system.n_barriers), **f64),
+        }
+
+    def transform_input_spec(self, input_spec: Composite) -> Composite:
+        action_spec = input_spec["full_action_spec"]
+        ctrl = action_spec[keys.CONTROL]
+        batch = action_spec.shape
+        del action_spec[keys.CONTROL]
+        action_spec[keys.ACTION] = Bounded(
+            -1.0, 1.0, shape=(*batch, self.codec.action_dim), dtype=torch.float32, device=ctrl.device
+        )
+        return input_spec
+
+    def transform_observation_spec(self, observation_spec: Composite) -> Composite:
+        for k, spec in self._extra_specs(observation_spec.shape, observation_spec.device).items():
+            observation_spec[k] = spec
+        return observation_spec
