@@ -1,0 +1,34 @@
+"""Batched TorchRL environments, one per scenario, and the task registry."""
+
+from __future__ import annotations
+
+from safe_metarl.envs import cruise
+from safe_metarl.envs.base import EnvSettings, EvalBank, NoiseModel, RewardWeights, SafeControlEnv
+
+#: task name -> (env class, settings factory)
+TASKS = {
+    "cruise": (cruise.CruiseEnv, cruise.default_settings),
+}
+
+
+def task_names() -> list[str]:
+    return sorted(TASKS)
+
+
+def get_task(name: str):
+    """``(env_class, settings_factory)`` of a task, with a clear error for unknown names."""
+    if name not in TASKS:
+        raise ValueError(f"unknown task {name!r}; valid choices: {task_names()}")
+    return TASKS[name]
+
+
+__all__ = [
+    "TASKS",
+    "EnvSettings",
+    "EvalBank",
+    "NoiseModel",
+    "RewardWeights",
+    "SafeControlEnv",
+    "get_task",
+    "task_names",
+]

@@ -99,6 +99,9 @@ class SafeControlEnv(EnvBase):
 
     system: ControlAffineSystem
     _batch_locked = True
+    #: fuel is reported as Δv (thrust / mass integrated, m/s) rather than ∫||u|| dt
+    fuel_as_delta_v: bool = True
+    fuel_unit: str = "m/s"
 
     def __init__(
         self,
@@ -142,9 +145,14 @@ class SafeControlEnv(EnvBase):
         self._make_specs(n, m)
 
     # ---------------------------------------------------------------------------- specs
+    @classmethod
+    def observation_size(cls) -> int:
+        """Size of the policy's observation (the noisy state unless a scenario adds to it)."""
+        return cls.system.state_dim
+
     @property
     def obs_dim(self) -> int:
-        return self.system.state_dim
+        return self.observation_size()
 
     def _make_specs(self, n: int, m: int) -> None:
         B = self.batch_size
@@ -267,6 +275,10 @@ class SafeControlEnv(EnvBase):
         """Min-max scaled observation ``2 (S - S_min) / (S_max - S_min) - 1`` (float32)."""
         s = 2.0 * (x_meas - self._obs_low) / (self._obs_high - self._obs_low) - 1.0
         return s.to(torch.float32)
+
+    def completion(self, rollout: TensorDictBase) -> torch.Tensor | None:
+        """Per-episode task completion of a ``(B, T)`` rollout (``None``: the task has none)."""
+        return None
 
     def extra_reward(self, x_prev, x_next) -> torch.Tensor | None:
         """Scenario-specific reward term (e.g. inspection coverage); ``(B,)`` or ``None``."""

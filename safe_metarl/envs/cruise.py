@@ -42,6 +42,9 @@ class CruiseEnv(SafeControlEnv):
     """
 
     system = CruiseControl()
+    fuel_as_delta_v = False
+    #: ∫|u| dt with u the paper's dimensionless thrust (units of g0); the paper labels it N·s
+    fuel_unit = "g0*s"
 
     def __init__(self, num_envs: int = 1, settings: EnvSettings | None = None, **kwargs):
         super().__init__(num_envs, settings or default_settings(), **kwargs)

@@ -21,8 +21,9 @@ truncated algebra (:math:`\bar a^{N+1} = 0`), so
 
     f(a) = \sum_{k=0}^{N} \frac{f^{(k)}(a_0)}{k!} \, \bar a^k
 
-exactly (to truncation order), evaluated by Horner's rule with ``N - 1`` truncated
-products. ``atan`` and ``atan2`` reduce to the odd series of :math:`\arctan` at zero through
+exactly (to truncation order). The powers :math:`\bar a^k` come from ``N - 1`` truncated
+products, each over only the monomial pairs that can be non-zero (:math:`\bar a^{k-1}` has
+no terms below degree :math:`k - 1`). ``atan`` and ``atan2`` reduce to the odd series of :math:`\arctan` at zero through
 :math:`\arctan a = \arctan a_0 + \arctan\frac{a - a_0}{1 + a_0 a}` and
 :math:`\operatorname{atan2}(y, x) = \operatorname{atan2}(y_0, x_0)
 + \arctan\frac{x_0 y - y_0 x}{x_0 x + y_0 y}`, valid in every quadrant.
@@ -33,6 +34,12 @@ the box :math:`c \pm s`. :func:`bound` reproduces DACE's ``DA::bound()`` exactly
 term, plus :math:`\pm|a_\alpha|` for each monomial with an odd exponent, plus
 :math:`[\min(a_\alpha, 0), \max(a_\alpha, 0)]` for each non-constant monomial whose exponents
 are all even. It bounds the *polynomial* only; there is no remainder for the truncated terms.
+
+Public API: :class:`DABasis` (``DABasis.get(order, nvars, device)``), :class:`DA`
+(``DA.constant``, ``DA.variables``, arithmetic ``+ - * / **`` with DA, tensors and numbers
+on either side, methods ``sqrt exp log sin cos atan atan2 abs reciprocal deriv evaluate
+bound linear coefficient``), and module functions of the same names (``sqrt exp log sin
+cos atan atan2 abs`` also accept tensors and numbers) plus :func:`stack`.
 
 Conventions follow DACE (the C library behind ``daceypy``, used as the test oracle), except
 that variables are numbered from 0 (DACE numbers them from 1) and :func:`abs` is the
@@ -70,6 +77,9 @@ _DTYPE = torch.float64
 
 # DABasis.get cache: (order, nvars, device) -> DABasis
 _BASES: dict[tuple[int, int, torch.device], DABasis] = {}
+
+# Largest (pairs x batch) temporary of one truncated product on CPU, in elements (8 MB).
+_CPU_CHUNK_ELEMS = 1 << 20
 
 
 def _graded_exponents(order: int, nvars: int) -> list[tuple[int, ...]]:
@@ -116,8 +126,8 @@ class DABasis:
     """
 
     def __init__(self, order: int, nvars: int, device: torch.device | str | None = None):
-        if order < 0 or nvars < 1:
-            raise ValueError(f"need order >= 0 and nvars >= 1, got order={order}, nvars={nvars}")
+        if order < 1 or nvars < 1:
+            raise ValueError(f"need order >= 1 and nvars >= 1, got order={order}, nvars={nvars}")
         self.order = int(order)
         self.nvars = int(nvars)
         self.device = torch.device("cpu") if device is None else torch.device(device)
@@ -128,7 +138,8 @@ class DABasis:
         degrees = exponents.sum(-1)
 
         # Product table, built once: all pairs (i, j) whose degrees add up to <= order.
-        left, right = torch.nonzero(degrees[:, None] + degrees[None, :] <= self.order).unbind(-1)
+        pairs = torch.nonzero(degrees[:, None] + degrees[None, :] <= self.order)
+        left, right = pairs[:, 0].contiguous(), pairs[:, 1].contiguous()
         sums = (exponents[left] + exponents[right]).tolist()
         out = torch.tensor([self._lookup[tuple(s)] for s in sums], dtype=torch.long)
 
@@ -162,13 +173,28 @@ class DABasis:
         self._deriv_dst = [t.to(dev) for t in deriv_dst]
         self._deriv_fac = [t.to(dev) for t in deriv_fac]
         self._var_index = torch.arange(self.nvars, device=dev)
+        self._mul_tables = {(0, 0): (self.mul_left, self.mul_right, self.mul_out)}
+
+    def _mul_table(
+        self, min_left: int = 0, min_right: int = 0
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Product pairs restricted to ``deg_left >= min_left`` and ``deg_right >= min_right``."""
+        key = (min_left, min_right)
+        table = self._mul_tables.get(key)
+        if table is None:
+            keep = (self.degrees[self.mul_left] >= min_left) & (
+                self.degrees[self.mul_right] >= min_right
+            )
+            table = (self.mul_left[keep], self.mul_right[keep], self.mul_out[keep])
+            self._mul_tables[key] = table
+        return table
 
     @classmethod
     def get(cls, order: int, nvars: int, device: torch.device | str | None = None) -> DABasis:
         """Return the cached basis for ``(order, nvars, device)``, building it on first use.
 
         Args:
-            order: truncation order (maximum total degree), >= 0.
+            order: truncation order (maximum total degree), >= 1.
             nvars: number of DA variables, >= 1.
             device: device of the index tables (default CPU).
 
@@ -212,17 +238,35 @@ class DABasis:
 # ---------------------------------------------------------------------------------------------
 
 
-def _mul_coeffs(a: torch.Tensor, b: torch.Tensor, basis: DABasis) -> torch.Tensor:
-    """Truncated product of two coefficient tensors (broadcast over the batch)."""
+def _mul_coeffs(
+    a: torch.Tensor, b: torch.Tensor, basis: DABasis, min_left: int = 0, min_right: int = 0
+) -> torch.Tensor:
+    """Truncated product of two coefficient tensors (broadcast over the batch).
+
+    ``min_left`` / ``min_right`` promise that ``a`` / ``b`` have no terms below that degree,
+    so that a smaller pair table serves (used for the powers of a nilpotent argument).
+    """
     a, b = torch.broadcast_tensors(a, b)
     shape = a.shape
     m = basis.size
-    # Batch-last layout: one gather per factor and one row-wise index_add (fastest on CPU).
+    left, right, out_index = basis._mul_table(min_left, min_right)
+    # Batch-last layout: one gather per factor and one row-wise index_add (fastest on CPU;
+    # advanced indexing on dim 0 is also several times faster there than index_select).
     a_t = a.reshape(-1, m).t().contiguous()
     b_t = b.reshape(-1, m).t().contiguous()
-    terms = a_t.index_select(0, basis.mul_left) * b_t.index_select(0, basis.mul_right)
-    out = torch.zeros(m, a_t.shape[1], dtype=_DTYPE, device=a.device)
-    out = out.index_add(0, basis.mul_out, terms)
+    n = a_t.shape[1]
+    # On CPU, cut the batch so that the (pairs, chunk) temporaries stay cache-sized; one
+    # large temporary per product is slower (allocation and page faults) on big bases.
+    chunk = n if a.device.type != "cpu" else max(64, _CPU_CHUNK_ELEMS // max(1, left.numel()))
+    if n == 0:
+        return torch.zeros(shape, dtype=_DTYPE, device=a.device)
+    outs = []
+    for start in range(0, n, chunk):
+        a_c, b_c = a_t[:, start : start + chunk], b_t[:, start : start + chunk]
+        terms = a_c[left] * b_c[right]
+        zeros = torch.zeros(m, a_c.shape[1], dtype=_DTYPE, device=a.device)
+        outs.append(zeros.index_add(0, out_index, terms))
+    out = outs[0] if len(outs) == 1 else torch.cat(outs, 1)
     return out.t().reshape(shape)
 
 
@@ -234,7 +278,11 @@ def _add_const(coeffs: torch.Tensor, value: torch.Tensor | float, basis: DABasis
 
 
 def _compose(x: DA, series: torch.Tensor) -> DA:
-    """``sum_k series[..., k] * xbar**k`` with ``xbar = x - x.const`` (Horner).
+    """``sum_k series[..., k] * xbar**k`` with ``xbar = x - x.const``.
+
+    ``xbar**k`` has no terms below degree ``k``, so each power is one product over the pairs
+    with ``deg_left >= k - 1`` and ``deg_right >= 1`` only (about half the work of Horner's
+    rule over full products at order 4).
 
     Args:
         x: the DA argument.
@@ -242,19 +290,14 @@ def _compose(x: DA, series: torch.Tensor) -> DA:
             broadcastable with ``x``'s batch (or ``(order + 1,)``).
     """
     basis = x.basis
-    order = basis.order
     xbar = x.coeffs * basis._nonconst
-    if order == 0:
-        shape = torch.broadcast_shapes(xbar.shape, (*series.shape[:-1], 1))
-        return DA(
-            _add_const(torch.zeros(shape, dtype=_DTYPE, device=xbar.device), series[..., 0], basis),
-            basis,
-        )
-    r = xbar * series[..., order].unsqueeze(-1)
-    r = _add_const(r, series[..., order - 1], basis)
-    for k in range(order - 2, -1, -1):
-        r = _add_const(_mul_coeffs(r, xbar, basis), series[..., k], basis)
-    return DA(r, basis)
+    out = series[..., 0].unsqueeze(-1) * basis._e0
+    power = xbar
+    for k in range(1, basis.order + 1):
+        if k > 1:
+            power = _mul_coeffs(power, xbar, basis, k - 1, 1)
+        out = out + series[..., k].unsqueeze(-1) * power
+    return DA(out, basis)
 
 
 def _factorials(order: int, device: torch.device) -> torch.Tensor:
@@ -272,10 +315,8 @@ def _geometric(r: torch.Tensor, order: int) -> torch.Tensor:
 def _atan_nilpotent(z: DA) -> DA:
     """``atan(z)`` for a DA whose constant part is zero (the odd series at 0)."""
     order = z.basis.order
-    series = torch.zeros(order + 1, dtype=_DTYPE, device=z.coeffs.device)
-    for k in range(1, order + 1, 2):
-        series[k] = (-1.0) ** ((k - 1) // 2) / k
-    return _compose(z, series)
+    series = [0.0 if k % 2 == 0 else (-1.0) ** ((k - 1) // 2) / k for k in range(order + 1)]
+    return _compose(z, torch.tensor(series, dtype=_DTYPE, device=z.coeffs.device))
 
 
 # ---------------------------------------------------------------------------------------------
@@ -295,7 +336,7 @@ class DA:
         >>> import torch
         >>> from safe_metarl.safety.da import DA, DABasis
         >>> basis = DABasis.get(order=3, nvars=2)
-        >>> center = torch.tensor([[1.0, 0.5], [2.0, -0.5]])       # batch of 2 points
+        >>> center = torch.tensor([[1.0, 0.5], [2.0, -0.5]], dtype=torch.float64)  # 2 points
         >>> x, y = DA.variables(center, basis, scale=0.1)          # x = 1 + 0.1 dx, ...
         >>> f = x * y.sin() + 1.0 / x
         >>> f.shape

@@ -1,0 +1,170 @@
+"""Builders shared by the training loops and entry points: config in, components out.
+
+This is the one place that turns a Hydra config into TorchRL components (env + safety
+filter + init tracker + recurrent primers, actor and critic, logger), so ``train``,
+``evaluate`` and every algorithm build them identically.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+from collections.abc import Mapping
+from pathlib import Path
+
+import torch
+from omegaconf import DictConfig, OmegaConf
+from tensordict.nn import TensorDictModuleBase
+from torchrl.envs import Compose, InitTracker, TransformedEnv
+from torchrl.modules.utils import get_primers_from_module
+
+from safe_metarl.envs import EvalBank, get_task
+from safe_metarl.envs.base import SafeControlEnv
+from safe_metarl.modules.backbones import make_actor_critic
+from safe_metarl.transforms.safety_filter import SafetyFilter
+
+
+def _as_dict(cfg) -> dict:
+    if cfg is None:
+        return {}
+    if isinstance(cfg, DictConfig):
+        return OmegaConf.to_container(cfg, resolve=True)
+    return dict(cfg)
+
+
+def make_settings(task_cfg):
+    """The task's :class:`EnvSettings` with the config's overrides applied."""
+    _, settings_factory = get_task(task_cfg.name)
+    settings = settings_factory()
+    for k, v in _as_dict(task_cfg.get("settings")).items():
+        if not hasattr(settings, k):
+            fields = [f.name for f in dataclasses.fields(settings)]
+            raise ValueError(f"task.settings.{k} is not a setting; valid: {fields}")
+        setattr(settings, k, v)
+    for k, v in _as_dict(task_cfg.get("reward")).items():
+        if not hasattr(settings.reward, k):
+            fields = [f.name for f in dataclasses.fields(settings.reward)]
+            raise ValueError(f"task.reward.{k} is not a reward weight; valid: {fields}")
+        setattr(settings.reward, k, float(v))
+    settings.noise.enabled = bool(task_cfg.get("noise", True))
+    settings.randomize_params = bool(task_cfg.get("randomize_params", True))
+    return settings
+
+
+def make_base_env(task_cfg, num_envs: int, seed: int, device="cpu", bank: EvalBank | None = None):
+    env_cls, _ = get_task(task_cfg.name)
+    return env_cls(num_envs, make_settings(task_cfg), device=device, seed=seed, bank=bank)
+
+
+def make_filter(system, task_cfg, filter_cfg) -> SafetyFilter:
+    orders = task_cfg.iccbf_order
+    orders = orders if isinstance(orders, int) else [int(o) for o in orders]
+    return SafetyFilter(
+        system,
+        orders=orders,
+        theta_range=tuple(task_cfg.theta_range),
+        cv_range=tuple(task_cfg.cv_range),
+        nominal_control=bool(task_cfg.get("nominal_control", False)),
+        qp=filter_cfg.qp,
+        margin=str(filter_cfg.margin),
+        slack_weight=float(filter_cfg.slack_weight),
+        param_source=str(filter_cfg.param_source),
+    )
+
+
+def make_env(
+    cfg,
+    num_envs: int,
+    seed: int,
+    bank: EvalBank | None = None,
+    modules: tuple[TensorDictModuleBase, ...] = (),
+) -> TransformedEnv:
+    """Base env + :class:`SafetyFilter` + :class:`InitTracker` + primers of ``modules``."""
+    base = make_base_env(cfg.task, num_envs, seed, device=cfg.get("device", "cpu"), bank=bank)
+    env = TransformedEnv(base, Compose(make_filter(base.system, cfg.task, cfg.filter), InitTracker()))
+    for m in modules:
+        primer = get_primers_from_module(m)
+        if primer is not None:
+            env.append_transform(primer)
+    return env
+
+
+def action_dim(cfg) -> int:
+    env_cls, _ = get_task(cfg.task.name)
+    return make_filter(env_cls.system, cfg.task, cfg.filter).codec.action_dim
+
+
+def obs_dim(cfg) -> int:
+    env_cls, _ = get_task(cfg.task.name)
+    return env_cls.observation_size()
+
+
+def make_models(cfg):
+    """Actor and critic for the config's backbone (see :func:`make_actor_critic`)."""
+    b = cfg.backbone
+    return make_actor_critic(
+        obs_dim(cfg),
+        action_dim(cfg),
+        backbone=b.name,
+        hidden_size=int(b.hidden_size),
+        mlp_cells=tuple(b.mlp_cells),
+        backbone_kwargs={**_as_dict(b.get("kwargs")), "num_layers": int(b.get("num_layers", 1))},
+    )
+
+
+def base_env_of(env) -> SafeControlEnv:
+    while hasattr(env, "base_env"):
+        env = env.base_env
+    return env
+
+
+# ------------------------------------------------------------------------------ logging
+def make_logger(cfg, run_dir: Path):
+    """TorchRL logger from ``cfg.logger`` (csv | tensorboard | wandb | none)."""
+    lc = cfg.logger
+    name = f"{cfg.algo.name}_{cfg.backbone.name}_{cfg.task.name}_seed{cfg.seed}"
+    backend = lc.backend
+    if backend == "none":
+        return None
+    if backend == "csv":
+        from torchrl.record.loggers import CSVLogger
+
+        return CSVLogger(exp_name="logs", log_dir=str(run_dir))
+    if backend == "tensorboard":
+        from torchrl.record.loggers import TensorboardLogger
+
+        return TensorboardLogger(exp_name="tb", log_dir=str(run_dir))
+    if backend == "wandb":
+        from torchrl.record.loggers import WandbLogger
+
+        os.environ.setdefault("WANDB_SILENT", "true")
+        mode = str(lc.get("mode", "offline"))
+        return WandbLogger(
+            exp_name=name,
+            offline=mode != "online",
+            save_dir=str(run_dir),
+            project=lc.project,
+            group=lc.get("group"),
+            config=OmegaConf.to_container(cfg, resolve=True),
+        )
+    raise ValueError(f"unknown logger {backend!r}; valid choices: csv, tensorboard, wandb, none")
+
+
+def log_scalars(logger, metrics: Mapping[str, float], step: int) -> None:
+    if logger is None:
+        return
+    for k, v in metrics.items():
+        if v is not None:
+            logger.log_scalar(k, float(v), step=step)
+
+
+def write_json(path: Path, obj) -> None:
+    tmp = Path(str(path) + ".tmp")
+    tmp.write_text(json.dumps(obj, indent=2, sort_keys=True))
+    tmp.replace(path)
+
+
+def set_threads(cfg) -> None:
+    if cfg.get("threads"):
+        torch.set_num_threads(int(cfg.threads))

@@ -1,0 +1,279 @@
+"""Recurrent PPO with burn-in: the paper's Algorithm 1 on TorchRL's ``ClipPPOLoss``.
+
+Implementation details (each one is a choice a reader should know about):
+
+1. **Rollouts.** A :class:`torchrl.collectors.Collector` steps ``num_envs`` batched envs for
+   ``T = rollout_len`` steps with the actor *and* the critic in step mode, so the critic's
+   value ``v_t`` and recurrent state are recorded at every step, as in Algorithm 1. Hidden
+   states are zeroed at episode starts through ``is_init``.
+2. **GAE across episode ends.** ``V(s_{t+1})`` is one batched step of the critic from the
+   recorded state after step ``t`` (``("next", "critic_rs_*")``) on the next observation:
+   exact for every ``t``, including the last step of the rollout and truncated episodes,
+   with no sequence re-run. Advantages then come from TorchRL's
+   ``vec_generalized_advantage_estimate`` with ``done``/``terminated`` masks (bootstrap on
+   truncation, not on termination). Rewards are multiplied by ``reward_scale`` first.
+3. **Sequences with burn-in.** The rollout is cut into chunks of ``L = chunk_len`` steps;
+   each chunk is preceded by the ``K = burn_in`` steps before it (for the first chunk, the
+   tail of the previous rollout, which Algorithm 1 saves as its context ``C``). Every
+   minibatch burns its context in from a zero state without gradient (TorchRL's
+   ``BurnInTransform``), then computes the loss over the chunk in recurrent mode.
+4. **Loss.** ``ClipPPOLoss`` (clip 0.2, entropy bonus 0.01 with a one-sample estimate for
+   the TanhNormal, value loss weight 0.5, advantage normalised per minibatch).
+5. **Updates.** ``epochs`` passes over shuffled minibatches of ``minibatch_chunks`` chunks;
+   gradient norm clipped at ``max_grad_norm``; the epoch loop stops once the minibatch's
+   approximate KL exceeds ``target_kl``. Optional linear learning-rate decay.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from tensordict.nn import TensorDictSequential
+from torchrl.collectors import Collector
+from torchrl.envs import BurnInTransform
+from torchrl.envs.utils import ExplorationType
+from torchrl.modules import set_recurrent_mode
+from torchrl.objectives import ClipPPOLoss
+from torchrl.objectives.value.functional import vec_generalized_advantage_estimate
+
+from safe_metarl import keys
+
+
+@dataclass
+class PPOSettings:
+    lr: float = 3e-4
+    lr_schedule: str = "constant"
+    gamma: float = 0.995
+    lmbda: float = 0.95
+    clip_epsilon: float = 0.2
+    entropy_coef: float = 0.01
+    critic_coef: float = 0.5
+    rollout_len: int = 200
+    chunk_len: int = 50
+    burn_in: int = 20
+    minibatch_chunks: int = 32
+    epochs: int = 10
+    max_grad_norm: float = 0.5
+    target_kl: float = 0.03
+    reward_scale: float = 0.1
+
+    @classmethod
+    def from_cfg(cls, cfg) -> PPOSettings:
+        fields = {f for f in cls.__dataclass_fields__}
+        kw = {k: v for k, v in dict(cfg).items() if k in fields}
+        s = cls(**kw)
+        s.validate()
+        return s
+
+    def validate(self) -> None:
+        if self.rollout_len % self.chunk_len:
+            raise ValueError(
+                f"algo.rollout_len ({self.rollout_len}) must be a multiple of algo.chunk_len "
+                f"({self.chunk_len})"
+            )
+        if self.burn_in < 0 or self.burn_in > self.rollout_len:
+            raise ValueError(f"algo.burn_in must be in [0, rollout_len], got {self.burn_in}")
+        if self.lr_schedule not in ("constant", "linear"):
+            raise ValueError(f"algo.lr_schedule must be constant|linear, got {self.lr_schedule!r}")
+
+
+def recurrent_state_keys(module) -> list:
+    """Keys of the recurrent states a module writes under ``"next"``."""
+    return [k[1] for k in module.out_keys if isinstance(k, tuple) and k[0] == "next"]
+
+
+class RecurrentPPO:
+    """Algorithm 1: rollout, GAE, updates over burnt-in sequences.
+
+    Args:
+        env: the (transformed, primed) training env, ``batch_size=(num_envs,)``.
+        actor: probabilistic actor (``ProbabilisticActor``) whose trunk is recurrent.
+        critic: value module writing ``"state_value"``.
+        settings: :class:`PPOSettings`.
+        total_frames: training budget in environment steps.
+    """
+
+    def __init__(self, env, actor, critic, settings: PPOSettings, total_frames: int):
+        self.env, self.actor, self.critic, self.s = env, actor, critic, settings
+        self.num_envs = env.batch_size[0]
+        self.frames_per_batch = self.num_envs * settings.rollout_len
+        self.total_frames = int(math.ceil(total_frames / self.frames_per_batch)) * self.frames_per_batch
+        self.loss = ClipPPOLoss(
+            actor_network=actor,
+            critic_network=critic,
+            clip_epsilon=settings.clip_epsilon,
+            entropy_bonus=settings.entropy_coef > 0,
+            entropy_coeff=settings.entropy_coef,
+            critic_coeff=settings.critic_coef,
+            loss_critic_type="l2",
+            normalize_advantage=True,
+        )
+        self.loss.set_keys(sample_log_prob=keys.SAMPLE_LOG_PROB)
+        self.params = list(actor.parameters()) + list(critic.parameters())
+        self.optim = torch.optim.Adam(self.params, lr=settings.lr)
+        self.critic_rs = recurrent_state_keys(critic)
+        self.actor_rs = recurrent_state_keys(actor)
+        trunks = [m for m in (actor, critic)]
+        self.burn_in = BurnInTransform(modules=trunks, burn_in=settings.burn_in) if settings.burn_in else None
+        self._context: TensorDictBase | None = None
+        self.frames = 0
+        self.updates = 0
+
+    def make_collector(self) -> Collector:
+        return Collector(
+            self.env,
+            TensorDictSequential(self.actor, self.critic),
+            frames_per_batch=self.frames_per_batch,
+            total_frames=self.total_frames - self.frames,
+            exploration_type=ExplorationType.RANDOM,
+            trust_policy=True,
+        )
+
+    # ------------------------------------------------------------------------------ GAE
+    @torch.no_grad()
+    def compute_advantage(self, data: TensorDictBase) -> TensorDictBase:
+        """Write ``advantage`` and ``value_target`` into a ``(B, T)`` rollout."""
+        nxt = data.get("next")
+        step_in = TensorDict(
+            {
+                keys.OBS: nxt.get(keys.OBS),
+                keys.IS_INIT: torch.zeros_like(nxt.get(keys.DONE)),
+                **{k: nxt.get(k) for k in self.critic_rs},
+            },
+            batch_size=data.batch_size,
+        ).reshape(-1)
+        next_value = self.critic(step_in).get(keys.STATE_VALUE).reshape(*data.batch_size, 1)
+        adv, target = vec_generalized_advantage_estimate(
+            self.s.gamma,
+            self.s.lmbda,
+            data.get(keys.STATE_VALUE),
+            next_value,
+            nxt.get(keys.REWARD) * self.s.reward_scale,
+            nxt.get(keys.DONE),
+            nxt.get(keys.TERMINATED),
+            time_dim=-2,
+        )
+        data.set(keys.ADVANTAGE, adv)
+        data.set(keys.VALUE_TARGET, target)
+        return data
+
+    # ------------------------------------------------------------------------- chunking
+    def make_chunks(self, data: TensorDictBase) -> TensorDictBase:
+        """``(B, T)`` rollout -> ``(B * T / L, K + L)`` sequences whose first K steps are context."""
+        K, L = self.s.burn_in, self.s.chunk_len
+        fields = [keys.OBS, keys.IS_INIT, keys.ACTION, keys.SAMPLE_LOG_PROB, keys.ADVANTAGE,
+                  keys.VALUE_TARGET, keys.STATE_VALUE, *self.actor_rs, *self.critic_rs]
+        cur = data.select(*fields)
+        if K:
+            ctx = self._context
+            if ctx is None:  # first rollout: a context of resets (it carries no information)
+                ctx = cur[:, :1].expand(cur.shape[0], K).clone()
+                ctx.set(keys.IS_INIT, torch.ones_like(ctx.get(keys.IS_INIT)))
+            self._context = cur[:, -K:].clone()
+            ext = torch.cat([ctx, cur], dim=1)
+        else:
+            ext = cur
+        T = cur.shape[1]
+        windows = [ext[:, c : c + K + L] for c in range(0, T, L)]
+        chunks = torch.stack(windows, dim=1).reshape(-1, K + L)
+        # Algorithm 1 runs the burn-in from a zero state
+        for k in (*self.actor_rs, *self.critic_rs):
+            chunks.get(k)[:, 0].zero_()
+        return chunks
+
+    # --------------------------------------------------------------------------- update
+    def update(self, data: TensorDictBase) -> dict[str, float]:
+        data = self.compute_advantage(data)
+        chunks = self.make_chunks(data)
+        n = chunks.shape[0]
+        mb = min(self.s.minibatch_chunks, n)
+        stats = {"loss/objective": 0.0, "loss/critic": 0.0, "loss/entropy": 0.0, "loss/kl": 0.0}
+        count, stopped = 0, False
+        for _ in range(self.s.epochs):
+            perm = torch.randperm(n)
+            for i in range(0, n - mb + 1, mb):
+                batch = chunks[perm[i : i + mb]]
+                with set_recurrent_mode(True):
+                    if self.burn_in is not None:
+                        batch = self.burn_in(batch.clone())
+                    out = self.loss(batch)
+                loss = out["loss_objective"] + out["loss_critic"]
+                if "loss_entropy" in out.keys():
+                    loss = loss + out["loss_entropy"]
+                self.optim.zero_grad(set_to_none=True)
+                loss.backward()
+                gn = torch.nn.utils.clip_grad_norm_(self.params, self.s.max_grad_norm)
+                if torch.isfinite(gn):
+                    self.optim.step()
+                kl = float(out.get("kl_approx", torch.tensor(0.0)).detach())
+                stats["loss/objective"] += float(out["loss_objective"].detach())
+                stats["loss/critic"] += float(out["loss_critic"].detach())
+                if "loss_entropy" in out.keys():
+                    stats["loss/entropy"] += float(out["loss_entropy"].detach())
+                stats["loss/kl"] += kl
+                count += 1
+                if self.s.target_kl and kl > self.s.target_kl:
+                    stopped = True
+                    break
+            if stopped:
+                break
+        self.updates += 1
+        out = {k: v / max(count, 1) for k, v in stats.items()}
+        out["loss/minibatches"] = count
+        out["loss/early_stop"] = float(stopped)
+        return out
+
+    def set_lr(self) -> float:
+        lr = self.s.lr
+        if self.s.lr_schedule == "linear":
+            lr = self.s.lr * max(0.0, 1.0 - self.frames / self.total_frames)
+        for g in self.optim.param_groups:
+            g["lr"] = lr
+        return lr
+
+    # ------------------------------------------------------------------------ training
+    def train(self, on_batch=None) -> None:
+        """Run until ``total_frames``; ``on_batch(self, data, metrics)`` after every update."""
+        collector = self.make_collector()
+        t_collect = time.perf_counter()
+        try:
+            for data in collector:
+                t_update = time.perf_counter()
+                lr = self.set_lr()
+                metrics = self.update(data)
+                now = time.perf_counter()
+                self.frames += data.numel()
+                metrics.update(
+                    {
+                        "train/lr": lr,
+                        "time/collect_s": t_update - t_collect,
+                        "time/update_s": now - t_update,
+                        "time/fps": data.numel() / max(now - t_collect, 1e-9),
+                    }
+                )
+                collector.update_policy_weights_()
+                if on_batch is not None:
+                    on_batch(self, data, metrics)
+                t_collect = time.perf_counter()
+        finally:
+            collector.shutdown()
+
+    def state_dict(self) -> dict:
+        return {
+            "actor": self.actor.state_dict(),
+            "critic": self.critic.state_dict(),
+            "optim": self.optim.state_dict(),
+            "frames": self.frames,
+            "updates": self.updates,
+        }
+
+    def load_state_dict(self, sd: dict) -> None:
+        self.actor.load_state_dict(sd["actor"])
+        self.critic.load_state_dict(sd["critic"])
+        self.optim.load_state_dict(sd["optim"])
+        self.frames = sd["frames"]
+        self.updates = sd["updates"]

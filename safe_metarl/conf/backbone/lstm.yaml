@@ -1,0 +1,5 @@
+name: lstm
+hidden_size: 64
+num_layers: 1
+mlp_cells: [64, 64]
+kwargs: {}

@@ -1,0 +1,32 @@
+# safe_metarl's root config. Groups compose one cell of the algo x backbone x task grid:
+#   python -m safe_metarl.train algo=ppo backbone=gru task=cruise
+defaults:
+  - algo: ppo
+  - backbone: gru
+  - task: cruise
+  - filter: default
+  - logger: csv
+  - _self_
+
+total_frames: 300_000      # environment steps over all envs
+num_envs: 32               # batched environments
+seed: 0
+device: cpu
+threads: null              # torch intra-op threads (null: torch's default)
+progress: true             # progress bar (off automatically when stdout is not a TTY)
+run_dir: ${hydra:runtime.output_dir}
+checkpoint_every_frames: 100_000
+
+eval:
+  episodes: 500            # size of the fixed evaluation bank
+  bank_seed: 2026          # the bank is the same for every policy
+  at_end: true             # evaluate the trained policy on the bank when training ends
+
+hydra:
+  run:
+    dir: outputs/${algo.name}/${backbone.name}/${task.name}/seed${seed}
+  sweep:
+    dir: multirun/${now:%Y-%m-%d_%H-%M-%S}
+    subdir: ${algo.name}/${backbone.name}/${task.name}/seed${seed}
+  job:
+    chdir: false

@@ -1,0 +1,2 @@
+backend: none
+project: safe_metarl

@@ -1,0 +1,2 @@
+backend: tensorboard
+project: safe_metarl

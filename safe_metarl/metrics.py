@@ -1,0 +1,87 @@
+"""Per-episode evaluation metrics, computed from a rollout tensordict.
+
+A rollout has batch shape ``(B, T)``; environment ``b`` runs one episode that ends at its
+first ``("next", "done")`` (steps after it, if any, belong to an auto-reset and are
+ignored). Per episode:
+
+* ``fuel``: ``sum_k ||u_k|| dt`` of the executed thrust (``∫||u|| dt`` under a zero-order
+  hold). Cruise control's ``u`` is the paper's dimensionless thrust in units of ``g0``;
+  for docking and inspection the thrust is a force and fuel is reported as total
+  ``Δv = sum_k ||u_k|| / m dt`` in m/s.
+* ``safe``: every barrier ``h_j >= 0`` at every sample of the episode.
+* ``qp_failure``: the safety QP failed (infeasible or numerical) at least once.
+* ``length``: number of steps.
+"""
+
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDictBase
+
+from safe_metarl import keys
+
+
+def first_episode_mask(done: torch.Tensor) -> torch.Tensor:
+    """``(B, T)`` bool: steps up to and including the first ``done`` of each row."""
+    d = done.reshape(done.shape[0], done.shape[1]).to(torch.int64)
+    before = torch.cumsum(d, dim=1) - d  # number of dones strictly before t
+    return before == 0
+
+
+def episode_metrics(
+    rollout: TensorDictBase, dt: float, mass_normalised: bool = False
+) -> dict[str, torch.Tensor]:
+    """Per-episode metrics of a ``(B, T)`` rollout.
+
+    Args:
+        rollout: a rollout with ``("next", "thrust" | "h" | "done")`` and, if filtered,
+            ``("next", "qp_status")``.
+        dt: control period (s).
+        mass_normalised: report fuel as ``Δv`` (thrust divided by the episode's mass).
+
+    Returns:
+        ``{"fuel", "safe", "qp_failure", "length"}``, each ``(B,)``.
+    """
+    nxt = rollout.get("next")
+    valid = first_episode_mask(nxt.get(keys.DONE))  # (B, T)
+    thrust = nxt.get(keys.THRUST)
+    mag = thrust.norm(dim=-1)  # (B, T)
+    if mass_normalised:
+        mag = mag / rollout.get((keys.PARAMS, "mass"))
+    fuel = (mag * valid).sum(-1) * dt
+    unsafe_step = (nxt.get(keys.BARRIER_TRUE) < 0).any(-1) | ~torch.isfinite(
+        nxt.get(keys.STATE)
+    ).all(-1)
+    safe = ~(unsafe_step & valid).any(-1)
+    status = nxt.get(keys.QP_STATUS, None)
+    if status is None:
+        qp_fail = torch.zeros_like(safe)
+    else:
+        qp_fail = ((status.squeeze(-1) != 0) & valid).any(-1)
+    return {
+        "fuel": fuel,
+        "safe": safe,
+        "qp_failure": qp_fail,
+        "length": valid.sum(-1),
+    }
+
+
+def summarize(per_episode: dict[str, torch.Tensor]) -> dict[str, float | None]:
+    """The ``eval.json`` statistics from per-episode metrics (rates are fractions)."""
+    fuel = per_episode["fuel"].double()
+    q = torch.quantile(fuel, torch.tensor([0.25, 0.5, 0.75], dtype=torch.float64))
+    out = {
+        "episodes": int(fuel.numel()),
+        "fuel_mean": float(fuel.mean()),
+        "fuel_std": float(fuel.std(unbiased=False)) if fuel.numel() > 1 else 0.0,
+        "fuel_q1": float(q[0]),
+        "fuel_q2": float(q[1]),
+        "fuel_q3": float(q[2]),
+        "safe_rate": float(per_episode["safe"].double().mean()),
+        "qp_failure_rate": float(per_episode["qp_failure"].double().mean()),
+        "mean_length": float(per_episode["length"].double().mean()),
+        "completion_rate": None,
+    }
+    if "completion" in per_episode:
+        out["completion_rate"] = float(per_episode["completion"].double().mean())
+    return out

@@ -1,0 +1,198 @@
+"""Backbones behind one recurrent-state protocol, and the actor/critic factories.
+
+Every backbone is a :class:`tensordict.nn.TensorDictModuleBase` that reads an embedding and
+writes features; recurrent ones read their state from ``<prefix>_*`` keys, write the next
+state under ``("next", <prefix>_*)``, zero it where ``"is_init"`` is set, provide
+``make_tensordict_primer()``, and run step by step by default or over the last (time)
+dimension inside :func:`torchrl.modules.set_recurrent_mode`. GRU and LSTM wrap TorchRL's
+:class:`~torchrl.modules.GRUModule` and :class:`~torchrl.modules.LSTMModule`; Mamba2 is
+:mod:`safe_metarl.modules.mamba2`; the MLP baseline is memoryless.
+
+The paper's network: actor and critic each have their own feature extractor (an MLP) and
+their own sequence module, followed by a linear head.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import torch
+from tensordict.nn import (
+    NormalParamExtractor,
+    TensorDictModule,
+    TensorDictModuleBase,
+    TensorDictSequential,
+)
+from torch import nn
+from torchrl.modules import (
+    MLP,
+    GRUModule,
+    LSTMModule,
+    ProbabilisticActor,
+    TanhNormal,
+    ValueOperator,
+)
+
+from safe_metarl import keys
+
+BACKBONES = ("gru", "lstm", "mamba2", "mlp")
+
+
+def make_backbone(
+    name: str,
+    input_size: int,
+    hidden_size: int,
+    in_key: str,
+    out_key: str,
+    state_prefix: str,
+    num_layers: int = 1,
+    **kwargs,
+) -> TensorDictModuleBase:
+    """Build a backbone by name.
+
+    Args:
+        name: ``"gru" | "lstm" | "mamba2" | "mlp"``.
+        input_size: features in.
+        hidden_size: hidden / model size (``d_model`` for Mamba2); the features out.
+        in_key: input key (features, shape ``(..., input_size)``).
+        out_key: output key (``(..., hidden_size)``).
+        state_prefix: prefix of the recurrent-state keys (e.g. ``"actor_rs"``).
+        num_layers: stacked layers.
+        **kwargs: backbone-specific options (Mamba2: ``d_state``, ``headdim``, ``expand``,
+            ``d_conv``, ``chunk_size``; RNNs: ``recurrent_backend``).
+
+    Returns:
+        A TensorDict module following the recurrent-state protocol.
+
+    Example:
+        >>> m = make_backbone("gru", 8, 16, "embed", "feat", "rs")
+        >>> sorted(str(k) for k in m.out_keys)
+        ["('next', 'rs_h')", 'feat']
+    """
+    if name == "gru":
+        return GRUModule(
+            input_size=input_size,
+            hidden_size=hidden_size,
+            num_layers=num_layers,
+            in_keys=[in_key, f"{state_prefix}_h", keys.IS_INIT],
+            out_keys=[out_key, ("next", f"{state_prefix}_h")],
+            recurrent_backend=kwargs.pop("recurrent_backend", "pad"),
+        )
+    if name == "lstm":
+        return LSTMModule(
+            input_size=input_size,
+            hidden_size=hidden_size,
+            num_layers=num_layers,
+            in_keys=[in_key, f"{state_prefix}_h", f"{state_prefix}_c", keys.IS_INIT],
+            out_keys=[out_key, ("next", f"{state_prefix}_h"), ("next", f"{state_prefix}_c")],
+            recurrent_backend=kwargs.pop("recurrent_backend", "pad"),
+        )
+    if name == "mamba2":
+        from safe_metarl.modules.mamba2 import Mamba2Module
+
+        return Mamba2Module(
+            input_size=input_size,
+            hidden_size=hidden_size,
+            num_layers=num_layers,
+            in_keys=[in_key, f"{state_prefix}_conv", f"{state_prefix}_ssm"],
+            out_keys=[out_key, ("next", f"{state_prefix}_conv"), ("next", f"{state_prefix}_ssm")],
+            **kwargs,
+        )
+    if name == "mlp":
+        net = nn.Sequential(nn.Linear(input_size, hidden_size), nn.Tanh())
+        return TensorDictModule(net, in_keys=[in_key], out_keys=[out_key])
+    raise ValueError(f"unknown backbone {name!r}; valid choices: {list(BACKBONES)}")
+
+
+def _trunk(
+    obs_dim: int,
+    backbone: str,
+    hidden_size: int,
+    mlp_cells: Sequence[int],
+    prefix: str,
+    embed_key: str,
+    feat_key: str,
+    backbone_kwargs: dict | None,
+) -> list[TensorDictModuleBase]:
+    """Feature extractor (MLP) then sequence module: ``observation -> feat_key``."""
+    cells = list(mlp_cells)
+    extractor = MLP(
+        in_features=obs_dim,
+        out_features=cells[-1],
+        num_cells=cells[:-1],
+        activation_class=nn.Tanh,
+        activate_last_layer=True,
+    )
+    return [
+        TensorDictModule(extractor, in_keys=[keys.OBS], out_keys=[embed_key]),
+        make_backbone(
+            backbone, cells[-1], hidden_size, embed_key, feat_key, prefix, **(backbone_kwargs or {})
+        ),
+    ]
+
+
+def make_actor_critic(
+    obs_dim: int,
+    action_dim: int,
+    backbone: str = "gru",
+    hidden_size: int = 64,
+    mlp_cells: Sequence[int] = (64, 64),
+    backbone_kwargs: dict | None = None,
+    init_scale: float = 0.5,
+) -> tuple[ProbabilisticActor, TensorDictSequential]:
+    """The paper's actor and critic: separate feature extractors and sequence modules.
+
+    The actor outputs a ``TanhNormal`` over ``[-1, 1]^action_dim`` (``loc``, ``scale``);
+    its deterministic action is ``tanh(loc)``. The critic writes ``"state_value"``.
+
+    Args:
+        obs_dim: observation size.
+        action_dim: action size (the filter's :attr:`GainCodec.action_dim`).
+        backbone: backbone name (see :data:`BACKBONES`).
+        hidden_size: sequence-model size, matched across backbones.
+        mlp_cells: feature-extractor layer sizes.
+        backbone_kwargs: backbone-specific options.
+        init_scale: initial policy std (before tanh).
+
+    Returns:
+        ``(actor, critic)``.
+
+    Example:
+        >>> actor, critic = make_actor_critic(2, 4, "gru", hidden_size=16, mlp_cells=(16,))
+        >>> [type(m).__name__ for m in actor.module[0]]
+        ['TensorDictModule', 'GRUModule', 'TensorDictModule', 'TensorDictModule']
+    """
+    a_feat, c_feat = "actor_features", "critic_features"
+    actor_trunk = _trunk(
+        obs_dim, backbone, hidden_size, mlp_cells, keys.RS_ACTOR, keys.EMBED_ACTOR, a_feat,
+        backbone_kwargs,
+    )
+    head = nn.Linear(hidden_size, 2 * action_dim)
+    with torch.no_grad():  # start near the centre of the gain ranges with std init_scale
+        head.weight.mul_(0.01)
+        head.bias.zero_()
+    actor_head = TensorDictModule(head, in_keys=[a_feat], out_keys=["_params"])
+    split = TensorDictModule(
+        NormalParamExtractor(scale_mapping=f"biased_softplus_{init_scale}_1e-3"),
+        in_keys=["_params"],
+        out_keys=[keys.LOC, keys.SCALE],
+    )
+    actor = ProbabilisticActor(
+        TensorDictSequential(*actor_trunk, actor_head, split),
+        in_keys=[keys.LOC, keys.SCALE],
+        out_keys=[keys.ACTION],
+        distribution_class=TanhNormal,
+        distribution_kwargs={"low": -1.0, "high": 1.0},
+        return_log_prob=True,
+        log_prob_key=keys.SAMPLE_LOG_PROB,
+    )
+    critic_trunk = _trunk(
+        obs_dim, backbone, hidden_size, mlp_cells, keys.RS_CRITIC, keys.EMBED_CRITIC, c_feat,
+        backbone_kwargs,
+    )
+    critic = TensorDictSequential(
+        *critic_trunk,
+        ValueOperator(nn.Linear(hidden_size, 1), in_keys=[c_feat], out_keys=[keys.STATE_VALUE]),
+    )
+    return actor, critic
+

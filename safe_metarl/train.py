@@ -1,0 +1,129 @@
+"""Training entry point: ``python -m safe_metarl.train algo=ppo backbone=gru task=cruise``.
+
+With no arguments it trains the embedded default (cruise control, PPO + GRU), then
+evaluates the deterministic policy on the task's fixed bank and prints the row. The run
+directory (``outputs/<algo>/<backbone>/<task>/seed<seed>``) holds the resolved
+``config.yaml``, ``checkpoint.pt``, the metrics log (``logs/``) and ``eval.json``.
+
+Sweeps: ``python -m safe_metarl.train -m algo=ppo backbone=lstm,gru task=cruise seed=0,1``.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import hydra
+import torch
+from omegaconf import DictConfig, OmegaConf
+
+from safe_metarl.algos.common import (
+    log_scalars,
+    make_env,
+    make_logger,
+    make_models,
+    set_threads,
+    write_json,
+)
+from safe_metarl.metrics import episode_metrics
+from safe_metarl.progress import progress_bar
+
+ALGOS = ("ppo",)
+
+
+def _rollout_stats(data, dt: float) -> dict[str, float]:
+    """Training statistics of a ``(B, T)`` rollout (over the episodes that ended in it)."""
+    nxt = data.get("next")
+    done = nxt.get("done").squeeze(-1)
+    ep_return = nxt.get("episode_reward", None)
+    stats = {
+        "train/reward_mean": float(nxt.get("reward").mean()),
+        "train/episodes": float(done.sum()),
+        "safety/qp_failure_step_rate": float((nxt.get("qp_status") != 0).double().mean()),
+        "safety/unsafe_step_rate": float((nxt.get("h") < 0).any(-1).double().mean()),
+        "safety/b_N_min": float(nxt.get("iccbf").min()),
+        "safety/gain_mean": float(nxt.get("gains").mean()),
+    }
+    if ep_return is not None and done.any():
+        stats["train/return"] = float(ep_return.squeeze(-1)[done].mean())
+        term = nxt.get("terminated").squeeze(-1)
+        stats["train/safe_rate"] = 1.0 - float(term[done].double().mean())
+    stats["train/fuel_per_step"] = float(nxt.get("thrust").norm(dim=-1).mean() * dt)
+    return stats
+
+
+def train(cfg: DictConfig) -> dict:
+    """Train one grid cell as configured; returns the evaluation summary (or ``{}``)."""
+    from torchrl.envs import RewardSum
+
+    from safe_metarl.algos.ppo import PPOSettings, RecurrentPPO
+    from safe_metarl.evaluate import format_row, run_bank
+
+    if cfg.algo.name not in ALGOS:
+        raise ValueError(f"unknown algo {cfg.algo.name!r}; valid choices: {list(ALGOS)}")
+    set_threads(cfg)
+    torch.manual_seed(int(cfg.seed))
+    run_dir = Path(str(cfg.run_dir))
+    run_dir.mkdir(parents=True, exist_ok=True)
+    (run_dir / "config.yaml").write_text(OmegaConf.to_yaml(cfg, resolve=True))
+    actor, critic = make_models(cfg)
+    env = make_env(cfg, int(cfg.num_envs), int(cfg.seed), modules=(actor, critic))
+    env.append_transform(RewardSum())
+    dt = env.base_env.settings.dt if hasattr(env, "base_env") else 0.1
+    algo = RecurrentPPO(env, actor, critic, PPOSettings.from_cfg(cfg.algo), int(cfg.total_frames))
+    logger = make_logger(cfg, run_dir)
+    bar = progress_bar(total=algo.total_frames, desc=f"{cfg.algo.name}+{cfg.backbone.name} {cfg.task.name}",
+                       enabled=bool(cfg.progress), unit="frames")
+    ckpt_every = int(cfg.get("checkpoint_every_frames", 0) or 0)
+    last_ckpt = [0]
+    t0 = time.perf_counter()
+
+    def save_checkpoint():
+        torch.save({"algo": algo.state_dict(), "cfg": OmegaConf.to_container(cfg, resolve=True)},
+                   run_dir / "checkpoint.pt.tmp")
+        (run_dir / "checkpoint.pt.tmp").replace(run_dir / "checkpoint.pt")
+
+    def on_batch(algo, data, metrics):
+        metrics.update(_rollout_stats(data, dt))
+        metrics["time/elapsed_s"] = time.perf_counter() - t0
+        log_scalars(logger, metrics, algo.frames)
+        bar.update(data.numel())
+        post = {"fps": f"{metrics['time/fps']:.0f}"}
+        if "train/return" in metrics:
+            post["return"] = f"{metrics['train/return']:.1f}"
+            post["safe"] = f"{100 * metrics['train/safe_rate']:.0f}%"
+        bar.set_postfix(post)
+        if ckpt_every and algo.frames - last_ckpt[0] >= ckpt_every:
+            save_checkpoint()
+            last_ckpt[0] = algo.frames
+
+    algo.train(on_batch)
+    bar.close()
+    save_checkpoint()
+    summary = {}
+    if cfg.eval.get("at_end", True):
+        summary, _, _ = run_bank(cfg, actor.eval(), progress=bool(cfg.progress))
+        summary.update(
+            {
+                "algo": cfg.algo.name,
+                "backbone": cfg.backbone.name,
+                "seed": int(cfg.seed),
+                "frames": algo.frames,
+                "train_seconds": time.perf_counter() - t0,
+            }
+        )
+        write_json(run_dir / "eval.json", summary)
+        log_scalars(logger, {f"eval/{k}": v for k, v in summary.items() if isinstance(v, int | float)},
+                    algo.frames)
+        print(format_row(summary))
+    print(f"run directory: {run_dir}")
+    return summary
+
+
+@hydra.main(version_base=None, config_path="conf", config_name="config")
+def main(cfg: DictConfig) -> None:
+    train(cfg)
+
+
+if __name__ == "__main__":
+    main()
