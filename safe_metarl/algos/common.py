@@ -38,11 +38,15 @@ def make_settings(task_cfg):
     _, settings_factory = get_task(task_cfg.name)
     settings = settings_factory()
     for k, v in _as_dict(task_cfg.get("settings")).items():
+        if v is None:
+            continue
         if not hasattr(settings, k):
             fields = [f.name for f in dataclasses.fields(settings)]
             raise ValueError(f"task.settings.{k} is not a setting; valid: {fields}")
         setattr(settings, k, v)
     for k, v in _as_dict(task_cfg.get("reward")).items():
+        if v is None:
+            continue
         if not hasattr(settings.reward, k):
             fields = [f.name for f in dataclasses.fields(settings.reward)]
             raise ValueError(f"task.reward.{k} is not a reward weight; valid: {fields}")
@@ -84,6 +88,8 @@ def make_env(
     base = make_base_env(cfg.task, num_envs, seed, device=cfg.get("device", "cpu"), bank=bank)
     env = TransformedEnv(base, Compose(make_filter(base.system, cfg.task, cfg.filter), InitTracker()))
     for m in modules:
+        if not any(isinstance(k, tuple) and k[0] == "next" for k in m.out_keys):
+            continue  # memoryless (MLP): no recurrent state to prime
         primer = get_primers_from_module(m)
         if primer is not None:
             env.append_transform(primer)

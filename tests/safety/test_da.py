@@ -467,6 +467,12 @@ class TestBatching:
         torch.testing.assert_close(s[2].coeffs, da.stack([x[2], (y * x)[2], y[2]]).coeffs)
         assert da.stack([x, y], dim=0).shape == (2, 5)
 
+    def test_empty_batch(self):
+        basis = DABasis.get(3, 2)
+        x, y = DA.variables(torch.zeros(0, 2, dtype=F64), basis)
+        f = da.exp(x * y) / (2.0 + y)
+        assert f.shape == (0,) and f.bound()[0].shape == (0,)
+
     def test_mixed_algebras_raise(self):
         x = DA.variables([0.0, 0.0], DABasis.get(2, 2))[0]
         y = DA.variables([0.0, 0.0], DABasis.get(3, 2))[0]

@@ -6,8 +6,16 @@ cv_range: [0.01, 10.0]     # log-uniform range of the CLF gain c_V
 nominal_control: false
 noise: true                # state and thrust noise of Table 2
 randomize_params: true     # hidden parameters of Table 1
-settings: {}               # overrides of EnvSettings fields (dt, horizon, substeps, ...)
-reward: {}                 # overrides of RewardWeights (w_u, w_fail, w_h, w_V, rho_V)
+settings:                  # null keeps the scenario default (safe_metarl.envs.cruise)
+  dt: null                 # control period, s (0.1)
+  horizon: null            # steps per episode (200 = 20 s)
+  substeps: null           # RK4 substeps per control step (10)
+reward:                    # null keeps the default RewardWeights of the scenario
+  w_u: null                # fuel weight on ||u*|| (1.0)
+  w_fail: null             # QP-failure penalty (100)
+  w_h: null                # weight of max(0, -h) (10)
+  w_V: null                # terminal CLF penalty weight (0.1)
+  rho_V: null              # CLF convergence threshold (1.0)
 fixed_gains:               # the fixed-gain ICCBF baseline (policy=fixed)
   theta: [[0.5, 0.5, 0.5]]
   cv: 0.1

@@ -1,0 +1,1 @@
+"""Hydra configs of safe_metarl (a package so Hydra finds them when installed)."""

@@ -1,0 +1,128 @@
+"""Recurrent PPO: GAE across episode ends, burn-in masking, a short learning run."""
+
+import pytest
+import torch
+from omegaconf import OmegaConf
+from tensordict import TensorDict
+
+from safe_metarl.algos.common import make_env, make_models
+from safe_metarl.algos.ppo import PPOSettings, RecurrentPPO, recurrent_state_keys
+
+
+def _cfg(**over):
+    base = OmegaConf.load("safe_metarl/conf/config.yaml")
+    cfg = OmegaConf.create({
+        "algo": OmegaConf.load("safe_metarl/conf/algo/ppo.yaml"),
+        "backbone": OmegaConf.load("safe_metarl/conf/backbone/gru.yaml"),
+        "task": OmegaConf.load("safe_metarl/conf/task/cruise.yaml"),
+        "filter": OmegaConf.load("safe_metarl/conf/filter/default.yaml"),
+        "logger": {"backend": "none", "project": "x"},
+        "seed": 0, "device": "cpu", "num_envs": 3, "total_frames": 60, "eval": dict(base.eval),
+    })
+    cfg.backbone.hidden_size = 8
+    cfg.backbone.mlp_cells = [8]
+    cfg.task.settings = {"horizon": 7}
+    cfg.algo.rollout_len = 20
+    cfg.algo.chunk_len = 10
+    cfg.algo.burn_in = 4
+    return OmegaConf.merge(cfg, OmegaConf.create(over))
+
+
+def _algo(cfg):
+    actor, critic = make_models(cfg)
+    env = make_env(cfg, cfg.num_envs, 0, modules=(actor, critic))
+    return RecurrentPPO(env, actor, critic, PPOSettings.from_cfg(cfg.algo), cfg.total_frames)
+
+
+def _collect(algo):
+    collector = algo.make_collector()
+    data = next(iter(collector))
+    collector.shutdown()
+    return data
+
+
+class TestRecurrentPPO:
+    def test_gae_matches_python_loop_across_episode_ends(self):
+        torch.manual_seed(0)
+        cfg = _cfg()
+        algo = _algo(cfg)
+        data = _collect(algo)
+        assert data.shape == (3, 20)
+        assert data["next", "done"].sum() >= 3  # horizon 7: episode ends inside the rollout
+        data = algo.compute_advantage(data)
+        critic, skeys = algo.critic, recurrent_state_keys(algo.critic)
+        gamma, lmbda, scale = algo.s.gamma, algo.s.lmbda, algo.s.reward_scale
+        for b in range(3):
+            # independent values: run the critic step by step, resetting at is_init
+            state = {k: torch.zeros_like(data[b, 0][k]) for k in skeys}
+            values, next_values = [], []
+            for t in range(20):
+                td = TensorDict({"observation": data[b, t]["observation"],
+                                 "is_init": data[b, t]["is_init"], **state}, [])
+                td = critic(td.unsqueeze(0)).squeeze(0)
+                values.append(td["state_value"])
+                state = {k: td["next", k] for k in skeys}
+                nt = TensorDict({"observation": data[b, t]["next", "observation"],
+                                 "is_init": torch.zeros(1, dtype=torch.bool), **state}, [])
+                next_values.append(critic(nt.unsqueeze(0)).squeeze(0)["state_value"])
+            adv = [0.0] * 20
+            last = 0.0
+            for t in reversed(range(20)):
+                r = data[b, t]["next", "reward"].item() * scale
+                done = data[b, t]["next", "done"].item()
+                term = data[b, t]["next", "terminated"].item()
+                delta = r + gamma * (1 - term) * next_values[t].item() - values[t].item()
+                last = delta + gamma * lmbda * (1 - done) * last
+                adv[t] = last
+            assert torch.allclose(data[b]["advantage"].squeeze(-1), torch.tensor(adv), atol=1e-4)
+            assert torch.allclose(data[b]["state_value"].squeeze(-1), torch.stack(values).squeeze(-1), atol=1e-5)
+
+    def test_burn_in_gets_no_gradient_but_sets_the_state(self):
+        torch.manual_seed(0)
+        algo = _algo(_cfg())
+        data = algo.compute_advantage(_collect(algo))
+        algo.make_chunks(data)  # first call: context of resets
+        data2 = algo.compute_advantage(_collect(algo))
+        chunks = algo.make_chunks(data2)  # second call: the previous rollout's tail as context
+        K = algo.s.burn_in
+        assert chunks.shape[1] == K + algo.s.chunk_len
+        batch = chunks[:4].clone()
+        batch["is_init"][:, K] = False  # make the loss steps depend on the burnt-in state
+        obs = batch["observation"].clone().requires_grad_(True)
+        batch["observation"] = obs
+        from torchrl.modules import set_recurrent_mode
+
+        with set_recurrent_mode(True):
+            burnt = algo.burn_in(batch.clone())
+            assert burnt.shape[1] == algo.s.chunk_len
+            out = algo.loss(burnt)
+        loss = out["loss_objective"] + out["loss_critic"]
+        loss.backward()
+        assert obs.grad is None or torch.count_nonzero(obs.grad[:, :K]) == 0
+        # the loss steps received gradient through the observation
+        assert obs.grad is not None and torch.count_nonzero(obs.grad[:, K:]) > 0
+        # and burn-in changed the recurrent state the loss steps start from
+        for k in recurrent_state_keys(algo.actor):
+            assert not torch.allclose(burnt[k][:, 0], torch.zeros_like(burnt[k][:, 0]))
+
+    def test_settings_validation(self):
+        with pytest.raises(ValueError, match="multiple"):
+            PPOSettings(rollout_len=30, chunk_len=20).validate()
+        with pytest.raises(ValueError, match="lr_schedule"):
+            PPOSettings(lr_schedule="cosine").validate()
+
+    @pytest.mark.parametrize("backbone", ["gru", "lstm", "mamba2", "mlp"])
+    def test_update_smoke_every_backbone(self, backbone):
+        torch.manual_seed(0)
+        cfg = _cfg()
+        cfg.backbone = OmegaConf.load(f"safe_metarl/conf/backbone/{backbone}.yaml")
+        cfg.backbone.hidden_size = 16
+        cfg.backbone.mlp_cells = [8]
+        if backbone == "mamba2":
+            cfg.backbone.kwargs = {"d_state": 4, "headdim": 8, "chunk_size": 8}
+        algo = _algo(cfg)
+        before = [p.detach().clone() for p in algo.params]
+        algo.train()
+        assert algo.frames == 60
+        assert any(not torch.equal(a, b.detach()) for a, b in zip(before, algo.params))
+        assert all(torch.isfinite(p).all() for p in algo.params)

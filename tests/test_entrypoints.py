@@ -1,0 +1,75 @@
+"""Hydra composition, the train and evaluate entry points, and their error messages."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from hydra import compose, initialize_config_module
+
+from safe_metarl.evaluate import evaluate
+from safe_metarl.train import train
+
+
+def _compose(overrides, name="config"):
+    with initialize_config_module(config_module="safe_metarl.conf", version_base=None):
+        return compose(config_name=name, overrides=overrides, return_hydra_config=False)
+
+
+TINY = [
+    "total_frames=120", "num_envs=3", "algo.rollout_len=40", "algo.chunk_len=20",
+    "algo.burn_in=5", "backbone.hidden_size=8", "backbone.mlp_cells=[8]", "eval.episodes=6",
+    "task.settings.horizon=40", "progress=false",
+]
+
+
+class TestEntryPoints:
+    def test_default_composition(self):
+        cfg = _compose([])
+        assert (cfg.algo.name, cfg.backbone.name, cfg.task.name) == ("ppo", "gru", "cruise")
+        assert cfg.algo.gamma == 0.995 and cfg.algo.lmbda == 0.95 and cfg.algo.clip_epsilon == 0.2
+        assert cfg.algo.entropy_coef == 0.01 and cfg.algo.lr == 3e-4
+
+    def test_unknown_choice_lists_valid_ones(self):
+        r = subprocess.run([sys.executable, "-m", "safe_metarl.train", "backbone=transformer"],
+                           capture_output=True, text=True, timeout=120)
+        assert r.returncode != 0
+        err = r.stderr + r.stdout
+        assert "transformer" in err and "gru" in err and "mamba2" in err
+
+    def test_train_then_evaluate_run_dir(self, tmp_path):
+        cfg = _compose(TINY + [f"run_dir={tmp_path}", "logger=csv"])
+        summary = train(cfg)
+        for f in ("config.yaml", "checkpoint.pt", "eval.json"):
+            assert (tmp_path / f).exists(), f
+        assert (tmp_path / "logs").is_dir()
+        ev = json.loads((tmp_path / "eval.json").read_text())
+        for k in ("task", "algo", "backbone", "episodes", "bank_seed", "fuel_mean", "fuel_std",
+                  "fuel_q1", "fuel_q2", "fuel_q3", "fuel_unit", "safe_rate", "completion_rate",
+                  "qp_failure_rate"):
+            assert k in ev, k
+        assert ev["episodes"] == 6 and 0 <= ev["safe_rate"] <= 1
+        assert ev["fuel_q1"] <= ev["fuel_q2"] <= ev["fuel_q3"]
+        # re-evaluating the saved run on the same bank reproduces the numbers
+        ecfg = _compose(["eval.episodes=6", "progress=false", f"+run_dir_in={tmp_path}"], name="evaluate")
+        again = evaluate(ecfg)
+        assert again["fuel_mean"] == pytest.approx(summary["fuel_mean"], rel=1e-9)
+        assert again["safe_rate"] == summary["safe_rate"]
+
+    def test_evaluate_fixed_policy(self, tmp_path):
+        cfg = _compose(["policy=fixed", "eval.episodes=8", "progress=false", f"output_dir={tmp_path}",
+                        "task.settings.horizon=50"], name="evaluate")
+        s = evaluate(cfg)
+        assert s["algo"] == "fixed" and s["episodes"] == 8
+        assert Path(tmp_path, "eval.json").exists()
+
+    def test_evaluate_needs_something(self):
+        cfg = _compose(["progress=false"], name="evaluate")
+        with pytest.raises(ValueError, match="run_dir"):
+            evaluate(cfg)
+
+    def test_bad_settings_key_is_named(self, tmp_path):
+        cfg = _compose(TINY + [f"run_dir={tmp_path}", "+task.settings.warp=9"])
+        with pytest.raises(ValueError, match="warp"):
+            train(cfg)
