@@ -74,7 +74,9 @@ def run_bank(cfg, policy: TensorDictModuleBase, progress: bool = True):
         for _ in progress_bar(range(horizon), desc=f"eval {cfg.task.name}", enabled=progress):
             td = policy(td)
             td = env.step(td)
-            steps.append(td.exclude(*[k for k in td.keys() if str(k).startswith(("actor_", "critic_", "_"))]))
+            steps.append(
+                td.exclude(*[k for k in td.keys() if str(k).startswith(("actor_", "critic_", "_"))])
+            )
             done |= td.get(("next", keys.DONE)).reshape(n)
             if bool(done.all()):
                 break
@@ -136,12 +138,16 @@ def evaluate(cfg: DictConfig) -> dict:
         out = run_dir / "eval.json"
     elif policy_kind == "fixed":
         summary, _, _ = run_bank(cfg, fixed_policy(cfg), progress=cfg.get("progress", True))
-        summary.update({"algo": "fixed", "backbone": "none", "gains": OmegaConf.to_container(cfg.task.fixed_gains)})
+        summary.update(
+            {
+                "algo": "fixed",
+                "backbone": "none",
+                "gains": OmegaConf.to_container(cfg.task.fixed_gains),
+            }
+        )
         out = Path(str(cfg.output_dir)) / "eval.json"
     else:
-        raise ValueError(
-            "nothing to evaluate: give run_dir=DIR (a training run) or policy=fixed"
-        )
+        raise ValueError("nothing to evaluate: give run_dir=DIR (a training run) or policy=fixed")
     out.parent.mkdir(parents=True, exist_ok=True)
     write_json(out, summary)
     print(format_row(summary))
@@ -156,5 +162,7 @@ def main(cfg: DictConfig) -> None:
 
 if __name__ == "__main__":
     # `run_dir=DIR` reads nicer than Hydra's own keys; map it before Hydra parses argv
-    sys.argv = [a.replace("run_dir=", "run_dir_in=", 1) if a.startswith("run_dir=") else a for a in sys.argv]
+    sys.argv = [
+        a.replace("run_dir=", "run_dir_in=", 1) if a.startswith("run_dir=") else a for a in sys.argv
+    ]
     main()

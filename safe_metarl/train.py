@@ -25,7 +25,6 @@ from safe_metarl.algos.common import (
     set_threads,
     write_json,
 )
-from safe_metarl.metrics import episode_metrics
 from safe_metarl.progress import progress_bar
 
 ALGOS = ("ppo",)
@@ -72,15 +71,21 @@ def train(cfg: DictConfig) -> dict:
     dt = env.base_env.settings.dt if hasattr(env, "base_env") else 0.1
     algo = RecurrentPPO(env, actor, critic, PPOSettings.from_cfg(cfg.algo), int(cfg.total_frames))
     logger = make_logger(cfg, run_dir)
-    bar = progress_bar(total=algo.total_frames, desc=f"{cfg.algo.name}+{cfg.backbone.name} {cfg.task.name}",
-                       enabled=bool(cfg.progress), unit="frames")
+    bar = progress_bar(
+        total=algo.total_frames,
+        desc=f"{cfg.algo.name}+{cfg.backbone.name} {cfg.task.name}",
+        enabled=bool(cfg.progress),
+        unit="frames",
+    )
     ckpt_every = int(cfg.get("checkpoint_every_frames", 0) or 0)
     last_ckpt = [0]
     t0 = time.perf_counter()
 
     def save_checkpoint():
-        torch.save({"algo": algo.state_dict(), "cfg": OmegaConf.to_container(cfg, resolve=True)},
-                   run_dir / "checkpoint.pt.tmp")
+        torch.save(
+            {"algo": algo.state_dict(), "cfg": OmegaConf.to_container(cfg, resolve=True)},
+            run_dir / "checkpoint.pt.tmp",
+        )
         (run_dir / "checkpoint.pt.tmp").replace(run_dir / "checkpoint.pt")
 
     def on_batch(algo, data, metrics):
@@ -113,8 +118,11 @@ def train(cfg: DictConfig) -> dict:
             }
         )
         write_json(run_dir / "eval.json", summary)
-        log_scalars(logger, {f"eval/{k}": v for k, v in summary.items() if isinstance(v, int | float)},
-                    algo.frames)
+        log_scalars(
+            logger,
+            {f"eval/{k}": v for k, v in summary.items() if isinstance(v, int | float)},
+            algo.frames,
+        )
         print(format_row(summary))
     print(f"run directory: {run_dir}")
     return summary

@@ -18,9 +18,16 @@ def _compose(overrides, name="config"):
 
 
 TINY = [
-    "total_frames=120", "num_envs=3", "algo.rollout_len=40", "algo.chunk_len=20",
-    "algo.burn_in=5", "backbone.hidden_size=8", "backbone.mlp_cells=[8]", "eval.episodes=6",
-    "task.settings.horizon=40", "progress=false",
+    "total_frames=120",
+    "num_envs=3",
+    "algo.rollout_len=40",
+    "algo.chunk_len=20",
+    "algo.burn_in=5",
+    "backbone.hidden_size=8",
+    "backbone.mlp_cells=[8]",
+    "eval.episodes=6",
+    "task.settings.horizon=40",
+    "progress=false",
 ]
 
 
@@ -32,34 +39,61 @@ class TestEntryPoints:
         assert cfg.algo.entropy_coef == 0.01 and cfg.algo.lr == 3e-4
 
     def test_unknown_choice_lists_valid_ones(self):
-        r = subprocess.run([sys.executable, "-m", "safe_metarl.train", "backbone=transformer"],
-                           capture_output=True, text=True, timeout=120)
+        r = subprocess.run(
+            [sys.executable, "-m", "safe_metarl.train", "backbone=transformer"],
+            capture_output=True,
+            text=True,
+            timeout=120,
+        )
         assert r.returncode != 0
         err = r.stderr + r.stdout
         assert "transformer" in err and "gru" in err and "mamba2" in err
 
     def test_train_then_evaluate_run_dir(self, tmp_path):
-        cfg = _compose(TINY + [f"run_dir={tmp_path}", "logger=csv"])
+        cfg = _compose([*TINY, f"run_dir={tmp_path}", "logger=csv"])
         summary = train(cfg)
         for f in ("config.yaml", "checkpoint.pt", "eval.json"):
             assert (tmp_path / f).exists(), f
         assert (tmp_path / "logs").is_dir()
         ev = json.loads((tmp_path / "eval.json").read_text())
-        for k in ("task", "algo", "backbone", "episodes", "bank_seed", "fuel_mean", "fuel_std",
-                  "fuel_q1", "fuel_q2", "fuel_q3", "fuel_unit", "safe_rate", "completion_rate",
-                  "qp_failure_rate"):
+        for k in (
+            "task",
+            "algo",
+            "backbone",
+            "episodes",
+            "bank_seed",
+            "fuel_mean",
+            "fuel_std",
+            "fuel_q1",
+            "fuel_q2",
+            "fuel_q3",
+            "fuel_unit",
+            "safe_rate",
+            "completion_rate",
+            "qp_failure_rate",
+        ):
             assert k in ev, k
         assert ev["episodes"] == 6 and 0 <= ev["safe_rate"] <= 1
         assert ev["fuel_q1"] <= ev["fuel_q2"] <= ev["fuel_q3"]
         # re-evaluating the saved run on the same bank reproduces the numbers
-        ecfg = _compose(["eval.episodes=6", "progress=false", f"+run_dir_in={tmp_path}"], name="evaluate")
+        ecfg = _compose(
+            ["eval.episodes=6", "progress=false", f"+run_dir_in={tmp_path}"], name="evaluate"
+        )
         again = evaluate(ecfg)
         assert again["fuel_mean"] == pytest.approx(summary["fuel_mean"], rel=1e-9)
         assert again["safe_rate"] == summary["safe_rate"]
 
     def test_evaluate_fixed_policy(self, tmp_path):
-        cfg = _compose(["policy=fixed", "eval.episodes=8", "progress=false", f"output_dir={tmp_path}",
-                        "task.settings.horizon=50"], name="evaluate")
+        cfg = _compose(
+            [
+                "policy=fixed",
+                "eval.episodes=8",
+                "progress=false",
+                f"output_dir={tmp_path}",
+                "task.settings.horizon=50",
+            ],
+            name="evaluate",
+        )
         s = evaluate(cfg)
         assert s["algo"] == "fixed" and s["episodes"] == 8
         assert Path(tmp_path, "eval.json").exists()
@@ -70,6 +104,6 @@ class TestEntryPoints:
             evaluate(cfg)
 
     def test_bad_settings_key_is_named(self, tmp_path):
-        cfg = _compose(TINY + [f"run_dir={tmp_path}", "+task.settings.warp=9"])
+        cfg = _compose([*TINY, f"run_dir={tmp_path}", "+task.settings.warp=9"])
         with pytest.raises(ValueError, match="warp"):
             train(cfg)

@@ -86,7 +86,9 @@ def make_env(
 ) -> TransformedEnv:
     """Base env + :class:`SafetyFilter` + :class:`InitTracker` + primers of ``modules``."""
     base = make_base_env(cfg.task, num_envs, seed, device=cfg.get("device", "cpu"), bank=bank)
-    env = TransformedEnv(base, Compose(make_filter(base.system, cfg.task, cfg.filter), InitTracker()))
+    env = TransformedEnv(
+        base, Compose(make_filter(base.system, cfg.task, cfg.filter), InitTracker())
+    )
     for m in modules:
         if not any(isinstance(k, tuple) and k[0] == "next" for k in m.out_keys):
             continue  # memoryless (MLP): no recurrent state to prime

@@ -101,7 +101,7 @@ class RecurrentPPO:
         self.env, self.actor, self.critic, self.s = env, actor, critic, settings
         self.num_envs = env.batch_size[0]
         self.frames_per_batch = self.num_envs * settings.rollout_len
-        self.total_frames = int(math.ceil(total_frames / self.frames_per_batch)) * self.frames_per_batch
+        self.total_frames = math.ceil(total_frames / self.frames_per_batch) * self.frames_per_batch
         self.loss = ClipPPOLoss(
             actor_network=actor,
             critic_network=critic,
@@ -118,7 +118,9 @@ class RecurrentPPO:
         self.critic_rs = recurrent_state_keys(critic)
         self.actor_rs = recurrent_state_keys(actor)
         trunks = [m for m in (actor, critic)]
-        self.burn_in = BurnInTransform(modules=trunks, burn_in=settings.burn_in) if settings.burn_in else None
+        self.burn_in = (
+            BurnInTransform(modules=trunks, burn_in=settings.burn_in) if settings.burn_in else None
+        )
         self._context: TensorDictBase | None = None
         self.frames = 0
         self.updates = 0
@@ -165,8 +167,17 @@ class RecurrentPPO:
     def make_chunks(self, data: TensorDictBase) -> TensorDictBase:
         """``(B, T)`` rollout -> ``(B * T / L, K + L)`` sequences whose first K steps are context."""
         K, L = self.s.burn_in, self.s.chunk_len
-        fields = [keys.OBS, keys.IS_INIT, keys.ACTION, keys.SAMPLE_LOG_PROB, keys.ADVANTAGE,
-                  keys.VALUE_TARGET, keys.STATE_VALUE, *self.actor_rs, *self.critic_rs]
+        fields = [
+            keys.OBS,
+            keys.IS_INIT,
+            keys.ACTION,
+            keys.SAMPLE_LOG_PROB,
+            keys.ADVANTAGE,
+            keys.VALUE_TARGET,
+            keys.STATE_VALUE,
+            *self.actor_rs,
+            *self.critic_rs,
+        ]
         cur = data.select(*fields)
         if K:
             ctx = self._context

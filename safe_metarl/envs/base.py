@@ -139,7 +139,9 @@ class SafeControlEnv(EnvBase):
         self.rng.manual_seed(0 if seed is None else seed)
         B = num_envs
         self._x = torch.zeros(B, n, **f64)
-        self._params = {k: torch.full((B,), v.nominal, **f64) for k, v in self.system.params.items()}
+        self._params = {
+            k: torch.full((B,), v.nominal, **f64) for k, v in self.system.params.items()
+        }
         self._steps = torch.zeros(B, dtype=torch.int64, device=self.device)
         self._min_V = torch.zeros(B, **f64)
         self._make_specs(n, m)
@@ -163,7 +165,9 @@ class SafeControlEnv(EnvBase):
         )
         self.observation_spec = Composite(
             {
-                keys.OBS: Unbounded(shape=(*B, self.obs_dim), dtype=torch.float32, device=self.device),
+                keys.OBS: Unbounded(
+                    shape=(*B, self.obs_dim), dtype=torch.float32, device=self.device
+                ),
                 keys.STATE: Unbounded(shape=(*B, n), **f64),
                 keys.STATE_MEASURED: Unbounded(shape=(*B, n), **f64),
                 keys.PARAMS: params,
@@ -394,4 +398,3 @@ class SafeControlEnv(EnvBase):
             f"{type(self).__name__}(num_envs={self.batch_size[0]}, dt={self.settings.dt}, "
             f"horizon={self.settings.horizon}, noise={self.settings.noise.enabled})"
         )
-

@@ -164,7 +164,13 @@ def make_actor_critic(
     """
     a_feat, c_feat = "actor_features", "critic_features"
     actor_trunk = _trunk(
-        obs_dim, backbone, hidden_size, mlp_cells, keys.RS_ACTOR, keys.EMBED_ACTOR, a_feat,
+        obs_dim,
+        backbone,
+        hidden_size,
+        mlp_cells,
+        keys.RS_ACTOR,
+        keys.EMBED_ACTOR,
+        a_feat,
         backbone_kwargs,
     )
     head = nn.Linear(hidden_size, 2 * action_dim)
@@ -187,7 +193,13 @@ def make_actor_critic(
         log_prob_key=keys.SAMPLE_LOG_PROB,
     )
     critic_trunk = _trunk(
-        obs_dim, backbone, hidden_size, mlp_cells, keys.RS_CRITIC, keys.EMBED_CRITIC, c_feat,
+        obs_dim,
+        backbone,
+        hidden_size,
+        mlp_cells,
+        keys.RS_CRITIC,
+        keys.EMBED_CRITIC,
+        c_feat,
         backbone_kwargs,
     )
     critic = TensorDictSequential(
@@ -195,4 +207,3 @@ def make_actor_critic(
         ValueOperator(nn.Linear(hidden_size, 1), in_keys=[c_feat], out_keys=[keys.STATE_VALUE]),
     )
     return actor, critic
-

@@ -199,10 +199,15 @@ class ClarabelBackend:
         cols = env * nz + np.arange(nz)[None, None, :]
         rows_nn = env * Rn + np.arange(Rn)[None, :, None]
         rows_soc = B * Rn + env * Rs + np.arange(Rs)[None, :, None]
-        rows = np.concatenate([np.broadcast_to(rows_nn, A_nn.shape).ravel(),
-                               np.broadcast_to(rows_soc, A_soc.shape).ravel()])
-        cc = np.concatenate([np.broadcast_to(cols, A_nn.shape).ravel(),
-                             np.broadcast_to(cols, A_soc.shape).ravel()])
+        rows = np.concatenate(
+            [
+                np.broadcast_to(rows_nn, A_nn.shape).ravel(),
+                np.broadcast_to(rows_soc, A_soc.shape).ravel(),
+            ]
+        )
+        cc = np.concatenate(
+            [np.broadcast_to(cols, A_nn.shape).ravel(), np.broadcast_to(cols, A_soc.shape).ravel()]
+        )
         data = np.concatenate([A_nn.ravel(), A_soc.ravel()])
         A = sp.csc_matrix((data, (rows, cc)), shape=(B * (Rn + Rs), B * nz))
         Pm = sp.diags(P.ravel(), format="csc")

@@ -289,7 +289,7 @@ class BatchedBackend:
         tol = self.tol if self.tol is not None else (1e-9 if f64 else 1e-5)
         dual_tol = self.dual_tol if self.dual_tol is not None else (1e-7 if f64 else 1e-4)
         tiny = torch.finfo(dt).tiny
-        idx, real, size, variants, K = self._get_tables(pb.input_set, m, r, pb.has_clf, dev)
+        idx, real, size, variants, _K = self._get_tables(pb.input_set, m, r, pb.has_clf, dev)
         C, V = idx.shape[0], len(variants)
         p = float(pb.slack_weight)
         ball = pb.input_set == "ball"
@@ -317,14 +317,20 @@ class BatchedBackend:
         GS = Rx[:, idx]  # (B, C, m, m): row i of the set, padded with zero rows
         lS = lx[:, idx]  # (B, C, m)
         pad = (~real).to(dt)  # (C, m): unit diagonal on padding slots
-        M = [[(GS[..., i, :] * GS[..., j, :]).sum(-1) + (pad[:, i] if i == j else 0.0)
-              for j in range(i + 1)] for i in range(m)]
+        M = [
+            [
+                (GS[..., i, :] * GS[..., j, :]).sum(-1) + (pad[:, i] if i == j else 0.0)
+                for j in range(i + 1)
+            ]
+            for i in range(m)
+        ]
         L, min_pivot = _cholesky(M, tiny)
         L3 = [[None if e is None else e[..., None] for e in row] for row in L]
         Gu = (GS * u_nom[:, None, None, :]).sum(-1)  # (B, C, m)
         Ga = (GS * a[:, None, None, :]).sum(-1)
-        x = _cholesky_solve(L3, [torch.stack((lS[..., i], Gu[..., i], Ga[..., i]), -1)
-                                 for i in range(m)])  # x[i]: (B, C, 3)
+        x = _cholesky_solve(
+            L3, [torch.stack((lS[..., i], Gu[..., i], Ga[..., i]), -1) for i in range(m)]
+        )  # x[i]: (B, C, 3)
         back = sum(x[i][..., None, :] * GS[..., i, :, None] for i in range(m))  # (B, C, m, 3)
         u0 = back[..., 0]
         Pu = u_nom[:, None, :] - back[..., 1]
@@ -355,13 +361,19 @@ class BatchedBackend:
             on_ok = (rho2[..., None] > 0) & (A + Bc > 0)
             safe_rho2 = torch.where(rho2 > 0, rho2, torch.ones_like(rho2))[..., None]
             root = _secular_root(
-                torch.where(on_ok, A, torch.ones_like(A)), torch.where(on_ok, Bc, 0.0 * Bc),
-                d, safe_rho2, self.newton_iters,
+                torch.where(on_ok, A, torch.ones_like(A)),
+                torch.where(on_ok, Bc, 0.0 * Bc),
+                d,
+                safe_rho2,
+                self.newton_iters,
             )
             s = torch.where(ball_on, root, s)
             usable = usable & (~ball_on | on_ok)
-        u_c = (u0[:, :, None, :] + g_perp[:, :, None, :] / s[..., None]
-               + (beta / (s + d))[..., None] * ahat[:, :, None, :])  # (B, C, V, m)
+        u_c = (
+            u0[:, :, None, :]
+            + g_perp[:, :, None, :] / s[..., None]
+            + (beta / (s + d))[..., None] * ahat[:, :, None, :]
+        )  # (B, C, V, m)
         e_c = torch.where(clf_on, (u_c * a[:, None, None, :]).sum(-1) - c[:, None, None], 0.0)
 
         # ---- checks ------------------------------------------------------------------------
@@ -370,15 +382,21 @@ class BatchedBackend:
         row_tol = tol * (scale[:, None] + ln.abs())  # (B, K)
         primal = (slack >= -row_tol[:, None, :]).all(-1).view(B, C, V)
         clf_tol = (tol * (c.abs() + a.norm(dim=-1) * scale))[:, None, None]
-        primal &= torch.where(clf_on, e_c >= -clf_tol,
-                              (u_c * a[:, None, None, :]).sum(-1) - c[:, None, None] <= clf_tol)
+        primal &= torch.where(
+            clf_on,
+            e_c >= -clf_tol,
+            (u_c * a[:, None, None, :]).sum(-1) - c[:, None, None] <= clf_tol,
+        )
         if ball:
             primal &= u_c.norm(dim=-1) <= (R + tol * scale)[:, None, None]
         primal &= usable & torch.isfinite(u_c).all(-1) & torch.isfinite(e_c)
 
         # grad f + (s - 1) u = s u - u_nom + 2 p eps a  (= G_S^T lambda at a KKT point)
-        grad = (s[..., None] * u_c - u_nom[:, None, None, :]
-                + (2.0 * p * e_c)[..., None] * a[:, None, None, :])
+        grad = (
+            s[..., None] * u_c
+            - u_nom[:, None, None, :]
+            + (2.0 * p * e_c)[..., None] * a[:, None, None, :]
+        )
         Gg = (GS[:, :, None, :, :] * grad[..., None, :]).sum(-1)  # (B, C, V, m)
         L4 = [[None if e is None else e[..., None] for e in row] for row in L]
         lam = _cholesky_solve(L4, [Gg[..., i] for i in range(m)])  # lam[i]: (B, C, V)
@@ -410,15 +428,21 @@ def _sanitise(pb: QPProblem, finite: Tensor) -> QPProblem:
         return torch.where(keep & torch.isfinite(t), t, torch.full_like(t, fill))
 
     return QPProblem(
-        G=fix(pb.G, 0.0), lb=fix(pb.lb, -1.0), u_max=fix(pb.u_max, 1.0),
-        input_set=pb.input_set, u_nom=fix(pb.u_nom, 0.0), clf_a=fix(pb.clf_a, 0.0),
-        clf_c=fix(pb.clf_c, 1.0), slack_weight=pb.slack_weight,
+        G=fix(pb.G, 0.0),
+        lb=fix(pb.lb, -1.0),
+        u_max=fix(pb.u_max, 1.0),
+        input_set=pb.input_set,
+        u_nom=fix(pb.u_nom, 0.0),
+        clf_a=fix(pb.clf_a, 0.0),
+        clf_c=fix(pb.clf_c, 1.0),
+        slack_weight=pb.slack_weight,
     )
 
 
 # ------------------------------------------------------------------------------ benchmarking
-def random_problem(B: int, shape: str = "cruise", seed: int = 0,
-                   dtype: torch.dtype = torch.float64) -> QPProblem:
+def random_problem(
+    B: int, shape: str = "cruise", seed: int = 0, dtype: torch.dtype = torch.float64
+) -> QPProblem:
     """A random batch of QPs shaped like a task's safety filter (for :func:`benchmark`).
 
     Args:

@@ -121,7 +121,9 @@ class GainCodec:
             raise ValueError(
                 f"fixed gains need {[o + 1 for o in self.orders]} values per barrier, got {thetas}"
             )
-        parts = [self._from_log(torch.tensor(t, dtype=torch.float64), self.theta_log) for t in thetas]
+        parts = [
+            self._from_log(torch.tensor(t, dtype=torch.float64), self.theta_log) for t in thetas
+        ]
         if self.has_clf:
             if cv is None:
                 raise ValueError("this system has a CLF: give the fixed c_V gain")
@@ -266,7 +268,9 @@ class SafetyFilter(Transform):
         return {
             keys.CONTROL: Unbounded(shape=(*batch, self.system.control_dim), **f64),
             keys.QP_STATUS: Unbounded(shape=(*batch, 1), dtype=torch.int64, device=device),
-            keys.GAINS: Unbounded(shape=(*batch, self.codec.gain_dim), dtype=torch.float32, device=device),
+            keys.GAINS: Unbounded(
+                shape=(*batch, self.codec.gain_dim), dtype=torch.float32, device=device
+            ),
             keys.ICCBF: Unbounded(shape=(*batch, n_b), **f64),
             keys.MARGIN: Unbounded(shape=(*batch, self.system.n_barriers), **f64),
         }
@@ -277,7 +281,11 @@ class SafetyFilter(Transform):
         batch = action_spec.shape
         del action_spec[keys.CONTROL]
         action_spec[keys.ACTION] = Bounded(
-            -1.0, 1.0, shape=(*batch, self.codec.action_dim), dtype=torch.float32, device=ctrl.device
+            -1.0,
+            1.0,
+            shape=(*batch, self.codec.action_dim),
+            dtype=torch.float32,
+            device=ctrl.device,
         )
         return input_spec
 

@@ -11,14 +11,20 @@ from safe_metarl.algos.ppo import PPOSettings, RecurrentPPO, recurrent_state_key
 
 def _cfg(**over):
     base = OmegaConf.load("safe_metarl/conf/config.yaml")
-    cfg = OmegaConf.create({
-        "algo": OmegaConf.load("safe_metarl/conf/algo/ppo.yaml"),
-        "backbone": OmegaConf.load("safe_metarl/conf/backbone/gru.yaml"),
-        "task": OmegaConf.load("safe_metarl/conf/task/cruise.yaml"),
-        "filter": OmegaConf.load("safe_metarl/conf/filter/default.yaml"),
-        "logger": {"backend": "none", "project": "x"},
-        "seed": 0, "device": "cpu", "num_envs": 3, "total_frames": 60, "eval": dict(base.eval),
-    })
+    cfg = OmegaConf.create(
+        {
+            "algo": OmegaConf.load("safe_metarl/conf/algo/ppo.yaml"),
+            "backbone": OmegaConf.load("safe_metarl/conf/backbone/gru.yaml"),
+            "task": OmegaConf.load("safe_metarl/conf/task/cruise.yaml"),
+            "filter": OmegaConf.load("safe_metarl/conf/filter/default.yaml"),
+            "logger": {"backend": "none", "project": "x"},
+            "seed": 0,
+            "device": "cpu",
+            "num_envs": 3,
+            "total_frames": 60,
+            "eval": dict(base.eval),
+        }
+    )
     cfg.backbone.hidden_size = 8
     cfg.backbone.mlp_cells = [8]
     cfg.task.settings = {"horizon": 7}
@@ -57,13 +63,25 @@ class TestRecurrentPPO:
             state = {k: torch.zeros_like(data[b, 0][k]) for k in skeys}
             values, next_values = [], []
             for t in range(20):
-                td = TensorDict({"observation": data[b, t]["observation"],
-                                 "is_init": data[b, t]["is_init"], **state}, [])
+                td = TensorDict(
+                    {
+                        "observation": data[b, t]["observation"],
+                        "is_init": data[b, t]["is_init"],
+                        **state,
+                    },
+                    [],
+                )
                 td = critic(td.unsqueeze(0)).squeeze(0)
                 values.append(td["state_value"])
                 state = {k: td["next", k] for k in skeys}
-                nt = TensorDict({"observation": data[b, t]["next", "observation"],
-                                 "is_init": torch.zeros(1, dtype=torch.bool), **state}, [])
+                nt = TensorDict(
+                    {
+                        "observation": data[b, t]["next", "observation"],
+                        "is_init": torch.zeros(1, dtype=torch.bool),
+                        **state,
+                    },
+                    [],
+                )
                 next_values.append(critic(nt.unsqueeze(0)).squeeze(0)["state_value"])
             adv = [0.0] * 20
             last = 0.0
@@ -75,7 +93,9 @@ class TestRecurrentPPO:
                 last = delta + gamma * lmbda * (1 - done) * last
                 adv[t] = last
             assert torch.allclose(data[b]["advantage"].squeeze(-1), torch.tensor(adv), atol=1e-4)
-            assert torch.allclose(data[b]["state_value"].squeeze(-1), torch.stack(values).squeeze(-1), atol=1e-5)
+            assert torch.allclose(
+                data[b]["state_value"].squeeze(-1), torch.stack(values).squeeze(-1), atol=1e-5
+            )
 
     def test_burn_in_gets_no_gradient_but_sets_the_state(self):
         torch.manual_seed(0)

@@ -75,9 +75,16 @@ class TestCruiseEnv:
         s = default_settings(noise=NoiseModel(sigma_state=(0.0, 0.0), enabled=False))
         env = CruiseEnv(2, s, seed=0)
         env.reset()
-        env._x = torch.tensor([[36.5, 20.0], [100.0, 20.0]], dtype=torch.float64)  # env 0: h = 0.5, closing
-        td = TensorDict({"control": torch.tensor([[0.2], [0.0]], dtype=torch.float64),
-                         "qp_status": torch.tensor([[0], [1]])}, batch_size=[2])
+        env._x = torch.tensor(
+            [[36.5, 20.0], [100.0, 20.0]], dtype=torch.float64
+        )  # env 0: h = 0.5, closing
+        td = TensorDict(
+            {
+                "control": torch.tensor([[0.2], [0.0]], dtype=torch.float64),
+                "qp_status": torch.tensor([[0], [1]]),
+            },
+            batch_size=[2],
+        )
         out = env.step(td)["next"]
         assert out["terminated"][:, 0].tolist() == [True, True]  # h < 0, and a QP failure
         h = out["h"][0, 0].item()
@@ -144,5 +151,7 @@ class TestSafetyFilterTransform:
         a = torch.zeros(2, filt.codec.action_dim)
         p_bad = {k: v * 0 + 1e9 for k, v in td["params"].items()}  # ignored under "nominal"
         out1 = filt.filter(a, td["state_measured"], p_bad)
-        out2 = SafetyFilter(base.system, orders=1).filter(a, td["state_measured"], base.system.nominal_params(2))
+        out2 = SafetyFilter(base.system, orders=1).filter(
+            a, td["state_measured"], base.system.nominal_params(2)
+        )
         assert torch.allclose(out1["control"], out2["control"])

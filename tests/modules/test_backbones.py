@@ -5,8 +5,8 @@ import torch
 from tensordict import TensorDict
 from torchrl.modules import set_recurrent_mode
 
-from safe_metarl.modules.backbones import BACKBONES, make_actor_critic, make_backbone
 from safe_metarl.algos.ppo import recurrent_state_keys
+from safe_metarl.modules.backbones import BACKBONES, make_actor_critic, make_backbone
 
 RNNS = ["gru", "lstm", "mamba2"]
 
@@ -25,7 +25,9 @@ def _run_step_by_step(module, obs, is_init, state_keys, out_key, init_state=None
     outs = []
     state = init_state or {}
     for t in range(T):
-        td = TensorDict({"observation": obs[:, t], "is_init": is_init[:, t], **state}, batch_size=[B])
+        td = TensorDict(
+            {"observation": obs[:, t], "is_init": is_init[:, t], **state}, batch_size=[B]
+        )
         td = module(td)
         outs.append(td.get(out_key))
         state = {k: td.get(("next", k)) for k in state_keys}
@@ -36,21 +38,27 @@ class TestActorCritic:
     @pytest.mark.parametrize("backbone", RNNS)
     def test_step_equals_sequence_with_reset_in_middle(self, backbone):
         torch.manual_seed(0)
-        actor, critic = make_actor_critic(3, 4, backbone, hidden_size=16, mlp_cells=(16,), backbone_kwargs=_kw(backbone))
+        actor, critic = make_actor_critic(
+            3, 4, backbone, hidden_size=16, mlp_cells=(16,), backbone_kwargs=_kw(backbone)
+        )
         B, T = 3, 11
         obs, is_init = _sequence_td(B, T, 3, resets=[(0, 5), (2, 7), (2, 8)])
         for module, out_key in ((critic, "state_value"), (actor.module[0], "loc")):
             skeys = recurrent_state_keys(module)
             step = _run_step_by_step(module, obs, is_init, skeys, out_key)
             zeros = {k: torch.zeros(B, T, *step_state_shape(module, k)) for k in skeys}
-            seq_td = TensorDict({"observation": obs, "is_init": is_init, **zeros}, batch_size=[B, T])
+            seq_td = TensorDict(
+                {"observation": obs, "is_init": is_init, **zeros}, batch_size=[B, T]
+            )
             with set_recurrent_mode(True):
                 seq = module(seq_td).get(out_key)
             assert torch.allclose(step, seq, atol=1e-5), (step - seq).abs().max()
 
     @pytest.mark.parametrize("backbone", RNNS)
     def test_memory_matters_and_is_init_resets(self, backbone):
-        actor, critic = make_actor_critic(3, 4, backbone, hidden_size=16, mlp_cells=(16,), backbone_kwargs=_kw(backbone))
+        _actor, critic = make_actor_critic(
+            3, 4, backbone, hidden_size=16, mlp_cells=(16,), backbone_kwargs=_kw(backbone)
+        )
         obs = torch.randn(2, 6, 3)
         obs[1, :3] = obs[0, :3] + 1.0  # different history, same last three observations
         obs[1, 3:] = obs[0, 3:]
@@ -72,7 +80,7 @@ class TestActorCritic:
         assert names == {"actor_rs_h", "actor_rs_c"}
 
     def test_mlp_is_memoryless(self):
-        actor, critic = make_actor_critic(3, 4, "mlp", hidden_size=8, mlp_cells=(8,))
+        _actor, critic = make_actor_critic(3, 4, "mlp", hidden_size=8, mlp_cells=(8,))
         assert recurrent_state_keys(critic) == []
         obs = torch.randn(5, 3)
         td = TensorDict({"observation": obs, "is_init": torch.zeros(5, 1, dtype=torch.bool)}, [5])
@@ -87,7 +95,10 @@ class TestActorCritic:
 
     def test_tanh_normal_actions_in_range(self):
         actor, _ = make_actor_critic(2, 4, "gru", hidden_size=8, mlp_cells=(8,))
-        td = TensorDict({"observation": torch.randn(64, 2), "is_init": torch.ones(64, 1, dtype=torch.bool)}, [64])
+        td = TensorDict(
+            {"observation": torch.randn(64, 2), "is_init": torch.ones(64, 1, dtype=torch.bool)},
+            [64],
+        )
         a = actor(td)["action"]
         assert a.abs().max() <= 1.0 and a.shape == (64, 4)
 

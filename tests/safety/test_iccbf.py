@@ -14,10 +14,17 @@ G0 = 9.81
 def _random_cruise(B, seed=0):
     g = torch.Generator().manual_seed(seed)
     sys = CruiseControl()
-    p = {k: hp.low + (hp.high - hp.low) * torch.rand(B, generator=g, dtype=torch.float64)
-         for k, hp in sys.params.items()}
-    x = torch.stack([20 + 100 * torch.rand(B, generator=g, dtype=torch.float64),
-                     5 + 25 * torch.rand(B, generator=g, dtype=torch.float64)], -1)
+    p = {
+        k: hp.low + (hp.high - hp.low) * torch.rand(B, generator=g, dtype=torch.float64)
+        for k, hp in sys.params.items()
+    }
+    x = torch.stack(
+        [
+            20 + 100 * torch.rand(B, generator=g, dtype=torch.float64),
+            5 + 25 * torch.rand(B, generator=g, dtype=torch.float64),
+        ],
+        -1,
+    )
     return sys, x, p, g
 
 
@@ -26,7 +33,7 @@ def _np_hierarchy(x, p, thetas):
     m, v0, umax = p["mass"], p["v0"], p["u_max"]
 
     def f(s):
-        d, v = s
+        _d, v = s
         return np.array([v0 - v, -(0.1 + 5 * v + 0.25 * v * v) / m])
 
     gvec = np.array([0.0, G0])
@@ -59,7 +66,12 @@ class TestICCBF:
         d, v = x[:, 0], x[:, 1]
         F = 0.1 + 5 * v + 0.25 * v * v
         # Lf h = (v0 - v) + 1.8 F/m ;  Lg h = -1.8 g0 ;  inf_u = -1.8 g0 u_max
-        b1 = (p["v0"] - v) + 1.8 * F / p["mass"] - 1.8 * G0 * p["u_max"] + theta0[:, 0] * (d - 1.8 * v)
+        b1 = (
+            (p["v0"] - v)
+            + 1.8 * F / p["mass"]
+            - 1.8 * G0 * p["u_max"]
+            + theta0[:, 0] * (d - 1.8 * v)
+        )
         assert torch.allclose(r.values[0][:, 0], d - 1.8 * v, rtol=1e-13)
         assert torch.allclose(r.b_N[:, 0], b1, rtol=1e-12, atol=1e-10)
         # Lie derivatives of b1: db1/dd = theta0, db1/dv = -1 + 1.8 F'(v)/m - 1.8 theta0
@@ -74,7 +86,9 @@ class TestICCBF:
         thetas = 0.2 + 2 * torch.rand(12, N, generator=g, dtype=torch.float64)
         r = iccbf_hierarchy(sys, x, p, [thetas])
         for i in range(12):
-            ref = _np_hierarchy(x[i].numpy(), {k: v[i].item() for k, v in p.items()}, thetas[i].tolist())
+            ref = _np_hierarchy(
+                x[i].numpy(), {k: v[i].item() for k, v in p.items()}, thetas[i].tolist()
+            )
             got = r.values[0][i].numpy()
             scale = np.maximum(1.0, np.abs(ref))
             # nested central differences lose accuracy level by level

@@ -4,8 +4,8 @@ import pytest
 import torch
 
 from safe_metarl.safety.qp import QPProblem, QPStatus, make_qp_backend
-from safe_metarl.transforms.safety_filter import SafetyFilter
 from safe_metarl.systems.cruise import CruiseControl
+from safe_metarl.transforms.safety_filter import SafetyFilter
 
 f64 = torch.float64
 
@@ -14,8 +14,13 @@ def _cruise_problems(B, seed=0, gains=(0.5, 0.5, 0.5), cv=0.1):
     g = torch.Generator().manual_seed(seed)
     sys = CruiseControl()
     p = sys.nominal_params(B)
-    x = torch.stack([30 + 80 * torch.rand(B, generator=g, dtype=f64),
-                     8 + 20 * torch.rand(B, generator=g, dtype=f64)], -1)
+    x = torch.stack(
+        [
+            30 + 80 * torch.rand(B, generator=g, dtype=f64),
+            8 + 20 * torch.rand(B, generator=g, dtype=f64),
+        ],
+        -1,
+    )
     filt = SafetyFilter(sys, orders=2)
     a = filt.codec.encode([list(gains)], cv).expand(B, -1)
     return sys, x, p, filt, a
@@ -53,9 +58,13 @@ class TestClarabelQP:
         assert sol.u[:, 0].tolist() == pytest.approx([0.3, 0.1, 0.5], abs=1e-6)
 
     def test_input_bound_inside_qp(self):
-        pb = QPProblem(G=torch.tensor([[[1.0]]], dtype=f64), lb=torch.tensor([[0.9]], dtype=f64),
-                       u_max=torch.tensor([[1.0]], dtype=f64), input_set="box",
-                       u_nom=torch.tensor([[3.0]], dtype=f64))
+        pb = QPProblem(
+            G=torch.tensor([[[1.0]]], dtype=f64),
+            lb=torch.tensor([[0.9]], dtype=f64),
+            u_max=torch.tensor([[1.0]], dtype=f64),
+            input_set="box",
+            u_nom=torch.tensor([[3.0]], dtype=f64),
+        )
         sol = make_qp_backend("clarabel").solve(pb)
         assert sol.u.item() == pytest.approx(1.0, abs=1e-6)  # clipped inside the QP
 
@@ -63,8 +72,13 @@ class TestClarabelQP:
         B = 3
         G = torch.tensor([[[1.0]], [[1.0]], [[float("nan")]]], dtype=f64)
         lb = torch.tensor([[2.0], [0.1], [0.0]], dtype=f64)
-        pb = QPProblem(G=G, lb=lb, u_max=torch.ones(B, 1, dtype=f64), input_set="box",
-                       u_nom=torch.zeros(B, 1, dtype=f64))
+        pb = QPProblem(
+            G=G,
+            lb=lb,
+            u_max=torch.ones(B, 1, dtype=f64),
+            input_set="box",
+            u_nom=torch.zeros(B, 1, dtype=f64),
+        )
         sol = make_qp_backend("clarabel").solve(pb)
         assert sol.status.tolist() == [QPStatus.INFEASIBLE, QPStatus.SOLVED, QPStatus.FAILED]
         assert sol.u[0].item() == pytest.approx(1.0)  # best effort: the row's maximiser
@@ -73,19 +87,29 @@ class TestClarabelQP:
 
     def test_clf_row_with_slack(self):
         # min 1/2 u^2 + p eps^2  s.t. u - eps <= -1 (CLF wants u <= -1), |u| <= 2, no barrier
-        pb = QPProblem(G=torch.zeros(1, 1, 1, dtype=f64), lb=torch.full((1, 1), -1.0, dtype=f64),
-                       u_max=torch.full((1, 1), 2.0, dtype=f64), input_set="box",
-                       u_nom=torch.zeros(1, 1, dtype=f64), clf_a=torch.ones(1, 1, dtype=f64),
-                       clf_c=torch.full((1,), -1.0, dtype=f64), slack_weight=1.0)
+        pb = QPProblem(
+            G=torch.zeros(1, 1, 1, dtype=f64),
+            lb=torch.full((1, 1), -1.0, dtype=f64),
+            u_max=torch.full((1, 1), 2.0, dtype=f64),
+            input_set="box",
+            u_nom=torch.zeros(1, 1, dtype=f64),
+            clf_a=torch.ones(1, 1, dtype=f64),
+            clf_c=torch.full((1,), -1.0, dtype=f64),
+            slack_weight=1.0,
+        )
         sol = make_qp_backend("clarabel").solve(pb)
         # u = eps - 1 at optimum; minimise 1/2 (eps-1)^2 + eps^2 -> eps = 1/3, u = -2/3
         assert sol.u.item() == pytest.approx(-2 / 3, abs=1e-6)
         assert sol.eps.item() == pytest.approx(1 / 3, abs=1e-6)
 
     def test_ball_input_set(self):
-        pb = QPProblem(G=torch.tensor([[[1.0, 1.0]]], dtype=f64), lb=torch.tensor([[1.0]], dtype=f64),
-                       u_max=torch.tensor([[1.0]], dtype=f64), input_set="ball",
-                       u_nom=torch.tensor([[-3.0, 0.0]], dtype=f64))
+        pb = QPProblem(
+            G=torch.tensor([[[1.0, 1.0]]], dtype=f64),
+            lb=torch.tensor([[1.0]], dtype=f64),
+            u_max=torch.tensor([[1.0]], dtype=f64),
+            input_set="ball",
+            u_nom=torch.tensor([[-3.0, 0.0]], dtype=f64),
+        )
         sol = make_qp_backend("clarabel").solve(pb)
         u = sol.u[0]
         assert u.norm().item() <= 1 + 1e-6

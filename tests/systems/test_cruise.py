@@ -10,7 +10,7 @@ from safe_metarl.systems.cruise import CruiseControl
 
 
 def _numpy_rhs(t, x, u, m, v0, g0=9.81):
-    d, v = x
+    _d, v = x
     F = 0.1 + 5 * v + 0.25 * v**2
     return [v0 - v, -F / m + g0 * u]
 
@@ -20,13 +20,19 @@ class TestCruiseControl:
         sys = CruiseControl()
         p = sys.nominal_params(2)
         x = torch.tensor([[100.0, 20.0], [30.0, 24.0]], dtype=torch.float64)
-        assert torch.allclose(sys.barriers(x, p)[:, 0], torch.tensor([64.0, 30.0 - 43.2], dtype=torch.float64))
+        assert torch.allclose(
+            sys.barriers(x, p)[:, 0], torch.tensor([64.0, 30.0 - 43.2], dtype=torch.float64)
+        )
         assert torch.allclose(sys.clf(x, p), torch.tensor([16.0, 0.0], dtype=torch.float64))
 
     def test_f_g_match_paper(self):
         sys = CruiseControl()
-        p = {"mass": torch.tensor([1500.0]), "v0": torch.tensor([12.0]),
-             "v_max": torch.tensor([24.0]), "u_max": torch.tensor([0.3])}
+        p = {
+            "mass": torch.tensor([1500.0]),
+            "v0": torch.tensor([12.0]),
+            "v_max": torch.tensor([24.0]),
+            "u_max": torch.tensor([0.3]),
+        }
         p = {k: v.double() for k, v in p.items()}
         x = torch.tensor([[80.0, 15.0]], dtype=torch.float64)
         u = torch.tensor([[0.1]], dtype=torch.float64)
@@ -44,9 +50,15 @@ class TestCruiseControl:
         u = (torch.rand(B, 1, generator=gen, dtype=torch.float64) * 2 - 1) * p["u_max"][:, None]
         x1 = env.integrate(x, u, p)
         for i in range(B):
-            sol = solve_ivp(_numpy_rhs, (0.0, env.settings.dt), x[i].numpy(), method="DOP853",
-                            rtol=1e-12, atol=1e-12,
-                            args=(u[i, 0].item(), p["mass"][i].item(), p["v0"][i].item()))
+            sol = solve_ivp(
+                _numpy_rhs,
+                (0.0, env.settings.dt),
+                x[i].numpy(),
+                method="DOP853",
+                rtol=1e-12,
+                atol=1e-12,
+                args=(u[i, 0].item(), p["mass"][i].item(), p["v0"][i].item()),
+            )
             ref = sol.y[:, -1]
             assert np.allclose(x1[i].numpy(), ref, rtol=1e-10, atol=1e-10)
 
@@ -67,4 +79,6 @@ class TestCruiseControl:
         sys = CruiseControl()
         p = sys.nominal_params(3)
         u = torch.tensor([[1.0], [-1.0], [0.1]], dtype=torch.float64)
-        assert torch.allclose(sys.project_input(u, p)[:, 0], torch.tensor([0.25, -0.25, 0.1], dtype=torch.float64))
+        assert torch.allclose(
+            sys.project_input(u, p)[:, 0], torch.tensor([0.25, -0.25, 0.1], dtype=torch.float64)
+        )
