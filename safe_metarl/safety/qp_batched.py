@@ -282,138 +282,132 @@ class BatchedBackend:
 
     # -- the enumeration -------------------------------------------------------------------------
     def _solve_clean(self, pb: QPProblem):
-        """Enumerate and select on finite data: ``u (B, m)``, ``eps (B,)``, ``found (B,)``."""
+        """Enumerate and select on finite data.
+
+        Args:
+            pb: ``B`` environments with finite data.
+
+        Returns:
+            ``u (B, m)``, ``eps (B,)`` of the selected candidates and ``found (B,)``: whether
+            any candidate is primal feasible.
+        """
         B, r, m = pb.G.shape
         dt, dev = pb.G.dtype, pb.G.device
         f64 = dt == torch.float64
         tol = self.tol if self.tol is not None else (1e-9 if f64 else 1e-5)
         dual_tol = self.dual_tol if self.dual_tol is not None else (1e-7 if f64 else 1e-4)
         tiny = torch.finfo(dt).tiny
-        idx, real, size, variants, _K = self._get_tables(pb.input_set, m, r, pb.has_clf, dev)
+        idx, real, size, variants, K = self._get_tables(pb.input_set, m, r, pb.has_clf, dev)
         C, V = idx.shape[0], len(variants)
         p = float(pb.slack_weight)
         ball = pb.input_set == "ball"
-
-        # all linear rows "row . u >= rhs", normalised, plus the zero padding row
-        rows, rhs = [pb.G], [pb.lb]
-        if not ball:
-            eye = torch.eye(m, dtype=dt, device=dev)
-            bounds = torch.stack((eye, -eye), 1).reshape(2 * m, m)  # +e_0, -e_0, +e_1, ...
-            rows.append(bounds.expand(B, 2 * m, m))
-            rhs.append(-pb.u_max.repeat_interleave(2, dim=-1))
-        rows_t, rhs_t = torch.cat(rows, 1), torch.cat(rhs, 1)  # (B, K, m), (B, K)
-        norm = rows_t.norm(dim=-1)
-        inv = torch.where(norm > 0, 1.0 / norm.clamp_min(tiny), torch.zeros_like(norm))
-        Rn, ln = rows_t * inv[..., None], rhs_t * inv  # zero rows stay zero (never selected)
-        Rx = torch.cat((Rn, torch.zeros(B, 1, m, dtype=dt, device=dev)), 1)
-        lx = torch.cat((ln, torch.zeros(B, 1, dtype=dt, device=dev)), 1)
-
         u_nom = pb.u_nom
         a = pb.clf_a if pb.has_clf else torch.zeros(B, m, dtype=dt, device=dev)
         c = pb.clf_c if pb.has_clf else torch.zeros(B, dtype=dt, device=dev)
         scale = pb.u_max.norm(dim=-1) + u_nom.norm(dim=-1) + tiny  # (B,)
 
-        # ---- per active set S: Gram factor, u0, Pi u_nom, Pi a ---------------------------
-        GS = Rx[:, idx]  # (B, C, m, m): row i of the set, padded with zero rows
-        lS = lx[:, idx]  # (B, C, m)
-        pad = (~real).to(dt)  # (C, m): unit diagonal on padding slots
-        M = [
-            [
-                (GS[..., i, :] * GS[..., j, :]).sum(-1) + (pad[:, i] if i == j else 0.0)
-                for j in range(i + 1)
-            ]
-            for i in range(m)
-        ]
+        # ---- all linear rows "row . u >= rhs", normalised, plus the zero padding row K -------
+        bnorm = pb.G.norm(dim=-1)
+        binv = torch.where(bnorm > 0, 1.0 / bnorm.clamp_min(tiny), torch.zeros_like(bnorm))
+        Gn, ln = pb.G * binv[..., None], pb.lb * binv  # (B, r, m), (B, r); zero rows stay 0
+        rows, rhs = [Gn], [ln]
+        if not ball:
+            eye = torch.eye(m, dtype=dt, device=dev)
+            rows.append(torch.stack((eye, -eye), 1).reshape(2 * m, m).expand(B, 2 * m, m))
+            rhs.append(-pb.u_max.repeat_interleave(2, dim=-1))
+        rows.append(torch.zeros(B, 1, m, dtype=dt, device=dev))
+        rhs.append(torch.zeros(B, 1, dtype=dt, device=dev))
+        Rx, lx = torch.cat(rows, 1), torch.cat(rhs, 1)  # (B, K + 1, m), (B, K + 1)
+        Mx = torch.matmul(Rx, Rx.transpose(1, 2))  # (B, K + 1, K + 1) Gram of all rows
+        Ru = torch.matmul(Rx, u_nom[..., None])[..., 0]  # (B, K + 1)
+        Ra = torch.matmul(Rx, a[..., None])[..., 0]
+
+        # ---- per active set S: Gram factor, u0, Pi u_nom, Pi a (shapes (B, C, ...)) ---------
+        cols = [idx[:, i] for i in range(m)]
+        pad = (~real).to(dt)  # (C, m): unit diagonal on the padding slots
+        M = [[Mx[:, cols[i], cols[j]] + (pad[:, i] if i == j else 0.0) for j in range(i + 1)]
+             for i in range(m)]
         L, min_pivot = _cholesky(M, tiny)
-        L3 = [[None if e is None else e[..., None] for e in row] for row in L]
-        Gu = (GS * u_nom[:, None, None, :]).sum(-1)  # (B, C, m)
-        Ga = (GS * a[:, None, None, :]).sum(-1)
-        x = _cholesky_solve(
-            L3, [torch.stack((lS[..., i], Gu[..., i], Ga[..., i]), -1) for i in range(m)]
-        )  # x[i]: (B, C, 3)
-        back = sum(x[i][..., None, :] * GS[..., i, :, None] for i in range(m))  # (B, C, m, 3)
-        u0 = back[..., 0]
+        L1 = [[None if e is None else e[..., None] for e in row] for row in L]
+        rhs3 = [torch.stack((lx[:, cols[i]], Ru[:, cols[i]], Ra[:, cols[i]]), -1)
+                for i in range(m)]
+        x = _cholesky_solve(L1, rhs3)  # x[i] (B, C, 3): (G_S G_S^T)^{-1} [l_S, G_S u_nom, G_S a]
+        back = sum(Rx[:, cols[i], :, None] * x[i][..., None, :] for i in range(m))  # (B,C,m,3)
+        u0 = back[..., 0]  # (B, C, m)
         Pu = u_nom[:, None, :] - back[..., 1]
         Pa = a[:, None, :] - back[..., 2]
         indep = min_pivot > self.pivot_tol  # (B, C)
-
-        # ---- per variant (CLF state, ball state) ---------------------------------------------
-        clf_on = torch.tensor([v[0] for v in variants], device=dev)
-        ball_on = torch.tensor([v[1] for v in variants], device=dev)
-        kappa = 2.0 * p * clf_on.to(dt)  # (V,)
-        au0 = (a[:, None, :] * u0).sum(-1)  # (B, C)
         pa2 = (Pa * Pa).sum(-1)  # (B, C)
         has_dir = pa2 > (1e-24 * (a * a).sum(-1))[:, None]
         pa_n = torch.where(has_dir, pa2.clamp_min(tiny).sqrt(), torch.ones_like(pa2))
         ahat = torch.where(has_dir[..., None], Pa / pa_n[..., None], torch.zeros_like(Pa))
-        # split g = g_perp + beta ahat without cancellation: g_perp = (Pi u_nom)_perp
+        # g = Pi u_nom + kappa (c - a.u0) Pi a = g_perp + beta ahat, split without cancellation
         pu_par = (Pu * ahat).sum(-1)  # (B, C)
-        g_perp = Pu - pu_par[..., None] * ahat  # (B, C, m), the same for every variant
+        g_perp = Pu - pu_par[..., None] * ahat  # (B, C, m): the same for every variant
+        au0 = (a[:, None, :] * u0).sum(-1)  # (B, C)
+
+        # ---- per variant (CLF state, ball state): shapes (B, C, V, ...) -----------------------
+        clf_on = torch.tensor([v[0] for v in variants], device=dev)
+        ball_on = torch.tensor([v[1] for v in variants], device=dev)
+        kappa = 2.0 * p * clf_on.to(dt)  # (V,)
         beta = pu_par[..., None] + kappa * ((c[:, None] - au0) * pa_n * has_dir)[..., None]
         d = kappa * pa2[..., None]  # (B, C, V)
-        s = torch.ones_like(beta)
-        usable = indep[..., None] & ~(ball_on & ~(size < m)[:, None])[None]  # (B, C, V)
+        usable = indep[..., None] & ~(ball_on & ~(size < m)[:, None])[None]
         if ball:
             R = pb.u_max[:, 0]
-            rho2 = (R * R)[:, None] - (u0 * u0).sum(-1)  # (B, C)
+            rho2 = (R * R)[:, None] - (u0 * u0).sum(-1)  # (B, C): ||w||^2 on the sphere
             A = (g_perp * g_perp).sum(-1)[..., None].expand_as(beta)
-            Bc = beta**2
-            on_ok = (rho2[..., None] > 0) & (A + Bc > 0)
-            safe_rho2 = torch.where(rho2 > 0, rho2, torch.ones_like(rho2))[..., None]
-            root = _secular_root(
-                torch.where(on_ok, A, torch.ones_like(A)),
-                torch.where(on_ok, Bc, 0.0 * Bc),
-                d,
-                safe_rho2,
+            Bc = beta * beta
+            on_ok = (rho2[..., None] > 0) & (A + Bc > 0) & ball_on
+            s = _secular_root(
+                torch.where(on_ok, A, torch.ones_like(A)), torch.where(on_ok, Bc, 0.0 * Bc), d,
+                torch.where(rho2 > 0, rho2, torch.ones_like(rho2))[..., None],
                 self.newton_iters,
             )
-            s = torch.where(ball_on, root, s)
+            s = torch.where(on_ok, s, torch.ones_like(s))
             usable = usable & (~ball_on | on_ok)
-        u_c = (
-            u0[:, :, None, :]
-            + g_perp[:, :, None, :] / s[..., None]
-            + (beta / (s + d))[..., None] * ahat[:, :, None, :]
-        )  # (B, C, V, m)
-        e_c = torch.where(clf_on, (u_c * a[:, None, None, :]).sum(-1) - c[:, None, None], 0.0)
+        else:
+            s = torch.ones_like(beta)
+        # u = u0 + g_perp / s + beta / (s + d) ahat
+        u_c = (u0[:, :, None, :] + g_perp[:, :, None, :] / s[..., None]
+               + (beta / (s + d))[..., None] * ahat[:, :, None, :])  # (B, C, V, m)
+        au = (u_c * a[:, None, None, :]).sum(-1)  # (B, C, V)
+        e_c = torch.where(clf_on, au - c[:, None, None], torch.zeros_like(au))
 
-        # ---- checks ------------------------------------------------------------------------
-        u_flat = u_c.reshape(B, C * V, m)
-        slack = torch.matmul(u_flat, Rn.transpose(1, 2)) - ln[:, None, :]  # (B, CV, K)
-        row_tol = tol * (scale[:, None] + ln.abs())  # (B, K)
+        # ---- primal feasibility (relative tolerances) ----------------------------------------
+        slack = torch.matmul(u_c.reshape(B, C * V, m), Gn.transpose(1, 2)) - ln[:, None, :]
+        row_tol = tol * (scale[:, None] + ln.abs())  # (B, r)
         primal = (slack >= -row_tol[:, None, :]).all(-1).view(B, C, V)
         clf_tol = (tol * (c.abs() + a.norm(dim=-1) * scale))[:, None, None]
-        primal &= torch.where(
-            clf_on,
-            e_c >= -clf_tol,
-            (u_c * a[:, None, None, :]).sum(-1) - c[:, None, None] <= clf_tol,
-        )
+        primal &= torch.where(clf_on, e_c >= -clf_tol, au - c[:, None, None] <= clf_tol)
         if ball:
             primal &= u_c.norm(dim=-1) <= (R + tol * scale)[:, None, None]
+        else:
+            lim = pb.u_max + tol * (scale[:, None] + pb.u_max)
+            primal &= (u_c.abs() <= lim[:, None, None, :]).all(-1)
         primal &= usable & torch.isfinite(u_c).all(-1) & torch.isfinite(e_c)
 
-        # grad f + (s - 1) u = s u - u_nom + 2 p eps a  (= G_S^T lambda at a KKT point)
-        grad = (
-            s[..., None] * u_c
-            - u_nom[:, None, None, :]
-            + (2.0 * p * e_c)[..., None] * a[:, None, None, :]
-        )
-        Gg = (GS[:, :, None, :, :] * grad[..., None, :]).sum(-1)  # (B, C, V, m)
-        L4 = [[None if e is None else e[..., None] for e in row] for row in L]
-        lam = _cholesky_solve(L4, [Gg[..., i] for i in range(m)])  # lam[i]: (B, C, V)
-        lam_tol = dual_tol * (scale[:, None, None] + grad.norm(dim=-1))
+        # ---- dual feasibility: G_S^T lam = grad f + (s - 1) u = s u - u_nom + 2 p eps a, and
+        # G_S u = l_S, so lam = s x_l - x_u + 2 p eps x_a (zero on the padding slots) --------
+        two_p_eps = 2.0 * p * e_c  # (B, C, V)
+        grad_n = (s[..., None] * u_c - u_nom[:, None, None, :]
+                  + two_p_eps[..., None] * a[:, None, None, :]).norm(dim=-1)
+        lam_tol = -dual_tol * (scale[:, None, None] + grad_n)
         dual = torch.ones_like(primal)
         for i in range(m):
-            dual &= (lam[i] >= -lam_tol) | ~real[None, :, i, None]
+            xi = x[i][:, :, None, :]  # (B, C, 1, 3)
+            lam = s * xi[..., 0] - xi[..., 1] + two_p_eps * xi[..., 2]
+            dual &= lam >= lam_tol
         kkt = primal & dual
 
-        # ---- selection ---------------------------------------------------------------------
+        # ---- selection -------------------------------------------------------------------------
         J = 0.5 * ((u_c - u_nom[:, None, None, :]) ** 2).sum(-1) + p * e_c**2
         J, kkt, primal = J.reshape(B, -1), kkt.reshape(B, -1), primal.reshape(B, -1)
         inf = torch.full_like(J, float("inf"))
         best_kkt = torch.where(kkt, J, inf).argmin(-1)
         best_primal = torch.where(primal, J, inf).argmin(-1)
         pick = torch.where(kkt.any(-1), best_kkt, best_primal)
-        u_out = u_flat.gather(1, pick[:, None, None].expand(B, 1, m)).squeeze(1)
+        u_out = u_c.reshape(B, -1, m).gather(1, pick[:, None, None].expand(B, 1, m)).squeeze(1)
         eps_out = e_c.reshape(B, -1).gather(1, pick[:, None]).squeeze(1).clamp_min(0.0)
         return u_out, eps_out, primal.any(-1)
 

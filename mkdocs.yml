@@ -1,0 +1,38 @@
+site_name: safe_metarl
+site_description: Meta-RL of input-constrained control barrier functions on TorchRL
+repo_url: ""
+theme:
+  name: material
+  features: [navigation.sections, content.code.copy]
+markdown_extensions:
+  - admonition
+  - pymdownx.arithmatex:
+      generic: true
+  - pymdownx.superfences
+  - toc:
+      permalink: true
+extra_javascript:
+  - https://unpkg.com/mathjax@3/es5/tex-mml-chtml.js
+plugins:
+  - search
+  - mkdocstrings:
+      handlers:
+        python:
+          options:
+            docstring_style: google
+            show_source: false
+            members_order: source
+nav:
+  - Home: index.md
+  - Getting started: getting-started.md
+  - Concepts: concepts.md
+  - Scenarios:
+      - Cruise control: scenarios/cruise.md
+  - Algorithms:
+      - Recurrent PPO: algorithms/ppo.md
+  - Backbones: backbones.md
+  - API:
+      - Systems: api/systems.md
+      - Safety: api/safety.md
+      - Environments and filter: api/envs.md
+      - Modules: api/modules.md
