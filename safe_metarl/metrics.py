@@ -8,7 +8,10 @@ ignored). Per episode:
   hold). Cruise control's ``u`` is the paper's dimensionless thrust in units of ``g0``;
   for docking and inspection the thrust is a force and fuel is reported as total
   ``Δv = sum_k ||u_k|| / m dt`` in m/s.
-* ``safe``: every barrier ``h_j >= 0`` at every sample of the episode.
+* ``safe``: every barrier ``h_j >= 0`` at every sample of the episode *and* the episode ran
+  to its end: a QP failure terminates the episode (the paper's ``P_fail``), after which
+  nothing certifies the rest of the horizon, so it does not count as safe.
+* ``violation``: some barrier was negative at a sample.
 * ``qp_failure``: the safety QP failed (infeasible or numerical) at least once.
 * ``length``: number of steps.
 """
@@ -52,15 +55,16 @@ def episode_metrics(
     unsafe_step = (nxt.get(keys.BARRIER_TRUE) < 0).any(-1) | ~torch.isfinite(
         nxt.get(keys.STATE)
     ).all(-1)
-    safe = ~(unsafe_step & valid).any(-1)
+    violation = (unsafe_step & valid).any(-1)
     status = nxt.get(keys.QP_STATUS, None)
     if status is None:
-        qp_fail = torch.zeros_like(safe)
+        qp_fail = torch.zeros_like(violation)
     else:
         qp_fail = ((status.squeeze(-1) != 0) & valid).any(-1)
     return {
         "fuel": fuel,
-        "safe": safe,
+        "safe": ~violation & ~qp_fail,
+        "violation": violation,
         "qp_failure": qp_fail,
         "length": valid.sum(-1),
     }
@@ -79,6 +83,7 @@ def summarize(per_episode: dict[str, torch.Tensor]) -> dict[str, float | None]:
         "fuel_q3": float(q[2]),
         "safe_rate": float(per_episode["safe"].double().mean()),
         "qp_failure_rate": float(per_episode["qp_failure"].double().mean()),
+        "violation_rate": float(per_episode["violation"].double().mean()),
         "mean_length": float(per_episode["length"].double().mean()),
         "completion_rate": None,
     }
