@@ -25,9 +25,9 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type, step_mdp
 from safe_metarl import keys
 from safe_metarl.algos.common import (
     base_env_of,
+    fixed_gain_action,
     make_base_env,
     make_env,
-    make_filter,
     make_models,
     write_json,
 )
@@ -51,11 +51,7 @@ class FixedGainPolicy(TensorDictModuleBase):
 
 def fixed_policy(cfg) -> FixedGainPolicy:
     """The fixed-gain baseline of ``task.fixed_gains``."""
-    env = make_base_env(cfg.task, 1, 0)
-    codec = make_filter(env.system, cfg.task, cfg.filter).codec
-    fg = cfg.task.fixed_gains
-    theta = [list(map(float, t)) for t in fg.theta]
-    return FixedGainPolicy(codec.encode(theta, fg.get("cv")))
+    return FixedGainPolicy(fixed_gain_action(cfg))
 
 
 @torch.no_grad()

@@ -13,7 +13,7 @@ ignored). Per episode:
   nothing certifies the rest of the horizon, so it does not count as safe.
 * ``violation``: some barrier was negative at a sample.
 * ``qp_failure``: the safety QP failed (infeasible or numerical) at least once.
-* ``length``: number of steps.
+* ``length``: number of steps; ``return``: the undiscounted sum of rewards.
 """
 
 from __future__ import annotations
@@ -52,6 +52,8 @@ def episode_metrics(
     if mass_normalised:
         mag = mag / rollout.get((keys.PARAMS, "mass"))
     fuel = (mag * valid).sum(-1) * dt
+    reward = nxt.get(keys.REWARD, None)
+    ret = torch.zeros_like(fuel) if reward is None else (reward.squeeze(-1).double() * valid).sum(-1)
     unsafe_step = (nxt.get(keys.BARRIER_TRUE) < 0).any(-1) | ~torch.isfinite(
         nxt.get(keys.STATE)
     ).all(-1)
@@ -67,6 +69,7 @@ def episode_metrics(
         "violation": violation,
         "qp_failure": qp_fail,
         "length": valid.sum(-1),
+        "return": ret,
     }
 
 
@@ -85,6 +88,7 @@ def summarize(per_episode: dict[str, torch.Tensor]) -> dict[str, float | None]:
         "qp_failure_rate": float(per_episode["qp_failure"].double().mean()),
         "violation_rate": float(per_episode["violation"].double().mean()),
         "mean_length": float(per_episode["length"].double().mean()),
+        "return_mean": float(per_episode["return"].double().mean()),
         "completion_rate": None,
     }
     if "completion" in per_episode:

@@ -108,9 +108,23 @@ def obs_dim(cfg) -> int:
     return env_cls.observation_size()
 
 
+def fixed_gain_action(cfg) -> torch.Tensor:
+    """The action that decodes to the task's fixed gains (``task.fixed_gains``)."""
+    env_cls, _ = get_task(cfg.task.name)
+    codec = make_filter(env_cls.system, cfg.task, cfg.filter).codec
+    fg = cfg.task.fixed_gains
+    return codec.encode([[float(v) for v in t] for t in fg.theta], fg.get("cv"))
+
+
 def make_models(cfg):
-    """Actor and critic for the config's backbone (see :func:`make_actor_critic`)."""
+    """Actor and critic for the config's backbone (see :func:`make_actor_critic`).
+
+    With ``task.init_at_fixed_gains`` the untrained policy's mean is the fixed-gain
+    baseline, so learning starts from a known-feasible filter instead of from random gains
+    that mostly make the QP infeasible at the first step.
+    """
     b = cfg.backbone
+    init = fixed_gain_action(cfg) if cfg.task.get("init_at_fixed_gains", True) else None
     return make_actor_critic(
         obs_dim(cfg),
         action_dim(cfg),
@@ -118,6 +132,8 @@ def make_models(cfg):
         hidden_size=int(b.hidden_size),
         mlp_cells=tuple(b.mlp_cells),
         backbone_kwargs={**_as_dict(b.get("kwargs")), "num_layers": int(b.get("num_layers", 1))},
+        init_scale=float(cfg.algo.get("init_scale", 0.3)),
+        init_action=init,
     )
 
 

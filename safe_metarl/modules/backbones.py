@@ -139,6 +139,7 @@ def make_actor_critic(
     mlp_cells: Sequence[int] = (64, 64),
     backbone_kwargs: dict | None = None,
     init_scale: float = 0.5,
+    init_action: torch.Tensor | None = None,
 ) -> tuple[ProbabilisticActor, TensorDictSequential]:
     """The paper's actor and critic: separate feature extractors and sequence modules.
 
@@ -153,6 +154,8 @@ def make_actor_critic(
         mlp_cells: feature-extractor layer sizes.
         backbone_kwargs: backbone-specific options.
         init_scale: initial policy std (before tanh).
+        init_action: ``(action_dim,)`` action the untrained policy's mean starts at (e.g.
+            the fixed-gain baseline); ``None`` starts at the centre of the gain ranges.
 
     Returns:
         ``(actor, critic)``.
@@ -174,9 +177,12 @@ def make_actor_critic(
         backbone_kwargs,
     )
     head = nn.Linear(hidden_size, 2 * action_dim)
-    with torch.no_grad():  # start near the centre of the gain ranges with std init_scale
+    with torch.no_grad():  # start at init_action (or the range centres) with std init_scale
         head.weight.mul_(0.01)
         head.bias.zero_()
+        if init_action is not None:
+            a = torch.as_tensor(init_action, dtype=head.bias.dtype).clamp(-0.95, 0.95)
+            head.bias[:action_dim] = torch.atanh(a)
     actor_head = TensorDictModule(head, in_keys=[a_feat], out_keys=["_params"])
     split = TensorDictModule(
         NormalParamExtractor(scale_mapping=f"biased_softplus_{init_scale}_1e-3"),

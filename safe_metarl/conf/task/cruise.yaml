@@ -16,6 +16,7 @@ reward:                    # null keeps the default RewardWeights of the scenari
   w_h: null                # weight of max(0, -h) (10)
   w_V: null                # terminal CLF penalty weight (0.1)
   rho_V: null              # CLF convergence threshold (1.0)
-fixed_gains:               # the fixed-gain ICCBF baseline (policy=fixed)
-  theta: [[0.5, 0.5, 0.5]]
-  cv: 0.1
+fixed_gains:               # the fixed-gain ICCBF baseline (policy=fixed); chosen by a grid
+  theta: [[1.0, 1.0, 0.1]] #   search for the least fuel with no QP failure on a tuning bank
+  cv: 0.03                 #   (bank_seed 777, 200 cases) separate from the evaluation bank
+init_at_fixed_gains: true  # the untrained policy's mean starts at the fixed gains
