@@ -12,6 +12,7 @@ STATE = "state"  # float64, true physical state (never seen by the policy)
 STATE_MEASURED = "state_measured"  # float64, noisy state the filter acts on
 PARAMS = "params"  # nested: hidden physical parameters of the episode, float64
 BARRIER_TRUE = "h"  # float64 (n_barriers,), barrier values of the true state
+BARRIER_INTERSAMPLE = "h_intersample"  # float64 (n_barriers,), min of h over the substeps
 CLF_TRUE = "clf"  # float64 (1,), CLF value of the true state (0 where no CLF)
 STEP_COUNT = "step_count"  # int64 (1,)
 THRUST = "thrust"  # float64 (m,), control actually executed (after actuation noise)

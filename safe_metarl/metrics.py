@@ -12,6 +12,9 @@ ignored). Per episode:
   to its end: a QP failure terminates the episode (the paper's ``P_fail``), after which
   nothing certifies the rest of the horizon, so it does not count as safe.
 * ``violation``: some barrier was negative at a sample.
+* ``safe_continuous``: like ``safe`` but checked between samples too, on the RK4 substep
+  states of the integration (``("next", "h_intersample")``): what ``margin=none`` cannot
+  promise and the time-sampled margin should.
 * ``qp_failure``: the safety QP failed (infeasible or numerical) at least once.
 * ``length``: number of steps; ``return``: the undiscounted sum of rewards.
 """
@@ -53,11 +56,18 @@ def episode_metrics(
         mag = mag / rollout.get((keys.PARAMS, "mass"))
     fuel = (mag * valid).sum(-1) * dt
     reward = nxt.get(keys.REWARD, None)
-    ret = torch.zeros_like(fuel) if reward is None else (reward.squeeze(-1).double() * valid).sum(-1)
+    ret = (
+        torch.zeros_like(fuel) if reward is None else (reward.squeeze(-1).double() * valid).sum(-1)
+    )
     unsafe_step = (nxt.get(keys.BARRIER_TRUE) < 0).any(-1) | ~torch.isfinite(
         nxt.get(keys.STATE)
     ).all(-1)
     violation = (unsafe_step & valid).any(-1)
+    between = nxt.get(keys.BARRIER_INTERSAMPLE, None)
+    if between is not None:
+        violation_c = violation | ((between < 0).any(-1) & valid).any(-1)
+    else:
+        violation_c = violation
     status = nxt.get(keys.QP_STATUS, None)
     if status is None:
         qp_fail = torch.zeros_like(violation)
@@ -66,6 +76,7 @@ def episode_metrics(
     return {
         "fuel": fuel,
         "safe": ~violation & ~qp_fail,
+        "safe_continuous": ~violation_c & ~qp_fail,
         "violation": violation,
         "qp_failure": qp_fail,
         "length": valid.sum(-1),
@@ -85,6 +96,7 @@ def summarize(per_episode: dict[str, torch.Tensor]) -> dict[str, float | None]:
         "fuel_q2": float(q[1]),
         "fuel_q3": float(q[2]),
         "safe_rate": float(per_episode["safe"].double().mean()),
+        "safe_rate_continuous": float(per_episode["safe_continuous"].double().mean()),
         "qp_failure_rate": float(per_episode["qp_failure"].double().mean()),
         "violation_rate": float(per_episode["violation"].double().mean()),
         "mean_length": float(per_episode["length"].double().mean()),

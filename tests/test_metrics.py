@@ -9,8 +9,12 @@ from safe_metarl.metrics import episode_metrics, first_episode_mask, summarize
 
 def _traj(thrust, h, done, status=None, mass=None):
     B, T = thrust.shape[:2]
-    nxt = {"thrust": thrust, "h": h, "done": done.unsqueeze(-1),
-           "state": torch.zeros(B, T, 2, dtype=torch.float64)}
+    nxt = {
+        "thrust": thrust,
+        "h": h,
+        "done": done.unsqueeze(-1),
+        "state": torch.zeros(B, T, 2, dtype=torch.float64),
+    }
     if status is not None:
         nxt["qp_status"] = status.unsqueeze(-1)
     td = {"next": TensorDict(nxt, [B, T])}
@@ -25,12 +29,22 @@ class TestMetrics:
         assert first_episode_mask(done).tolist() == [[True, True, False, False], [True] * 4]
 
     def test_known_fuel_safety_failures(self):
-        thrust = torch.tensor([[[1.0], [2.0], [3.0], [4.0]],
-                               [[-1.0], [1.0], [-1.0], [1.0]],
-                               [[0.5], [0.5], [9.0], [9.0]]], dtype=torch.float64)
-        h = torch.tensor([[[1.0], [1.0], [1.0], [1.0]],
-                          [[1.0], [-0.1], [1.0], [1.0]],
-                          [[1.0], [1.0], [-5.0], [1.0]]], dtype=torch.float64)
+        thrust = torch.tensor(
+            [
+                [[1.0], [2.0], [3.0], [4.0]],
+                [[-1.0], [1.0], [-1.0], [1.0]],
+                [[0.5], [0.5], [9.0], [9.0]],
+            ],
+            dtype=torch.float64,
+        )
+        h = torch.tensor(
+            [
+                [[1.0], [1.0], [1.0], [1.0]],
+                [[1.0], [-0.1], [1.0], [1.0]],
+                [[1.0], [1.0], [-5.0], [1.0]],
+            ],
+            dtype=torch.float64,
+        )
         done = torch.tensor([[0, 0, 0, 1], [0, 1, 0, 0], [0, 1, 0, 0]], dtype=torch.bool)
         status = torch.tensor([[0, 0, 0, 0], [0, 0, 0, 0], [0, 1, 0, 0]])
         m = episode_metrics(_traj(thrust, h, done, status), dt=0.5)
@@ -53,3 +67,16 @@ class TestMetrics:
         mass = torch.full((1, 2), 10.0, dtype=torch.float64)
         m = episode_metrics(_traj(thrust, h, done, mass=mass), dt=2.0, mass_normalised=True)
         assert m["fuel"].item() == pytest.approx(5.0 / 10.0 * 2.0)
+
+
+def test_safe_continuous_sees_between_samples():
+    thrust = torch.zeros(2, 3, 1, dtype=torch.float64)
+    h = torch.ones(2, 3, 1, dtype=torch.float64)
+    done = torch.tensor([[0, 0, 1], [0, 0, 1]], dtype=torch.bool)
+    td = _traj(thrust, h, done)
+    between = torch.ones(2, 3, 1, dtype=torch.float64)
+    between[1, 1] = -0.01  # dipped below zero between two samples
+    td["next", "h_intersample"] = between
+    m = episode_metrics(td, dt=0.1)
+    assert m["safe"].tolist() == [True, True]
+    assert m["safe_continuous"].tolist() == [True, False]

@@ -73,6 +73,7 @@ class EnvSettings:
     dt: float
     horizon: int  # steps per episode
     substeps: int = 10  # RK4 substeps per control step
+    track_intersample: bool = True  # record min_j h_j over the substeps (continuous safety)
     obs_low: tuple[float, ...] = ()
     obs_high: tuple[float, ...] = ()
     init_low: tuple[float, ...] = ()
@@ -172,6 +173,7 @@ class SafeControlEnv(EnvBase):
                 keys.STATE_MEASURED: Unbounded(shape=(*B, n), **f64),
                 keys.PARAMS: params,
                 keys.BARRIER_TRUE: Unbounded(shape=(*B, nb), **f64),
+                keys.BARRIER_INTERSAMPLE: Unbounded(shape=(*B, nb), **f64),
                 keys.CLF_TRUE: Unbounded(shape=(*B, 1), **f64),
                 keys.THRUST: Unbounded(shape=(*B, m), **f64),
                 keys.STEP_COUNT: Unbounded(shape=(*B, 1), dtype=torch.int64, device=self.device),
@@ -260,19 +262,29 @@ class SafeControlEnv(EnvBase):
         return self.system.project_input(u, params)
 
     # -------------------------------------------------------------------------- physics
-    def integrate(self, x: torch.Tensor, u: torch.Tensor, params, dt: float | None = None):
-        """RK4 over one control step under a zero-order hold, ``substeps`` stages."""
+    def integrate(
+        self, x: torch.Tensor, u: torch.Tensor, params, dt: float | None = None, track: bool = False
+    ):
+        """RK4 over one control step under a zero-order hold, ``substeps`` stages.
+
+        Returns the state ``(B, n)``; with ``track=True`` also the minimum of each barrier
+        over the substep states (``(B, n_barriers)``), the between-samples safety check.
+        """
         dt = self.settings.dt if dt is None else dt
         n_sub = self.settings.substeps
         h = dt / n_sub
         dyn = self.system.dynamics
+        h_min = None
         for _ in range(n_sub):
             k1 = dyn(x, u, params)
             k2 = dyn(x + 0.5 * h * k1, u, params)
             k3 = dyn(x + 0.5 * h * k2, u, params)
             k4 = dyn(x + h * k3, u, params)
             x = x + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
-        return x
+            if track:
+                hb = self.system.barriers(x, params)
+                h_min = hb if h_min is None else torch.minimum(h_min, hb)
+        return (x, h_min) if track else x
 
     # ----------------------------------------------------------------------- observation
     def observe(self, x_meas: torch.Tensor) -> torch.Tensor:
@@ -334,6 +346,7 @@ class SafeControlEnv(EnvBase):
         x_meas = self.measure(self._x)
         thrust = torch.zeros(B, self.system.control_dim, dtype=torch.float64, device=self.device)
         out = self._observation_td(x_meas, thrust)
+        out[keys.BARRIER_INTERSAMPLE] = out[keys.BARRIER_TRUE].clone()
         done = torch.zeros(B, 1, dtype=torch.bool, device=self.device)
         out.update({keys.DONE: done, keys.TERMINATED: done.clone(), keys.TRUNCATED: done.clone()})
         return TensorDict(out, batch_size=self.batch_size, device=self.device)
@@ -353,7 +366,7 @@ class SafeControlEnv(EnvBase):
         u_cmd = torch.where(torch.isfinite(u_cmd), u_cmd, torch.zeros_like(u_cmd))
         thrust = self.actuate(u_cmd, self._params)
         x_prev = self._x
-        self._x = self.integrate(x_prev, thrust, self._params)
+        self._x, h_between = self.integrate(x_prev, thrust, self._params, track=True)
         self._steps = self._steps + 1
         h = self.system.barriers(self._x, self._params)
         V = self._clf(self._x)
@@ -375,6 +388,7 @@ class SafeControlEnv(EnvBase):
             reward = reward + extra
         x_meas = self.measure(self._x)
         out = self._observation_td(x_meas, thrust)
+        out[keys.BARRIER_INTERSAMPLE] = h_between
         out.update(
             {
                 keys.REWARD: reward.to(torch.float32).unsqueeze(-1),

@@ -325,12 +325,13 @@ class BatchedBackend:
         # ---- per active set S: Gram factor, u0, Pi u_nom, Pi a (shapes (B, C, ...)) ---------
         cols = [idx[:, i] for i in range(m)]
         pad = (~real).to(dt)  # (C, m): unit diagonal on the padding slots
-        M = [[Mx[:, cols[i], cols[j]] + (pad[:, i] if i == j else 0.0) for j in range(i + 1)]
-             for i in range(m)]
+        M = [
+            [Mx[:, cols[i], cols[j]] + (pad[:, i] if i == j else 0.0) for j in range(i + 1)]
+            for i in range(m)
+        ]
         L, min_pivot = _cholesky(M, tiny)
         L1 = [[None if e is None else e[..., None] for e in row] for row in L]
-        rhs3 = [torch.stack((lx[:, cols[i]], Ru[:, cols[i]], Ra[:, cols[i]]), -1)
-                for i in range(m)]
+        rhs3 = [torch.stack((lx[:, cols[i]], Ru[:, cols[i]], Ra[:, cols[i]]), -1) for i in range(m)]
         x = _cholesky_solve(L1, rhs3)  # x[i] (B, C, 3): (G_S G_S^T)^{-1} [l_S, G_S u_nom, G_S a]
         back = sum(Rx[:, cols[i], :, None] * x[i][..., None, :] for i in range(m))  # (B,C,m,3)
         u0 = back[..., 0]  # (B, C, m)
@@ -360,7 +361,9 @@ class BatchedBackend:
             Bc = beta * beta
             on_ok = (rho2[..., None] > 0) & (A + Bc > 0) & ball_on
             s = _secular_root(
-                torch.where(on_ok, A, torch.ones_like(A)), torch.where(on_ok, Bc, 0.0 * Bc), d,
+                torch.where(on_ok, A, torch.ones_like(A)),
+                torch.where(on_ok, Bc, 0.0 * Bc),
+                d,
                 torch.where(rho2 > 0, rho2, torch.ones_like(rho2))[..., None],
                 self.newton_iters,
             )
@@ -369,8 +372,11 @@ class BatchedBackend:
         else:
             s = torch.ones_like(beta)
         # u = u0 + g_perp / s + beta / (s + d) ahat
-        u_c = (u0[:, :, None, :] + g_perp[:, :, None, :] / s[..., None]
-               + (beta / (s + d))[..., None] * ahat[:, :, None, :])  # (B, C, V, m)
+        u_c = (
+            u0[:, :, None, :]
+            + g_perp[:, :, None, :] / s[..., None]
+            + (beta / (s + d))[..., None] * ahat[:, :, None, :]
+        )  # (B, C, V, m)
         au = (u_c * a[:, None, None, :]).sum(-1)  # (B, C, V)
         e_c = torch.where(clf_on, au - c[:, None, None], torch.zeros_like(au))
 
@@ -390,8 +396,11 @@ class BatchedBackend:
         # ---- dual feasibility: G_S^T lam = grad f + (s - 1) u = s u - u_nom + 2 p eps a, and
         # G_S u = l_S, so lam = s x_l - x_u + 2 p eps x_a (zero on the padding slots) --------
         two_p_eps = 2.0 * p * e_c  # (B, C, V)
-        grad_n = (s[..., None] * u_c - u_nom[:, None, None, :]
-                  + two_p_eps[..., None] * a[:, None, None, :]).norm(dim=-1)
+        grad_n = (
+            s[..., None] * u_c
+            - u_nom[:, None, None, :]
+            + two_p_eps[..., None] * a[:, None, None, :]
+        ).norm(dim=-1)
         lam_tol = -dual_tol * (scale[:, None, None] + grad_n)
         dual = torch.ones_like(primal)
         for i in range(m):

@@ -11,8 +11,14 @@ from safe_metarl.train import train
 
 @pytest.mark.slow
 def test_ppo_gru_improves_return_on_cruise(tmp_path):
-    overrides = ["total_frames=150_000", "eval.episodes=200", "progress=false", f"run_dir={tmp_path}",
-                 "logger=none", "seed=0"]
+    overrides = [
+        "total_frames=150_000",
+        "eval.episodes=200",
+        "progress=false",
+        f"run_dir={tmp_path}",
+        "logger=none",
+        "seed=0",
+    ]
     with initialize_config_module(config_module="safe_metarl.conf", version_base=None):
         cfg = compose(config_name="config", overrides=overrides)
     torch.manual_seed(int(cfg.seed))

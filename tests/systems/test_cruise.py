@@ -49,6 +49,8 @@ class TestCruiseControl:
         x = env.sample_initial_state(B, p)
         u = (torch.rand(B, 1, generator=gen, dtype=torch.float64) * 2 - 1) * p["u_max"][:, None]
         x1 = env.integrate(x, u, p)
+        x1b, hmin = env.integrate(x, u, p, track=True)
+        assert torch.equal(x1, x1b) and (hmin <= env.system.barriers(x1, p) + 1e-12).all()
         for i in range(B):
             sol = solve_ivp(
                 _numpy_rhs,

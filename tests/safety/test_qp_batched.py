@@ -1,0 +1,458 @@
+"""The torch-native batched safety-QP solver against Clarabel, closed forms and the KKT conditions.
+
+The Clarabel oracle: interior-point stacks stop on an *aggregate* duality gap, so a stacked
+solve is only accurate to about ``sqrt(tol * total objective)`` per environment (we saw
+``1e-3`` at the default ``tol = 1e-8`` with 500 environments per stack). The reference below
+therefore stacks at ``tol = 1e-10`` and re-solves alone (the accurate mode) every environment
+where the stack and the batched solver disagree by more than the tolerance; what is asserted
+is the agreement with Clarabel's single-environment solutions.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from scipy.optimize import nnls
+
+from safe_metarl.safety.qp import (
+    ClarabelBackend,
+    QPProblem,
+    QPStatus,
+    best_effort_control,
+    make_qp_backend,
+    row_max_over_input_set,
+    screen,
+)
+from safe_metarl.safety.qp_batched import BatchedBackend, benchmark
+
+F64 = torch.float64
+AGREE_TOL = 1e-6  # relative to max(1, ||u_max||, ||u_nom||, |eps|)
+
+SHAPES = [("box", m, r, clf) for m in (1, 2, 3) for r in (1, 2, 3) for clf in (False, True)]
+SHAPES += [("ball", m, 1, clf) for m in (2, 3) for clf in (False, True)]
+CRUISE = ("box", 1, 1, True)
+
+
+def n_instances(shape) -> int:
+    return 10_000 if shape == CRUISE else 2_000
+
+
+def t(*values) -> torch.Tensor:
+    return torch.tensor(values, dtype=F64)
+
+
+# ------------------------------------------------------------------------------- instances
+def make_instances(
+    n: int, input_set: str, m: int, r: int, clf: bool, seed: int, slack_weight: float = 100.0
+) -> QPProblem:
+    """Random QPs with a spread of magnitudes (``|G|`` up to ``1e3``, ``|lb|`` up to ``1e4``).
+
+    Each barrier row is "tight" with probability ``0.25 / r`` (its bound is a fraction in
+    ``[-0.3, 1.03]`` of its maximum over ``U``: often active, sometimes infeasible alone, and
+    jointly infeasible with another tight row), else loose; ``u_nom`` reaches outside ``U``
+    (active bounds) and the CLF bound is on either side of ``a . u_nom`` (active CLF).
+    """
+    gen = torch.Generator().manual_seed(seed)
+
+    def U(lo, hi, *size):
+        return lo + (hi - lo) * torch.rand(*size, generator=gen, dtype=F64)
+
+    size = 10.0 ** U(-0.5, 0.5, n, 1)  # control magnitudes ~ 0.3 .. 3
+    if input_set == "box":
+        u_max = size * U(0.5, 1.5, n, m)
+        u_nom = u_max * U(-1.4, 1.4, n, m)
+    else:
+        u_max = size * U(0.5, 1.5, n, 1)
+        direction = torch.randn(n, m, generator=gen, dtype=F64)
+        u_nom = direction / direction.norm(dim=-1, keepdim=True) * u_max * U(0.0, 1.6, n, 1)
+    G = torch.randn(n, r, m, generator=gen, dtype=F64)
+    G = G / G.norm(dim=-1, keepdim=True) * 10.0 ** U(-1.0, 3.0, n, r, 1)
+    tight = torch.rand(n, r, generator=gen, dtype=F64) < 0.25 / r
+    frac = torch.where(tight, U(-0.3, 1.03, n, r), U(-1.0, -0.6, n, r))
+    lb = frac * row_max_over_input_set(G, u_max, input_set)
+    clf_a = clf_c = None
+    if clf:
+        clf_a = torch.randn(n, m, generator=gen, dtype=F64) * 10.0 ** U(-1.0, 2.0, n, 1)
+        clf_c = (clf_a * u_nom).sum(-1) + clf_a.norm(dim=-1) * size[:, 0] * U(-0.7, 1.0, n)
+    return QPProblem(G, lb, u_max, input_set, u_nom, clf_a, clf_c, slack_weight)
+
+
+def env_scale(pb: QPProblem) -> torch.Tensor:
+    """``max(1, ||u_max||, ||u_nom||)`` per environment: ``(B,)``."""
+    return torch.stack(
+        (torch.ones(pb.batch, dtype=F64), pb.u_max.norm(dim=-1), pb.u_nom.norm(dim=-1))
+    ).amax(0)
+
+
+def _lone_backends():
+    """Single-environment Clarabel solvers, tried in turn (Clarabel occasionally cycles)."""
+    first = ClarabelBackend(tol=1e-10)
+    no_equilibration = ClarabelBackend(tol=1e-10)
+    no_equilibration.settings.equilibrate_enable = False
+    short_steps = ClarabelBackend(tol=1e-10)
+    short_steps.settings.max_step_fraction = 0.95
+    return [first, no_equilibration, short_steps]
+
+
+def clarabel_reference(pb: QPProblem, ours, resolve_above: float = AGREE_TOL):
+    """Clarabel's ``(u, eps, status)`` for every environment (see the module doc).
+
+    Stacks of 250 where the batched solver found a solution, one call (env by env inside) for
+    the environments it calls infeasible or failed, then a lone re-solve of every environment
+    whose stacked answer disagrees with ``ours`` by more than ``resolve_above``, with other
+    settings where Clarabel reports a numerical failure.
+
+    Returns:
+        ``u, eps, status`` and the number of lone re-solves.
+    """
+    stacked, lone = ClarabelBackend(tol=1e-10), _lone_backends()
+    u = torch.zeros_like(pb.u_nom)
+    eps = torch.zeros(pb.batch, dtype=F64)
+    status = torch.zeros(pb.batch, dtype=torch.int64)
+
+    def put(idx, sol):
+        u[idx], eps[idx], status[idx] = sol.u, sol.eps, sol.status
+
+    solved = torch.nonzero(ours.status == QPStatus.SOLVED).squeeze(-1)
+    for chunk in solved.split(250):
+        put(chunk, stacked.solve(pb.subset(chunk)))
+    rest = torch.nonzero(ours.status != QPStatus.SOLVED).squeeze(-1)
+    if rest.numel():
+        put(rest, stacked.solve(pb.subset(rest)))
+    again = (disagreement(pb, ours, u, eps, status) > resolve_above) | (status == QPStatus.FAILED)
+    for i in torch.nonzero(again).squeeze(-1).tolist():
+        idx = torch.tensor([i])
+        for backend in lone:
+            put(idx, backend.solve(pb.subset(idx)))
+            if int(status[i]) != QPStatus.FAILED:
+                break
+    return u, eps, status, int(again.sum())
+
+
+def disagreement(pb, ours, u, eps, status) -> torch.Tensor:
+    """Scaled ``max(|du|, |deps|)`` where both solved; ``inf`` where the verdicts differ."""
+    scale = torch.maximum(env_scale(pb), eps.abs())
+    err = torch.maximum((ours.u - u).abs().amax(-1), (ours.eps - eps).abs()) / scale
+    both = (ours.status == QPStatus.SOLVED) & (status == QPStatus.SOLVED)
+    err = torch.where(both, err, torch.zeros_like(err))
+    return torch.where(ours.status == status, err, torch.full_like(err, float("inf")))
+
+
+def activity(pb: QPProblem, sol) -> dict[str, float]:
+    """Fractions of the environments: solved, infeasible, with an active row / bound / CLF."""
+    ok = sol.status == QPStatus.SOLVED
+    sc = env_scale(pb)
+    row_slack = ((pb.G * sol.u[:, None, :]).sum(-1) - pb.lb) / pb.G.norm(dim=-1)
+    act_row = (row_slack <= 1e-7 * sc[:, None]).any(-1)
+    if pb.input_set == "box":
+        act_u = ((pb.u_max - sol.u.abs()) <= 1e-7 * sc[:, None]).any(-1)
+    else:
+        act_u = pb.u_max[:, 0] - sol.u.norm(dim=-1) <= 1e-7 * sc
+    act_clf = sol.eps > 1e-9
+
+    def frac(x):
+        return float((x & ok).double().mean())
+
+    return {
+        "solved": frac(ok),
+        "infeasible": float((sol.status == QPStatus.INFEASIBLE).double().mean()),
+        "active_row": frac(act_row),
+        "active_bound": frac(act_u),
+        "active_clf": frac(act_clf),
+    }
+
+
+# ----------------------------------------------------------------------------------- KKT
+def kkt_residuals(pb: QPProblem, sol, idx: list[int]):
+    """Worst scaled primal violation and stationarity residual over the environments ``idx``.
+
+    The multipliers are recovered independently: nonnegative least squares of the objective's
+    gradient on the (normalised) gradients of the constraints active at the solution.
+    """
+    p = pb.slack_weight
+    worst_viol = worst_stat = 0.0
+    for i in idx:
+        u = sol.u[i].numpy()
+        e = float(sol.eps[i])
+        m = u.shape[0]
+        n = m + int(pb.has_clf)
+        sc = float(env_scale(pb)[i])
+        grad_f = np.concatenate([u - pb.u_nom[i].numpy(), [2 * p * e] if pb.has_clf else []])
+        cons = []  # (value >= 0, gradient)
+        for G_r, l_r in zip(pb.G[i].numpy(), pb.lb[i].numpy()):
+            cons.append((G_r @ u - l_r, np.concatenate([G_r, np.zeros(n - m)])))
+        if pb.has_clf:
+            a, c = pb.clf_a[i].numpy(), float(pb.clf_c[i])
+            cons.append((c - a @ u + e, np.concatenate([-a, [1.0]])))
+            cons.append((e, np.concatenate([np.zeros(m), [1.0]])))
+        umax = pb.u_max[i].numpy()
+        if pb.input_set == "box":
+            for k in range(m):
+                ek = np.zeros(n)
+                ek[k] = 1.0
+                cons.append((u[k] + umax[k], ek))
+                cons.append((umax[k] - u[k], -ek))
+        else:
+            cons.append(
+                (
+                    (umax[0] ** 2 - u @ u) / (2 * umax[0]),
+                    np.concatenate([-u / umax[0], np.zeros(n - m)]),
+                )
+            )
+        active = []
+        for value, grad in cons:
+            gn = np.linalg.norm(grad)
+            if gn == 0:
+                continue
+            worst_viol = max(worst_viol, -value / gn / sc)
+            if value / gn <= 1e-8 * sc:
+                active.append(grad / gn)
+        if active:
+            _, res = nnls(np.stack(active, 1), grad_f)
+        else:
+            res = np.linalg.norm(grad_f)
+        worst_stat = max(worst_stat, res / (sc + np.linalg.norm(grad_f)))
+    return worst_viol, worst_stat
+
+
+# --------------------------------------------------------------------------------- tests
+class TestBatchedQP:
+    @pytest.mark.parametrize(
+        "shape", SHAPES, ids=lambda s: f"{s[0]}-m{s[1]}-r{s[2]}-clf{int(s[3])}"
+    )
+    def test_agrees_with_clarabel(self, shape):
+        input_set, m, r, clf = shape
+        pb = make_instances(n_instances(shape), input_set, m, r, clf, seed=1 + SHAPES.index(shape))
+        ours = BatchedBackend().solve(pb)
+        u, eps, status, n_lone = clarabel_reference(pb, ours)
+        err = disagreement(pb, ours, u, eps, status)
+        worst = int(err.argmax())
+        assert float(err.max()) <= AGREE_TOL, (
+            f"env {worst}: ours {ours.u[worst].tolist()} eps {float(ours.eps[worst])} "
+            f"status {int(ours.status[worst])}; clarabel {u[worst].tolist()} "
+            f"eps {float(eps[worst])} status {int(status[worst])}"
+        )
+        # the instances exercise every regime
+        act = activity(pb, ours)
+        assert 0.10 <= act["active_row"] <= 0.50, act
+        assert act["infeasible"] >= 0.002, act
+        assert act["active_bound"] >= 0.02, act
+        if clf:
+            assert act["active_clf"] >= 0.05, act
+        if r > 1:  # joint infeasibility (not screened) occurs
+            joint = (ours.status == QPStatus.INFEASIBLE) & (screen(pb) == QPStatus.SOLVED)
+            assert int(joint.sum()) > 0
+        print(
+            f"{shape}: worst scaled disagreement {float(err.max()):.2e}, "
+            f"{n_lone} lone re-solves, {act}"
+        )
+
+    @pytest.mark.parametrize(
+        "shape", SHAPES, ids=lambda s: f"{s[0]}-m{s[1]}-r{s[2]}-clf{int(s[3])}"
+    )
+    def test_kkt_conditions_hold(self, shape):
+        input_set, m, r, clf = shape
+        pb = make_instances(
+            1_000,
+            input_set,
+            m,
+            r,
+            clf,
+            seed=101 + SHAPES.index(shape),
+            slack_weight=3.0 if clf and m == 2 else 100.0,
+        )
+        sol = BatchedBackend().solve(pb)
+        idx = torch.nonzero(sol.status == QPStatus.SOLVED).squeeze(-1)[:200].tolist()
+        viol, stat = kkt_residuals(pb, sol, idx)
+        assert viol <= 1e-9
+        assert stat <= 1e-7
+        assert torch.all(sol.eps >= 0)
+
+    # -- closed forms -------------------------------------------------------------------
+    def test_inactive_constraint_returns_nominal(self):
+        pb = QPProblem(
+            G=t([[[1.0, 2.0]]]),
+            lb=t([[-100.0]]),
+            u_max=t([[1.0, 1.0]]),
+            input_set="box",
+            u_nom=t([[0.3, -0.4]]),
+            clf_a=t([[1.0, 0.0]]),
+            clf_c=t(5.0),
+            slack_weight=10.0,
+        )
+        sol = BatchedBackend().solve(pb)
+        assert int(sol.status) == QPStatus.SOLVED
+        torch.testing.assert_close(sol.u, pb.u_nom, rtol=0, atol=1e-14)
+        assert float(sol.eps) == 0.0
+
+    def test_single_active_row_1d(self):
+        pb = QPProblem(
+            G=t([[[2.0]], [[-4.0]]]),
+            lb=t([[1.0], [1.0]]),
+            u_max=t([[3.0], [3.0]]),
+            input_set="box",
+            u_nom=t([[0.0], [0.0]]),
+        )
+        sol = BatchedBackend().solve(pb)
+        torch.testing.assert_close(sol.u, t([[0.5], [-0.25]]), rtol=0, atol=1e-14)
+
+    def test_box_clipping(self):
+        pb = QPProblem(
+            G=t([[[0.0, 1.0]]]),
+            lb=t([[-10.0]]),
+            u_max=t([[1.0, 2.0]]),
+            input_set="box",
+            u_nom=t([[3.0, -5.0]]),
+        )
+        sol = BatchedBackend().solve(pb)
+        torch.testing.assert_close(sol.u, t([[1.0, -2.0]]), rtol=0, atol=1e-14)
+
+    @pytest.mark.parametrize("l,R,y", [(0.6, 1.0, 2.0), (0.3, 2.0, 5.0), (-0.5, 1.5, 3.0)])
+    def test_ball_with_active_row(self, l, R, y):
+        # min ||u - (0, y)||^2 s.t. u_1 >= l, ||u|| <= R, with y > R > |l|: when l > 0 the
+        # projection onto the disk, (0, R), violates the row, so the optimum is the corner
+        # (l, sqrt(R^2 - l^2)); stationarity (l, h - y) = lam (1, 0) - 2 nu (l, h) gives
+        # nu = (y - h) / (2 h) >= 0 and lam = l (1 + 2 nu) >= 0. When l < 0 the row is slack.
+        pb = QPProblem(
+            G=t([[[1.0, 0.0]]]), lb=t([[l]]), u_max=t([[R]]), input_set="ball", u_nom=t([[0.0, y]])
+        )
+        sol = BatchedBackend().solve(pb)
+        expected = t([[l, (R * R - l * l) ** 0.5]]) if l > 0 else t([[0.0, R]])
+        torch.testing.assert_close(sol.u, expected, rtol=0, atol=1e-12)
+
+    def test_ball_row_and_clf_3d(self):
+        # the row and the CLF pin u_1 = l and u_2 = eps + c/a (eps >= 0 costs p eps^2);
+        # with u_nom = (l, 0, y) and y large the ball is active too
+        sol = BatchedBackend().solve(
+            QPProblem(
+                G=t([[[1.0, 0.0, 0.0]]]),
+                lb=t([[0.5]]),
+                u_max=t([[1.0]]),
+                input_set="ball",
+                u_nom=t([[0.5, 0.0, 3.0]]),
+                clf_a=t([[0.0, -1.0, 0.0]]),
+                clf_c=t(-0.4),
+                slack_weight=1e3,
+            )
+        )
+        u, e = sol.u[0], float(sol.eps[0])
+        assert abs(float(u[0]) - 0.5) < 1e-12
+        assert abs(float(u.norm()) - 1.0) < 1e-12
+        assert float(u[1]) >= 0.4 - e - 1e-12
+        ref = ClarabelBackend(tol=1e-10).solve(
+            QPProblem(
+                G=t([[[1.0, 0.0, 0.0]]]),
+                lb=t([[0.5]]),
+                u_max=t([[1.0]]),
+                input_set="ball",
+                u_nom=t([[0.5, 0.0, 3.0]]),
+                clf_a=t([[0.0, -1.0, 0.0]]),
+                clf_c=t(-0.4),
+                slack_weight=1e3,
+            )
+        )
+        torch.testing.assert_close(sol.u, ref.u, rtol=0, atol=1e-6)
+
+    @pytest.mark.parametrize("p", [0.5, 100.0])
+    def test_clf_slack_closed_form(self, p):
+        # min u^2/2 + p eps^2 s.t. u - eps <= -1: eps = u + 1, u = -2p / (1 + 2p)
+        pb = QPProblem(
+            G=t([[[1.0]]]),
+            lb=t([[-10.0]]),
+            u_max=t([[5.0]]),
+            input_set="box",
+            u_nom=t([[0.0]]),
+            clf_a=t([[1.0]]),
+            clf_c=t(-1.0),
+            slack_weight=p,
+        )
+        sol = BatchedBackend().solve(pb)
+        assert abs(float(sol.u) + 2 * p / (1 + 2 * p)) < 1e-14
+        assert abs(float(sol.eps) - 1 / (1 + 2 * p)) < 1e-14
+
+    def test_degenerate_rows(self):
+        # duplicated row, zero row with a slack bound, two opposite rows pinning u_0 = 0.3
+        pb = QPProblem(
+            G=t([[[1.0, 1.0], [1.0, 1.0], [0.0, 0.0]], [[1.0, 0.0], [-1.0, 0.0], [0.0, 0.0]]]),
+            lb=t([[1.0, 1.0, -1.0], [0.3, -0.3, 0.0]]),
+            u_max=t([[2.0, 2.0], [1.0, 1.0]]),
+            input_set="box",
+            u_nom=t([[0.0, 0.0], [-1.0, 0.7]]),
+        )
+        sol = BatchedBackend().solve(pb)
+        assert sol.status.tolist() == [QPStatus.SOLVED, QPStatus.SOLVED]
+        torch.testing.assert_close(sol.u, t([[0.5, 0.5], [0.3, 0.7]]), rtol=0, atol=1e-12)
+
+    def test_joint_infeasibility(self):
+        # u >= 0.5 and u <= 0.2: each row is feasible alone in |u| <= 1, not together
+        pb = QPProblem(
+            G=t([[[1.0], [-1.0]], [[1.0], [-1.0]]]),
+            lb=t([[0.5, -0.2], [0.1, -0.2]]),
+            u_max=t([[1.0], [1.0]]),
+            input_set="box",
+            u_nom=t([[0.0], [0.0]]),
+        )
+        sol = BatchedBackend().solve(pb)
+        assert sol.status.tolist() == [QPStatus.INFEASIBLE, QPStatus.SOLVED]
+        torch.testing.assert_close(sol.u[0], best_effort_control(pb)[0])
+        assert abs(float(sol.u[1, 0]) - 0.1) < 1e-14
+
+    # -- robustness ---------------------------------------------------------------------
+    @pytest.mark.parametrize("input_set", ["box", "ball"])
+    def test_nan_fails_only_its_environment(self, input_set):
+        pb = make_instances(64, input_set, 2, 1 if input_set == "ball" else 2, True, seed=3)
+        clean = BatchedBackend().solve(pb)
+        G, lb, u_max = pb.G.clone(), pb.lb.clone(), pb.u_max.clone()
+        u_nom, a, c = pb.u_nom.clone(), pb.clf_a.clone(), pb.clf_c.clone()
+        G[3, 0, 1] = float("nan")
+        lb[10, 0] = float("inf")
+        u_nom[20, 0] = float("nan")
+        c[30] = float("-inf")
+        a[40, 1] = float("nan")
+        u_max[50, 0] = float("nan")
+        bad = [3, 10, 20, 30, 40, 50]
+        sol = BatchedBackend().solve(QPProblem(G, lb, u_max, input_set, u_nom, a, c, 100.0))
+        assert torch.all(sol.status[bad] == QPStatus.FAILED)
+        keep = torch.ones(64, dtype=torch.bool)
+        keep[bad] = False
+        assert torch.equal(sol.status[keep], clean.status[keep])
+        torch.testing.assert_close(sol.u[keep], clean.u[keep], rtol=0, atol=1e-13)
+        torch.testing.assert_close(sol.eps[keep], clean.eps[keep], rtol=0, atol=1e-13)
+        assert torch.isfinite(sol.u).all() and torch.isfinite(sol.eps).all()
+
+    def test_chunking_matches_one_pass(self):
+        pb = make_instances(300, "box", 3, 3, True, seed=11)
+        one = BatchedBackend().solve(pb)
+        chunked = BatchedBackend(max_candidates=1000).solve(pb)
+        assert torch.equal(one.status, chunked.status)
+        torch.testing.assert_close(one.u, chunked.u, rtol=0, atol=1e-13)
+
+    def test_float32_close_to_float64(self):
+        pb = make_instances(500, "ball", 2, 1, True, seed=5)
+        sol64 = BatchedBackend().solve(pb)
+        pb32 = QPProblem(
+            *(x.float() for x in (pb.G, pb.lb, pb.u_max)),
+            pb.input_set,
+            pb.u_nom.float(),
+            pb.clf_a.float(),
+            pb.clf_c.float(),
+            pb.slack_weight,
+        )
+        sol32 = BatchedBackend().solve(pb32)
+        both = (sol32.status == QPStatus.SOLVED) & (sol64.status == QPStatus.SOLVED)
+        assert float(both.double().mean()) > 0.95
+        err = (sol32.u.double() - sol64.u).abs().amax(-1) / env_scale(pb)
+        assert float(err[both].max()) < 1e-3
+
+    def test_empty_batch_and_registry(self):
+        backend = make_qp_backend("batched", tol=1e-10)
+        assert isinstance(backend, BatchedBackend) and backend.name == "batched"
+        pb = make_instances(4, "box", 2, 2, False, seed=0).subset(torch.zeros(0, dtype=torch.long))
+        sol = backend.solve(pb)
+        assert sol.u.shape == (0, 2) and sol.status.shape == (0,)
+
+    def test_benchmark_smoke(self):
+        out = benchmark(B=8, reps=1)
+        assert {"batched_s", "clarabel_s", "speedup"} <= set(out)
+        assert out["max_abs_diff_u"] < 1e-3
