@@ -253,24 +253,25 @@ class BatchedBackend:
         """
         if problem.input_set not in ("box", "ball"):
             raise ValueError(f"unknown input set {problem.input_set!r}; valid: 'box', 'ball'")
+        B, m = problem.batch, problem.m
+        dev, dt = problem.G.device, problem.G.dtype
+        if B == 0:
+            empty = torch.zeros(0, dtype=dt, device=dev)
+            return QPSolution(u=empty.view(0, m), eps=empty,
+                              status=torch.zeros(0, dtype=torch.int64, device=dev))
         with torch.no_grad():
             status = screen(problem)
-            B, m = problem.batch, problem.m
-            dev, dt = problem.G.device, problem.G.dtype
             u = torch.zeros(B, m, dtype=dt, device=dev)
             eps = torch.zeros(B, dtype=dt, device=dev)
             found = torch.zeros(B, dtype=torch.bool, device=dev)
-            if B:
-                clean = _sanitise(problem, status != QPStatus.FAILED)
-                idx, _, _, variants, _ = self._get_tables(
-                    problem.input_set, m, problem.G.shape[1], problem.has_clf, dev
-                )
-                per_env = idx.shape[0] * len(variants)
-                chunk = max(1, self.max_candidates // per_env)
-                for start in range(0, B, chunk):  # one chunk unless B * candidates is huge
-                    sl = torch.arange(start, min(B, start + chunk), device=dev)
-                    u_c, eps_c, found_c = self._solve_clean(clean.subset(sl))
-                    u[sl], eps[sl], found[sl] = u_c, eps_c, found_c
+            clean = _sanitise(problem, status != QPStatus.FAILED)
+            idx, _, _, variants, _ = self._get_tables(
+                problem.input_set, m, problem.G.shape[1], problem.has_clf, dev
+            )
+            chunk = max(1, self.max_candidates // (idx.shape[0] * len(variants)))
+            for start in range(0, B, chunk):  # one chunk unless B * candidates is huge
+                sl = torch.arange(start, min(B, start + chunk), device=dev)
+                u[sl], eps[sl], found[sl] = self._solve_clean(clean.subset(sl))
             solved = status == QPStatus.SOLVED
             status = torch.where(
                 solved & ~found, torch.full_like(status, QPStatus.INFEASIBLE), status

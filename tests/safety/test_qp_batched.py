@@ -1,19 +1,21 @@
 """The torch-native batched safety-QP solver against Clarabel, closed forms and the KKT conditions.
 
-The Clarabel oracle: interior-point stacks stop on an *aggregate* duality gap, so a stacked
-solve is only accurate to about ``sqrt(tol * total objective)`` per environment (we saw
-``1e-3`` at the default ``tol = 1e-8`` with 500 environments per stack). The reference below
-therefore stacks at ``tol = 1e-10`` and re-solves alone (the accurate mode) every environment
-where the stack and the batched solver disagree by more than the tolerance; what is asserted
-is the agreement with Clarabel's single-environment solutions.
-"""
+About the Clarabel oracle. An interior-point stack stops on an *aggregate* duality gap, so a
+stacked solve is only accurate to about ``sqrt(tol * total objective)`` per environment (we saw
+``7e-3`` in ``u`` at the default ``tol = 1e-8`` with 500 environments per stack), and even a
+lone solve leaves ``eps`` about ``1e-6`` off where its optimum is ``0``, and the second-order
+cone solutions with a CLF up to ``1e-5`` off (while its objective is *higher* than ours). The
+reference below therefore stacks at ``tol = 1e-14``, re-solves alone every environment where
+the stack and the batched solver disagree by more than the tolerance (with fallback settings:
+Clarabel sometimes cycles to ``MaxIterations`` on trivial instances), and polishes with SLSQP,
+started from Clarabel's solution, the few (asserted <= 1 %) that still disagree."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 import torch
-from scipy.optimize import nnls
+from scipy.optimize import minimize, nnls
 
 from safe_metarl.safety.qp import (
     ClarabelBackend,
@@ -38,7 +40,7 @@ def n_instances(shape) -> int:
     return 10_000 if shape == CRUISE else 2_000
 
 
-def t(*values) -> torch.Tensor:
+def t(values) -> torch.Tensor:
     return torch.tensor(values, dtype=F64)
 
 
@@ -85,28 +87,72 @@ def env_scale(pb: QPProblem) -> torch.Tensor:
     ).amax(0)
 
 
-def _lone_backends():
-    """Single-environment Clarabel solvers, tried in turn (Clarabel occasionally cycles)."""
-    first = ClarabelBackend(tol=1e-10)
-    no_equilibration = ClarabelBackend(tol=1e-10)
-    no_equilibration.settings.equilibrate_enable = False
-    short_steps = ClarabelBackend(tol=1e-10)
-    short_steps.settings.max_step_fraction = 0.95
-    return [first, no_equilibration, short_steps]
+def _clarabel(tol: float, reduced: float | None = None, **settings) -> ClarabelBackend:
+    backend = ClarabelBackend(tol=tol)
+    if reduced is not None:  # what "AlmostSolved" (accepted by the backend) still guarantees
+        backend.settings.reduced_tol_gap_abs = reduced
+        backend.settings.reduced_tol_gap_rel = reduced
+        backend.settings.reduced_tol_feas = reduced
+    for key, value in settings.items():
+        setattr(backend.settings, key, value)
+    return backend
 
 
-def clarabel_reference(pb: QPProblem, ours, resolve_above: float = AGREE_TOL):
+def polish(pb: QPProblem, i: int, u0: np.ndarray, e0: float):
+    """SLSQP on environment ``i`` started at Clarabel's solution: ``(u, eps)``.
+
+    An active-set SQP method converges to the KKT point to near machine precision from a
+    nearby start, where Clarabel's second-order-cone solutions stop at about ``1e-6``.
+    """
+    G, lb, un = pb.G[i].numpy(), pb.lb[i].numpy(), pb.u_nom[i].numpy()
+    m, p, clf = un.shape[0], pb.slack_weight, pb.has_clf
+    n = m + int(clf)
+    gn = np.linalg.norm(G, axis=1)
+    Gn, ln = G / gn[:, None], lb / gn
+
+    def f(z):
+        e = z[m] if clf else 0.0
+        grad = np.concatenate([z[:m] - un, [2 * p * e] if clf else []])
+        return 0.5 * np.sum((z[:m] - un) ** 2) + p * e * e, grad
+
+    cons = [{"type": "ineq", "fun": lambda z: Gn @ z[:m] - ln,
+             "jac": lambda z: np.hstack([Gn, np.zeros((len(ln), n - m))])}]
+    bounds = None
+    if clf:
+        a, c = pb.clf_a[i].numpy(), float(pb.clf_c[i])
+        an = np.linalg.norm(a)
+        cons.append({"type": "ineq", "fun": lambda z: np.array([(c - a @ z[:m] + z[m]) / an]),
+                     "jac": lambda z: np.concatenate([-a, [1.0]])[None] / an})
+    umax = pb.u_max[i].numpy()
+    if pb.input_set == "box":
+        bounds = [(-x, x) for x in umax] + ([(0.0, None)] if clf else [])
+    else:
+        R = float(umax[0])
+        cons.append({"type": "ineq", "fun": lambda z: np.array([(R * R - z[:m] @ z[:m]) / (2 * R)]),
+                     "jac": lambda z: np.concatenate([-z[:m] / R, np.zeros(n - m)])[None]})
+        if clf:
+            bounds = [(None, None)] * m + [(0.0, None)]
+    z0 = np.concatenate([u0, [e0] if clf else []])
+    res = minimize(f, z0, jac=True, method="SLSQP", bounds=bounds, constraints=cons,
+                   options={"ftol": 1e-16, "maxiter": 500})
+    return res.x[:m], float(res.x[m]) if clf else 0.0
+
+
+def clarabel_reference(pb: QPProblem, ours):
     """Clarabel's ``(u, eps, status)`` for every environment (see the module doc).
 
-    Stacks of 250 where the batched solver found a solution, one call (env by env inside) for
-    the environments it calls infeasible or failed, then a lone re-solve of every environment
-    whose stacked answer disagrees with ``ours`` by more than ``resolve_above``, with other
-    settings where Clarabel reports a numerical failure.
+    Stacks of 250 at a tight tolerance where the batched solver found a solution, one call
+    (env by env inside) for the environments it calls infeasible or failed, then a lone
+    re-solve of every environment whose stacked answer disagrees with ``ours`` by more than
+    the tolerance (other settings where Clarabel reports a numerical failure: it occasionally
+    cycles), and last an SLSQP polish of Clarabel's solution where that still disagrees.
 
     Returns:
-        ``u, eps, status`` and the number of lone re-solves.
+        ``u, eps, status``, the number of lone re-solves and the number of polished solutions.
     """
-    stacked, lone = ClarabelBackend(tol=1e-10), _lone_backends()
+    stacked = _clarabel(1e-14, reduced=1e-9)
+    lone = [_clarabel(1e-12, reduced=1e-9), _clarabel(1e-10),
+            _clarabel(1e-10, equilibrate_enable=False), _clarabel(1e-10, max_step_fraction=0.95)]
     u = torch.zeros_like(pb.u_nom)
     eps = torch.zeros(pb.batch, dtype=F64)
     status = torch.zeros(pb.batch, dtype=torch.int64)
@@ -120,14 +166,19 @@ def clarabel_reference(pb: QPProblem, ours, resolve_above: float = AGREE_TOL):
     rest = torch.nonzero(ours.status != QPStatus.SOLVED).squeeze(-1)
     if rest.numel():
         put(rest, stacked.solve(pb.subset(rest)))
-    again = (disagreement(pb, ours, u, eps, status) > resolve_above) | (status == QPStatus.FAILED)
+    again = (disagreement(pb, ours, u, eps, status) > AGREE_TOL) | (status == QPStatus.FAILED)
     for i in torch.nonzero(again).squeeze(-1).tolist():
         idx = torch.tensor([i])
         for backend in lone:
             put(idx, backend.solve(pb.subset(idx)))
             if int(status[i]) != QPStatus.FAILED:
                 break
-    return u, eps, status, int(again.sum())
+    err = disagreement(pb, ours, u, eps, status)
+    to_polish = (err > AGREE_TOL) & torch.isfinite(err)  # both solved, answers differ
+    for i in torch.nonzero(to_polish).squeeze(-1).tolist():
+        ui, ei = polish(pb, i, u[i].numpy(), float(eps[i]))
+        u[i], eps[i] = torch.as_tensor(ui, dtype=F64), ei
+    return u, eps, status, int(again.sum()), int(to_polish.sum())
 
 
 def disagreement(pb, ours, u, eps, status) -> torch.Tensor:
@@ -225,7 +276,7 @@ class TestBatchedQP:
         input_set, m, r, clf = shape
         pb = make_instances(n_instances(shape), input_set, m, r, clf, seed=1 + SHAPES.index(shape))
         ours = BatchedBackend().solve(pb)
-        u, eps, status, n_lone = clarabel_reference(pb, ours)
+        u, eps, status, n_lone, n_polished = clarabel_reference(pb, ours)
         err = disagreement(pb, ours, u, eps, status)
         worst = int(err.argmax())
         assert float(err.max()) <= AGREE_TOL, (
@@ -278,7 +329,7 @@ class TestBatchedQP:
             input_set="box",
             u_nom=t([[0.3, -0.4]]),
             clf_a=t([[1.0, 0.0]]),
-            clf_c=t(5.0),
+            clf_c=t([5.0]),
             slack_weight=10.0,
         )
         sol = BatchedBackend().solve(pb)
@@ -332,7 +383,7 @@ class TestBatchedQP:
                 input_set="ball",
                 u_nom=t([[0.5, 0.0, 3.0]]),
                 clf_a=t([[0.0, -1.0, 0.0]]),
-                clf_c=t(-0.4),
+                clf_c=t([-0.4]),
                 slack_weight=1e3,
             )
         )
@@ -348,7 +399,7 @@ class TestBatchedQP:
                 input_set="ball",
                 u_nom=t([[0.5, 0.0, 3.0]]),
                 clf_a=t([[0.0, -1.0, 0.0]]),
-                clf_c=t(-0.4),
+                clf_c=t([-0.4]),
                 slack_weight=1e3,
             )
         )
@@ -364,7 +415,7 @@ class TestBatchedQP:
             input_set="box",
             u_nom=t([[0.0]]),
             clf_a=t([[1.0]]),
-            clf_c=t(-1.0),
+            clf_c=t([-1.0]),
             slack_weight=p,
         )
         sol = BatchedBackend().solve(pb)
