@@ -18,6 +18,7 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 
 from safe_metarl.algos.common import (
+    close_logger,
     log_scalars,
     make_env,
     make_logger,
@@ -124,6 +125,7 @@ def train(cfg: DictConfig) -> dict:
             algo.frames,
         )
         print(format_row(summary))
+    close_logger(logger)
     print(f"run directory: {run_dir}")
     return summary
 

@@ -107,3 +107,14 @@ class TestEntryPoints:
         cfg = _compose([*TINY, f"run_dir={tmp_path}", "+task.settings.warp=9"])
         with pytest.raises(ValueError, match="warp"):
             train(cfg)
+
+
+def test_wandb_offline_run_with_config(tmp_path, monkeypatch):
+    monkeypatch.setenv("WANDB_MODE", "offline")
+    cfg = _compose([*TINY, f"run_dir={tmp_path}", "logger=wandb", "eval.at_end=false"])
+    train(cfg)
+    runs = list((tmp_path / "wandb").glob("offline-run-*"))
+    assert len(runs) == 1
+    # the offline run's records carry the composed config
+    blob = next(runs[0].glob("run-*.wandb")).read_bytes()
+    assert b"clip_epsilon" in blob and b"cruise" in blob

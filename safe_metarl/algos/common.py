@@ -175,6 +175,13 @@ def make_logger(cfg, run_dir: Path):
     raise ValueError(f"unknown logger {backend!r}; valid choices: csv, tensorboard, wandb, none")
 
 
+def close_logger(logger) -> None:
+    """Finish the logger's run (one wandb run per job, also inside a multirun)."""
+    exp = getattr(logger, "experiment", None)
+    if exp is not None and hasattr(exp, "finish"):
+        exp.finish()
+
+
 def log_scalars(logger, metrics: Mapping[str, float], step: int) -> None:
     if logger is None:
         return

@@ -13,26 +13,45 @@ chooses. The infimum has a closed form for the input sets we use:
 * box :math:`|u_j| \le \bar u_j`: :math:`\inf_u L_g b\, u = -\sum_j \bar u_j |(L_g b)_j|`;
 * 2-norm ball :math:`\|u\|_2 \le \bar u`: :math:`\inf_u L_g b\, u = -\bar u \|L_g b\|_2`.
 
-Lie derivatives come from autograd over the state of the system's own ``barriers``, ``f``
-and ``g`` (no hand-derived formulas). Environments are independent, so the gradient of the
-batch sum gives every environment's gradient in one backward pass. The final condition the
-QP enforces is :math:`L_f b_N + L_g b_N u + \theta_N b_N \ge \nu`.
+The final condition the QP enforces is :math:`L_f b_N + L_g b_N u + \theta_N b_N \ge \nu`.
+
+One recursion (:func:`_recursion`), two ways to differentiate, both over the system's own
+``f``, ``g`` and ``barriers`` (written once, see :mod:`safe_metarl.systems.base`):
+
+* :func:`iccbf_hierarchy`: values at points, Lie derivatives by autograd (environments
+  are independent, so the gradient of the batch sum is every environment's gradient);
+* :func:`iccbf_hierarchy_da`: Taylor polynomials over a box, on a DA state
+  :math:`x = x_k + r \odot \delta x`, derivatives by DA ``deriv`` times :math:`1/r_i`. The
+  infimum's :math:`|L_g b|` is the branch of the constant part's sign (DACE's ``abs``) and
+  the 2-norm is ``sqrt`` of the sum of squares: Taylor models only where :math:`L_g b_i`
+  keeps its sign (box) or stays non-zero (ball) over the box, which
+  :mod:`safe_metarl.safety.margin` checks.
+
+DA order. Each derivative costs one degree of exactness: with a DA of order :math:`K`,
+:math:`b_i` is exact to degree :math:`K - i`, :math:`L_f b_N` and :math:`L_g b_N` to
+:math:`K - N - 1`, and their gradients to :math:`K - N - 2` (coefficients above that degree
+are incomplete and must not be used). So the values of :math:`b_N, L_f b_N, L_g b_N` need
+:math:`K \ge N + 1`, their gradients at the centre :math:`K \ge N + 2`, and a gradient
+polynomial of degree :math:`q` over the box (what the margin bounds) :math:`K = N + 2 + q`
+(:func:`da_order`).
 """
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 
 import torch
 from torch import Tensor
 
+from safe_metarl.safety.da import DA
+from safe_metarl.systems import ops
 from safe_metarl.systems.base import ControlAffineSystem
 
 
 @dataclass
 class ICCBFResult:
-    """Outputs of :func:`iccbf_hierarchy` (detached, float64).
+    """Outputs of :func:`iccbf_hierarchy` (float64; detached unless ``differentiable``).
 
     Attributes:
         values: per barrier ``j`` a ``(B, N_j + 1)`` tensor of ``b_0 .. b_{N_j}``.
@@ -51,22 +70,110 @@ class ICCBFResult:
         return torch.cat(self.values, dim=-1)
 
 
-def inf_over_input_set(Lg: Tensor, u_max: Tensor, input_set: str) -> Tensor:
-    r"""``inf_{u in U} Lg u`` in closed form.
+@dataclass
+class ICCBFTaylor:
+    """Outputs of :func:`iccbf_hierarchy_da`: DA polynomials in the box variables ``dx``.
+
+    Attributes:
+        values: per barrier ``j`` the DA ``b_0 .. b_{N_j}``, each of batch ``(B,)``.
+        Lf_bN: per barrier a DA of batch ``(B,)``.
+        Lg_bN: per barrier a DA of batch ``(B, m)``.
+        Lg_levels: per barrier ``[L_g b_0, ..., L_g b_{N_j - 1}]`` (DA ``(B, m)``): the
+            arguments of the infima, whose sign (box) or non-vanishing (ball) over the box
+            keeps the recursion smooth.
+        f: the drift on the expansion, ``(B, n)`` (DA, or a tensor if state-independent).
+        g: the input matrix, ``(B, n, m)`` (DA or tensor).
+        orders: ``N_j`` per barrier.
+    """
+
+    values: list[list[DA]]
+    Lf_bN: list[DA]
+    Lg_bN: list[DA]
+    Lg_levels: list[list[DA]]
+    f: DA | Tensor
+    g: DA | Tensor
+    orders: list[int]
+
+    @property
+    def order(self) -> int:
+        """The DA's truncation order ``K``."""
+        return self.values[0][0].order
+
+    def exact_degree(self, derivatives: int) -> int:
+        """Degree up to which a quantity built with ``derivatives`` derivatives is exact."""
+        return self.order - derivatives
+
+
+def da_order(max_recursion: int, gradient_degree: int = 1) -> int:
+    """DA order for gradients of ``L_f b_N, L_g b_N`` exact to ``gradient_degree`` (see module).
 
     Args:
-        Lg: ``(B, m)``.
+        max_recursion: the largest ``N_j``.
+        gradient_degree: ``q``; 0 gives the gradients at the centre only.
+
+    Returns:
+        ``K = N + 2 + q``.
+    """
+    if max_recursion < 0 or gradient_degree < 0:
+        raise ValueError(
+            f"need max_recursion >= 0 and gradient_degree >= 0, got {max_recursion}, "
+            f"{gradient_degree}"
+        )
+    return max_recursion + 2 + gradient_degree
+
+
+def inf_over_input_set(Lg, u_max: Tensor, input_set: str):
+    r"""``inf_{u in U} Lg u`` in closed form, for tensors or DA.
+
+    Args:
+        Lg: ``(B, m)`` tensor, or DA of batch ``(B, m)``.
         u_max: ``(B, m)`` for a box, ``(B, 1)`` for a ball.
         input_set: ``"box"`` or ``"ball"``.
 
     Returns:
-        ``(B,)``.
+        ``(B,)`` (a DA for a DA ``Lg``).
     """
     if input_set == "box":
-        return -(u_max * Lg.abs()).sum(-1)
+        return -ops.sum(ops.abs(Lg) * u_max, -1)
     if input_set == "ball":
-        return -u_max[..., 0] * Lg.norm(dim=-1)
+        return -u_max[..., 0] * ops.norm(Lg, -1)
     raise ValueError(f"unknown input set {input_set!r}; valid: 'box', 'ball'")
+
+
+#: ``lie(b, last) -> (L_f b, L_g b)``: one differentiation backend.
+LieFn = Callable[[object, bool], tuple[object, object]]
+
+
+def _recursion(b0, theta: Tensor, lie: LieFn, u_max: Tensor, input_set: str):
+    """One barrier's hierarchy with either backend.
+
+    Args:
+        b0: ``h_j`` (``(B,)`` tensor or DA).
+        theta: ``(B, N)`` recursion gains.
+        lie: the differentiation backend.
+        u_max, input_set: the input set.
+
+    Returns:
+        ``([b_0 .. b_N], L_f b_N, L_g b_N, [L_g b_0 .. L_g b_{N-1}])``.
+    """
+    order = theta.shape[-1]
+    b, level, lg_levels = b0, [b0], []
+    for i in range(order + 1):
+        last = i == order
+        Lf, Lg = lie(b, last)
+        if last:
+            break
+        lg_levels.append(Lg)
+        b = Lf + inf_over_input_set(Lg, u_max, input_set) + theta[:, i] * b
+        level.append(b)
+    return level, Lf, Lg, lg_levels
+
+
+def _check_gains(system: ControlAffineSystem, thetas: Sequence[Tensor]) -> None:
+    if len(thetas) != system.n_barriers:
+        raise ValueError(
+            f"{system.name}: got gains for {len(thetas)} barriers, expected {system.n_barriers}"
+        )
 
 
 def iccbf_hierarchy(
@@ -74,8 +181,9 @@ def iccbf_hierarchy(
     x: Tensor,
     params: Mapping[str, Tensor],
     thetas: Sequence[Tensor],
+    differentiable: bool = False,
 ) -> ICCBFResult:
-    """Build ``b_0 .. b_N`` for every barrier and the Lie derivatives of ``b_N``.
+    """Build ``b_0 .. b_N`` for every barrier and the Lie derivatives of ``b_N`` (autograd).
 
     Args:
         system: the control-affine system.
@@ -83,6 +191,8 @@ def iccbf_hierarchy(
         params: physical parameters, each ``(B,)``.
         thetas: per barrier ``j`` a ``(B, N_j)`` tensor of the gains ``θ_0 .. θ_{N_j - 1}``
             used inside the recursion (``N_j = 0`` gives a plain CBF).
+        differentiable: keep the graph to ``x`` (which must require grad) so that the
+            outputs can be differentiated again (tests, sensitivity studies).
 
     Returns:
         An :class:`ICCBFResult`.
@@ -96,41 +206,118 @@ def iccbf_hierarchy(
         >>> r.values[0].shape, r.Lg_bN.shape
         (torch.Size([1, 3]), torch.Size([1, 1, 1]))
     """
-    if len(thetas) != system.n_barriers:
-        raise ValueError(
-            f"{system.name}: got gains for {len(thetas)} barriers, expected {system.n_barriers}"
-        )
+    _check_gains(system, thetas)
     u_max = system.u_max(params)
+    out = (lambda t: t) if differentiable else (lambda t: t.detach())
     with torch.enable_grad():
-        xg = x.detach().requires_grad_(True)
+        xg = x if differentiable else x.detach().requires_grad_(True)
         f = system.f(xg, params)  # (B, n)
         g = system.g(xg, params)  # (B, n, m)
         h = system.barriers(xg, params)  # (B, n_barriers)
+
+        def lie(b, last):
+            # create_graph below the top level: b_{i+1} is differentiated again
+            (grad,) = torch.autograd.grad(b.sum(), xg, create_graph=differentiable or not last)
+            return (grad * f).sum(-1), (grad.unsqueeze(-1) * g).sum(-2)
+
         values, b_N, Lf_N, Lg_N = [], [], [], []
         for j, theta in enumerate(thetas):
-            theta = theta.to(x.dtype)
-            order = theta.shape[-1]
-            b = h[:, j]
-            level = [b]
-            for i in range(order + 1):
-                last = i == order
-                # create_graph below the top level: b_{i+1} is differentiated again
-                (grad,) = torch.autograd.grad(b.sum(), xg, create_graph=not last)
-                Lf = (grad * f).sum(-1)  # (B,)
-                Lg = (grad.unsqueeze(-1) * g).sum(-2)  # (B, m)
-                if last:
-                    break
-                b = Lf + inf_over_input_set(Lg, u_max, system.input_set) + theta[:, i] * b
-                level.append(b)
-            values.append(torch.stack([v.detach() for v in level], dim=-1))
-            b_N.append(level[-1].detach())
-            Lf_N.append(Lf.detach())
-            Lg_N.append(Lg.detach())
+            level, Lf, Lg, _ = _recursion(h[:, j], theta.to(x.dtype), lie, u_max, system.input_set)
+            values.append(torch.stack([out(v) for v in level], dim=-1))
+            b_N.append(out(level[-1]))
+            Lf_N.append(out(Lf))
+            Lg_N.append(out(Lg))
     return ICCBFResult(
         values=values,
         b_N=torch.stack(b_N, dim=-1),
         Lf_bN=torch.stack(Lf_N, dim=-1),
         Lg_bN=torch.stack(Lg_N, dim=-2),
+    )
+
+
+def gradient_da(b: DA, inv_scale: Tensor | None = None) -> DA:
+    """``∇_x b`` of a DA ``b`` (batch ``S``) as a DA of batch ``(*S, n)``.
+
+    Args:
+        b: a DA in the box variables ``dx``.
+        inv_scale: ``1 / r`` broadcastable to ``(*S, n)`` for ``x = x_k + r dx``;
+            ``None`` when ``dx`` is in physical units (``r = 1``).
+    """
+    coeffs = torch.stack([b.deriv(i).coeffs for i in range(b.nvars)], -2)
+    if inv_scale is not None:
+        coeffs = coeffs * inv_scale.unsqueeze(-1)
+    return DA(coeffs, b.basis)
+
+
+def iccbf_hierarchy_da(
+    system: ControlAffineSystem,
+    x: DA,
+    params: Mapping[str, Tensor],
+    thetas: Sequence[Tensor],
+    scale: Tensor | None = None,
+) -> ICCBFTaylor:
+    """The ICCBF hierarchy as Taylor polynomials over a box (see the module doc).
+
+    Args:
+        system: the control-affine system.
+        x: DA state of batch ``(B, n)``, ``x = x_k + scale * dx``
+            (:func:`safe_metarl.systems.ops.expand_state`), of order ``K >= N + 1``.
+        params: physical parameters, each ``(B,)``.
+        thetas: per barrier a ``(B, N_j)`` tensor of recursion gains.
+        scale: ``(B, n)`` or ``(n,)`` half-widths ``r`` of the expansion (``None``: 1). Only
+            used to turn ``d/d(dx_i)`` into ``d/dx_i``; must be non-zero.
+
+    Returns:
+        An :class:`ICCBFTaylor`; its constant parts equal :func:`iccbf_hierarchy` at ``x_k``
+        and its linear parts the gradients times ``scale``.
+
+    Example:
+        >>> import torch
+        >>> from safe_metarl.systems import ops
+        >>> from safe_metarl.systems.cruise import CruiseControl
+        >>> sys = CruiseControl()
+        >>> xk = torch.tensor([[100.0, 20.0]], dtype=torch.float64)
+        >>> th = [torch.tensor([[4.0, 7.0]], dtype=torch.float64)]
+        >>> t = iccbf_hierarchy_da(sys, ops.expand_state(xk, order=3), sys.nominal_params(1), th)
+        >>> r = iccbf_hierarchy(sys, xk, sys.nominal_params(1), th)
+        >>> bool(torch.allclose(t.values[0][-1].const, r.b_N[:, 0]))
+        True
+    """
+    _check_gains(system, thetas)
+    if not isinstance(x, DA):
+        raise TypeError(f"x must be a DA state (ops.expand_state), got {type(x).__name__}")
+    need = max((int(t.shape[-1]) for t in thetas), default=0) + 1
+    if x.order < need:
+        raise ValueError(
+            f"DA order {x.order} too low for ICCBF order {need - 1}: L_f b_N needs >= {need}"
+        )
+    u_max = system.u_max(params)
+    inv_scale = None if scale is None else 1.0 / torch.as_tensor(scale, dtype=torch.float64)
+    f = system.f(x, params)
+    g = system.g(x, params)
+    h = system.barriers(x, params)
+
+    def lie(b, last):
+        grad = gradient_da(b, inv_scale)  # (B, n)
+        return ops.sum(grad * f, -1), ops.sum(grad[..., None] * g, -2)
+
+    values, Lf_N, Lg_N, lg_levels = [], [], [], []
+    for j, theta in enumerate(thetas):
+        level, Lf, Lg, lgs = _recursion(
+            h[..., j], theta.to(torch.float64), lie, u_max, system.input_set
+        )
+        values.append(level)
+        Lf_N.append(Lf)
+        Lg_N.append(Lg)
+        lg_levels.append(lgs)
+    return ICCBFTaylor(
+        values=values,
+        Lf_bN=Lf_N,
+        Lg_bN=Lg_N,
+        Lg_levels=lg_levels,
+        f=f,
+        g=g,
+        orders=[int(t.shape[-1]) for t in thetas],
     )
 
 

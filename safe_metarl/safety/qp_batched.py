@@ -126,6 +126,17 @@ def _candidate_tables(input_set: str, m: int, r: int, has_clf: bool):
 
 
 # ---------------------------------------------------------- unrolled tiny SPD linear algebra
+def _sqrt(x: Tensor) -> Tensor:
+    """``sqrt`` of a tensor ``>= 0`` as ``x * rsqrt(x)`` (0 at 0).
+
+    On CPU ``torch.sqrt`` of float64 goes through MKL's vector library, which opens a
+    thread-parallel region from a few hundred elements on; on an oversubscribed machine every
+    such region can stall for a scheduler time slice (we measured 10 ms per call on 2 busy
+    cores), while ``rsqrt`` and the arithmetic used elsewhere stay below the intra-op grain.
+    """
+    return torch.where(x > 0, x * torch.rsqrt(x), torch.zeros_like(x))
+
+
 def _cholesky(M: list[list[Tensor]], tiny: float):
     """Cholesky factor of a symmetric ``k x k`` matrix given entry by entry.
 
@@ -143,7 +154,7 @@ def _cholesky(M: list[list[Tensor]], tiny: float):
     for j in range(k):
         piv = M[j][j] - sum(L[j][p] ** 2 for p in range(j))
         min_pivot = piv if min_pivot is None else torch.minimum(min_pivot, piv)
-        d = piv.clamp_min(tiny).sqrt()
+        d = _sqrt(piv.clamp_min(tiny))
         L[j][j] = d
         for i in range(j + 1, k):
             L[i][j] = (M[i][j] - sum(L[i][p] * L[j][p] for p in range(j))) / d
@@ -175,15 +186,15 @@ def _secular_root(A: Tensor, Bc: Tensor, d: Tensor, rho2: Tensor, iters: int) ->
     Returns:
         ``s (...)``.
     """
-    lo1 = (A / rho2).sqrt()
-    lo2 = ((A + Bc) / rho2).sqrt() - d
+    lo1 = _sqrt(A / rho2)
+    lo2 = _sqrt((A + Bc) / rho2) - d
     s = torch.maximum(torch.maximum(lo1, lo2), torch.ones_like(lo1))
     for _ in range(iters):
         sd = s + d
         f = A / s**2 + Bc / sd**2
         df = -2.0 * (A / s**3 + Bc / sd**3)  # < 0
         # Newton step on 1/sqrt(f) = 1/sqrt(rho2): 2 f (sqrt(f / rho2) - 1) / (-f')
-        step = (2.0 * f * ((f / rho2).sqrt() - 1.0) / (-df)).clamp_min(0.0)
+        step = (2.0 * f * (_sqrt(f / rho2) - 1.0) / (-df)).clamp_min(0.0)
         step = torch.where(torch.isfinite(step), step, torch.zeros_like(step))
         s = s + step
         if not bool((step > 4.0 * torch.finfo(s.dtype).eps * s).any()):
@@ -209,9 +220,10 @@ class BatchedBackend:
         >>> import torch
         >>> from safe_metarl.safety.qp import QPProblem
         >>> from safe_metarl.safety.qp_batched import BatchedBackend
-        >>> f = lambda *x: torch.tensor(x, dtype=torch.float64)
-        >>> pb = QPProblem(G=f([[[2.0]]]), lb=f([1.0]).view(1, 1), u_max=f([[3.0]]),
-        ...                input_set="box", u_nom=f([[0.0]]))
+        >>> f64 = dict(dtype=torch.float64)
+        >>> pb = QPProblem(G=torch.tensor([[[2.0]]], **f64), lb=torch.tensor([[1.0]], **f64),
+        ...                u_max=torch.tensor([[3.0]], **f64), input_set="box",
+        ...                u_nom=torch.zeros(1, 1, **f64))
         >>> BatchedBackend().solve(pb).u
         tensor([[0.5000]], dtype=torch.float64)
     """
@@ -257,8 +269,9 @@ class BatchedBackend:
         dev, dt = problem.G.device, problem.G.dtype
         if B == 0:
             empty = torch.zeros(0, dtype=dt, device=dev)
-            return QPSolution(u=empty.view(0, m), eps=empty,
-                              status=torch.zeros(0, dtype=torch.int64, device=dev))
+            return QPSolution(
+                u=empty.view(0, m), eps=empty, status=torch.zeros(0, dtype=torch.int64, device=dev)
+            )
         with torch.no_grad():
             status = screen(problem)
             u = torch.zeros(B, m, dtype=dt, device=dev)
@@ -298,7 +311,7 @@ class BatchedBackend:
         tol = self.tol if self.tol is not None else (1e-9 if f64 else 1e-5)
         dual_tol = self.dual_tol if self.dual_tol is not None else (1e-7 if f64 else 1e-4)
         tiny = torch.finfo(dt).tiny
-        idx, real, size, variants, K = self._get_tables(pb.input_set, m, r, pb.has_clf, dev)
+        idx, real, size, variants, _ = self._get_tables(pb.input_set, m, r, pb.has_clf, dev)
         C, V = idx.shape[0], len(variants)
         p = float(pb.slack_weight)
         ball = pb.input_set == "ball"
@@ -341,7 +354,7 @@ class BatchedBackend:
         indep = min_pivot > self.pivot_tol  # (B, C)
         pa2 = (Pa * Pa).sum(-1)  # (B, C)
         has_dir = pa2 > (1e-24 * (a * a).sum(-1))[:, None]
-        pa_n = torch.where(has_dir, pa2.clamp_min(tiny).sqrt(), torch.ones_like(pa2))
+        pa_n = torch.where(has_dir, _sqrt(pa2.clamp_min(tiny)), torch.ones_like(pa2))
         ahat = torch.where(has_dir[..., None], Pa / pa_n[..., None], torch.zeros_like(Pa))
         # g = Pi u_nom + kappa (c - a.u0) Pi a = g_perp + beta ahat, split without cancellation
         pu_par = (Pu * ahat).sum(-1)  # (B, C)

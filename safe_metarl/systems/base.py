@@ -3,13 +3,56 @@
 A system is the maths of a scenario and nothing else: drift ``f(x, p)``, input matrix
 ``g(x, p)``, barrier functions ``h_j(x, p)`` (safe where ``h_j >= 0``), an optional control
 Lyapunov function ``V(x, p)`` and an input set ``U`` (a box ``|u_i| <= u_max_i`` or a 2-norm
-ball ``||u||_2 <= u_max``). Everything is a pure torch function of batched tensors, so the
-ICCBF recursion (``safety/iccbf.py``) can differentiate it with autograd and the
-environments (``envs/``) can integrate it. Systems know nothing of RL or TorchRL.
+ball ``||u||_2 <= u_max``). Systems know nothing of RL or TorchRL.
 
-Shapes: ``x`` is ``(B, n)``; parameters ``p`` is a mapping from parameter names to ``(B,)``
-tensors (a :class:`tensordict.TensorDict` in practice); ``f`` returns ``(B, n)``, ``g``
-returns ``(B, n, m)``, ``barriers`` ``(B, n_barriers)``, ``clf`` ``(B,)``.
+One definition, two number types
+--------------------------------
+``f``, ``g``, ``barriers`` and ``clf`` are written **once** and evaluate both on plain
+tensors and on Differential-Algebra (DA) states, so that the environment's integration, the
+autograd ICCBF recursion (:func:`safe_metarl.safety.iccbf.iccbf_hierarchy`), the DA ICCBF
+recursion (:func:`~safe_metarl.safety.iccbf.iccbf_hierarchy_da`) and the time-sampled margin
+(:mod:`safe_metarl.safety.margin`) all come from the same formulas. The rules (see
+:mod:`safe_metarl.systems.ops` for the full list):
+
+* read components as ``x[..., i]`` (a ``(B,)`` tensor or a DA of batch ``(B,)``); read
+  parameters as ``p[name]`` (``(B,)`` tensors on both paths);
+* compute with Python operators and the functions of :mod:`safe_metarl.systems.ops`
+  (``sqrt sin cos exp log atan atan2 asin acos norm dot sum``), never ``torch.*`` on a
+  state-dependent quantity, no in-place writes, nothing non-smooth (``where``, ``clamp``,
+  ``abs``, ``max``): the ICCBF differentiates up to ``N + 2`` times;
+* assemble outputs with ``ops.stack(..., dim=-1)`` (``f``, ``barriers``) and
+  ``ops.matrix(rows, like=x[..., 0])`` (``g``); entries may be numbers, tensors or DA, and
+  the result is a DA only when some entry depends on the state, so a constant ``g`` stays
+  a tensor (cheap) on the DA path too. Consumers accept either.
+
+Sketch of a planar docking system in this style (state ``[px, py, vx, vy, phi]``, 2-norm
+ball input, line-of-sight cone barrier)::
+
+    def f(self, x, p):
+        px, py, vx, vy = x[..., 0], x[..., 1], x[..., 2], x[..., 3]
+        n = p["mean_motion"]
+        return ops.stack((vx, vy, 3 * n * n * px + 2 * n * vy, -2 * n * vx,
+                          ops.constant(self.omega, like=px)), dim=-1)
+
+    def g(self, x, p):
+        inv_m = 1.0 / p["mass"]
+        return ops.matrix([[0, 0], [0, 0], [inv_m, 0], [0, inv_m], [0, 0]], like=x[..., 0])
+
+    def barriers(self, x, p):
+        phi = x[..., 4]
+        e = ops.stack((ops.cos(phi), ops.sin(phi)), dim=-1)
+        r = ops.stack((x[..., 0] - self.rho * ops.cos(phi),
+                       x[..., 1] - self.rho * ops.sin(phi)), dim=-1)
+        return ops.stack((ops.dot(r, e) / ops.norm(r) - math.cos(self.gamma),), dim=-1)
+
+An inspection Sun-angle barrier is written the same way with ``ops.acos`` (or
+``ops.atan2(ops.norm(cross), ops.dot(a, b))``, better conditioned near 0 and pi).
+
+Shapes: ``x`` is ``(B, n)`` (a tensor, or a DA of batch shape ``(B, n)``); ``f`` returns
+``(B, n)``, ``g`` ``(B, n, m)``, ``barriers`` ``(B, n_barriers)``, ``clf`` ``(B,)``, each a
+tensor or a DA of that batch shape. :meth:`ControlAffineSystem.dynamics`,
+:meth:`~ControlAffineSystem.project_input` and :meth:`~ControlAffineSystem.u_max` are
+tensor-only (the environment's side).
 """
 
 from __future__ import annotations
@@ -21,7 +64,11 @@ from typing import Literal
 import torch
 from torch import Tensor
 
+from safe_metarl.safety.da import DA
+
 InputSet = Literal["box", "ball"]
+#: a state or a state-dependent quantity: a float64 tensor or a DA of the same batch shape
+Num = Tensor | DA
 
 
 @dataclass(frozen=True)
@@ -77,20 +124,20 @@ class ControlAffineSystem:
     def n_barriers(self) -> int:
         return len(self.barrier_names)
 
-    def f(self, x: Tensor, p: Mapping[str, Tensor]) -> Tensor:
-        """Drift ``f(x)``: ``(B, n) -> (B, n)``."""
+    def f(self, x: Num, p: Mapping[str, Tensor]) -> Num:
+        """Drift ``f(x)``: ``(B, n) -> (B, n)`` (tensor or DA, see the module doc)."""
         raise NotImplementedError
 
-    def g(self, x: Tensor, p: Mapping[str, Tensor]) -> Tensor:
-        """Input matrix ``g(x)``: ``(B, n) -> (B, n, m)``."""
+    def g(self, x: Num, p: Mapping[str, Tensor]) -> Num:
+        """Input matrix ``g(x)``: ``(B, n) -> (B, n, m)`` (tensor or DA)."""
         raise NotImplementedError
 
-    def barriers(self, x: Tensor, p: Mapping[str, Tensor]) -> Tensor:
+    def barriers(self, x: Num, p: Mapping[str, Tensor]) -> Num:
         """Barrier values ``h_j(x)``: ``(B, n) -> (B, n_barriers)``; safe where all ``>= 0``."""
         raise NotImplementedError
 
-    def clf(self, x: Tensor, p: Mapping[str, Tensor]) -> Tensor:
-        """CLF value ``V(x)``: ``(B, n) -> (B,)``."""
+    def clf(self, x: Num, p: Mapping[str, Tensor]) -> Num:
+        """CLF value ``V(x)``: ``(B, n) -> (B,)`` (tensor or DA)."""
         raise NotImplementedError(f"system {self.name!r} has no CLF")
 
     def u_max(self, p: Mapping[str, Tensor]) -> Tensor:

@@ -22,10 +22,10 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 
-import torch
 from torch import Tensor
 
-from safe_metarl.systems.base import ControlAffineSystem, HiddenParam
+from safe_metarl.systems import ops
+from safe_metarl.systems.base import ControlAffineSystem, HiddenParam, Num
 
 G0 = 9.81
 
@@ -61,23 +61,23 @@ class CruiseControl(ControlAffineSystem):
         self.g0 = g0
 
     @staticmethod
-    def drag(v: Tensor) -> Tensor:
-        """Resistive force ``F(v) = 0.1 + 5 v + 0.25 v^2`` (N)."""
+    def drag(v: Num) -> Num:
+        """Resistive force ``F(v) = 0.1 + 5 v + 0.25 v^2`` (N); ``v`` a tensor or a DA."""
         return 0.1 + 5.0 * v + 0.25 * v * v
 
-    def f(self, x: Tensor, p: Mapping[str, Tensor]) -> Tensor:
+    # Written once with safe_metarl.systems.ops: the same code runs on (B, n) tensors
+    # (env steps, autograd ICCBF) and on DA states (DA ICCBF, time-sampled margin).
+    def f(self, x: Num, p: Mapping[str, Tensor]) -> Num:
         v = x[..., 1]
-        return torch.stack((p["v0"] - v, -self.drag(v) / p["mass"]), dim=-1)
+        return ops.stack((p["v0"] - v, -self.drag(v) / p["mass"]), dim=-1)
 
-    def g(self, x: Tensor, p: Mapping[str, Tensor]) -> Tensor:
-        col = torch.zeros_like(x)
-        col[..., 1] = self.g0
-        return col.unsqueeze(-1)
+    def g(self, x: Num, p: Mapping[str, Tensor]) -> Num:
+        return ops.matrix([[0.0], [self.g0]], like=x[..., 0])
 
-    def barriers(self, x: Tensor, p: Mapping[str, Tensor]) -> Tensor:
-        return (x[..., 0] - self.headway_time * x[..., 1]).unsqueeze(-1)
+    def barriers(self, x: Num, p: Mapping[str, Tensor]) -> Num:
+        return ops.stack((x[..., 0] - self.headway_time * x[..., 1],), dim=-1)
 
-    def clf(self, x: Tensor, p: Mapping[str, Tensor]) -> Tensor:
+    def clf(self, x: Num, p: Mapping[str, Tensor]) -> Num:
         return (x[..., 1] - p["v_max"]) ** 2
 
     def u_max(self, p: Mapping[str, Tensor]) -> Tensor:

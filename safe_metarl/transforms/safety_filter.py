@@ -21,7 +21,12 @@ the margin ``"margin"``. A QP failure is a recorded status, never an exception; 
 then terminates the episode with the failure penalty.
 
 ``margin="none"`` enforces the plain sampled condition (``ν = 0``): no guarantee between
-samples. The DA time-sampled margin arrives with the safety-core work.
+samples. ``margin="da"`` adds the DA time-sampled margin of
+:mod:`safe_metarl.safety.margin`, computed per environment at the measured state with the
+filter's parameters and gains; where no finite margin can be certified (the step is too
+long for the model, a non-smooth infimum in the reachable box, non-finite data) the step
+records ``qp_status = FAILED`` and ``margin = +inf`` (the QP still returns its ``ν = 0``
+control for that step, and the env terminates the episode).
 """
 
 from __future__ import annotations
@@ -36,10 +41,11 @@ from torchrl.envs import Transform
 
 from safe_metarl import keys
 from safe_metarl.safety.iccbf import clf_lie_derivatives, iccbf_hierarchy
-from safe_metarl.safety.qp import QPProblem, make_qp_backend
+from safe_metarl.safety.margin import TimeSampledMargin
+from safe_metarl.safety.qp import QPProblem, QPStatus, make_qp_backend
 from safe_metarl.systems.base import ControlAffineSystem
 
-MARGINS = ("none",)
+MARGINS = ("none", "da")
 PARAM_SOURCES = ("true", "nominal")
 
 
@@ -145,10 +151,17 @@ class SafetyFilter(Transform):
         theta_range, cv_range: gain ranges (see :class:`GainCodec`).
         nominal_control: the action carries a nominal control (inspection).
         qp: QP backend name (``"clarabel"``).
-        margin: ``"none"`` (plain sampled condition).
+        margin: ``"none"`` (plain sampled condition, ``ν = 0``) or ``"da"`` (the DA
+            time-sampled margin, :mod:`safe_metarl.safety.margin`).
         slack_weight: ``p`` of the CLF slack.
         param_source: ``"true"`` (the episode's parameters, as the reference) or
             ``"nominal"`` (the nominal parameters, for robustness studies).
+        sample_time: control period ``T`` (s) for ``margin="da"``; ``None`` reads
+            ``settings.dt`` of the base env this transform is attached to.
+        margin_gradient_degree: ``q`` of :class:`~safe_metarl.safety.margin.TimeSampledMargin`
+            (DA order ``max N + 2 + q``).
+        margin_max_iter: iterations allowed for the reachable box to close.
+        margin_growth: inflation ``γ`` of each reachable-box iterate.
 
     Example:
         >>> from torchrl.envs import TransformedEnv
@@ -171,12 +184,15 @@ class SafetyFilter(Transform):
         margin: str = "none",
         slack_weight: float = 100.0,
         param_source: str = "true",
+        sample_time: float | None = None,
+        margin_gradient_degree: int = 1,
+        margin_max_iter: int = 10,
+        margin_growth: float = 0.1,
     ):
         if margin not in MARGINS:
-            raise ValueError(
-                f"unknown margin {margin!r}; valid choices: {list(MARGINS)} "
-                "(the DA time-sampled margin is not available yet)"
-            )
+            raise ValueError(f"unknown margin {margin!r}; valid choices: {list(MARGINS)}")
+        if sample_time is not None and not sample_time > 0:
+            raise ValueError(f"sample_time must be > 0 (s), got {sample_time}")
         if param_source not in PARAM_SOURCES:
             raise ValueError(f"param_source must be one of {PARAM_SOURCES}, got {param_source!r}")
         super().__init__(
@@ -189,18 +205,54 @@ class SafetyFilter(Transform):
         self.codec = GainCodec(system, orders, theta_range, cv_range, nominal_control)
         self.qp = make_qp_backend(qp)
         self.margin = margin
+        self.sample_time = None if sample_time is None else float(sample_time)
+        self.margin_fn = (
+            TimeSampledMargin(
+                system,
+                self.codec.orders,
+                gradient_degree=margin_gradient_degree,
+                max_iter=margin_max_iter,
+                growth=margin_growth,
+            )
+            if margin == "da"
+            else None
+        )
         self.slack_weight = float(slack_weight)
         self.param_source = param_source
         self._recorded = [keys.CONTROL, keys.QP_STATUS, keys.GAINS, keys.ICCBF, keys.MARGIN]
 
     # ----------------------------------------------------------------------- the filter
-    def filter(self, action: torch.Tensor, x_meas: torch.Tensor, params) -> dict[str, torch.Tensor]:
+    def _sample_time(self) -> float:
+        """``T`` for the margin: the constructor's, else the base env's ``settings.dt``."""
+        if self.sample_time is None:
+            try:
+                parent = self.parent
+            except AttributeError:
+                parent = None
+            base = getattr(parent, "base_env", parent)
+            dt = getattr(getattr(base, "settings", None), "dt", None)
+            if dt is None:
+                raise ValueError(
+                    "margin='da' needs the control period: pass SafetyFilter(sample_time=...) "
+                    "or attach the filter to an env whose settings have a dt"
+                )
+            self.sample_time = float(dt)
+        return self.sample_time
+
+    def filter(
+        self,
+        action: torch.Tensor,
+        x_meas: torch.Tensor,
+        params,
+        sample_time: float | None = None,
+    ) -> dict[str, torch.Tensor]:
         """Compute the safe control for a batch: all tensors ``(B, ...)``.
 
         Args:
             action: ``(B, n_a)`` raw policy output in ``[-1, 1]``.
             x_meas: ``(B, n)`` float64 measured state.
             params: mapping of ``(B,)`` float64 physical parameters.
+            sample_time: ``T`` for ``margin="da"`` (default: see the constructor).
 
         Returns:
             ``{"control": (B, m), "qp_status": (B, 1), "gains": (B, n_g), "iccbf": (B, n_b),
@@ -213,6 +265,15 @@ class SafetyFilter(Transform):
         res = iccbf_hierarchy(self.system, x_meas, params, [t[:, :-1] for t in thetas])
         theta_N = torch.stack([t[:, -1] for t in thetas], dim=-1)  # (B, n_barriers)
         nu = torch.zeros_like(res.b_N)
+        margin_ok = None
+        if self.margin_fn is not None:
+            T = self._sample_time() if sample_time is None else float(sample_time)
+            mres = self.margin_fn(x_meas, params, [t[:, :-1] for t in thetas], theta_N, T)
+            margin_ok = mres.ok
+            margin_out = mres.nu  # +inf where nothing is certified
+            nu = torch.where(margin_ok[:, None], mres.nu, torch.zeros_like(mres.nu))
+        else:
+            margin_out = nu
         u_max = self.system.u_max(params)
         u_nom = torch.zeros(B, self.system.control_dim, dtype=torch.float64, device=x_meas.device)
         if u_frac is not None:
@@ -232,13 +293,16 @@ class SafetyFilter(Transform):
             slack_weight=self.slack_weight,
         )
         sol = self.qp.solve(problem)
+        status = sol.status
+        if margin_ok is not None:  # an uncertified margin is a recorded failure, not a raise
+            status = torch.where(margin_ok, status, torch.full_like(status, QPStatus.FAILED))
         gains = torch.cat([*thetas, *([cv[:, None]] if cv is not None else [])], dim=-1)
         return {
             keys.CONTROL: sol.u,
-            keys.QP_STATUS: sol.status.unsqueeze(-1),
+            keys.QP_STATUS: status.unsqueeze(-1),
             keys.GAINS: gains.to(torch.float32),
             keys.ICCBF: res.flat_values(),
-            keys.MARGIN: nu,
+            keys.MARGIN: margin_out,
         }
 
     # ------------------------------------------------------------------ TorchRL protocol

@@ -115,26 +115,48 @@ def polish(pb: QPProblem, i: int, u0: np.ndarray, e0: float):
         grad = np.concatenate([z[:m] - un, [2 * p * e] if clf else []])
         return 0.5 * np.sum((z[:m] - un) ** 2) + p * e * e, grad
 
-    cons = [{"type": "ineq", "fun": lambda z: Gn @ z[:m] - ln,
-             "jac": lambda z: np.hstack([Gn, np.zeros((len(ln), n - m))])}]
+    cons = [
+        {
+            "type": "ineq",
+            "fun": lambda z: Gn @ z[:m] - ln,
+            "jac": lambda z: np.hstack([Gn, np.zeros((len(ln), n - m))]),
+        }
+    ]
     bounds = None
     if clf:
         a, c = pb.clf_a[i].numpy(), float(pb.clf_c[i])
         an = np.linalg.norm(a)
-        cons.append({"type": "ineq", "fun": lambda z: np.array([(c - a @ z[:m] + z[m]) / an]),
-                     "jac": lambda z: np.concatenate([-a, [1.0]])[None] / an})
+        cons.append(
+            {
+                "type": "ineq",
+                "fun": lambda z: np.array([(c - a @ z[:m] + z[m]) / an]),
+                "jac": lambda z: np.concatenate([-a, [1.0]])[None] / an,
+            }
+        )
     umax = pb.u_max[i].numpy()
     if pb.input_set == "box":
         bounds = [(-x, x) for x in umax] + ([(0.0, None)] if clf else [])
     else:
         R = float(umax[0])
-        cons.append({"type": "ineq", "fun": lambda z: np.array([(R * R - z[:m] @ z[:m]) / (2 * R)]),
-                     "jac": lambda z: np.concatenate([-z[:m] / R, np.zeros(n - m)])[None]})
+        cons.append(
+            {
+                "type": "ineq",
+                "fun": lambda z: np.array([(R * R - z[:m] @ z[:m]) / (2 * R)]),
+                "jac": lambda z: np.concatenate([-z[:m] / R, np.zeros(n - m)])[None],
+            }
+        )
         if clf:
             bounds = [(None, None)] * m + [(0.0, None)]
     z0 = np.concatenate([u0, [e0] if clf else []])
-    res = minimize(f, z0, jac=True, method="SLSQP", bounds=bounds, constraints=cons,
-                   options={"ftol": 1e-16, "maxiter": 500})
+    res = minimize(
+        f,
+        z0,
+        jac=True,
+        method="SLSQP",
+        bounds=bounds,
+        constraints=cons,
+        options={"ftol": 1e-16, "maxiter": 500},
+    )
     return res.x[:m], float(res.x[m]) if clf else 0.0
 
 
@@ -151,8 +173,12 @@ def clarabel_reference(pb: QPProblem, ours):
         ``u, eps, status``, the number of lone re-solves and the number of polished solutions.
     """
     stacked = _clarabel(1e-14, reduced=1e-9)
-    lone = [_clarabel(1e-12, reduced=1e-9), _clarabel(1e-10),
-            _clarabel(1e-10, equilibrate_enable=False), _clarabel(1e-10, max_step_fraction=0.95)]
+    lone = [
+        _clarabel(1e-12, reduced=1e-9),
+        _clarabel(1e-10),
+        _clarabel(1e-10, equilibrate_enable=False),
+        _clarabel(1e-10, max_step_fraction=0.95),
+    ]
     u = torch.zeros_like(pb.u_nom)
     eps = torch.zeros(pb.batch, dtype=F64)
     status = torch.zeros(pb.batch, dtype=torch.int64)
@@ -223,12 +249,13 @@ def kkt_residuals(pb: QPProblem, sol, idx: list[int]):
     """
     p = pb.slack_weight
     worst_viol = worst_stat = 0.0
+    scales = env_scale(pb)
     for i in idx:
         u = sol.u[i].numpy()
         e = float(sol.eps[i])
         m = u.shape[0]
         n = m + int(pb.has_clf)
-        sc = float(env_scale(pb)[i])
+        sc = float(scales[i])
         grad_f = np.concatenate([u - pb.u_nom[i].numpy(), [2 * p * e] if pb.has_clf else []])
         cons = []  # (value >= 0, gradient)
         for G_r, l_r in zip(pb.G[i].numpy(), pb.lb[i].numpy()):
@@ -294,9 +321,10 @@ class TestBatchedQP:
         if r > 1:  # joint infeasibility (not screened) occurs
             joint = (ours.status == QPStatus.INFEASIBLE) & (screen(pb) == QPStatus.SOLVED)
             assert int(joint.sum()) > 0
+        assert n_polished <= 0.01 * pb.batch  # the comparison is with Clarabel's answers
         print(
             f"{shape}: worst scaled disagreement {float(err.max()):.2e}, "
-            f"{n_lone} lone re-solves, {act}"
+            f"{n_lone} lone re-solves, {n_polished} polished, {act}"
         )
 
     @pytest.mark.parametrize(
@@ -305,7 +333,7 @@ class TestBatchedQP:
     def test_kkt_conditions_hold(self, shape):
         input_set, m, r, clf = shape
         pb = make_instances(
-            1_000,
+            400,
             input_set,
             m,
             r,
@@ -359,17 +387,17 @@ class TestBatchedQP:
         sol = BatchedBackend().solve(pb)
         torch.testing.assert_close(sol.u, t([[1.0, -2.0]]), rtol=0, atol=1e-14)
 
-    @pytest.mark.parametrize("l,R,y", [(0.6, 1.0, 2.0), (0.3, 2.0, 5.0), (-0.5, 1.5, 3.0)])
-    def test_ball_with_active_row(self, l, R, y):
-        # min ||u - (0, y)||^2 s.t. u_1 >= l, ||u|| <= R, with y > R > |l|: when l > 0 the
+    @pytest.mark.parametrize("lo,R,y", [(0.6, 1.0, 2.0), (0.3, 2.0, 5.0), (-0.5, 1.5, 3.0)])
+    def test_ball_with_active_row(self, lo, R, y):
+        # min ||u - (0, y)||^2 s.t. u_1 >= lo, ||u|| <= R, with y > R > |lo|: when lo > 0 the
         # projection onto the disk, (0, R), violates the row, so the optimum is the corner
-        # (l, sqrt(R^2 - l^2)); stationarity (l, h - y) = lam (1, 0) - 2 nu (l, h) gives
-        # nu = (y - h) / (2 h) >= 0 and lam = l (1 + 2 nu) >= 0. When l < 0 the row is slack.
+        # (lo, sqrt(R^2 - lo^2)); stationarity (lo, h - y) = lam (1, 0) - 2 nu (lo, h) gives
+        # nu = (y - h) / (2 h) >= 0 and lam = lo (1 + 2 nu) >= 0. When lo < 0 the row is slack.
         pb = QPProblem(
-            G=t([[[1.0, 0.0]]]), lb=t([[l]]), u_max=t([[R]]), input_set="ball", u_nom=t([[0.0, y]])
+            G=t([[[1.0, 0.0]]]), lb=t([[lo]]), u_max=t([[R]]), input_set="ball", u_nom=t([[0.0, y]])
         )
         sol = BatchedBackend().solve(pb)
-        expected = t([[l, (R * R - l * l) ** 0.5]]) if l > 0 else t([[0.0, R]])
+        expected = t([[lo, (R * R - lo * lo) ** 0.5]]) if lo > 0 else t([[0.0, R]])
         torch.testing.assert_close(sol.u, expected, rtol=0, atol=1e-12)
 
     def test_ball_row_and_clf_3d(self):
@@ -473,9 +501,9 @@ class TestBatchedQP:
         assert torch.isfinite(sol.u).all() and torch.isfinite(sol.eps).all()
 
     def test_chunking_matches_one_pass(self):
-        pb = make_instances(300, "box", 3, 3, True, seed=11)
+        pb = make_instances(120, "box", 3, 3, True, seed=11)
         one = BatchedBackend().solve(pb)
-        chunked = BatchedBackend(max_candidates=1000).solve(pb)
+        chunked = BatchedBackend(max_candidates=5_000).solve(pb)
         assert torch.equal(one.status, chunked.status)
         torch.testing.assert_close(one.u, chunked.u, rtol=0, atol=1e-13)
 

@@ -1,0 +1,372 @@
+r"""The time-sampled margin :math:`\nu_k` (Breeden, Garg & Panagou 2022), from DA bounds.
+
+Under a zero-order hold the QP enforces, at the sample :math:`x_k` only,
+
+.. math::
+
+    c_u(x_k) \ge \nu_k, \qquad
+    c_u(x) = L_f b_N(x) + L_g b_N(x)\, u + \theta_N\, b_N(x).
+
+This module computes, per environment and barrier, a :math:`\nu_k` such that
+:math:`c_{u_k}(x(t)) \ge 0` for all :math:`t \in [t_k, t_k + T]`, in three steps.
+
+**1. The one-step reachable box** :math:`R = x_k \pm r`. If
+:math:`S_i(r) \ge \sup_{x \in R,\, u \in U} |f_i(x) + g_i(x) u|` and :math:`T S_i(r) \le r_i`
+for every component, then every solution from :math:`x_k` with :math:`u(t) \in U` stays in
+:math:`R` for :math:`T` seconds (a first exit at :math:`\tau < T` would need
+:math:`|x_i(\tau) - x_{k,i}| = r_i`, but it is at most :math:`\tau S_i < r_i`). We bound
+:math:`|f_i|` and :math:`|g_{ij}|` over :math:`R` with DA bounds, take
+:math:`S_i = \sup|f_i| + \sum_j \bar u_j \sup|g_{ij}|` (box) or
+:math:`\sup|f_i| + \bar u\, (\sum_j \sup|g_{ij}|^2)^{1/2}` (ball), and iterate
+:math:`r \leftarrow \max(r, (1 + \gamma)\, T S(r))` from the point bound
+:math:`r = (1 + \gamma) T S(0)` until the bound closes. With
+:math:`S(r) \lesssim S(0) + L r` (componentwise Lipschitz matrix :math:`L` of the speed
+bound) the iteration converges iff :math:`\rho((1 + \gamma) T L) < 1`: the componentwise
+form of the self-consistency condition :math:`1 - (l_f + l_g \|\bar u\|) T > 0` of the
+scalar bound :math:`\Delta \le (\|f(x_k)\| + \|g(x_k)\| \|\bar u\|) / (1 - (l_f + l_g
+\|\bar u\|) T)`. When it does not close within ``max_iter`` iterations the step is too long
+for the model: :attr:`MarginStatus.STEP_TOO_LONG`, never a made-up box.
+
+**2. Gradient bounds over the box.** From one DA expansion of the ICCBF hierarchy
+(:func:`~safe_metarl.safety.iccbf.iccbf_hierarchy_da`) we bound, componentwise over
+:math:`R`, :math:`A_i = \sup|\partial_i L_f b_N|`, :math:`G_{ij} = \sup|\partial_i (L_g
+b_N)_j|` and :math:`B_i = \sup|\partial_i b_N|`.
+
+**3. The margin.**
+
+.. math::
+
+    \nu_k = \sum_i \Big(A_i + \|G_{i\cdot}\|_{U^*} + \theta_N B_i\Big)\, r_i,
+    \qquad \|G_{i\cdot}\|_{U^*} = \sum_j \bar u_j G_{ij}\ \text{(box)},\quad
+    \bar u \|G_{i\cdot}\|_2\ \text{(ball)}.
+
+*Why it is sound.* For :math:`t \in [t_k, t_k + T]`, :math:`x(t) \in R` and so is the segment
+from :math:`x_k` to :math:`x(t)` (a box is convex). By the mean-value theorem on that segment,
+:math:`c_u(x(t)) \ge c_u(x_k) - \sum_i \sup_R |\partial_i c_u|\, |x_i(t) - x_{k,i}|`, and
+:math:`\sup_R|\partial_i c_u| \le A_i + \sum_j |u_j| G_{ij} + \theta_N B_i`, where
+:math:`\sum_j |u_j| G_{ij} \le \|G_{i\cdot}\|_{U^*}` for every :math:`u \in U` (Hölder:
+:math:`\ell_\infty/\ell_1` for a box, Cauchy-Schwarz for a ball). Hence
+:math:`c_{u_k}(x(t)) \ge c_{u_k}(x_k) - \nu_k \ge 0` whenever the QP row holds, i.e.
+:math:`\dot b_N \ge -\theta_N b_N` on the whole interval, so :math:`b_N(x(t)) \ge
+e^{-\theta_N (t - t_k)} b_N(x_k) \ge 0`; and :math:`b_{i+1} \ge 0` gives :math:`\dot b_i \ge
+-\theta_i b_i` for *any* :math:`u \in U`, down to :math:`h`. This is Breeden-Garg-Panagou's
+:math:`(L_{L_f b} + L_{L_g b} \|\bar u\| + \theta L_b) \Delta T` written component by
+component: the gradient bounds pair with the box half-widths as dual norms, which is never
+looser than the norm form with an :math:`\infty`-norm box.
+
+What the DA bounds do and do not cover. DACE's bound (reproduced here, over the rescaled
+box) bounds a *polynomial*: the Taylor polynomial to the degree the DA computes exactly
+(each derivative costs one degree; see :mod:`safe_metarl.safety.iccbf`). We drop the
+incomplete higher coefficients and add, as an estimate of the truncated tail, the size of
+the highest exact degree once more (tail <= last retained degree: valid when the box is
+small against the Taylor series' radius of convergence). It is not a rigorous remainder
+(that needs Taylor models); for polynomial systems such as cruise control a
+``gradient_degree`` of ``N + 1`` makes the polynomials exact. The abs and 2-norm of the
+infima are Taylor models only where :math:`L_g b_i` keeps its sign (box) or stays away
+from zero (ball) over :math:`R`; otherwise :math:`b_{i+1}` has a kink in the box, no
+Lipschitz gradient, and the step is flagged :attr:`MarginStatus.NONSMOOTH`.
+
+The guarantee is for the state the filter sees and the control it commands: state noise
+and thrust errors need their own robustness terms.
+
+DA order: ``K = max_j N_j + 2 + gradient_degree`` (default ``gradient_degree = 1``: the
+gradients of ``L_f b_N`` and ``L_g b_N`` are affine over the box). One DA pass per step at
+``x_k`` with physical increments (``x = x_k + dx``) serves every box of the iteration:
+the bound over :math:`x_k \pm r` is the bound over :math:`[-1, 1]^n` of the polynomial with
+coefficients :math:`c_\alpha r^\alpha`. Everything is batched over environments.
+"""
+
+from __future__ import annotations
+
+import enum
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+from safe_metarl.safety.da import DA, DABasis
+from safe_metarl.safety.iccbf import da_order, gradient_da, iccbf_hierarchy_da
+from safe_metarl.systems import ops
+from safe_metarl.systems.base import ControlAffineSystem
+
+_F64 = torch.float64
+
+
+class MarginStatus(enum.IntEnum):
+    """Per-environment outcome of the margin computation."""
+
+    OK = 0
+    STEP_TOO_LONG = 1  # the reachable-box bound did not close: T too long for the model
+    NONSMOOTH = 2  # some L_g b_i changes sign (box) / can vanish (ball) inside the box
+    NONFINITE = 3  # non-finite state, parameters, gains or bounds
+
+
+@dataclass
+class MarginResult:
+    """Outputs of :class:`TimeSampledMargin` (float64 unless stated).
+
+    Attributes:
+        nu: ``(B, n_barriers)`` margins; ``+inf`` where ``status != OK`` (no finite margin
+            is certified there).
+        status: ``(B,)`` int64 :class:`MarginStatus`.
+        radius: ``(B, n)`` half-widths ``r`` of the reachable box (the last iterate where
+            the bound did not close).
+        speed: ``(B, n)`` the speed bounds ``S(r)`` over the final box.
+        iterations: ``(B,)`` int64 speed-bound evaluations until the box closed.
+        lip_Lf: ``(B, n_barriers, n)`` bounds of ``|d L_f b_N / dx_i|`` over the box.
+        lip_Lg: ``(B, n_barriers, n)`` the input-set dual norms of ``d L_g b_N / dx_i``.
+        lip_b: ``(B, n_barriers, n)`` bounds of ``|d b_N / dx_i|``.
+    """
+
+    nu: Tensor
+    status: Tensor
+    radius: Tensor
+    speed: Tensor
+    iterations: Tensor
+    lip_Lf: Tensor
+    lip_Lg: Tensor
+    lip_b: Tensor
+
+    @property
+    def ok(self) -> Tensor:
+        """``(B,)`` bool: the margin is certified."""
+        return self.status == MarginStatus.OK
+
+
+# ---------------------------------------------------------------------------- DA helpers
+def monomial_weights(r: Tensor, basis: DABasis) -> Tensor:
+    """``r^alpha`` for every monomial: ``(B, n) -> (B, M)`` (``0^0 = 1``)."""
+    exps = basis.exponents.to(r.dtype)  # (M, n)
+    return torch.pow(r.unsqueeze(-2), exps).prod(-1)
+
+
+def _coeffs(v: DA | Tensor, basis: DABasis) -> Tensor:
+    """Coefficients ``(..., M)`` of a DA, or of a tensor as a constant polynomial."""
+    if isinstance(v, DA):
+        return v.coeffs
+    return v.to(_F64).unsqueeze(-1) * basis._e0
+
+
+def scaled_bound(coeffs: Tensor, w: Tensor, basis: DABasis, exact: int) -> tuple[Tensor, Tensor]:
+    """DACE-style bounds over ``x_k +- r`` of a polynomial in physical increments.
+
+    Args:
+        coeffs: ``(B, ..., M)`` Taylor coefficients at ``x_k``.
+        w: ``(B, M)`` monomial weights ``r^alpha`` (:func:`monomial_weights`).
+        basis: the DA basis.
+        exact: the degree up to which ``coeffs`` are exact; higher ones are dropped and the
+            degree-``exact`` part is added once more as the tail estimate.
+
+    Returns:
+        ``(lower, upper)``, each ``(B, ...)``.
+    """
+    deg = basis.degrees
+    w = w.reshape(w.shape[0], *([1] * (coeffs.ndim - 2)), w.shape[-1])
+    c = coeffs * (w * (deg <= exact).to(_F64))
+    a = c.abs()
+    spread = (a * basis.odd_mask).sum(-1) + (a * ((deg == exact) & (deg > 0)).to(_F64)).sum(-1)
+    even = c * basis.even_mask
+    lower = c[..., 0] + even.clamp(max=0.0).sum(-1) - spread
+    upper = c[..., 0] + even.clamp(min=0.0).sum(-1) + spread
+    return lower, upper
+
+
+def scaled_abs_bound(coeffs: Tensor, w: Tensor, basis: DABasis, exact: int) -> Tensor:
+    """Upper bound of ``|p|`` over the box (see :func:`scaled_bound`)."""
+    lo, hi = scaled_bound(coeffs, w, basis, exact)
+    return torch.maximum(lo.abs(), hi.abs())
+
+
+def dual_norm(a: Tensor, u_max: Tensor, input_set: str) -> Tensor:
+    """``sup_{u in U} sum_j |u_j| a_j`` over the last axis of ``a >= 0``.
+
+    Args:
+        a: ``(B, ..., m)`` non-negative.
+        u_max: ``(B, m)`` (box) or ``(B, 1)`` (ball).
+        input_set: ``"box"`` or ``"ball"``.
+    """
+    um = u_max.reshape(u_max.shape[0], *([1] * (a.ndim - 2)), u_max.shape[-1])
+    if input_set == "box":
+        return (a * um).sum(-1)
+    if input_set == "ball":
+        return um[..., 0] * torch.linalg.vector_norm(a, dim=-1)
+    raise ValueError(f"unknown input set {input_set!r}; valid: 'box', 'ball'")
+
+
+# ---------------------------------------------------------------------------- the margin
+class TimeSampledMargin:
+    """The time-sampled margin of a system's ICCBF (see the module doc), batched.
+
+    Args:
+        system: the control-affine system (written with :mod:`safe_metarl.systems.ops`).
+        orders: ICCBF recursion depth ``N_j`` per barrier (an int for all).
+        gradient_degree: degree ``q >= 1`` of the gradient polynomials that are bounded
+            over the box; the DA order is ``max N_j + 2 + q``.
+        max_iter: speed-bound evaluations allowed for the reachable box to close.
+        growth: ``γ > 0``, the inflation of each box iterate.
+
+    Example:
+        >>> import torch
+        >>> from safe_metarl.systems.cruise import CruiseControl
+        >>> sys = CruiseControl()
+        >>> margin = TimeSampledMargin(sys, orders=1)
+        >>> x = torch.tensor([[100.0, 20.0]], dtype=torch.float64)
+        >>> th = [torch.tensor([[1.0]], dtype=torch.float64)]
+        >>> res = margin(x, sys.nominal_params(1), th, torch.tensor([[0.5]]), sample_time=0.1)
+        >>> res.status.tolist(), bool(res.nu[0, 0] > 0)
+        ([0], True)
+        >>> margin(x, sys.nominal_params(1), th, torch.tensor([[0.5]]), 30.0).status.tolist()
+        [1]
+    """
+
+    def __init__(
+        self,
+        system: ControlAffineSystem,
+        orders: int | Sequence[int],
+        gradient_degree: int = 1,
+        max_iter: int = 10,
+        growth: float = 0.1,
+    ):
+        nb = system.n_barriers
+        self.orders = [int(orders)] * nb if isinstance(orders, int) else [int(o) for o in orders]
+        if len(self.orders) != nb or min(self.orders, default=0) < 0:
+            raise ValueError(
+                f"{system.name}: orders must be an int >= 0 or {nb} such ints, got {orders}"
+            )
+        if int(gradient_degree) < 1:
+            raise ValueError(
+                f"gradient_degree must be >= 1 (0 bounds the gradients at x_k only, which is "
+                f"not a bound over the box), got {gradient_degree}"
+            )
+        if int(max_iter) < 1 or not growth > 0:
+            raise ValueError(f"need max_iter >= 1 and growth > 0, got {max_iter}, {growth}")
+        self.system = system
+        self.gradient_degree = int(gradient_degree)
+        self.max_iter = int(max_iter)
+        self.growth = float(growth)
+        self.order = da_order(max(self.orders, default=0), self.gradient_degree)
+
+    def __call__(
+        self,
+        x: Tensor,
+        params: Mapping[str, Tensor],
+        thetas: Sequence[Tensor],
+        theta_N: Tensor,
+        sample_time: float | Tensor,
+    ) -> MarginResult:
+        """Margins for a batch.
+
+        Args:
+            x: ``(B, n)`` float64 state at the sample.
+            params: ``(B,)`` float64 physical parameters.
+            thetas: per barrier the ``(B, N_j)`` recursion gains.
+            theta_N: ``(B, n_barriers)`` gains of the final condition.
+            sample_time: ``T`` (s), a number or a ``(B,)`` tensor.
+
+        Returns:
+            A :class:`MarginResult`.
+        """
+        sys = self.system
+        if [int(t.shape[-1]) for t in thetas] != self.orders:
+            raise ValueError(
+                f"gain shapes {[tuple(t.shape) for t in thetas]} do not match orders {self.orders}"
+            )
+        B, n = x.shape
+        x = x.to(_F64)
+        dev = x.device
+        T = torch.as_tensor(sample_time, dtype=_F64, device=dev).expand(B).unsqueeze(-1)
+        u_max = sys.u_max(params).to(_F64)
+        finite_in = torch.isfinite(x).all(-1) & torch.isfinite(u_max).all(-1)
+        for v in params.values():
+            finite_in &= torch.isfinite(v)
+        for t in (*thetas, theta_N):
+            finite_in &= torch.isfinite(t).reshape(B, -1).all(-1)
+        finite_in &= torch.isfinite(T[:, 0]) & (T[:, 0] > 0)
+        # one DA pass at x_k in physical increments; NaN rows stay confined to their env
+        xs = torch.where(finite_in[:, None], x, torch.zeros_like(x))
+        basis = DABasis.get(self.order, n, dev)
+        K = self.order
+        tay = iccbf_hierarchy_da(sys, ops.expand_state(xs, K), params, thetas)
+        fc = _coeffs(tay.f, basis).expand(B, n, basis.size)  # exact to degree K
+        gc = _coeffs(tay.g, basis).expand(B, n, sys.control_dim, basis.size)
+
+        def speed(r: Tensor) -> Tensor:
+            w = monomial_weights(r, basis)
+            fa = scaled_abs_bound(fc, w, basis, K)  # (B, n)
+            ga = scaled_abs_bound(gc, w, basis, K)  # (B, n, m)
+            return fa + dual_norm(ga, u_max, sys.input_set)
+
+        # ---- 1. the reachable box, closed self-consistently
+        r = (1.0 + self.growth) * T * speed(torch.zeros_like(xs))
+        closed = torch.zeros(B, dtype=torch.bool, device=dev)
+        iters = torch.zeros(B, dtype=torch.int64, device=dev)
+        s = torch.zeros_like(r)
+        for _ in range(self.max_iter):  # a few iterations, never a loop over envs
+            s_new = speed(r)
+            reach = T * s_new
+            now = (reach <= r).all(-1) & torch.isfinite(reach).all(-1) & ~closed
+            s = torch.where(now[:, None], s_new, s)
+            iters = iters + (~closed).to(torch.int64)
+            closed = closed | now
+            grow = torch.maximum(r, (1.0 + self.growth) * reach)
+            r = torch.where(closed[:, None], r, grow)
+        s = torch.where(closed[:, None], s, speed(r))
+
+        # ---- 2. gradient bounds over the box and the smoothness of the infima
+        w = monomial_weights(torch.where(torch.isfinite(r), r, torch.zeros_like(r)), basis)
+        nb = sys.n_barriers
+        lip_f, lip_g, lip_b = [], [], []
+        smooth = torch.ones(B, dtype=torch.bool, device=dev)
+        for j, N in enumerate(tay.orders):
+            e_lie = K - N - 2  # gradients of L_f b_N, L_g b_N: exact to this degree
+            lip_f.append(scaled_abs_bound(gradient_da(tay.Lf_bN[j]).coeffs, w, basis, e_lie))
+            gLg = scaled_abs_bound(gradient_da(tay.Lg_bN[j]).coeffs, w, basis, e_lie)  # (B,m,n)
+            lip_g.append(dual_norm(gLg.transpose(-1, -2), u_max, sys.input_set))
+            bN = tay.values[j][-1]
+            lip_b.append(scaled_abs_bound(gradient_da(bN).coeffs, w, basis, K - N - 1))
+            for i, Lg in enumerate(tay.Lg_levels[j]):
+                smooth &= _infimum_smooth(Lg.coeffs, w, basis, K - i - 1, sys.input_set)
+        lip_f = torch.stack(lip_f, 1)  # (B, nb, n)
+        lip_g = torch.stack(lip_g, 1)
+        lip_b = torch.stack(lip_b, 1)
+
+        # ---- 3. the margin
+        theta_N = theta_N.to(_F64).reshape(B, nb)
+        rate = lip_f + lip_g + theta_N.unsqueeze(-1) * lip_b  # (B, nb, n)
+        nu = (rate * r.unsqueeze(1)).sum(-1)
+
+        status = torch.full((B,), int(MarginStatus.OK), dtype=torch.int64, device=dev)
+        status = torch.where(smooth, status, int(MarginStatus.NONSMOOTH))
+        status = torch.where(torch.isfinite(nu).all(-1), status, int(MarginStatus.NONFINITE))
+        status = torch.where(closed, status, int(MarginStatus.STEP_TOO_LONG))
+        status = torch.where(finite_in, status, int(MarginStatus.NONFINITE))
+        ok = status == MarginStatus.OK
+        nu = torch.where(ok[:, None], nu, torch.full_like(nu, float("inf")))
+        return MarginResult(
+            nu=nu,
+            status=status,
+            radius=r,
+            speed=s,
+            iterations=iters,
+            lip_Lf=lip_f,
+            lip_Lg=lip_g,
+            lip_b=lip_b,
+        )
+
+
+def _infimum_smooth(
+    coeffs: Tensor, w: Tensor, basis: DABasis, exact: int, input_set: str
+) -> Tensor:
+    """``(B,)`` bool: the infimum over ``U`` of ``L_g b_i u`` is smooth over the box.
+
+    Box: every component of ``L_g b_i`` keeps one sign over the box or is identically zero.
+    Ball: some component stays away from zero, or the vector is identically zero.
+    """
+    lo, hi = scaled_bound(coeffs, w, basis, exact)  # (B, m)
+    keep = (basis.degrees <= exact).to(_F64)
+    zero = ((coeffs * keep) == 0).all(-1)
+    signed = (lo > 0) | (hi < 0)
+    if input_set == "box":
+        return (signed | zero).all(-1)
+    return signed.any(-1) | zero.all(-1)
