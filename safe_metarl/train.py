@@ -17,18 +17,16 @@ import hydra
 import torch
 from omegaconf import DictConfig, OmegaConf
 
+from safe_metarl.algos import get_algo
 from safe_metarl.algos.common import (
+    base_env_of,
     close_logger,
     log_scalars,
-    make_env,
     make_logger,
-    make_models,
     set_threads,
     write_json,
 )
 from safe_metarl.progress import progress_bar
-
-ALGOS = ("ppo",)
 
 
 def _rollout_stats(data, dt: float) -> dict[str, float]:
@@ -54,23 +52,16 @@ def _rollout_stats(data, dt: float) -> dict[str, float]:
 
 def train(cfg: DictConfig) -> dict:
     """Train one grid cell as configured; returns the evaluation summary (or ``{}``)."""
-    from torchrl.envs import RewardSum
-
-    from safe_metarl.algos.ppo import PPOSettings, RecurrentPPO
     from safe_metarl.evaluate import format_row, run_bank
 
-    if cfg.algo.name not in ALGOS:
-        raise ValueError(f"unknown algo {cfg.algo.name!r}; valid choices: {list(ALGOS)}")
+    algo_cls = get_algo(cfg.algo.name)
     set_threads(cfg)
     torch.manual_seed(int(cfg.seed))
     run_dir = Path(str(cfg.run_dir))
     run_dir.mkdir(parents=True, exist_ok=True)
     (run_dir / "config.yaml").write_text(OmegaConf.to_yaml(cfg, resolve=True))
-    actor, critic = make_models(cfg)
-    env = make_env(cfg, int(cfg.num_envs), int(cfg.seed), modules=(actor, critic))
-    env.append_transform(RewardSum())
-    dt = env.base_env.settings.dt if hasattr(env, "base_env") else 0.1
-    algo = RecurrentPPO(env, actor, critic, PPOSettings.from_cfg(cfg.algo), int(cfg.total_frames))
+    algo = algo_cls.from_config(cfg)
+    dt = base_env_of(algo.env).settings.dt
     logger = make_logger(cfg, run_dir)
     bar = progress_bar(
         total=algo.total_frames,
@@ -108,7 +99,7 @@ def train(cfg: DictConfig) -> dict:
     save_checkpoint()
     summary = {}
     if cfg.eval.get("at_end", True):
-        summary, _, _ = run_bank(cfg, actor.eval(), progress=bool(cfg.progress))
+        summary, _, _ = run_bank(cfg, algo.actor.eval(), progress=bool(cfg.progress))
         summary.update(
             {
                 "algo": cfg.algo.name,

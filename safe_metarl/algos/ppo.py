@@ -125,6 +125,20 @@ class RecurrentPPO:
         self.frames = 0
         self.updates = 0
 
+    name = "ppo"
+
+    @classmethod
+    def from_config(cls, cfg) -> RecurrentPPO:
+        """Build env (filter, init tracker, primers, episode returns), models and PPO."""
+        from torchrl.envs import RewardSum
+
+        from safe_metarl.algos.common import make_env, make_models
+
+        actor, critic = make_models(cfg)
+        env = make_env(cfg, int(cfg.num_envs), int(cfg.seed), modules=(actor, critic))
+        env.append_transform(RewardSum())
+        return cls(env, actor, critic, PPOSettings.from_cfg(cfg.algo), int(cfg.total_frames))
+
     def make_collector(self) -> Collector:
         return Collector(
             self.env,
