@@ -31,6 +31,7 @@ nav:
   - Algorithms:
       - Recurrent PPO: algorithms/ppo.md
   - Backbones: backbones.md
+  - Evaluation: evaluation.md
   - API:
       - Systems: api/systems.md
       - Safety: api/safety.md
