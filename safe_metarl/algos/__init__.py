@@ -10,7 +10,13 @@ def _ppo():
     return RecurrentPPO
 
 
-ALGOS = {"ppo": _ppo}
+def _sac():
+    from safe_metarl.algos.sac import RecurrentSAC
+
+    return RecurrentSAC
+
+
+ALGOS = {"ppo": _ppo, "sac": _sac}
 
 
 def algo_names() -> list[str]:

@@ -213,3 +213,119 @@ def make_actor_critic(
         ValueOperator(nn.Linear(hidden_size, 1), in_keys=[c_feat], out_keys=[keys.STATE_VALUE]),
     )
     return actor, critic
+
+
+def make_qcritic(
+    obs_dim: int,
+    action_dim: int,
+    backbone: str = "gru",
+    hidden_size: int = 64,
+    mlp_cells: Sequence[int] = (64, 64),
+    backbone_kwargs: dict | None = None,
+    prev_action_key: str = "prev_action",
+) -> TensorDictSequential:
+    """A recurrent Q critic ``Q(h_t, a_t)``: history trunk, then a head over the action.
+
+    The feature extractor reads ``[observation_t, prev_action_t]`` (``prev_action_t`` is the
+    action actually taken at ``t - 1``, zero at an episode start), the sequence module turns
+    it into the history features ``h_t``, and a one-hidden-layer head maps
+    ``[h_t, action_t]`` to ``"state_action_value"``. The action being scored enters only
+    the head, never the recurrent state: a SAC loss replaces ``"action"`` with fresh policy
+    samples at every step of a sequence, and a trunk that read ``action_t`` would then carry
+    a history of actions that were never taken (the observations came from the stored
+    ones). The history stays the replayed one, as in Algorithm 2's ``Q(s, a, C)``.
+
+    Args:
+        obs_dim: observation size.
+        action_dim: action size.
+        backbone: backbone name (see :data:`BACKBONES`).
+        hidden_size: sequence-model size.
+        mlp_cells: feature-extractor layer sizes; the head's hidden layer has
+            ``mlp_cells[-1]`` units.
+        backbone_kwargs: backbone-specific options.
+        prev_action_key: key of the previous action, ``(..., action_dim)``.
+
+    Returns:
+        A module reading ``observation``, ``prev_action_key``, ``action``, ``is_init`` and the
+        ``critic_rs_*`` states, writing ``"state_action_value"`` ``(..., 1)``.
+
+    Example:
+        >>> q = make_qcritic(2, 4, "gru", hidden_size=16, mlp_cells=(16,))
+        >>> [type(m).__name__ for m in q]
+        ['TensorDictModule', 'GRUModule', 'ValueOperator']
+    """
+    cells = list(mlp_cells)
+    feat = "qvalue_features"
+    extractor = MLP(
+        in_features=obs_dim + action_dim,
+        out_features=cells[-1],
+        num_cells=cells[:-1],
+        activation_class=nn.Tanh,
+        activate_last_layer=True,
+    )
+    head = MLP(
+        in_features=hidden_size + action_dim,
+        out_features=1,
+        num_cells=[cells[-1]],
+        activation_class=nn.Tanh,
+    )
+    return TensorDictSequential(
+        TensorDictModule(extractor, in_keys=[keys.OBS, prev_action_key], out_keys=["qvalue_embed"]),
+        make_backbone(
+            backbone,
+            cells[-1],
+            hidden_size,
+            "qvalue_embed",
+            feat,
+            keys.RS_CRITIC,
+            **(backbone_kwargs or {}),
+        ),
+        ValueOperator(head, in_keys=[feat, keys.ACTION], out_keys=["state_action_value"]),
+    )
+
+
+def make_actor_qcritic(
+    obs_dim: int,
+    action_dim: int,
+    backbone: str = "gru",
+    hidden_size: int = 64,
+    mlp_cells: Sequence[int] = (64, 64),
+    backbone_kwargs: dict | None = None,
+    init_scale: float = 0.5,
+    init_action: torch.Tensor | None = None,
+    num_qvalue_nets: int = 2,
+    prev_action_key: str = "prev_action",
+) -> tuple[ProbabilisticActor, list[TensorDictSequential]]:
+    """The actor of :func:`make_actor_critic` and ``num_qvalue_nets`` independent Q critics.
+
+    The actor is exactly :func:`make_actor_critic`'s (same parameter layout, so checkpoints
+    load into either); each critic is a :func:`make_qcritic` with its own initialisation.
+
+    Example:
+        >>> actor, qs = make_actor_qcritic(2, 4, "lstm", hidden_size=16, mlp_cells=(16,))
+        >>> len(qs), qs[0][-1].out_keys
+        (2, ['state_action_value'])
+    """
+    actor, _ = make_actor_critic(
+        obs_dim,
+        action_dim,
+        backbone=backbone,
+        hidden_size=hidden_size,
+        mlp_cells=mlp_cells,
+        backbone_kwargs=backbone_kwargs,
+        init_scale=init_scale,
+        init_action=init_action,
+    )
+    qvalues = [
+        make_qcritic(
+            obs_dim,
+            action_dim,
+            backbone=backbone,
+            hidden_size=hidden_size,
+            mlp_cells=mlp_cells,
+            backbone_kwargs=backbone_kwargs,
+            prev_action_key=prev_action_key,
+        )
+        for _ in range(num_qvalue_nets)
+    ]
+    return actor, qvalues

@@ -137,8 +137,14 @@ class MarginResult:
 # ---------------------------------------------------------------------------- DA helpers
 def monomial_weights(r: Tensor, basis: DABasis) -> Tensor:
     """``r^alpha`` for every monomial: ``(B, n) -> (B, M)`` (``0^0 = 1``)."""
-    exps = basis.exponents.to(r.dtype)  # (M, n)
-    return torch.pow(r.unsqueeze(-2), exps).prod(-1)
+    powers = [torch.ones_like(r)]
+    for _ in range(basis.order):
+        powers.append(powers[-1] * r)
+    pw = torch.stack(powers, -1)  # (B, n, order + 1)
+    w = pw[:, 0, basis.exponents[:, 0]]
+    for i in range(1, basis.nvars):
+        w = w * pw[:, i, basis.exponents[:, i]]
+    return w
 
 
 def _coeffs(v: DA | Tensor, basis: DABasis) -> Tensor:
@@ -148,34 +154,45 @@ def _coeffs(v: DA | Tensor, basis: DABasis) -> Tensor:
     return v.to(_F64).unsqueeze(-1) * basis._e0
 
 
-def scaled_bound(coeffs: Tensor, w: Tensor, basis: DABasis, exact: int) -> tuple[Tensor, Tensor]:
-    """DACE-style bounds over ``x_k +- r`` of a polynomial in physical increments.
+class BoxBounds:
+    """DACE-style bounds over boxes ``x_k +- r`` of polynomials in physical increments.
+
+    The bound of ``sum_a c_a dx^a`` over ``|dx_i| <= r_i`` is DACE's bound over
+    ``[-1, 1]^n`` of the polynomial with coefficients ``c_a r^a``: the constant, plus
+    ``+-|c_a| r^a`` for monomials with an odd exponent, plus ``[min(c_a, 0), max(c_a, 0)]
+    r^a`` for the other non-constant ones. Coefficients above degree ``exact`` are dropped
+    (incomplete after derivatives) and the degree-``exact`` part is added once more as the
+    estimate of the truncated tail. Built once per step; each box then costs one batched
+    product with the monomial weights.
 
     Args:
-        coeffs: ``(B, ..., M)`` Taylor coefficients at ``x_k``.
-        w: ``(B, M)`` monomial weights ``r^alpha`` (:func:`monomial_weights`).
+        coeffs: ``(B, P, M)`` Taylor coefficients at ``x_k`` of ``P`` polynomials.
         basis: the DA basis.
-        exact: the degree up to which ``coeffs`` are exact; higher ones are dropped and the
-            degree-``exact`` part is added once more as the tail estimate.
-
-    Returns:
-        ``(lower, upper)``, each ``(B, ...)``.
+        exact: the degree up to which ``coeffs`` are exact.
     """
-    deg = basis.degrees
-    w = w.reshape(w.shape[0], *([1] * (coeffs.ndim - 2)), w.shape[-1])
-    c = coeffs * (w * (deg <= exact).to(_F64))
-    a = c.abs()
-    spread = (a * basis.odd_mask).sum(-1) + (a * ((deg == exact) & (deg > 0)).to(_F64)).sum(-1)
-    even = c * basis.even_mask
-    lower = c[..., 0] + even.clamp(max=0.0).sum(-1) - spread
-    upper = c[..., 0] + even.clamp(min=0.0).sum(-1) + spread
-    return lower, upper
 
+    def __init__(self, coeffs: Tensor, basis: DABasis, exact: int):
+        deg = basis.degrees
+        c = coeffs * (deg <= exact).to(_F64)
+        tail = ((deg == exact) & (deg > 0)).to(_F64)
+        spread = c.abs() * (basis.odd_mask + tail)
+        even = c * basis.even_mask
+        self.const = c[..., 0]  # (B, P)
+        # (B, M, 2P): lower and upper slopes in the monomial weights
+        self._slopes = torch.cat([even.clamp(max=0.0) - spread, even.clamp(min=0.0) + spread], 1)
+        self._slopes = self._slopes.transpose(1, 2).contiguous()
+        self.coeffs = c
 
-def scaled_abs_bound(coeffs: Tensor, w: Tensor, basis: DABasis, exact: int) -> Tensor:
-    """Upper bound of ``|p|`` over the box (see :func:`scaled_bound`)."""
-    lo, hi = scaled_bound(coeffs, w, basis, exact)
-    return torch.maximum(lo.abs(), hi.abs())
+    def __call__(self, w: Tensor) -> tuple[Tensor, Tensor]:
+        """``(lower, upper)``, each ``(B, P)``, over the box with weights ``w (B, M)``."""
+        lin = torch.bmm(w.unsqueeze(1), self._slopes).squeeze(1)  # (B, 2P)
+        P = self.const.shape[-1]
+        return self.const + lin[:, :P], self.const + lin[:, P:]
+
+    def abs(self, w: Tensor) -> Tensor:
+        """Upper bound of ``|p|`` over the box: ``(B, P)``."""
+        lo, hi = self(w)
+        return torch.maximum(lo.abs(), hi.abs())
 
 
 def dual_norm(a: Tensor, u_max: Tensor, input_set: str) -> Tensor:
@@ -287,15 +304,15 @@ class TimeSampledMargin:
         xs = torch.where(finite_in[:, None], x, torch.zeros_like(x))
         basis = DABasis.get(self.order, n, dev)
         K = self.order
+        m = sys.control_dim
         tay = iccbf_hierarchy_da(sys, ops.expand_state(xs, K), params, thetas)
         fc = _coeffs(tay.f, basis).expand(B, n, basis.size)  # exact to degree K
-        gc = _coeffs(tay.g, basis).expand(B, n, sys.control_dim, basis.size)
+        gc = _coeffs(tay.g, basis).expand(B, n, m, basis.size)
+        fg = BoxBounds(torch.cat([fc, gc.reshape(B, n * m, -1)], 1), basis, K)
 
         def speed(r: Tensor) -> Tensor:
-            w = monomial_weights(r, basis)
-            fa = scaled_abs_bound(fc, w, basis, K)  # (B, n)
-            ga = scaled_abs_bound(gc, w, basis, K)  # (B, n, m)
-            return fa + dual_norm(ga, u_max, sys.input_set)
+            a = fg.abs(monomial_weights(r, basis))
+            return a[:, :n] + dual_norm(a[:, n:].reshape(B, n, m), u_max, sys.input_set)
 
         # ---- 1. the reachable box, closed self-consistently
         r = (1.0 + self.growth) * T * speed(torch.zeros_like(xs))
@@ -309,9 +326,10 @@ class TimeSampledMargin:
             s = torch.where(now[:, None], s_new, s)
             iters = iters + (~closed).to(torch.int64)
             closed = closed | now
-            grow = torch.maximum(r, (1.0 + self.growth) * reach)
-            r = torch.where(closed[:, None], r, grow)
-        s = torch.where(closed[:, None], s, speed(r))
+            r = torch.where(closed[:, None], r, torch.maximum(r, (1.0 + self.growth) * reach))
+            # on CPU the check is free; on accelerators run all iterations without a sync
+            if dev.type == "cpu" and bool(closed.all()):
+                break
 
         # ---- 2. gradient bounds over the box and the smoothness of the infima
         w = monomial_weights(torch.where(torch.isfinite(r), r, torch.zeros_like(r)), basis)
@@ -319,14 +337,18 @@ class TimeSampledMargin:
         lip_f, lip_g, lip_b = [], [], []
         smooth = torch.ones(B, dtype=torch.bool, device=dev)
         for j, N in enumerate(tay.orders):
-            e_lie = K - N - 2  # gradients of L_f b_N, L_g b_N: exact to this degree
-            lip_f.append(scaled_abs_bound(gradient_da(tay.Lf_bN[j]).coeffs, w, basis, e_lie))
-            gLg = scaled_abs_bound(gradient_da(tay.Lg_bN[j]).coeffs, w, basis, e_lie)  # (B,m,n)
-            lip_g.append(dual_norm(gLg.transpose(-1, -2), u_max, sys.input_set))
-            bN = tay.values[j][-1]
-            lip_b.append(scaled_abs_bound(gradient_da(bN).coeffs, w, basis, K - N - 1))
+            # gradients of L_f b_N, L_g b_N are exact to degree K - N - 2, of b_N to K - N - 1
+            grads = torch.cat(
+                [gradient_da(tay.Lf_bN[j]).coeffs[:, None], gradient_da(tay.Lg_bN[j]).coeffs], 1
+            )
+            a = BoxBounds(grads.reshape(B, (1 + m) * n, -1), basis, K - N - 2).abs(w)
+            a = a.reshape(B, 1 + m, n)
+            lip_f.append(a[:, 0])
+            lip_g.append(dual_norm(a[:, 1:].transpose(1, 2), u_max, sys.input_set))
+            bN = gradient_da(tay.values[j][-1]).coeffs
+            lip_b.append(BoxBounds(bN, basis, K - N - 1).abs(w))
             for i, Lg in enumerate(tay.Lg_levels[j]):
-                smooth &= _infimum_smooth(Lg.coeffs, w, basis, K - i - 1, sys.input_set)
+                smooth &= _infimum_smooth(BoxBounds(Lg.coeffs, basis, K - i - 1), w, sys.input_set)
         lip_f = torch.stack(lip_f, 1)  # (B, nb, n)
         lip_g = torch.stack(lip_g, 1)
         lip_b = torch.stack(lip_b, 1)
@@ -355,17 +377,14 @@ class TimeSampledMargin:
         )
 
 
-def _infimum_smooth(
-    coeffs: Tensor, w: Tensor, basis: DABasis, exact: int, input_set: str
-) -> Tensor:
+def _infimum_smooth(bounds: BoxBounds, w: Tensor, input_set: str) -> Tensor:
     """``(B,)`` bool: the infimum over ``U`` of ``L_g b_i u`` is smooth over the box.
 
     Box: every component of ``L_g b_i`` keeps one sign over the box or is identically zero.
     Ball: some component stays away from zero, or the vector is identically zero.
     """
-    lo, hi = scaled_bound(coeffs, w, basis, exact)  # (B, m)
-    keep = (basis.degrees <= exact).to(_F64)
-    zero = ((coeffs * keep) == 0).all(-1)
+    lo, hi = bounds(w)  # (B, m)
+    zero = (bounds.coeffs == 0).all(-1)
     signed = (lo > 0) | (hi < 0)
     if input_set == "box":
         return (signed | zero).all(-1)

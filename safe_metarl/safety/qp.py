@@ -17,8 +17,14 @@ with :math:`G_r = L_g b_N`, :math:`l_r = \nu - L_f b_N - \theta_N b_N`,
 Backends take a :class:`QPProblem` (batched tensors) and return a :class:`QPSolution` with a
 per-environment :class:`QPStatus`; a failure is recorded, never raised.
 
+``batched`` (:mod:`safe_metarl.safety.qp_batched`, the default): exact active-set
+enumeration in torch for the whole batch at once.
+
 ``clarabel``: one stacked block-diagonal problem per call (one interior-point solve for the
-whole batch). Rows that are infeasible on their own (``max_{u in U} G_r u < l_r``, closed
+whole batch). Its stopping tolerance applies to the duality gap summed over the stack, so
+individual environments can be off by up to ~1e-2 in ``u`` where the optimum sits on a
+flat spot (measured against single-environment solves at tol 1e-10); use ``batched`` for
+accuracy and speed, ``clarabel`` as the independent reference. Rows that are infeasible on their own (``max_{u in U} G_r u < l_r``, closed
 form) are screened out first so one bad environment cannot poison the stack; if the stacked
 solve still fails (joint infeasibility of several rows), the remaining environments are
 solved one by one to attribute the failure.
@@ -133,7 +139,7 @@ def screen(problem: QPProblem) -> Tensor:
     finite = torch.ones(problem.batch, dtype=torch.bool, device=problem.G.device)
     for t in (problem.G, problem.lb, problem.u_max, problem.u_nom, problem.clf_a, problem.clf_c):
         if t is not None:
-            finite &= torch.isfinite(t).reshape(problem.batch, -1).all(-1)
+            finite &= torch.isfinite(t).reshape(problem.batch, -1).all(-1) if t.numel() else finite
     reach = row_max_over_input_set(problem.G, problem.u_max, problem.input_set)
     feasible = (reach >= problem.lb - FEAS_TOL * (1.0 + problem.lb.abs())).all(-1)
     status = torch.full_like(finite, QPStatus.SOLVED, dtype=torch.int64)
@@ -147,6 +153,7 @@ class ClarabelBackend:
     name = "clarabel"
 
     def __init__(self, tol: float = 1e-8):
+        self.tol = tol
         self.settings = clarabel.DefaultSettings()
         self.settings.verbose = False
         self.settings.tol_gap_abs = tol

@@ -42,13 +42,17 @@ with :math:`\kappa = 2p` for the CLF "on" state (0 for "off") and
 :math:`d = \kappa \|\Pi a\|^2`. Ball "off" is :math:`s = 1`. Ball "on" needs
 :math:`\|w\|^2 = \bar u^2 - \|u_0\|^2 =: \rho^2` (:math:`u_0 \perp w`), the trust-region
 *secular equation* :math:`A/s^2 + \beta^2/(s+d)^2 = \rho^2` with
-:math:`A = \|g\|^2 - \beta^2`. :math:`1/\sqrt{\cdot}` of its left side is concave and
+:math:`A = \|g - \beta \hat a\|^2` (computed from :math:`\Pi u_{\mathrm{nom}}`'s component
+orthogonal to :math:`\hat a`, never as a difference of squares: :math:`|g|` can be
+:math:`10^4` times :math:`|w|`). :math:`1/\sqrt{\cdot}` of its left side is concave and
 increasing in :math:`s` (Moré--Sorensen), so Newton's method started from a lower bound of
 the root increases monotonically to it, never overshooting; a few batched iterations reach
 machine precision, and :math:`s` is clamped to :math:`\ge 1` (:math:`\nu \ge 0`).
 
 **Selection, and why it is exact.** The multipliers of the active rows follow from the
-stationarity condition, :math:`\lambda_S = (G_S G_S^\top)^{-1} G_S (\nabla f + (s-1) u)`.
+stationarity condition, :math:`\lambda_S = (G_S G_S^\top)^{-1} G_S (\nabla f + (s-1) u)
+= s\,x_l - x_u + 2p\epsilon\, x_a` with :math:`x_{l,u,a} = (G_S G_S^\top)^{-1}
+[l_S, G_S u_{\mathrm{nom}}, G_S a]` (already solved for :math:`u_0` and :math:`\Pi`).
 A candidate is *primal feasible* if it satisfies every row, the box or ball and its CLF
 state's sign condition (relative tolerance), and a *KKT point* if moreover
 :math:`\lambda_S \ge 0`. The problem is strictly convex, so its optimum :math:`u^*` is its
@@ -66,10 +70,13 @@ Candidates whose rows are (numerically) linearly dependent are discarded; the th
 says an independent set always suffices.
 
 Everything is vectorised over ``(environment, candidate)``: the only Python loops run over the
-``<= 3`` rows of the tiny Gram matrices (an unrolled Cholesky factorisation), over the Newton
-iterations, and over chunks of environments when ``B x candidates`` is very large. Candidate
-counts: 8 for the cruise shape (box, ``m = r = 1``, CLF), 212 for a box with
-``m = r = 3`` and a CLF, 8 for a ball with ``m = 3``, ``r = 1`` and a CLF.
+``<= m`` rows of the tiny Gram matrices (an unrolled Cholesky factorisation), over the Newton
+iterations (stopped once converged) and over chunks of environments (see ``chunk_elements``:
+on CPU each chunk's tensors stay below ATen's intra-op grain). Candidate counts
+(sets x CLF/ball states): 8 for the cruise shape (box, ``m = r = 1``, CLF), 40 for a box with
+``m = r = 2`` and a CLF, 212 for ``m = r = 3`` and a CLF, 8 for a ball with ``r = 1`` and a
+CLF. Any ``m`` and ``r`` work, but the count grows combinatorially. Rows are normalised to
+unit length and every tolerance is relative (``G ~ 1e3``, ``lb ~ 1e4`` are fine).
 """
 
 from __future__ import annotations
@@ -213,8 +220,13 @@ class BatchedBackend:
         pivot_tol: candidates whose normalised Gram matrix has a pivot below this are
             treated as linearly dependent and discarded.
         newton_iters: maximal Newton steps of the ball's secular equation.
-        max_candidates: environments are processed in chunks of at most this many
-            ``(environment, candidate)`` pairs (bounds the memory; one chunk in practice).
+        chunk_elements: environments are processed in chunks whose largest intermediate
+            tensor has at most about this many elements. The default (``None``) is
+            ``24576`` on CPU -- below ATen's intra-op grain (32768), so every op runs on one
+            thread from cache: on a busy machine a thread-parallel region can stall for a
+            scheduler time slice (we measured 100x slowdowns on 2 shared cores), while the
+            loss of intra-op parallelism costs at most the core count -- and ``1 << 24``
+            elsewhere (one chunk: a GPU wants the whole batch at once).
 
     Example:
         >>> import torch
@@ -236,13 +248,13 @@ class BatchedBackend:
         dual_tol: float | None = None,
         pivot_tol: float = 1e-12,
         newton_iters: int = 60,
-        max_candidates: int = 1 << 19,
+        chunk_elements: int | None = None,
     ):
         self.tol = tol
         self.dual_tol = dual_tol
         self.pivot_tol = pivot_tol
         self.newton_iters = newton_iters
-        self.max_candidates = max_candidates
+        self.chunk_elements = chunk_elements
         self._tables: dict = {}
 
     def _get_tables(self, input_set: str, m: int, r: int, has_clf: bool, device):
@@ -281,10 +293,14 @@ class BatchedBackend:
             idx, _, _, variants, _ = self._get_tables(
                 problem.input_set, m, problem.G.shape[1], problem.has_clf, dev
             )
-            chunk = max(1, self.max_candidates // (idx.shape[0] * len(variants)))
-            for start in range(0, B, chunk):  # one chunk unless B * candidates is huge
-                sl = torch.arange(start, min(B, start + chunk), device=dev)
-                u[sl], eps[sl], found[sl] = self._solve_clean(clean.subset(sl))
+            limit = self.chunk_elements
+            if limit is None:
+                limit = 24576 if dev.type == "cpu" else 1 << 24
+            per_env = idx.shape[0] * max(len(variants), 3) * max(m, problem.G.shape[1])
+            chunk = max(1, limit // per_env)
+            for start in range(0, B, chunk):  # a loop over chunks of environments, not envs
+                sl = slice(start, min(B, start + chunk))
+                u[sl], eps[sl], found[sl] = self._solve_clean(_slice(clean, sl))
             solved = status == QPStatus.SOLVED
             status = torch.where(
                 solved & ~found, torch.full_like(status, QPStatus.INFEASIBLE), status
@@ -311,8 +327,7 @@ class BatchedBackend:
         tol = self.tol if self.tol is not None else (1e-9 if f64 else 1e-5)
         dual_tol = self.dual_tol if self.dual_tol is not None else (1e-7 if f64 else 1e-4)
         tiny = torch.finfo(dt).tiny
-        idx, real, size, variants, _ = self._get_tables(pb.input_set, m, r, pb.has_clf, dev)
-        C, V = idx.shape[0], len(variants)
+        idx, real, size, variants, K = self._get_tables(pb.input_set, m, r, pb.has_clf, dev)
         p = float(pb.slack_weight)
         ball = pb.input_set == "ball"
         u_nom = pb.u_nom
@@ -332,22 +347,32 @@ class BatchedBackend:
         rows.append(torch.zeros(B, 1, m, dtype=dt, device=dev))
         rhs.append(torch.zeros(B, 1, dtype=dt, device=dev))
         Rx, lx = torch.cat(rows, 1), torch.cat(rhs, 1)  # (B, K + 1, m), (B, K + 1)
-        Mx = torch.matmul(Rx, Rx.transpose(1, 2))  # (B, K + 1, K + 1) Gram of all rows
-        Ru = torch.matmul(Rx, u_nom[..., None])[..., 0]  # (B, K + 1)
-        Ra = torch.matmul(Rx, a[..., None])[..., 0]
+        # (tiny contractions as broadcast products: no BLAS call, whose own threads stall on a
+        # busy machine)
+        Mx = (Rx[:, :, None, :] * Rx[:, None, :, :]).sum(-1)  # (B, K + 1, K + 1): all rows' Gram
+        Ru = (Rx * u_nom[:, None, :]).sum(-1)  # (B, K + 1)
+        Ra = (Rx * a[:, None, :]).sum(-1)
 
         # ---- per active set S: Gram factor, u0, Pi u_nom, Pi a (shapes (B, C, ...)) ---------
         cols = [idx[:, i] for i in range(m)]
+
+        def pick(t: Tensor, rows: Tensor) -> Tensor:  # t[:, rows] (index_select: see _sqrt)
+            return t.index_select(1, rows)
+
         pad = (~real).to(dt)  # (C, m): unit diagonal on the padding slots
         M = [
-            [Mx[:, cols[i], cols[j]] + (pad[:, i] if i == j else 0.0) for j in range(i + 1)]
+            [
+                pick(Mx.reshape(B, -1), cols[i] * (K + 1) + cols[j])
+                + (pad[:, i] if i == j else 0.0)
+                for j in range(i + 1)
+            ]
             for i in range(m)
         ]
         L, min_pivot = _cholesky(M, tiny)
         L1 = [[None if e is None else e[..., None] for e in row] for row in L]
-        rhs3 = [torch.stack((lx[:, cols[i]], Ru[:, cols[i]], Ra[:, cols[i]]), -1) for i in range(m)]
+        rhs3 = [pick(torch.stack((lx, Ru, Ra), -1), cols[i]) for i in range(m)]  # (B, C, 3)
         x = _cholesky_solve(L1, rhs3)  # x[i] (B, C, 3): (G_S G_S^T)^{-1} [l_S, G_S u_nom, G_S a]
-        back = sum(Rx[:, cols[i], :, None] * x[i][..., None, :] for i in range(m))  # (B,C,m,3)
+        back = sum(pick(Rx, cols[i])[..., None] * x[i][..., None, :] for i in range(m))  # (B,C,m,3)
         u0 = back[..., 0]  # (B, C, m)
         Pu = u_nom[:, None, :] - back[..., 1]
         Pa = a[:, None, :] - back[..., 2]
@@ -395,9 +420,10 @@ class BatchedBackend:
         e_c = torch.where(clf_on, au - c[:, None, None], torch.zeros_like(au))
 
         # ---- primal feasibility (relative tolerances) ----------------------------------------
-        slack = torch.matmul(u_c.reshape(B, C * V, m), Gn.transpose(1, 2)) - ln[:, None, :]
+        slack = sum(u_c[..., j, None] * Gn[:, None, None, :, j] for j in range(m))
+        slack = slack - ln[:, None, None, :]  # (B, C, V, r)
         row_tol = tol * (scale[:, None] + ln.abs())  # (B, r)
-        primal = (slack >= -row_tol[:, None, :]).all(-1).view(B, C, V)
+        primal = (slack >= -row_tol[:, None, None, :]).all(-1)
         clf_tol = (tol * (c.abs() + a.norm(dim=-1) * scale))[:, None, None]
         primal &= torch.where(clf_on, e_c >= -clf_tol, au - c[:, None, None] <= clf_tol)
         if ball:
@@ -433,6 +459,20 @@ class BatchedBackend:
         u_out = u_c.reshape(B, -1, m).gather(1, pick[:, None, None].expand(B, 1, m)).squeeze(1)
         eps_out = e_c.reshape(B, -1).gather(1, pick[:, None]).squeeze(1).clamp_min(0.0)
         return u_out, eps_out, primal.any(-1)
+
+
+def _slice(pb: QPProblem, sl: slice) -> QPProblem:
+    """The environments ``sl`` of ``pb`` (basic slicing: views, no gather)."""
+    return QPProblem(
+        G=pb.G[sl],
+        lb=pb.lb[sl],
+        u_max=pb.u_max[sl],
+        input_set=pb.input_set,
+        u_nom=pb.u_nom[sl],
+        clf_a=None if pb.clf_a is None else pb.clf_a[sl],
+        clf_c=None if pb.clf_c is None else pb.clf_c[sl],
+        slack_weight=pb.slack_weight,
+    )
 
 
 def _sanitise(pb: QPProblem, finite: Tensor) -> QPProblem:

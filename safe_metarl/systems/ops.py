@@ -39,6 +39,7 @@ Example:
 
 from __future__ import annotations
 
+import numbers
 from collections.abc import Sequence
 from typing import Any
 
@@ -71,6 +72,9 @@ __all__ = [
 ]
 
 _F64 = torch.float64
+
+# constant matrices of ``matrix`` (e.g. a state-independent ``g``), built once per device
+_CONSTANTS: dict[tuple, Tensor] = {}
 
 
 def is_da(x: Any) -> bool:
@@ -230,6 +234,8 @@ def stack(xs: Sequence[Any], dim: int = -1):
     A DA if any entry is one (the others become constants), else a float64 tensor; numbers
     are broadcast to the tensors' batch shape.
     """
+    if all(type(e) is Tensor for e in xs):  # the env's hot path: plain torch.stack
+        return torch.stack(tuple(xs), dim)
     first, shape, device = _batch_of(xs)
     if first is None:
         if shape is None:
@@ -252,12 +258,21 @@ def matrix(rows: Sequence[Sequence[Any]], like) -> Tensor | DA:
             DA ``like`` does not make the result a DA by itself.
 
     Returns:
-        A DA of batch shape ``(B, r, c)`` if any entry is a DA, else a float64 tensor.
+        A DA of batch shape ``(B, r, c)`` if any entry is a DA, else a float64 tensor (for
+        all-number entries a broadcast view: read-only).
     """
     flat = [e for row in rows for e in row]
     ncols = len(rows[0]) if rows else 0
     if any(len(row) != ncols for row in rows):
         raise ValueError(f"matrix rows differ in length: {[len(r) for r in rows]}")
+    if all(isinstance(e, numbers.Real) for e in flat):  # a constant matrix: one broadcast view
+        device = like.basis.device if isinstance(like, DA) else like.device
+        key = (tuple(float(e) for e in flat), len(rows), device)
+        const = _CONSTANTS.get(key)
+        if const is None:
+            const = torch.tensor(key[0], dtype=_F64, device=device).reshape(len(rows), ncols)
+            _CONSTANTS[key] = const
+        return const.expand(*like.shape, len(rows), ncols)
     first, shape, _ = _batch_of(flat)
     if first is None:
         device = like.basis.device if isinstance(like, DA) else like.device

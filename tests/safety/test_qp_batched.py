@@ -8,7 +8,10 @@ cone solutions with a CLF up to ``1e-5`` off (while its objective is *higher* th
 reference below therefore stacks at ``tol = 1e-14``, re-solves alone every environment where
 the stack and the batched solver disagree by more than the tolerance (with fallback settings:
 Clarabel sometimes cycles to ``MaxIterations`` on trivial instances), and polishes with SLSQP,
-started from Clarabel's solution, the few (asserted <= 1 %) that still disagree."""
+started from Clarabel's solution, the few (asserted <= 1 % at ``p = 100``) that still disagree
+-- asserting that there our answer is at least as good as Clarabel's (an objective no higher,
+or Clarabel's point infeasible). With ``p = 0.01`` Clarabel leaves ``eps ~ 1e-4`` where it is
+``0``, so many more need the polish there."""
 
 from __future__ import annotations
 
@@ -107,7 +110,7 @@ def polish(pb: QPProblem, i: int, u0: np.ndarray, e0: float):
     G, lb, un = pb.G[i].numpy(), pb.lb[i].numpy(), pb.u_nom[i].numpy()
     m, p, clf = un.shape[0], pb.slack_weight, pb.has_clf
     n = m + int(clf)
-    gn = np.linalg.norm(G, axis=1)
+    gn = np.maximum(np.linalg.norm(G, axis=1), 1e-300)
     Gn, ln = G / gn[:, None], lb / gn
 
     def f(z):
@@ -125,7 +128,7 @@ def polish(pb: QPProblem, i: int, u0: np.ndarray, e0: float):
     bounds = None
     if clf:
         a, c = pb.clf_a[i].numpy(), float(pb.clf_c[i])
-        an = np.linalg.norm(a)
+        an = max(np.linalg.norm(a), 1e-300)
         cons.append(
             {
                 "type": "ineq",
@@ -170,14 +173,15 @@ def clarabel_reference(pb: QPProblem, ours):
     cycles), and last an SLSQP polish of Clarabel's solution where that still disagrees.
 
     Returns:
-        ``u, eps, status``, the number of lone re-solves and the number of polished solutions.
+        ``u, eps, status``, the number of lone re-solves, the number of polished solutions and
+        the number of those where ours is not at least as good as Clarabel's answer.
     """
     stacked = _clarabel(1e-14, reduced=1e-9)
     lone = [
         _clarabel(1e-12, reduced=1e-9),
-        _clarabel(1e-10),
-        _clarabel(1e-10, equilibrate_enable=False),
-        _clarabel(1e-10, max_step_fraction=0.95),
+        _clarabel(1e-10, reduced=1e-8),
+        _clarabel(1e-10, reduced=1e-8, equilibrate_enable=False),
+        _clarabel(1e-10, reduced=1e-8, max_step_fraction=0.95),
     ]
     u = torch.zeros_like(pb.u_nom)
     eps = torch.zeros(pb.batch, dtype=F64)
@@ -201,10 +205,35 @@ def clarabel_reference(pb: QPProblem, ours):
                 break
     err = disagreement(pb, ours, u, eps, status)
     to_polish = (err > AGREE_TOL) & torch.isfinite(err)  # both solved, answers differ
+    # where Clarabel's own answer is off, ours must be at least as good as it: an objective no
+    # higher, or Clarabel's point infeasible
+    f_ours, f_cl = objective(pb, ours.u, ours.eps), objective(pb, u, eps)
+    ours_as_good = (f_ours <= f_cl + 1e-9 * (1.0 + f_cl)) | (violation(pb, u, eps) > 1e-9)
     for i in torch.nonzero(to_polish).squeeze(-1).tolist():
         ui, ei = polish(pb, i, u[i].numpy(), float(eps[i]))
         u[i], eps[i] = torch.as_tensor(ui, dtype=F64), ei
-    return u, eps, status, int(again.sum()), int(to_polish.sum())
+    n_worse = int((to_polish & ~ours_as_good).sum())
+    return u, eps, status, int(again.sum()), int(to_polish.sum()), n_worse
+
+
+def objective(pb: QPProblem, u: torch.Tensor, eps: torch.Tensor) -> torch.Tensor:
+    """``1/2 ||u - u_nom||^2 + p eps^2``: ``(B,)``."""
+    return 0.5 * ((u - pb.u_nom) ** 2).sum(-1) + pb.slack_weight * eps**2
+
+
+def violation(pb: QPProblem, u: torch.Tensor, eps: torch.Tensor) -> torch.Tensor:
+    """Largest scaled constraint violation (rows and CLF normalised, over ``env_scale``)."""
+    rows = (pb.lb - (pb.G * u[:, None, :]).sum(-1)) / pb.G.norm(dim=-1).clamp_min(1e-300)
+    v = rows.clamp_min(0).amax(-1)
+    if pb.input_set == "box":
+        v = torch.maximum(v, (u.abs() - pb.u_max).clamp_min(0).amax(-1))
+    else:
+        v = torch.maximum(v, (u.norm(dim=-1) - pb.u_max[:, 0]).clamp_min(0))
+    v = torch.maximum(v, (-eps).clamp_min(0))
+    if pb.has_clf:
+        clf = ((pb.clf_a * u).sum(-1) - eps - pb.clf_c) / pb.clf_a.norm(dim=-1).clamp_min(1e-300)
+        v = torch.maximum(v, clf.clamp_min(0))
+    return v / env_scale(pb)
 
 
 def disagreement(pb, ours, u, eps, status) -> torch.Tensor:
@@ -303,7 +332,7 @@ class TestBatchedQP:
         input_set, m, r, clf = shape
         pb = make_instances(n_instances(shape), input_set, m, r, clf, seed=1 + SHAPES.index(shape))
         ours = BatchedBackend().solve(pb)
-        u, eps, status, n_lone, n_polished = clarabel_reference(pb, ours)
+        u, eps, status, n_lone, n_polished, n_worse = clarabel_reference(pb, ours)
         err = disagreement(pb, ours, u, eps, status)
         worst = int(err.argmax())
         assert float(err.max()) <= AGREE_TOL, (
@@ -322,10 +351,22 @@ class TestBatchedQP:
             joint = (ours.status == QPStatus.INFEASIBLE) & (screen(pb) == QPStatus.SOLVED)
             assert int(joint.sum()) > 0
         assert n_polished <= 0.01 * pb.batch  # the comparison is with Clarabel's answers
+        assert n_worse == 0
         print(
             f"{shape}: worst scaled disagreement {float(err.max()):.2e}, "
             f"{n_lone} lone re-solves, {n_polished} polished, {act}"
         )
+
+    @pytest.mark.parametrize("p", [0.01, 1e4])
+    @pytest.mark.parametrize("shape", [CRUISE, ("ball", 2, 1, True)], ids=["cruise", "docking"])
+    def test_agrees_with_clarabel_other_slack_weights(self, shape, p):
+        pb = make_instances(2_000, *shape, seed=77, slack_weight=p)
+        ours = BatchedBackend().solve(pb)
+        u, eps, status, _, _, n_worse = clarabel_reference(pb, ours)
+        assert float(disagreement(pb, ours, u, eps, status).max()) <= AGREE_TOL
+        # with p = 0.01 Clarabel leaves eps ~1e-4 where it is 0 (a quarter of the docking
+        # instances need the polish); ours always has the lower objective there
+        assert n_worse == 0
 
     @pytest.mark.parametrize(
         "shape", SHAPES, ids=lambda s: f"{s[0]}-m{s[1]}-r{s[2]}-clf{int(s[3])}"
@@ -502,10 +543,12 @@ class TestBatchedQP:
 
     def test_chunking_matches_one_pass(self):
         pb = make_instances(120, "box", 3, 3, True, seed=11)
-        one = BatchedBackend().solve(pb)
-        chunked = BatchedBackend(max_candidates=5_000).solve(pb)
-        assert torch.equal(one.status, chunked.status)
-        torch.testing.assert_close(one.u, chunked.u, rtol=0, atol=1e-13)
+        one = BatchedBackend(chunk_elements=1 << 24).solve(pb)  # a single chunk
+        for backend in (BatchedBackend(), BatchedBackend(chunk_elements=1)):  # ~25 / 1 per chunk
+            sol = backend.solve(pb)
+            assert torch.equal(one.status, sol.status)
+            torch.testing.assert_close(one.u, sol.u, rtol=0, atol=1e-13)
+            torch.testing.assert_close(one.eps, sol.eps, rtol=0, atol=1e-13)
 
     def test_float32_close_to_float64(self):
         pb = make_instances(500, "ball", 2, 1, True, seed=5)
@@ -534,4 +577,5 @@ class TestBatchedQP:
     def test_benchmark_smoke(self):
         out = benchmark(B=8, reps=1)
         assert {"batched_s", "clarabel_s", "speedup"} <= set(out)
-        assert out["max_abs_diff_u"] < 1e-3
+        assert out["batched_s"] > 0 and out["clarabel_s"] > 0
+        # (not compared: the stacked Clarabel default, tol = 1e-8, is itself ~1e-2 off in u)

@@ -1,0 +1,464 @@
+"""Recurrent SAC with burn-in: the paper's Algorithm 2 on TorchRL's ``SACLoss``.
+
+Implementation details (each one is a choice a reader should know about):
+
+1. **Collection.** The first ``init_random_frames`` (rounded up to whole batches) take
+   uniform actions in ``[-1, 1]^n`` (the :class:`~torchrl.collectors.Collector`'s
+   ``init_random_frames``: ``env.rand_action``); afterwards the recurrent actor samples
+   from its TanhNormal in step mode, its hidden state zeroed at episode starts through
+   ``is_init``. One batch is ``train_freq`` batched steps of the ``num_envs`` envs
+   (``frames_per_batch = num_envs * train_freq``), after which ``gradient_steps`` updates
+   run (once ``init_random_frames`` are in and the buffer holds ``batch_size`` chunks).
+2. **Replay of chunks.** :class:`ChunkWriter` keeps each env's contiguous time series
+   across collector batches and cuts it into chunks of ``K + L + 1`` steps whose starts are
+   ``L`` apart, so every stored transition is a loss step of exactly one chunk. Chunks go
+   to a ``LazyTensorStorage`` (``buffer_size // L`` chunks, i.e. ``buffer_size``
+   transitions as loss steps) with a ``RandomSampler``. A chunk may contain episode
+   boundaries: the step after ``("next", "done")`` is the collector's reset step and
+   carries ``is_init``, which every backbone honours mid-sequence, so no sequence mixes
+   episodes unmarked. Why not ``SliceSampler``: slices that may not cross
+   ``("collector", "traj_ids")`` give the first steps of every episode a short or padded
+   context, need ``strict_length``/padding masks, and the shifted next sequence of item 4
+   would have to be reassembled from neighbouring slices; the stream of chunks gives it
+   for free, at the price of storing each step about ``(K + L + 1) / L`` times.
+3. **Burn-in inside each network.** :class:`BurnIn` wraps the actor's trunk and each Q
+   critic: in recurrent mode it runs the first ``K`` steps of a sequence without gradient,
+   carries the final recurrent state into step ``K`` (zeroed if ``is_init`` is set there)
+   and runs the last ``L`` steps with gradient. The loss is reduced over the last ``L``
+   steps only (``SACLoss.loss_mask_key``). Why not ``BurnInTransform`` on the sampled
+   batch: ``SACLoss`` runs *four* critics through one functional module (Q1, Q2 and their
+   Polyak targets, stacked parameters) and each needs its own burnt-in state; a single
+   precomputed state would give all of them Q1's. Running the burn-in inside the module
+   gives every parameter set, the target ones included, its own.
+4. **Next sequence.** A chunk ``c`` of ``K + L + 1`` steps gives the loss batch
+   ``root = c[0 : K+L]`` and ``next = c[1 : K+L+1]`` (:func:`make_loss_batch`): the next
+   observation of step ``t`` is the root step ``t + 1``, with its ``is_init`` (Algorithm 2's
+   "context shifted by 1"). Both are burnt in over their first ``K`` steps, so the next pass
+   of step ``t`` has the same amount of context as the root pass of step ``t``.
+5. **Target.** ``y = R + gamma (1 - d) [min_i Qbar_i(s', a') - alpha log pi(a'|s')]`` with
+   ``a' ~ pi(.|s')`` from the current actor (TorchRL's SAC v2 with ``TD0``) and
+   ``d = done`` (``set_keys(terminated="done")``), as in Algorithm 2: truncated episodes
+   are *not* bootstrapped, because after a boundary the shifted next sequence holds the
+   reset step of the new episode, not the final observation of the old one. With the
+   cruise-control observation ``[d, v]`` (no time) the time limit is not observable anyway.
+6. **Critics.** Twin Q critics (:func:`~safe_metarl.modules.backbones.make_qcritic`),
+   independently initialised, each with its own extractor over ``[observation,
+   prev_action]`` and sequence module; the action being scored enters a head after the
+   recurrent state, so the replayed history is never replaced by the loss's resampled
+   actions. MSE loss (``"l2"``), Polyak targets (``SoftUpdate``, ``tau``).
+7. **Entropy.** Automatic tuning of ``log alpha`` towards ``-action_dim`` (or
+   ``target_entropy``), ``alpha`` clamped at ``min_alpha`` (``SACLoss(min_alpha=...)``).
+8. **Updates.** One backward of ``loss_actor + loss_qvalue + loss_alpha`` (the actor loss
+   reads detached critic parameters, the critic target is computed without gradient, so
+   the three gradients are disjoint), three Adam optimisers, gradient norms of actor and
+   critics clipped at ``max_grad_norm`` separately; the actor step therefore uses the
+   critic before this step's critic update (TorchRL's SAC scripts do the same; Algorithm 2
+   updates the critic first). Rewards are multiplied by ``reward_scale``. Recurrent
+   critics run with ``deactivate_vmap=True`` (a loop over the twin parameter sets).
+9. **Evaluation.** ``actor`` is the plain actor of :func:`make_models` (same parameters as
+   the loss's burn-in view of it); under ``ExplorationType.DETERMINISTIC`` it outputs
+   ``tanh(loc)``, the paper's "exploration noise disabled".
+
+Sequences start from zero recurrent states at the chunk's first step (as Algorithm 1's
+burn-in does); the replay buffer is not part of :meth:`RecurrentSAC.state_dict`.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from tensordict.nn import ProbabilisticTensorDictSequential, TensorDictModuleBase
+from torchrl.collectors import Collector
+from torchrl.data import LazyTensorStorage, RandomSampler, ReplayBuffer
+from torchrl.envs.utils import ExplorationType
+from torchrl.modules import set_recurrent_mode
+from torchrl.modules.tensordict_module.rnn import recurrent_mode
+from torchrl.objectives import SACLoss, SoftUpdate, ValueEstimators
+
+from safe_metarl import keys
+from safe_metarl.algos.ppo import recurrent_state_keys
+
+PREV_ACTION = "prev_action"  # the action taken at t - 1 (zero at an episode start)
+LOSS_MASK = "loss_mask"  # (B, K + L, 1) bool: False on the burn-in steps
+
+#: what a chunk stores per step
+CHUNK_FIELDS = (
+    keys.OBS,
+    keys.IS_INIT,
+    keys.ACTION,
+    PREV_ACTION,
+    keys.STEP_COUNT,
+    ("next", keys.REWARD),
+    ("next", keys.DONE),
+    ("next", keys.TERMINATED),
+)
+
+
+@dataclass
+class SACSettings:
+    lr: float = 3e-4
+    alpha_lr: float = 3e-4
+    gamma: float = 0.995
+    tau: float = 0.005
+    alpha_init: float = 1.0
+    min_alpha: float = 0.05
+    target_entropy: float | None = None
+    chunk_len: int = 50
+    burn_in: int = 20
+    batch_size: int = 32
+    buffer_size: int = 100_000
+    init_random_frames: int = 10_000
+    train_freq: int = 16
+    gradient_steps: int = 8
+    max_grad_norm: float = 1.0
+    reward_scale: float = 1.0
+
+    @classmethod
+    def from_cfg(cls, cfg) -> SACSettings:
+        fields = set(cls.__dataclass_fields__)
+        s = cls(**{k: v for k, v in dict(cfg).items() if k in fields})
+        s.validate()
+        return s
+
+    def validate(self) -> None:
+        for name in ("chunk_len", "batch_size", "train_freq", "gradient_steps"):
+            if int(getattr(self, name)) < 1:
+                raise ValueError(f"algo.{name} must be >= 1, got {getattr(self, name)}")
+        if self.burn_in < 0:
+            raise ValueError(f"algo.burn_in must be >= 0, got {self.burn_in}")
+        if self.buffer_size < self.chunk_len * self.batch_size:
+            raise ValueError(
+                f"algo.buffer_size ({self.buffer_size} transitions) must hold at least one batch "
+                f"(batch_size * chunk_len = {self.batch_size * self.chunk_len})"
+            )
+        if not 0.0 < self.tau <= 1.0:
+            raise ValueError(f"algo.tau must be in (0, 1], got {self.tau}")
+        if self.min_alpha is not None and self.min_alpha < 0:
+            raise ValueError(f"algo.min_alpha must be >= 0 or null, got {self.min_alpha}")
+
+
+# ------------------------------------------------------------------------------- burn-in
+class BurnIn(TensorDictModuleBase):
+    """Runs ``module`` over ``(..., K + L)`` sequences, the first ``K`` steps without gradient.
+
+    Outside recurrent mode (collection, evaluation) it is ``module`` itself. In recurrent
+    mode (the time dim is the last batch dim) it runs ``module`` on steps ``[0, K)`` under
+    ``torch.no_grad()``, sets each recurrent state of step ``K`` to the state after step
+    ``K - 1`` (zero where ``is_init`` is set at step ``K``: GRU/LSTM in recurrent mode read
+    the first state as given), runs ``module`` on steps ``[K, K + L)`` and writes the
+    outputs of all ``K + L`` steps (the burn-in ones detached). Mask the burn-in steps out
+    of the loss.
+
+    Args:
+        module: a module following the recurrent-state protocol (states read from
+            ``<prefix>_*``, written under ``("next", <prefix>_*)``); memoryless is fine.
+        burn_in: ``K``.
+
+    Example:
+        >>> from safe_metarl.modules.backbones import make_qcritic
+        >>> q = BurnIn(make_qcritic(2, 1, "gru", hidden_size=8, mlp_cells=(8,)), burn_in=3)
+        >>> obs = torch.randn(4, 7, 2, requires_grad=True)
+        >>> td = TensorDict({"observation": obs, "action": torch.rand(4, 7, 1),
+        ...                  "prev_action": torch.rand(4, 7, 1),
+        ...                  "is_init": torch.zeros(4, 7, 1, dtype=torch.bool)}, [4, 7])
+        >>> with set_recurrent_mode(True):
+        ...     out = q(td)
+        >>> out["state_action_value"].sum().backward()
+        >>> out["state_action_value"].shape, bool(obs.grad[:, :3].any()), bool(obs.grad[:, 3:].all())
+        (torch.Size([4, 7, 1]), False, True)
+    """
+
+    def __init__(self, module: TensorDictModuleBase, burn_in: int):
+        super().__init__()
+        self.module = module
+        self.burn_in = int(burn_in)
+        self.in_keys = list(module.in_keys)
+        self.out_keys = list(module.out_keys)
+        self.state_keys = recurrent_state_keys(module)
+
+    def forward(self, tensordict: TensorDictBase, *args, **kwargs) -> TensorDictBase:
+        K = self.burn_in
+        if not K or not recurrent_mode():
+            return self.module(tensordict)
+        if tensordict.ndim < 1 or tensordict.shape[-1] <= K:
+            raise ValueError(
+                f"BurnIn(burn_in={K}) needs sequences longer than {K} steps along the last "
+                f"batch dim, got batch shape {tuple(tensordict.shape)}"
+            )
+        t = tensordict.ndim - 1  # time dim
+        src = tensordict.select(*self.in_keys, strict=False)
+        warm, rest = src[..., :K], src[..., K:]
+        with torch.no_grad():
+            warm = self.module(warm)
+        reset = rest.get(keys.IS_INIT).select(t, 0)  # (*B, 1)
+        for k in self.state_keys:
+            state = warm.get(("next", k)).select(t, K - 1)  # (*B, *S)
+            state = torch.where(reset.reshape(*reset.shape[:-1], *[1] * (state.ndim - t)), 0.0, state)
+            pad = state.new_zeros(*state.shape[:t], rest.shape[-1] - 1, *state.shape[t:])
+            rest.set(k, torch.cat([state.unsqueeze(t), pad], t))  # (*B, L, *S)
+        rest = self.module(rest)
+        out = torch.cat([warm.select(*self.out_keys), rest.select(*self.out_keys)], t)
+        tensordict.update(out)
+        return tensordict
+
+
+# -------------------------------------------------------------------------------- replay
+class ChunkWriter:
+    """Cuts each env's contiguous time series into chunks of ``length`` steps, ``stride`` apart.
+
+    Feed it the collector's ``(num_envs, T)`` batches in order; it keeps the tail that the
+    next chunk still needs, writes ``prev_action`` (the action of the previous step, zero
+    where ``is_init``) and returns the chunks completed so far, ``(num_envs * n, length)``
+    (or ``None``). Episode boundaries inside a chunk are marked by the collector's
+    ``is_init`` on the step after ``("next", "done")``.
+
+    Args:
+        length: steps per chunk (``K + L + 1``).
+        stride: steps between chunk starts (``L``).
+        fields: keys to keep (:data:`CHUNK_FIELDS`).
+    """
+
+    def __init__(self, length: int, stride: int, fields=CHUNK_FIELDS):
+        if not 1 <= stride <= length:
+            raise ValueError(f"ChunkWriter needs 1 <= stride <= length, got {stride}, {length}")
+        self.length, self.stride, self.fields = int(length), int(stride), list(fields)
+        self._pending: TensorDictBase | None = None
+        self._last_action: torch.Tensor | None = None
+
+    def __call__(self, data: TensorDictBase) -> TensorDictBase | None:
+        data = data.select(*[f for f in self.fields if f != PREV_ACTION]).clone()
+        action = data.get(keys.ACTION)  # (N, T, A)
+        last = self._last_action if self._last_action is not None else torch.zeros_like(action[:, 0])
+        prev = torch.cat([last.unsqueeze(1), action[:, :-1]], 1)  # (N, T, A)
+        data.set(PREV_ACTION, torch.where(data.get(keys.IS_INIT), 0.0, prev))
+        self._last_action = action[:, -1]
+        pend = data if self._pending is None else torch.cat([self._pending, data], 1)
+        n = (pend.shape[1] - self.length) // self.stride + 1 if pend.shape[1] >= self.length else 0
+        if n == 0:
+            self._pending = pend
+            return None
+        starts = range(0, n * self.stride, self.stride)
+        chunks = torch.stack([pend[:, s : s + self.length] for s in starts], 1)  # (N, n, length)
+        self._pending = pend[:, n * self.stride :].clone()
+        return chunks.reshape(-1, self.length)
+
+
+def make_loss_batch(chunks: TensorDictBase, burn_in: int, reward_scale: float = 1.0):
+    """``(B, K + L + 1)`` chunks -> the ``(B, K + L)`` batch ``SACLoss`` reads.
+
+    Root step ``t`` is chunk step ``t``; its ``"next"`` entries (observation, ``is_init``,
+    ``prev_action``) are chunk step ``t + 1``, the root sequence shifted by one; reward and
+    done are those of the transition ``t -> t + 1``. :data:`LOSS_MASK` is False on the
+    first ``burn_in`` steps.
+    """
+    B, S = chunks.shape
+    root, nxt = chunks[:, :-1], chunks[:, 1:]
+    mask = torch.zeros(B, S - 1, 1, dtype=torch.bool, device=chunks.device)
+    mask[:, burn_in:] = True
+    return TensorDict(
+        {
+            keys.OBS: root.get(keys.OBS),
+            keys.IS_INIT: root.get(keys.IS_INIT),
+            keys.ACTION: root.get(keys.ACTION),
+            PREV_ACTION: root.get(PREV_ACTION),
+            LOSS_MASK: mask,
+            "next": {
+                keys.OBS: nxt.get(keys.OBS),
+                keys.IS_INIT: nxt.get(keys.IS_INIT),
+                PREV_ACTION: nxt.get(PREV_ACTION),
+                keys.REWARD: root.get(("next", keys.REWARD)) * reward_scale,
+                keys.DONE: root.get(("next", keys.DONE)),
+                keys.TERMINATED: root.get(("next", keys.TERMINATED)),
+            },
+        },
+        batch_size=[B, S - 1],
+        device=chunks.device,
+    )
+
+
+# ----------------------------------------------------------------------------- algorithm
+class RecurrentSAC:
+    """Algorithm 2: random warm-up, collection, replayed burnt-in sequences, SAC updates.
+
+    Args:
+        env: the (transformed, primed) training env, ``batch_size=(num_envs,)``.
+        actor: probabilistic actor (``ProbabilisticActor`` whose ``module[0]`` is the
+            recurrent trunk + head and ``module[-1]`` the TanhNormal module).
+        qvalues: the twin Q critics (:func:`~safe_metarl.modules.backbones.make_qcritic`).
+        settings: :class:`SACSettings`.
+        total_frames: training budget in environment steps.
+    """
+
+    name = "sac"
+
+    def __init__(self, env, actor, qvalues, settings: SACSettings, total_frames: int):
+        self.env, self.actor, self.s = env, actor, settings
+        self.num_envs = env.batch_size[0]
+        self.frames_per_batch = self.num_envs * settings.train_freq
+        fpb = self.frames_per_batch
+        self.total_frames = math.ceil(total_frames / fpb) * fpb
+        self.init_random_frames = math.ceil(settings.init_random_frames / fpb) * fpb
+        K, L = settings.burn_in, settings.chunk_len
+        action_dim = env.full_action_spec[keys.ACTION].shape[-1]
+        # the loss sees the actor through a burn-in view that shares its parameters
+        loss_actor = ProbabilisticTensorDictSequential(BurnIn(actor.module[0], K), actor.module[-1])
+        self.loss = SACLoss(
+            loss_actor,
+            [BurnIn(q, K) for q in qvalues],
+            num_qvalue_nets=len(qvalues),
+            loss_function="l2",
+            alpha_init=settings.alpha_init,
+            min_alpha=settings.min_alpha,
+            target_entropy=(
+                -float(action_dim) if settings.target_entropy is None else settings.target_entropy
+            ),
+            deactivate_vmap=True,
+        )
+        # Algorithm 2's (1 - d) with d = done: see the module docstring, item 5
+        self.loss.set_keys(terminated=keys.DONE, log_prob=keys.SAMPLE_LOG_PROB)
+        self.loss.make_value_estimator(ValueEstimators.TD0, gamma=settings.gamma)
+        self.loss.loss_mask_key = LOSS_MASK
+        self.target_update = SoftUpdate(self.loss, tau=settings.tau)
+        self.actor_params = list(self.loss.actor_network_params.values(True, True))
+        self.critic_params = list(self.loss.qvalue_network_params.values(True, True))
+        self.optim_actor = torch.optim.Adam(self.actor_params, lr=settings.lr)
+        self.optim_critic = torch.optim.Adam(self.critic_params, lr=settings.lr)
+        self.optim_alpha = torch.optim.Adam([self.loss.log_alpha], lr=settings.alpha_lr)
+        self.chunks = ChunkWriter(K + L + 1, L)
+        self.buffer = ReplayBuffer(
+            storage=LazyTensorStorage(max(1, settings.buffer_size // L)),
+            sampler=RandomSampler(),
+            batch_size=settings.batch_size,
+        )
+        self.frames = 0
+        self.updates = 0
+
+    @classmethod
+    def from_config(cls, cfg) -> RecurrentSAC:
+        """Build env (filter, init tracker, actor primers, episode returns), models and SAC."""
+        from torchrl.envs import RewardSum
+
+        from safe_metarl.algos.common import action_dim, make_env, make_models, obs_dim
+        from safe_metarl.modules.backbones import make_qcritic
+
+        actor, _ = make_models(cfg)  # the actor `evaluate.load_run` rebuilds
+        b = cfg.backbone
+        kwargs = dict(b.get("kwargs") or {})
+        kwargs["num_layers"] = int(b.get("num_layers", 1))
+        qvalues = [
+            make_qcritic(
+                obs_dim(cfg),
+                action_dim(cfg),
+                backbone=b.name,
+                hidden_size=int(b.hidden_size),
+                mlp_cells=tuple(b.mlp_cells),
+                backbone_kwargs=kwargs,
+                prev_action_key=PREV_ACTION,
+            )
+            for _ in range(2)
+        ]
+        env = make_env(cfg, int(cfg.num_envs), int(cfg.seed), modules=(actor,))
+        env.append_transform(RewardSum())
+        return cls(env, actor, qvalues, SACSettings.from_cfg(cfg.algo), int(cfg.total_frames))
+
+    def make_collector(self) -> Collector:
+        return Collector(
+            self.env,
+            self.actor,
+            frames_per_batch=self.frames_per_batch,
+            total_frames=self.total_frames - self.frames,
+            init_random_frames=max(0, self.init_random_frames - self.frames),
+            exploration_type=ExplorationType.RANDOM,
+            trust_policy=True,
+        )
+
+    # --------------------------------------------------------------------------- update
+    def update(self) -> dict[str, float]:
+        """One gradient step on a sampled batch of sequences; returns its statistics."""
+        batch = make_loss_batch(self.buffer.sample(), self.s.burn_in, self.s.reward_scale)
+        with set_recurrent_mode(True):
+            out = self.loss(batch)
+        loss = out["loss_actor"] + out["loss_qvalue"] + out["loss_alpha"]
+        for opt in (self.optim_actor, self.optim_critic, self.optim_alpha):
+            opt.zero_grad(set_to_none=True)
+        loss.backward()
+        gn_actor = torch.nn.utils.clip_grad_norm_(self.actor_params, self.s.max_grad_norm)
+        gn_critic = torch.nn.utils.clip_grad_norm_(self.critic_params, self.s.max_grad_norm)
+        if torch.isfinite(gn_actor) and torch.isfinite(gn_critic):
+            self.optim_actor.step()
+            self.optim_critic.step()
+            self.optim_alpha.step()
+        self.target_update.step()
+        self.updates += 1
+        mask = batch.get(LOSS_MASK).squeeze(-1)
+        return {
+            "loss/actor": float(out["loss_actor"].detach()),
+            "loss/qvalue": float(out["loss_qvalue"].detach()),
+            "loss/alpha": float(out["loss_alpha"].detach()),
+            "loss/td_error": float(batch.get("td_error")[mask].mean()),
+            "loss/grad_norm_actor": float(gn_actor),
+            "loss/grad_norm_critic": float(gn_critic),
+            "train/alpha": float(out["alpha"]),
+            "train/entropy": float(out["entropy"]),
+        }
+
+    def ready(self) -> bool:
+        """Whether updates run: past the random warm-up, with a batch of chunks stored."""
+        return self.frames >= self.init_random_frames and len(self.buffer) >= self.s.batch_size
+
+    # ------------------------------------------------------------------------ training
+    def train(self, on_batch=None) -> None:
+        """Run until ``total_frames``; ``on_batch(self, data, metrics)`` after every batch."""
+        collector = self.make_collector()
+        t_collect = time.perf_counter()
+        try:
+            for data in collector:
+                t_update = time.perf_counter()
+                self.frames += data.numel()
+                chunks = self.chunks(data)
+                if chunks is not None:
+                    self.buffer.extend(chunks)
+                metrics: dict[str, float] = {}
+                if self.ready():
+                    steps = [self.update() for _ in range(self.s.gradient_steps)]
+                    metrics = {k: sum(m[k] for m in steps) / len(steps) for k in steps[0]}
+                    collector.update_policy_weights_()
+                now = time.perf_counter()
+                metrics.update(
+                    {
+                        "train/buffer_chunks": float(len(self.buffer)),
+                        "train/random_actions": float(self.frames <= self.init_random_frames),
+                        "time/collect_s": t_update - t_collect,
+                        "time/update_s": now - t_update,
+                        "time/fps": data.numel() / max(now - t_collect, 1e-9),
+                    }
+                )
+                if on_batch is not None:
+                    on_batch(self, data, metrics)
+                t_collect = time.perf_counter()
+        finally:
+            collector.shutdown()
+
+    def state_dict(self) -> dict:
+        return {
+            "actor": self.actor.state_dict(),
+            "loss": self.loss.state_dict(),
+            "optim_actor": self.optim_actor.state_dict(),
+            "optim_critic": self.optim_critic.state_dict(),
+            "optim_alpha": self.optim_alpha.state_dict(),
+            "frames": self.frames,
+            "updates": self.updates,
+        }
+
+    def load_state_dict(self, sd: dict) -> None:
+        self.actor.load_state_dict(sd["actor"])
+        self.loss.load_state_dict(sd["loss"])
+        self.optim_actor.load_state_dict(sd["optim_actor"])
+        self.optim_critic.load_state_dict(sd["optim_critic"])
+        self.optim_alpha.load_state_dict(sd["optim_alpha"])
+        self.frames = sd["frames"]
+        self.updates = sd["updates"]
