@@ -20,6 +20,7 @@ import sys
 import time
 
 import torch
+from omegaconf import OmegaConf
 from torchrl.envs.utils import ExplorationType, set_exploration_type, step_mdp
 
 
@@ -132,6 +133,20 @@ def bench_inference(task: str, backbones, reps: int) -> dict:
                 "policy_ms": 1e3 * t_policy,
                 "policy_plus_filter_ms": 1e3 * t_both,
             }
+        )
+    if "mamba2" in backbones:
+        from safe_metarl.modules.mamba2 import benchmark_scan_vs_step
+
+        kw = dict(OmegaConf.to_container(_cfg(task, backbone="mamba2").backbone.kwargs))
+        out["mamba2_scan_vs_step_ratio_L256"] = benchmark_scan_vs_step(
+            L=256,
+            batch=16,
+            d_model=32,
+            d_state=kw.get("d_state", 16),
+            headdim=kw.get("headdim", 32),
+            chunk_size=kw.get("chunk_size", 32),
+            repeats=1 if reps <= 5 else 5,
+            num_threads=1,
         )
     return out
 

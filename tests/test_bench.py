@@ -11,8 +11,9 @@ class TestBench:
         assert all(r["ratio"] > 0 for r in res["results"])
 
     def test_inference_quick(self):
-        res = main(["inference", "--quick", "--backbones", "gru,mlp"])
+        res = main(["inference", "--quick", "--backbones", "gru,mlp,mamba2"])
         rows = {r["backbone"]: r for r in res["results"]}
         assert rows["mlp"]["state_bytes"] == 0
         assert rows["gru"]["state_bytes"] == 64 * 4  # one layer, hidden 64, float32
         assert rows["gru"]["parameters"] > 0
+        assert res["mamba2_scan_vs_step_ratio_L256"] > 0
