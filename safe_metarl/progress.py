@@ -11,11 +11,14 @@ def interactive() -> bool:
     return sys.stdout.isatty() or sys.stderr.isatty()
 
 
-def progress_bar(iterable=None, total=None, desc: str = "", enabled: bool = True, unit: str = "it"):
+def progress_bar(
+    iterable=None, total=None, desc: str = "", enabled: bool = True, unit: str = "it", initial=0
+):
     """A ``tqdm`` bar, disabled when ``enabled`` is false or output is not a terminal."""
     return tqdm(
         iterable,
         total=total,
+        initial=initial,
         desc=desc,
         unit=unit,
         disable=not (enabled and interactive()),

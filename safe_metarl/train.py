@@ -10,6 +10,7 @@ Sweeps: ``python -m safe_metarl.train -m algo=ppo backbone=lstm,gru task=cruise 
 
 from __future__ import annotations
 
+import signal
 import time
 from pathlib import Path
 
@@ -50,6 +51,17 @@ def _rollout_stats(data, dt: float) -> dict[str, float]:
     return stats
 
 
+def trim_csv_logs(run_dir: Path, frames: int) -> None:
+    """Drop CSV rows logged after ``frames`` (a killed job re-runs them after resuming)."""
+    for f in (run_dir / "logs" / "scalars").rglob("*.csv"):
+        rows = [r for r in f.read_text().splitlines() if r and int(float(r.split(",")[0])) <= frames]
+        f.write_text("".join(r + "\n" for r in rows))
+
+
+class Preempted(Exception):
+    """Raised inside the loop after SIGTERM once the checkpoint is written."""
+
+
 def train(cfg: DictConfig) -> dict:
     """Train one grid cell as configured; returns the evaluation summary (or ``{}``)."""
     from safe_metarl.evaluate import format_row, run_bank
@@ -61,10 +73,20 @@ def train(cfg: DictConfig) -> dict:
     run_dir.mkdir(parents=True, exist_ok=True)
     (run_dir / "config.yaml").write_text(OmegaConf.to_yaml(cfg, resolve=True))
     algo = algo_cls.from_config(cfg)
-    dt = base_env_of(algo.env).settings.dt
+    base = base_env_of(algo.env)
+    dt = base.settings.dt
+    ckpt_path = run_dir / "checkpoint.pt"
+    if cfg.get("resume", True) and ckpt_path.exists():
+        sd = torch.load(ckpt_path, map_location="cpu", weights_only=False)
+        algo.load_state_dict(sd["algo"])
+        torch.set_rng_state(sd["rng"]["torch"])
+        base.rng.set_state(sd["rng"]["env"])
+        trim_csv_logs(run_dir, algo.frames)
+        print(f"resumed from {ckpt_path} at {algo.frames} frames")
     logger = make_logger(cfg, run_dir)
     bar = progress_bar(
         total=algo.total_frames,
+        initial=algo.frames,
         desc=f"{cfg.algo.name}+{cfg.backbone.name} {cfg.task.name}",
         enabled=bool(cfg.progress),
         unit="frames",
@@ -74,11 +96,21 @@ def train(cfg: DictConfig) -> dict:
     t0 = time.perf_counter()
 
     def save_checkpoint():
-        torch.save(
-            {"algo": algo.state_dict(), "cfg": OmegaConf.to_container(cfg, resolve=True)},
-            run_dir / "checkpoint.pt.tmp",
-        )
-        (run_dir / "checkpoint.pt.tmp").replace(run_dir / "checkpoint.pt")
+        state = {
+            "algo": algo.state_dict(),
+            "rng": {"torch": torch.get_rng_state(), "env": base.rng.get_state()},
+            "cfg": OmegaConf.to_container(cfg, resolve=True),
+        }
+        torch.save(state, run_dir / "checkpoint.pt.tmp")
+        (run_dir / "checkpoint.pt.tmp").replace(ckpt_path)  # atomic: never a torn checkpoint
+
+    stop = {"sigterm": False}
+    previous = signal.getsignal(signal.SIGTERM)
+
+    def on_sigterm(signum, frame):  # Slurm preemption: checkpoint at the next batch, exit
+        stop["sigterm"] = True
+
+    signal.signal(signal.SIGTERM, on_sigterm)
 
     def on_batch(algo, data, metrics):
         metrics.update(_rollout_stats(data, dt))
@@ -90,11 +122,23 @@ def train(cfg: DictConfig) -> dict:
             post["return"] = f"{metrics['train/return']:.1f}"
             post["safe"] = f"{100 * metrics['train/safe_rate']:.0f}%"
         bar.set_postfix(post)
-        if ckpt_every and algo.frames - last_ckpt[0] >= ckpt_every:
+        if stop["sigterm"] or (ckpt_every and algo.frames - last_ckpt[0] >= ckpt_every):
             save_checkpoint()
             last_ckpt[0] = algo.frames
+        if stop["sigterm"]:
+            raise Preempted
 
-    algo.train(on_batch)
+    last_ckpt[0] = algo.frames
+    try:
+        if algo.frames < algo.total_frames:
+            algo.train(on_batch)
+    except Preempted:
+        bar.close()
+        close_logger(logger)
+        print(f"SIGTERM: checkpoint saved at {algo.frames} frames in {run_dir}; re-run to resume")
+        raise SystemExit(143) from None
+    finally:
+        signal.signal(signal.SIGTERM, previous)
     bar.close()
     save_checkpoint()
     summary = {}

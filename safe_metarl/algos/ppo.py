@@ -294,6 +294,7 @@ class RecurrentPPO:
             "optim": self.optim.state_dict(),
             "frames": self.frames,
             "updates": self.updates,
+            "context": None if self._context is None else self._context.to_dict(),
         }
 
     def load_state_dict(self, sd: dict) -> None:
@@ -302,3 +303,5 @@ class RecurrentPPO:
         self.optim.load_state_dict(sd["optim"])
         self.frames = sd["frames"]
         self.updates = sd["updates"]
+        ctx = sd.get("context")
+        self._context = None if ctx is None else TensorDict.from_dict(ctx, batch_dims=2)

@@ -16,6 +16,7 @@ threads: null              # torch intra-op threads (null: torch's default)
 progress: true             # progress bar (off automatically when stdout is not a TTY)
 run_dir: ${hydra:runtime.output_dir}
 checkpoint_every_frames: 100_000
+resume: true               # a re-run of the same job continues from its last checkpoint
 
 eval:
   episodes: 500            # size of the fixed evaluation bank
