@@ -25,5 +25,5 @@ def test_ppo_gru_improves_return_on_cruise(tmp_path):
     untrained, _ = make_models(cfg)
     before, _, _ = run_bank(cfg, untrained.eval(), progress=False)
     after = train(cfg)
-    assert after["return_mean"] > before["return_mean"] + 0.5, (before, after)
-    assert after["safe_rate"] >= 0.95
+    assert after["return_mean"] > before["return_mean"] + 10.0, (before, after)
+    assert after["qp_failure_rate"] < before["qp_failure_rate"]
