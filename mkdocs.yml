@@ -32,6 +32,7 @@ nav:
       - Recurrent PPO: algorithms/ppo.md
   - Backbones: backbones.md
   - Evaluation: evaluation.md
+  - Sweeps and checkpoints: sweeps.md
   - API:
       - Systems: api/systems.md
       - Safety: api/safety.md
