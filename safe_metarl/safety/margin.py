@@ -51,8 +51,8 @@ from :math:`x_k` to :math:`x(t)` (a box is convex). By the mean-value theorem on
 e^{-\theta_N (t - t_k)} b_N(x_k) \ge 0`; and :math:`b_{i+1} \ge 0` gives :math:`\dot b_i \ge
 -\theta_i b_i` for *any* :math:`u \in U`, down to :math:`h`. This is Breeden-Garg-Panagou's
 :math:`(L_{L_f b} + L_{L_g b} \|\bar u\| + \theta L_b) \Delta T` written component by
-component: the gradient bounds pair with the box half-widths as dual norms, which is never
-looser than the norm form with an :math:`\infty`-norm box.
+component: with the same componentwise gradient bounds, their :math:`\infty`-norm form is
+:math:`(\sum_i A_i + \dots)\max_i r_i`, never smaller than ours.
 
 What the DA bounds do and do not cover. DACE's bound (reproduced here, over the rescaled
 box) bounds a *polynomial*: the Taylor polynomial to the degree the DA computes exactly
@@ -168,13 +168,15 @@ class BoxBounds:
     Args:
         coeffs: ``(B, P, M)`` Taylor coefficients at ``x_k`` of ``P`` polynomials.
         basis: the DA basis.
-        exact: the degree up to which ``coeffs`` are exact.
+        exact: the degree up to which ``coeffs`` are exact: one for all, or ``P`` of them.
     """
 
-    def __init__(self, coeffs: Tensor, basis: DABasis, exact: int):
+    def __init__(self, coeffs: Tensor, basis: DABasis, exact: int | Sequence[int]):
         deg = basis.degrees
-        c = coeffs * (deg <= exact).to(_F64)
-        tail = ((deg == exact) & (deg > 0)).to(_F64)
+        P = coeffs.shape[1]
+        e = torch.as_tensor(exact, dtype=deg.dtype, device=deg.device).expand(P)[:, None]
+        c = coeffs * (deg <= e).to(_F64)
+        tail = ((deg == e) & (deg > 0)).to(_F64)
         spread = c.abs() * (basis.odd_mask + tail)
         even = c * basis.even_mask
         self.const = c[..., 0]  # (B, P)
@@ -306,16 +308,23 @@ class TimeSampledMargin:
         K = self.order
         m = sys.control_dim
         tay = iccbf_hierarchy_da(sys, ops.expand_state(xs, K), params, thetas)
-        fc = _coeffs(tay.f, basis).expand(B, n, basis.size)  # exact to degree K
-        gc = _coeffs(tay.g, basis).expand(B, n, m, basis.size)
-        fg = BoxBounds(torch.cat([fc, gc.reshape(B, n * m, -1)], 1), basis, K)
+        # |f_i| and |g_ij| over boxes; a state-independent f or g (a tensor) is its own bound
+        f_da, g_da = isinstance(tay.f, DA), isinstance(tay.g, DA)
+        state_dep = [tay.f.coeffs] if f_da else []
+        if g_da:
+            state_dep.append(tay.g.coeffs.expand(B, n, m, -1).reshape(B, n * m, -1))
+        fg = BoxBounds(torch.cat(state_dep, 1), basis, K) if state_dep else None  # exact to K
+        f_abs = None if f_da else tay.f.abs().expand(B, n)
+        g_abs = None if g_da else tay.g.abs().expand(B, n, m)
 
         def speed(r: Tensor) -> Tensor:
-            a = fg.abs(monomial_weights(r, basis))
-            return a[:, :n] + dual_norm(a[:, n:].reshape(B, n, m), u_max, sys.input_set)
+            a = fg.abs(monomial_weights(r, basis)) if fg is not None else None
+            fa = a[:, :n] if f_da else f_abs
+            ga = a[:, -n * m :].reshape(B, n, m) if g_da else g_abs
+            return fa + dual_norm(ga, u_max, sys.input_set)
 
         # ---- 1. the reachable box, closed self-consistently
-        r = (1.0 + self.growth) * T * speed(torch.zeros_like(xs))
+        r = (1.0 + self.growth) * T * speed(torch.zeros_like(xs))  # point bound at x_k
         closed = torch.zeros(B, dtype=torch.bool, device=dev)
         iters = torch.zeros(B, dtype=torch.int64, device=dev)
         s = torch.zeros_like(r)
@@ -330,25 +339,39 @@ class TimeSampledMargin:
             # on CPU the check is free; on accelerators run all iterations without a sync
             if dev.type == "cpu" and bool(closed.all()):
                 break
+        s = torch.where(closed[:, None], s, speed(r))  # where not closed: at the last iterate
 
-        # ---- 2. gradient bounds over the box and the smoothness of the infima
+        # ---- 2. gradient bounds over the box and the smoothness of the infima, all
+        # polynomials of all barriers in one bound: [grad L_f b_N, grad L_g b_N, grad b_N,
+        # L_g b_0 .. L_g b_{N-1}] per barrier, each with the degree it is exact to
         w = monomial_weights(torch.where(torch.isfinite(r), r, torch.zeros_like(r)), basis)
         nb = sys.n_barriers
+        parts, exact = [], []
+        for j, N in enumerate(tay.orders):
+            parts += [gradient_da(tay.Lf_bN[j]).coeffs, gradient_da(tay.Lg_bN[j]).coeffs]
+            parts.append(gradient_da(tay.values[j][-1]).coeffs)
+            exact += [K - N - 2] * ((1 + m) * n) + [K - N - 1] * n
+            for i, Lg in enumerate(tay.Lg_levels[j]):
+                parts.append(Lg.coeffs)
+                exact += [K - i - 1] * m
+        polys = BoxBounds(torch.cat([c.reshape(B, -1, basis.size) for c in parts], 1), basis, exact)
+        lo, hi = polys(w)
+        mag = torch.maximum(lo.abs(), hi.abs())
+        zero = (polys.coeffs == 0).all(-1)
         lip_f, lip_g, lip_b = [], [], []
         smooth = torch.ones(B, dtype=torch.bool, device=dev)
-        for j, N in enumerate(tay.orders):
-            # gradients of L_f b_N, L_g b_N are exact to degree K - N - 2, of b_N to K - N - 1
-            grads = torch.cat(
-                [gradient_da(tay.Lf_bN[j]).coeffs[:, None], gradient_da(tay.Lg_bN[j]).coeffs], 1
-            )
-            a = BoxBounds(grads.reshape(B, (1 + m) * n, -1), basis, K - N - 2).abs(w)
-            a = a.reshape(B, 1 + m, n)
-            lip_f.append(a[:, 0])
-            lip_g.append(dual_norm(a[:, 1:].transpose(1, 2), u_max, sys.input_set))
-            bN = gradient_da(tay.values[j][-1]).coeffs
-            lip_b.append(BoxBounds(bN, basis, K - N - 1).abs(w))
-            for i, Lg in enumerate(tay.Lg_levels[j]):
-                smooth &= _infimum_smooth(BoxBounds(Lg.coeffs, basis, K - i - 1), w, sys.input_set)
+        k = 0
+        for N in tay.orders:
+            lip_f.append(mag[:, k : k + n])
+            g_ij = mag[:, k + n : k + n + m * n].reshape(B, m, n).transpose(1, 2)  # (B, n, m)
+            lip_g.append(dual_norm(g_ij, u_max, sys.input_set))
+            lip_b.append(mag[:, k + n + m * n : k + 2 * n + m * n])
+            k += (2 + m) * n
+            for _ in range(N):
+                smooth &= _infimum_smooth(
+                    lo[:, k : k + m], hi[:, k : k + m], zero[:, k : k + m], sys.input_set
+                )
+                k += m
         lip_f = torch.stack(lip_f, 1)  # (B, nb, n)
         lip_g = torch.stack(lip_g, 1)
         lip_b = torch.stack(lip_b, 1)
@@ -359,8 +382,9 @@ class TimeSampledMargin:
         nu = (rate * r.unsqueeze(1)).sum(-1)
 
         status = torch.full((B,), int(MarginStatus.OK), dtype=torch.int64, device=dev)
-        status = torch.where(smooth, status, int(MarginStatus.NONSMOOTH))
+        # the most telling cause wins: a non-smooth infimum shows as NaN coefficients too
         status = torch.where(torch.isfinite(nu).all(-1), status, int(MarginStatus.NONFINITE))
+        status = torch.where(smooth, status, int(MarginStatus.NONSMOOTH))
         status = torch.where(closed, status, int(MarginStatus.STEP_TOO_LONG))
         status = torch.where(finite_in, status, int(MarginStatus.NONFINITE))
         ok = status == MarginStatus.OK
@@ -377,14 +401,17 @@ class TimeSampledMargin:
         )
 
 
-def _infimum_smooth(bounds: BoxBounds, w: Tensor, input_set: str) -> Tensor:
+def _infimum_smooth(lo: Tensor, hi: Tensor, zero: Tensor, input_set: str) -> Tensor:
     """``(B,)`` bool: the infimum over ``U`` of ``L_g b_i u`` is smooth over the box.
+
+    Args:
+        lo, hi: ``(B, m)`` bounds of ``L_g b_i`` over the box.
+        zero: ``(B, m)`` whether each component is identically zero.
+        input_set: ``"box"`` or ``"ball"``.
 
     Box: every component of ``L_g b_i`` keeps one sign over the box or is identically zero.
     Ball: some component stays away from zero, or the vector is identically zero.
     """
-    lo, hi = bounds(w)  # (B, m)
-    zero = (bounds.coeffs == 0).all(-1)
     signed = (lo > 0) | (hi < 0)
     if input_set == "box":
         return (signed | zero).all(-1)

@@ -185,13 +185,19 @@ def dot(a, b, dim: int = -1):
 def norm(x, dim: int = -1):
     """Euclidean norm over ``dim``.
 
+    On tensors the zero vector gets the value 0 and zero derivatives of every order (torch's
+    ``vector_norm`` has a NaN second derivative there, which poisons the ICCBF recursion of a
+    relative-degree-2 barrier under a ball input, where ``L_g h = 0`` but depends on ``x``).
     On DA: ``sqrt`` of the sum of squares. The norm of a vector that is identically zero (all
     coefficients zero, e.g. ``L_g h`` of a relative-degree-2 barrier) is the zero DA; where the
     sum of squares has a zero constant part but is not zero, the norm is not analytic and
     the result is NaN (reported, not hidden).
     """
     if not isinstance(x, DA):
-        return torch.linalg.vector_norm(x, dim=dim)
+        sq = (x * x).sum(dim)
+        pos = sq > 0
+        root = torch.sqrt(torch.where(pos, sq, torch.ones_like(sq)))
+        return torch.where(pos, root, torch.zeros_like(sq))
     s = sum(x * x, dim)
     zero = (s.coeffs == 0).all(-1, keepdim=True)
     safe = torch.where(zero, s.basis._e0, s.coeffs)

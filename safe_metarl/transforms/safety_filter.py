@@ -224,20 +224,20 @@ class SafetyFilter(Transform):
     # ----------------------------------------------------------------------- the filter
     def _sample_time(self) -> float:
         """``T`` for the margin: the constructor's, else the base env's ``settings.dt``."""
-        if self.sample_time is None:
-            try:
-                parent = self.parent
-            except AttributeError:
-                parent = None
-            base = getattr(parent, "base_env", parent)
-            dt = getattr(getattr(base, "settings", None), "dt", None)
-            if dt is None:
-                raise ValueError(
-                    "margin='da' needs the control period: pass SafetyFilter(sample_time=...) "
-                    "or attach the filter to an env whose settings have a dt"
-                )
-            self.sample_time = float(dt)
-        return self.sample_time
+        if self.sample_time is not None:
+            return self.sample_time
+        try:
+            parent = self.parent  # TorchRL caches it
+        except AttributeError:
+            parent = None
+        base = getattr(parent, "base_env", parent)
+        dt = getattr(getattr(base, "settings", None), "dt", None)
+        if dt is None:
+            raise ValueError(
+                "margin='da' needs the control period: pass SafetyFilter(sample_time=...) "
+                "or attach the filter to an env whose settings have a dt"
+            )
+        return float(dt)
 
     def filter(
         self,

@@ -51,6 +51,16 @@ class Wall(ControlAffineSystem):
         return p["u_max"].unsqueeze(-1)
 
 
+class Disc(Wall):
+    """The double integrator outside the unit disc, ``h = x^2 + y^2 - 1``: relative degree 2
+    with a state-dependent ``grad h``, so ``L_g h = 0`` still depends on ``x`` in autograd."""
+
+    barrier_names = ("disc",)
+
+    def barriers(self, x, p):
+        return ops.stack((x[..., 0] * x[..., 0] + x[..., 1] * x[..., 1] - 1.0,), dim=-1)
+
+
 def autograd_reference(sys, x, p, theta):
     """Values and gradients of b_N, Lf b_N, Lg b_N by (nested) autograd."""
     xr = x.clone().requires_grad_(True)
@@ -87,7 +97,9 @@ class TestICCBFOnDA:
             assert torch.allclose(da_q.linear() / scale, ref, rtol=1e-10, atol=1e-13)
         # the arguments of the infima: L_g b_i, one per recursion level
         assert len(t.Lg_levels[0]) == N
-        assert torch.allclose(t.Lg_levels[0][0][..., 0].const, torch.full((32,), -1.8 * 9.81, dtype=F64))
+        assert torch.allclose(
+            t.Lg_levels[0][0][..., 0].const, torch.full((32,), -1.8 * 9.81, dtype=F64)
+        )
 
     def test_ball_input_and_identically_zero_Lg(self):
         sys = Wall()
@@ -103,6 +115,20 @@ class TestICCBFOnDA:
         assert torch.allclose(t.Lg_bN[0].coeffs[..., 0], r.Lg_bN[:, 0], rtol=1e-13)
         assert torch.allclose(t.values[0][-1].linear(), grads[0], rtol=1e-12, atol=1e-13)
         assert torch.allclose(t.Lf_bN[0].linear(), grads[1], rtol=1e-12, atol=1e-13)
+
+    def test_relative_degree_two_ball_is_finite(self):
+        """Regression: N = 2 under a ball input with L_g h = 0 gave NaN L_f b_2 (autograd)."""
+        sys = Disc()
+        g = torch.Generator().manual_seed(6)
+        x = torch.randn(8, 4, generator=g, dtype=F64) + torch.tensor([3.0, 1.0, 0.0, 0.0])
+        p = sys.nominal_params(8)
+        theta = torch.tensor([[2.0, 1.0]], dtype=F64).expand(8, 2)
+        r, grads = autograd_reference(sys, x, p, theta)
+        assert torch.isfinite(r.Lf_bN).all() and torch.isfinite(r.Lg_bN).all()
+        t = iccbf_hierarchy_da(sys, ops.expand_state(x, order=4), p, [theta])
+        assert torch.allclose(t.Lf_bN[0].const, r.Lf_bN[:, 0], rtol=1e-12, atol=1e-12)
+        assert torch.allclose(t.Lg_bN[0].coeffs[..., 0], r.Lg_bN[:, 0], rtol=1e-12, atol=1e-13)
+        assert torch.allclose(t.Lf_bN[0].linear(), grads[1], rtol=1e-10, atol=1e-12)
 
     def test_order_checks(self):
         sys, x, p, _ = random_cruise(2, 0)

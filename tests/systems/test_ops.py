@@ -127,8 +127,6 @@ class TestCruiseOnDA:
         # the env's dynamics (tensor path) is unchanged
         u = torch.full((B, 1), 0.1, dtype=F64)
         v = x[:, 1]
-        ref = torch.stack(
-            (p["v0"] - v, -(0.1 + 5 * v + 0.25 * v * v) / p["mass"] + 9.81 * 0.1), -1
-        )
+        ref = torch.stack((p["v0"] - v, -(0.1 + 5 * v + 0.25 * v * v) / p["mass"] + 9.81 * 0.1), -1)
         assert torch.allclose(sys.dynamics(x, u, p), ref, rtol=1e-14)
         assert math.isclose(float(sys.drag(torch.tensor(2.0, dtype=F64))), 0.1 + 10 + 1.0)
