@@ -24,14 +24,18 @@ from omegaconf import OmegaConf
 from torchrl.envs.utils import ExplorationType, set_exploration_type, step_mdp
 
 
-def _cfg(task: str = "cruise", backbone: str = "gru", qp: str = "clarabel"):
+def _cfg(task: str = "cruise", backbone: str = "gru", qp: str = "batched", margin: str = "none"):
     from hydra import compose, initialize_config_module
 
+    overrides = [
+        f"task={task}",
+        f"backbone={backbone}",
+        f"filter.qp={qp}",
+        "logger=none",
+        f"filter.margin={margin}",
+    ]
     with initialize_config_module(config_module="safe_metarl.conf", version_base=None):
-        return compose(
-            config_name="config",
-            overrides=[f"task={task}", f"backbone={backbone}", f"filter.qp={qp}", "logger=none"],
-        )
+        return compose(config_name="config", overrides=overrides)
 
 
 def _time_steps(env, action, steps: int) -> float:
@@ -46,11 +50,11 @@ def _time_steps(env, action, steps: int) -> float:
     return (time.perf_counter() - t0) / steps
 
 
-def bench_filter(task: str, batches, backends, steps: int, loop_envs: int) -> dict:
+def bench_filter(task: str, batches, backends, steps: int, loop_envs: int, margin="none") -> dict:
     from safe_metarl.algos.common import fixed_gain_action, make_env
 
-    out = {"task": task, "steps": steps, "results": []}
-    cfg = _cfg(task)
+    out = {"task": task, "steps": steps, "margin": margin, "results": []}
+    cfg = _cfg(task, qp="clarabel", margin=margin)
     action = fixed_gain_action(cfg)
     # the reference way: one env per slot, one QP per env per step, a Python loop over envs
     envs = [make_env(cfg, 1, i) for i in range(loop_envs)]
@@ -68,7 +72,7 @@ def bench_filter(task: str, batches, backends, steps: int, loop_envs: int) -> di
     loop_sps = n_loop * loop_envs / (time.perf_counter() - t0)
     out["per_env_loop_steps_per_s"] = loop_sps
     for backend in backends:
-        cfg = _cfg(task, qp=backend)
+        cfg = _cfg(task, qp=backend, margin=margin)
         for B in batches:
             env = make_env(cfg, B, 0)
             dt = _time_steps(env, action.expand(B, -1).clone(), steps)
@@ -165,7 +169,9 @@ def _print_table(res: dict) -> None:
 
 
 def main(argv=None) -> dict:
-    ap = argparse.ArgumentParser(prog="python -m safe_metarl.bench", description=__doc__.split("\n")[0])
+    ap = argparse.ArgumentParser(
+        prog="python -m safe_metarl.bench", description=__doc__.split("\n")[0]
+    )
     sub = ap.add_subparsers(dest="cmd", required=True)
     f = sub.add_parser("filter", help="filtered env steps/s vs the per-env loop")
     f.add_argument("--task", default="cruise")
@@ -173,6 +179,7 @@ def main(argv=None) -> dict:
     f.add_argument("--backends", default="clarabel,batched")
     f.add_argument("--steps", type=int, default=50)
     f.add_argument("--loop-envs", type=int, default=32)
+    f.add_argument("--margin", default="none", help="none | da")
     f.add_argument("--quick", action="store_true", help="tiny sizes, for the test suite")
     i = sub.add_parser("inference", help="per-step policy latency at batch 1, one thread")
     i.add_argument("--task", default="cruise")
@@ -185,11 +192,16 @@ def main(argv=None) -> dict:
         steps, loop_envs = args.steps, args.loop_envs
         if args.quick:
             batches, steps, loop_envs = [1, 8], 3, 4
-        res = bench_filter(args.task, batches, args.backends.split(","), steps, loop_envs)
+        res = bench_filter(
+            args.task, batches, args.backends.split(","), steps, loop_envs, args.margin
+        )
     else:
         res = bench_inference(args.task, args.backbones.split(","), 5 if args.quick else args.reps)
-    res["machine"] = {"platform": platform.platform(), "torch": torch.__version__,
-                      "cpu_threads": torch.get_num_threads()}
+    res["machine"] = {
+        "platform": platform.platform(),
+        "torch": torch.__version__,
+        "cpu_threads": torch.get_num_threads(),
+    }
     _print_table(res)
     print(json.dumps(res, indent=2))
     return res
