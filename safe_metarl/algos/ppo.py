@@ -210,6 +210,21 @@ class RecurrentPPO:
             chunks.get(k)[:, 0].zero_()
         return chunks
 
+    def reset_at_episode_start(self, batch: TensorDictBase) -> TensorDictBase:
+        """Zero the burnt-in state where the first loss step starts an episode.
+
+        TorchRL's GRU/LSTM modules in recurrent mode take the stored state of step 0 as is,
+        even when ``is_init`` is set there, so a context from the previous episode would leak
+        into the new one.
+        """
+        start = batch.get(keys.IS_INIT)[:, 0].reshape(-1)  # (n,)
+        for k in (*self.actor_rs, *self.critic_rs):
+            state = batch.get(k)
+            first = state[:, 0]
+            mask = start.reshape(-1, *([1] * (first.dim() - 1)))
+            state[:, 0] = torch.where(mask, torch.zeros_like(first), first)
+        return batch
+
     # --------------------------------------------------------------------------- update
     def update(self, data: TensorDictBase) -> dict[str, float]:
         data = self.compute_advantage(data)
@@ -224,7 +239,7 @@ class RecurrentPPO:
                 batch = chunks[perm[i : i + mb]]
                 with set_recurrent_mode(True):
                     if self.burn_in is not None:
-                        batch = self.burn_in(batch.clone())
+                        batch = self.reset_at_episode_start(self.burn_in(batch.clone()))
                     out = self.loss(batch)
                 loss = out["loss_objective"] + out["loss_critic"]
                 if "loss_entropy" in out.keys():

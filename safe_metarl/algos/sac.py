@@ -58,6 +58,24 @@ Implementation details (each one is a choice a reader should know about):
 9. **Evaluation.** ``actor`` is the plain actor of :func:`make_models` (same parameters as
    the loss's burn-in view of it); under ``ExplorationType.DETERMINISTIC`` it outputs
    ``tanh(loc)``, the paper's "exploration noise disabled".
+10. **Scales (measured on cruise control, GRU).** With the paper's ``3e-4`` for actor and
+    critics, ``alpha_init = 1`` and 10k random frames, the policy reached the maximal
+    entropy (uniform gains, a QP failure in every episode) within about 15k policy frames,
+    for ``alpha`` anywhere between 1 and the 0.05 floor and for ``reward_scale`` 1 or 10:
+    Adam normalises step sizes, so a consistent entropy gradient moves the actor at the
+    learning rate's pace while the critic's action gradient is still noise (the random
+    warm-up fails almost everywhere, so Q is flat in the action). The defaults let the
+    critic lead: critics at ``1e-3``, the actor at ``1e-4``, ``alpha`` starting at its
+    floor, a 2048-frame warm-up. ``reward_scale`` 10 stalls the critic (QP-failure
+    targets of -1000). Rewards here are small (fuel about 0.02 per step against a -100
+    QP-failure penalty), so at the floor the entropy term still outweighs fuel savings,
+    and for a narrow policy ``-alpha log pi < 0`` makes every surviving step cost more
+    than its fuel: SAC on this task trades fuel for entropy, as the paper's SAC rows do.
+    Measured with these defaults (``python -m safe_metarl.train algo=sac backbone=gru
+    task=cruise total_frames=200000 threads=1 seed=0``, 2 busy CPU cores, 11.6 min): the
+    stochastic training policy went from 0 % to 40-100 % safe episodes, but the
+    deterministic policy is safe on 40.6 % of the 500-case bank (59.4 % QP failures;
+    42.0 % after 100k frames) against 100 % for ``policy=fixed``: not yet a usable policy.
 
 Sequences start from zero recurrent states at the chunk's first step (as Algorithm 1's
 burn-in does); the replay buffer is not part of :meth:`RecurrentSAC.state_dict`.
@@ -100,20 +118,21 @@ CHUNK_FIELDS = (
 
 @dataclass
 class SACSettings:
-    lr: float = 3e-4
+    lr: float = 1e-3
+    actor_lr: float | None = 1e-4
     alpha_lr: float = 3e-4
     gamma: float = 0.995
     tau: float = 0.005
-    alpha_init: float = 1.0
+    alpha_init: float = 0.05
     min_alpha: float = 0.05
     target_entropy: float | None = None
     chunk_len: int = 50
     burn_in: int = 20
     batch_size: int = 32
     buffer_size: int = 100_000
-    init_random_frames: int = 10_000
+    init_random_frames: int = 2048
     train_freq: int = 16
-    gradient_steps: int = 8
+    gradient_steps: int = 4
     max_grad_norm: float = 1.0
     reward_scale: float = 1.0
 
@@ -194,10 +213,12 @@ class BurnIn(TensorDictModuleBase):
         warm, rest = src[..., :K], src[..., K:]
         with torch.no_grad():
             warm = self.module(warm)
-        reset = rest.get(keys.IS_INIT).select(t, 0)  # (*B, 1)
+        reset = tensordict.get(keys.IS_INIT)[..., K, :] if self.state_keys else None  # (*B, 1)
         for k in self.state_keys:
             state = warm.get(("next", k)).select(t, K - 1)  # (*B, *S)
-            state = torch.where(reset.reshape(*reset.shape[:-1], *[1] * (state.ndim - t)), 0.0, state)
+            state = torch.where(
+                reset.reshape(*reset.shape[:-1], *[1] * (state.ndim - t)), 0.0, state
+            )
             pad = state.new_zeros(*state.shape[:t], rest.shape[-1] - 1, *state.shape[t:])
             rest.set(k, torch.cat([state.unsqueeze(t), pad], t))  # (*B, L, *S)
         rest = self.module(rest)
@@ -226,13 +247,19 @@ class ChunkWriter:
         if not 1 <= stride <= length:
             raise ValueError(f"ChunkWriter needs 1 <= stride <= length, got {stride}, {length}")
         self.length, self.stride, self.fields = int(length), int(stride), list(fields)
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget the pending tail (a new collector starts new episodes)."""
         self._pending: TensorDictBase | None = None
         self._last_action: torch.Tensor | None = None
 
     def __call__(self, data: TensorDictBase) -> TensorDictBase | None:
         data = data.select(*[f for f in self.fields if f != PREV_ACTION]).clone()
         action = data.get(keys.ACTION)  # (N, T, A)
-        last = self._last_action if self._last_action is not None else torch.zeros_like(action[:, 0])
+        last = (
+            self._last_action if self._last_action is not None else torch.zeros_like(action[:, 0])
+        )
         prev = torch.cat([last.unsqueeze(1), action[:, :-1]], 1)  # (N, T, A)
         data.set(PREV_ACTION, torch.where(data.get(keys.IS_INIT), 0.0, prev))
         self._last_action = action[:, -1]
@@ -323,9 +350,15 @@ class RecurrentSAC:
         self.loss.make_value_estimator(ValueEstimators.TD0, gamma=settings.gamma)
         self.loss.loss_mask_key = LOSS_MASK
         self.target_update = SoftUpdate(self.loss, tau=settings.tau)
-        self.actor_params = list(self.loss.actor_network_params.values(True, True))
-        self.critic_params = list(self.loss.qvalue_network_params.values(True, True))
-        self.optim_actor = torch.optim.Adam(self.actor_params, lr=settings.lr)
+        # (the loss's parameter dicts also hold buffers, e.g. Mamba2's head groups)
+        self.actor_params = [
+            p for p in self.loss.actor_network_params.values(True, True) if p.requires_grad
+        ]
+        self.critic_params = [
+            p for p in self.loss.qvalue_network_params.values(True, True) if p.requires_grad
+        ]
+        actor_lr = settings.lr if settings.actor_lr is None else settings.actor_lr
+        self.optim_actor = torch.optim.Adam(self.actor_params, lr=actor_lr)
         self.optim_critic = torch.optim.Adam(self.critic_params, lr=settings.lr)
         self.optim_alpha = torch.optim.Adam([self.loss.log_alpha], lr=settings.alpha_lr)
         self.chunks = ChunkWriter(K + L + 1, L)
@@ -414,6 +447,7 @@ class RecurrentSAC:
     def train(self, on_batch=None) -> None:
         """Run until ``total_frames``; ``on_batch(self, data, metrics)`` after every batch."""
         collector = self.make_collector()
+        self.chunks.reset()
         t_collect = time.perf_counter()
         try:
             for data in collector:

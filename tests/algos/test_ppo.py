@@ -146,3 +146,22 @@ class TestRecurrentPPO:
         assert algo.frames == 60
         assert any(not torch.equal(a, b.detach()) for a, b in zip(before, algo.params))
         assert all(torch.isfinite(p).all() for p in algo.params)
+
+
+def test_burn_in_state_zeroed_at_episode_start():
+    torch.manual_seed(0)
+    algo = _algo(_cfg())
+    algo.make_chunks(algo.compute_advantage(_collect(algo)))
+    chunks = algo.make_chunks(algo.compute_advantage(_collect(algo)))
+    K = algo.s.burn_in
+    batch = chunks[:4].clone()
+    batch["is_init"][:, K] = torch.tensor([True, False, True, False]).unsqueeze(-1)
+    batch["is_init"][:, :K] = False
+    from torchrl.modules import set_recurrent_mode
+
+    with set_recurrent_mode(True):
+        out = algo.reset_at_episode_start(algo.burn_in(batch.clone()))
+    for k in recurrent_state_keys(algo.actor):
+        first = out[k][:, 0].reshape(4, -1)
+        assert torch.all(first[0] == 0) and torch.all(first[2] == 0)
+        assert first[1].abs().sum() > 0 and first[3].abs().sum() > 0
