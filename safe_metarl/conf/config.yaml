@@ -12,7 +12,7 @@ total_frames: 300_000      # environment steps over all envs
 num_envs: 32               # batched environments
 seed: 0
 device: cpu
-threads: null              # torch intra-op threads (null: torch's default)
+threads: 1                 # torch intra-op threads (1 is as fast for these sizes and never stalls; null: torch default)
 progress: true             # progress bar (off automatically when stdout is not a TTY)
 run_dir: ${hydra:runtime.output_dir}
 checkpoint_every_frames: 100_000
