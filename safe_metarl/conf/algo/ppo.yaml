@@ -15,4 +15,4 @@ epochs: 10
 max_grad_norm: 0.5
 target_kl: 0.03            # stop the epoch loop when the approximate KL exceeds this
 reward_scale: 0.1          # rewards are multiplied by this inside the loss
-init_scale: 0.3            # initial policy std (pre-tanh)
+init_scale: 0.1            # initial policy std (pre-tanh): wider exploration makes most QPs infeasible
