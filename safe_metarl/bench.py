@@ -109,7 +109,7 @@ def bench_inference(task: str, backbones, reps: int) -> dict:
         with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
             skeys = recurrent_state_keys(actor)
 
-            def policy_step(td):
+            def policy_step(td, actor=actor, skeys=skeys):
                 td = actor(td)
                 for k in skeys:  # carry the recurrent state, as a rollout does
                     td.set(k, td.get(("next", k)))

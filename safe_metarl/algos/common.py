@@ -132,7 +132,7 @@ def make_models(cfg):
         hidden_size=int(b.hidden_size),
         mlp_cells=tuple(b.mlp_cells),
         backbone_kwargs={**_as_dict(b.get("kwargs")), "num_layers": int(b.get("num_layers", 1))},
-        init_scale=float(cfg.algo.get("init_scale", 0.3)),
+        init_scale=float(cfg.algo.get("init_scale", 0.1)),
         init_action=init,
     )
 
