@@ -7,6 +7,7 @@ defaults:
   - filter: default
   - logger: csv
   - _self_
+  - experiment: null       # experiment=smoke | ... : committed sweeps (see conf/experiment/)
 
 total_frames: 300_000      # environment steps over all envs
 num_envs: 32               # batched environments
