@@ -55,8 +55,12 @@ def fixed_policy(cfg) -> FixedGainPolicy:
 
 
 @torch.no_grad()
-def run_bank(cfg, policy: TensorDictModuleBase, progress: bool = True):
-    """Run ``policy`` on the task's bank; returns ``(summary, per_episode, rollout)``."""
+def run_bank(cfg, policy: TensorDictModuleBase, progress: bool = True, deterministic: bool = True):
+    """Run ``policy`` on the task's bank; returns ``(summary, per_episode, rollout)``.
+
+    ``deterministic=False`` samples from the policy (as during training) instead of using
+    its deterministic action.
+    """
     n, seed = int(cfg.eval.episodes), int(cfg.eval.bank_seed)
     bank = make_base_env(cfg.task, 1, seed).make_bank(n, seed)
     modules = () if isinstance(policy, FixedGainPolicy | TensorDictModule) else (policy,)
@@ -64,7 +68,8 @@ def run_bank(cfg, policy: TensorDictModuleBase, progress: bool = True):
     base = base_env_of(env)
     horizon = base.settings.horizon
     steps = []
-    with set_exploration_type(ExplorationType.DETERMINISTIC):
+    mode = ExplorationType.DETERMINISTIC if deterministic else ExplorationType.RANDOM
+    with set_exploration_type(mode):
         td = env.reset()
         done = torch.zeros(n, dtype=torch.bool)
         for _ in progress_bar(range(horizon), desc=f"eval {cfg.task.name}", enabled=progress):

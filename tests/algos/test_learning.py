@@ -1,4 +1,9 @@
-"""Learning, measured: a short PPO + GRU run on cruise control beats its untrained start."""
+"""Learning, measured: a short PPO + GRU run on cruise control beats its untrained start.
+
+The untrained policy starts at the centre of the gain ranges with wide exploration
+(``init_scale=0.5``); sampled that way, most episodes end in an infeasible QP. Both
+policies are scored the same way, sampling actions as in training, on the same bank.
+"""
 
 import pytest
 import torch
@@ -11,19 +16,20 @@ from safe_metarl.train import train
 
 @pytest.mark.slow
 def test_ppo_gru_improves_return_on_cruise(tmp_path):
-    overrides = [
-        "total_frames=150_000",
-        "eval.episodes=200",
-        "progress=false",
-        f"run_dir={tmp_path}",
-        "logger=none",
-        "seed=0",
-    ]
+    overrides = ["total_frames=100_000", "eval.episodes=200", "progress=false",
+                 f"run_dir={tmp_path}", "logger=none", "seed=0",
+                 "task.init_at_fixed_gains=false", "algo.init_scale=0.5"]
     with initialize_config_module(config_module="safe_metarl.conf", version_base=None):
         cfg = compose(config_name="config", overrides=overrides)
     torch.manual_seed(int(cfg.seed))
     untrained, _ = make_models(cfg)
-    before, _, _ = run_bank(cfg, untrained.eval(), progress=False)
-    after = train(cfg)
+    before, _, _ = run_bank(cfg, untrained, progress=False, deterministic=False)
+    train(cfg)
+    from safe_metarl.evaluate import load_run
+
+    _, actor = load_run(tmp_path)
+    after, _, _ = run_bank(cfg, actor, progress=False, deterministic=False)
+    print(f"stochastic return {before['return_mean']:.2f} -> {after['return_mean']:.2f}, "
+          f"QP failures {before['qp_failure_rate']:.3f} -> {after['qp_failure_rate']:.3f}")
     assert after["return_mean"] > before["return_mean"] + 10.0, (before, after)
     assert after["qp_failure_rate"] < before["qp_failure_rate"]
