@@ -20,6 +20,9 @@ plugins:
         python:
           options:
             docstring_style: google
+            docstring_options:
+              warn_unknown_params: false
+              warn_missing_types: false
             show_source: false
             members_order: source
 nav:

@@ -162,8 +162,8 @@ def make_actor_critic(
 
     Example:
         >>> actor, critic = make_actor_critic(2, 4, "gru", hidden_size=16, mlp_cells=(16,))
-        >>> [type(m).__name__ for m in actor.module[0]]
-        ['TensorDictModule', 'GRUModule', 'TensorDictModule', 'TensorDictModule']
+        >>> print(" > ".join(type(m).__name__ for m in actor.module[0]))
+        TensorDictModule > GRUModule > TensorDictModule > TensorDictModule
     """
     a_feat, c_feat = "actor_features", "critic_features"
     actor_trunk = _trunk(

@@ -280,7 +280,9 @@ def iccbf_hierarchy_da(
         >>> th = [torch.tensor([[4.0, 7.0]], dtype=torch.float64)]
         >>> t = iccbf_hierarchy_da(sys, ops.expand_state(xk, order=3), sys.nominal_params(1), th)
         >>> r = iccbf_hierarchy(sys, xk, sys.nominal_params(1), th)
-        >>> bool(torch.allclose(t.values[0][-1].const, r.b_N[:, 0]))
+        >>> first_barrier = t.values[0]
+        >>> last = first_barrier[-1]
+        >>> bool(torch.allclose(last.const, r.b_N[:, 0]))
         True
     """
     _check_gains(system, thetas)
