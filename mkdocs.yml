@@ -31,6 +31,9 @@ nav:
   - Concepts: concepts.md
   - Scenarios:
       - Cruise control: scenarios/cruise.md
+      - Docking: scenarios/docking.md
+      - Inspection: scenarios/inspection.md
+      - Adversarial variants: scenarios/adversarial.md
   - Algorithms:
       - Recurrent PPO: algorithms/ppo.md
   - Backbones: backbones.md

@@ -88,6 +88,12 @@ def run_bank(cfg, policy: TensorDictModuleBase, progress: bool = True, determini
     if completion is not None:
         per["completion"] = completion
     summary = summarize(per)
+    for name, values in base.episode_extras(rollout).items():
+        # scenario metrics (docking: time of flight, angle error) over episodes where defined
+        v = values.double()
+        ok = torch.isfinite(v)
+        summary[f"{name}_mean"] = float(v[ok].mean()) if ok.any() else None
+        summary[f"{name}_defined"] = int(ok.sum())
     summary.update(
         {
             "task": cfg.task.name,

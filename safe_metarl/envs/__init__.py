@@ -2,12 +2,19 @@
 
 from __future__ import annotations
 
-from safe_metarl.envs import cruise
+from safe_metarl.envs import cruise, docking, inspection
 from safe_metarl.envs.base import EnvSettings, EvalBank, NoiseModel, RewardWeights, SafeControlEnv
 
 #: task name -> (env class, settings factory)
 TASKS = {
     "cruise": (cruise.CruiseEnv, cruise.default_settings),
+    "docking": (docking.DockingEnv, docking.default_settings),
+    "docking_adversarial": (docking.DockingAdversarialEnv, docking.adversarial_settings),
+    "inspection": (inspection.InspectionEnv, inspection.default_settings),
+    "inspection_adversarial": (
+        inspection.InspectionAdversarialEnv,
+        inspection.adversarial_settings,
+    ),
 }
 
 

@@ -87,7 +87,11 @@ class SafeControlEnv(EnvBase):
     """Batched environment of a control-affine system with hidden parameters.
 
     Subclasses set :attr:`system` and the default :class:`EnvSettings`; they may override
-    :meth:`sample_initial_state`, :meth:`observe` and :meth:`extra_reward`.
+    :meth:`sample_initial_state`, :meth:`observe` (with :meth:`observation_size`),
+    :meth:`extra_reward`, :meth:`completion` and the scenario hooks :meth:`goal_reached`
+    (terminal success), :meth:`external_force` (disturbances), :meth:`observed_params`
+    (what the filter is told), :meth:`episode_extras` (extra metrics), :meth:`_on_reset`
+    and :meth:`_on_step` (scenario state such as coverage or an adversary).
 
     Args:
         num_envs: batch size.
@@ -300,6 +304,25 @@ class SafeControlEnv(EnvBase):
         """Scenario-specific reward term (e.g. inspection coverage); ``(B,)`` or ``None``."""
         return None
 
+    def goal_reached(self, x: torch.Tensor) -> torch.Tensor | None:
+        """``(B,)`` bool: the task's goal is reached at ``x`` (e.g. docked); the episode then
+        terminates without penalty. ``None``: the task has no terminal goal."""
+        return None
+
+    def external_force(self, x: torch.Tensor) -> torch.Tensor | None:
+        """A disturbance ``(B, m)`` in control units (e.g. an adversary's push), added to the
+        executed thrust for the integration only (not counted as fuel); ``None``: none."""
+        return None
+
+    def observed_params(self) -> dict[str, torch.Tensor]:
+        """The parameters written to the tensordict, which the safety filter reads (default:
+        the episode's true parameters; an adversarial task may report stale values)."""
+        return self._params
+
+    def episode_extras(self, rollout: TensorDictBase) -> dict[str, torch.Tensor]:
+        """Scenario-specific per-episode metrics of a ``(B, T)`` rollout (``{name: (B,)}``)."""
+        return {}
+
     def _clf(self, x: torch.Tensor) -> torch.Tensor:
         if not self.system.has_clf:
             return torch.zeros(x.shape[0], dtype=x.dtype, device=x.device)
@@ -312,7 +335,8 @@ class SafeControlEnv(EnvBase):
             keys.STATE: x.clone(),
             keys.STATE_MEASURED: x_meas,
             keys.PARAMS: TensorDict(
-                {k: v.clone() for k, v in self._params.items()}, batch_size=self.batch_size
+                {k: v.clone() for k, v in self.observed_params().items()},
+                batch_size=self.batch_size,
             ),
             keys.BARRIER_TRUE: self.system.barriers(x, self._params),
             keys.CLF_TRUE: self._clf(x).unsqueeze(-1),
@@ -354,6 +378,9 @@ class SafeControlEnv(EnvBase):
     def _on_reset(self, mask: torch.Tensor | None) -> None:
         """Hook for scenario state (coverage, adversary) on (partial) resets."""
 
+    def _on_step(self, x_prev: torch.Tensor, x_next: torch.Tensor) -> None:
+        """Hook for scenario state (coverage, adversary) after each integration step."""
+
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         rw = self.settings.reward
         u_cmd = tensordict.get(keys.CONTROL).to(torch.float64)
@@ -366,14 +393,20 @@ class SafeControlEnv(EnvBase):
         u_cmd = torch.where(torch.isfinite(u_cmd), u_cmd, torch.zeros_like(u_cmd))
         thrust = self.actuate(u_cmd, self._params)
         x_prev = self._x
-        self._x, h_between = self.integrate(x_prev, thrust, self._params, track=True)
+        push = self.external_force(x_prev)
+        force = thrust if push is None else thrust + push
+        self._x, h_between = self.integrate(x_prev, force, self._params, track=True)
         self._steps = self._steps + 1
+        self._on_step(x_prev, self._x)
         h = self.system.barriers(self._x, self._params)
         V = self._clf(self._x)
         self._min_V = torch.minimum(self._min_V, V)
         nonfinite = ~torch.isfinite(self._x).all(-1)
         unsafe = (h < 0).any(-1) | nonfinite
         terminated = fail | unsafe
+        goal = self.goal_reached(self._x)
+        if goal is not None:
+            terminated = terminated | goal
         truncated = (self._steps >= self.settings.horizon) & ~terminated
         reward = (
             -rw.w_u * self.system.input_norm(u_cmd)

@@ -217,7 +217,10 @@ def iccbf_hierarchy(
 
         def lie(b, last):
             # create_graph below the top level: b_{i+1} is differentiated again
-            (grad,) = torch.autograd.grad(b.sum(), xg, create_graph=differentiable or not last)
+            # retain_graph: f, g and h are shared by every barrier of the system
+            (grad,) = torch.autograd.grad(
+                b.sum(), xg, create_graph=differentiable or not last, retain_graph=True
+            )
             return (grad * f).sum(-1), (grad.unsqueeze(-1) * g).sum(-2)
 
         values, b_N, Lf_N, Lg_N = [], [], [], []

@@ -1,0 +1,26 @@
+# Planar docking with a spinning chief (2-D CW, rotating line-of-sight cone), the paper's
+# Table 1/2 values in SI units; see safe_metarl.systems.docking and docs/scenarios/docking.md.
+name: docking
+iccbf_order: 1             # N = 1 (the cone has relative degree 2): gains theta_0, theta_1
+theta_range: [0.01, 10.0]  # log-uniform range of every class-K gain (1/s)
+cv_range: [0.01, 10.0]     # log-uniform range of the CLF gain c_V (1/s)
+nominal_control: false
+noise: true                # state and thrust noise of Table 2
+randomize_params: true     # hidden parameters of Table 1
+settings:                  # null keeps the scenario default (safe_metarl.envs.docking)
+  dt: null                 # control period, s (0.1)
+  horizon: null            # steps per episode (500 = 50 s)
+  substeps: null           # RK4 substeps per control step (4)
+  init_cone_fraction: null # initial p_y within this fraction of the cone half-width (0.7)
+  dock_radius: null        # success: ||r_cp|| <= dock_radius, m (3.0)
+  dock_speed: null         #   and speed relative to the port <= dock_speed, m/s (0.5)
+reward:                    # null keeps the default RewardWeights of the scenario
+  w_u: null                # fuel weight on ||u*|| in N (1e-4)
+  w_fail: null             # QP-failure penalty (10)
+  w_h: null                # weight of max(0, -h) (100; h is a cosine difference, <= 0.015)
+  w_V: null                # terminal CLF penalty weight (0.01 per (m/s)^2)
+  rho_V: null              # CLF convergence threshold, (m/s)^2 (0.03, as the reference)
+fixed_gains:               # the fixed-gain ICCBF baseline (policy=fixed), chosen by a grid
+  theta: [[0.3, 0.3]]      #   search on a tuning bank (bank_seed 777, 200 cases, separate
+  cv: 0.2                  #   from the evaluation bank): 100 % safe; no safe fixed gain docks
+init_at_fixed_gains: true  # the untrained policy's mean starts at the fixed gains

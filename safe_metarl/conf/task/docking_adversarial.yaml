@@ -1,0 +1,29 @@
+# Docking against a chief that steers its spin rate to reduce the chaser's safety (the
+# paper's adversary); the filter is told the rate one step late. Horizon 100 s.
+# See safe_metarl.envs.docking.DockingAdversarialEnv and docs/scenarios/adversarial.md.
+name: docking_adversarial
+iccbf_order: 1
+theta_range: [0.01, 10.0]
+cv_range: [0.01, 10.0]
+nominal_control: false
+noise: true
+randomize_params: true
+settings:                  # null keeps the scenario default (safe_metarl.envs.docking)
+  dt: null                 # control period, s (0.1)
+  horizon: null            # steps per episode (1000 = 100 s)
+  substeps: null           # RK4 substeps per control step (4)
+  init_cone_fraction: null # (0.7)
+  dock_radius: null        # m (3.0)
+  dock_speed: null         # m/s (0.5)
+  omega_step: null         # the adversary's probe and rate step, rad/s (0.02 deg/s)
+  omega_max: null          # its largest spin rate, rad/s (0.7 deg/s; the smallest is 0)
+reward:
+  w_u: null
+  w_fail: null
+  w_h: null
+  w_V: null
+  rho_V: null
+fixed_gains:               # grid search on a tuning bank (bank_seed 777, 200 cases): the
+  theta: [[0.3, 0.3]]      #   adversary punishes a fast approach, so c_V is smaller than
+  cv: 0.05                 #   the cooperative task's (97 % safe on the tuning bank)
+init_at_fixed_gains: true

@@ -1,0 +1,25 @@
+# Inspection of a spherical chief (3-D CW, keep-out, keep-in, Sun exclusion, 100 surface
+# points); the paper's Table 1/2 values. The action adds a nominal thrust u_nom = a u_max
+# that the QP minimally modifies (no CLF). See safe_metarl.systems.inspection and
+# docs/scenarios/inspection.md.
+name: inspection
+iccbf_order: 1             # N = 1 per barrier (all relative degree 2): two gains each
+theta_range: [1.0e-4, 1.0] # log-uniform range of every class-K gain (1/s; dt = 10 s)
+cv_range: [0.01, 10.0]     # unused (no CLF)
+nominal_control: true      # 3 more action entries: the nominal thrust fraction
+noise: true                # state and thrust noise of Table 2
+randomize_params: true     # hidden parameters of Table 1
+settings:                  # null keeps the scenario default (safe_metarl.envs.inspection)
+  dt: null                 # control period, s (10)
+  horizon: null            # steps per episode (1224, as the reference)
+  substeps: null           # RK4 substeps per control step (5)
+  n_points: null           # surface points (100)
+reward:                    # null keeps the default RewardWeights of the scenario
+  w_u: null                # fuel weight on ||u*|| in N (0.02)
+  w_fail: null             # QP-failure penalty (10)
+  w_h: null                # weight of max(0, -h), m or rad (1)
+  w_cov: null              # reward per newly inspected point (0.1)
+fixed_gains:               # the fixed-gain baseline (policy=fixed: zero nominal thrust),
+  theta: [[1.0e-3, 0.4], [1.0e-3, 0.4], [1.0e-3, 0.4]]  # grid search on a tuning bank
+  cv: null                 #   (bank_seed 777, 200 cases): 100 % safe, 99.8 % coverage
+init_at_fixed_gains: true

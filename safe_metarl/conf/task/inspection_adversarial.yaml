@@ -1,0 +1,24 @@
+# Inspection of a chief that pushes the deputy outward with a per-episode budget
+# dv_total ~ U(0.5, 5) m/s spread evenly over the horizon (the paper's adversary).
+# See safe_metarl.envs.inspection.InspectionAdversarialEnv and docs/scenarios/adversarial.md.
+name: inspection_adversarial
+iccbf_order: 1
+theta_range: [1.0e-4, 1.0]
+cv_range: [0.01, 10.0]     # unused (no CLF)
+nominal_control: true
+noise: true
+randomize_params: true     # Table 1 and the push budget
+settings:                  # null keeps the scenario default (safe_metarl.envs.inspection)
+  dt: null                 # control period, s (10)
+  horizon: null            # steps per episode (1224); the push is spread over it
+  substeps: null           # RK4 substeps per control step (5)
+  n_points: null           # surface points (100)
+reward:
+  w_u: null
+  w_fail: null
+  w_h: null
+  w_cov: null
+fixed_gains:               # grid search on a tuning bank (bank_seed 777, 200 cases)
+  theta: [[1.0e-3, 0.4], [1.0e-3, 0.4], [1.0e-3, 0.4]]
+  cv: null
+init_at_fixed_gains: true

@@ -1,0 +1,228 @@
+"""Docking with a spinning chief as a batched TorchRL environment (see
+:mod:`safe_metarl.systems.docking`), and its adversarial variant.
+
+Defaults (the paper's Tables 1 and 2; SI units):
+
+* ``dt = 0.1 s``, horizon 50 s (500 steps), RK4 with 4 substeps per step (float64);
+* initial state ``[100 m, p_y, 0, 0, 0]`` with ``p_y ~ U[-w, w]``,
+  ``w = 0.7 (100 m - rho) tan(gamma)`` of the episode's port offset and cone: the chaser
+  starts at rest inside the cone, at most 70 % of the cone's half-width off its axis (see
+  ``docs/scenarios/docking.md`` for why not closer to the edge);
+* state noise ``sigma_r = 0.1 m``, ``sigma_v = 2 mm/s`` per axis (``phi`` is measured
+  exactly: Table 2 lists no attitude error), thrust magnitude error 5 %, in-plane direction
+  error 0.1 deg;
+* success ("docked", the port's capture range): ``||r_cp|| <= dock_radius`` (3 m) with a
+  speed relative to the port of at most ``dock_speed`` (0.5 m/s), inside the cone; the
+  episode then terminates (the goal), so safety is judged "until the goal was reached" as
+  in the paper's protocol. 3 m is what the CLF can reach in 50 s: the QP never closes
+  faster than its guidance law ``v = -r_cp / 10 s``, and the CLF-only QP (no cone, no
+  noise, a slack weight suited to newtons) reaches 3 m after 39 s in the median case but
+  is still 0.8 m away at 50 s (see ``docs/scenarios/docking.md``);
+* fuel as total ``Δv`` (m/s); extra metrics (:meth:`DockingEnv.episode_extras`): time of
+  flight to the dock (s) and the approach-angle error at the dock (deg).
+
+The adversarial variant (:class:`DockingAdversarialEnv`) lets the chief steer its spin rate
+against the chaser (the paper's adversary) and tells the safety filter the rate one step
+late; horizon 100 s.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+from tensordict import TensorDictBase
+
+from safe_metarl import keys
+from safe_metarl.envs.base import EnvSettings, NoiseModel, RewardWeights, SafeControlEnv
+from safe_metarl.metrics import first_episode_mask
+from safe_metarl.systems.docking import Docking
+
+
+@dataclass
+class DockingSettings(EnvSettings):
+    """:class:`EnvSettings` plus the docking geometry of the initial states and of success.
+
+    Attributes:
+        init_range: initial ``p_x`` (m).
+        init_cone_fraction: ``p_y`` is uniform within this fraction of the cone's
+            half-width at ``p_x = init_range``.
+        dock_radius: success tolerance on ``||r_cp||`` (m).
+        dock_speed: success tolerance on the speed relative to the port (m/s).
+        omega_min, omega_max: admissible spin rates of the adversary (rad/s).
+        omega_step: the adversary's probe ``Δω`` and rate step ``Δω_max`` (rad/s).
+    """
+
+    init_range: float = 100.0
+    init_cone_fraction: float = 0.7
+    dock_radius: float = 3.0
+    dock_speed: float = 0.5
+    omega_min: float = 0.0
+    omega_max: float = math.radians(0.7)
+    omega_step: float = math.radians(0.02)
+
+
+def default_settings(**overrides) -> DockingSettings:
+    """Docking settings; keyword overrides replace fields of :class:`DockingSettings`."""
+    s = DockingSettings(
+        dt=0.1,
+        horizon=500,
+        substeps=4,
+        obs_low=(-120.0, -120.0, -10.0, -10.0, 0.0),
+        obs_high=(120.0, 120.0, 10.0, 10.0, 1.3),
+        # the box only documents the ranges: sample_initial_state draws p_y in the cone
+        init_low=(100.0, -13.4, 0.0, 0.0, 0.0),
+        init_high=(100.0, 13.4, 0.0, 0.0, 0.0),
+        noise=NoiseModel(
+            sigma_state=(0.1, 0.1, 0.002, 0.002, 0.0),
+            sigma_u=0.05,
+            sigma_gamma=math.radians(0.1),
+        ),
+        reward=RewardWeights(w_u=1e-4, w_fail=10.0, w_h=100.0, w_V=0.01, rho_V=0.03),
+    )
+    for k, v in overrides.items():
+        setattr(s, k, v)
+    return s
+
+
+def adversarial_settings(**overrides) -> DockingSettings:
+    """Adversarial docking: the cooperative defaults with a 100 s (1000-step) horizon."""
+    return default_settings(**{"horizon": 1000, **overrides})
+
+
+class DockingEnv(SafeControlEnv):
+    """Batched planar docking environment.
+
+    Example:
+        >>> from safe_metarl.envs.docking import DockingEnv
+        >>> env = DockingEnv(num_envs=4, seed=0)
+        >>> td = env.rollout(3)  # random thrusts, no safety filter
+        >>> td["next", "state"].shape
+        torch.Size([4, 3, 5])
+    """
+
+    system = Docking()
+    fuel_as_delta_v = True
+    fuel_unit = "m/s"
+    settings: DockingSettings
+
+    def __init__(self, num_envs: int = 1, settings: DockingSettings | None = None, **kwargs):
+        super().__init__(num_envs, settings or default_settings(), **kwargs)
+
+    # ------------------------------------------------------------------------ sampling
+    def sample_initial_state(self, n: int, params: dict[str, torch.Tensor]) -> torch.Tensor:
+        """``[init_range, p_y, 0, 0, 0]`` with ``p_y`` uniform inside the episode's cone."""
+        s = self.settings
+        half = s.init_cone_fraction * (s.init_range - params["rho"]) * torch.tan(params["gamma"])
+        py = self._uniform((n,), -1.0, 1.0) * half
+        x = torch.zeros(n, self.system.state_dim, dtype=torch.float64, device=self.device)
+        x[:, 0] = s.init_range
+        x[:, 1] = py
+        return x
+
+    # --------------------------------------------------------------------------- success
+    def docked(self, x: torch.Tensor, params: dict[str, torch.Tensor]) -> torch.Tensor:
+        """``(B,)`` bool: within ``dock_radius`` of the port, slower than ``dock_speed``
+        relative to it, and inside the cone."""
+        dist, speed, _ = self.system.docking_errors(x, params)
+        inside = (self.system.barriers(x, params) >= 0).all(-1)
+        return (dist <= self.settings.dock_radius) & (speed <= self.settings.dock_speed) & inside
+
+    def goal_reached(self, x: torch.Tensor) -> torch.Tensor:
+        # the reported parameters, as the rollout records them (see completion)
+        return self.docked(x, self.observed_params())
+
+    def _docking_steps(self, rollout: TensorDictBase):
+        """Per step of a ``(B, T)`` rollout: valid mask, docked flag, errors (flattened)."""
+        nxt = rollout.get("next")
+        B, T = rollout.batch_size[:2]
+        x = nxt.get(keys.STATE).reshape(B * T, -1)
+        p = {k: v.reshape(B * T) for k, v in nxt.get(keys.PARAMS).items()}
+        dist, _, ang = self.system.docking_errors(x, p)
+        docked = self.docked(x, p).reshape(B, T)
+        status = nxt.get(keys.QP_STATUS, None)
+        if status is not None:
+            docked = docked & (status.reshape(B, T) == 0)
+        valid = first_episode_mask(nxt.get(keys.DONE))
+        return valid, docked & valid, dist.reshape(B, T), ang.reshape(B, T)
+
+    def completion(self, rollout: TensorDictBase) -> torch.Tensor:
+        """Docking success per episode (float ``(B,)``, 1 = docked before any violation)."""
+        _, docked, _, _ = self._docking_steps(rollout)
+        return docked.any(-1).to(torch.float64)
+
+    def episode_extras(self, rollout: TensorDictBase) -> dict[str, torch.Tensor]:
+        """``tof`` (s) and ``dock_angle_error`` (deg) of docked episodes (NaN otherwise), and
+        ``final_distance`` (m) to the port at the episode's last step."""
+        valid, docked, dist, ang = self._docking_steps(rollout)
+        T = valid.shape[1]
+        steps = torch.arange(1, T + 1, device=valid.device).expand_as(valid)
+        k = torch.where(docked, steps, torch.full_like(steps, T + 1)).min(-1).values  # first dock
+        hit = k <= T
+        idx = (k.clamp(max=T) - 1).unsqueeze(-1)
+        nan = torch.full(k.shape, float("nan"), dtype=torch.float64, device=valid.device)
+        last = (valid.sum(-1) - 1).clamp(min=0).unsqueeze(-1)
+        return {
+            "tof": torch.where(hit, k.to(torch.float64) * self.settings.dt, nan),
+            "dock_angle_error": torch.where(hit, torch.rad2deg(ang.gather(1, idx)[:, 0]), nan),
+            "final_distance": dist.gather(1, last)[:, 0],
+        }
+
+
+class DockingAdversarialEnv(DockingEnv):
+    """Docking against a chief that steers its spin rate to reduce the chaser's safety.
+
+    After each step the chief probes the cone barrier one step ahead with its rate perturbed
+    by ``±Δω``,
+
+    .. math::
+
+        h^\\pm = h\\big(p_{k+1}, v_{k+1}, \\phi_{k+1} + (\\omega_k \\pm \\Delta\\omega) T\\big),
+
+    steps its rate towards the lower value, ``ω_{k+1} = ω_k - Δω_max`` if ``h^- < h^+`` else
+    ``ω_k + Δω_max``, and clips it to ``[ω_min, ω_max] = [0, 0.7] deg/s``
+    (``Δω = Δω_max = 0.02 deg/s``). The safety filter reads the parameters from the
+    tensordict, where this env reports the rate one step late: at step ``k`` it sees
+    ``ω_{k-1}`` (at the first step the initial rate). The initial rate is the episode's
+    hidden parameter (0.6 deg/s ±10 %). Horizon 100 s.
+
+    Example:
+        >>> from safe_metarl.envs.docking import DockingAdversarialEnv
+        >>> env = DockingAdversarialEnv(num_envs=2, seed=0)
+        >>> td = env.rollout(2)
+        >>> td["next", "params", "omega"].shape
+        torch.Size([2, 2])
+    """
+
+    def __init__(self, num_envs: int = 1, settings: DockingSettings | None = None, **kwargs):
+        super().__init__(num_envs, settings or adversarial_settings(), **kwargs)
+        self._omega_seen = self._params["omega"].clone()
+
+    def observed_params(self) -> dict[str, torch.Tensor]:
+        return {**self._params, "omega": self._omega_seen}
+
+    def _on_reset(self, mask: torch.Tensor | None) -> None:
+        s = self.settings
+        w = self._params["omega"].clamp(s.omega_min, s.omega_max)
+        self._params["omega"] = w
+        self._omega_seen = w.clone() if mask is None else torch.where(mask, w, self._omega_seen)
+
+    def adversary_rate(self, x_next: torch.Tensor, omega: torch.Tensor) -> torch.Tensor:
+        """The chief's next spin rate ``(B,)`` from the state after the step ``(B, 5)``."""
+        s = self.settings
+        phi = x_next[:, 4]
+        h = []
+        for sign in (1.0, -1.0):
+            probe = x_next.clone()
+            probe[:, 4] = phi + (omega + sign * s.omega_step) * s.dt
+            h.append(self.system.barriers(probe, self._params)[:, 0])
+        h_plus, h_minus = h
+        step = torch.full_like(omega, s.omega_step)
+        step = torch.where(h_minus < h_plus, -step, step)
+        return (omega + step).clamp(s.omega_min, s.omega_max)
+
+    def _on_step(self, x_prev: torch.Tensor, x_next: torch.Tensor) -> None:
+        omega = self._params["omega"]
+        self._omega_seen = omega
+        self._params = {**self._params, "omega": self.adversary_rate(x_next, omega)}
