@@ -19,7 +19,7 @@ from pathlib import Path
 import hydra
 import torch
 from omegaconf import DictConfig, OmegaConf
-from tensordict.nn import TensorDictModule, TensorDictModuleBase
+from tensordict.nn import TensorDictModuleBase
 from torchrl.envs.utils import ExplorationType, set_exploration_type, step_mdp
 
 from safe_metarl import keys
@@ -63,7 +63,7 @@ def run_bank(cfg, policy: TensorDictModuleBase, progress: bool = True, determini
     """
     n, seed = int(cfg.eval.episodes), int(cfg.eval.bank_seed)
     bank = make_base_env(cfg.task, 1, seed).make_bank(n, seed)
-    modules = () if isinstance(policy, FixedGainPolicy | TensorDictModule) else (policy,)
+    modules = () if isinstance(policy, FixedGainPolicy) else (policy,)  # primers for its state
     env = make_env(cfg, n, seed + 1, bank=bank, modules=modules)
     base = base_env_of(env)
     horizon = base.settings.horizon
