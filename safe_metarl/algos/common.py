@@ -123,18 +123,25 @@ def make_models(cfg):
     baseline, so learning starts from a known-feasible filter instead of from random gains
     that mostly make the QP infeasible at the first step.
     """
-    b = cfg.backbone
     init = fixed_gain_action(cfg) if cfg.task.get("init_at_fixed_gains", True) else None
     return make_actor_critic(
-        obs_dim(cfg),
-        action_dim(cfg),
-        backbone=b.name,
-        hidden_size=int(b.hidden_size),
-        mlp_cells=tuple(b.mlp_cells),
-        backbone_kwargs={**_as_dict(b.get("kwargs")), "num_layers": int(b.get("num_layers", 1))},
+        **model_args(cfg),
         init_scale=float(cfg.algo.get("init_scale", 0.1)),
         init_action=init,
     )
+
+
+def model_args(cfg) -> dict:
+    """Sizes and backbone options shared by every network factory of ``modules.backbones``."""
+    b = cfg.backbone
+    return {
+        "obs_dim": obs_dim(cfg),
+        "action_dim": action_dim(cfg),
+        "backbone": b.name,
+        "hidden_size": int(b.hidden_size),
+        "mlp_cells": tuple(b.mlp_cells),
+        "backbone_kwargs": {**_as_dict(b.get("kwargs")), "num_layers": int(b.get("num_layers", 1))},
+    }
 
 
 def base_env_of(env) -> SafeControlEnv:

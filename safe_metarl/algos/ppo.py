@@ -27,7 +27,6 @@ Implementation details (each one is a choice a reader should know about):
 from __future__ import annotations
 
 import math
-import time
 from dataclasses import dataclass
 
 import torch
@@ -41,6 +40,7 @@ from torchrl.objectives import ClipPPOLoss
 from torchrl.objectives.value.functional import vec_generalized_advantage_estimate
 
 from safe_metarl import keys
+from safe_metarl.algos.loop import run_collector
 
 
 @dataclass
@@ -279,28 +279,16 @@ class RecurrentPPO:
     def train(self, on_batch=None) -> None:
         """Run until ``total_frames``; ``on_batch(self, data, metrics)`` after every update."""
         collector = self.make_collector()
-        t_collect = time.perf_counter()
-        try:
-            for data in collector:
-                t_update = time.perf_counter()
-                lr = self.set_lr()
-                metrics = self.update(data)
-                now = time.perf_counter()
-                self.frames += data.numel()
-                metrics.update(
-                    {
-                        "train/lr": lr,
-                        "time/collect_s": t_update - t_collect,
-                        "time/update_s": now - t_update,
-                        "time/fps": data.numel() / max(now - t_collect, 1e-9),
-                    }
-                )
-                collector.update_policy_weights_()
-                if on_batch is not None:
-                    on_batch(self, data, metrics)
-                t_collect = time.perf_counter()
-        finally:
-            collector.shutdown()
+
+        def step(data):
+            lr = self.set_lr()
+            metrics = self.update(data)
+            self.frames += data.numel()
+            metrics["train/lr"] = lr
+            collector.update_policy_weights_()
+            return metrics
+
+        run_collector(self, collector, step, on_batch)
 
     def state_dict(self) -> dict:
         return {

@@ -84,7 +84,6 @@ burn-in does); the replay buffer is not part of :meth:`RecurrentSAC.state_dict`.
 from __future__ import annotations
 
 import math
-import time
 from dataclasses import dataclass
 
 import torch
@@ -98,6 +97,7 @@ from torchrl.modules.tensordict_module.rnn import recurrent_mode
 from torchrl.objectives import SACLoss, SoftUpdate, ValueEstimators
 
 from safe_metarl import keys
+from safe_metarl.algos.loop import run_collector
 from safe_metarl.algos.ppo import recurrent_state_keys
 
 PREV_ACTION = "prev_action"  # the action taken at t - 1 (zero at an episode start)
@@ -375,25 +375,11 @@ class RecurrentSAC:
         """Build env (filter, init tracker, actor primers, episode returns), models and SAC."""
         from torchrl.envs import RewardSum
 
-        from safe_metarl.algos.common import action_dim, make_env, make_models, obs_dim
+        from safe_metarl.algos.common import make_env, make_models, model_args
         from safe_metarl.modules.backbones import make_qcritic
 
         actor, _ = make_models(cfg)  # the actor `evaluate.load_run` rebuilds
-        b = cfg.backbone
-        kwargs = dict(b.get("kwargs") or {})
-        kwargs["num_layers"] = int(b.get("num_layers", 1))
-        qvalues = [
-            make_qcritic(
-                obs_dim(cfg),
-                action_dim(cfg),
-                backbone=b.name,
-                hidden_size=int(b.hidden_size),
-                mlp_cells=tuple(b.mlp_cells),
-                backbone_kwargs=kwargs,
-                prev_action_key=PREV_ACTION,
-            )
-            for _ in range(2)
-        ]
+        qvalues = [make_qcritic(**model_args(cfg), prev_action_key=PREV_ACTION) for _ in range(2)]
         env = make_env(cfg, int(cfg.num_envs), int(cfg.seed), modules=(actor,))
         env.append_transform(RewardSum())
         return cls(env, actor, qvalues, SACSettings.from_cfg(cfg.algo), int(cfg.total_frames))
@@ -448,34 +434,22 @@ class RecurrentSAC:
         """Run until ``total_frames``; ``on_batch(self, data, metrics)`` after every batch."""
         collector = self.make_collector()
         self.chunks.reset()
-        t_collect = time.perf_counter()
-        try:
-            for data in collector:
-                t_update = time.perf_counter()
-                self.frames += data.numel()
-                chunks = self.chunks(data)
-                if chunks is not None:
-                    self.buffer.extend(chunks)
-                metrics: dict[str, float] = {}
-                if self.ready():
-                    steps = [self.update() for _ in range(self.s.gradient_steps)]
-                    metrics = {k: sum(m[k] for m in steps) / len(steps) for k in steps[0]}
-                    collector.update_policy_weights_()
-                now = time.perf_counter()
-                metrics.update(
-                    {
-                        "train/buffer_chunks": float(len(self.buffer)),
-                        "train/random_actions": float(self.frames <= self.init_random_frames),
-                        "time/collect_s": t_update - t_collect,
-                        "time/update_s": now - t_update,
-                        "time/fps": data.numel() / max(now - t_collect, 1e-9),
-                    }
-                )
-                if on_batch is not None:
-                    on_batch(self, data, metrics)
-                t_collect = time.perf_counter()
-        finally:
-            collector.shutdown()
+
+        def step(data):
+            self.frames += data.numel()
+            chunks = self.chunks(data)
+            if chunks is not None:
+                self.buffer.extend(chunks)
+            metrics: dict[str, float] = {}
+            if self.ready():
+                steps = [self.update() for _ in range(self.s.gradient_steps)]
+                metrics = {k: sum(m[k] for m in steps) / len(steps) for k in steps[0]}
+                collector.update_policy_weights_()
+            metrics["train/buffer_chunks"] = float(len(self.buffer))
+            metrics["train/random_actions"] = float(self.frames <= self.init_random_frames)
+            return metrics
+
+        run_collector(self, collector, step, on_batch)
 
     def state_dict(self) -> dict:
         return {
