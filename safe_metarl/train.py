@@ -11,6 +11,7 @@ Sweeps: ``python -m safe_metarl.train -m algo=ppo backbone=lstm,gru task=cruise 
 from __future__ import annotations
 
 import signal
+import threading
 import time
 from pathlib import Path
 
@@ -28,6 +29,7 @@ from safe_metarl.algos.common import (
     write_json,
 )
 from safe_metarl.progress import progress_bar
+from safe_metarl.validate import check_config
 
 
 def _rollout_stats(data, dt: float) -> dict[str, float]:
@@ -43,6 +45,12 @@ def _rollout_stats(data, dt: float) -> dict[str, float]:
         "safety/b_N_min": float(nxt.get("iccbf").min()),
         "safety/gain_mean": float(nxt.get("gains").mean()),
     }
+    margin = nxt.get("margin", None)  # the time-sampled margin nu_k (0 with margin=none)
+    if margin is not None:
+        m = margin[torch.isfinite(margin)]
+        if m.numel():
+            stats["safety/margin_mean"] = float(m.mean())
+            stats["safety/margin_max"] = float(m.max())
     if ep_return is not None and done.any():
         stats["train/return"] = float(ep_return.squeeze(-1)[done].mean())
         term = nxt.get("terminated").squeeze(-1)
@@ -54,7 +62,9 @@ def _rollout_stats(data, dt: float) -> dict[str, float]:
 def trim_csv_logs(run_dir: Path, frames: int) -> None:
     """Drop CSV rows logged after ``frames`` (a killed job re-runs them after resuming)."""
     for f in (run_dir / "logs" / "scalars").rglob("*.csv"):
-        rows = [r for r in f.read_text().splitlines() if r and int(float(r.split(",")[0])) <= frames]
+        rows = [
+            r for r in f.read_text().splitlines() if r and int(float(r.split(",")[0])) <= frames
+        ]
         f.write_text("".join(r + "\n" for r in rows))
 
 
@@ -62,10 +72,63 @@ class Preempted(Exception):
     """Raised inside the loop after SIGTERM once the checkpoint is written."""
 
 
+class PreemptionSignals:
+    """SIGTERM / SIGUSR2 become "checkpoint at the next batch, then stop or requeue".
+
+    A signal handler only sets a flag: the checkpoint is written between batches, so it is
+    never taken from a half-finished update. Then :meth:`handle`:
+
+    * plain runs (SIGTERM from Slurm, ``kill``, Ctrl-C's cousin): raise :class:`Preempted`,
+      which exits with code 143 after the checkpoint; re-running the job resumes;
+    * under submitit (Hydra's ``submitit_slurm`` / ``submitit_local`` launchers), which
+      installs its own handlers before the job starts: USR2 (time-out or preemption,
+      ``signal_delay_s`` before the kill) is passed on to submitit's handler, which
+      requeues the job and exits; the requeued job resumes from the checkpoint. submitit
+      ignores SIGTERM on purpose (USR2 follows), so a SIGTERM there only checkpoints.
+
+    Handlers are installed only in the main thread (Python's rule); elsewhere nothing is.
+    """
+
+    SIGNALS = tuple(s for s in (signal.SIGTERM, getattr(signal, "SIGUSR2", None)) if s)
+
+    def __init__(self):
+        self.previous: dict = {}
+        self.received: list[int] = []
+        if threading.current_thread() is not threading.main_thread():
+            return
+        for sig in self.SIGNALS:
+            self.previous[sig] = signal.getsignal(sig)
+            signal.signal(sig, self._on_signal)
+
+    def _on_signal(self, signum, frame) -> None:
+        self.received.append(signum)
+
+    @property
+    def pending(self) -> bool:
+        return bool(self.received)
+
+    def restore(self) -> None:
+        for sig, handler in self.previous.items():
+            signal.signal(sig, handler)
+        self.previous = {}
+
+    def handle(self) -> None:
+        """Called after the checkpoint: exit, or hand the signal to the launcher's handler."""
+        signum = self.received.pop(0)
+        prev = self.previous.get(signum)
+        if callable(prev):  # a launcher (submitit) asked for this signal: let it act
+            self.restore()
+            prev(signum, None)  # submitit: requeue + exit on USR2, log-and-ignore on SIGTERM
+            self.__init__()  # still running (the launcher ignored it): listen again
+            return
+        raise Preempted
+
+
 def train(cfg: DictConfig) -> dict:
     """Train one grid cell as configured; returns the evaluation summary (or ``{}``)."""
     from safe_metarl.evaluate import format_row, run_bank
 
+    check_config(cfg)
     algo_cls = get_algo(cfg.algo.name)
     set_threads(cfg)
     torch.manual_seed(int(cfg.seed))
@@ -104,13 +167,7 @@ def train(cfg: DictConfig) -> dict:
         torch.save(state, run_dir / "checkpoint.pt.tmp")
         (run_dir / "checkpoint.pt.tmp").replace(ckpt_path)  # atomic: never a torn checkpoint
 
-    stop = {"sigterm": False}
-    previous = signal.getsignal(signal.SIGTERM)
-
-    def on_sigterm(signum, frame):  # Slurm preemption: checkpoint at the next batch, exit
-        stop["sigterm"] = True
-
-    signal.signal(signal.SIGTERM, on_sigterm)
+    signals = PreemptionSignals()
 
     def on_batch(algo, data, metrics):
         metrics.update(_rollout_stats(data, dt))
@@ -122,11 +179,11 @@ def train(cfg: DictConfig) -> dict:
             post["return"] = f"{metrics['train/return']:.1f}"
             post["safe"] = f"{100 * metrics['train/safe_rate']:.0f}%"
         bar.set_postfix(post)
-        if stop["sigterm"] or (ckpt_every and algo.frames - last_ckpt[0] >= ckpt_every):
+        if signals.pending or (ckpt_every and algo.frames - last_ckpt[0] >= ckpt_every):
             save_checkpoint()
             last_ckpt[0] = algo.frames
-        if stop["sigterm"]:
-            raise Preempted
+        if signals.pending:
+            signals.handle()  # exits (SIGTERM), or hands over to submitit's requeue (USR2)
 
     last_ckpt[0] = algo.frames
     try:
@@ -135,10 +192,17 @@ def train(cfg: DictConfig) -> dict:
     except Preempted:
         bar.close()
         close_logger(logger)
-        print(f"SIGTERM: checkpoint saved at {algo.frames} frames in {run_dir}; re-run to resume")
+        print(
+            f"stop signal: checkpoint saved at {algo.frames} frames in {run_dir}; re-run to resume"
+        )
         raise SystemExit(143) from None
+    except SystemExit:  # submitit requeued the job after our checkpoint
+        bar.close()
+        close_logger(logger)
+        print(f"requeued: checkpoint saved at {algo.frames} frames in {run_dir}")
+        raise
     finally:
-        signal.signal(signal.SIGTERM, previous)
+        signals.restore()
     bar.close()
     save_checkpoint()
     summary = {}

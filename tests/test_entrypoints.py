@@ -118,3 +118,24 @@ def test_wandb_offline_run_with_config(tmp_path, monkeypatch):
     # the offline run's records carry the composed config
     blob = next(runs[0].glob("run-*.wandb")).read_bytes()
     assert b"clip_epsilon" in blob and b"cruise" in blob
+
+
+def test_wandb_one_offline_run_per_job_grouped_by_sweep(tmp_path):
+    sweep = tmp_path / "mysweep"
+    r = subprocess.run(
+        [sys.executable, "-m", "safe_metarl.train", "-m", *TINY, "logger=wandb",
+         "eval.at_end=false", "backbone=mlp", "seed=0,1", f"hydra.sweep.dir={sweep}"],
+        capture_output=True, text=True, timeout=600, env={**__import__("os").environ,
+                                                          "WANDB_MODE": "offline"},
+    )
+    assert r.returncode == 0, r.stderr[-2000:]
+    for seed in (0, 1):
+        runs = list((sweep / f"ppo/mlp/cruise/seed{seed}/wandb").glob("offline-run-*"))
+        assert len(runs) == 1, seed
+        blob = next(runs[0].glob("run-*.wandb")).read_bytes()
+        from wandb.proto import wandb_internal_pb2 as pb
+
+        field = pb.RunRecord.DESCRIPTOR.fields_by_name["run_group"].number
+        # the run record's group field (tag, length, bytes): the sweep directory's name
+        assert bytes([field << 3 | 2, len("mysweep")]) + b"mysweep" in blob
+        assert f"ppo_mlp_cruise_seed{seed}".encode() in blob

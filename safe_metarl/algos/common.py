@@ -171,15 +171,30 @@ def make_logger(cfg, run_dir: Path):
 
         os.environ.setdefault("WANDB_SILENT", "true")
         mode = str(lc.get("mode", "offline"))
+        if mode not in ("offline", "online"):
+            raise ValueError(f"logger.mode={mode!r}; valid choices: offline, online")
         return WandbLogger(
             exp_name=name,
             offline=mode != "online",
             save_dir=str(run_dir),
             project=lc.project,
-            group=lc.get("group"),
+            group=lc.get("group") or sweep_name(),
             config=OmegaConf.to_container(cfg, resolve=True),
         )
     raise ValueError(f"unknown logger {backend!r}; valid choices: csv, tensorboard, wandb, none")
+
+
+def sweep_name() -> str | None:
+    """The multirun's sweep directory name (the wandb group of its jobs), else ``None``."""
+    from hydra.core.hydra_config import HydraConfig
+    from hydra.types import RunMode
+
+    if not HydraConfig.initialized():
+        return None
+    hc = HydraConfig.get()
+    if hc.mode != RunMode.MULTIRUN:
+        return None
+    return Path(str(hc.sweep.dir)).name
 
 
 def close_logger(logger) -> None:

@@ -135,6 +135,8 @@ class SACSettings:
     gradient_steps: int = 4
     max_grad_norm: float = 1.0
     reward_scale: float = 1.0
+    checkpoint_buffer: bool = True
+    checkpoint_buffer_max_mb: float = 1024.0
 
     @classmethod
     def from_cfg(cls, cfg) -> SACSettings:
@@ -451,7 +453,38 @@ class RecurrentSAC:
 
         run_collector(self, collector, step, on_batch)
 
+    def buffer_nbytes(self) -> int:
+        """Bytes held by the stored chunks (what a checkpoint of the buffer would write)."""
+        if len(self.buffer) == 0:
+            return 0
+        data = self.buffer.storage[: len(self.buffer)]
+        return int(sum(t.numel() * t.element_size() for t in data.values(True, True)))
+
     def state_dict(self) -> dict:
+        """Models, optimisers, counters and (``checkpoint_buffer``, size permitting) the buffer.
+
+        The replay buffer goes into the checkpoint when ``algo.checkpoint_buffer`` is set and
+        it holds at most ``algo.checkpoint_buffer_max_mb``; otherwise the checkpoint says why
+        it left it out (``buffer_skipped``) and a resumed run refills it from fresh
+        experience (its random warm-up is not repeated).
+        """
+        sd = self._model_state()
+        mb = self.buffer_nbytes() / 2**20
+        if not self.s.checkpoint_buffer:
+            sd["buffer_skipped"] = "algo.checkpoint_buffer=false"
+        elif mb > self.s.checkpoint_buffer_max_mb:
+            sd["buffer_skipped"] = (
+                f"buffer holds {mb:.0f} MB > algo.checkpoint_buffer_max_mb="
+                f"{self.s.checkpoint_buffer_max_mb:g}"
+            )
+            if not getattr(self, "_warned_buffer", False):
+                print(f"SAC checkpoint without the replay buffer: {sd['buffer_skipped']}")
+                self._warned_buffer = True
+        else:
+            sd["buffer"] = self.buffer.state_dict()
+        return sd
+
+    def _model_state(self) -> dict:
         return {
             "actor": self.actor.state_dict(),
             "loss": self.loss.state_dict(),
@@ -470,3 +503,5 @@ class RecurrentSAC:
         self.optim_alpha.load_state_dict(sd["optim_alpha"])
         self.frames = sd["frames"]
         self.updates = sd["updates"]
+        if "buffer" in sd:
+            self.buffer.load_state_dict(sd["buffer"])

@@ -6,6 +6,11 @@ defaults:
   - task: cruise
   - filter: default
   - logger: csv
+  # per-task presets (the paper's Experimental Setup), loaded when a file exists for the cell;
+  # the command line still wins: `task=docking backbone.hidden_size=64`
+  - optional preset/task: ${task}
+  - optional preset/algo_task: ${algo}_${task}
+  - optional preset/backbone_task: ${backbone}_${task}
   - _self_
   - experiment: null       # experiment=smoke | ... : committed sweeps (see conf/experiment/)
 

@@ -294,3 +294,33 @@ def test_train_entry_point_with_sac(tmp_path):
     # the checkpointed actor loads into the evaluator's actor and reproduces the numbers
     again = evaluate(ecfg)
     assert again["fuel_mean"] == pytest.approx(summary["fuel_mean"], rel=1e-9)
+
+
+def test_checkpoint_keeps_the_replay_buffer():
+    algo = RecurrentSAC.from_config(_cfg(total_frames=48))
+    algo.train()
+    n = len(algo.buffer)
+    assert n > 0 and algo.buffer_nbytes() > 0
+    sd = algo.state_dict()
+    assert "buffer" in sd and "buffer_skipped" not in sd
+    fresh = RecurrentSAC.from_config(_cfg(total_frames=48))
+    fresh.load_state_dict(sd)
+    assert len(fresh.buffer) == n
+    a, b = algo.buffer.storage[:n], fresh.buffer.storage[:n]
+    for k in (("next", "reward"), "observation", "is_init"):
+        assert torch.equal(a.get(k), b.get(k))
+    assert fresh.frames == algo.frames and fresh.updates == algo.updates
+
+
+@pytest.mark.parametrize("opts,reason", [
+    ({"checkpoint_buffer": False}, "checkpoint_buffer=false"),
+    ({"checkpoint_buffer_max_mb": 1e-6}, "checkpoint_buffer_max_mb"),
+])
+def test_checkpoint_leaves_the_buffer_out_when_asked_or_too_big(opts, reason):
+    algo = RecurrentSAC.from_config(_cfg(total_frames=48, **opts))
+    algo.train()
+    sd = algo.state_dict()
+    assert "buffer" not in sd and reason in sd["buffer_skipped"]
+    fresh = RecurrentSAC.from_config(_cfg(total_frames=48, **opts))
+    fresh.load_state_dict(sd)
+    assert len(fresh.buffer) == 0 and fresh.frames == algo.frames

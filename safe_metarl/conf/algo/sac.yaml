@@ -18,3 +18,5 @@ gradient_steps: 4          # updates after every batch (replay ratio 4 * 32 * 50
 max_grad_norm: 1.0         # actor and critics clipped separately
 reward_scale: 1.0          # rewards are multiplied by this inside the loss
 init_scale: 0.3            # initial policy std (pre-tanh)
+checkpoint_buffer: true    # save the replay buffer in checkpoints (resume keeps its experience)
+checkpoint_buffer_max_mb: 1024  # ... unless it holds more than this (then it is refilled)

@@ -1,0 +1,126 @@
+"""Checks of a composed config before anything is built: clear messages, not mid-run crashes.
+
+Hydra itself rejects an unknown group option (``algo=ppx`` lists the valid ones) and an
+unknown key. :func:`check_config` adds what only the whole config knows: values left
+missing (``???``), sizes that cannot fit together, and combinations that cannot work, each
+with the key to change and why.
+"""
+
+from __future__ import annotations
+
+import torch
+from omegaconf import DictConfig, OmegaConf
+
+
+class ConfigError(ValueError):
+    """A config that cannot run; the message names the key(s) and what to do."""
+
+
+def _missing_keys(cfg: DictConfig, prefix: str = "") -> list[str]:
+    out = []
+    for k in cfg.keys() if isinstance(cfg, DictConfig) else []:
+        path = f"{prefix}{k}"
+        if OmegaConf.is_missing(cfg, k):
+            out.append(path)
+            continue
+        v = cfg._get_node(k)
+        if isinstance(v, DictConfig):
+            out.extend(_missing_keys(v, path + "."))
+    return out
+
+
+def check_config(cfg: DictConfig, training: bool = True) -> None:
+    """Raise :class:`ConfigError` for a config that cannot run; silent otherwise."""
+    missing = [k for k in _missing_keys(cfg) if not k.startswith("hydra.")]
+    if missing:
+        raise ConfigError(
+            f"missing required value(s): {', '.join(missing)}; set them on the command line, "
+            f"e.g. `{missing[0]}=...`"
+        )
+    errors: list[str] = []
+    device = str(cfg.get("device", "cpu"))
+    if device.startswith("cuda") and not torch.cuda.is_available():
+        errors.append(f"device={device} but no CUDA device is visible to torch; use device=cpu")
+    for key in ("num_envs", "total_frames") if training else ():
+        if int(cfg.get(key, 1)) < 1:
+            errors.append(f"{key} must be >= 1, got {cfg.get(key)}")
+    if int(cfg.eval.episodes) < 1:
+        errors.append(f"eval.episodes must be >= 1, got {cfg.eval.episodes}")
+    errors += _backbone_errors(cfg)
+    if training:
+        errors += _algo_errors(cfg)
+    errors += _task_filter_errors(cfg)
+    if errors:
+        raise ConfigError("invalid config:\n  - " + "\n  - ".join(errors))
+
+
+def _backbone_errors(cfg) -> list[str]:
+    bb = cfg.backbone
+    errs = []
+    if int(bb.hidden_size) < 1:
+        errs.append(f"backbone.hidden_size must be >= 1, got {bb.hidden_size}")
+    if any(int(c) < 1 for c in bb.mlp_cells):
+        errs.append(f"backbone.mlp_cells must be positive widths, got {list(bb.mlp_cells)}")
+    if bb.name == "mamba2":
+        kw = bb.get("kwargs", {}) or {}
+        expand, headdim = int(kw.get("expand", 2)), int(kw.get("headdim", 32))
+        inner = expand * int(bb.hidden_size)
+        if headdim < 1 or inner % headdim:
+            errs.append(
+                f"backbone=mamba2 splits expand * hidden_size = {expand} * {bb.hidden_size} = "
+                f"{inner} channels into heads of backbone.kwargs.headdim={headdim}, which does "
+                f"not divide it; pick hidden_size a multiple of {max(1, headdim // expand)} or "
+                f"a headdim that divides {inner}"
+            )
+    return errs
+
+
+def _algo_errors(cfg) -> list[str]:
+    a = cfg.algo
+    errs = []
+    if a.name == "ppo":
+        T, L, K = int(a.rollout_len), int(a.chunk_len), int(a.burn_in)
+        if L < 1 or T % L:
+            errs.append(
+                f"algo=ppo cuts each rollout of algo.rollout_len={T} steps into training "
+                f"sequences of algo.chunk_len={L}: make rollout_len a multiple of chunk_len"
+            )
+        if not 0 <= K <= T:
+            errs.append(
+                f"algo.burn_in={K} must be in [0, rollout_len={T}]: the burn-in context is "
+                f"the tail of the previous rollout"
+            )
+    if a.name == "sac":
+        L, B, cap = int(a.chunk_len), int(a.batch_size), int(a.buffer_size)
+        if cap < L * B:
+            errs.append(
+                f"algo.buffer_size={cap} transitions cannot hold one batch of "
+                f"algo.batch_size={B} chunks of algo.chunk_len={L}; raise buffer_size"
+            )
+    return errs
+
+
+def _task_filter_errors(cfg) -> list[str]:
+    errs = []
+    f = cfg.filter
+    if str(f.qp) not in ("batched", "clarabel"):
+        errs.append(f"filter.qp={f.qp!r}; valid choices: batched, clarabel")
+    if str(f.margin) not in ("none", "da"):
+        errs.append(f"filter.margin={f.margin!r}; valid choices: none, da")
+    if float(f.get("slack_weight", 1.0)) <= 0:
+        errs.append(f"filter.slack_weight must be > 0, got {f.slack_weight}")
+    t = cfg.task
+    if int(t.iccbf_order) < 0:
+        errs.append(f"task.iccbf_order must be >= 0, got {t.iccbf_order}")
+    for name in ("theta_range", "cv_range"):
+        lo, hi = (float(v) for v in t[name])
+        if not 0 < lo < hi:
+            errs.append(f"task.{name} must be [lo, hi] with 0 < lo < hi, got {list(t[name])}")
+    theta = t.fixed_gains.theta
+    n_gain = int(t.iccbf_order) + 1
+    if any(len(row) != n_gain for row in theta):
+        errs.append(
+            f"task.fixed_gains.theta rows must hold iccbf_order + 1 = {n_gain} gains each "
+            f"(one per level of the hierarchy), got {[len(r) for r in theta]}"
+        )
+    return errs
