@@ -47,10 +47,13 @@ format: install ## apply ruff's formatter and autofixes
 bench: install ## run the benchmarks (python -m safe_metarl.bench)
 	$(PY) -m safe_metarl.bench $(ARGS)
 
+report: install ## tables and figures from evaluated runs (ARGS: run directories, default multirun/paper outputs/eval/fixed)
+	$(PY) -m safe_metarl.report $(or $(ARGS),multirun/paper outputs/eval/fixed) --out report
+
 docs: install-docs ## build the docs site with --strict
 	$(VENV)/bin/mkdocs build --strict
 
 clean: ## remove build outputs and run directories (keeps .venv)
-	rm -rf build dist *.egg-info outputs multirun site .pytest_cache .ruff_cache
+	rm -rf build dist *.egg-info outputs multirun report site .pytest_cache .ruff_cache
 
-.PHONY: help install install-docs train test test-slow lint format bench docs clean
+.PHONY: help install install-docs train test test-slow lint format bench report docs clean

@@ -38,9 +38,11 @@ nav:
       - Recurrent PPO: algorithms/ppo.md
   - Backbones: backbones.md
   - Evaluation: evaluation.md
+  - Reproducing the paper: reproduce.md
   - Sweeps and checkpoints: sweeps.md
   - API:
       - Systems: api/systems.md
       - Safety: api/safety.md
       - Environments and filter: api/envs.md
       - Modules: api/modules.md
+      - Evaluation and report: api/report.md

@@ -4,11 +4,14 @@ Usage::
 
     python -m safe_metarl.evaluate run_dir=outputs/ppo/gru/cruise/seed0   # a trained run
     python -m safe_metarl.evaluate task=cruise policy=fixed               # the fixed-gain ICCBF
+    python -m safe_metarl.evaluate task=docking policy=fixed save_trajectories=true
 
 The bank (initial states and hidden parameters of ``eval.episodes`` cases) is generated
 from ``eval.bank_seed`` and is the same for every policy. Policies run deterministically
 (PPO: the TanhNormal's ``tanh(loc)``). Results go to ``eval.json`` in the run directory (or
-``outputs/eval/<policy>/<task>`` for the fixed baseline).
+``outputs/eval/<policy>/<task>`` for the fixed baseline). With ``save_trajectories=true``
+the rollout is also written, next to ``eval.json``, as ``trajectories.npz`` (see
+:func:`trajectory_arrays` for its arrays), which ``python -m safe_metarl.report`` plots.
 """
 
 from __future__ import annotations
@@ -17,8 +20,10 @@ import sys
 from pathlib import Path
 
 import hydra
+import numpy as np
 import torch
 from omegaconf import DictConfig, OmegaConf
+from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torchrl.envs.utils import ExplorationType, set_exploration_type, step_mdp
 
@@ -29,10 +34,14 @@ from safe_metarl.algos.common import (
     make_base_env,
     make_env,
     make_models,
+    set_threads,
     write_json,
 )
-from safe_metarl.metrics import episode_metrics, summarize
+from safe_metarl.envs.base import SafeControlEnv
+from safe_metarl.envs.inspection import POINTS_INSPECTED
+from safe_metarl.metrics import episode_metrics, first_episode_mask, summarize
 from safe_metarl.progress import progress_bar
+from safe_metarl.validate import check_config
 
 
 class FixedGainPolicy(TensorDictModuleBase):
@@ -106,6 +115,132 @@ def run_bank(cfg, policy: TensorDictModuleBase, progress: bool = True, determini
     return summary, per, rollout
 
 
+#: state components that are not the vehicle's own state: moved out of ``state`` into an
+#: array of their own (inspection's Sun angle)
+_SEPARATE_STATES = {"theta_s": "sun_angle"}
+#: state components also written as an array of their own, for plots (docking's port angle)
+_NAMED_STATES = {"phi": "port_angle"}
+
+
+def trajectory_arrays(
+    rollout: TensorDictBase,
+    base: SafeControlEnv,
+    task: str | None = None,
+    per_episode: dict[str, torch.Tensor] | None = None,
+) -> dict[str, np.ndarray]:
+    """The arrays of ``trajectories.npz`` from a ``(E, T)`` bank rollout of :func:`run_bank`.
+
+    Time ``k`` runs over the ``T + 1`` samples ``t_k = k dt`` (the reset state and the state
+    after each step), step ``k`` over the ``T`` control periods, ``T`` the task's horizon.
+    Every value after an episode's end (its first ``done``) is NaN: the sample of the
+    terminal step is the last finite one. The arrays (float64 unless noted):
+
+    * ``t`` ``(T+1,)`` seconds, ``dt`` scalar;
+    * ``state`` ``(E, T+1, n)``: the true state (inspection: the six CW states
+      ``[x, y, z, vx, vy, vz]``, the Sun angle is ``sun_angle``), ``state_names``;
+    * ``control`` ``(E, T, m)``: the thrust actually applied (after noise and saturation),
+      ``qp_status`` ``(E, T)`` (0: solved);
+    * ``h`` ``(E, T+1, n_barriers)``, ``h_intersample`` ``(E, T, n_barriers)`` (the minimum
+      over the step's RK4 substeps), ``barrier_names``;
+    * ``clf`` ``(E, T+1)``: ``V(x_k)`` where the task has a CLF;
+    * ``gains`` ``(E, T, n_gains)``: the decoded class-K gains (and ``c_V``) of each step,
+      where the safety filter recorded them;
+    * one array per hidden parameter, named as in the task (``param_names``): ``(E,)``, or
+      ``(E, T)`` if it changes during episodes (adversarial docking's spin rate ``omega``:
+      entry ``k`` is the rate the chief spun at during step ``k``);
+    * scenario extras: ``coverage`` ``(E, T+1)`` (fraction of points inspected) and
+      ``sun_angle`` ``(E, T+1)`` (rad) for inspection, ``port_angle`` ``(E, T+1)`` (rad)
+      for docking;
+    * ``task``, ``fuel_unit`` (strings) and ``episode_*`` ``(E,)``.
+
+    Args:
+        rollout: ``(E, T)`` rollout (root and ``("next", ...)`` entries of every step).
+        base: the base env of the task (its system, settings and scenario keys).
+        task: the task's name, stored as ``task`` (default: the system's name).
+        per_episode: optional per-episode metrics (:func:`episode_metrics`); each is stored
+            as ``episode_<name>`` ``(E,)``.
+
+    Returns:
+        ``{name: array}``, the arrays listed above.
+
+    Example:
+        >>> from safe_metarl.envs.cruise import CruiseEnv, default_settings
+        >>> env = CruiseEnv(num_envs=2, settings=default_settings(horizon=4), seed=0)
+        >>> z = trajectory_arrays(env.rollout(4), env, task="cruise")
+        >>> z["state"].shape, z["control"].shape, z["h"].shape, z["mass"].shape
+        ((2, 5, 2), (2, 4, 1), (2, 5, 1), (2,))
+    """
+    nxt = rollout.get("next")
+    # run_bank stops once every episode is done: pad the time axis to the full horizon
+    T = max(base.settings.horizon, rollout.batch_size[1])
+    valid_step = first_episode_mask(nxt.get(keys.DONE))  # (E, T_run)
+    # the sample at time k + 1 ends step k: finite while that step belongs to the episode
+    valid_time = torch.cat((torch.ones_like(valid_step[:, :1]), valid_step), dim=1)
+
+    def masked(x: torch.Tensor, valid: torch.Tensor) -> np.ndarray:
+        x = x.to(torch.float64)
+        pad = T - valid_step.shape[1]  # as many for (E, T+1) samples as for (E, T) steps
+        if pad > 0:
+            x = torch.cat((x, x[:, -1:].expand(-1, pad, *x.shape[2:])), dim=1)
+            valid = torch.cat((valid, valid.new_zeros(valid.shape[0], pad)), dim=1)
+        v = valid.reshape(*valid.shape, *([1] * (x.dim() - valid.dim())))
+        return torch.where(v, x, torch.full_like(x, float("nan"))).numpy()
+
+    def over_time(key) -> np.ndarray:  # (E, T+1, ...): the reset sample, then every step's
+        return masked(torch.cat((rollout.get(key)[:, :1], nxt.get(key)), dim=1), valid_time)
+
+    system = base.system
+    names = list(system.state_names)
+    state = over_time(keys.STATE)
+    out: dict[str, np.ndarray] = {
+        "t": np.arange(T + 1, dtype=np.float64) * base.settings.dt,
+        "dt": np.asarray(base.settings.dt, dtype=np.float64),
+        "task": np.asarray(task or system.name),
+        "fuel_unit": np.asarray(base.fuel_unit),
+    }
+    for i, name in enumerate(names):
+        if name in _SEPARATE_STATES:
+            out[_SEPARATE_STATES[name]] = state[..., i]
+        elif name in _NAMED_STATES:
+            out[_NAMED_STATES[name]] = state[..., i]
+    keep = [i for i, name in enumerate(names) if name not in _SEPARATE_STATES]
+    out["state"] = state[..., keep]
+    out["state_names"] = np.asarray([names[i] for i in keep])
+    out["control"] = masked(nxt.get(keys.THRUST), valid_step)
+    out["h"] = over_time(keys.BARRIER_TRUE)
+    out["barrier_names"] = np.asarray(list(system.barrier_names))
+    if keys.BARRIER_INTERSAMPLE in nxt.keys():
+        out["h_intersample"] = masked(nxt.get(keys.BARRIER_INTERSAMPLE), valid_step)
+    if system.has_clf:
+        out["clf"] = over_time(keys.CLF_TRUE)[..., 0]
+    if keys.QP_STATUS in nxt.keys():
+        out["qp_status"] = masked(nxt.get(keys.QP_STATUS)[..., 0], valid_step)
+    if keys.GAINS in nxt.keys():
+        out["gains"] = masked(nxt.get(keys.GAINS), valid_step)
+    if POINTS_INSPECTED in nxt.keys():
+        count = over_time(POINTS_INSPECTED)[..., 0]
+        out["coverage"] = count / base.settings.n_points
+    for name in system.params:
+        # ("next", params) of step k holds the parameters in force during step k (for the
+        # adversarial docking env the rate it reports one step late, i.e. the one applied)
+        during = nxt.get((keys.PARAMS, name))  # (E, T)
+        first = during[:, :1]
+        constant = bool(((during == first) | ~valid_step).all())
+        out[name] = first[:, 0].numpy().copy() if constant else masked(during, valid_step)
+    out["param_names"] = np.asarray(list(system.params))
+    for name, v in (per_episode or {}).items():
+        out[f"episode_{name}"] = v.detach().cpu().numpy()
+    return out
+
+
+def save_trajectories(path: Path, arrays: dict[str, np.ndarray]) -> None:
+    """Write ``arrays`` to ``path`` as a compressed ``.npz`` (atomically)."""
+    tmp = Path(str(path) + ".tmp")
+    with open(tmp, "wb") as f:
+        np.savez_compressed(f, **arrays)
+    tmp.replace(path)
+
+
 def format_row(summary: dict) -> str:
     """One human-readable line: fuel mean ± std [Q1, Q2, Q3], safe %, completion %."""
     comp = summary.get("completion_rate")
@@ -133,18 +268,24 @@ def load_run(run_dir: Path):
 
 
 def evaluate(cfg: DictConfig) -> dict:
-    """The ``evaluate`` entry point's body (Hydra-free: pass any composed config)."""
+    """The ``evaluate`` entry point's body (Hydra-free: pass any composed config).
+
+    Writes ``eval.json`` and, with ``save_trajectories``, ``trajectories.npz`` beside it.
+    """
+    check_config(cfg, training=False)
+    set_threads(cfg)
     policy_kind = str(cfg.get("policy", "learned"))
     if cfg.get("run_dir_in"):
         run_dir = Path(str(cfg.run_dir_in))
         run_cfg, actor = load_run(run_dir)
         for k in ("episodes", "bank_seed"):  # the caller's bank settings win
             run_cfg.eval[k] = cfg.eval[k]
-        summary, _, _ = run_bank(run_cfg, actor, progress=cfg.get("progress", True))
+        summary, per, rollout = run_bank(run_cfg, actor, progress=cfg.get("progress", True))
         summary.update({"algo": run_cfg.algo.name, "backbone": run_cfg.backbone.name})
         out = run_dir / "eval.json"
+        task_cfg = run_cfg.task
     elif policy_kind == "fixed":
-        summary, _, _ = run_bank(cfg, fixed_policy(cfg), progress=cfg.get("progress", True))
+        summary, per, rollout = run_bank(cfg, fixed_policy(cfg), progress=cfg.get("progress", True))
         summary.update(
             {
                 "algo": "fixed",
@@ -153,12 +294,19 @@ def evaluate(cfg: DictConfig) -> dict:
             }
         )
         out = Path(str(cfg.output_dir)) / "eval.json"
+        task_cfg = cfg.task
     else:
         raise ValueError("nothing to evaluate: give run_dir=DIR (a training run) or policy=fixed")
     out.parent.mkdir(parents=True, exist_ok=True)
     write_json(out, summary)
     print(format_row(summary))
     print(f"wrote {out}")
+    if cfg.get("save_trajectories", False):
+        base = make_base_env(task_cfg, 1, 0)  # the task's system and settings, for metadata
+        arrays = trajectory_arrays(rollout, base, task=str(task_cfg.name), per_episode=per)
+        path = out.parent / "trajectories.npz"
+        save_trajectories(path, arrays)
+        print(f"wrote {path}")
     return summary
 
 

@@ -10,8 +10,10 @@ from hydra import compose, initialize_config_module
 from safe_metarl.algos import algo_names, get_algo
 from safe_metarl.envs import task_names
 from safe_metarl.modules.backbones import BACKBONES
+from safe_metarl.validate import check_config
 
-SMALL = ["num_envs=2", "backbone.hidden_size=16", "backbone.mlp_cells=[8]", "logger=none"]
+# hidden 32: Mamba2 on inspection has heads of 64 channels (expand 2 x 32)
+SMALL = ["num_envs=2", "backbone.hidden_size=32", "backbone.mlp_cells=[8]", "logger=none"]
 
 
 @pytest.mark.parametrize(
@@ -21,6 +23,7 @@ def test_cell_builds(algo, backbone, task):
     with initialize_config_module(config_module="safe_metarl.conf", version_base=None):
         cfg = compose(config_name="config",
                       overrides=[f"algo={algo}", f"backbone={backbone}", f"task={task}", *SMALL])
+    check_config(cfg)
     a = get_algo(algo).from_config(cfg)
     assert a.env.batch_size == (2,)
     assert a.actor is not None and a.frames == 0

@@ -80,3 +80,86 @@ def test_safe_continuous_sees_between_samples():
     m = episode_metrics(td, dt=0.1)
     assert m["safe"].tolist() == [True, True]
     assert m["safe_continuous"].tolist() == [True, False]
+
+
+class TestMetricsEdgeCases:
+    """Cases the tests above leave open: continuous safety after the end and with a QP
+    failure, non-finite states, returns, and the completion and continuous rates."""
+
+    def test_intersample_dip_after_the_end_is_ignored(self):
+        thrust = torch.zeros(3, 4, 1, dtype=torch.float64)
+        h = torch.ones(3, 4, 1, dtype=torch.float64)
+        done = torch.tensor([[0, 1, 0, 0], [0, 0, 0, 1], [0, 0, 0, 1]], dtype=torch.bool)
+        status = torch.tensor([[0, 0, 0, 0], [0, 0, 0, 0], [0, 0, 1, 0]])
+        td = _traj(thrust, h, done, status)
+        between = torch.ones(3, 4, 1, dtype=torch.float64)
+        between[0, 2] = -1.0  # env 0 dips after its episode ended at step 1: not counted
+        between[1, 3] = -1e-6  # env 1 dips between the last two samples of its episode
+        td["next", "h_intersample"] = between
+        m = episode_metrics(td, dt=1.0)
+        assert m["safe"].tolist() == [True, True, False]  # env 2's QP failed
+        assert m["safe_continuous"].tolist() == [True, False, False]
+        assert m["violation"].tolist() == [False, False, False]  # no sample was negative
+        s = summarize(m)
+        assert s["safe_rate"] == pytest.approx(2 / 3)
+        assert s["safe_rate_continuous"] == pytest.approx(1 / 3)
+        assert s["violation_rate"] == 0.0
+
+    def test_non_finite_state_is_a_violation(self):
+        thrust = torch.zeros(2, 3, 1, dtype=torch.float64)
+        h = torch.ones(2, 3, 1, dtype=torch.float64)
+        done = torch.tensor([[0, 0, 1], [0, 0, 1]], dtype=torch.bool)
+        td = _traj(thrust, h, done)
+        td["next", "state"][1, 1, 0] = float("nan")  # a diverged integration
+        m = episode_metrics(td, dt=1.0)
+        assert m["violation"].tolist() == [False, True]
+        assert m["safe"].tolist() == [True, False]
+        assert m["safe_continuous"].tolist() == [True, False]
+
+    def test_any_barrier_counts(self):
+        # two barriers: the second one alone going negative makes the episode unsafe
+        thrust = torch.zeros(2, 2, 1, dtype=torch.float64)
+        h = torch.ones(2, 2, 2, dtype=torch.float64)
+        h[1, 0, 1] = -0.5
+        done = torch.tensor([[0, 1], [0, 1]], dtype=torch.bool)
+        m = episode_metrics(_traj(thrust, h, done), dt=1.0)
+        assert m["safe"].tolist() == [True, False]
+
+    def test_return_sums_rewards_up_to_done(self):
+        thrust = torch.zeros(2, 3, 1, dtype=torch.float64)
+        h = torch.ones(2, 3, 1, dtype=torch.float64)
+        done = torch.tensor([[0, 1, 0], [0, 0, 1]], dtype=torch.bool)
+        td = _traj(thrust, h, done)
+        td["next", "reward"] = torch.tensor([[[1.0], [2.0], [100.0]], [[-1.0], [-2.0], [-3.0]]])
+        m = episode_metrics(td, dt=1.0)
+        assert m["return"].tolist() == pytest.approx([3.0, -6.0])
+        assert summarize(m)["return_mean"] == pytest.approx(-1.5)
+
+    def test_vector_thrust_fuel_is_the_two_norm(self):
+        # docking and inspection thrusts: sum ||u_k||_2 dt (before the mass division)
+        thrust = torch.tensor([[[3.0, 4.0], [0.0, 1.0], [6.0, 8.0]]], dtype=torch.float64)
+        h = torch.ones(1, 3, 1, dtype=torch.float64)
+        done = torch.tensor([[0, 1, 0]], dtype=torch.bool)
+        m = episode_metrics(_traj(thrust, h, done), dt=0.1)
+        assert m["fuel"].item() == pytest.approx((5.0 + 1.0) * 0.1)
+
+    def test_completion_rate_and_quartiles(self):
+        per = {
+            "fuel": torch.tensor([1.0, 2.0, 3.0, 4.0, 5.0], dtype=torch.float64),
+            "safe": torch.tensor([True, True, False, True, True]),
+            "safe_continuous": torch.tensor([True, False, False, True, True]),
+            "violation": torch.tensor([False, False, True, False, False]),
+            "qp_failure": torch.zeros(5, dtype=torch.bool),
+            "length": torch.tensor([10, 10, 4, 10, 10]),
+            "return": torch.zeros(5, dtype=torch.float64),
+            # docking success is 0/1 per episode, inspection coverage a fraction
+            "completion": torch.tensor([1.0, 0.5, 0.0, 1.0, 0.75], dtype=torch.float64),
+        }
+        s = summarize(per)
+        assert s["completion_rate"] == pytest.approx(0.65)
+        assert s["safe_rate"] == pytest.approx(0.8)
+        assert s["safe_rate_continuous"] == pytest.approx(0.6)
+        assert (s["fuel_q1"], s["fuel_q2"], s["fuel_q3"]) == pytest.approx((2.0, 3.0, 4.0))
+        assert s["fuel_std"] == pytest.approx(2.0**0.5)  # population std over the episodes
+        assert s["mean_length"] == pytest.approx(8.8)
+        assert s["episodes"] == 5

@@ -1,0 +1,351 @@
+"""``python -m safe_metarl.report``: Table 3 from hand-written eval.json files, and figures."""
+
+import json
+import math
+
+import numpy as np
+import pytest
+from hydra import compose, initialize_config_module
+
+from safe_metarl.evaluate import evaluate
+from safe_metarl.report import collect, fmt, group, main, report
+
+
+def _summary(task, algo, backbone, fuel, std, q, safe, cont, qp, comp=None, unit="m/s"):
+    return {
+        "task": task,
+        "algo": algo,
+        "backbone": backbone,
+        "episodes": 500,
+        "bank_seed": 2026,
+        "fuel_mean": fuel,
+        "fuel_std": std,
+        "fuel_q1": q[0],
+        "fuel_q2": q[1],
+        "fuel_q3": q[2],
+        "fuel_unit": unit,
+        "safe_rate": safe,
+        "safe_rate_continuous": cont,
+        "qp_failure_rate": qp,
+        "completion_rate": comp,
+    }
+
+
+def _run(root, algo, backbone, task, seed, summary):
+    d = root / algo / backbone / task / f"seed{seed}"
+    d.mkdir(parents=True)
+    (d / "config.yaml").write_text(f"seed: {seed}\nalgo:\n  name: {algo}\n")
+    (d / "eval.json").write_text(json.dumps(summary))
+    return d
+
+
+def _cruise_npz(path, E=3, T=10, dt=0.1):
+    """A hand-made cruise rollout: episode 1 ends after 4 steps and is unsafe."""
+    t = np.arange(T + 1) * dt
+    d = 100.0 - 5.0 * t[None] - np.arange(E)[:, None]
+    v = np.full((E, T + 1), 20.0) - t[None]
+    state = np.stack((d, v), -1)
+    control = np.full((E, T, 1), 0.1)
+    state[1, 5:] = np.nan
+    control[1, 4:] = np.nan
+    h = (d - 1.8 * v)[..., None]
+    np.savez(
+        path,
+        t=t,
+        dt=dt,
+        state=state,
+        control=control,
+        h=h,
+        clf=(v - 24.0) ** 2,
+        barrier_names=np.array(["headway"]),
+        episode_safe=np.array([True, False, True]),
+    )
+
+
+def _docking_npz(path, E=2, T=8):
+    t = np.arange(T + 1) * 0.1
+    px = np.linspace(100.0, 50.0, T + 1)[None].repeat(E, 0)
+    py = np.zeros((E, T + 1)) + np.arange(E)[:, None]
+    phi = 0.01 * t[None].repeat(E, 0)
+    state = np.stack((px, py, -np.ones_like(px), np.zeros_like(px), phi), -1)
+    np.savez(
+        path,
+        t=t,
+        dt=0.1,
+        state=state,
+        control=np.zeros((E, T, 2)),
+        h=np.full((E, T + 1, 1), 0.01),
+        clf=np.ones((E, T + 1)),
+        barrier_names=np.array(["los_cone"]),
+        port_angle=phi,
+        rho=np.full(E, 2.4),
+        gamma=np.full(E, np.deg2rad(10.0)),
+    )
+
+
+def _inspection_npz(path, E=2, T=6):
+    t = np.arange(T + 1) * 10.0
+    a = np.linspace(0, 1, T + 1)
+    state = np.zeros((E, T + 1, 6))
+    state[..., 0], state[..., 1] = 60 * np.cos(a), 60 * np.sin(a)
+    np.savez(
+        path,
+        t=t,
+        dt=10.0,
+        state=state,
+        control=np.zeros((E, T, 3)),
+        h=np.ones((E, T + 1, 3)),
+        barrier_names=np.array(["keep_out", "keep_in", "sun"]),
+        coverage=np.linspace(0.1, 0.5, T + 1)[None].repeat(E, 0),
+        chief_radius=np.full(E, 10.0),
+        deputy_radius=np.full(E, 5.0),
+        keep_in_radius=np.full(E, 800.0),
+    )
+
+
+@pytest.fixture
+def runs(tmp_path):
+    """Two training grids (GRU+PPO with two seeds, LSTM+SAC) plus fixed baselines."""
+    out = tmp_path / "outputs"
+    g0 = _summary("cruise", "ppo", "gru", 3.0, 0.5, (2.8, 3.0, 3.2), 0.98, 0.97, 0.01, unit="g0*s")
+    g1 = _summary("cruise", "ppo", "gru", 4.0, 0.7, (3.8, 4.0, 4.2), 0.96, 0.95, 0.03, unit="g0*s")
+    s0 = _summary("cruise", "sac", "lstm", 2.5, 0.25, (2.4, 2.5, 2.6), 0.9, 0.9, 0.1, unit="g0*s")
+    _run(out, "ppo", "gru", "cruise", 0, g0)
+    _run(out, "ppo", "gru", "cruise", 1, g1)
+    _run(out, "sac", "lstm", "cruise", 0, s0)
+    fixed = out / "eval" / "fixed" / "cruise"
+    fixed.mkdir(parents=True)
+    fc = _summary("cruise", "fixed", "none", 4.5, 0.2, (4.4, 4.5, 4.6), 1.0, 1.0, 0.0, unit="g0*s")
+    (fixed / "eval.json").write_text(json.dumps(fc))
+    _cruise_npz(fixed / "trajectories.npz")
+    m = _summary("docking", "ppo", "mamba2", 6.26, 1.7, (5.14, 6.02, 7.17), 0.979, 0.97, 0.02, 0.95)
+    _docking_npz(_run(out, "ppo", "mamba2", "docking", 3, m) / "trajectories.npz")
+    fd = out / "eval" / "fixed" / "docking"
+    fd.mkdir(parents=True)
+    f = _summary("docking", "fixed", "none", 1.95, 0.114, (1.87, 1.94, 2.03), 1.0, 1.0, 0.0, 0.0)
+    (fd / "eval.json").write_text(json.dumps(f))
+    fi = out / "eval" / "fixed" / "inspection"
+    fi.mkdir(parents=True)
+    f = _summary(
+        "inspection", "fixed", "none", 6.59, 1.38, (5.71, 6.55, 7.58), 0.994, 0.99, 0.0, 0.996
+    )
+    (fi / "eval.json").write_text(json.dumps(f))
+    _inspection_npz(fi / "trajectories.npz")
+    return out
+
+
+def _md_rows(text):
+    """``{(task label, case): [cells]}`` of the Markdown table (the task is on a group's
+    first row only)."""
+    rows, task = {}, None
+    for line in text.splitlines():
+        if not line.startswith("| ") or line.startswith("| Task"):
+            continue
+        cells = [c.strip() for c in line.strip("|").split("|")]
+        task = cells[0] or task
+        rows[(task, cells[1])] = cells[2:]
+    return rows
+
+
+class TestReport:
+    def test_collect_and_group(self, runs):
+        recs = collect([runs])
+        assert len(recs) == 7
+        groups = group(recs)
+        assert list(groups) == ["cruise", "docking", "inspection"]  # the paper's order
+        assert [c.label for c in groups["cruise"]] == ["Fixed ICCBF", "LSTM+SAC", "GRU+PPO"]
+        gru = groups["cruise"][2]
+        assert [r.seed for r in gru.records] == [0, 1]
+        mean, std = gru.stat("fuel_mean", "fuel_std")
+        assert mean == pytest.approx(3.5) and std == pytest.approx(math.sqrt(0.5))  # ddof=1
+        assert groups["docking"][1].records[0].seed == 3
+
+    def test_markdown_table(self, runs, tmp_path):
+        report([runs], tmp_path / "rep", figures=False, log=lambda s: None)
+        rows = _md_rows((tmp_path / "rep" / "table3.md").read_text())
+        cc = "Cruise Control (g0·s)"
+        # cells: seeds, fuel, quartiles, safe, completion, safe continuous, QP failures
+        assert rows[(cc, "GRU+PPO")] == [
+            "2",
+            "3.50 ± 0.707",  # mean ± std (ddof=1) of the per-seed means 3.0 and 4.0
+            "[3.30, 3.50, 3.70]",  # the per-seed quartiles' means
+            "97.0 ± 1.41",
+            "--",  # cruise control has no completion
+            "96.0 ± 1.41",
+            "2.00 ± 1.41",
+        ]
+        # one seed: the episodes' spread; the lowest fuel and quartiles of the task in bold
+        assert rows[(cc, "LSTM+SAC")] == [
+            "1",
+            "**2.50 ± 0.250**",
+            "[**2.40**, **2.50**, **2.60**]",
+            "90.0",
+            "--",
+            "90.0",
+            "10.0",
+        ]
+        # the fixed baseline is the safest and never fails its QP
+        assert rows[(cc, "Fixed ICCBF")] == [
+            "1",
+            "4.50 ± 0.200",
+            "[4.40, 4.50, 4.60]",
+            "**100**",
+            "--",
+            "**100**",
+            "**0.00**",
+        ]
+        dock = "Cooperative Docking (m/s)"
+        assert rows[(dock, "Fixed ICCBF")][1] == "**1.95 ± 0.114**"
+        assert rows[(dock, "Fixed ICCBF")][3:5] == ["**100**", "0.00"]
+        assert rows[(dock, "Mamba2+PPO")][1:5] == [
+            "6.26 ± 1.70",
+            "[5.14, 6.02, 7.17]",
+            "97.9",
+            "**95.0**",
+        ]
+        # a task with a single case has nothing to compare: no bold
+        insp = rows[("Cooperative Inspection (m/s)", "Fixed ICCBF")]
+        assert insp[1:5] == ["6.59 ± 1.38", "[5.71, 6.55, 7.58]", "99.4", "99.6"]
+        assert not any("**" in c for c in insp)
+
+    def test_latex_table(self, runs, tmp_path):
+        report([runs], tmp_path / "rep", figures=False, log=lambda s: None)
+        tex = (tmp_path / "rep" / "table3.tex").read_text()
+        lines = tex.splitlines()
+        assert r"\multirow{3}{*}{Cruise Control}" in lines
+        assert r"\multirow{2}{*}{Cooperative Docking}" in lines
+        assert (
+            r"& GRU+PPO & 2 & $3.50 \pm 0.707$ & $[3.30,\,3.50,\,3.70]$ & $97.0 \pm 1.41$ & -- "
+            r"& $96.0 \pm 1.41$ & $2.00 \pm 1.41$ \\"
+        ) in lines
+        assert (
+            r"& LSTM+SAC & 1 & $\mathbf{2.50 \pm 0.250}$ & "
+            r"$[\mathbf{2.40},\,\mathbf{2.50},\,\mathbf{2.60}]$ & 90.0 & -- & 90.0 & 10.0 \\"
+        ) in lines
+        assert (
+            r"& Fixed ICCBF & 1 & $4.50 \pm 0.200$ & $[4.40,\,4.50,\,4.60]$ & "
+            r"$\mathbf{100}$ & -- & $\mathbf{100}$ & $\mathbf{0.00}$ \\"
+        ) in lines
+        assert r"& Mamba2+PPO & 1 & $6.26 \pm 1.70$" in tex and r"$\mathbf{95.0}$" in tex
+        # groups in order, each closed by a rule
+        order = [i for i, ln in enumerate(lines) if ln.startswith(r"\multirow")]
+        assert [lines[i].split("{")[-1][:-1] for i in order] == [
+            "Cruise Control",
+            "Cooperative Docking",
+            "Cooperative Inspection",
+        ]
+        assert lines[order[1] - 1] == r"\hline" and tex.rstrip().endswith(r"\end{table*}")
+
+    def test_figures_and_printout(self, runs, tmp_path, capsys):
+        out = tmp_path / "rep"
+        assert main([str(runs), "--out", str(out), "--trajectories", "2"]) == 0
+        printed = capsys.readouterr().out
+        expected = [
+            "table3.md",
+            "table3.tex",
+            "traj_cruise_fixed.png",
+            "scatter_cruise.png",
+            "traj_docking_ppo.png",
+            "scatter_docking.png",
+            "traj_inspection_fixed.png",
+            "scatter_inspection.png",
+            "scatter_cooperative.png",
+        ]
+        for name in expected:
+            assert (out / name).stat().st_size > 0, name
+            assert f"wrote {out / name}" in printed
+        for name in ("traj_cruise_ppo.png", "traj_cruise_sac.png", "traj_docking_fixed.png"):
+            assert not (out / name).exists()
+        # cases without trajectories are named in a note, not an error
+        assert "note: no trajectory figure for cruise ppo" in printed
+        assert "save_trajectories=true" in printed
+        assert not (out / "scatter_adversarial.png").exists()  # no adversarial task here
+        png = (out / "traj_cruise_fixed.png").read_bytes()
+        assert png[:8] == b"\x89PNG\r\n\x1a\n"
+
+    def test_errors_name_what_was_searched(self, tmp_path, capsys):
+        empty = tmp_path / "empty"
+        empty.mkdir()
+        with pytest.raises(FileNotFoundError, match=r"no eval.json found; searched .*empty"):
+            collect([empty])
+        with pytest.raises(FileNotFoundError, match="nowhere does not exist"):
+            collect([tmp_path / "nowhere"])
+        assert main([str(empty)]) == 1
+        assert "no eval.json found" in capsys.readouterr().err
+        bad = tmp_path / "bad"
+        bad.mkdir()
+        (bad / "eval.json").write_text(json.dumps({"task": "cruise", "algo": "ppo"}))
+        with pytest.raises(ValueError, match=r"missing keys \['backbone', 'fuel_mean'"):
+            collect([bad])
+        (bad / "eval.json").write_text("{not json")
+        with pytest.raises(ValueError, match="not valid JSON"):
+            collect([bad])
+
+    def test_duplicate_seed_is_an_error(self, runs, tmp_path):
+        other = tmp_path / "other"
+        s = _summary("cruise", "sac", "lstm", 9.0, 1.0, (1, 2, 3), 0.5, 0.5, 0.5)
+        _run(other, "sac", "lstm", "cruise", 0, s)
+        with pytest.raises(ValueError, match="two evaluations of task=cruise algo=sac"):
+            collect([runs, other])
+        assert len(collect([runs, runs / "ppo"])) == 7  # the same file found twice counts once
+
+    def test_mixed_banks_are_noted(self, runs, tmp_path):
+        p = runs / "ppo" / "gru" / "cruise" / "seed1" / "eval.json"
+        s = json.loads(p.read_text())
+        p.write_text(json.dumps({**s, "bank_seed": 7}))
+        notes = []
+        report([runs], tmp_path / "rep", figures=False, log=notes.append)
+        assert any(n.startswith("note: cruise mixes evaluation banks") for n in notes)
+
+
+@pytest.mark.parametrize(
+    ("x", "s"),
+    [
+        (0.44, "0.440"),
+        (4.023, "4.02"),
+        (20.14, "20.1"),
+        (1042.96, "1043"),
+        (100.0, "100"),
+        (0.0, "0.00"),
+        (9.996, "10.0"),
+        (0.0123, "0.0123"),
+        (None, "--"),
+        (float("nan"), "--"),
+    ],
+)
+def test_three_significant_digits(x, s):
+    assert fmt(x) == s
+
+
+def test_report_on_a_real_evaluation(tmp_path):
+    """``evaluate policy=fixed save_trajectories=true`` on cruise, then the report on it."""
+    run = tmp_path / "eval" / "fixed" / "cruise"
+    with initialize_config_module(config_module="safe_metarl.conf", version_base=None):
+        cfg = compose(
+            config_name="evaluate",
+            overrides=[
+                "policy=fixed",
+                "task=cruise",
+                "eval.episodes=8",
+                "progress=false",
+                f"output_dir={run}",
+                "save_trajectories=true",
+            ],
+        )
+    summary = evaluate(cfg)
+    out = tmp_path / "report"
+    written = report([tmp_path], out, log=lambda s: None)
+    assert {p.name for p in written} == {
+        "table3.md",
+        "table3.tex",
+        "traj_cruise_fixed.png",
+        "scatter_cruise.png",
+        "scatter_cooperative.png",
+    }
+    rows = _md_rows((out / "table3.md").read_text())
+    cells = rows[("Cruise Control (g0·s)", "Fixed ICCBF")]
+    assert cells[1] == f"{fmt(summary['fuel_mean'])} ± {fmt(summary['fuel_std'])}"
+    q = [fmt(summary[f"fuel_q{i}"]) for i in (1, 2, 3)]
+    assert cells[2] == "[" + ", ".join(q) + "]"
+    assert cells[3] == fmt(100 * summary["safe_rate"])
+    assert (out / "traj_cruise_fixed.png").stat().st_size > 10_000
