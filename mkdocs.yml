@@ -46,3 +46,4 @@ nav:
       - Environments and filter: api/envs.md
       - Modules: api/modules.md
       - Evaluation and report: api/report.md
+      - Experiment system: api/experiments.md
