@@ -36,6 +36,7 @@ nav:
       - Adversarial variants: scenarios/adversarial.md
   - Algorithms:
       - Recurrent PPO: algorithms/ppo.md
+      - Recurrent SAC: algorithms/sac.md
   - Backbones: backbones.md
   - Evaluation: evaluation.md
   - Reproducing the paper: reproduce.md
