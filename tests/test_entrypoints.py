@@ -139,3 +139,16 @@ def test_wandb_one_offline_run_per_job_grouped_by_sweep(tmp_path):
         # the run record's group field (tag, length, bytes): the sweep directory's name
         assert bytes([field << 3 | 2, len("mysweep")]) + b"mysweep" in blob
         assert f"ppo_mlp_cruise_seed{seed}".encode() in blob
+
+
+def test_tensorboard_logger_without_the_package_says_what_to_install(tmp_path, monkeypatch):
+    import importlib.util
+
+    from safe_metarl.algos.common import make_logger
+
+    real = importlib.util.find_spec
+    monkeypatch.setattr(importlib.util, "find_spec",
+                        lambda name, *a: None if name == "tensorboard" else real(name, *a))
+    cfg = _compose([*TINY, "logger=tensorboard"])
+    with pytest.raises(ImportError, match="pip install tensorboard"):
+        make_logger(cfg, tmp_path)

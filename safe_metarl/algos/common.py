@@ -163,6 +163,13 @@ def make_logger(cfg, run_dir: Path):
 
         return CSVLogger(exp_name="logs", log_dir=str(run_dir))
     if backend == "tensorboard":
+        import importlib.util
+
+        if importlib.util.find_spec("tensorboard") is None:
+            raise ImportError(
+                "logger=tensorboard needs the tensorboard package: `pip install tensorboard` "
+                "(or use logger=csv, the default, or logger=wandb)"
+            )
         from torchrl.record.loggers import TensorboardLogger
 
         return TensorboardLogger(exp_name="tb", log_dir=str(run_dir))
