@@ -37,7 +37,7 @@ from safe_metarl.algos.common import (
     set_threads,
     write_json,
 )
-from safe_metarl.envs.base import SafeControlEnv
+from safe_metarl.envs.base import EvalBank, SafeControlEnv
 from safe_metarl.envs.inspection import POINTS_INSPECTED
 from safe_metarl.metrics import episode_metrics, first_episode_mask, summarize
 from safe_metarl.progress import progress_bar
@@ -63,6 +63,27 @@ def fixed_policy(cfg) -> FixedGainPolicy:
     return FixedGainPolicy(fixed_gain_action(cfg))
 
 
+def load_bank(cfg) -> EvalBank:
+    """The task's evaluation bank: from ``eval.bank_file`` if set, else from ``bank_seed``.
+
+    A bank file (written by :meth:`EvalBank.save`, e.g. with ``eval.save_bank=true``) must
+    belong to the task and hold ``eval.episodes`` cases.
+    """
+    n, seed = int(cfg.eval.episodes), int(cfg.eval.bank_seed)
+    path = cfg.eval.get("bank_file")
+    if not path:
+        return make_base_env(cfg.task, 1, seed).make_bank(n, seed)
+    if not Path(str(path)).exists():
+        raise FileNotFoundError(f"eval.bank_file={path} does not exist")
+    bank = EvalBank.load(str(path), task=str(cfg.task.name))
+    if len(bank) != n:
+        raise ValueError(
+            f"eval.bank_file={path} holds {len(bank)} cases but eval.episodes={n}; "
+            f"set eval.episodes={len(bank)}"
+        )
+    return bank
+
+
 @torch.no_grad()
 def run_bank(cfg, policy: TensorDictModuleBase, progress: bool = True, deterministic: bool = True):
     """Run ``policy`` on the task's bank; returns ``(summary, per_episode, rollout)``.
@@ -70,10 +91,11 @@ def run_bank(cfg, policy: TensorDictModuleBase, progress: bool = True, determini
     ``deterministic=False`` samples from the policy (as during training) instead of using
     its deterministic action.
     """
-    n, seed = int(cfg.eval.episodes), int(cfg.eval.bank_seed)
-    bank = make_base_env(cfg.task, 1, seed).make_bank(n, seed)
+    n = int(cfg.eval.episodes)
+    bank = load_bank(cfg)
     modules = () if isinstance(policy, FixedGainPolicy) else (policy,)  # primers for its state
-    env = make_env(cfg, n, seed + 1, bank=bank, modules=modules)
+    # the noise stream follows the bank (a loaded bank reproduces its evaluation exactly)
+    env = make_env(cfg, n, bank.seed + 1, bank=bank, modules=modules)
     base = base_env_of(env)
     horizon = base.settings.horizon
     steps = []
@@ -106,7 +128,7 @@ def run_bank(cfg, policy: TensorDictModuleBase, progress: bool = True, determini
     summary.update(
         {
             "task": cfg.task.name,
-            "bank_seed": seed,
+            "bank_seed": bank.seed,
             "fuel_unit": base.fuel_unit,
             "margin": str(cfg.filter.margin),
             "qp": str(cfg.filter.qp),
@@ -278,8 +300,8 @@ def evaluate(cfg: DictConfig) -> dict:
     if cfg.get("run_dir_in"):
         run_dir = Path(str(cfg.run_dir_in))
         run_cfg, actor = load_run(run_dir)
-        for k in ("episodes", "bank_seed"):  # the caller's bank settings win
-            run_cfg.eval[k] = cfg.eval[k]
+        for k in ("episodes", "bank_seed", "bank_file"):  # the caller's bank settings win
+            run_cfg.eval[k] = cfg.eval.get(k)
         summary, per, rollout = run_bank(run_cfg, actor, progress=cfg.get("progress", True))
         summary.update({"algo": run_cfg.algo.name, "backbone": run_cfg.backbone.name})
         out = run_dir / "eval.json"
@@ -301,6 +323,11 @@ def evaluate(cfg: DictConfig) -> dict:
     write_json(out, summary)
     print(format_row(summary))
     print(f"wrote {out}")
+    if cfg.eval.get("save_bank", False):
+        src = run_cfg if cfg.get("run_dir_in") else cfg
+        bank_path = out.parent / "bank.npz"
+        load_bank(src).save(bank_path, task=str(task_cfg.name))
+        print(f"wrote {bank_path} (reuse it with eval.bank_file={bank_path})")
     if cfg.get("save_trajectories", False):
         base = make_base_env(task_cfg, 1, 0)  # the task's system and settings, for metadata
         arrays = trajectory_arrays(rollout, base, task=str(task_cfg.name), per_episode=per)

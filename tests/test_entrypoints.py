@@ -6,6 +6,7 @@ import sys
 from pathlib import Path
 
 import pytest
+import torch
 from hydra import compose, initialize_config_module
 
 from safe_metarl.evaluate import evaluate
@@ -152,3 +153,25 @@ def test_tensorboard_logger_without_the_package_says_what_to_install(tmp_path, m
     cfg = _compose([*TINY, "logger=tensorboard"])
     with pytest.raises(ImportError, match="pip install tensorboard"):
         make_logger(cfg, tmp_path)
+
+
+def test_bank_saved_to_a_file_and_loaded_back_gives_the_same_evaluation(tmp_path):
+    from safe_metarl.envs.base import EvalBank
+    from safe_metarl.evaluate import load_bank
+
+    first = evaluate(_compose(["task=docking", "policy=fixed", "eval.episodes=6", "progress=false",
+                               "eval.save_bank=true", f"output_dir={tmp_path / 'a'}"],
+                              name="evaluate"))
+    path = tmp_path / "a" / "bank.npz"
+    bank = EvalBank.load(path, task="docking")
+    fresh = load_bank(_compose(["task=docking", "eval.episodes=6"]))
+    assert torch.equal(bank.x0, fresh.x0) and bank.seed == fresh.seed == 2026
+    assert all(torch.equal(bank.params[k], fresh.params[k]) for k in fresh.params)
+    again = evaluate(_compose(["task=docking", "policy=fixed", "eval.episodes=6", "progress=false",
+                               "eval.bank_seed=1", f"eval.bank_file={path}",
+                               f"output_dir={tmp_path / 'b'}"], name="evaluate"))
+    assert again["fuel_mean"] == first["fuel_mean"]  # the file's cases, not bank_seed=1's
+    with pytest.raises(ValueError, match="not 'cruise'"):
+        load_bank(_compose(["task=cruise", "eval.episodes=6", f"eval.bank_file={path}"]))
+    with pytest.raises(ValueError, match=r"set eval\.episodes=6"):
+        load_bank(_compose(["task=docking", "eval.episodes=5", f"eval.bank_file={path}"]))

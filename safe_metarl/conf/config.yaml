@@ -28,6 +28,8 @@ eval:
   episodes: 500            # size of the fixed evaluation bank
   bank_seed: 2026          # the bank is the same for every policy
   at_end: true             # evaluate the trained policy on the bank when training ends
+  bank_file: null          # a saved bank (.npz) to evaluate on instead of generating one
+  save_bank: false         # evaluate: also write the bank used to bank.npz beside eval.json
 
 hydra:
   run:

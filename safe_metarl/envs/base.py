@@ -54,6 +54,31 @@ class EvalBank:
     def __len__(self) -> int:
         return self.x0.shape[0]
 
+    def save(self, path, task: str) -> None:
+        """Write the bank to ``path`` (``.npz``: ``x0``, ``param_<name>``, ``seed``, ``task``)."""
+        import numpy as np
+
+        arrays = {"x0": self.x0.cpu().numpy(), "seed": np.int64(self.seed), "task": np.str_(task)}
+        arrays.update({f"param_{k}": v.cpu().numpy() for k, v in self.params.items()})
+        with open(path, "wb") as f:  # an open file: numpy adds no ``.npz`` to the name
+            np.savez(f, **arrays)
+
+    @classmethod
+    def load(cls, path, task: str | None = None) -> EvalBank:
+        """Read a bank written by :meth:`save`; ``task`` checks it belongs to that task."""
+        import numpy as np
+
+        with np.load(path, allow_pickle=False) as z:
+            saved_task = str(z["task"])
+            if task is not None and saved_task != task:
+                raise ValueError(f"{path} holds a bank for task {saved_task!r}, not {task!r}")
+            params = {
+                k[len("param_") :]: torch.from_numpy(z[k].copy())
+                for k in z.files
+                if k.startswith("param_")
+            }
+            return cls(x0=torch.from_numpy(z["x0"].copy()), params=params, seed=int(z["seed"]))
+
 
 @dataclass
 class NoiseModel:
