@@ -41,6 +41,7 @@ nav:
   - Evaluation: evaluation.md
   - Reproducing the paper: reproduce.md
   - Sweeps and checkpoints: sweeps.md
+  - Benchmarks: benchmarks.md
   - API:
       - Systems: api/systems.md
       - Safety: api/safety.md

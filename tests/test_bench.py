@@ -1,19 +1,164 @@
-"""The benchmarks keep working (``--quick``); their figures are not asserted here."""
+"""The benchmarks keep working (``--quick``); their figures are not asserted here.
+
+Each test checks a subcommand's JSON structure and that every ``ratio*`` field is a
+positive finite number, never a speed.
+"""
+
+import json
+import math
+
+import pytest
 
 from safe_metarl.bench import main
+from safe_metarl.bench.common import TASKS, PeakMemory, time_adaptive
+
+
+def _positive_finite(x) -> bool:
+    return isinstance(x, (int, float)) and math.isfinite(x) and x > 0
+
+
+def _ratios(obj):
+    """Every value of a key starting with ``ratio`` anywhere in ``obj``."""
+    if isinstance(obj, dict):
+        for k, v in obj.items():
+            if k.startswith("ratio") and not isinstance(v, (dict, list)):
+                yield k, v
+            else:
+                yield from _ratios(v)
+    elif isinstance(obj, list):
+        for v in obj:
+            yield from _ratios(v)
+
+
+def _check_common(res: dict) -> None:
+    assert res["wall_s"] > 0
+    assert res["machine"]["cores"] >= 1
+    assert res["machine"]["cpu"]
+    json.dumps(res)  # the JSON printed is the dict returned
+
+
+class TestHelpers:
+    def test_time_adaptive_respects_min_reps(self):
+        calls = []
+        t = time_adaptive(lambda: calls.append(1), budget_s=0.0, min_reps=4, warmup=2)
+        assert t.reps == 4 and len(calls) == 6 and t.seconds >= 0
+
+    def test_peak_memory_sees_a_torch_allocation(self):
+        import torch
+
+        with PeakMemory() as mem:
+            x = torch.ones(64 << 20, dtype=torch.uint8)  # 64 MiB
+            x[::4096] = 2  # touch every page
+        del x
+        if mem.method == "vmhwm":
+            assert mem.delta_mb > 32
+
+
+class TestPlainPolicy:
+    @pytest.mark.parametrize("backbone", ["gru", "lstm", "mlp"])
+    def test_matches_the_actor(self, backbone):
+        """The latency floor runs the same weights: the same deterministic action."""
+        import torch
+        from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+        from safe_metarl.algos.common import make_env, make_models
+        from safe_metarl.bench.common import compose_cfg
+        from safe_metarl.bench.inference import plain_policy
+
+        cfg = compose_cfg("cruise", backbone)
+        actor, _ = make_models(cfg)
+        td = make_env(cfg, 1, 0, modules=(actor,)).reset()
+        step, state = plain_policy(actor.eval())
+        with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+            a_ref = actor(td.clone()).get("action")
+            a, _ = step(td.get("observation"), state)
+        torch.testing.assert_close(a, a_ref)
 
 
 class TestBench:
-    def test_filter_quick(self, capsys):
+    def test_filter_quick(self):
         res = main(["filter", "--quick", "--backends", "clarabel"])
+        _check_common(res)
         assert res["per_env_loop_steps_per_s"] > 0
         assert {r["batch"] for r in res["results"]} == {1, 8}
-        assert all(r["ratio"] > 0 for r in res["results"])
+        assert all(_positive_finite(r["ratio"]) for r in res["results"])
+
+    def test_env_quick(self, tmp_path):
+        out = tmp_path / "env.json"
+        res = main(["env", "--quick", "--json", str(out)])
+        _check_common(res)
+        assert json.loads(out.read_text())["settings"] == res["settings"]
+        assert [t["task"] for t in res["tasks"]] == list(TASKS)
+        assert all(_positive_finite(r["per_env_loop_steps_per_s"]) for r in res["loop"])
+        cells = {(r["task"], r["backend"], r["batch"]) for r in res["results"]}
+        assert cells == {(t, b, n) for t in TASKS for b in ("batched", "clarabel") for n in (1, 8)}
+        for r in res["results"]:
+            assert not r.get("skipped"), r
+            assert _positive_finite(r["ratio"]) and _positive_finite(r["env_steps_per_s"])
+        assert set(res["goal"]["per_task"]) == set(TASKS)
+
+    def test_env_skips_past_the_wall_budget(self):
+        res = main(
+            ["env", "--quick", "--tasks", "cruise", "--budget", "0.2", "--max-minutes", "0.001"]
+        )
+        skipped = [r for r in res["results"] if r.get("skipped")]
+        assert skipped and all("wall budget" in r["reason"] for r in skipped)
+        assert all(_positive_finite(v) for _, v in _ratios(res["results"]) if v is not None)
 
     def test_inference_quick(self):
         res = main(["inference", "--quick", "--backbones", "gru,mlp,mamba2"])
+        _check_common(res)
         rows = {r["backbone"]: r for r in res["results"]}
         assert rows["mlp"]["state_bytes"] == 0
         assert rows["gru"]["state_bytes"] == 64 * 4  # one layer, hidden 64, float32
         assert rows["gru"]["parameters"] > 0
+        for r in res["results"]:  # the filter is part of the onboard step
+            assert r["policy_plus_filter_ms"] > 0 and r["filter_ms"] > 0
         assert res["mamba2_scan_vs_step_ratio_L256"] > 0
+        assert set(res["goal"]["met"]) == {f"cruise/{b}" for b in ("gru", "mlp", "mamba2")}
+
+    def test_train_quick(self):
+        pytest.importorskip("sb3_contrib")
+        res = main(["train", "--quick"])
+        _check_common(res)
+        assert res["sb3"]["available"]
+        impls = {(r["impl"], r["backbone"], r["setting"]) for r in res["results"]}
+        assert {("ours", "gru", "matched"), ("ours", "lstm", "best")} <= impls
+        assert ("sb3_loop", "lstm", "matched") in impls
+        for r in res["results"]:
+            assert _positive_finite(r["frames_per_s"]) and r["frames"] > 0
+        sb3 = next(r for r in res["results"] if r["impl"] == "sb3_loop")
+        lstm = next(r for r in res["results"] if r["impl"] == "ours" and r["backbone"] == "lstm")
+        assert sb3["parameters"] == pytest.approx(lstm["parameters"], rel=0.02)  # matched nets
+        assert {(r["task"], r["backbone"]) for r in res["ratios"]} == {
+            ("cruise", "gru"),
+            ("cruise", "lstm"),
+        }
+        for r in res["ratios"]:
+            assert _positive_finite(r["ratio_matched"]) and _positive_finite(r["ratio_best"])
+
+    def test_train_without_sb3(self):
+        res = main(["train", "--quick", "--no-sb3", "--backbones", "gru"])
+        assert res["ratios"] == [] and not res["sb3"]["available"]
+        assert {r["setting"] for r in res["results"]} == {"matched", "best"}
+
+    def test_scaling_quick(self, tmp_path):
+        png = tmp_path / "scaling.png"
+        res = main(["scaling", "--quick", "--plot", str(png)])
+        _check_common(res)
+        assert png.stat().st_size > 10_000 and png.read_bytes()[:4] == b"\x89PNG"
+        assert [r["batch"] for r in res["env_vs_batch"]] == [1, 8]
+        assert [r["episode_len"] for r in res["env_vs_episode_len"]] == [5, 20]
+        assert [r["rollout_len"] for r in res["train_vs_rollout_len"]] == [20, 40]
+        assert [r["num_envs"] for r in res["train_vs_envs"]] == [2, 4]
+        for key in ("env_vs_batch", "env_vs_episode_len"):
+            assert all(_positive_finite(r["us_per_env_step"]) for r in res[key])
+        for key in ("train_vs_rollout_len", "train_vs_envs"):
+            assert all(_positive_finite(r["us_per_frame"]) for r in res[key])
+        for key in res:
+            for r in res[key] if isinstance(res[key], list) else []:
+                assert r["peak_mem_mb"] >= 0
+
+    def test_unknown_task_names_the_choices(self):
+        with pytest.raises(ValueError, match="valid choices"):
+            main(["env", "--quick", "--tasks", "nope"])

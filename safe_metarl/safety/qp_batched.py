@@ -298,9 +298,22 @@ class BatchedBackend:
                 limit = 24576 if dev.type == "cpu" else 1 << 24
             per_env = idx.shape[0] * max(len(variants), 3) * max(m, problem.G.shape[1])
             chunk = max(1, limit // per_env)
-            for start in range(0, B, chunk):  # a loop over chunks of environments, not envs
-                sl = slice(start, min(B, start + chunk))
-                u[sl], eps[sl], found[sl] = self._solve_clean(_slice(clean, sl))
+            # exact early exit: where (u_nom, eps = 0) is feasible it is the optimum (the
+            # objective is 0 there and strictly positive elsewhere); only the rest enumerate
+            trivial = nominal_is_optimal(clean) & (status == QPStatus.SOLVED)
+            u[trivial] = clean.u_nom[trivial]
+            found |= trivial
+            rest = torch.nonzero(~trivial).squeeze(-1)
+            if 0 < rest.numel() < B:
+                sub = clean.subset(rest)
+                for start in range(0, rest.numel(), chunk):  # chunks of envs, not envs
+                    sl = slice(start, min(rest.numel(), start + chunk))
+                    ids = rest[sl]
+                    u[ids], eps[ids], found[ids] = self._solve_clean(_slice(sub, sl))
+            elif rest.numel() == B:
+                for start in range(0, B, chunk):  # a loop over chunks of environments, not envs
+                    sl = slice(start, min(B, start + chunk))
+                    u[sl], eps[sl], found[sl] = self._solve_clean(_slice(clean, sl))
             solved = status == QPStatus.SOLVED
             status = torch.where(
                 solved & ~found, torch.full_like(status, QPStatus.INFEASIBLE), status
@@ -459,6 +472,25 @@ class BatchedBackend:
         u_out = u_c.reshape(B, -1, m).gather(1, pick[:, None, None].expand(B, 1, m)).squeeze(1)
         eps_out = e_c.reshape(B, -1).gather(1, pick[:, None]).squeeze(1).clamp_min(0.0)
         return u_out, eps_out, primal.any(-1)
+
+
+def nominal_is_optimal(pb: QPProblem) -> Tensor:
+    """``(B,)`` bool: ``u_nom`` lies in U and meets every row with ``eps = 0``.
+
+    There ``(u_nom, 0)`` is the QP's unique optimum: the objective
+    ``||u - u_nom||^2 + p eps^2`` is 0 at it and positive at every other point. The checks
+    are exact (no tolerance), so the early exit never changes a solution.
+    """
+    u0 = pb.u_nom
+    if pb.input_set == "box":
+        inside = (u0.abs() <= pb.u_max).all(-1)
+    else:
+        inside = (u0 * u0).sum(-1) <= pb.u_max[:, 0] ** 2
+    rows = (torch.einsum("brm,bm->br", pb.G, u0) >= pb.lb).all(-1)
+    ok = inside & rows
+    if pb.clf_a is not None:
+        ok = ok & ((pb.clf_a * u0).sum(-1) <= pb.clf_c)
+    return ok
 
 
 def _slice(pb: QPProblem, sl: slice) -> QPProblem:

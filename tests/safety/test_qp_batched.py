@@ -550,6 +550,28 @@ class TestBatchedQP:
             torch.testing.assert_close(one.u, sol.u, rtol=0, atol=1e-13)
             torch.testing.assert_close(one.eps, sol.eps, rtol=0, atol=1e-13)
 
+    @pytest.mark.parametrize("input_set,m,r,clf", [("box", 3, 3, False), ("ball", 2, 1, True)])
+    def test_early_exit_matches_the_enumeration(self, input_set, m, r, clf):
+        """Where the nominal control is feasible it is returned; elsewhere nothing changes."""
+        from safe_metarl.safety.qp_batched import nominal_is_optimal
+
+        pb = make_instances(400, input_set, m, r, clf, seed=3)
+        half = torch.arange(400) % 2 == 0  # make half the nominals feasible: u_nom = 0, rows slack
+        pb.u_nom[half] = 0.0
+        pb.lb[half] = -1.0 - pb.lb[half].abs()
+        if clf:
+            pb.clf_c[half] = pb.clf_c[half].abs() + 1.0
+        trivial = nominal_is_optimal(pb)
+        assert trivial[half].all() and 0 < int(trivial.sum()) < 400
+        backend = BatchedBackend()
+        sol = backend.solve(pb)
+        u_all, eps_all, found = backend._solve_clean(pb)  # the enumeration on every env
+        ok = sol.status == QPStatus.SOLVED
+        assert torch.equal(found & (screen(pb) == QPStatus.SOLVED), ok)
+        torch.testing.assert_close(sol.u[ok], u_all[ok], rtol=0, atol=1e-12)
+        torch.testing.assert_close(sol.eps[ok], eps_all[ok], rtol=0, atol=1e-12)
+        assert torch.equal(sol.u[trivial], pb.u_nom[trivial])
+
     def test_float32_close_to_float64(self):
         pb = make_instances(500, "ball", 2, 1, True, seed=5)
         sol64 = BatchedBackend().solve(pb)

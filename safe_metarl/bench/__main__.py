@@ -1,0 +1,6 @@
+"""``python -m safe_metarl.bench``: see :mod:`safe_metarl.bench`."""
+
+from safe_metarl.bench.cli import main
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,237 @@
+"""The command line of ``python -m safe_metarl.bench`` (see the package docstring)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import torch
+
+from safe_metarl.bench import common
+from safe_metarl.bench.common import TASKS, parse_list, print_table
+
+
+def _ints(text: str) -> list[int]:
+    return parse_list(text, int)
+
+
+def _strs(text: str) -> list[str]:
+    return parse_list(text)
+
+
+def _parser() -> tuple[argparse.ArgumentParser, dict[str, argparse.ArgumentParser]]:
+    """The parser and its subcommand parsers by name."""
+    shared = argparse.ArgumentParser(add_help=False)
+    shared.add_argument(
+        "--threads", type=int, default=1, help="torch intra-op threads (default 1, the config's)"
+    )
+    shared.add_argument("--json", type=Path, default=None, help="also write the JSON here")
+    shared.add_argument("--quick", action="store_true", help="tiny sizes, for the test suite")
+
+    ap = argparse.ArgumentParser(
+        prog="python -m safe_metarl.bench",
+        description="Benchmarks of safe_metarl: env stepping, onboard latency, training "
+        "throughput against SB3-contrib, scaling.",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        epilog="Each subcommand prints JSON on stdout and a table on stderr.",
+    )
+    sub = ap.add_subparsers(dest="cmd", required=True)
+
+    e = sub.add_parser("env", parents=[shared], help="filtered env steps/s vs the per-env loop")
+    e.add_argument("--tasks", type=_strs, default=list(TASKS))
+    e.add_argument("--batches", type=_ints, default=[1, 32, 256, 1024, 4096])
+    e.add_argument("--backends", type=_strs, default=["batched", "clarabel"])
+    e.add_argument("--budget", type=float, default=2.0, help="timing budget per cell (s)")
+    e.add_argument("--min-reps", type=int, default=3, help="fewest timed steps per cell")
+    e.add_argument("--loop-envs", type=int, default=28, help="copies in the per-env loop")
+    e.add_argument("--margin", default="none", choices=["none", "da"], help="filter.margin")
+    e.add_argument("--max-step-s", type=float, default=5.0, help="skip cells predicted slower")
+    e.add_argument("--max-minutes", type=float, default=9.0, help="wall-clock allowance")
+
+    f = sub.add_parser(
+        "filter", parents=[shared], help="`env` for one task (the original subcommand)"
+    )
+    f.add_argument("--task", default="cruise")
+    f.add_argument("--batches", type=_ints, default=[1, 32, 256, 1024])
+    f.add_argument("--backends", type=_strs, default=["clarabel", "batched"])
+    f.add_argument("--steps", type=int, default=3, help="fewest timed steps per cell")
+    f.add_argument("--budget", type=float, default=2.0, help="timing budget per cell (s)")
+    f.add_argument("--loop-envs", type=int, default=32)
+    f.add_argument("--margin", default="none", choices=["none", "da"], help="filter.margin")
+    f.add_argument("--max-step-s", type=float, default=5.0)
+
+    i = sub.add_parser("inference", parents=[shared], help="batch-1 policy + filter latency")
+    i.add_argument("--tasks", "--task", type=_strs, default=None, help="default: every task")
+    i.add_argument("--backbones", type=_strs, default=["lstm", "gru", "mamba2", "mlp"])
+    i.add_argument("--reps", type=int, default=200)
+    i.add_argument("--qp", default="batched", choices=["batched", "clarabel"], help="filter.qp")
+
+    t = sub.add_parser("train", parents=[shared], help="training frames/s vs SB3 RecurrentPPO")
+    t.add_argument("--tasks", type=_strs, default=["cruise", "docking"])
+    t.add_argument("--backbones", type=_strs, default=["gru", "lstm"])
+    t.add_argument("--matched-envs", type=int, default=28, help="SB3's env count")
+    t.add_argument("--minibatch-chunks", type=int, default=28, help="matched minibatch (seqs)")
+    t.add_argument("--best-envs", type=int, default=512)
+    t.add_argument(
+        "--best-minibatch-chunks",
+        type=int,
+        default=None,
+        help="default: as many minibatches per epoch as the matched setting",
+    )
+    t.add_argument("--rollout-len", type=int, default=None, help="default: algo.rollout_len")
+    t.add_argument("--chunk-len", type=int, default=None, help="default: algo.chunk_len")
+    t.add_argument("--burn-in", type=int, default=None, help="default: algo.burn_in")
+    t.add_argument("--epochs", type=int, default=10)
+    t.add_argument("--warmup", type=int, default=1, help="untimed iterations first")
+    t.add_argument("--measure", type=int, default=1, help="timed iterations")
+    t.add_argument(
+        "--sb3-env", default="both", choices=["loop", "batched", "both"], help="SB3's vec env"
+    )
+    t.add_argument("--sb3-batches", type=_ints, default=None, help="SB3 batch sizes to try")
+    t.add_argument("--no-sb3", action="store_true", help="time ours only")
+    t.add_argument("--seed", type=int, default=0)
+    t.add_argument("--hidden-size", type=int, default=None, help="default: the config's")
+    t.add_argument("--mlp-cells", type=_ints, default=None, help="default: the config's")
+
+    s = sub.add_parser("scaling", parents=[shared], help="cost and memory vs batch and horizon")
+    s.add_argument("--tasks", type=_strs, default=["cruise", "docking", "inspection"])
+    s.add_argument("--batches", type=_ints, default=[1, 16, 256, 1024, 4096, 16384])
+    s.add_argument("--qp", default="batched", choices=["batched", "clarabel"], help="filter.qp")
+    s.add_argument("--episode-task", default="cruise")
+    s.add_argument("--episode-batch", type=int, default=1024)
+    s.add_argument("--episode-lens", type=_ints, default=[10, 50, 200, 1000])
+    s.add_argument("--train-task", default="cruise")
+    s.add_argument("--train-backbone", default="gru")
+    s.add_argument("--rollout-lens", type=_ints, default=[50, 100, 200, 400])
+    s.add_argument("--rollout-envs", type=int, default=64)
+    s.add_argument("--train-envs", type=_ints, default=[32, 128, 512])
+    s.add_argument("--train-rollout-len", type=int, default=200)
+    s.add_argument("--chunk-len", type=int, default=None)
+    s.add_argument("--burn-in", type=int, default=None)
+    s.add_argument("--epochs", type=int, default=10)
+    s.add_argument("--budget", type=float, default=1.0, help="timing budget per env cell (s)")
+    s.add_argument("--min-reps", type=int, default=2)
+    s.add_argument("--plot", type=Path, default=None, help="write the figure (PNG) here")
+    return ap, dict(sub.choices)
+
+
+#: ``--quick`` defaults per subcommand (seconds-long sizes, for the test suite); flags
+#: given on the command line still win
+QUICK = {
+    "env": {"batches": [1, 8], "budget": 0.0, "min_reps": 2, "loop_envs": 3},
+    "filter": {"batches": [1, 8], "budget": 0.0, "steps": 3, "loop_envs": 4},
+    "inference": {"reps": 5, "tasks": ["cruise"]},
+    "train": {
+        "tasks": ["cruise"],
+        "matched_envs": 2,
+        "minibatch_chunks": 2,
+        "best_envs": 8,
+        "best_minibatch_chunks": 4,
+        "rollout_len": 20,
+        "chunk_len": 10,
+        "burn_in": 5,
+        "epochs": 1,
+        "warmup": 1,
+        "measure": 1,
+    },
+    "scaling": {
+        "tasks": ["cruise"],
+        "batches": [1, 8],
+        "budget": 0.0,
+        "min_reps": 2,
+        "episode_batch": 8,
+        "episode_lens": [5, 20],
+        "rollout_lens": [20, 40],
+        "rollout_envs": 2,
+        "train_envs": [2, 4],
+        "train_rollout_len": 20,
+        "chunk_len": 10,
+        "burn_in": 5,
+        "epochs": 1,
+    },
+}
+
+
+def _tables(res: dict, cmd: str) -> None:
+    if cmd == "env":
+        print_table(res["loop"], "per-env loop (the reference way)")
+        print_table(res["results"], "batched env steps/s (ratio = vs the per-env loop)")
+        rows = [{"task": k, **v} for k, v in res["goal"]["per_task"].items()]
+        print_table(rows, f"goal: ratio >= {res['goal']['target_ratio']:g} at batch 1024")
+    elif cmd == "train":
+        print_table(res["results"], "training frames/s")
+        print_table(res["ratios"], "ratios")
+    elif cmd == "scaling":
+        for key in ("env_vs_batch", "env_vs_episode_len", "train_vs_rollout_len", "train_vs_envs"):
+            print_table(res[key], key)
+    else:
+        print_table(res.get("results", []), cmd)
+
+
+def main(argv=None) -> dict:
+    """Run one subcommand; print its JSON on stdout (and tables on stderr); return it."""
+    argv = sys.argv[1:] if argv is None else list(argv)
+    ap, subparsers = _parser()
+    if "--quick" in argv:
+        for cmd, defaults in QUICK.items():
+            subparsers[cmd].set_defaults(**defaults)
+    args = ap.parse_args(argv)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(args.threads)
+    t0 = time.perf_counter()
+    try:
+        res = _dispatch(args)
+    finally:
+        machine = common.machine_info()
+        torch.set_num_threads(threads)
+    res["command"] = "python -m safe_metarl.bench " + " ".join(argv)
+    res["wall_s"] = time.perf_counter() - t0
+    res["machine"] = machine
+    _tables(res, args.cmd)
+    text = json.dumps(res, indent=2)
+    if args.json is not None:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(text + "\n")
+    print(text)
+    return res
+
+
+def _dispatch(args) -> dict:
+    if args.cmd == "env":
+        from safe_metarl.bench import env
+
+        common.check_tasks(args.tasks)
+        return env.run(args)
+    if args.cmd == "filter":
+        from safe_metarl.bench.env import bench_env_task
+
+        common.check_tasks([args.task])
+        return bench_env_task(
+            args.task,
+            args.batches,
+            args.backends,
+            budget_s=args.budget,
+            min_reps=args.steps,
+            loop_envs=args.loop_envs,
+            margin=args.margin,
+            max_step_s=args.max_step_s,
+        )
+    if args.cmd == "inference":
+        from safe_metarl.bench import inference
+
+        tasks = common.check_tasks(args.tasks or list(TASKS))
+        res = inference.bench_inference(tasks, args.backbones, args.reps, qp=args.qp)
+        res["goal"] = inference.summarise(res)
+        return res
+    if args.cmd == "train":
+        from safe_metarl.bench import train
+
+        common.check_tasks(args.tasks)
+        return train.run(args)
+    from safe_metarl.bench import scaling
+
+    common.check_tasks([*args.tasks, args.episode_task, args.train_task])
+    return scaling.bench_scaling(args)

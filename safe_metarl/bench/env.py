@@ -1,0 +1,220 @@
+"""``bench env`` (and its one-task alias ``bench filter``): safety-filtered env steps/s.
+
+For every task, batch size and QP backend it times :meth:`EnvBase.step_and_maybe_reset`
+of the training env (``make_env``: scenario + :class:`SafetyFilter` + ``InitTracker``)
+under the task's fixed-gain action, and, in the same run, the reference way of stepping
+the same task: ``loop_envs`` copies at batch 1, each with its own filter solving one
+Clarabel QP per step, stepped one after the other in a Python loop. ``ratio`` is batched
+env steps/s over per-env-loop env steps/s.
+
+Each cell times steps until ``budget_s`` is spent (after one warm-up step and at least
+``min_reps`` steps). A cell is skipped, with the reason recorded, when its per-step time
+predicted from the previous batch size of the same backend (linear in the batch: an upper
+bound, batched work grows sub-linearly) exceeds ``max_step_s``, or when the cell would not
+fit in what is left of the subcommand's wall-clock allowance.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import torch
+
+from safe_metarl import keys
+from safe_metarl.bench.common import WallBudget, compose_cfg, time_adaptive
+
+BATCHES = (1, 32, 256, 1024, 4096)
+BACKENDS = ("batched", "clarabel")
+
+
+def batched_stepper(env, action: torch.Tensor):
+    """A closure that steps ``env`` once (auto-reset of finished envs) under ``action``.
+
+    Args:
+        env: a batched env, ``batch_size=(B,)``.
+        action: ``(B, n_a)`` the action every step applies.
+    """
+    state = {"td": env.reset()}
+
+    def step():
+        td = state["td"]
+        td.set(keys.ACTION, action)
+        _, state["td"] = env.step_and_maybe_reset(td)
+
+    return step
+
+
+def loop_stepper(cfg, n_envs: int, action: torch.Tensor):
+    """The reference way: ``n_envs`` batch-1 envs stepped one by one in a Python loop.
+
+    Args:
+        cfg: the project config (``filter.qp=clarabel`` for the reference).
+        n_envs: copies; copy ``i`` is seeded ``i``.
+        action: ``(n_a,)`` the action every copy applies.
+    """
+    from safe_metarl.algos.common import make_env
+
+    envs = [make_env(cfg, 1, i) for i in range(n_envs)]
+    tds = [e.reset() for e in envs]
+    a1 = action.reshape(1, -1).clone()
+
+    def step():
+        for i, e in enumerate(envs):  # the reference's loop over envs (the baseline only)
+            tds[i].set(keys.ACTION, a1)
+            _, tds[i] = e.step_and_maybe_reset(tds[i])
+
+    return step
+
+
+def bench_env_task(
+    task: str,
+    batches: Sequence[int] = BATCHES,
+    backends: Sequence[str] = BACKENDS,
+    budget_s: float = 2.0,
+    min_reps: int = 3,
+    loop_envs: int = 28,
+    margin: str = "none",
+    max_step_s: float = 5.0,
+    wall: WallBudget | None = None,
+) -> dict:
+    """Batched vs per-env-loop env steps/s of one task.
+
+    Args:
+        task: task name.
+        batches: batch sizes (timed in increasing order).
+        backends: QP backends (``filter.qp``).
+        budget_s: timing budget per cell (s).
+        min_reps: fewest timed steps per cell.
+        loop_envs: copies in the per-env loop baseline.
+        margin: ``filter.margin`` (``none | da``).
+        max_step_s: skip a cell whose predicted step time exceeds this (s).
+        wall: the subcommand's wall-clock allowance (cells are skipped once spent).
+
+    Returns:
+        ``{"task", "margin", "loop_envs", "per_env_loop_steps_per_s",
+        "per_env_loop_ms_per_env_step", "results": [row, ...]}``, one row per
+        ``(backend, batch)`` with ``env_steps_per_s``, ``us_per_env_step``, ``reps`` and
+        ``ratio`` (or ``skipped: True`` and a ``reason``).
+    """
+    from safe_metarl.algos.common import fixed_gain_action, make_env
+
+    wall = wall or WallBudget(None)
+    cfg_ref = compose_cfg(task, qp="clarabel", margin=margin)
+    action = fixed_gain_action(cfg_ref)
+    loop = time_adaptive(loop_stepper(cfg_ref, loop_envs, action), budget_s, min_reps=min_reps)
+    loop_sps = loop_envs / loop.seconds
+    out = {
+        "task": task,
+        "margin": margin,
+        "loop_envs": loop_envs,
+        "per_env_loop_steps_per_s": loop_sps,
+        "per_env_loop_ms_per_env_step": 1e3 / loop_sps,
+        "results": [],
+    }
+    for backend in backends:
+        cfg = compose_cfg(task, qp=backend, margin=margin)
+        prev: tuple[int, float] | None = None  # (batch, seconds per step)
+        for B in sorted(batches):
+            row = {"task": task, "backend": backend, "batch": B}
+            reason = _skip_reason(B, prev, min_reps, budget_s, max_step_s, wall)
+            if reason:
+                out["results"].append({**row, "skipped": True, "reason": reason})
+                continue
+            env = make_env(cfg, B, 0)
+            t = time_adaptive(
+                batched_stepper(env, action.expand(B, -1).clone()), budget_s, min_reps=min_reps
+            )
+            prev = (B, t.seconds)
+            sps = B / t.seconds
+            out["results"].append(
+                {
+                    **row,
+                    "reps": t.reps,
+                    "ms_per_step": 1e3 * t.seconds,
+                    "ms_per_step_mean": 1e3 * t.mean,
+                    "us_per_env_step": 1e6 / sps,
+                    "env_steps_per_s": sps,
+                    "ratio": sps / loop_sps,
+                }
+            )
+            del env
+    return out
+
+
+def _skip_reason(B, prev, min_reps, budget_s, max_step_s, wall: WallBudget) -> str | None:
+    if prev is None:
+        predicted = None
+    else:
+        predicted = prev[1] * B / prev[0]
+        if predicted > max_step_s:
+            return (
+                f"predicted {predicted:.2f} s per step (linear from batch {prev[0]}) "
+                f"> max_step_s={max_step_s}"
+            )
+    cost = max(budget_s, (min_reps + 1) * (predicted or 0.0))
+    if cost > wall.left:
+        return f"about {cost:.0f} s needed, {max(wall.left, 0):.0f} s left of the wall budget"
+    return None
+
+
+def summarise(tasks: list[dict], goal_batch: int = 1024, goal_ratio: float = 100.0) -> dict:
+    """The goal check: best ratio at ``goal_batch`` per task (not asserted anywhere)."""
+    per_task = {}
+    for t in tasks:
+        rows = [r for r in t["results"] if r["batch"] == goal_batch and not r.get("skipped", False)]
+        if not rows:
+            per_task[t["task"]] = {"met": None, "reason": f"no measurement at batch {goal_batch}"}
+            continue
+        best = max(rows, key=lambda r: r["ratio"])
+        per_task[t["task"]] = {
+            "best_backend": best["backend"],
+            "ratio": best["ratio"],
+            "ratio_by_backend": {r["backend"]: r["ratio"] for r in rows},
+            "met": best["ratio"] >= goal_ratio,
+        }
+    return {"batch": goal_batch, "target_ratio": goal_ratio, "per_task": per_task}
+
+
+def run(args) -> dict:
+    """``bench env``: every task (``--tasks``) at every batch and backend."""
+    wall = WallBudget(60.0 * args.max_minutes)
+    tasks = [
+        bench_env_task(
+            task,
+            args.batches,
+            args.backends,
+            budget_s=args.budget,
+            min_reps=args.min_reps,
+            loop_envs=args.loop_envs,
+            margin=args.margin,
+            max_step_s=args.max_step_s,
+            wall=wall,
+        )
+        for task in args.tasks
+    ]
+    loops = [
+        {
+            "task": t["task"],
+            "loop_envs": t["loop_envs"],
+            "per_env_loop_steps_per_s": t["per_env_loop_steps_per_s"],
+            "per_env_loop_ms_per_env_step": t["per_env_loop_ms_per_env_step"],
+        }
+        for t in tasks
+    ]
+    return {
+        "settings": {
+            "batches": list(args.batches),
+            "backends": list(args.backends),
+            "budget_s": args.budget,
+            "min_reps": args.min_reps,
+            "loop_envs": args.loop_envs,
+            "margin": args.margin,
+            "max_step_s": args.max_step_s,
+            "max_minutes": args.max_minutes,
+            "action": "the task's fixed gains (task.fixed_gains), auto-reset on done",
+        },
+        "loop": loops,
+        "tasks": tasks,
+        "results": [r for t in tasks for r in t["results"]],
+        "goal": summarise(tasks),
+    }

@@ -1,0 +1,193 @@
+"""``bench inference``: the onboard case, one env at batch 1 on one CPU thread.
+
+Per task and backbone at the paper's sizes: parameter count, recurrent-state size in bytes,
+and the per-step latency of the deterministic policy alone (``policy_ms``), of the safety
+filter alone (``filter_ms``: decode gains, ICCBF hierarchy with its Lie derivatives, QP)
+and of both in sequence (``policy_plus_filter_ms``), which is what a flight computer runs
+every control period; each the median over ``reps`` steps. Two diagnostics split the
+cost: ``policy_plain_torch_ms`` runs the same actor weights as plain torch modules,
+without TensorDict (the network's own floor; not for Mamba2), and ``filter_iccbf_ms`` is
+the hierarchy with its autograd Lie derivatives alone (the rest of ``filter_ms`` is the
+QP). The recurrent state is carried
+from step to step as in a rollout.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import torch
+from omegaconf import OmegaConf
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+from safe_metarl import keys
+from safe_metarl.bench.common import compose_cfg, time_adaptive
+
+BACKBONES = ("lstm", "gru", "mamba2", "mlp")
+
+
+def state_bytes(module) -> int:
+    """Bytes of the recurrent state ``module`` carries per env (its primers' specs)."""
+    total = 0
+    for m in module.modules():
+        if hasattr(m, "make_tensordict_primer"):
+            primer = m.make_tensordict_primer()
+            for spec in primer.primers.values(True, True):
+                total += spec.shape.numel() * spec.dtype.itemsize
+    return total
+
+
+def _seconds(fn, reps: int) -> float:
+    """Median seconds per call over ``reps`` calls (see :func:`time_adaptive`)."""
+    return time_adaptive(fn, 0.0, min_reps=reps, max_reps=reps, warmup=0).seconds
+
+
+def bench_inference(
+    tasks: Sequence[str], backbones: Sequence[str], reps: int, qp: str = "batched"
+) -> dict:
+    """Latency of policy, filter and both at batch 1 on one thread.
+
+    Args:
+        tasks: task names.
+        backbones: backbone names.
+        reps: timed steps per figure (after 5 warm-up steps).
+        qp: the filter's QP backend.
+
+    Returns:
+        ``{"threads": 1, "qp", "results": [row per (task, backbone)]}`` and, if Mamba2 is
+        among the backbones, its scan-vs-step ratio at sequence length 256.
+    """
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    out = {"threads": 1, "qp": qp, "results": []}
+    try:
+        for task in tasks:
+            for name in backbones:
+                out["results"].append(_one(task, name, reps, qp))
+        if "mamba2" in backbones:
+            from safe_metarl.modules.mamba2 import benchmark_scan_vs_step
+
+            kw = dict(OmegaConf.to_container(compose_cfg(tasks[0], "mamba2").backbone.kwargs))
+            out["mamba2_scan_vs_step_ratio_L256"] = benchmark_scan_vs_step(
+                L=256,
+                batch=16,
+                d_model=32,
+                d_state=kw.get("d_state", 16),
+                headdim=kw.get("headdim", 32),
+                chunk_size=kw.get("chunk_size", 32),
+                repeats=1 if reps <= 5 else 5,
+                num_threads=1,
+            )
+    finally:
+        torch.set_num_threads(threads)
+    return out
+
+
+def plain_policy(actor):
+    """The deterministic actor as plain torch modules, or ``None`` (Mamba2).
+
+    Returns ``(step, state)``: ``step(obs (1, n_obs), state) -> (action (1, n_a), state)``
+    runs the same weights without TensorDict (feature MLP, ``nn.GRU``/``nn.LSTM`` cell,
+    head, ``tanh`` of the mean): the floor of what the network itself costs per step.
+    """
+    from torchrl.modules import GRUModule, LSTMModule
+
+    extractor, backbone, head = (m for m in list(actor.module[0])[:3])
+    extractor, head = extractor.module, head.module
+    n_a = head.out_features // 2
+    if isinstance(backbone, GRUModule):
+        rnn, state = backbone.gru, torch.zeros(1, 1, backbone.gru.hidden_size)
+    elif isinstance(backbone, LSTMModule):
+        h = torch.zeros(1, 1, backbone.lstm.hidden_size)
+        rnn, state = backbone.lstm, (h, h.clone())
+    elif hasattr(backbone, "module") and isinstance(backbone.module, torch.nn.Sequential):
+        rnn, state = None, None  # the memoryless MLP backbone
+    else:
+        return None
+
+    def step(obs, state):
+        e = extractor(obs)
+        if rnn is None:
+            feat = backbone.module(e)
+        else:
+            out, state = rnn(e.unsqueeze(1), state)
+            feat = out.squeeze(1)
+        return torch.tanh(head(feat)[:, :n_a]), state
+
+    return step, state
+
+
+def _one(task: str, name: str, reps: int, qp: str) -> dict:
+    from safe_metarl.algos.common import make_env, make_models
+    from safe_metarl.algos.ppo import recurrent_state_keys
+    from safe_metarl.safety.iccbf import iccbf_hierarchy
+
+    cfg = compose_cfg(task, backbone=name, qp=qp)
+    actor, _ = make_models(cfg)
+    actor.eval()
+    env = make_env(cfg, 1, 0, modules=(actor,))
+    filt = env.transform[0]
+    td = env.reset()
+    skeys = recurrent_state_keys(actor)
+    box = {"td": td}
+
+    def policy_step():
+        t = actor(box["td"])
+        for k in skeys:  # carry the recurrent state, as a rollout does
+            t.set(k, t.get(("next", k)))
+        t.set(keys.IS_INIT, torch.zeros_like(t.get(keys.IS_INIT)))
+        box["td"] = t
+
+    x, p = td.get(keys.STATE_MEASURED), td.get(keys.PARAMS)
+
+    def filter_step():
+        filt.filter(box["td"].get(keys.ACTION), x, p)
+
+    def iccbf_step():  # the hierarchy and its Lie derivatives alone (autograd)
+        thetas, _, _ = filt.codec.decode(box["td"].get(keys.ACTION))
+        iccbf_hierarchy(filt.system, x, p, [t[:, :-1] for t in thetas])
+
+    plain = plain_policy(actor)
+    if plain is not None:
+        plain_fn, pstate = plain
+        pbox = {"state": pstate}
+        obs = td.get(keys.OBS)
+
+        def plain_step():
+            _, pbox["state"] = plain_fn(obs, pbox["state"])
+
+    def both():
+        policy_step()
+        filter_step()
+
+    with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+        for _ in range(5):
+            both()
+        t_policy = _seconds(policy_step, reps)
+        t_plain = None if plain is None else _seconds(plain_step, reps)
+        t_filter = _seconds(filter_step, reps)
+        t_iccbf = _seconds(iccbf_step, reps)
+        t_both = _seconds(both, reps)
+    return {
+        "task": task,
+        "backbone": name,
+        "hidden_size": int(cfg.backbone.hidden_size),
+        "parameters": sum(q.numel() for q in actor.parameters()),
+        "state_bytes": state_bytes(actor),
+        "policy_ms": 1e3 * t_policy,
+        "policy_plain_torch_ms": None if t_plain is None else 1e3 * t_plain,
+        "filter_ms": 1e3 * t_filter,
+        "filter_iccbf_ms": 1e3 * t_iccbf,
+        "policy_plus_filter_ms": 1e3 * t_both,
+    }
+
+
+def summarise(res: dict, target_ms: float = 1.0) -> dict:
+    """The onboard goal per row: policy + filter under ``target_ms`` (reported, not asserted)."""
+    return {
+        "target_ms": target_ms,
+        "met": {
+            f"{r['task']}/{r['backbone']}": r["policy_plus_filter_ms"] < target_ms
+            for r in res["results"]
+        },
+    }
