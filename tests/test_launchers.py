@@ -5,6 +5,8 @@ import os
 import signal
 import subprocess
 import sys
+import time
+from pathlib import Path
 
 import pytest
 
@@ -70,28 +72,50 @@ def test_local_parallel_jobs_with_joblib(tmp_path):
     assert all(e["frames"] == 120 and e["seed"] == int(k[-1]) for k, e in evals.items())
 
 
+def _pids_with(*needles: str) -> list[int]:
+    """Processes whose command line contains every needle (Linux /proc)."""
+    pids = []
+    for d in Path("/proc").iterdir():
+        if not d.name.isdigit():
+            continue
+        try:
+            cmd = (d / "cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
+        except OSError:
+            continue
+        if all(n in cmd for n in needles):
+            pids.append(int(d.name))
+    return pids
+
+
 @pytest.mark.timeout(900)
-def test_submitit_time_out_checkpoints_requeues_and_resumes(tmp_path):
-    """submitit signals USR2 30 s before a 1-min limit; training checkpoints, is requeued by
-    submitit and the requeued job resumes from the checkpoint to the full frame count."""
-    frames = 96_000  # more than any machine here trains in 30 s
-    r = _train(
-        "hydra/launcher=submitit_local",
-        "hydra.launcher.timeout_min=1",
-        f"hydra.sweep.dir={tmp_path}",
-        f"total_frames={frames}",
-        "checkpoint_every_frames=0",
-        "eval.episodes=4",
-        "progress=false",
+def test_submitit_preemption_checkpoints_requeues_and_resumes(tmp_path):
+    """USR2 to a running submitit job (what Slurm sends on preemption or before a time
+    limit): training checkpoints at the next batch, submitit requeues the job and the
+    requeued job resumes from the checkpoint to the full frame count."""
+    frames, every = 64_000, 6_400
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "safe_metarl.train", "-m", "hydra/launcher=submitit_local",
+         f"hydra.sweep.dir={tmp_path}", f"total_frames={frames}",
+         f"checkpoint_every_frames={every}", "eval.episodes=4", "progress=false"],
+        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
     )
-    assert r.returncode == 0, r.stderr[-3000:]
+    run = tmp_path / "ppo" / "gru" / "cruise" / "seed0"
+    t0 = time.time()
+    while not (run / "checkpoint.pt").exists():
+        assert proc.poll() is None, proc.stdout.read()
+        assert time.time() - t0 < 300, "no checkpoint after 300 s"
+        time.sleep(0.1)
+    jobs = _pids_with("submitit.core._submit", str(tmp_path))
+    assert len(jobs) == 1, jobs
+    os.kill(jobs[0], signal.SIGUSR2)
+    out = proc.communicate(timeout=600)[0]
+    assert proc.returncode == 0, out[-3000:]
     log = "".join(p.read_text() for p in (tmp_path / ".submitit").rglob("*_log.out"))
     assert "requeued: checkpoint saved at" in log, log[-3000:]
     assert "resumed from" in log
-    run = tmp_path / "ppo" / "gru" / "cruise" / "seed0"
     assert json.loads((run / "eval.json").read_text())["frames"] == frames
     steps = [int(r.split(",")[0]) for r in (run / "logs/scalars/train/lr.csv").read_text().split()]
-    assert steps == sorted(set(steps)) and steps[-1] == frames  # no duplicate after resume
+    assert steps == list(range(every, frames + 1, every))  # continuous: no gap, no duplicate
 
 
 def test_signals_checkpoint_then_exit_or_hand_over(monkeypatch):
