@@ -70,6 +70,14 @@ def test_local_parallel_jobs_with_joblib(tmp_path):
     }
     assert set(evals) == {f"ppo/{b}/cruise/seed{s}" for b in ("gru", "mlp") for s in (0, 1)}
     assert all(e["frames"] == 120 and e["seed"] == int(k[-1]) for k, e in evals.items())
+    # each job seeds itself from its config: the basic launcher gives the same numbers
+    basic = tmp_path / "basic"
+    r = _train("experiment=smoke", f"hydra.sweep.dir={basic}", "algo=ppo", "backbone=gru",
+               "seed=1", "total_frames=120", "eval.episodes=3")
+    assert r.returncode == 0, r.stderr[-3000:]
+    again = json.loads((basic / "ppo/gru/cruise/seed1/eval.json").read_text())
+    for key in ("fuel_mean", "return_mean", "safe_rate"):
+        assert again[key] == evals["ppo/gru/cruise/seed1"][key], key
 
 
 def _pids_with(*needles: str) -> list[int]:
