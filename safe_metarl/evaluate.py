@@ -38,7 +38,6 @@ from safe_metarl.algos.common import (
     write_json,
 )
 from safe_metarl.envs.base import EvalBank, SafeControlEnv
-from safe_metarl.envs.inspection import POINTS_INSPECTED
 from safe_metarl.metrics import episode_metrics, first_episode_mask, summarize
 from safe_metarl.progress import progress_bar
 from safe_metarl.validate import check_config
@@ -137,13 +136,6 @@ def run_bank(cfg, policy: TensorDictModuleBase, progress: bool = True, determini
     return summary, per, rollout
 
 
-#: state components that are not the vehicle's own state: moved out of ``state`` into an
-#: array of their own (inspection's Sun angle)
-_SEPARATE_STATES = {"theta_s": "sun_angle"}
-#: state components also written as an array of their own, for plots (docking's port angle)
-_NAMED_STATES = {"phi": "port_angle"}
-
-
 def trajectory_arrays(
     rollout: TensorDictBase,
     base: SafeControlEnv,
@@ -220,12 +212,13 @@ def trajectory_arrays(
         "task": np.asarray(task or system.name),
         "fuel_unit": np.asarray(base.fuel_unit),
     }
+    separate, named = base.trajectory_separate_states, base.trajectory_named_states
     for i, name in enumerate(names):
-        if name in _SEPARATE_STATES:
-            out[_SEPARATE_STATES[name]] = state[..., i]
-        elif name in _NAMED_STATES:
-            out[_NAMED_STATES[name]] = state[..., i]
-    keep = [i for i, name in enumerate(names) if name not in _SEPARATE_STATES]
+        if name in separate:
+            out[separate[name]] = state[..., i]
+        elif name in named:
+            out[named[name]] = state[..., i]
+    keep = [i for i, name in enumerate(names) if name not in separate]
     out["state"] = state[..., keep]
     out["state_names"] = np.asarray([names[i] for i in keep])
     out["control"] = masked(nxt.get(keys.THRUST), valid_step)
@@ -239,9 +232,7 @@ def trajectory_arrays(
         out["qp_status"] = masked(nxt.get(keys.QP_STATUS)[..., 0], valid_step)
     if keys.GAINS in nxt.keys():
         out["gains"] = masked(nxt.get(keys.GAINS), valid_step)
-    if POINTS_INSPECTED in nxt.keys():
-        count = over_time(POINTS_INSPECTED)[..., 0]
-        out["coverage"] = count / base.settings.n_points
+    out.update(base.trajectory_extras(over_time))  # scenario arrays (inspection: coverage)
     for name in system.params:
         # ("next", params) of step k holds the parameters in force during step k (for the
         # adversarial docking env the rate it reports one step late, i.e. the one applied)

@@ -348,6 +348,24 @@ class SafeControlEnv(EnvBase):
         """Scenario-specific per-episode metrics of a ``(B, T)`` rollout (``{name: (B,)}``)."""
         return {}
 
+    #: state components that are not the vehicle's own state, saved in ``trajectories.npz``
+    #: as arrays of their own instead of in ``state`` (inspection: the Sun angle)
+    trajectory_separate_states: dict[str, str] = {}
+    #: state components also saved as arrays of their own, for plots (docking: port angle)
+    trajectory_named_states: dict[str, str] = {}
+
+    def trajectory_extras(self, over_time) -> dict:
+        """Scenario arrays for ``trajectories.npz``.
+
+        Args:
+            over_time: ``over_time(key) -> (E, T+1, ...)`` array of a rollout key (the reset
+                sample, then every step's), NaN after each episode's end.
+
+        Returns:
+            ``{name: array}`` (inspection: ``coverage``, the fraction of points inspected).
+        """
+        return {}
+
     def _clf(self, x: torch.Tensor) -> torch.Tensor:
         if not self.system.has_clf:
             return torch.zeros(x.shape[0], dtype=x.dtype, device=x.device)

@@ -102,6 +102,9 @@ class DockingEnv(SafeControlEnv):
         torch.Size([4, 3, 5])
     """
 
+    trajectory_named_states = {"phi": "port_angle"}
+
+
     system = Docking()
     fuel_as_delta_v = True
     fuel_unit = "m/s"

@@ -107,6 +107,12 @@ class InspectionEnv(SafeControlEnv):
         (torch.Size([4, 3, 11]), torch.Size([4, 3, 1]))
     """
 
+    trajectory_separate_states = {"theta_s": "sun_angle"}
+
+    def trajectory_extras(self, over_time) -> dict:
+        return {"coverage": over_time(POINTS_INSPECTED)[..., 0] / self.settings.n_points}
+
+
     system: Inspection = Inspection()
     fuel_as_delta_v = True
     fuel_unit = "m/s"
