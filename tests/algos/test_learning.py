@@ -20,7 +20,8 @@ from safe_metarl.train import train
 def test_ppo_improves_return_on_cruise_without_nans(tmp_path, backbone):
     overrides = ["total_frames=100_000", "eval.episodes=200", "progress=false",
                  f"run_dir={tmp_path}", "logger=csv", "seed=0", f"backbone={backbone}",
-                 "task.init_at_fixed_gains=false", "algo.init_scale=0.5"]
+                 "task.init_at_fixed_gains=false", "algo.init_scale=0.5",
+                 "algo.lr=3e-4", "algo.lr_schedule=constant"]
     with initialize_config_module(config_module="safe_metarl.conf", version_base=None):
         cfg = compose(config_name="config", overrides=overrides)
     torch.manual_seed(int(cfg.seed))
