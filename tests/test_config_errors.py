@@ -91,3 +91,15 @@ def test_train_entry_point_reports_the_config_error_before_building():
         timeout=120,
     )
     assert r.returncode != 0 and "headdim" in r.stderr
+
+
+def test_every_cell_of_the_paper_experiment_is_valid():
+    import itertools
+
+    for task, algo, backbone in itertools.product(
+        ("cruise", "docking", "inspection", "docking_adversarial", "inspection_adversarial"),
+        ("ppo", "sac"), ("lstm", "gru", "mamba2"),
+    ):
+        cfg = _cfg("experiment=paper", f"task={task}", f"algo={algo}", f"backbone={backbone}")
+        assert cfg.total_frames == 20_000_000 and cfg.eval.episodes == 500
+        check_config(cfg)
