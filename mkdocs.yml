@@ -47,5 +47,6 @@ nav:
       - Safety: api/safety.md
       - Environments and filter: api/envs.md
       - Modules: api/modules.md
+      - Onboard export: api/onboard.md
       - Evaluation and report: api/report.md
       - Experiment system: api/experiments.md

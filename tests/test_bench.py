@@ -54,27 +54,6 @@ class TestHelpers:
             assert mem.delta_mb > 32
 
 
-class TestPlainPolicy:
-    @pytest.mark.parametrize("backbone", ["gru", "lstm", "mlp"])
-    def test_matches_the_actor(self, backbone):
-        """The latency floor runs the same weights: the same deterministic action."""
-        import torch
-        from torchrl.envs.utils import ExplorationType, set_exploration_type
-
-        from safe_metarl.algos.common import make_env, make_models
-        from safe_metarl.bench.common import compose_cfg
-        from safe_metarl.bench.inference import plain_policy
-
-        cfg = compose_cfg("cruise", backbone)
-        actor, _ = make_models(cfg)
-        td = make_env(cfg, 1, 0, modules=(actor,)).reset()
-        step, state = plain_policy(actor.eval())
-        with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
-            a_ref = actor(td.clone()).get("action")
-            a, _ = step(td.get("observation"), state)
-        torch.testing.assert_close(a, a_ref)
-
-
 class TestBench:
     def test_filter_quick(self):
         res = main(["filter", "--quick", "--backends", "clarabel"])

@@ -5,8 +5,10 @@ and the per-step latency of the deterministic policy alone (``policy_ms``), of t
 filter alone (``filter_ms``: decode gains, ICCBF hierarchy with its Lie derivatives, QP)
 and of both in sequence (``policy_plus_filter_ms``), which is what a flight computer runs
 every control period; each the median over ``reps`` steps. Two diagnostics split the
-cost: ``policy_plain_torch_ms`` runs the same actor weights as plain torch modules,
-without TensorDict (the network's own floor; not for Mamba2), and ``filter_iccbf_ms`` is
+cost: ``policy_plain_torch_ms`` runs the same actor weights through
+:class:`~safe_metarl.modules.onboard.OnboardPolicy` (plain torch, no TensorDict: the
+onboard export; ``onboard_policy_plus_filter_ms`` is it followed by the filter), and
+``filter_iccbf_ms`` is
 the hierarchy with its autograd Lie derivatives alone (the rest of ``filter_ms`` is the
 QP). The recurrent state is carried
 from step to step as in a rollout.
@@ -22,6 +24,7 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from safe_metarl import keys
 from safe_metarl.bench.common import compose_cfg, time_adaptive
+from safe_metarl.modules.onboard import OnboardPolicy
 
 BACKBONES = ("lstm", "gru", "mamba2", "mlp")
 
@@ -83,40 +86,6 @@ def bench_inference(
     return out
 
 
-def plain_policy(actor):
-    """The deterministic actor as plain torch modules, or ``None`` (Mamba2).
-
-    Returns ``(step, state)``: ``step(obs (1, n_obs), state) -> (action (1, n_a), state)``
-    runs the same weights without TensorDict (feature MLP, ``nn.GRU``/``nn.LSTM`` cell,
-    head, ``tanh`` of the mean): the floor of what the network itself costs per step.
-    """
-    from torchrl.modules import GRUModule, LSTMModule
-
-    extractor, backbone, head = (m for m in list(actor.module[0])[:3])
-    extractor, head = extractor.module, head.module
-    n_a = head.out_features // 2
-    if isinstance(backbone, GRUModule):
-        rnn, state = backbone.gru, torch.zeros(1, 1, backbone.gru.hidden_size)
-    elif isinstance(backbone, LSTMModule):
-        h = torch.zeros(1, 1, backbone.lstm.hidden_size)
-        rnn, state = backbone.lstm, (h, h.clone())
-    elif hasattr(backbone, "module") and isinstance(backbone.module, torch.nn.Sequential):
-        rnn, state = None, None  # the memoryless MLP backbone
-    else:
-        return None
-
-    def step(obs, state):
-        e = extractor(obs)
-        if rnn is None:
-            feat = backbone.module(e)
-        else:
-            out, state = rnn(e.unsqueeze(1), state)
-            feat = out.squeeze(1)
-        return torch.tanh(head(feat)[:, :n_a]), state
-
-    return step, state
-
-
 def _one(task: str, name: str, reps: int, qp: str) -> dict:
     from safe_metarl.algos.common import make_env, make_models
     from safe_metarl.algos.ppo import recurrent_state_keys
@@ -147,27 +116,30 @@ def _one(task: str, name: str, reps: int, qp: str) -> dict:
         thetas, _, _ = filt.codec.decode(box["td"].get(keys.ACTION))
         iccbf_hierarchy(filt.system, x, p, [t[:, :-1] for t in thetas])
 
-    plain = plain_policy(actor)
-    if plain is not None:
-        plain_fn, pstate = plain
-        pbox = {"state": pstate}
-        obs = td.get(keys.OBS)
+    onboard = OnboardPolicy(actor)
+    pbox = {"state": onboard.initial_state(1)}
+    obs = td.get(keys.OBS)
 
-        def plain_step():
-            _, pbox["state"] = plain_fn(obs, pbox["state"])
+    def plain_step():
+        pbox["action"], pbox["state"] = onboard(obs, pbox["state"])
 
     def both():
         policy_step()
         filter_step()
 
+    def onboard_both():  # the exported policy, then the filter on its action
+        plain_step()
+        filt.filter(pbox["action"], x, p)
+
     with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
         for _ in range(5):
             both()
         t_policy = _seconds(policy_step, reps)
-        t_plain = None if plain is None else _seconds(plain_step, reps)
+        t_plain = _seconds(plain_step, reps)
         t_filter = _seconds(filter_step, reps)
         t_iccbf = _seconds(iccbf_step, reps)
         t_both = _seconds(both, reps)
+        t_onboard_both = _seconds(onboard_both, reps)
     return {
         "task": task,
         "backbone": name,
@@ -175,19 +147,25 @@ def _one(task: str, name: str, reps: int, qp: str) -> dict:
         "parameters": sum(q.numel() for q in actor.parameters()),
         "state_bytes": state_bytes(actor),
         "policy_ms": 1e3 * t_policy,
-        "policy_plain_torch_ms": None if t_plain is None else 1e3 * t_plain,
+        "policy_plain_torch_ms": 1e3 * t_plain,
         "filter_ms": 1e3 * t_filter,
         "filter_iccbf_ms": 1e3 * t_iccbf,
         "policy_plus_filter_ms": 1e3 * t_both,
+        "onboard_policy_plus_filter_ms": 1e3 * t_onboard_both,
     }
 
 
 def summarise(res: dict, target_ms: float = 1.0) -> dict:
-    """The onboard goal per row: policy + filter under ``target_ms`` (reported, not asserted)."""
+    """The onboard goal per row: policy + filter under ``target_ms`` (reported, not asserted),
+    with the TorchRL actor (``met``) and with the exported policy (``met_onboard``)."""
     return {
         "target_ms": target_ms,
         "met": {
             f"{r['task']}/{r['backbone']}": r["policy_plus_filter_ms"] < target_ms
+            for r in res["results"]
+        },
+        "met_onboard": {
+            f"{r['task']}/{r['backbone']}": r["onboard_policy_plus_filter_ms"] < target_ms
             for r in res["results"]
         },
     }

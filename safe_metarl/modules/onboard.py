@@ -1,0 +1,105 @@
+"""The trained actor as a plain ``nn.Module`` for onboard use: no TensorDict, no TorchRL.
+
+A flight computer runs the deterministic policy once per control period at batch 1. The
+TorchRL actor pays for its generality there (key lookups, spec checks, distribution
+objects): most of its per-step time is bookkeeping, not arithmetic (see
+``python -m safe_metarl.bench inference``). :class:`OnboardPolicy` runs the *same
+parameters* (shared, not copied) as a plain module::
+
+    policy = OnboardPolicy(actor)
+    state = policy.initial_state(batch=1)
+    action, state = policy(obs, state)          # obs (1, n_obs) -> action (1, n_a)
+
+Its action is the actor's deterministic one, ``tanh(loc)`` of the TanhNormal, so it decodes
+to the same gains through :class:`~safe_metarl.transforms.safety_filter.GainCodec`.
+Recurrent states are tuples of tensors: GRU ``(h,)`` and LSTM ``(h, c)`` in ``nn.GRU`` /
+``nn.LSTM`` layout ``(num_layers, b, hidden)``; Mamba2 ``(conv, ssm)`` in
+:class:`~safe_metarl.modules.mamba2.Mamba2Module`'s layout; the MLP ``()``. ``is_init``
+(``(b,)`` bool) zeroes the state first, as an episode start does in the env.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor, nn
+from torchrl.modules import GRUModule, LSTMModule
+
+from safe_metarl.modules.mamba2 import Mamba2Module
+
+
+class OnboardPolicy(nn.Module):
+    """The deterministic actor of :func:`~safe_metarl.modules.backbones.make_actor_critic`.
+
+    Args:
+        actor: the ``ProbabilisticActor`` (trained or not); its parameters are shared.
+
+    Example:
+        >>> from safe_metarl.modules.backbones import make_actor_critic
+        >>> actor, _ = make_actor_critic(3, 2, "gru", hidden_size=8, mlp_cells=(8,))
+        >>> policy = OnboardPolicy(actor)
+        >>> a, s = policy(torch.zeros(1, 3), policy.initial_state(1))
+        >>> a.shape, s[0].shape
+        (torch.Size([1, 2]), torch.Size([1, 1, 8]))
+    """
+
+    def __init__(self, actor):
+        super().__init__()
+        trunk = list(actor.module[0])  # extractor, backbone, head, loc/scale split
+        if len(trunk) < 3:
+            raise ValueError(
+                "not an actor of make_actor_critic: expected extractor, backbone, head"
+            )
+        self.extractor = trunk[0].module
+        backbone = trunk[1]
+        self.head = trunk[2].module
+        self.action_dim = self.head.out_features // 2
+        if isinstance(backbone, GRUModule):
+            self.kind, self.rnn = "gru", backbone.gru
+        elif isinstance(backbone, LSTMModule):
+            self.kind, self.rnn = "lstm", backbone.lstm
+        elif isinstance(backbone, Mamba2Module):
+            self.kind, self.mamba = "mamba2", backbone
+        elif isinstance(getattr(backbone, "module", None), nn.Sequential):
+            self.kind, self.mlp = "mlp", backbone.module
+        else:
+            raise TypeError(f"unsupported backbone module {type(backbone).__name__}")
+
+    def initial_state(self, batch: int = 1) -> tuple[Tensor, ...]:
+        """Zero recurrent state for ``batch`` environments."""
+        w = self.head.weight
+        if self.kind in ("gru", "lstm"):
+            shape = (self.rnn.num_layers, batch, self.rnn.hidden_size)
+            h = torch.zeros(shape, dtype=w.dtype, device=w.device)
+            return (h,) if self.kind == "gru" else (h, h.clone())
+        if self.kind == "mamba2":
+            m = self.mamba
+            conv = torch.zeros(batch, *m.conv_state_shape, dtype=w.dtype, device=w.device)
+            ssm = torch.zeros(batch, *m.ssm_state_shape, dtype=w.dtype, device=w.device)
+            return conv, ssm
+        return ()
+
+    @torch.no_grad()
+    def forward(
+        self, obs: Tensor, state: tuple[Tensor, ...], is_init: Tensor | None = None
+    ) -> tuple[Tensor, tuple[Tensor, ...]]:
+        """One control step: ``obs (b, n_obs)`` -> ``(action (b, n_a), next state)``."""
+        e = self.extractor(obs)
+        if self.kind in ("gru", "lstm"):
+            if is_init is not None:
+                keep = (~is_init.reshape(1, -1, 1).bool()).to(e.dtype)
+                state = tuple(s * keep for s in state)
+            hx = state[0] if self.kind == "gru" else state
+            out, hx = self.rnn(e.unsqueeze(1), hx)
+            feat = out.squeeze(1)
+            state = (hx,) if self.kind == "gru" else tuple(hx)
+        elif self.kind == "mamba2":
+            reset = (
+                torch.zeros(e.shape[0], dtype=torch.bool, device=e.device)
+                if is_init is None
+                else is_init.reshape(-1).bool()
+            )
+            feat, conv, ssm = self.mamba._forward_step(e, state[0], state[1], reset)
+            state = (conv, ssm)
+        else:
+            feat = self.mlp(e)
+        return torch.tanh(self.head(feat)[:, : self.action_dim]), state
