@@ -94,6 +94,9 @@ class PreemptionSignals:
     def __init__(self):
         self.previous: dict = {}
         self.received: list[int] = []
+        self._install()
+
+    def _install(self) -> None:
         if threading.current_thread() is not threading.main_thread():
             return
         for sig in self.SIGNALS:
@@ -119,7 +122,7 @@ class PreemptionSignals:
         if callable(prev):  # a launcher (submitit) asked for this signal: let it act
             self.restore()
             prev(signum, None)  # submitit: requeue + exit on USR2, log-and-ignore on SIGTERM
-            self.__init__()  # still running (the launcher ignored it): listen again
+            self._install()  # still running (the launcher ignored it): listen again
             return
         raise Preempted
 
