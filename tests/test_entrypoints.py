@@ -113,6 +113,19 @@ class TestEntryPoints:
             train(cfg)
 
 
+def _wandb_blob(run_dir: Path, needle: bytes, timeout: float = 60.0) -> bytes:
+    """The offline run's records once ``needle`` is in them (wandb's service process may
+    still be writing the file when ``finish`` returns on a loaded machine)."""
+    import time
+
+    t0 = time.time()
+    while True:
+        blob = b"".join(p.read_bytes() for p in run_dir.glob("run-*.wandb"))
+        if needle in blob or time.time() - t0 > timeout:
+            return blob
+        time.sleep(0.5)
+
+
 def test_wandb_offline_run_with_config(tmp_path, monkeypatch):
     monkeypatch.setenv("WANDB_MODE", "offline")
     cfg = _compose([*TINY, f"run_dir={tmp_path}", "logger=wandb", "eval.at_end=false"])
@@ -120,7 +133,7 @@ def test_wandb_offline_run_with_config(tmp_path, monkeypatch):
     runs = list((tmp_path / "wandb").glob("offline-run-*"))
     assert len(runs) == 1
     # the offline run's records carry the composed config
-    blob = next(runs[0].glob("run-*.wandb")).read_bytes()
+    blob = _wandb_blob(runs[0], b"clip_epsilon")
     assert b"clip_epsilon" in blob and b"cruise" in blob
 
 
@@ -136,7 +149,7 @@ def test_wandb_one_offline_run_per_job_grouped_by_sweep(tmp_path):
     for seed in (0, 1):
         runs = list((sweep / f"ppo/mlp/cruise/seed{seed}/wandb").glob("offline-run-*"))
         assert len(runs) == 1, seed
-        blob = next(runs[0].glob("run-*.wandb")).read_bytes()
+        blob = _wandb_blob(runs[0], f"ppo_mlp_cruise_seed{seed}".encode())
         from wandb.proto import wandb_internal_pb2 as pb
 
         field = pb.RunRecord.DESCRIPTOR.fields_by_name["run_group"].number
