@@ -37,10 +37,11 @@ class TestEntryPoints:
         cfg = _compose([])
         assert (cfg.algo.name, cfg.backbone.name, cfg.task.name) == ("ppo", "gru", "cruise")
         assert cfg.algo.gamma == 0.995 and cfg.algo.lmbda == 0.95 and cfg.algo.clip_epsilon == 0.2
-        assert cfg.algo.entropy_coef == 0.01
-        # the cruise preset (conf/preset/algo_task/ppo_cruise.yaml) over the paper's 3e-4
+        # the cruise preset (conf/preset/algo_task/ppo_cruise.yaml) over the paper's values
         assert (cfg.algo.lr, cfg.algo.lr_schedule, cfg.algo.init_scale) == (1e-4, "linear", 0.05)
-        assert _compose(["task=docking"]).algo.lr == 3e-4
+        assert cfg.algo.entropy_coef == 0.0
+        docking = _compose(["task=docking"]).algo
+        assert docking.lr == 3e-4 and docking.entropy_coef == 0.01
 
     def test_unknown_choice_lists_valid_ones(self):
         r = subprocess.run(
