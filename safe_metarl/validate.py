@@ -17,6 +17,8 @@ class ConfigError(ValueError):
 
 
 def _missing_keys(cfg: DictConfig, prefix: str = "") -> list[str]:
+    # not OmegaConf.missing_keys: that resolves interpolations, and ${hydra:...} ones fail
+    # outside a Hydra run (composed configs in tests and notebooks)
     out = []
     for k in cfg.keys() if isinstance(cfg, DictConfig) else []:
         path = f"{prefix}{k}"

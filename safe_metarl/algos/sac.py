@@ -457,8 +457,9 @@ class RecurrentSAC:
         """Bytes held by the stored chunks (what a checkpoint of the buffer would write)."""
         if len(self.buffer) == 0:
             return 0
-        data = self.buffer.storage[: len(self.buffer)]
-        return int(sum(t.numel() * t.element_size() for t in data.values(True, True)))
+        chunk = self.buffer.storage[0]  # every stored chunk has the same shapes: one suffices
+        per_chunk = sum(t.numel() * t.element_size() for t in chunk.values(True, True))
+        return int(per_chunk * len(self.buffer))
 
     def state_dict(self) -> dict:
         """Models, optimisers, counters and (``checkpoint_buffer``, size permitting) the buffer.

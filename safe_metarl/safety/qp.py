@@ -88,8 +88,8 @@ class QPProblem:
     def has_clf(self) -> bool:
         return self.clf_a is not None
 
-    def subset(self, idx: Tensor) -> QPProblem:
-        """The problems of the environments ``idx`` (a LongTensor)."""
+    def subset(self, idx: Tensor | slice) -> QPProblem:
+        """The problems of the environments ``idx`` (a LongTensor, or a slice: views)."""
         return QPProblem(
             G=self.G[idx],
             lb=self.lb[idx],

@@ -304,16 +304,11 @@ class BatchedBackend:
             u[trivial] = clean.u_nom[trivial]
             found |= trivial
             rest = torch.nonzero(~trivial).squeeze(-1)
-            if 0 < rest.numel() < B:
-                sub = clean.subset(rest)
-                for start in range(0, rest.numel(), chunk):  # chunks of envs, not envs
-                    sl = slice(start, min(rest.numel(), start + chunk))
-                    ids = rest[sl]
-                    u[ids], eps[ids], found[ids] = self._solve_clean(_slice(sub, sl))
-            elif rest.numel() == B:
-                for start in range(0, B, chunk):  # a loop over chunks of environments, not envs
-                    sl = slice(start, min(B, start + chunk))
-                    u[sl], eps[sl], found[sl] = self._solve_clean(_slice(clean, sl))
+            todo = clean if rest.numel() == B else clean.subset(rest)
+            for start in range(0, rest.numel(), chunk):  # a loop over chunks of envs, not envs
+                sl = slice(start, min(rest.numel(), start + chunk))
+                ids = rest[sl]
+                u[ids], eps[ids], found[ids] = self._solve_clean(todo.subset(sl))
             solved = status == QPStatus.SOLVED
             status = torch.where(
                 solved & ~found, torch.full_like(status, QPStatus.INFEASIBLE), status
@@ -491,20 +486,6 @@ def nominal_is_optimal(pb: QPProblem) -> Tensor:
     if pb.clf_a is not None:
         ok = ok & ((pb.clf_a * u0).sum(-1) <= pb.clf_c)
     return ok
-
-
-def _slice(pb: QPProblem, sl: slice) -> QPProblem:
-    """The environments ``sl`` of ``pb`` (basic slicing: views, no gather)."""
-    return QPProblem(
-        G=pb.G[sl],
-        lb=pb.lb[sl],
-        u_max=pb.u_max[sl],
-        input_set=pb.input_set,
-        u_nom=pb.u_nom[sl],
-        clf_a=None if pb.clf_a is None else pb.clf_a[sl],
-        clf_c=None if pb.clf_c is None else pb.clf_c[sl],
-        slack_weight=pb.slack_weight,
-    )
 
 
 def _sanitise(pb: QPProblem, finite: Tensor) -> QPProblem:
