@@ -35,17 +35,6 @@ def test_unknown_group_option_lists_the_valid_ones():
     assert "backbone" in msg and all(b in msg for b in ("gru", "lstm", "mamba2", "mlp"))
 
 
-def test_unknown_group_option_on_the_command_line():
-    r = subprocess.run(
-        [sys.executable, "-m", "safe_metarl.train", "algo=ppx"],
-        capture_output=True,
-        text=True,
-        timeout=120,
-    )
-    assert r.returncode != 0
-    assert "Available options in 'algo'" in r.stderr and "sac" in r.stderr
-
-
 def test_missing_required_value_names_the_key():
     with pytest.raises(ConfigError, match=r"missing required value\(s\): algo\.lr"):
         check_config(_cfg("algo.lr=???"))

@@ -53,6 +53,7 @@ class TestEntryPoints:
         assert r.returncode != 0
         err = r.stderr + r.stdout
         assert "transformer" in err and "gru" in err and "mamba2" in err
+        assert "Available options in 'backbone'" in err
 
     def test_train_then_evaluate_run_dir(self, tmp_path):
         cfg = _compose([*TINY, f"run_dir={tmp_path}", "logger=csv"])

@@ -102,15 +102,6 @@ def _chunk(algo, B=4, boundary=None, seed=0):
     )
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    # tiny recurrent nets on busy cores: intra-op threads only add contention (10x slower)
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 def _max_abs(td) -> float:
     return max(float(v.abs().max()) for v in td.values(True, True))
 
@@ -312,10 +303,13 @@ def test_checkpoint_keeps_the_replay_buffer():
     assert fresh.frames == algo.frames and fresh.updates == algo.updates
 
 
-@pytest.mark.parametrize("opts,reason", [
-    ({"checkpoint_buffer": False}, "checkpoint_buffer=false"),
-    ({"checkpoint_buffer_max_mb": 1e-6}, "checkpoint_buffer_max_mb"),
-])
+@pytest.mark.parametrize(
+    "opts,reason",
+    [
+        ({"checkpoint_buffer": False}, "checkpoint_buffer=false"),
+        ({"checkpoint_buffer_max_mb": 1e-6}, "checkpoint_buffer_max_mb"),
+    ],
+)
 def test_checkpoint_leaves_the_buffer_out_when_asked_or_too_big(opts, reason):
     algo = RecurrentSAC.from_config(_cfg(total_frames=48, **opts))
     algo.train()

@@ -5,7 +5,6 @@ import pytest
 import torch
 
 from safe_metarl.safety.iccbf import clf_lie_derivatives, iccbf_hierarchy, inf_over_input_set
-from safe_metarl.systems.base import ControlAffineSystem, HiddenParam
 from safe_metarl.systems.cruise import CruiseControl
 
 G0 = 9.81
@@ -107,28 +106,7 @@ class TestICCBF:
     def test_ball_hierarchy_hand_derived(self):
         """Double integrator in 2-D with a wall, ball inputs: b1 = Lf h - u||Lg h|| + θ h."""
 
-        class Wall(ControlAffineSystem):
-            name = "wall"
-            state_names = ("x", "y", "vx", "vy")
-            control_dim = 2
-            input_set = "ball"
-            barrier_names = ("wall",)
-            params = {"u_max": HiddenParam(2.0)}
-
-            def f(self, x, p):
-                return torch.stack([x[:, 2], x[:, 3], 0 * x[:, 0], 0 * x[:, 0]], -1)
-
-            def g(self, x, p):
-                g = torch.zeros(x.shape[0], 4, 2, dtype=x.dtype)
-                g[:, 2, 0] = 1.0
-                g[:, 3, 1] = 1.0
-                return g
-
-            def barriers(self, x, p):  # h = 10 - x - y (relative degree 2)
-                return (10 - x[:, 0] - x[:, 1]).unsqueeze(-1)
-
-            def u_max(self, p):
-                return p["u_max"].unsqueeze(-1)
+        from tests.safety.toy_systems import Wall
 
         sys = Wall()
         x = torch.tensor([[1.0, 2.0, 0.5, -1.5]], dtype=torch.float64)

@@ -13,17 +13,9 @@ from safe_metarl.systems import ops
 from safe_metarl.systems.base import ControlAffineSystem, HiddenParam
 from safe_metarl.systems.cruise import CruiseControl
 from safe_metarl.transforms.safety_filter import SafetyFilter
+from tests.safety.toy_systems import Wall
 
 F64 = torch.float64
-
-
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    """Small tensors: one intra-op thread is faster, and immune to a busy machine's cores."""
-    saved = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(saved)
 
 
 def random_cruise(B, N, seed):
@@ -83,29 +75,6 @@ def rk4_paths(sys, x, p, u_of, T, substeps):
         x = x + (h / 6) * (k1 + 2 * k2 + 2 * k3 + k4)
         out.append(x)
     return torch.stack(out, 1)  # (B, substeps + 1, n)
-
-
-class Wall(ControlAffineSystem):
-    """2-D double integrator, wall ``h = 10 - x - y``, 2-norm ball input (closed forms)."""
-
-    name = "wall"
-    state_names = ("x", "y", "vx", "vy")
-    control_dim = 2
-    input_set = "ball"
-    barrier_names = ("wall",)
-    params = {"u_max": HiddenParam(2.0)}
-
-    def f(self, x, p):
-        return ops.stack((x[..., 2], x[..., 3], 0.0, 0.0), dim=-1)
-
-    def g(self, x, p):
-        return ops.matrix([[0, 0], [0, 0], [1, 0], [0, 1]], like=x[..., 0])
-
-    def barriers(self, x, p):
-        return ops.stack((10.0 - x[..., 0] - x[..., 1],), dim=-1)
-
-    def u_max(self, p):
-        return p["u_max"].unsqueeze(-1)
 
 
 class WallX(Wall):

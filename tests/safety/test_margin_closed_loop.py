@@ -27,15 +27,6 @@ F64 = torch.float64
 THETA_RANGE = (0.01, 100.0)
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    """Small tensors: one intra-op thread is faster, and immune to a busy machine's cores."""
-    saved = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(saved)
-
-
 # (name, gains [theta_0 .. theta_N], c_V, dt, starts near the boundary, episodes)
 # (name, gains [theta_0 .. theta_N], c_V, dt, starts near the boundary, episodes, seconds)
 CASES = [
