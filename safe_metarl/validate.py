@@ -78,28 +78,18 @@ def _backbone_errors(cfg) -> list[str]:
 
 
 def _algo_errors(cfg) -> list[str]:
-    a = cfg.algo
-    errs = []
-    if a.name == "ppo":
-        T, L, K = int(a.rollout_len), int(a.chunk_len), int(a.burn_in)
-        if L < 1 or T % L:
-            errs.append(
-                f"algo=ppo cuts each rollout of algo.rollout_len={T} steps into training "
-                f"sequences of algo.chunk_len={L}: make rollout_len a multiple of chunk_len"
-            )
-        if not 0 <= K <= T:
-            errs.append(
-                f"algo.burn_in={K} must be in [0, rollout_len={T}]: the burn-in context is "
-                f"the tail of the previous rollout"
-            )
-    if a.name == "sac":
-        L, B, cap = int(a.chunk_len), int(a.batch_size), int(a.buffer_size)
-        if cap < L * B:
-            errs.append(
-                f"algo.buffer_size={cap} transitions cannot hold one batch of "
-                f"algo.batch_size={B} chunks of algo.chunk_len={L}; raise buffer_size"
-            )
-    return errs
+    """The algorithm's own settings checks (``PPOSettings`` / ``SACSettings.validate``)."""
+    from safe_metarl.algos.ppo import PPOSettings
+    from safe_metarl.algos.sac import SACSettings
+
+    settings = {"ppo": PPOSettings, "sac": SACSettings}.get(str(cfg.algo.name))
+    if settings is None:
+        return []
+    try:
+        settings.from_cfg(cfg.algo)
+    except (ValueError, TypeError) as e:
+        return [str(e)]
+    return []
 
 
 def _task_filter_errors(cfg) -> list[str]:

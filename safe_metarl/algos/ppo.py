@@ -70,13 +70,17 @@ class PPOSettings:
         return s
 
     def validate(self) -> None:
-        if self.rollout_len % self.chunk_len:
+        T, L, K = self.rollout_len, self.chunk_len, self.burn_in
+        if L < 1 or T % L:
             raise ValueError(
-                f"algo.rollout_len ({self.rollout_len}) must be a multiple of algo.chunk_len "
-                f"({self.chunk_len})"
+                f"algo=ppo cuts each rollout of algo.rollout_len={T} steps into training "
+                f"sequences of algo.chunk_len={L}: make rollout_len a multiple of chunk_len"
             )
-        if self.burn_in < 0 or self.burn_in > self.rollout_len:
-            raise ValueError(f"algo.burn_in must be in [0, rollout_len], got {self.burn_in}")
+        if not 0 <= K <= T:
+            raise ValueError(
+                f"algo.burn_in={K} must be in [0, rollout_len={T}]: the burn-in context is "
+                f"the tail of the previous rollout"
+            )
         if self.lr_schedule not in ("constant", "linear"):
             raise ValueError(f"algo.lr_schedule must be constant|linear, got {self.lr_schedule!r}")
 

@@ -153,8 +153,9 @@ class SACSettings:
             raise ValueError(f"algo.burn_in must be >= 0, got {self.burn_in}")
         if self.buffer_size < self.chunk_len * self.batch_size:
             raise ValueError(
-                f"algo.buffer_size ({self.buffer_size} transitions) must hold at least one batch "
-                f"(batch_size * chunk_len = {self.batch_size * self.chunk_len})"
+                f"algo.buffer_size={self.buffer_size} transitions cannot hold one batch of "
+                f"algo.batch_size={self.batch_size} chunks of algo.chunk_len={self.chunk_len}; "
+                f"raise buffer_size"
             )
         if not 0.0 < self.tau <= 1.0:
             raise ValueError(f"algo.tau must be in (0, 1], got {self.tau}")
