@@ -16,6 +16,9 @@ BARRIER_INTERSAMPLE = "h_intersample"  # float64 (n_barriers,), min of h over th
 CLF_TRUE = "clf"  # float64 (1,), CLF value of the true state (0 where no CLF)
 STEP_COUNT = "step_count"  # int64 (1,)
 THRUST = "thrust"  # float64 (m,), control actually executed (after actuation noise)
+#: float32, the privileged critic's input (``EnvSettings.critic_observation``): the policy's
+#: observation map of the *true* state, the normalised hidden parameters, the time left
+CRITIC_OBS = "critic_observation"
 
 # --- agent / filter ----------------------------------------------------------------------
 ACTION = "action"  # float32, the policy's raw output in [-1, 1] (PPO ratios need it)

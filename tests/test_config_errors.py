@@ -87,7 +87,8 @@ def test_every_cell_of_the_paper_experiment_is_valid():
 
     for task, algo, backbone in itertools.product(
         ("cruise", "docking", "inspection", "docking_adversarial", "inspection_adversarial"),
-        ("ppo", "sac"), ("lstm", "gru", "mamba2"),
+        ("ppo", "sac"),
+        ("lstm", "gru", "mamba2"),
     ):
         cfg = _cfg("experiment=paper", f"task={task}", f"algo={algo}", f"backbone={backbone}")
         assert cfg.total_frames == 20_000_000 and cfg.eval.episodes == 500

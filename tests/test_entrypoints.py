@@ -142,10 +142,22 @@ def test_wandb_offline_run_with_config(tmp_path, monkeypatch):
 def test_wandb_one_offline_run_per_job_grouped_by_sweep(tmp_path):
     sweep = tmp_path / "mysweep"
     r = subprocess.run(
-        [sys.executable, "-m", "safe_metarl.train", "-m", *TINY, "logger=wandb",
-         "eval.at_end=false", "backbone=mlp", "seed=0,1", f"hydra.sweep.dir={sweep}"],
-        capture_output=True, text=True, timeout=600, env={**__import__("os").environ,
-                                                          "WANDB_MODE": "offline"},
+        [
+            sys.executable,
+            "-m",
+            "safe_metarl.train",
+            "-m",
+            *TINY,
+            "logger=wandb",
+            "eval.at_end=false",
+            "backbone=mlp",
+            "seed=0,1",
+            f"hydra.sweep.dir={sweep}",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=600,
+        env={**__import__("os").environ, "WANDB_MODE": "offline"},
     )
     assert r.returncode == 0, r.stderr[-2000:]
     for seed in (0, 1):
@@ -166,8 +178,11 @@ def test_tensorboard_logger_without_the_package_says_what_to_install(tmp_path, m
     from safe_metarl.algos.common import make_logger
 
     real = importlib.util.find_spec
-    monkeypatch.setattr(importlib.util, "find_spec",
-                        lambda name, *a: None if name == "tensorboard" else real(name, *a))
+    monkeypatch.setattr(
+        importlib.util,
+        "find_spec",
+        lambda name, *a: None if name == "tensorboard" else real(name, *a),
+    )
     cfg = _compose([*TINY, "logger=tensorboard"])
     with pytest.raises(ImportError, match="pip install tensorboard"):
         make_logger(cfg, tmp_path)
@@ -177,17 +192,38 @@ def test_bank_saved_to_a_file_and_loaded_back_gives_the_same_evaluation(tmp_path
     from safe_metarl.envs.base import EvalBank
     from safe_metarl.evaluate import load_bank
 
-    first = evaluate(_compose(["task=docking", "policy=fixed", "eval.episodes=6", "progress=false",
-                               "eval.save_bank=true", f"output_dir={tmp_path / 'a'}"],
-                              name="evaluate"))
+    first = evaluate(
+        _compose(
+            [
+                "task=docking",
+                "policy=fixed",
+                "eval.episodes=6",
+                "progress=false",
+                "eval.save_bank=true",
+                f"output_dir={tmp_path / 'a'}",
+            ],
+            name="evaluate",
+        )
+    )
     path = tmp_path / "a" / "bank.npz"
     bank = EvalBank.load(path, task="docking")
     fresh = load_bank(_compose(["task=docking", "eval.episodes=6"]))
     assert torch.equal(bank.x0, fresh.x0) and bank.seed == fresh.seed == 2026
     assert all(torch.equal(bank.params[k], fresh.params[k]) for k in fresh.params)
-    again = evaluate(_compose(["task=docking", "policy=fixed", "eval.episodes=6", "progress=false",
-                               "eval.bank_seed=1", f"eval.bank_file={path}",
-                               f"output_dir={tmp_path / 'b'}"], name="evaluate"))
+    again = evaluate(
+        _compose(
+            [
+                "task=docking",
+                "policy=fixed",
+                "eval.episodes=6",
+                "progress=false",
+                "eval.bank_seed=1",
+                f"eval.bank_file={path}",
+                f"output_dir={tmp_path / 'b'}",
+            ],
+            name="evaluate",
+        )
+    )
     assert again["fuel_mean"] == first["fuel_mean"]  # the file's cases, not bank_seed=1's
     with pytest.raises(ValueError, match="not 'cruise'"):
         load_bank(_compose(["task=cruise", "eval.episodes=6", f"eval.bank_file={path}"]))

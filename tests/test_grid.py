@@ -21,8 +21,10 @@ SMALL = ["num_envs=2", "backbone.hidden_size=32", "backbone.mlp_cells=[8]", "log
 )
 def test_cell_builds(algo, backbone, task):
     with initialize_config_module(config_module="safe_metarl.conf", version_base=None):
-        cfg = compose(config_name="config",
-                      overrides=[f"algo={algo}", f"backbone={backbone}", f"task={task}", *SMALL])
+        cfg = compose(
+            config_name="config",
+            overrides=[f"algo={algo}", f"backbone={backbone}", f"task={task}", *SMALL],
+        )
     check_config(cfg)
     a = get_algo(algo).from_config(cfg)
     assert a.env.batch_size == (2,)
@@ -31,9 +33,19 @@ def test_cell_builds(algo, backbone, task):
 
 def test_smoke_experiment_runs_every_cell(tmp_path):
     r = subprocess.run(
-        [sys.executable, "-m", "safe_metarl.train", "-m", "experiment=smoke",
-         f"hydra.sweep.dir={tmp_path}", "total_frames=120", "eval.episodes=3"],
-        capture_output=True, text=True, timeout=900,
+        [
+            sys.executable,
+            "-m",
+            "safe_metarl.train",
+            "-m",
+            "experiment=smoke",
+            f"hydra.sweep.dir={tmp_path}",
+            "total_frames=120",
+            "eval.episodes=3",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=900,
     )
     assert r.returncode == 0, r.stderr[-2000:]
     n_cells = len(algo_names()) * len(BACKBONES)

@@ -72,8 +72,15 @@ def test_local_parallel_jobs_with_joblib(tmp_path):
     assert all(e["frames"] == 120 and e["seed"] == int(k[-1]) for k, e in evals.items())
     # each job seeds itself from its config: the basic launcher gives the same numbers
     basic = tmp_path / "basic"
-    r = _train("experiment=smoke", f"hydra.sweep.dir={basic}", "algo=ppo", "backbone=gru",
-               "seed=1", "total_frames=120", "eval.episodes=3")
+    r = _train(
+        "experiment=smoke",
+        f"hydra.sweep.dir={basic}",
+        "algo=ppo",
+        "backbone=gru",
+        "seed=1",
+        "total_frames=120",
+        "eval.episodes=3",
+    )
     assert r.returncode == 0, r.stderr[-3000:]
     again = json.loads((basic / "ppo/gru/cruise/seed1/eval.json").read_text())
     for key in ("fuel_mean", "return_mean", "safe_rate"):
@@ -102,10 +109,21 @@ def test_submitit_preemption_checkpoints_requeues_and_resumes(tmp_path):
     requeued job resumes from the checkpoint to the full frame count."""
     frames, every = 64_000, 6_400
     proc = subprocess.Popen(
-        [sys.executable, "-m", "safe_metarl.train", "-m", "hydra/launcher=submitit_local",
-         f"hydra.sweep.dir={tmp_path}", f"total_frames={frames}",
-         f"checkpoint_every_frames={every}", "eval.episodes=4", "progress=false"],
-        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+        [
+            sys.executable,
+            "-m",
+            "safe_metarl.train",
+            "-m",
+            "hydra/launcher=submitit_local",
+            f"hydra.sweep.dir={tmp_path}",
+            f"total_frames={frames}",
+            f"checkpoint_every_frames={every}",
+            "eval.episodes=4",
+            "progress=false",
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
     )
     run = tmp_path / "ppo" / "gru" / "cruise" / "seed0"
     t0 = time.time()

@@ -356,27 +356,60 @@ def test_report_on_two_small_trained_runs_and_the_fixed_baseline(tmp_path):
     baseline with trajectories, then check the report's rows against their eval.json."""
     from safe_metarl.train import train
 
-    tiny = ["total_frames=240", "num_envs=3", "algo.rollout_len=40", "algo.chunk_len=20",
-            "algo.burn_in=5", "backbone.hidden_size=8", "backbone.mlp_cells=[8]",
-            "eval.episodes=6", "progress=false", "logger=none"]
+    tiny = [
+        "total_frames=240",
+        "num_envs=3",
+        "algo.rollout_len=40",
+        "algo.chunk_len=20",
+        "algo.burn_in=5",
+        "backbone.hidden_size=8",
+        "backbone.mlp_cells=[8]",
+        "eval.episodes=6",
+        "progress=false",
+        "logger=none",
+    ]
     runs = {}
     with initialize_config_module(config_module="safe_metarl.conf", version_base=None):
         for backbone in ("gru", "mlp"):
             run = tmp_path / "runs" / "ppo" / backbone / "cruise" / "seed0"
-            train(compose(config_name="config",
-                          overrides=[*tiny, f"backbone={backbone}", f"run_dir={run}"]))
-            ecfg = compose(config_name="evaluate", overrides=[
-                "eval.episodes=6", "progress=false", f"+run_dir_in={run}",
-                "save_trajectories=true"])
+            train(
+                compose(
+                    config_name="config",
+                    overrides=[*tiny, f"backbone={backbone}", f"run_dir={run}"],
+                )
+            )
+            ecfg = compose(
+                config_name="evaluate",
+                overrides=[
+                    "eval.episodes=6",
+                    "progress=false",
+                    f"+run_dir_in={run}",
+                    "save_trajectories=true",
+                ],
+            )
             runs[backbone] = evaluate(ecfg)
-        runs["fixed"] = evaluate(compose(config_name="evaluate", overrides=[
-            "policy=fixed", "task=cruise", "eval.episodes=6", "progress=false",
-            f"output_dir={tmp_path / 'runs' / 'eval' / 'fixed' / 'cruise'}",
-            "save_trajectories=true"]))
+        runs["fixed"] = evaluate(
+            compose(
+                config_name="evaluate",
+                overrides=[
+                    "policy=fixed",
+                    "task=cruise",
+                    "eval.episodes=6",
+                    "progress=false",
+                    f"output_dir={tmp_path / 'runs' / 'eval' / 'fixed' / 'cruise'}",
+                    "save_trajectories=true",
+                ],
+            )
+        )
     out = tmp_path / "report"
     written = {p.name for p in report([tmp_path / "runs"], out, log=lambda s: None)}
-    assert {"table3.md", "table3.tex", "traj_cruise_ppo.png", "traj_cruise_fixed.png",
-            "scatter_cruise.png"} <= written
+    assert {
+        "table3.md",
+        "table3.tex",
+        "traj_cruise_ppo.png",
+        "traj_cruise_fixed.png",
+        "scatter_cruise.png",
+    } <= written
     rows = _md_rows((out / "table3.md").read_text())
     names = {"gru": "GRU+PPO", "mlp": "MLP+PPO", "fixed": "Fixed ICCBF"}
     fuels = {}

@@ -9,16 +9,27 @@ import time
 import pytest
 
 ARGS = [
-    "total_frames=600", "num_envs=3", "algo.rollout_len=20", "algo.chunk_len=10",
-    "algo.burn_in=4", "backbone.hidden_size=8", "backbone.mlp_cells=[8]", "eval.episodes=4",
-    "task.settings.horizon=20", "progress=false", "checkpoint_every_frames=60", "algo.epochs=20",
+    "total_frames=600",
+    "num_envs=3",
+    "algo.rollout_len=20",
+    "algo.chunk_len=10",
+    "algo.burn_in=4",
+    "backbone.hidden_size=8",
+    "backbone.mlp_cells=[8]",
+    "eval.episodes=4",
+    "task.settings.horizon=20",
+    "progress=false",
+    "checkpoint_every_frames=60",
+    "algo.epochs=20",
 ]
 
 
 def _train(run_dir, extra=()):
     return subprocess.Popen(
         [sys.executable, "-m", "safe_metarl.train", *ARGS, *extra, f"hydra.run.dir={run_dir}"],
-        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
     )
 
 
@@ -49,5 +60,7 @@ def test_kill_and_resume(tmp_path, sig):
     assert "resumed from" in out2
     ev = json.loads((run_dir / "eval.json").read_text())
     assert ev["frames"] == 600
-    steps = [int(r.split(",")[0]) for r in (run_dir / "logs/scalars/train/lr.csv").read_text().split()]
+    steps = [
+        int(r.split(",")[0]) for r in (run_dir / "logs/scalars/train/lr.csv").read_text().split()
+    ]
     assert steps == list(range(60, 601, 60))  # continuous: no gap, no duplicate

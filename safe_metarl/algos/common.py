@@ -56,9 +56,31 @@ def make_settings(task_cfg):
     return settings
 
 
-def make_base_env(task_cfg, num_envs: int, seed: int, device="cpu", bank: EvalBank | None = None):
+def make_base_env(
+    task_cfg,
+    num_envs: int,
+    seed: int,
+    device="cpu",
+    bank: EvalBank | None = None,
+    critic_observation: bool = False,
+):
     env_cls, _ = get_task(task_cfg.name)
-    return env_cls(num_envs, make_settings(task_cfg), device=device, seed=seed, bank=bank)
+    settings = make_settings(task_cfg)
+    settings.critic_observation = bool(critic_observation)
+    return env_cls(num_envs, settings, device=device, seed=seed, bank=bank)
+
+
+def privileged_critic(cfg) -> bool:
+    """``algo.privileged_critic``: the critic reads :data:`~safe_metarl.keys.CRITIC_OBS`."""
+    return bool(cfg.algo.get("privileged_critic", False))
+
+
+def critic_obs_dim(cfg) -> int | None:
+    """Size of the privileged critic's input, or ``None`` when the critic reads the obs."""
+    if not privileged_critic(cfg):
+        return None
+    env_cls, _ = get_task(cfg.task.name)
+    return env_cls.critic_observation_size()
 
 
 def make_filter(system, task_cfg, filter_cfg) -> SafetyFilter:
@@ -85,7 +107,14 @@ def make_env(
     modules: tuple[TensorDictModuleBase, ...] = (),
 ) -> TransformedEnv:
     """Base env + :class:`SafetyFilter` + :class:`InitTracker` + primers of ``modules``."""
-    base = make_base_env(cfg.task, num_envs, seed, device=cfg.get("device", "cpu"), bank=bank)
+    base = make_base_env(
+        cfg.task,
+        num_envs,
+        seed,
+        device=cfg.get("device", "cpu"),
+        bank=bank,
+        critic_observation=privileged_critic(cfg),
+    )
     env = TransformedEnv(
         base, Compose(make_filter(base.system, cfg.task, cfg.filter), InitTracker())
     )
@@ -128,6 +157,7 @@ def make_models(cfg):
         **model_args(cfg),
         init_scale=float(cfg.algo.get("init_scale", 0.1)),
         init_action=init,
+        critic_obs_dim=critic_obs_dim(cfg),
     )
 
 

@@ -60,6 +60,7 @@ class PPOSettings:
     max_grad_norm: float = 0.5
     target_kl: float = 0.03
     reward_scale: float = 0.1
+    bootstrap_truncation: bool = True
 
     @classmethod
     def from_cfg(cls, cfg) -> PPOSettings:
@@ -120,6 +121,8 @@ class RecurrentPPO:
         self.params = list(actor.parameters()) + list(critic.parameters())
         self.optim = torch.optim.Adam(self.params, lr=settings.lr)
         self.critic_rs = recurrent_state_keys(critic)
+        # the critic's input: the observation, or the privileged CRITIC_OBS
+        self.critic_obs = keys.CRITIC_OBS if keys.CRITIC_OBS in critic.in_keys else keys.OBS
         self.actor_rs = recurrent_state_keys(actor)
         trunks = [m for m in (actor, critic)]
         self.burn_in = (
@@ -160,7 +163,7 @@ class RecurrentPPO:
         nxt = data.get("next")
         step_in = TensorDict(
             {
-                keys.OBS: nxt.get(keys.OBS),
+                self.critic_obs: nxt.get(self.critic_obs),
                 keys.IS_INIT: torch.zeros_like(nxt.get(keys.DONE)),
                 **{k: nxt.get(k) for k in self.critic_rs},
             },
@@ -174,7 +177,7 @@ class RecurrentPPO:
             next_value,
             nxt.get(keys.REWARD) * self.s.reward_scale,
             nxt.get(keys.DONE),
-            nxt.get(keys.TERMINATED),
+            nxt.get(keys.TERMINATED) if self.s.bootstrap_truncation else nxt.get(keys.DONE),
             time_dim=-2,
         )
         data.set(keys.ADVANTAGE, adv)
@@ -187,6 +190,7 @@ class RecurrentPPO:
         K, L = self.s.burn_in, self.s.chunk_len
         fields = [
             keys.OBS,
+            *([self.critic_obs] if self.critic_obs != keys.OBS else []),
             keys.IS_INIT,
             keys.ACTION,
             keys.SAMPLE_LOG_PROB,

@@ -289,7 +289,7 @@ def make_loss_batch(chunks: TensorDictBase, burn_in: int, reward_scale: float = 
     root, nxt = chunks[:, :-1], chunks[:, 1:]
     mask = torch.zeros(B, S - 1, 1, dtype=torch.bool, device=chunks.device)
     mask[:, burn_in:] = True
-    return TensorDict(
+    batch = TensorDict(
         {
             keys.OBS: root.get(keys.OBS),
             keys.IS_INIT: root.get(keys.IS_INIT),
@@ -308,6 +308,10 @@ def make_loss_batch(chunks: TensorDictBase, burn_in: int, reward_scale: float = 
         batch_size=[B, S - 1],
         device=chunks.device,
     )
+    if keys.CRITIC_OBS in chunks.keys():  # a privileged critic's input
+        batch.set(keys.CRITIC_OBS, root.get(keys.CRITIC_OBS))
+        batch.set(("next", keys.CRITIC_OBS), nxt.get(keys.CRITIC_OBS))
+    return batch
 
 
 # ----------------------------------------------------------------------------- algorithm
@@ -364,7 +368,9 @@ class RecurrentSAC:
         self.optim_actor = torch.optim.Adam(self.actor_params, lr=actor_lr)
         self.optim_critic = torch.optim.Adam(self.critic_params, lr=settings.lr)
         self.optim_alpha = torch.optim.Adam([self.loss.log_alpha], lr=settings.alpha_lr)
-        self.chunks = ChunkWriter(K + L + 1, L)
+        # a privileged critic's input (algo.privileged_critic) is replayed with the chunks
+        extra = (keys.CRITIC_OBS,) if keys.CRITIC_OBS in env.observation_spec.keys() else ()
+        self.chunks = ChunkWriter(K + L + 1, L, fields=CHUNK_FIELDS + extra)
         self.buffer = ReplayBuffer(
             storage=LazyTensorStorage(max(1, settings.buffer_size // L)),
             sampler=RandomSampler(),
@@ -378,11 +384,16 @@ class RecurrentSAC:
         """Build env (filter, init tracker, actor primers, episode returns), models and SAC."""
         from torchrl.envs import RewardSum
 
-        from safe_metarl.algos.common import make_env, make_models, model_args
+        from safe_metarl.algos.common import critic_obs_dim, make_env, make_models, model_args
         from safe_metarl.modules.backbones import make_qcritic
 
         actor, _ = make_models(cfg)  # the actor `evaluate.load_run` rebuilds
-        qvalues = [make_qcritic(**model_args(cfg), prev_action_key=PREV_ACTION) for _ in range(2)]
+        qvalues = [
+            make_qcritic(
+                **model_args(cfg), prev_action_key=PREV_ACTION, critic_obs_dim=critic_obs_dim(cfg)
+            )
+            for _ in range(2)
+        ]
         env = make_env(cfg, int(cfg.num_envs), int(cfg.seed), modules=(actor,))
         env.append_transform(RewardSum())
         return cls(env, actor, qvalues, SACSettings.from_cfg(cfg.algo), int(cfg.total_frames))

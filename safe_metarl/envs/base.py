@@ -104,6 +104,8 @@ class EnvSettings:
     init_low: tuple[float, ...] = ()
     init_high: tuple[float, ...] = ()
     randomize_params: bool = True
+    #: also emit :data:`~safe_metarl.keys.CRITIC_OBS` for an asymmetric (privileged) critic
+    critic_observation: bool = False
     noise: NoiseModel = field(default_factory=NoiseModel)
     reward: RewardWeights = field(default_factory=RewardWeights)
 
@@ -186,6 +188,29 @@ class SafeControlEnv(EnvBase):
     def obs_dim(self) -> int:
         return self.observation_size()
 
+    @classmethod
+    def critic_observation_size(cls) -> int:
+        """Size of :data:`~safe_metarl.keys.CRITIC_OBS`: observation, hidden params, time."""
+        return cls.observation_size() + len(cls.system.params) + 1
+
+    def critic_observe(self) -> torch.Tensor:
+        """The privileged critic's input ``(B, critic_observation_size)`` (float32).
+
+        ``[observe(x_true), (p - p̄) / (δ p̄) per hidden parameter, 1 - 2 k / horizon]``: what
+        the simulator knows and the policy must infer. A critic is only used in training, so
+        it may see it (asymmetric actor-critic); the policy still reads only
+        :data:`~safe_metarl.keys.OBS`. The time left makes the finite-horizon value a
+        function of the input.
+        """
+        cols = [self.observe(self._x)]
+        for k, hp in self.system.params.items():
+            scale = hp.delta * abs(hp.nominal) or abs(hp.nominal) or 1.0
+            z = ((self._params[k] - hp.nominal) / scale).clamp(-10.0, 10.0)  # (adversaries)
+            cols.append(z.to(torch.float32)[:, None])
+        left = 1.0 - 2.0 * self._steps.to(torch.float32) / float(self.settings.horizon)
+        cols.append(left[:, None])
+        return torch.cat(cols, -1)
+
     def _make_specs(self, n: int, m: int) -> None:
         B = self.batch_size
         f64 = dict(dtype=torch.float64, device=self.device)
@@ -209,6 +234,10 @@ class SafeControlEnv(EnvBase):
             },
             shape=B,
         )
+        if self.settings.critic_observation:
+            self.observation_spec[keys.CRITIC_OBS] = Unbounded(
+                shape=(*B, self.critic_observation_size()), dtype=torch.float32, device=self.device
+            )
         umax_hi = max(p.high for k, p in self.system.params.items() if k == "u_max")
         self.full_action_spec = Composite(
             {keys.CONTROL: Bounded(-umax_hi, umax_hi, shape=(*B, m), **f64)}, shape=B
@@ -373,7 +402,7 @@ class SafeControlEnv(EnvBase):
 
     def _observation_td(self, x_meas: torch.Tensor, thrust: torch.Tensor) -> dict:
         x = self._x
-        return {
+        out = {
             keys.OBS: self.observe(x_meas),
             keys.STATE: x.clone(),
             keys.STATE_MEASURED: x_meas,
@@ -386,6 +415,9 @@ class SafeControlEnv(EnvBase):
             keys.THRUST: thrust,
             keys.STEP_COUNT: self._steps.unsqueeze(-1).clone(),
         }
+        if self.settings.critic_observation:
+            out[keys.CRITIC_OBS] = self.critic_observe()
+        return out
 
     # ----------------------------------------------------------------- EnvBase protocol
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:

@@ -104,7 +104,6 @@ class DockingEnv(SafeControlEnv):
 
     trajectory_named_states = {"phi": "port_angle"}
 
-
     system = Docking()
     fuel_as_delta_v = True
     fuel_unit = "m/s"

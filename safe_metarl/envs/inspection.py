@@ -112,7 +112,6 @@ class InspectionEnv(SafeControlEnv):
     def trajectory_extras(self, over_time) -> dict:
         return {"coverage": over_time(POINTS_INSPECTED)[..., 0] / self.settings.n_points}
 
-
     system: Inspection = Inspection()
     fuel_as_delta_v = True
     fuel_unit = "m/s"

@@ -113,8 +113,9 @@ def _trunk(
     embed_key: str,
     feat_key: str,
     backbone_kwargs: dict | None,
+    obs_key: str = keys.OBS,
 ) -> list[TensorDictModuleBase]:
-    """Feature extractor (MLP) then sequence module: ``observation -> feat_key``."""
+    """Feature extractor (MLP) then sequence module: ``obs_key -> feat_key``."""
     cells = list(mlp_cells)
     extractor = MLP(
         in_features=obs_dim,
@@ -124,7 +125,7 @@ def _trunk(
         activate_last_layer=True,
     )
     return [
-        TensorDictModule(extractor, in_keys=[keys.OBS], out_keys=[embed_key]),
+        TensorDictModule(extractor, in_keys=[obs_key], out_keys=[embed_key]),
         make_backbone(
             backbone, cells[-1], hidden_size, embed_key, feat_key, prefix, **(backbone_kwargs or {})
         ),
@@ -140,6 +141,7 @@ def make_actor_critic(
     backbone_kwargs: dict | None = None,
     init_scale: float = 0.5,
     init_action: torch.Tensor | None = None,
+    critic_obs_dim: int | None = None,
 ) -> tuple[ProbabilisticActor, TensorDictSequential]:
     """The paper's actor and critic: separate feature extractors and sequence modules.
 
@@ -156,6 +158,9 @@ def make_actor_critic(
         init_scale: initial policy std (before tanh).
         init_action: ``(action_dim,)`` action the untrained policy's mean starts at (e.g.
             the fixed-gain baseline); ``None`` starts at the centre of the gain ranges.
+        critic_obs_dim: size of :data:`~safe_metarl.keys.CRITIC_OBS`; given, the critic
+            reads that privileged input instead of the observation (asymmetric
+            actor-critic, see ``SafeControlEnv.critic_observe``).
 
     Returns:
         ``(actor, critic)``.
@@ -199,7 +204,7 @@ def make_actor_critic(
         log_prob_key=keys.SAMPLE_LOG_PROB,
     )
     critic_trunk = _trunk(
-        obs_dim,
+        obs_dim if critic_obs_dim is None else critic_obs_dim,
         backbone,
         hidden_size,
         mlp_cells,
@@ -207,6 +212,7 @@ def make_actor_critic(
         keys.EMBED_CRITIC,
         c_feat,
         backbone_kwargs,
+        obs_key=keys.OBS if critic_obs_dim is None else keys.CRITIC_OBS,
     )
     critic = TensorDictSequential(
         *critic_trunk,
@@ -223,6 +229,7 @@ def make_qcritic(
     mlp_cells: Sequence[int] = (64, 64),
     backbone_kwargs: dict | None = None,
     prev_action_key: str = "prev_action",
+    critic_obs_dim: int | None = None,
 ) -> TensorDictSequential:
     """A recurrent Q critic ``Q(h_t, a_t)``: history trunk, then a head over the action.
 
@@ -244,6 +251,8 @@ def make_qcritic(
             ``mlp_cells[-1]`` units.
         backbone_kwargs: backbone-specific options.
         prev_action_key: key of the previous action, ``(..., action_dim)``.
+        critic_obs_dim: size of :data:`~safe_metarl.keys.CRITIC_OBS`; given, the trunk
+            reads that privileged input instead of the observation.
 
     Returns:
         A module reading ``observation``, ``prev_action_key``, ``action``, ``is_init`` and the
@@ -256,8 +265,9 @@ def make_qcritic(
     """
     cells = list(mlp_cells)
     feat = "qvalue_features"
+    obs_key = keys.OBS if critic_obs_dim is None else keys.CRITIC_OBS
     extractor = MLP(
-        in_features=obs_dim + action_dim,
+        in_features=(obs_dim if critic_obs_dim is None else critic_obs_dim) + action_dim,
         out_features=cells[-1],
         num_cells=cells[:-1],
         activation_class=nn.Tanh,
@@ -270,7 +280,7 @@ def make_qcritic(
         activation_class=nn.Tanh,
     )
     return TensorDictSequential(
-        TensorDictModule(extractor, in_keys=[keys.OBS, prev_action_key], out_keys=["qvalue_embed"]),
+        TensorDictModule(extractor, in_keys=[obs_key, prev_action_key], out_keys=["qvalue_embed"]),
         make_backbone(
             backbone,
             cells[-1],

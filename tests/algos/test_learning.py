@@ -18,10 +18,19 @@ from safe_metarl.train import train
 @pytest.mark.timeout(1800)
 @pytest.mark.parametrize("backbone", ["gru", "lstm", "mamba2"])
 def test_ppo_improves_return_on_cruise_without_nans(tmp_path, backbone):
-    overrides = ["total_frames=100_000", "eval.episodes=200", "progress=false",
-                 f"run_dir={tmp_path}", "logger=csv", "seed=0", f"backbone={backbone}",
-                 "task.init_at_fixed_gains=false", "algo.init_scale=0.5",
-                 "algo.lr=3e-4", "algo.lr_schedule=constant"]
+    overrides = [
+        "total_frames=100_000",
+        "eval.episodes=200",
+        "progress=false",
+        f"run_dir={tmp_path}",
+        "logger=csv",
+        "seed=0",
+        f"backbone={backbone}",
+        "task.init_at_fixed_gains=false",
+        "algo.init_scale=0.5",
+        "algo.lr=3e-4",
+        "algo.lr_schedule=constant",
+    ]
     with initialize_config_module(config_module="safe_metarl.conf", version_base=None):
         cfg = compose(config_name="config", overrides=overrides)
     torch.manual_seed(int(cfg.seed))
@@ -38,7 +47,9 @@ def test_ppo_improves_return_on_cruise_without_nans(tmp_path, backbone):
             vals = [float(r.split(",")[1]) for r in f.read_text().split()]
             assert vals and all(v == v and abs(v) != float("inf") for v in vals), name
     after, _, _ = run_bank(cfg, actor, progress=False, deterministic=False)
-    print(f"{backbone}: stochastic return {before['return_mean']:.2f} -> {after['return_mean']:.2f}, "
-          f"QP failures {before['qp_failure_rate']:.3f} -> {after['qp_failure_rate']:.3f}")
+    print(
+        f"{backbone}: stochastic return {before['return_mean']:.2f} -> {after['return_mean']:.2f}, "
+        f"QP failures {before['qp_failure_rate']:.3f} -> {after['qp_failure_rate']:.3f}"
+    )
     assert after["return_mean"] > before["return_mean"] + 10.0, (before, after)
     assert after["qp_failure_rate"] < before["qp_failure_rate"]

@@ -48,13 +48,18 @@ def _collect(algo):
 
 
 class TestRecurrentPPO:
-    def test_gae_matches_python_loop_across_episode_ends(self):
+    @pytest.mark.parametrize("privileged, bootstrap", [(False, True), (True, True), (True, False)])
+    def test_gae_matches_python_loop_across_episode_ends(self, privileged, bootstrap):
         torch.manual_seed(0)
-        cfg = _cfg()
+        cfg = _cfg(algo={"privileged_critic": privileged, "bootstrap_truncation": bootstrap})
         algo = _algo(cfg)
         data = _collect(algo)
         assert data.shape == (3, 20)
         assert data["next", "done"].sum() >= 3  # horizon 7: episode ends inside the rollout
+        assert data["next", "truncated"].sum() >= 1  # ... and the horizon cuts some
+        obs_key = "critic_observation" if privileged else "observation"
+        assert algo.critic_obs == obs_key
+        assert (obs_key == "critic_observation") == ("critic_observation" in data.keys())
         data = algo.compute_advantage(data)
         critic, skeys = algo.critic, recurrent_state_keys(algo.critic)
         gamma, lmbda, scale = algo.s.gamma, algo.s.lmbda, algo.s.reward_scale
@@ -65,7 +70,7 @@ class TestRecurrentPPO:
             for t in range(20):
                 td = TensorDict(
                     {
-                        "observation": data[b, t]["observation"],
+                        obs_key: data[b, t][obs_key],
                         "is_init": data[b, t]["is_init"],
                         **state,
                     },
@@ -76,7 +81,7 @@ class TestRecurrentPPO:
                 state = {k: td["next", k] for k in skeys}
                 nt = TensorDict(
                     {
-                        "observation": data[b, t]["next", "observation"],
+                        obs_key: data[b, t]["next", obs_key],
                         "is_init": torch.zeros(1, dtype=torch.bool),
                         **state,
                     },
@@ -88,7 +93,7 @@ class TestRecurrentPPO:
             for t in reversed(range(20)):
                 r = data[b, t]["next", "reward"].item() * scale
                 done = data[b, t]["next", "done"].item()
-                term = data[b, t]["next", "terminated"].item()
+                term = data[b, t]["next", "terminated" if bootstrap else "done"].item()
                 delta = r + gamma * (1 - term) * next_values[t].item() - values[t].item()
                 last = delta + gamma * lmbda * (1 - done) * last
                 adv[t] = last

@@ -318,3 +318,26 @@ def test_checkpoint_leaves_the_buffer_out_when_asked_or_too_big(opts, reason):
     fresh = RecurrentSAC.from_config(_cfg(total_frames=48, **opts))
     fresh.load_state_dict(sd)
     assert len(fresh.buffer) == 0 and fresh.frames == algo.frames
+
+
+def test_privileged_critic_reads_the_critic_observation():
+    torch.manual_seed(0)
+    algo = RecurrentSAC.from_config(_cfg("gru", total_frames=96, privileged_critic=True))
+    q = algo.loss.qvalue_network
+    assert "critic_observation" in q.in_keys and "observation" not in q.in_keys
+    algo.train()
+    assert algo.updates > 0
+    chunk = algo.buffer.sample()
+    assert "critic_observation" in chunk.keys()
+    batch = make_loss_batch(chunk, algo.s.burn_in)
+    co = batch["critic_observation"]
+    assert torch.equal(batch["next", "critic_observation"][:, :-1], co[:, 1:])
+    # the Q value moves with the privileged input and ignores the policy's observation
+    root = batch.select("critic_observation", "observation", "is_init", PREV_ACTION, "action")
+    with torch.no_grad(), set_recurrent_mode(True):
+        q0 = q(root.clone())["state_action_value"]
+        other = root.clone()
+        other["observation"] = torch.rand_like(other["observation"])
+        assert torch.equal(q(other)["state_action_value"], q0)
+        other["critic_observation"] = torch.rand_like(other["critic_observation"])
+        assert not torch.allclose(q(other)["state_action_value"], q0)

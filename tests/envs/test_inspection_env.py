@@ -21,8 +21,6 @@ F64 = torch.float64
 TASKS = ["inspection", "inspection_adversarial"]
 
 
-
-
 def _quiet(**kw):
     s = default_settings(**kw)
     s.noise.enabled = False

@@ -42,8 +42,14 @@ def _train(name, steps=250, seed=0):
 
     def run(n):
         obs, is_init, c = _batch(n, gen)
-        td = TensorDict({"observation": obs, "is_init": is_init,
-                         **{k: torch.zeros(n, T, *s) for k, s in shapes.items()}}, [n, T])
+        td = TensorDict(
+            {
+                "observation": obs,
+                "is_init": is_init,
+                **{k: torch.zeros(n, T, *s) for k, s in shapes.items()},
+            },
+            [n, T],
+        )
         with set_recurrent_mode(True):
             y = net(td)["y"][:, -1, 0]
         return y, c

@@ -34,12 +34,20 @@ from safe_metarl.safety.qp import QPStatus
 
 def _run(task, margin, episodes, overrides, nominal=None):
     with initialize_config_module(config_module="safe_metarl.conf", version_base=None):
-        cfg = compose(config_name="config", overrides=[
-            f"task={task}", "task.noise=false", f"filter.margin={margin}",
-            f"eval.episodes={episodes}", "eval.bank_seed=11", *overrides])
+        cfg = compose(
+            config_name="config",
+            overrides=[
+                f"task={task}",
+                "task.noise=false",
+                f"filter.margin={margin}",
+                f"eval.episodes={episodes}",
+                "eval.bank_seed=11",
+                *overrides,
+            ],
+        )
     action = fixed_gain_action(cfg).clone()
     if nominal is not None:
-        action[-len(nominal):] = torch.tensor(nominal, dtype=action.dtype)
+        action[-len(nominal) :] = torch.tensor(nominal, dtype=action.dtype)
     _, _, ro = run_bank(cfg, FixedGainPolicy(action), progress=False)
     nxt = ro.get("next")
     valid = first_episode_mask(nxt.get("done"))
@@ -61,32 +69,54 @@ def test_docking_at_the_papers_step_no_violation():
     over = [*DOCK, "task.settings.horizon=300"]
     off = _run("docking", "none", 24, over)
     on = _run("docking", "da", 24, over)
-    print("docking dt=0.1 s: margin off", off["certified_violations"], "on",
-          on["certified_violations"], f"(QP failures {on['qp_failures']})")
+    print(
+        "docking dt=0.1 s: margin off",
+        off["certified_violations"],
+        "on",
+        on["certified_violations"],
+        f"(QP failures {on['qp_failures']})",
+    )
     assert on["certified_violations"] == 0 and on["qp_failures"] <= 2
 
 
 def test_docking_long_step_violates_without_the_margin_never_with_it():
-    over = [*DOCK, "task.settings.dt=1.0", "task.settings.horizon=60",
-            "task.fixed_gains.theta=[[3.0,3.0]]"]
+    over = [
+        *DOCK,
+        "task.settings.dt=1.0",
+        "task.settings.horizon=60",
+        "task.fixed_gains.theta=[[3.0,3.0]]",
+    ]
     off = _run("docking", "none", 32, over)
     on = _run("docking", "da", 32, over)
-    print("docking dt=1 s, gains 3: episodes violating on certified steps: margin off",
-          off["certified_violations"], "/ 32, margin on", on["certified_violations"],
-          f"(QP failures {on['qp_failures']})")
+    print(
+        "docking dt=1 s, gains 3: episodes violating on certified steps: margin off",
+        off["certified_violations"],
+        "/ 32, margin on",
+        on["certified_violations"],
+        f"(QP failures {on['qp_failures']})",
+    )
     assert off["certified_violations"] >= 8  # the comparison keeps its teeth
     assert on["certified_violations"] == 0
 
 
-INSPECT = ["task.settings.substeps=20", "task.settings.dt=1.0", "task.settings.horizon=150",
-           "task.fixed_gains.theta=[[0.01,1.0],[0.01,1.0],[0.01,1.0]]"]
+INSPECT = [
+    "task.settings.substeps=20",
+    "task.settings.dt=1.0",
+    "task.settings.horizon=150",
+    "task.fixed_gains.theta=[[0.01,1.0],[0.01,1.0],[0.01,1.0]]",
+]
 
 
 def test_inspection_one_second_step_pushed_at_the_chief():
     off = _run("inspection", "none", 8, INSPECT, nominal=[-0.6, -0.6, 0.0])
     on = _run("inspection", "da", 8, INSPECT, nominal=[-0.6, -0.6, 0.0])
-    print("inspection dt=1 s: margin off", off["certified_violations"], "on",
-          on["certified_violations"], f"(QP failures {on['qp_failures']})")
+    print(
+        "inspection dt=1 s: margin off",
+        off["certified_violations"],
+        "on",
+        on["certified_violations"],
+        f"(QP failures {on['qp_failures']})",
+    )
     assert on["certified_violations"] == 0
     assert on["qp_failures"] <= 4
 

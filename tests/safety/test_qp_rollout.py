@@ -27,9 +27,16 @@ class _Recorder:
 def _cat(problems):
     first = problems[0]
     cat = lambda name: torch.cat([getattr(p, name) for p in problems])  # noqa: E731
-    return QPProblem(G=cat("G"), lb=cat("lb"), u_max=cat("u_max"), input_set=first.input_set,
-                     u_nom=cat("u_nom"), clf_a=cat("clf_a"), clf_c=cat("clf_c"),
-                     slack_weight=first.slack_weight)
+    return QPProblem(
+        G=cat("G"),
+        lb=cat("lb"),
+        u_max=cat("u_max"),
+        input_set=first.input_set,
+        u_nom=cat("u_nom"),
+        clf_a=cat("clf_a"),
+        clf_c=cat("clf_c"),
+        slack_weight=first.slack_weight,
+    )
 
 
 def test_batched_matches_clarabel_on_rollout_states():

@@ -16,3 +16,5 @@ max_grad_norm: 0.5
 target_kl: 0.03            # stop the epoch loop when the approximate KL exceeds this
 reward_scale: 0.1          # rewards are multiplied by this inside the loss
 init_scale: 0.1            # initial policy std (pre-tanh): wider exploration makes most QPs infeasible
+privileged_critic: false   # the critic reads the true state, hidden params and time left (asymmetric actor-critic)
+bootstrap_truncation: true # bootstrap V(s_T) where the horizon cuts an episode (false: the horizon ends the task)

@@ -20,3 +20,4 @@ reward_scale: 1.0          # rewards are multiplied by this inside the loss
 init_scale: 0.3            # initial policy std (pre-tanh)
 checkpoint_buffer: true    # save the replay buffer in checkpoints (resume keeps its experience)
 checkpoint_buffer_max_mb: 1024  # ... unless it holds more than this (then it is refilled)
+privileged_critic: false   # the Q critics read the true state, hidden params and time left (asymmetric actor-critic)

@@ -1,0 +1,44 @@
+"""The privileged critic's input (``EnvSettings.critic_observation``) on every task."""
+
+import pytest
+import torch
+from torchrl.envs.utils import check_env_specs
+
+from safe_metarl import keys
+from safe_metarl.envs import TASKS
+
+
+@pytest.mark.parametrize("task", sorted(TASKS))
+def test_critic_observation_layout(task):
+    env_cls, factory = TASKS[task]
+    s = factory()
+    s.critic_observation = True
+    s.horizon = 5
+    env = env_cls(6, s, seed=0)
+    check_env_specs(env)
+    td = env.reset()
+    co = td[keys.CRITIC_OBS]
+    n_obs, n_p = env_cls.observation_size(), len(env.system.params)
+    assert co.shape == (6, env_cls.critic_observation_size()) == (6, n_obs + n_p + 1)
+    assert co.dtype == torch.float32
+    # the observation map of the true state (the policy's OBS is of the noisy one)
+    assert torch.allclose(co[:, :n_obs], env.observe(td[keys.STATE]), atol=1e-6)
+    if s.noise.enabled and any(s.noise.sigma_state):
+        assert not torch.allclose(co[:, :n_obs], td[keys.OBS])
+    # hidden parameters scaled to [-1, 1] by their Table 1 spread
+    for j, (k, hp) in enumerate(env.system.params.items()):
+        col = co[:, n_obs + j].double()
+        want = (td[keys.PARAMS][k] - hp.nominal) / (hp.delta * abs(hp.nominal) or abs(hp.nominal))
+        assert torch.allclose(col, want.clamp(-10, 10), atol=1e-5), k
+        if hp.delta > 0 and s.randomize_params:
+            assert col.abs().max() <= 1.0 + 1e-6
+    # time left: 1 at a reset, down by 2 / horizon per step
+    assert torch.all(co[:, -1] == 1.0)
+    td = env.rand_step(td)
+    assert torch.allclose(td["next", keys.CRITIC_OBS][:, -1], torch.full((6,), 1 - 2 / 5))
+
+
+def test_off_by_default():
+    env_cls, factory = TASKS["cruise"]
+    td = env_cls(2, factory(), seed=0).reset()
+    assert keys.CRITIC_OBS not in td.keys()
