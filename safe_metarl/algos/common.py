@@ -158,7 +158,17 @@ def make_models(cfg):
         init_scale=float(cfg.algo.get("init_scale", 0.1)),
         init_action=init,
         critic_obs_dim=critic_obs_dim(cfg),
+        max_scale=None if cfg.algo.get("max_scale") is None else float(cfg.algo.max_scale),
     )
+
+
+def make_exploration(cfg, period: int):
+    """:class:`~safe_metarl.modules.exploration.HeldNoise` for ``period > 1``, else ``None``."""
+    if int(period) <= 1:
+        return None
+    from safe_metarl.modules.exploration import HeldNoise
+
+    return HeldNoise(action_dim(cfg), int(period))
 
 
 def model_args(cfg) -> dict:

@@ -61,6 +61,7 @@ class PPOSettings:
     target_kl: float = 0.03
     reward_scale: float = 0.1
     bootstrap_truncation: bool = True
+    noise_period: int = 1
 
     @classmethod
     def from_cfg(cls, cfg) -> PPOSettings:
@@ -82,6 +83,10 @@ class PPOSettings:
                 f"algo.burn_in={K} must be in [0, rollout_len={T}]: the burn-in context is "
                 f"the tail of the previous rollout"
             )
+        if int(self.noise_period) < 1:
+            raise ValueError(
+                f"algo.noise_period={self.noise_period} must be >= 1 (1: white exploration noise)"
+            )
         if self.lr_schedule not in ("constant", "linear"):
             raise ValueError(f"algo.lr_schedule must be constant|linear, got {self.lr_schedule!r}")
 
@@ -102,8 +107,11 @@ class RecurrentPPO:
         total_frames: training budget in environment steps.
     """
 
-    def __init__(self, env, actor, critic, settings: PPOSettings, total_frames: int):
+    def __init__(
+        self, env, actor, critic, settings: PPOSettings, total_frames: int, exploration=None
+    ):
         self.env, self.actor, self.critic, self.s = env, actor, critic, settings
+        self.exploration = exploration  # e.g. HeldNoise: runs after the actor when collecting
         self.num_envs = env.batch_size[0]
         self.frames_per_batch = self.num_envs * settings.rollout_len
         self.total_frames = math.ceil(total_frames / self.frames_per_batch) * self.frames_per_batch
@@ -139,17 +147,23 @@ class RecurrentPPO:
         """Build env (filter, init tracker, primers, episode returns), models and PPO."""
         from torchrl.envs import RewardSum
 
-        from safe_metarl.algos.common import make_env, make_models
+        from safe_metarl.algos.common import make_env, make_exploration, make_models
 
+        s = PPOSettings.from_cfg(cfg.algo)
         actor, critic = make_models(cfg)
-        env = make_env(cfg, int(cfg.num_envs), int(cfg.seed), modules=(actor, critic))
+        explore = make_exploration(cfg, s.noise_period)
+        modules = (actor, critic) if explore is None else (actor, critic, explore)
+        env = make_env(cfg, int(cfg.num_envs), int(cfg.seed), modules=modules)
         env.append_transform(RewardSum())
-        return cls(env, actor, critic, PPOSettings.from_cfg(cfg.algo), int(cfg.total_frames))
+        return cls(env, actor, critic, s, int(cfg.total_frames), exploration=explore)
 
     def make_collector(self) -> Collector:
         return Collector(
             self.env,
-            TensorDictSequential(self.actor, self.critic),
+            TensorDictSequential(
+                *([self.actor] if self.exploration is None else [self.actor, self.exploration]),
+                self.critic,
+            ),
             frames_per_batch=self.frames_per_batch,
             total_frames=self.total_frames - self.frames,
             exploration_type=ExplorationType.RANDOM,

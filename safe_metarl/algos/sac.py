@@ -88,7 +88,11 @@ from dataclasses import dataclass
 
 import torch
 from tensordict import TensorDict, TensorDictBase
-from tensordict.nn import ProbabilisticTensorDictSequential, TensorDictModuleBase
+from tensordict.nn import (
+    ProbabilisticTensorDictSequential,
+    TensorDictModuleBase,
+    TensorDictSequential,
+)
 from torchrl.collectors import Collector
 from torchrl.data import LazyTensorStorage, RandomSampler, ReplayBuffer
 from torchrl.envs.utils import ExplorationType
@@ -137,6 +141,7 @@ class SACSettings:
     reward_scale: float = 1.0
     checkpoint_buffer: bool = True
     checkpoint_buffer_max_mb: float = 1024.0
+    noise_period: int = 1
 
     @classmethod
     def from_cfg(cls, cfg) -> SACSettings:
@@ -146,7 +151,7 @@ class SACSettings:
         return s
 
     def validate(self) -> None:
-        for name in ("chunk_len", "batch_size", "train_freq", "gradient_steps"):
+        for name in ("chunk_len", "batch_size", "train_freq", "gradient_steps", "noise_period"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"algo.{name} must be >= 1, got {getattr(self, name)}")
         if self.burn_in < 0:
@@ -329,8 +334,11 @@ class RecurrentSAC:
 
     name = "sac"
 
-    def __init__(self, env, actor, qvalues, settings: SACSettings, total_frames: int):
+    def __init__(
+        self, env, actor, qvalues, settings: SACSettings, total_frames: int, exploration=None
+    ):
         self.env, self.actor, self.s = env, actor, settings
+        self.exploration = exploration  # e.g. HeldNoise: runs after the actor when collecting
         self.num_envs = env.batch_size[0]
         self.frames_per_batch = self.num_envs * settings.train_freq
         fpb = self.frames_per_batch
@@ -384,7 +392,13 @@ class RecurrentSAC:
         """Build env (filter, init tracker, actor primers, episode returns), models and SAC."""
         from torchrl.envs import RewardSum
 
-        from safe_metarl.algos.common import critic_obs_dim, make_env, make_models, model_args
+        from safe_metarl.algos.common import (
+            critic_obs_dim,
+            make_env,
+            make_exploration,
+            make_models,
+            model_args,
+        )
         from safe_metarl.modules.backbones import make_qcritic
 
         actor, _ = make_models(cfg)  # the actor `evaluate.load_run` rebuilds
@@ -394,14 +408,22 @@ class RecurrentSAC:
             )
             for _ in range(2)
         ]
-        env = make_env(cfg, int(cfg.num_envs), int(cfg.seed), modules=(actor,))
+        s = SACSettings.from_cfg(cfg.algo)
+        explore = make_exploration(cfg, s.noise_period)
+        modules = (actor,) if explore is None else (actor, explore)
+        env = make_env(cfg, int(cfg.num_envs), int(cfg.seed), modules=modules)
         env.append_transform(RewardSum())
-        return cls(env, actor, qvalues, SACSettings.from_cfg(cfg.algo), int(cfg.total_frames))
+        return cls(env, actor, qvalues, s, int(cfg.total_frames), exploration=explore)
 
     def make_collector(self) -> Collector:
+        policy = (
+            self.actor
+            if self.exploration is None
+            else TensorDictSequential(self.actor, self.exploration)
+        )
         return Collector(
             self.env,
-            self.actor,
+            policy,
             frames_per_batch=self.frames_per_batch,
             total_frames=self.total_frames - self.frames,
             init_random_frames=max(0, self.init_random_frames - self.frames),

@@ -38,6 +38,32 @@ from safe_metarl import keys
 BACKBONES = ("gru", "lstm", "mamba2", "mlp")
 
 
+class BoundedNormalParams(nn.Module):
+    """Split ``(..., 2A)`` into ``loc`` and a scale squashed into ``(min_scale, max_scale)``.
+
+    ``scale = min + (max - min) * sigmoid(x + b)`` with ``b`` chosen so that ``x = 0`` gives
+    ``init_scale``: the exploration noise can never grow past ``max_scale``, whatever the
+    loss rewards (an off-policy critic that is convex in the action off its data pays the
+    actor for spreading; see ``docs/algorithms/sac.md``).
+    """
+
+    def __init__(self, init_scale: float, max_scale: float, min_scale: float = 1e-3):
+        super().__init__()
+        if not min_scale < init_scale < max_scale:
+            raise ValueError(
+                f"algo.max_scale={max_scale:g} must exceed algo.init_scale={init_scale:g} "
+                f"(and both {min_scale:g})"
+            )
+        self.min_scale, self.max_scale = float(min_scale), float(max_scale)
+        frac = (init_scale - min_scale) / (max_scale - min_scale)
+        self.bias = float(torch.logit(torch.tensor(frac, dtype=torch.float64)))
+
+    def forward(self, tensor: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        loc, raw = tensor.chunk(2, -1)
+        scale = self.min_scale + (self.max_scale - self.min_scale) * torch.sigmoid(raw + self.bias)
+        return loc, scale
+
+
 def make_backbone(
     name: str,
     input_size: int,
@@ -142,6 +168,7 @@ def make_actor_critic(
     init_scale: float = 0.5,
     init_action: torch.Tensor | None = None,
     critic_obs_dim: int | None = None,
+    max_scale: float | None = None,
 ) -> tuple[ProbabilisticActor, TensorDictSequential]:
     """The paper's actor and critic: separate feature extractors and sequence modules.
 
@@ -161,6 +188,8 @@ def make_actor_critic(
         critic_obs_dim: size of :data:`~safe_metarl.keys.CRITIC_OBS`; given, the critic
             reads that privileged input instead of the observation (asymmetric
             actor-critic, see ``SafeControlEnv.critic_observe``).
+        max_scale: upper bound of the policy std (:class:`BoundedNormalParams`); ``None``
+            leaves it unbounded (a biased softplus).
 
     Returns:
         ``(actor, critic)``.
@@ -189,8 +218,13 @@ def make_actor_critic(
             a = torch.as_tensor(init_action, dtype=head.bias.dtype).clamp(-0.95, 0.95)
             head.bias[:action_dim] = torch.atanh(a)
     actor_head = TensorDictModule(head, in_keys=[a_feat], out_keys=["_params"])
+    extractor = (
+        NormalParamExtractor(scale_mapping=f"biased_softplus_{init_scale}_1e-3")
+        if max_scale is None
+        else BoundedNormalParams(init_scale, max_scale)
+    )
     split = TensorDictModule(
-        NormalParamExtractor(scale_mapping=f"biased_softplus_{init_scale}_1e-3"),
+        extractor,
         in_keys=["_params"],
         out_keys=[keys.LOC, keys.SCALE],
     )

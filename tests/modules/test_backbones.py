@@ -102,6 +102,23 @@ class TestActorCritic:
         a = actor(td)["action"]
         assert a.abs().max() <= 1.0 and a.shape == (64, 4)
 
+    def test_bounded_scale_starts_at_init_and_never_exceeds_max(self):
+        actor, _ = make_actor_critic(
+            2, 3, "mlp", hidden_size=8, mlp_cells=(8,), init_scale=0.05, max_scale=0.1
+        )
+        td = TensorDict({"observation": torch.randn(32, 2)}, [32])
+        assert torch.allclose(actor(td.clone())["scale"], torch.full((32, 3), 0.05), atol=2e-3)
+        head = [m for m in actor.modules() if isinstance(m, torch.nn.Linear)][-1]
+        with torch.no_grad():
+            head.bias[3:] = 1e3  # whatever the network says, the std stays below the bound
+        assert torch.all(actor(td.clone())["scale"] <= 0.1)
+        assert torch.allclose(actor(td.clone())["scale"], torch.full((32, 3), 0.1))
+        with torch.no_grad():
+            head.bias[3:] = -1e3
+        assert torch.allclose(actor(td.clone())["scale"], torch.full((32, 3), 1e-3))
+        with pytest.raises(ValueError, match="max_scale"):
+            make_actor_critic(2, 3, "mlp", hidden_size=8, init_scale=0.2, max_scale=0.1)
+
 
 def step_state_shape(module, key):
     for m in module.modules():

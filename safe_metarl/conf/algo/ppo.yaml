@@ -18,3 +18,5 @@ reward_scale: 0.1          # rewards are multiplied by this inside the loss
 init_scale: 0.1            # initial policy std (pre-tanh): wider exploration makes most QPs infeasible
 privileged_critic: false   # the critic reads the true state, hidden params and time left (asymmetric actor-critic)
 bootstrap_truncation: true # bootstrap V(s_T) where the horizon cuts an episode (false: the horizon ends the task)
+max_scale: null            # upper bound of the policy std (pre-tanh); null: unbounded
+noise_period: 1            # steps each exploration draw is held (1: white noise; see modules/exploration.py)

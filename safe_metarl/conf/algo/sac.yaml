@@ -21,3 +21,5 @@ init_scale: 0.3            # initial policy std (pre-tanh)
 checkpoint_buffer: true    # save the replay buffer in checkpoints (resume keeps its experience)
 checkpoint_buffer_max_mb: 1024  # ... unless it holds more than this (then it is refilled)
 privileged_critic: false   # the Q critics read the true state, hidden params and time left (asymmetric actor-critic)
+max_scale: null            # upper bound of the policy std (pre-tanh); null: unbounded
+noise_period: 1            # steps each exploration draw is held (1: white noise; see modules/exploration.py)
