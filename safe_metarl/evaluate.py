@@ -254,6 +254,41 @@ def save_trajectories(path: Path, arrays: dict[str, np.ndarray]) -> None:
     tmp.replace(path)
 
 
+def paired_vs_fixed(cfg, per: dict[str, torch.Tensor], progress: bool = False) -> dict:
+    """Compare per-episode results with the fixed-gain baseline on the same cases.
+
+    The baseline runs on the same bank with the same noise stream (common random numbers),
+    so the per-episode fuel difference removes the spread between cases: its mean and
+    standard error say whether a policy that is "0.5 % better on average" is better at all.
+    Returns the ``vs_fixed_*`` entries of ``eval.json`` (fuel differences in the task's
+    fuel unit; negative is better).
+    """
+    import math
+
+    _, base, _ = run_bank(cfg, fixed_policy(cfg), progress=progress)
+    d = (per["fuel"] - base["fuel"]).double()
+    n = d.numel()
+    return {
+        "vs_fixed_fuel_diff_mean": float(d.mean()),
+        "vs_fixed_fuel_diff_se": float(d.std() / math.sqrt(n)) if n > 1 else 0.0,
+        "vs_fixed_less_fuel_rate": float((d < 0).double().mean()),
+        "vs_fixed_fuel_mean": float(base["fuel"].double().mean()),
+        "vs_fixed_safe_rate": float(base["safe"].double().mean()),
+    }
+
+
+def format_paired(summary: dict) -> str:
+    """One line on the paired comparison with the fixed gains (``paired_vs_fixed``)."""
+    d, se = summary["vs_fixed_fuel_diff_mean"], summary["vs_fixed_fuel_diff_se"]
+    z = d / se if se > 0 else float("nan")
+    return (
+        f"vs fixed gains on the same cases: fuel {d:+.4f} ± {se:.4f} {summary['fuel_unit']} "
+        f"(paired s.e., z = {z:+.1f}; fixed {summary['vs_fixed_fuel_mean']:.3f}, "
+        f"safe {100 * summary['vs_fixed_safe_rate']:.1f}%), less fuel on "
+        f"{100 * summary['vs_fixed_less_fuel_rate']:.0f}% of cases"
+    )
+
+
 def format_row(summary: dict) -> str:
     """One human-readable line: fuel mean ± std [Q1, Q2, Q3], safe %, completion %."""
     comp = summary.get("completion_rate")
@@ -295,6 +330,8 @@ def evaluate(cfg: DictConfig) -> dict:
             run_cfg.eval[k] = cfg.eval.get(k)
         summary, per, rollout = run_bank(run_cfg, actor, progress=cfg.get("progress", True))
         summary.update({"algo": run_cfg.algo.name, "backbone": run_cfg.backbone.name})
+        if cfg.eval.get("compare_fixed", True):
+            summary.update(paired_vs_fixed(run_cfg, per))
         out = run_dir / "eval.json"
         task_cfg = run_cfg.task
     elif policy_kind == "fixed":
@@ -313,6 +350,8 @@ def evaluate(cfg: DictConfig) -> dict:
     out.parent.mkdir(parents=True, exist_ok=True)
     write_json(out, summary)
     print(format_row(summary))
+    if "vs_fixed_fuel_diff_mean" in summary:
+        print(format_paired(summary))
     print(f"wrote {out}")
     if cfg.eval.get("save_bank", False):
         src = run_cfg if cfg.get("run_dir_in") else cfg

@@ -129,7 +129,7 @@ class PreemptionSignals:
 
 def train(cfg: DictConfig) -> dict:
     """Train one grid cell as configured; returns the evaluation summary (or ``{}``)."""
-    from safe_metarl.evaluate import format_row, run_bank
+    from safe_metarl.evaluate import format_paired, format_row, paired_vs_fixed, run_bank
 
     check_config(cfg)
     algo_cls = get_algo(cfg.algo.name)
@@ -210,7 +210,9 @@ def train(cfg: DictConfig) -> dict:
     save_checkpoint()
     summary = {}
     if cfg.eval.get("at_end", True):
-        summary, _, _ = run_bank(cfg, algo.actor.eval(), progress=bool(cfg.progress))
+        summary, per, _ = run_bank(cfg, algo.actor.eval(), progress=bool(cfg.progress))
+        if cfg.eval.get("compare_fixed", True):
+            summary.update(paired_vs_fixed(cfg, per))
         summary.update(
             {
                 "algo": cfg.algo.name,
@@ -227,6 +229,8 @@ def train(cfg: DictConfig) -> dict:
             algo.frames,
         )
         print(format_row(summary))
+        if "vs_fixed_fuel_diff_mean" in summary:
+            print(format_paired(summary))
     close_logger(logger)
     print(f"run directory: {run_dir}")
     return summary

@@ -82,14 +82,21 @@ def _algo_errors(cfg) -> list[str]:
     from safe_metarl.algos.ppo import PPOSettings
     from safe_metarl.algos.sac import SACSettings
 
+    errs = []
+    top, start = cfg.algo.get("max_scale"), cfg.algo.get("init_scale")
+    if top is not None and start is not None and not float(start) < float(top):
+        errs.append(
+            f"algo.max_scale={top} must exceed algo.init_scale={start}: the bound caps the "
+            f"policy std the actor starts at"
+        )
     settings = {"ppo": PPOSettings, "sac": SACSettings}.get(str(cfg.algo.name))
     if settings is None:
-        return []
+        return errs
     try:
         settings.from_cfg(cfg.algo)
     except (ValueError, TypeError) as e:
-        return [str(e)]
-    return []
+        errs.append(str(e))
+    return errs
 
 
 def _task_filter_errors(cfg) -> list[str]:

@@ -52,6 +52,9 @@ def test_missing_required_value_names_the_key():
         (["filter.qp=osqp"], "valid choices: batched, clarabel"),
         (["device=cuda:0"], "no CUDA device"),
         (["num_envs=0"], "num_envs must be >= 1"),
+        (["algo.noise_period=0"], "algo.noise_period=0 must be >= 1"),
+        (["algo=sac", "algo.noise_period=0"], "algo.noise_period must be >= 1"),
+        (["algo.max_scale=0.01"], "algo.max_scale=0.01 must exceed algo.init_scale"),
     ],
 )
 def test_impossible_combination_says_why(overrides, needle):

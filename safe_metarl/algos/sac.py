@@ -41,6 +41,13 @@ Implementation details (each one is a choice a reader should know about):
    are *not* bootstrapped, because after a boundary the shifted next sequence holds the
    reset step of the new episode, not the final observation of the old one. With the
    cruise-control observation ``[d, v]`` (no time) the time limit is not observable anyway.
+   With ``lmbda > 0`` the target is TD(λ) along the replayed sequence instead (TorchRL's
+   ``TDLambda`` estimator, cut at every ``done``): ``y_t = r_t + γ (1 - d_t) [(1 - λ)
+   V̄(s_{t+1}) + λ y_{t+1}]``, bootstrapped at the chunk's end. Uncorrected for the policy
+   change since the data were collected (as R2D2's n-step returns): the price of seeing
+   consequences tens of steps away in one update instead of learning them through a chain
+   of bootstrapped critics, which on cruise control points the actor the wrong way
+   (see ``docs/algorithms/sac.md``).
 6. **Critics.** Twin Q critics (:func:`~safe_metarl.modules.backbones.make_qcritic`),
    independently initialised, each with its own extractor over ``[observation,
    prev_action]`` and sequence module; the action being scored enters a head after the
@@ -142,6 +149,7 @@ class SACSettings:
     checkpoint_buffer: bool = True
     checkpoint_buffer_max_mb: float = 1024.0
     noise_period: int = 1
+    lmbda: float = 0.0
 
     @classmethod
     def from_cfg(cls, cfg) -> SACSettings:
@@ -162,6 +170,8 @@ class SACSettings:
                 f"algo.batch_size={self.batch_size} chunks of algo.chunk_len={self.chunk_len}; "
                 f"raise buffer_size"
             )
+        if not 0.0 <= self.lmbda <= 1.0:
+            raise ValueError(f"algo.lmbda must be in [0, 1] (0: TD(0) targets), got {self.lmbda}")
         if not 0.0 < self.tau <= 1.0:
             raise ValueError(f"algo.tau must be in (0, 1], got {self.tau}")
         if self.min_alpha is not None and self.min_alpha < 0:
@@ -362,7 +372,12 @@ class RecurrentSAC:
         )
         # Algorithm 2's (1 - d) with d = done: see the module docstring, item 5
         self.loss.set_keys(terminated=keys.DONE, log_prob=keys.SAMPLE_LOG_PROB)
-        self.loss.make_value_estimator(ValueEstimators.TD0, gamma=settings.gamma)
+        if settings.lmbda > 0:
+            self.loss.make_value_estimator(
+                ValueEstimators.TDLambda, gamma=settings.gamma, lmbda=settings.lmbda
+            )
+        else:
+            self.loss.make_value_estimator(ValueEstimators.TD0, gamma=settings.gamma)
         self.loss.loss_mask_key = LOSS_MASK
         self.target_update = SoftUpdate(self.loss, tau=settings.tau)
         # (the loss's parameter dicts also hold buffers, e.g. Mamba2's head groups)

@@ -30,6 +30,7 @@ eval:
   at_end: true             # evaluate the trained policy on the bank when training ends
   bank_file: null          # a saved bank (.npz) to evaluate on instead of generating one
   save_bank: false         # evaluate: also write the bank used to bank.npz beside eval.json
+  compare_fixed: true      # also run the fixed gains on the same cases: paired fuel difference (vs_fixed_*)
 
 hydra:
   run:

@@ -341,3 +341,43 @@ def test_privileged_critic_reads_the_critic_observation():
         assert torch.equal(q(other)["state_action_value"], q0)
         other["critic_observation"] = torch.rand_like(other["critic_observation"])
         assert not torch.allclose(q(other)["state_action_value"], q0)
+
+
+def test_td_lambda_target_is_the_lambda_return_along_the_sequence():
+    torch.manual_seed(0)
+    lam = 0.8
+    algo = RecurrentSAC.from_config(_cfg("gru", lmbda=lam))
+    K = algo.s.burn_in
+    b = K + 2  # an episode ends at a loss step: the recursion restarts there
+    batch = make_loss_batch(_chunk(algo, boundary=b), K)
+    loss = algo.loss
+    nxt = batch["next"].select("observation", "is_init", PREV_ACTION).clone()
+    torch.manual_seed(3)
+    with torch.no_grad(), set_recurrent_mode(True):
+        out = loss(batch.clone())
+    torch.manual_seed(3)  # the same next-action draw as the loss's target
+    with torch.no_grad(), set_recurrent_mode(True):
+        a_next, logp = compute_rsample_log_prob(loss.actor_network.get_dist(nxt.clone()))
+        nxt["action"] = a_next
+        q_next = []
+        for i in range(2):
+            with loss.target_qvalue_network_params[i].to_module(loss.qvalue_network):
+                q_next.append(loss.qvalue_network(nxt.clone())["state_action_value"])
+        v_next = torch.min(torch.stack(q_next), 0).values - out["alpha"] * logp.unsqueeze(-1)
+        r, d = batch["next", "reward"], batch["next", "done"].float()
+        T = r.shape[1]
+        y = torch.zeros_like(r)
+        g = algo.s.gamma
+        for t in reversed(range(T)):  # y_t = r_t + g (1 - d_t) [(1 - lam) V_{t+1} + lam y_{t+1}]
+            tail = v_next[:, t] if t == T - 1 else (1 - lam) * v_next[:, t] + lam * y[:, t + 1]
+            y[:, t] = r[:, t] + g * (1 - d[:, t]) * tail
+        root = batch.select("observation", "is_init", PREV_ACTION, "action")
+        mask = batch[LOSS_MASK]
+        expected = 0.0
+        for i in range(2):
+            with loss.qvalue_network_params[i].to_module(loss.qvalue_network):
+                q = loss.qvalue_network(root.clone())["state_action_value"]
+            expected = expected + ((q - y) ** 2)[mask].mean()
+    assert torch.allclose(out["loss_qvalue"], expected, rtol=1e-5, atol=1e-6)
+    with pytest.raises(ValueError, match="algo.lmbda"):
+        RecurrentSAC.from_config(_cfg("gru", lmbda=1.5))

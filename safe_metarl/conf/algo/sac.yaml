@@ -23,3 +23,4 @@ checkpoint_buffer_max_mb: 1024  # ... unless it holds more than this (then it is
 privileged_critic: false   # the Q critics read the true state, hidden params and time left (asymmetric actor-critic)
 max_scale: null            # upper bound of the policy std (pre-tanh); null: unbounded
 noise_period: 1            # steps each exploration draw is held (1: white noise; see modules/exploration.py)
+lmbda: 0.0                 # 0: TD(0) targets (Algorithm 2); > 0: TD(lambda) along the replayed sequence

@@ -1,0 +1,42 @@
+"""Paired comparison with the fixed gains (``vs_fixed_*`` of ``eval.json``)."""
+
+import math
+
+import pytest
+import torch
+from hydra import compose, initialize_config_module
+
+from safe_metarl.algos.common import make_filter, make_base_env
+from safe_metarl.evaluate import FixedGainPolicy, format_paired, paired_vs_fixed, run_bank
+
+
+def _cfg():
+    with initialize_config_module(config_module="safe_metarl.conf", version_base=None):
+        return compose(
+            config_name="config",
+            overrides=["task=cruise", "eval.episodes=24", "task.settings.horizon=60"],
+        )
+
+
+def test_paired_difference_uses_the_same_cases_and_noise():
+    cfg = _cfg()
+    codec = make_filter(make_base_env(cfg.task, 1, 0).system, cfg.task, cfg.filter).codec
+    fixed = codec.encode([[1.0, 1.0, 0.1]], 0.03)
+    other = codec.encode([[1.0, 1.0, 0.1]], 0.01)
+    _, same, _ = run_bank(cfg, FixedGainPolicy(fixed), progress=False)
+    out = paired_vs_fixed(cfg, same)
+    # the baseline itself: zero difference on every case (common random numbers)
+    assert out["vs_fixed_fuel_diff_mean"] == 0.0 and out["vs_fixed_fuel_diff_se"] == 0.0
+    assert out["vs_fixed_less_fuel_rate"] == 0.0
+    assert out["vs_fixed_fuel_mean"] == pytest.approx(float(same["fuel"].double().mean()))
+    _, per, _ = run_bank(cfg, FixedGainPolicy(other), progress=False)
+    out = paired_vs_fixed(cfg, per)
+    d = (per["fuel"] - same["fuel"]).double()
+    assert out["vs_fixed_fuel_diff_mean"] == pytest.approx(float(d.mean()))
+    assert out["vs_fixed_fuel_diff_se"] == pytest.approx(float(d.std()) / math.sqrt(24))
+    assert out["vs_fixed_less_fuel_rate"] == pytest.approx(float((d < 0).double().mean()))
+    # a lower CLF gain spends less on tracking: less fuel on most cases
+    assert out["vs_fixed_fuel_diff_mean"] < 0 and out["vs_fixed_less_fuel_rate"] > 0.5
+    line = format_paired({**out, "fuel_unit": "g0*s"})
+    assert "paired s.e." in line and "g0*s" in line
+    assert torch.isfinite(per["fuel"]).all()
