@@ -6,7 +6,7 @@ import pytest
 import torch
 from hydra import compose, initialize_config_module
 
-from safe_metarl.algos.common import make_filter, make_base_env
+from safe_metarl.algos.common import make_base_env, make_filter
 from safe_metarl.evaluate import FixedGainPolicy, format_paired, paired_vs_fixed, run_bank
 
 

@@ -379,5 +379,5 @@ def test_td_lambda_target_is_the_lambda_return_along_the_sequence():
                 q = loss.qvalue_network(root.clone())["state_action_value"]
             expected = expected + ((q - y) ** 2)[mask].mean()
     assert torch.allclose(out["loss_qvalue"], expected, rtol=1e-5, atol=1e-6)
-    with pytest.raises(ValueError, match="algo.lmbda"):
+    with pytest.raises(ValueError, match=r"algo\.lmbda"):
         RecurrentSAC.from_config(_cfg("gru", lmbda=1.5))

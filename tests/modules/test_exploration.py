@@ -56,9 +56,8 @@ def test_period_one_is_white_noise_and_deterministic_mode_is_untouched():
 
 
 def test_ppo_collects_segments_of_one_draw_and_scores_them_consistently():
-    from tests.algos.test_ppo import _cfg
-
     from safe_metarl.algos.ppo import RecurrentPPO
+    from tests.algos.test_ppo import _cfg
 
     torch.manual_seed(0)
     cfg = _cfg(algo={"noise_period": 5, "burn_in": 0, "chunk_len": 20})
@@ -80,9 +79,8 @@ def test_ppo_collects_segments_of_one_draw_and_scores_them_consistently():
 
 
 def test_sac_trains_with_held_noise():
-    from tests.algos.test_sac import _cfg
-
     from safe_metarl.algos.sac import RecurrentSAC
+    from tests.algos.test_sac import _cfg
 
     torch.manual_seed(0)
     algo = RecurrentSAC.from_config(_cfg("gru", total_frames=96, noise_period=4))
