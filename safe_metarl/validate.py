@@ -84,6 +84,16 @@ def _algo_errors(cfg) -> list[str]:
 
     errs = []
     top, start = cfg.algo.get("max_scale"), cfg.algo.get("init_scale")
+    if start is not None and not isinstance(start, int | float):
+        from safe_metarl.algos.common import action_dim
+
+        n = action_dim(cfg)
+        if len(start) != n:
+            errs.append(
+                f"algo.init_scale has {len(start)} entries; give one std or {n} (one per "
+                f"action dimension: the class-K gains, then c_V, then any nominal thrust)"
+            )
+        start = max(float(x) for x in start)
     if top is not None and start is not None and not float(start) < float(top):
         errs.append(
             f"algo.max_scale={top} must exceed algo.init_scale={start}: the bound caps the "

@@ -155,11 +155,19 @@ def make_models(cfg):
     init = fixed_gain_action(cfg) if cfg.task.get("init_at_fixed_gains", True) else None
     return make_actor_critic(
         **model_args(cfg),
-        init_scale=float(cfg.algo.get("init_scale", 0.1)),
+        init_scale=init_scale(cfg),
         init_action=init,
         critic_obs_dim=critic_obs_dim(cfg),
         max_scale=None if cfg.algo.get("max_scale") is None else float(cfg.algo.max_scale),
     )
+
+
+def init_scale(cfg) -> float | list[float]:
+    """``algo.init_scale``: one std, or a list of one per action dimension."""
+    v = cfg.algo.get("init_scale", 0.1)
+    if isinstance(v, int | float):
+        return float(v)
+    return [float(x) for x in v]
 
 
 def make_exploration(cfg, period: int):

@@ -158,6 +158,22 @@ def _trunk(
     ]
 
 
+def _scale_offsets(scales: torch.Tensor, base: float, max_scale: float | None) -> torch.Tensor:
+    """Head-bias offsets ``x_i`` with ``mapping(x_i) = scales_i`` for the scale mapping that
+    gives ``base`` at 0 (biased softplus, or :class:`BoundedNormalParams`)."""
+    lo = 1e-3
+    if max_scale is None:  # softplus(x + inv_softplus(base - lo)) + lo
+
+        def inv(y):
+            return torch.log(torch.expm1(y - lo))
+    else:  # lo + (max - lo) sigmoid(x + logit((base - lo) / (max - lo)))
+
+        def inv(y):
+            return torch.logit((y - lo) / (max_scale - lo))
+
+    return inv(scales) - inv(torch.tensor(base, dtype=torch.float64))
+
+
 def make_actor_critic(
     obs_dim: int,
     action_dim: int,
@@ -165,7 +181,7 @@ def make_actor_critic(
     hidden_size: int = 64,
     mlp_cells: Sequence[int] = (64, 64),
     backbone_kwargs: dict | None = None,
-    init_scale: float = 0.5,
+    init_scale: float | Sequence[float] = 0.5,
     init_action: torch.Tensor | None = None,
     critic_obs_dim: int | None = None,
     max_scale: float | None = None,
@@ -182,7 +198,9 @@ def make_actor_critic(
         hidden_size: sequence-model size, matched across backbones.
         mlp_cells: feature-extractor layer sizes.
         backbone_kwargs: backbone-specific options.
-        init_scale: initial policy std (before tanh).
+        init_scale: initial policy std (before tanh): one for every action dimension, or
+            one per dimension (e.g. explore the CLF gain, which cannot make the QP
+            infeasible, wider than the class-K gains).
         init_action: ``(action_dim,)`` action the untrained policy's mean starts at (e.g.
             the fixed-gain baseline); ``None`` starts at the centre of the gain ranges.
         critic_obs_dim: size of :data:`~safe_metarl.keys.CRITIC_OBS`; given, the critic
@@ -210,6 +228,13 @@ def make_actor_critic(
         a_feat,
         backbone_kwargs,
     )
+    scales = torch.as_tensor(init_scale, dtype=torch.float64).flatten()
+    if scales.numel() not in (1, action_dim) or not bool((scales > 1e-3).all()):
+        raise ValueError(
+            f"algo.init_scale must be one std > 0.001 or one per action dimension "
+            f"({action_dim}), got {init_scale}"
+        )
+    base = float(scales.max())
     head = nn.Linear(hidden_size, 2 * action_dim)
     with torch.no_grad():  # start at init_action (or the range centres) with std init_scale
         head.weight.mul_(0.01)
@@ -217,11 +242,13 @@ def make_actor_critic(
         if init_action is not None:
             a = torch.as_tensor(init_action, dtype=head.bias.dtype).clamp(-0.95, 0.95)
             head.bias[:action_dim] = torch.atanh(a)
+        if scales.numel() > 1:  # per-dimension stds: offsets of the scale outputs
+            head.bias[action_dim:] = _scale_offsets(scales, base, max_scale).to(head.bias.dtype)
     actor_head = TensorDictModule(head, in_keys=[a_feat], out_keys=["_params"])
     extractor = (
-        NormalParamExtractor(scale_mapping=f"biased_softplus_{init_scale}_1e-3")
+        NormalParamExtractor(scale_mapping=f"biased_softplus_{base}_1e-3")
         if max_scale is None
-        else BoundedNormalParams(init_scale, max_scale)
+        else BoundedNormalParams(base, max_scale)
     )
     split = TensorDictModule(
         extractor,

@@ -119,6 +119,24 @@ class TestActorCritic:
         with pytest.raises(ValueError, match="max_scale"):
             make_actor_critic(2, 3, "mlp", hidden_size=8, init_scale=0.2, max_scale=0.1)
 
+    @pytest.mark.parametrize("max_scale", [None, 0.5])
+    def test_per_dimension_initial_scales(self, max_scale):
+        want = torch.tensor([0.05, 0.1, 0.3])
+        actor, _ = make_actor_critic(
+            2,
+            3,
+            "mlp",
+            hidden_size=8,
+            mlp_cells=(8,),
+            init_scale=want.tolist(),
+            max_scale=max_scale,
+        )
+        td = TensorDict({"observation": torch.randn(32, 2)}, [32])
+        got = actor(td)["scale"]
+        assert torch.allclose(got, want.expand(32, 3), rtol=0.05)
+        with pytest.raises(ValueError, match="one per action dimension"):
+            make_actor_critic(2, 3, "mlp", hidden_size=8, init_scale=[0.1, 0.2])
+
 
 def step_state_shape(module, key):
     for m in module.modules():
