@@ -190,17 +190,19 @@ class SafeControlEnv(EnvBase):
 
     @classmethod
     def critic_observation_size(cls) -> int:
-        """Size of :data:`~safe_metarl.keys.CRITIC_OBS`: observation, hidden params, time."""
-        return cls.observation_size() + len(cls.system.params) + 1
+        """Size of :data:`~safe_metarl.keys.CRITIC_OBS`: observation, hidden params, time
+        left and (with a CLF) the running minimum of the CLF."""
+        return cls.observation_size() + len(cls.system.params) + 1 + int(cls.system.has_clf)
 
     def critic_observe(self) -> torch.Tensor:
         """The privileged critic's input ``(B, critic_observation_size)`` (float32).
 
-        ``[observe(x_true), (p - p̄) / (δ p̄) per hidden parameter, 1 - 2 k / horizon]``: what
-        the simulator knows and the policy must infer. A critic is only used in training, so
-        it may see it (asymmetric actor-critic); the policy still reads only
-        :data:`~safe_metarl.keys.OBS`. The time left makes the finite-horizon value a
-        function of the input.
+        ``[observe(x_true), (p - p̄) / (δ p̄) per hidden parameter, 1 - 2 k / horizon,
+        log(1 + min_j V(x_j))]``: what the simulator knows and the policy must infer. A
+        critic is only used in training, so it may see it (asymmetric actor-critic); the
+        policy still reads only :data:`~safe_metarl.keys.OBS`. The time left and the
+        running CLF minimum (tasks with a CLF) make the reward Markov in this input: the
+        terminal penalty ``w_V P_V`` depends on both, and on nothing else of the past.
         """
         cols = [self.observe(self._x)]
         for k, hp in self.system.params.items():
@@ -209,6 +211,8 @@ class SafeControlEnv(EnvBase):
             cols.append(z.to(torch.float32)[:, None])
         left = 1.0 - 2.0 * self._steps.to(torch.float32) / float(self.settings.horizon)
         cols.append(left[:, None])
+        if self.system.has_clf:
+            cols.append(torch.log1p(self._min_V.clamp(min=0.0)).to(torch.float32)[:, None])
         return torch.cat(cols, -1)
 
     def _make_specs(self, n: int, m: int) -> None:

@@ -19,7 +19,8 @@ def test_critic_observation_layout(task):
     td = env.reset()
     co = td[keys.CRITIC_OBS]
     n_obs, n_p = env_cls.observation_size(), len(env.system.params)
-    assert co.shape == (6, env_cls.critic_observation_size()) == (6, n_obs + n_p + 1)
+    n_clf = int(env.system.has_clf)
+    assert co.shape == (6, env_cls.critic_observation_size()) == (6, n_obs + n_p + 1 + n_clf)
     assert co.dtype == torch.float32
     # the observation map of the true state (the policy's OBS is of the noisy one)
     assert torch.allclose(co[:, :n_obs], env.observe(td[keys.STATE]), atol=1e-6)
@@ -33,9 +34,20 @@ def test_critic_observation_layout(task):
         if hp.delta > 0 and s.randomize_params:
             assert col.abs().max() <= 1.0 + 1e-6
     # time left: 1 at a reset, down by 2 / horizon per step
-    assert torch.all(co[:, -1] == 1.0)
-    td = env.rand_step(td)
-    assert torch.allclose(td["next", keys.CRITIC_OBS][:, -1], torch.full((6,), 1 - 2 / 5))
+    t = n_obs + n_p
+    assert torch.all(co[:, t] == 1.0)
+    clf0 = td[keys.CLF_TRUE].squeeze(-1)
+    tds = [env.rand_step(td)]
+    for _ in range(2):
+        tds.append(env.rand_step(tds[-1]["next"].clone()))
+    nxt = tds[0]["next"]
+    assert torch.allclose(nxt[keys.CRITIC_OBS][:, t], torch.full((6,), 1 - 2 / 5))
+    if n_clf:  # the running minimum of the CLF over the episode so far, log(1 + .)
+        running = torch.minimum(
+            clf0, torch.stack([d["next", keys.CLF_TRUE] for d in tds]).squeeze(-1).min(0).values
+        )
+        got = tds[-1]["next", keys.CRITIC_OBS][:, -1].double()
+        assert torch.allclose(got, torch.log1p(running), rtol=1e-5)
 
 
 def test_off_by_default():
