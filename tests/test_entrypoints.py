@@ -36,12 +36,14 @@ class TestEntryPoints:
     def test_default_composition(self):
         cfg = _compose([])
         assert (cfg.algo.name, cfg.backbone.name, cfg.task.name) == ("ppo", "gru", "cruise")
-        assert cfg.algo.gamma == 0.995 and cfg.algo.lmbda == 0.95 and cfg.algo.clip_epsilon == 0.2
+        assert cfg.algo.gamma == 0.995 and cfg.algo.clip_epsilon == 0.2
         # the cruise preset (conf/preset/algo_task/ppo_cruise.yaml) over the paper's values
-        assert (cfg.algo.lr, cfg.algo.lr_schedule, cfg.algo.init_scale) == (1e-4, "linear", 0.05)
-        assert cfg.algo.entropy_coef == 0.0
-        docking = _compose(["task=docking"]).algo
-        assert docking.lr == 3e-4 and docking.entropy_coef == 0.01
+        assert (cfg.algo.lr, cfg.algo.lr_schedule, cfg.algo.lmbda) == (1e-4, "linear", 0.99)
+        assert list(cfg.algo.init_scale) == [0.05, 0.05, 0.05, 0.3]
+        assert cfg.algo.entropy_coef == 0.0 and cfg.total_frames == 600_000
+        docking = _compose(["task=docking"])
+        assert docking.algo.lr == 3e-4 and docking.algo.entropy_coef == 0.01
+        assert docking.algo.lmbda == 0.95 and docking.total_frames == 300_000
 
     def test_unknown_choice_lists_valid_ones(self):
         r = subprocess.run(

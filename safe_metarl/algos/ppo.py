@@ -11,7 +11,17 @@ Implementation details (each one is a choice a reader should know about):
    exact for every ``t``, including the last step of the rollout and truncated episodes,
    with no sequence re-run. Advantages then come from TorchRL's
    ``vec_generalized_advantage_estimate`` with ``done``/``terminated`` masks (bootstrap on
-   truncation, not on termination). Rewards are multiplied by ``reward_scale`` first.
+   truncation, not on termination; ``bootstrap_truncation=false`` treats the horizon as
+   the end of the task, which is what the evaluation measures and is only consistent
+   with a critic that sees the time left, e.g. the privileged one). Rewards are
+   multiplied by ``reward_scale`` first.
+2b. **Privileged critic** (``privileged_critic=true``): the critic reads
+   :data:`~safe_metarl.keys.CRITIC_OBS` (true state, hidden parameters, time left, the
+   running CLF minimum) instead of the noisy observation; the actor is unchanged, so the
+   deployed policy still infers the hidden parameters from its history.
+2c. **Exploration.** ``init_scale`` may give one std per action dimension;
+   ``noise_period > 1`` holds each noise draw for that many steps
+   (:mod:`safe_metarl.modules.exploration`); ``max_scale`` bounds the std.
 3. **Sequences with burn-in.** The rollout is cut into chunks of ``L = chunk_len`` steps;
    each chunk is preceded by the ``K = burn_in`` steps before it (for the first chunk, the
    tail of the previous rollout, which Algorithm 1 saves as its context ``C``). Every

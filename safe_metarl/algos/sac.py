@@ -150,6 +150,7 @@ class SACSettings:
     checkpoint_buffer_max_mb: float = 1024.0
     noise_period: int = 1
     lmbda: float = 0.0
+    anchor_coef: float = 0.0
 
     @classmethod
     def from_cfg(cls, cfg) -> SACSettings:
@@ -170,6 +171,8 @@ class SACSettings:
                 f"algo.batch_size={self.batch_size} chunks of algo.chunk_len={self.chunk_len}; "
                 f"raise buffer_size"
             )
+        if self.anchor_coef < 0:
+            raise ValueError(f"algo.anchor_coef must be >= 0 (0: off), got {self.anchor_coef}")
         if not 0.0 <= self.lmbda <= 1.0:
             raise ValueError(f"algo.lmbda must be in [0, 1] (0: TD(0) targets), got {self.lmbda}")
         if not 0.0 < self.tau <= 1.0:
@@ -345,9 +348,20 @@ class RecurrentSAC:
     name = "sac"
 
     def __init__(
-        self, env, actor, qvalues, settings: SACSettings, total_frames: int, exploration=None
+        self,
+        env,
+        actor,
+        qvalues,
+        settings: SACSettings,
+        total_frames: int,
+        exploration=None,
+        anchor: torch.Tensor | None = None,
     ):
         self.env, self.actor, self.s = env, actor, settings
+        # pre-tanh action the anchor penalty pulls the policy mean towards (anchor_coef > 0)
+        self.anchor = None if anchor is None else torch.atanh(anchor.clamp(-0.95, 0.95)).float()
+        if settings.anchor_coef > 0 and self.anchor is None:
+            raise ValueError("algo.anchor_coef > 0 needs an anchor action (the fixed gains)")
         self.exploration = exploration  # e.g. HeldNoise: runs after the actor when collecting
         self.num_envs = env.batch_size[0]
         self.frames_per_batch = self.num_envs * settings.train_freq
@@ -357,7 +371,8 @@ class RecurrentSAC:
         K, L = settings.burn_in, settings.chunk_len
         action_dim = env.full_action_spec[keys.ACTION].shape[-1]
         # the loss sees the actor through a burn-in view that shares its parameters
-        loss_actor = ProbabilisticTensorDictSequential(BurnIn(actor.module[0], K), actor.module[-1])
+        self._actor_trunk = BurnIn(actor.module[0], K)  # obs -> loc, scale over a sequence
+        loss_actor = ProbabilisticTensorDictSequential(self._actor_trunk, actor.module[-1])
         self.loss = SACLoss(
             loss_actor,
             [BurnIn(q, K) for q in qvalues],
@@ -409,6 +424,7 @@ class RecurrentSAC:
 
         from safe_metarl.algos.common import (
             critic_obs_dim,
+            fixed_gain_action,
             make_env,
             make_exploration,
             make_models,
@@ -428,7 +444,10 @@ class RecurrentSAC:
         modules = (actor,) if explore is None else (actor, explore)
         env = make_env(cfg, int(cfg.num_envs), int(cfg.seed), modules=modules)
         env.append_transform(RewardSum())
-        return cls(env, actor, qvalues, s, int(cfg.total_frames), exploration=explore)
+        anchor = fixed_gain_action(cfg) if s.anchor_coef > 0 else None
+        return cls(
+            env, actor, qvalues, s, int(cfg.total_frames), exploration=explore, anchor=anchor
+        )
 
     def make_collector(self) -> Collector:
         policy = (
@@ -452,7 +471,10 @@ class RecurrentSAC:
         batch = make_loss_batch(self.buffer.sample(), self.s.burn_in, self.s.reward_scale)
         with set_recurrent_mode(True):
             out = self.loss(batch)
+            anchor = self.anchor_penalty(batch) if self.s.anchor_coef > 0 else None
         loss = out["loss_actor"] + out["loss_qvalue"] + out["loss_alpha"]
+        if anchor is not None:
+            loss = loss + self.s.anchor_coef * anchor
         for opt in (self.optim_actor, self.optim_critic, self.optim_alpha):
             opt.zero_grad(set_to_none=True)
         loss.backward()
@@ -473,8 +495,23 @@ class RecurrentSAC:
             "loss/grad_norm_actor": float(gn_actor),
             "loss/grad_norm_critic": float(gn_critic),
             "train/alpha": float(out["alpha"]),
+            **({} if anchor is None else {"loss/anchor": float(anchor.detach())}),
             "train/entropy": float(out["entropy"]),
         }
+
+    def anchor_penalty(self, batch: TensorDictBase) -> torch.Tensor:
+        """Mean squared distance of the policy mean (pre-tanh) from the anchor action.
+
+        Over the loss steps of the batch (burn-in masked). A trust region in action space
+        around a known-safe controller (the fixed gains): SAC has no clip or KL limit, and on
+        a thin feasible set one confident critic step can carry the mean across the
+        infeasibility cliff before the critic has seen it (measured, docs/algorithms/sac.md).
+        """
+        keys_in = [k for k in self._actor_trunk.in_keys if k in batch.keys()]
+        td = self._actor_trunk(batch.select(*keys_in).clone())
+        d2 = (td.get(keys.LOC) - self.anchor.to(td.get(keys.LOC))).pow(2).mean(-1, keepdim=True)
+        mask = batch.get(LOSS_MASK)
+        return d2[mask].mean()
 
     def ready(self) -> bool:
         """Whether updates run: past the random warm-up, with a batch of chunks stored."""

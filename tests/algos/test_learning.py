@@ -30,6 +30,7 @@ def test_ppo_improves_return_on_cruise_without_nans(tmp_path, backbone):
         "algo.init_scale=0.5",
         "algo.lr=3e-4",
         "algo.lr_schedule=constant",
+        "algo.lmbda=0.95",
     ]
     with initialize_config_module(config_module="safe_metarl.conf", version_base=None):
         cfg = compose(config_name="config", overrides=overrides)

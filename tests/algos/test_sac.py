@@ -381,3 +381,27 @@ def test_td_lambda_target_is_the_lambda_return_along_the_sequence():
     assert torch.allclose(out["loss_qvalue"], expected, rtol=1e-5, atol=1e-6)
     with pytest.raises(ValueError, match=r"algo\.lmbda"):
         RecurrentSAC.from_config(_cfg("gru", lmbda=1.5))
+
+
+def test_anchor_penalty_measures_the_mean_distance_from_the_fixed_gains():
+    torch.manual_seed(0)
+    algo = RecurrentSAC.from_config(_cfg("gru", total_frames=96, anchor_coef=2.0))
+    from safe_metarl.algos.common import fixed_gain_action
+
+    want = torch.atanh(fixed_gain_action(_cfg("gru")).clamp(-0.95, 0.95)).float()
+    assert torch.allclose(algo.anchor, want)
+    batch = make_loss_batch(_chunk(algo), algo.s.burn_in)
+    with set_recurrent_mode(True):
+        assert float(algo.anchor_penalty(batch.clone()).detach()) < 1e-3  # starts there
+        head = algo.actor.module[0][2].module
+        with torch.no_grad():
+            head.weight.zero_()
+            head.bias[: want.numel()] = want + 0.5
+        pen = algo.anchor_penalty(batch.clone())
+    assert float(pen.detach()) == pytest.approx(0.25, rel=1e-4)
+    pen.backward()
+    assert head.bias.grad is not None and head.bias.grad[: want.numel()].abs().sum() > 0
+    algo.train()  # the penalty enters the actor's update and is logged
+    assert algo.updates > 0
+    with pytest.raises(ValueError, match="anchor_coef"):
+        RecurrentSAC.from_config(_cfg("gru", anchor_coef=-1.0))

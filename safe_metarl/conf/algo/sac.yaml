@@ -24,3 +24,4 @@ privileged_critic: false   # the Q critics read the true state, hidden params an
 max_scale: null            # upper bound of the policy std (pre-tanh); null: unbounded
 noise_period: 1            # steps each exploration draw is held (1: white noise; see modules/exploration.py)
 lmbda: 0.0                 # 0: TD(0) targets (Algorithm 2); > 0: TD(lambda) along the replayed sequence
+anchor_coef: 0.0           # > 0: penalise the policy mean's squared distance from the fixed gains (pre-tanh)
