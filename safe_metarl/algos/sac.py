@@ -150,7 +150,7 @@ class SACSettings:
     checkpoint_buffer_max_mb: float = 1024.0
     noise_period: int = 1
     lmbda: float = 0.0
-    anchor_coef: float = 0.0
+    anchor_coef: float | list[float] = 0.0
 
     @classmethod
     def from_cfg(cls, cfg) -> SACSettings:
@@ -171,8 +171,18 @@ class SACSettings:
                 f"algo.batch_size={self.batch_size} chunks of algo.chunk_len={self.chunk_len}; "
                 f"raise buffer_size"
             )
-        if self.anchor_coef < 0:
+        coefs = self.anchor_coefs()
+        if any(c < 0 for c in coefs):
             raise ValueError(f"algo.anchor_coef must be >= 0 (0: off), got {self.anchor_coef}")
+
+    def anchor_coefs(self) -> list[float]:
+        """``anchor_coef`` as a list: one weight, or one per action dimension."""
+        c = self.anchor_coef
+        return [float(c)] if isinstance(c, int | float) else [float(x) for x in c]
+
+    @property
+    def anchored(self) -> bool:
+        return any(c > 0 for c in self.anchor_coefs())
         if not 0.0 <= self.lmbda <= 1.0:
             raise ValueError(f"algo.lmbda must be in [0, 1] (0: TD(0) targets), got {self.lmbda}")
         if not 0.0 < self.tau <= 1.0:
@@ -360,8 +370,15 @@ class RecurrentSAC:
         self.env, self.actor, self.s = env, actor, settings
         # pre-tanh action the anchor penalty pulls the policy mean towards (anchor_coef > 0)
         self.anchor = None if anchor is None else torch.atanh(anchor.clamp(-0.95, 0.95)).float()
-        if settings.anchor_coef > 0 and self.anchor is None:
+        if settings.anchored and self.anchor is None:
             raise ValueError("algo.anchor_coef > 0 needs an anchor action (the fixed gains)")
+        coefs = torch.tensor(settings.anchor_coefs())
+        if self.anchor is not None and coefs.numel() not in (1, self.anchor.numel()):
+            raise ValueError(
+                f"algo.anchor_coef has {coefs.numel()} entries; give one weight or "
+                f"{self.anchor.numel()} (one per action dimension)"
+            )
+        self.anchor_weights = coefs
         self.exploration = exploration  # e.g. HeldNoise: runs after the actor when collecting
         self.num_envs = env.batch_size[0]
         self.frames_per_batch = self.num_envs * settings.train_freq
@@ -444,7 +461,7 @@ class RecurrentSAC:
         modules = (actor,) if explore is None else (actor, explore)
         env = make_env(cfg, int(cfg.num_envs), int(cfg.seed), modules=modules)
         env.append_transform(RewardSum())
-        anchor = fixed_gain_action(cfg) if s.anchor_coef > 0 else None
+        anchor = fixed_gain_action(cfg) if s.anchored else None
         return cls(
             env, actor, qvalues, s, int(cfg.total_frames), exploration=explore, anchor=anchor
         )
@@ -471,10 +488,10 @@ class RecurrentSAC:
         batch = make_loss_batch(self.buffer.sample(), self.s.burn_in, self.s.reward_scale)
         with set_recurrent_mode(True):
             out = self.loss(batch)
-            anchor = self.anchor_penalty(batch) if self.s.anchor_coef > 0 else None
+            anchor = self.anchor_penalty(batch) if self.s.anchored else None
         loss = out["loss_actor"] + out["loss_qvalue"] + out["loss_alpha"]
         if anchor is not None:
-            loss = loss + self.s.anchor_coef * anchor
+            loss = loss + anchor
         for opt in (self.optim_actor, self.optim_critic, self.optim_alpha):
             opt.zero_grad(set_to_none=True)
         loss.backward()
@@ -500,16 +517,21 @@ class RecurrentSAC:
         }
 
     def anchor_penalty(self, batch: TensorDictBase) -> torch.Tensor:
-        """Mean squared distance of the policy mean (pre-tanh) from the anchor action.
+        """``sum_i c_i (loc_i - anchor_i)^2`` over action dims ``i``, mean over loss steps.
 
-        Over the loss steps of the batch (burn-in masked). A trust region in action space
+        ``c_i`` from ``anchor_coef`` (one weight, or one per dimension: e.g. hold the
+        class-K gains, whose wrong step makes the QP infeasible, and leave the CLF gain,
+        whose row has a slack, free), ``loc`` the policy mean before tanh, the burn-in
+        steps masked. A trust region in action space
         around a known-safe controller (the fixed gains): SAC has no clip or KL limit, and on
         a thin feasible set one confident critic step can carry the mean across the
         infeasibility cliff before the critic has seen it (measured, docs/algorithms/sac.md).
         """
         keys_in = [k for k in self._actor_trunk.in_keys if k in batch.keys()]
         td = self._actor_trunk(batch.select(*keys_in).clone())
-        d2 = (td.get(keys.LOC) - self.anchor.to(td.get(keys.LOC))).pow(2).mean(-1, keepdim=True)
+        loc = td.get(keys.LOC)
+        w = self.anchor_weights.to(loc).expand(loc.shape[-1])
+        d2 = ((loc - self.anchor.to(loc)).pow(2) * w).sum(-1, keepdim=True)
         mask = batch.get(LOSS_MASK)
         return d2[mask].mean()
 

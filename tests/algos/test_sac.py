@@ -398,10 +398,22 @@ def test_anchor_penalty_measures_the_mean_distance_from_the_fixed_gains():
             head.weight.zero_()
             head.bias[: want.numel()] = want + 0.5
         pen = algo.anchor_penalty(batch.clone())
-    assert float(pen.detach()) == pytest.approx(0.25, rel=1e-4)
+    # sum over dims of c (0.5)^2 with c = 2
+    assert float(pen.detach()) == pytest.approx(2.0 * 0.25 * want.numel(), rel=1e-4)
     pen.backward()
     assert head.bias.grad is not None and head.bias.grad[: want.numel()].abs().sum() > 0
     algo.train()  # the penalty enters the actor's update and is logged
     assert algo.updates > 0
     with pytest.raises(ValueError, match="anchor_coef"):
         RecurrentSAC.from_config(_cfg("gru", anchor_coef=-1.0))
+    # per dimension: a zero weight leaves that dimension free
+    algo = RecurrentSAC.from_config(_cfg("gru", anchor_coef=[1.0, 1.0, 1.0, 0.0]))
+    head = algo.actor.module[0][2].module
+    with torch.no_grad():
+        head.weight.zero_()
+        head.bias[:4] = algo.anchor
+        head.bias[3] += 5.0  # only the free dimension is off the anchor
+    with set_recurrent_mode(True):
+        assert float(algo.anchor_penalty(batch.clone()).detach()) == pytest.approx(0.0, abs=1e-9)
+    with pytest.raises(ValueError, match="one per action dimension"):
+        RecurrentSAC.from_config(_cfg("gru", anchor_coef=[1.0, 1.0]))
