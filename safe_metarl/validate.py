@@ -87,7 +87,10 @@ def _algo_errors(cfg) -> list[str]:
     if start is not None and not isinstance(start, int | float):
         from safe_metarl.algos.common import action_dim
 
-        n = action_dim(cfg)
+        try:
+            n = action_dim(cfg)
+        except ValueError:  # a bad task/filter setting: reported by its own check
+            n = len(start)
         if len(start) != n:
             errs.append(
                 f"algo.init_scale has {len(start)} entries; give one std or {n} (one per "

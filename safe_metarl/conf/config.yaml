@@ -6,12 +6,13 @@ defaults:
   - task: cruise
   - filter: default
   - logger: csv
+  - _self_
   # per-task presets (the paper's Experimental Setup), loaded when a file exists for the cell;
-  # the command line still wins: `task=docking backbone.hidden_size=64`
+  # they may also change this file's keys (e.g. total_frames); the command line still wins:
+  # `task=docking backbone.hidden_size=64`
   - optional preset/task: ${task}
   - optional preset/algo_task: ${algo}_${task}
   - optional preset/backbone_task: ${backbone}_${task}
-  - _self_
   - experiment: null       # experiment=smoke | ... : committed sweeps (see conf/experiment/)
 
 total_frames: 300_000      # environment steps over all envs
