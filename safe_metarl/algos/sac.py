@@ -171,9 +171,14 @@ class SACSettings:
                 f"algo.batch_size={self.batch_size} chunks of algo.chunk_len={self.chunk_len}; "
                 f"raise buffer_size"
             )
-        coefs = self.anchor_coefs()
-        if any(c < 0 for c in coefs):
+        if any(c < 0 for c in self.anchor_coefs()):
             raise ValueError(f"algo.anchor_coef must be >= 0 (0: off), got {self.anchor_coef}")
+        if not 0.0 <= self.lmbda <= 1.0:
+            raise ValueError(f"algo.lmbda must be in [0, 1] (0: TD(0) targets), got {self.lmbda}")
+        if not 0.0 < self.tau <= 1.0:
+            raise ValueError(f"algo.tau must be in (0, 1], got {self.tau}")
+        if self.min_alpha is not None and self.min_alpha < 0:
+            raise ValueError(f"algo.min_alpha must be >= 0 or null, got {self.min_alpha}")
 
     def anchor_coefs(self) -> list[float]:
         """``anchor_coef`` as a list: one weight, or one per action dimension."""
@@ -183,12 +188,6 @@ class SACSettings:
     @property
     def anchored(self) -> bool:
         return any(c > 0 for c in self.anchor_coefs())
-        if not 0.0 <= self.lmbda <= 1.0:
-            raise ValueError(f"algo.lmbda must be in [0, 1] (0: TD(0) targets), got {self.lmbda}")
-        if not 0.0 < self.tau <= 1.0:
-            raise ValueError(f"algo.tau must be in (0, 1], got {self.tau}")
-        if self.min_alpha is not None and self.min_alpha < 0:
-            raise ValueError(f"algo.min_alpha must be >= 0 or null, got {self.min_alpha}")
 
 
 # ------------------------------------------------------------------------------- burn-in
