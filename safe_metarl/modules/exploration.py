@@ -62,7 +62,8 @@ class HeldNoise(TensorDictModuleBase):
         >>> from torchrl.envs.utils import ExplorationType, set_exploration_type
         >>> with set_exploration_type(ExplorationType.RANDOM):
         ...     out = m(td)
-        >>> bool((out["action"][1:3] == 0).all())  # mid-period: the held (zero) draw
+        >>> a = out["action"]
+        >>> bool((a[1:3] == 0).all())  # mid-period: the held (zero) draw
         True
     """
 
