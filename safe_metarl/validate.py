@@ -82,20 +82,9 @@ def _algo_errors(cfg) -> list[str]:
     from safe_metarl.algos.ppo import PPOSettings
     from safe_metarl.algos.sac import SACSettings
 
-    errs = []
+    errs = _per_dimension_errors(cfg)
     top, start = cfg.algo.get("max_scale"), cfg.algo.get("init_scale")
     if start is not None and not isinstance(start, int | float):
-        from safe_metarl.algos.common import action_dim
-
-        try:
-            n = action_dim(cfg)
-        except ValueError:  # a bad task/filter setting: reported by its own check
-            n = len(start)
-        if len(start) != n:
-            errs.append(
-                f"algo.init_scale has {len(start)} entries; give one std or {n} (one per "
-                f"action dimension: the class-K gains, then c_V, then any nominal thrust)"
-            )
         start = max(float(x) for x in start)
     if top is not None and start is not None and not float(start) < float(top):
         errs.append(
@@ -110,6 +99,33 @@ def _algo_errors(cfg) -> list[str]:
     except (ValueError, TypeError) as e:
         errs.append(str(e))
     return errs
+
+
+#: algo options that take one value or one per action dimension
+PER_DIMENSION = {"init_scale": "std", "anchor_coef": "weight"}
+
+
+def _per_dimension_errors(cfg) -> list[str]:
+    """Lists given for :data:`PER_DIMENSION` options must have one entry per action dim."""
+    lists = {
+        k: cfg.algo[k]
+        for k in PER_DIMENSION
+        if cfg.algo.get(k) is not None and not isinstance(cfg.algo[k], int | float)
+    }
+    if not lists:
+        return []
+    from safe_metarl.algos.common import action_dim
+
+    try:
+        n = action_dim(cfg)
+    except ValueError:  # a bad task/filter setting: reported by its own check
+        return []
+    return [
+        f"algo.{k} has {len(v)} entries; give one {PER_DIMENSION[k]} or {n} (one per action "
+        f"dimension: the class-K gains, then c_V, then any nominal thrust)"
+        for k, v in lists.items()
+        if len(v) != n
+    ]
 
 
 def _task_filter_errors(cfg) -> list[str]:

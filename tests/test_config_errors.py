@@ -56,6 +56,7 @@ def test_missing_required_value_names_the_key():
         (["algo=sac", "algo.noise_period=0"], "algo.noise_period must be >= 1"),
         (["algo.max_scale=0.01"], "algo.max_scale=0.01 must exceed algo.init_scale"),
         (["algo.init_scale=[0.1,0.2]"], "algo.init_scale has 2 entries; give one std or 4"),
+        (["algo=sac", "algo.anchor_coef=[1,1]"], "algo.anchor_coef has 2 entries; give one weight"),
     ],
 )
 def test_impossible_combination_says_why(overrides, needle):

@@ -11,25 +11,12 @@ from hydra import compose, initialize_config_module
 
 from safe_metarl.evaluate import evaluate
 from safe_metarl.train import train
+from tests.tiny import TINY
 
 
 def _compose(overrides, name="config"):
     with initialize_config_module(config_module="safe_metarl.conf", version_base=None):
         return compose(config_name=name, overrides=overrides, return_hydra_config=False)
-
-
-TINY = [
-    "total_frames=120",
-    "num_envs=3",
-    "algo.rollout_len=40",
-    "algo.chunk_len=20",
-    "algo.burn_in=5",
-    "backbone.hidden_size=8",
-    "backbone.mlp_cells=[8]",
-    "eval.episodes=6",
-    "task.settings.horizon=40",
-    "progress=false",
-]
 
 
 class TestEntryPoints:

@@ -355,19 +355,10 @@ def test_report_on_two_small_trained_runs_and_the_fixed_baseline(tmp_path):
     """Train PPO+GRU and PPO+MLP for a few hundred frames, evaluate them and the fixed
     baseline with trajectories, then check the report's rows against their eval.json."""
     from safe_metarl.train import train
+    from tests.tiny import TINY
 
-    tiny = [
-        "total_frames=240",
-        "num_envs=3",
-        "algo.rollout_len=40",
-        "algo.chunk_len=20",
-        "algo.burn_in=5",
-        "backbone.hidden_size=8",
-        "backbone.mlp_cells=[8]",
-        "eval.episodes=6",
-        "progress=false",
-        "logger=none",
-    ]
+    # the scenario's own horizon (200 steps): the report's panels need whole episodes
+    tiny = [*TINY, "total_frames=240", "task.settings.horizon=null", "logger=none"]
     runs = {}
     with initialize_config_module(config_module="safe_metarl.conf", version_base=None):
         for backbone in ("gru", "mlp"):

@@ -163,19 +163,13 @@ def test_values_after_the_first_done_are_nan():
 
 def test_trained_run_writes_them_in_its_run_dir(tmp_path):
     from safe_metarl.train import train
+    from tests.tiny import TINY
 
     tiny = [
-        "total_frames=120",
-        "num_envs=3",
-        "algo.rollout_len=40",
-        "algo.chunk_len=20",
-        "algo.burn_in=5",
-        "backbone.hidden_size=8",
-        "backbone.mlp_cells=[8]",
+        *TINY,
         "eval.episodes=4",
         "eval.at_end=false",
         "task.settings.horizon=30",
-        "progress=false",
         "logger=none",
         f"run_dir={tmp_path}",
     ]

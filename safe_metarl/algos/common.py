@@ -106,7 +106,8 @@ def make_env(
     bank: EvalBank | None = None,
     modules: tuple[TensorDictModuleBase, ...] = (),
 ) -> TransformedEnv:
-    """Base env + :class:`SafetyFilter` + :class:`InitTracker` + primers of ``modules``."""
+    """Base env + :class:`SafetyFilter` + :class:`InitTracker` + primers of ``modules``
+    (``None`` entries, e.g. an absent exploration module, are skipped)."""
     base = make_base_env(
         cfg.task,
         num_envs,
@@ -119,6 +120,8 @@ def make_env(
         base, Compose(make_filter(base.system, cfg.task, cfg.filter), InitTracker())
     )
     for m in modules:
+        if m is None:
+            continue
         if not any(isinstance(k, tuple) and k[0] == "next" for k in m.out_keys):
             continue  # memoryless (MLP): no recurrent state to prime
         primer = get_primers_from_module(m)

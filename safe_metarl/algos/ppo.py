@@ -162,8 +162,7 @@ class RecurrentPPO:
         s = PPOSettings.from_cfg(cfg.algo)
         actor, critic = make_models(cfg)
         explore = make_exploration(cfg, s.noise_period)
-        modules = (actor, critic) if explore is None else (actor, critic, explore)
-        env = make_env(cfg, int(cfg.num_envs), int(cfg.seed), modules=modules)
+        env = make_env(cfg, int(cfg.num_envs), int(cfg.seed), modules=(actor, critic, explore))
         env.append_transform(RewardSum())
         return cls(env, actor, critic, s, int(cfg.total_frames), exploration=explore)
 
@@ -171,8 +170,7 @@ class RecurrentPPO:
         return Collector(
             self.env,
             TensorDictSequential(
-                *([self.actor] if self.exploration is None else [self.actor, self.exploration]),
-                self.critic,
+                *[m for m in (self.actor, self.exploration, self.critic) if m is not None]
             ),
             frames_per_batch=self.frames_per_batch,
             total_frames=self.total_frames - self.frames,

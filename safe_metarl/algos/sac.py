@@ -457,8 +457,7 @@ class RecurrentSAC:
         ]
         s = SACSettings.from_cfg(cfg.algo)
         explore = make_exploration(cfg, s.noise_period)
-        modules = (actor,) if explore is None else (actor, explore)
-        env = make_env(cfg, int(cfg.num_envs), int(cfg.seed), modules=modules)
+        env = make_env(cfg, int(cfg.num_envs), int(cfg.seed), modules=(actor, explore))
         env.append_transform(RewardSum())
         anchor = fixed_gain_action(cfg) if s.anchored else None
         return cls(

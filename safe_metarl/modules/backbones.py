@@ -51,8 +51,8 @@ class BoundedNormalParams(nn.Module):
         super().__init__()
         if not min_scale < init_scale < max_scale:
             raise ValueError(
-                f"algo.max_scale={max_scale:g} must exceed algo.init_scale={init_scale:g} "
-                f"(and both {min_scale:g})"
+                f"algo.max_scale={max_scale:g} must exceed algo.init_scale={init_scale:g}, "
+                f"and both the std floor {min_scale:g}"
             )
         self.min_scale, self.max_scale = float(min_scale), float(max_scale)
         frac = (init_scale - min_scale) / (max_scale - min_scale)
