@@ -46,6 +46,8 @@ def check_config(cfg: DictConfig, training: bool = True) -> None:
     for key in ("num_envs", "total_frames") if training else ():
         if int(cfg.get(key, 1)) < 1:
             errors.append(f"{key} must be >= 1, got {cfg.get(key)}")
+    if not isinstance(cfg.eval.get("compare_fixed", True), bool):
+        errors.append(f"eval.compare_fixed must be true or false, got {cfg.eval.compare_fixed!r}")
     if int(cfg.eval.episodes) < 1:
         errors.append(f"eval.episodes must be >= 1, got {cfg.eval.episodes}")
     errors += _backbone_errors(cfg)
@@ -81,9 +83,23 @@ def _algo_errors(cfg) -> list[str]:
     """The algorithm's own settings checks (``PPOSettings`` / ``SACSettings.validate``)."""
     from safe_metarl.algos.ppo import PPOSettings
     from safe_metarl.algos.sac import SACSettings
+    from safe_metarl.algos.settings import check_value
 
+    errs = []
+    for key, annotation in MODEL_OPTIONS.items():  # read by the model builders, not settings
+        if key in cfg.algo:
+            try:
+                check_value(f"algo.{key}", cfg.algo[key], annotation)
+            except ValueError as e:
+                errs.append(str(e))
+    if errs:
+        return errs
     errs = _per_dimension_errors(cfg)
     top, start = cfg.algo.get("max_scale"), cfg.algo.get("init_scale")
+    if start is not None:
+        scales = [start] if isinstance(start, int | float) else list(start)
+        if min(float(x) for x in scales) <= 1e-3:
+            errs.append(f"algo.init_scale must be above the std floor 0.001, got {start}")
     if start is not None and not isinstance(start, int | float):
         start = max(float(x) for x in start)
     if top is not None and start is not None and not float(start) < float(top):
@@ -100,6 +116,13 @@ def _algo_errors(cfg) -> list[str]:
         errs.append(str(e))
     return errs
 
+
+#: algo keys the model builders read (``algos.common``), with their types
+MODEL_OPTIONS = {
+    "privileged_critic": "bool",
+    "init_scale": "float | list[float]",
+    "max_scale": "float | None",
+}
 
 #: algo options that take one value or one per action dimension
 PER_DIMENSION = {"init_scale": "std", "anchor_coef": "weight"}

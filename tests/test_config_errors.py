@@ -57,6 +57,12 @@ def test_missing_required_value_names_the_key():
         (["algo.max_scale=0.01"], "algo.max_scale=0.01 must exceed algo.init_scale"),
         (["algo.init_scale=[0.1,0.2]"], "algo.init_scale has 2 entries; give one std or 4"),
         (["algo=sac", "algo.anchor_coef=[1,1]"], "algo.anchor_coef has 2 entries; give one weight"),
+        (["algo.privileged_critic=maybe"], "algo.privileged_critic must be true or false"),
+        (["algo=sac", "algo.lmbda=abc"], "algo.lmbda must be a number, got 'abc'"),
+        (["algo.epochs=2.5"], "algo.epochs must be an integer, got 2.5"),
+        (["algo.init_scale=-1"], "algo.init_scale must be above the std floor 0.001"),
+        (["algo.max_scale=big"], "algo.max_scale must be a number or null"),
+        (["eval.compare_fixed=perhaps"], "eval.compare_fixed must be true or false"),
     ],
 )
 def test_impossible_combination_says_why(overrides, needle):

@@ -51,6 +51,7 @@ from torchrl.objectives.value.functional import vec_generalized_advantage_estima
 
 from safe_metarl import keys
 from safe_metarl.algos.loop import run_collector
+from safe_metarl.algos.settings import settings_from_cfg
 
 
 @dataclass
@@ -75,11 +76,8 @@ class PPOSettings:
 
     @classmethod
     def from_cfg(cls, cfg) -> PPOSettings:
-        fields = {f for f in cls.__dataclass_fields__}
-        kw = {k: v for k, v in dict(cfg).items() if k in fields}
-        s = cls(**kw)
-        s.validate()
-        return s
+        """From ``cfg.algo``: every field's type checked (:mod:`safe_metarl.algos.settings`)."""
+        return settings_from_cfg(cls, cfg)
 
     def validate(self) -> None:
         T, L, K = self.rollout_len, self.chunk_len, self.burn_in

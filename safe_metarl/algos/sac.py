@@ -110,6 +110,7 @@ from torchrl.objectives import SACLoss, SoftUpdate, ValueEstimators
 from safe_metarl import keys
 from safe_metarl.algos.loop import run_collector
 from safe_metarl.algos.ppo import recurrent_state_keys
+from safe_metarl.algos.settings import settings_from_cfg
 
 PREV_ACTION = "prev_action"  # the action taken at t - 1 (zero at an episode start)
 LOSS_MASK = "loss_mask"  # (B, K + L, 1) bool: False on the burn-in steps
@@ -154,10 +155,8 @@ class SACSettings:
 
     @classmethod
     def from_cfg(cls, cfg) -> SACSettings:
-        fields = set(cls.__dataclass_fields__)
-        s = cls(**{k: v for k, v in dict(cfg).items() if k in fields})
-        s.validate()
-        return s
+        """From ``cfg.algo``: every field's type checked (:mod:`safe_metarl.algos.settings`)."""
+        return settings_from_cfg(cls, cfg)
 
     def validate(self) -> None:
         for name in ("chunk_len", "batch_size", "train_freq", "gradient_steps", "noise_period"):
