@@ -16,6 +16,9 @@ BARRIER_INTERSAMPLE = "h_intersample"  # float64 (n_barriers,), min of h over th
 CLF_TRUE = "clf"  # float64 (1,), CLF value of the true state (0 where no CLF)
 STEP_COUNT = "step_count"  # int64 (1,)
 THRUST = "thrust"  # float64 (m,), control actually executed (after actuation noise)
+#: float64 (1,), mean of ||thrust|| over the step (with filter substeps the thrust changes
+#: within a step, so fuel integrates this rather than the norm of the mean thrust)
+THRUST_NORM = "thrust_norm"
 #: float32, the privileged critic's input (``EnvSettings.critic_observation``): the policy's
 #: observation map of the *true* state, the normalised hidden parameters, the time left
 CRITIC_OBS = "critic_observation"

@@ -50,8 +50,8 @@ def episode_metrics(
     """
     nxt = rollout.get("next")
     valid = first_episode_mask(nxt.get(keys.DONE))  # (B, T)
-    thrust = nxt.get(keys.THRUST)
-    mag = thrust.norm(dim=-1)  # (B, T)
+    thrust_norm = nxt.get(keys.THRUST_NORM, None)
+    mag = nxt.get(keys.THRUST).norm(dim=-1) if thrust_norm is None else thrust_norm.squeeze(-1)
     if mass_normalised:
         mag = mag / rollout.get((keys.PARAMS, "mass"))
     fuel = (mag * valid).sum(-1) * dt

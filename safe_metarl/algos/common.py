@@ -96,7 +96,16 @@ def make_filter(system, task_cfg, filter_cfg) -> SafetyFilter:
         margin=str(filter_cfg.margin),
         slack_weight=float(filter_cfg.slack_weight),
         param_source=str(filter_cfg.param_source),
+        smoothing=_smoothing(task_cfg.get("infimum_smoothing")),
+        substeps=int(filter_cfg.get("substeps", 1)),
     )
+
+
+def _smoothing(spec):
+    """``task.infimum_smoothing``: a number, a per-barrier list, or null (exact)."""
+    if spec is None or isinstance(spec, int | float):
+        return spec
+    return [None if v is None else float(v) for v in spec]
 
 
 def make_env(

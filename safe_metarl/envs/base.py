@@ -104,6 +104,10 @@ class EnvSettings:
     init_low: tuple[float, ...] = ()
     init_high: tuple[float, ...] = ()
     randomize_params: bool = True
+    #: the executed command after the thrust noise: ``"ball"`` rescales it into the 2-norm
+    #: ball of radius ``u_max`` (the paper's ``u <- u_max / max(u_max, ||u||_2) u``, every
+    #: task); ``"input_set"`` projects onto the filter's own input set (a box clips per axis)
+    saturation: str = "ball"
     #: also emit :data:`~safe_metarl.keys.CRITIC_OBS` for an asymmetric (privileged) critic
     critic_observation: bool = False
     noise: NoiseModel = field(default_factory=NoiseModel)
@@ -159,6 +163,10 @@ class SafeControlEnv(EnvBase):
         ):
             if len(val) != want:
                 raise ValueError(f"{self.system.name}: {name} needs {want} entries, got {val}")
+        if settings.saturation not in ("ball", "input_set"):
+            raise ValueError(
+                f"saturation must be 'ball' or 'input_set', got {settings.saturation!r}"
+            )
         if settings.noise.enabled and len(settings.noise.sigma_state) != n:
             raise ValueError(f"{self.system.name}: sigma_state needs {n} entries")
         f64 = dict(dtype=torch.float64, device=self.device)
@@ -176,6 +184,8 @@ class SafeControlEnv(EnvBase):
         }
         self._steps = torch.zeros(B, dtype=torch.int64, device=self.device)
         self._min_V = torch.zeros(B, **f64)
+        self._controller = None
+        self._controller_substeps = 1
         self._make_specs(n, m)
 
     # ---------------------------------------------------------------------------- specs
@@ -234,6 +244,7 @@ class SafeControlEnv(EnvBase):
                 keys.BARRIER_INTERSAMPLE: Unbounded(shape=(*B, nb), **f64),
                 keys.CLF_TRUE: Unbounded(shape=(*B, 1), **f64),
                 keys.THRUST: Unbounded(shape=(*B, m), **f64),
+                keys.THRUST_NORM: Unbounded(shape=(*B, 1), **f64),
                 keys.STEP_COUNT: Unbounded(shape=(*B, 1), dtype=torch.int64, device=self.device),
             },
             shape=B,
@@ -321,19 +332,55 @@ class SafeControlEnv(EnvBase):
                         ),
                         -1,
                     )
-        return self.system.project_input(u, params)
+        return self.saturate(u, params)
+
+    def saturate(self, u: torch.Tensor, params: dict[str, torch.Tensor]) -> torch.Tensor:
+        r"""The executed command's saturation (``settings.saturation``): ``(B, m) -> (B, m)``.
+
+        ``"ball"``: $u \leftarrow \bar u\, u / \max(\bar u, \|u\|_2)$ with $\bar u$ the
+        largest per-axis bound (the paper's executed-command equation); for ``m = 1`` and
+        for a ball input set it is the projection onto $U$. ``"input_set"``: the projection
+        onto the system's input set.
+        """
+        if self.settings.saturation == "input_set":
+            return self.system.project_input(u, params)
+        umax = self.system.u_max(params).to(u.dtype).amax(-1, keepdim=True)  # (B, 1)
+        return u * (umax / torch.maximum(u.norm(dim=-1, keepdim=True), umax))
+
+    # ---------------------------------------------------------------- filter substeps
+    def set_controller(self, controller, substeps: int) -> None:
+        """Let a safety filter re-solve between samples (``SafetyFilter(substeps=k)``).
+
+        Args:
+            controller: ``controller(action, x_meas, params, sample_time) -> dict`` with
+                the filter's outputs (`SafetyFilter.filter`).
+            substeps: ``k``: each step integrates ``k`` sub-intervals of ``dt / k``; the
+                first uses the control in the step's input, each later one the controller's
+                answer at a fresh measurement (gains and nominal control held).
+        """
+        if int(substeps) < 1:
+            raise ValueError(f"substeps must be >= 1, got {substeps}")
+        self._controller = controller
+        self._controller_substeps = int(substeps)
 
     # -------------------------------------------------------------------------- physics
     def integrate(
-        self, x: torch.Tensor, u: torch.Tensor, params, dt: float | None = None, track: bool = False
+        self,
+        x: torch.Tensor,
+        u: torch.Tensor,
+        params,
+        dt: float | None = None,
+        track: bool = False,
+        n_sub: int | None = None,
     ):
         """RK4 over one control step under a zero-order hold, ``substeps`` stages.
 
         Returns the state ``(B, n)``; with ``track=True`` also the minimum of each barrier
         over the substep states (``(B, n_barriers)``), the between-samples safety check.
+        ``n_sub`` overrides the number of RK4 stages (default ``settings.substeps``).
         """
         dt = self.settings.dt if dt is None else dt
-        n_sub = self.settings.substeps
+        n_sub = self.settings.substeps if n_sub is None else int(n_sub)
         h = dt / n_sub
         dyn = self.system.dynamics
         h_min = None
@@ -404,8 +451,12 @@ class SafeControlEnv(EnvBase):
             return torch.zeros(x.shape[0], dtype=x.dtype, device=x.device)
         return self.system.clf(x, self._params)
 
-    def _observation_td(self, x_meas: torch.Tensor, thrust: torch.Tensor) -> dict:
+    def _observation_td(
+        self, x_meas: torch.Tensor, thrust: torch.Tensor, thrust_norm: torch.Tensor | None = None
+    ) -> dict:
         x = self._x
+        if thrust_norm is None:
+            thrust_norm = thrust.norm(dim=-1)
         out = {
             keys.OBS: self.observe(x_meas),
             keys.STATE: x.clone(),
@@ -417,6 +468,7 @@ class SafeControlEnv(EnvBase):
             keys.BARRIER_TRUE: self.system.barriers(x, self._params),
             keys.CLF_TRUE: self._clf(x).unsqueeze(-1),
             keys.THRUST: thrust,
+            keys.THRUST_NORM: thrust_norm.unsqueeze(-1),
             keys.STEP_COUNT: self._steps.unsqueeze(-1).clone(),
         }
         if self.settings.critic_observation:
@@ -469,12 +521,48 @@ class SafeControlEnv(EnvBase):
             if status is None
             else status.reshape(self.batch_size) != 0
         )
-        u_cmd = torch.where(torch.isfinite(u_cmd), u_cmd, torch.zeros_like(u_cmd))
-        thrust = self.actuate(u_cmd, self._params)
+        k = self._controller_substeps if self._controller is not None else 1
         x_prev = self._x
         push = self.external_force(x_prev)
-        force = thrust if push is None else thrust + push
-        self._x, h_between = self.integrate(x_prev, force, self._params, track=True)
+        x, h_between = x_prev, None
+        recorded = {}
+        u_norm = thrust_norm = thrust_sum = u_sum = 0.0
+        for sub in range(k):  # k = 1 without filter substeps: one zero-order-hold step
+            if sub > 0:  # the filter re-solves at a fresh measurement, gains held
+                out = self._controller(
+                    tensordict.get(keys.ACTION),
+                    self.measure(x),
+                    self.observed_params(),
+                    self.settings.dt / k,
+                )
+                u_cmd = out[keys.CONTROL].to(torch.float64)
+                st = out[keys.QP_STATUS]
+                fail = fail | (st.reshape(self.batch_size) != 0)
+                recorded[keys.QP_STATUS] = torch.maximum(recorded[keys.QP_STATUS], st)
+                recorded[keys.MARGIN] = torch.maximum(recorded[keys.MARGIN], out[keys.MARGIN])
+            elif k > 1:
+                recorded[keys.QP_STATUS] = status.reshape(*self.batch_size, 1)
+                recorded[keys.MARGIN] = tensordict.get(keys.MARGIN)
+            u_cmd = torch.where(torch.isfinite(u_cmd), u_cmd, torch.zeros_like(u_cmd))
+            thrust = self.actuate(u_cmd, self._params)
+            force = thrust if push is None else thrust + push
+            x, hb = self.integrate(
+                x,
+                force,
+                self._params,
+                dt=self.settings.dt / k,
+                track=True,
+                n_sub=-(-self.settings.substeps // k),
+            )
+            h_between = hb if h_between is None else torch.minimum(h_between, hb)
+            u_norm = u_norm + self.system.input_norm(u_cmd) / k
+            thrust_norm = thrust_norm + thrust.norm(dim=-1) / k
+            thrust_sum = thrust_sum + thrust / k
+            u_sum = u_sum + u_cmd / k
+        thrust = thrust_sum
+        self._x = x
+        if k > 1:
+            recorded[keys.CONTROL] = u_sum
         self._steps = self._steps + 1
         self._on_step(x_prev, self._x)
         h = self.system.barriers(self._x, self._params)
@@ -488,7 +576,7 @@ class SafeControlEnv(EnvBase):
             terminated = terminated | goal
         truncated = (self._steps >= self.settings.horizon) & ~terminated
         reward = (
-            -rw.w_u * self.system.input_norm(u_cmd)
+            -rw.w_u * u_norm
             - rw.w_fail * fail.to(torch.float64)
             - rw.w_h * torch.clamp(-h, min=0.0).nan_to_num(1e6).sum(-1)
         )
@@ -499,8 +587,9 @@ class SafeControlEnv(EnvBase):
         if extra is not None:
             reward = reward + extra
         x_meas = self.measure(self._x)
-        out = self._observation_td(x_meas, thrust)
+        out = self._observation_td(x_meas, thrust, thrust_norm)
         out[keys.BARRIER_INTERSAMPLE] = h_between
+        out.update(recorded)
         out.update(
             {
                 keys.REWARD: reward.to(torch.float32).unsqueeze(-1),

@@ -210,8 +210,8 @@ class InspectionEnv(SafeControlEnv):
         )
         return super().observe(raw)
 
-    def _observation_td(self, x_meas: torch.Tensor, thrust: torch.Tensor) -> dict:
-        out = super()._observation_td(x_meas, thrust)
+    def _observation_td(self, x_meas, thrust, thrust_norm=None) -> dict:
+        out = super()._observation_td(x_meas, thrust, thrust_norm)
         out[POINTS_INSPECTED] = self._inspected.sum(-1, keepdim=True)
         return out
 

@@ -44,7 +44,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from safe_metarl.safety.da import DA
+from safe_metarl.safety.da import DA, DABasis
 from safe_metarl.systems import ops
 from safe_metarl.systems.base import ControlAffineSystem
 
@@ -78,9 +78,10 @@ class ICCBFTaylor:
         values: per barrier ``j`` the DA ``b_0 .. b_{N_j}``, each of batch ``(B,)``.
         Lf_bN: per barrier a DA of batch ``(B,)``.
         Lg_bN: per barrier a DA of batch ``(B, m)``.
-        Lg_levels: per barrier ``[L_g b_0, ..., L_g b_{N_j - 1}]`` (DA ``(B, m)``): the
-            arguments of the infima, whose sign (box) or non-vanishing (ball) over the box
-            keeps the recursion smooth.
+        Lg_levels: per barrier ``[(i, L_g b_i, eps_i)]`` for the levels ``i < N_j`` with an
+            infimum (``i >= r_j - 1``; ``L_g b_i`` a DA ``(B, m)``, ``eps_i`` its smoothing
+            or ``None``): the arguments of the infima, whose sign (box) or non-vanishing
+            (ball) over the box keeps an exact infimum smooth.
         f: the drift on the expansion, ``(B, n)`` (DA, or a tensor if state-independent).
         g: the input matrix, ``(B, n, m)`` (DA or tensor).
         orders: ``N_j`` per barrier.
@@ -89,7 +90,7 @@ class ICCBFTaylor:
     values: list[list[DA]]
     Lf_bN: list[DA]
     Lg_bN: list[DA]
-    Lg_levels: list[list[DA]]
+    Lg_levels: list[list[tuple[int, DA, object]]]
     f: DA | Tensor
     g: DA | Tensor
     orders: list[int]
@@ -122,29 +123,55 @@ def da_order(max_recursion: int, gradient_degree: int = 1) -> int:
     return max_recursion + 2 + gradient_degree
 
 
-def inf_over_input_set(Lg, u_max: Tensor, input_set: str):
-    r"""``inf_{u in U} Lg u`` in closed form, for tensors or DA.
+def inf_over_input_set(Lg, u_max: Tensor, input_set: str, eps=None):
+    r"""``inf_{u in U} Lg u`` in closed form, or its smooth lower bound, for tensors or DA.
+
+    Exact (``eps=None``): box $-\sum_j \bar u_j |(L_g b)_j|$, ball $-\bar u \|L_g b\|_2$,
+    non-smooth where a component (box) or the vector (ball) vanishes. Smooth (``eps``
+    given, $\varepsilon > 0$):
+
+    $$
+    \psi_\varepsilon = -\sum_j \bar u_j \sqrt{(L_g b)_j^2 + \varepsilon_j^2}\ \text{(box)},
+    \qquad
+    \psi_\varepsilon = -\bar u \sqrt{\|L_g b\|_2^2 + \varepsilon^2}\ \text{(ball)},
+    $$
+
+    analytic everywhere and a lower bound of the exact infimum, by at most
+    $\sum_j \bar u_j \varepsilon_j$ (box) or $\bar u \varepsilon$ (ball): since
+    $\sqrt{a^2 + \varepsilon^2} \ge |a|$. The hierarchy built with it defines an inner
+    safe set inside the exact one (see `docs/concepts.md`, "The smooth infimum").
 
     Args:
         Lg: ``(B, m)`` tensor, or DA of batch ``(B, m)``.
         u_max: ``(B, m)`` for a box, ``(B, 1)`` for a ball.
         input_set: ``"box"`` or ``"ball"``.
+        eps: ``None`` (exact), or $\varepsilon > 0$ in the units of ``Lg``: a number or a
+            tensor broadcastable to ``(B, m)`` (box) or ``(B,)`` (ball).
 
     Returns:
         ``(B,)`` (a DA for a DA ``Lg``).
     """
-    if input_set == "box":
-        return -ops.sum(ops.abs(Lg) * u_max, -1)
-    if input_set == "ball":
+    if input_set not in ("box", "ball"):
+        raise ValueError(f"unknown input set {input_set!r}; valid: 'box', 'ball'")
+    if eps is None:
+        if input_set == "box":
+            return -ops.sum(ops.abs(Lg) * u_max, -1)
         return -u_max[..., 0] * ops.norm(Lg, -1)
-    raise ValueError(f"unknown input set {input_set!r}; valid: 'box', 'ball'")
+    e2 = eps * eps
+    if input_set == "box":
+        return -ops.sum(ops.sqrt(Lg * Lg + e2) * u_max, -1)
+    return -u_max[..., 0] * ops.sqrt(ops.sum(Lg * Lg, -1) + e2)
 
 
 #: ``lie(b, last) -> (L_f b, L_g b)``: one differentiation backend.
 LieFn = Callable[[object, bool], tuple[object, object]]
+#: ``eps_fn(level, L_g b_level) -> eps or None``: the smoothing of one level's infimum.
+EpsFn = Callable[[int, object], object]
 
 
-def _recursion(b0, theta: Tensor, lie: LieFn, u_max: Tensor, input_set: str):
+def _recursion(
+    b0, theta: Tensor, lie: LieFn, u_max: Tensor, input_set: str, first_input: int, eps_fn: EpsFn
+):
     """One barrier's hierarchy with either backend.
 
     Args:
@@ -152,9 +179,14 @@ def _recursion(b0, theta: Tensor, lie: LieFn, u_max: Tensor, input_set: str):
         theta: ``(B, N)`` recursion gains.
         lie: the differentiation backend.
         u_max, input_set: the input set.
+        first_input: the first level whose ``L_g b_i`` is not identically zero
+            (relative degree - 1); the infima of the levels below are exactly zero and
+            skipped.
+        eps_fn: the smoothing of each level's infimum (``None``: exact).
 
     Returns:
-        ``([b_0 .. b_N], L_f b_N, L_g b_N, [L_g b_0 .. L_g b_{N-1}])``.
+        ``([b_0 .. b_N], L_f b_N, L_g b_N, [(i, L_g b_i, eps_i) for the levels with an
+        infimum])``.
     """
     order = theta.shape[-1]
     b, level, lg_levels = b0, [b0], []
@@ -163,10 +195,36 @@ def _recursion(b0, theta: Tensor, lie: LieFn, u_max: Tensor, input_set: str):
         Lf, Lg = lie(b, last)
         if last:
             break
-        lg_levels.append(Lg)
-        b = Lf + inf_over_input_set(Lg, u_max, input_set) + theta[:, i] * b
+        if isinstance(Lf, DA):  # the DA backend lowers the order by one per level
+            b = truncate_da(b, Lf.order)
+        b_next = Lf + theta[:, i] * b
+        if i >= first_input:
+            eps = eps_fn(i, Lg)
+            lg_levels.append((i, Lg, eps))
+            b_next = b_next + inf_over_input_set(Lg, u_max, input_set, eps)
+        b = b_next
         level.append(b)
     return level, Lf, Lg, lg_levels
+
+
+def _fixed_eps(eps, j: int, first_input: int) -> EpsFn:
+    """The smoothing of barrier ``j`` from a per-barrier spec (``None``: exact everywhere).
+
+    ``eps[j]`` is ``None``/``0`` (exact), a number or tensor (every level), or a list with
+    one entry per level that has an infimum (levels ``first_input, first_input + 1, ...``).
+    """
+    e = None if eps is None else eps[j]
+    if isinstance(e, list | tuple):
+        per_level = [_one_eps(v) for v in e]
+        return lambda i, Lg: per_level[i - first_input]
+    e = _one_eps(e)
+    return lambda i, Lg: e
+
+
+def _one_eps(e):
+    if e is None or isinstance(e, Tensor):
+        return e
+    return None if float(e) == 0.0 else float(e)
 
 
 def _check_gains(system: ControlAffineSystem, thetas: Sequence[Tensor]) -> None:
@@ -182,6 +240,7 @@ def iccbf_hierarchy(
     params: Mapping[str, Tensor],
     thetas: Sequence[Tensor],
     differentiable: bool = False,
+    eps: Sequence[float | Tensor | None] | None = None,
 ) -> ICCBFResult:
     """Build ``b_0 .. b_N`` for every barrier and the Lie derivatives of ``b_N`` (autograd).
 
@@ -193,6 +252,9 @@ def iccbf_hierarchy(
             used inside the recursion (``N_j = 0`` gives a plain CBF).
         differentiable: keep the graph to ``x`` (which must require grad) so that the
             outputs can be differentiated again (tests, sensitivity studies).
+        eps: per barrier the smoothing $\varepsilon$ of its infima
+            ([`inf_over_input_set`][safe_metarl.safety.iccbf.inf_over_input_set]): ``None``
+            or ``0`` for the exact infimum, a number, or a tensor; ``None``: all exact.
 
     Returns:
         An :class:`ICCBFResult`.
@@ -207,6 +269,7 @@ def iccbf_hierarchy(
         (torch.Size([1, 3]), torch.Size([1, 1, 1]))
     """
     _check_gains(system, thetas)
+    rd = system.barrier_relative_degrees()
     u_max = system.u_max(params)
     out = (lambda t: t) if differentiable else (lambda t: t.detach())
     with torch.enable_grad():
@@ -225,7 +288,15 @@ def iccbf_hierarchy(
 
         values, b_N, Lf_N, Lg_N = [], [], [], []
         for j, theta in enumerate(thetas):
-            level, Lf, Lg, _ = _recursion(h[:, j], theta.to(x.dtype), lie, u_max, system.input_set)
+            level, Lf, Lg, _ = _recursion(
+                h[:, j],
+                theta.to(x.dtype),
+                lie,
+                u_max,
+                system.input_set,
+                rd[j] - 1,
+                _fixed_eps(eps, j, rd[j] - 1),
+            )
             values.append(torch.stack([out(v) for v in level], dim=-1))
             b_N.append(out(level[-1]))
             Lf_N.append(out(Lf))
@@ -252,12 +323,33 @@ def gradient_da(b: DA, inv_scale: Tensor | None = None) -> DA:
     return DA(coeffs, b.basis)
 
 
+def truncate_da(v, order: int):
+    """``v`` in the basis of truncation order ``order`` (``<=`` its own; a tensor passes).
+
+    The graded basis of a lower order is a prefix of the higher one, so this is a slice.
+    """
+    if not isinstance(v, DA) or v.order <= order:
+        return v
+    basis = DABasis.get(order, v.nvars, v.basis.device)
+    return DA(v.coeffs[..., : basis.size], basis)
+
+
+def pad_da(v, basis: DABasis) -> Tensor:
+    """Coefficients of ``v`` (a DA of order ``<= basis.order``) in ``basis``: ``(..., M)``."""
+    c = v.coeffs
+    if c.shape[-1] == basis.size:
+        return c
+    return torch.nn.functional.pad(c, (0, basis.size - c.shape[-1]))
+
+
 def iccbf_hierarchy_da(
     system: ControlAffineSystem,
     x: DA,
     params: Mapping[str, Tensor],
     thetas: Sequence[Tensor],
     scale: Tensor | None = None,
+    eps: Sequence[float | Tensor | None] | Callable[[int], EpsFn] | None = None,
+    fg: tuple | None = None,
 ) -> ICCBFTaylor:
     """The ICCBF hierarchy as Taylor polynomials over a box (see the module doc).
 
@@ -269,6 +361,11 @@ def iccbf_hierarchy_da(
         thetas: per barrier a ``(B, N_j)`` tensor of recursion gains.
         scale: ``(B, n)`` or ``(n,)`` half-widths ``r`` of the expansion (``None``: 1). Only
             used to turn ``d/d(dx_i)`` into ``d/dx_i``; must be non-zero.
+        eps: the smoothing of the infima: per barrier as in `iccbf_hierarchy`, or a
+            callable ``eps(j) -> eps_fn`` giving barrier ``j`` a rule
+            ``eps_fn(level, L_g b_level) -> eps`` that may look at the DA of ``L_g b_i``
+            (the time-sampled margin sizes $\varepsilon$ from the reachable box this way).
+        fg: ``(f, g)`` already evaluated on ``x`` (saves recomputing them).
 
     Returns:
         An :class:`ICCBFTaylor`; its constant parts equal :func:`iccbf_hierarchy` at ``x_k``
@@ -296,20 +393,32 @@ def iccbf_hierarchy_da(
         raise ValueError(
             f"DA order {x.order} too low for ICCBF order {need - 1}: L_f b_N needs >= {need}"
         )
+    rd = system.barrier_relative_degrees()
     u_max = system.u_max(params)
     inv_scale = None if scale is None else 1.0 / torch.as_tensor(scale, dtype=torch.float64)
-    f = system.f(x, params)
-    g = system.g(x, params)
+    f, g = (system.f(x, params), system.g(x, params)) if fg is None else fg
     h = system.barriers(x, params)
+    eps_rule = eps if callable(eps) else (lambda j: _fixed_eps(eps, j, rd[j] - 1))
 
     def lie(b, last):
-        grad = gradient_da(b, inv_scale)  # (B, n)
-        return ops.sum(grad * f, -1), ops.sum(grad[..., None] * g, -2)
+        # b is exact to its own order; its derivatives to one less: compute them in the
+        # smaller basis (a prefix of the larger one), which is most of the DA's saving
+        d = max(1, b.order - 1)
+        grad = truncate_da(gradient_da(b, inv_scale), d)  # (B, n)
+        return ops.sum(grad * truncate_da(f, d), -1), ops.sum(
+            grad[..., None] * truncate_da(g, d), -2
+        )
 
     values, Lf_N, Lg_N, lg_levels = [], [], [], []
     for j, theta in enumerate(thetas):
         level, Lf, Lg, lgs = _recursion(
-            h[..., j], theta.to(torch.float64), lie, u_max, system.input_set
+            h[..., j],
+            theta.to(torch.float64),
+            lie,
+            u_max,
+            system.input_set,
+            rd[j] - 1,
+            eps_rule(j),
         )
         values.append(level)
         Lf_N.append(Lf)

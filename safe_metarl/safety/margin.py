@@ -86,7 +86,13 @@ import torch
 from torch import Tensor
 
 from safe_metarl.safety.da import DA, DABasis
-from safe_metarl.safety.iccbf import da_order, gradient_da, iccbf_hierarchy_da
+from safe_metarl.safety.iccbf import (
+    ICCBFResult,
+    da_order,
+    gradient_da,
+    iccbf_hierarchy_da,
+    pad_da,
+)
 from safe_metarl.systems import ops
 from safe_metarl.systems.base import ControlAffineSystem
 
@@ -117,6 +123,10 @@ class MarginResult:
         lip_Lf: ``(B, n_barriers, n)`` bounds of ``|d L_f b_N / dx_i|`` over the box.
         lip_Lg: ``(B, n_barriers, n)`` the input-set dual norms of ``d L_g b_N / dx_i``.
         lip_b: ``(B, n_barriers, n)`` bounds of ``|d b_N / dx_i|``.
+        hierarchy: the `ICCBFResult` at ``x_k`` (values, ``b_N``, ``L_f b_N``,
+            ``L_g b_N``) of the same hierarchy, from the DA's constant parts.
+        smoothing: per barrier, per level with an infimum, the $\varepsilon_k$ used
+            (``None``: exact).
     """
 
     nu: Tensor
@@ -127,6 +137,8 @@ class MarginResult:
     lip_Lf: Tensor
     lip_Lg: Tensor
     lip_b: Tensor
+    hierarchy: ICCBFResult | None = None
+    smoothing: list | None = None
 
     @property
     def ok(self) -> Tensor:
@@ -174,11 +186,22 @@ class BoxBounds:
     def __init__(self, coeffs: Tensor, basis: DABasis, exact: int | Sequence[int]):
         deg = basis.degrees
         P = coeffs.shape[1]
-        e = torch.as_tensor(exact, dtype=deg.dtype, device=deg.device).expand(P)[:, None]
+        e = torch.as_tensor(exact, dtype=deg.dtype, device=deg.device).expand(P)
+        # the graded basis up to degree d is a prefix: keep only the monomials up to the
+        # highest degree any polynomial is exact to (gradients of b_N: degree 1 or 2 of a
+        # DA of order 5) and, on CPU, that any coefficient actually reaches
+        top = int(e.max()) if P > 0 else 0
+        if coeffs.device.type == "cpu" and coeffs.numel() > 0:
+            used = (coeffs.reshape(-1, coeffs.shape[-1]) != 0).any(0)
+            top = min(top, int(deg[used].max()) if bool(used.any()) else 0)
+        self.size = int((deg <= top).sum())
+        deg = deg[: self.size]
+        coeffs = coeffs[..., : self.size]
+        e = e[:, None]
         c = coeffs * (deg <= e).to(_F64)
         tail = ((deg == e) & (deg > 0)).to(_F64)
-        spread = c.abs() * (basis.odd_mask + tail)
-        even = c * basis.even_mask
+        spread = c.abs() * (basis.odd_mask[: self.size] + tail)
+        even = c * basis.even_mask[: self.size]
         self.const = c[..., 0]  # (B, P)
         # (B, M, 2P): lower and upper slopes in the monomial weights
         self._slopes = torch.cat([even.clamp(max=0.0) - spread, even.clamp(min=0.0) + spread], 1)
@@ -187,7 +210,7 @@ class BoxBounds:
 
     def __call__(self, w: Tensor) -> tuple[Tensor, Tensor]:
         """``(lower, upper)``, each ``(B, P)``, over the box with weights ``w (B, M)``."""
-        lin = torch.bmm(w.unsqueeze(1), self._slopes).squeeze(1)  # (B, 2P)
+        lin = torch.bmm(w[:, : self.size].unsqueeze(1), self._slopes).squeeze(1)  # (B, 2P)
         P = self.const.shape[-1]
         return self.const + lin[:, :P], self.const + lin[:, P:]
 
@@ -215,15 +238,24 @@ def dual_norm(a: Tensor, u_max: Tensor, input_set: str) -> Tensor:
 
 # ---------------------------------------------------------------------------- the margin
 class TimeSampledMargin:
-    """The time-sampled margin of a system's ICCBF (see the module doc), batched.
+    r"""The time-sampled margin of a system's ICCBF (see the module doc), batched.
 
     Args:
-        system: the control-affine system (written with :mod:`safe_metarl.systems.ops`).
+        system: the control-affine system (written with `safe_metarl.systems.ops`).
         orders: ICCBF recursion depth ``N_j`` per barrier (an int for all).
         gradient_degree: degree ``q >= 1`` of the gradient polynomials that are bounded
             over the box; the DA order is ``max N_j + 2 + q``.
         max_iter: speed-bound evaluations allowed for the reachable box to close.
         growth: ``γ > 0``, the inflation of each box iterate.
+        smoothing: per barrier the floor $\varepsilon_{\min}$ of the smooth infimum
+            (``None`` or ``0``: the exact infimum, whose kinks are flagged
+            `MarginStatus.NONSMOOTH`); a number applies to every barrier. With a floor,
+            each step uses $\varepsilon_k = \max(\varepsilon_{\min}, \varepsilon_{req})$,
+            where $\varepsilon_{req}$ is the least value for which the Taylor model of
+            the smoothed infimum converges over the reachable box with ratio
+            ``convergence`` (see "The smooth infimum" in `docs/concepts.md`).
+        convergence: $\rho \in (0, 1)$: the variation of $\|L_g b_i\|^2$ over the box is
+            at most $\rho (\|L_g b_i(x_k)\|^2 + \varepsilon^2)$.
 
     Example:
         >>> import torch
@@ -246,6 +278,8 @@ class TimeSampledMargin:
         gradient_degree: int = 1,
         max_iter: int = 10,
         growth: float = 0.1,
+        smoothing: float | Sequence[float | None] | None = None,
+        convergence: float = 0.5,
     ):
         nb = system.n_barriers
         self.orders = [int(orders)] * nb if isinstance(orders, int) else [int(o) for o in orders]
@@ -260,10 +294,14 @@ class TimeSampledMargin:
             )
         if int(max_iter) < 1 or not growth > 0:
             raise ValueError(f"need max_iter >= 1 and growth > 0, got {max_iter}, {growth}")
+        if not 0.0 < float(convergence) < 1.0:
+            raise ValueError(f"convergence must lie in (0, 1), got {convergence}")
         self.system = system
         self.gradient_degree = int(gradient_degree)
         self.max_iter = int(max_iter)
         self.growth = float(growth)
+        self.smoothing = smoothing_floors(system, smoothing)
+        self.convergence = float(convergence)
         self.order = da_order(max(self.orders, default=0), self.gradient_degree)
 
     def __call__(
@@ -284,7 +322,8 @@ class TimeSampledMargin:
             sample_time: ``T`` (s), a number or a ``(B,)`` tensor.
 
         Returns:
-            A :class:`MarginResult`.
+            A `MarginResult`; its ``hierarchy`` holds the values and Lie derivatives at
+            ``x_k`` with this step's smoothing (the QP row must use these).
         """
         sys = self.system
         if [int(t.shape[-1]) for t in thetas] != self.orders:
@@ -307,15 +346,16 @@ class TimeSampledMargin:
         basis = DABasis.get(self.order, n, dev)
         K = self.order
         m = sys.control_dim
-        tay = iccbf_hierarchy_da(sys, ops.expand_state(xs, K), params, thetas)
+        X = ops.expand_state(xs, K)
+        f_dyn, g_dyn = sys.f(X, params), sys.g(X, params)
         # |f_i| and |g_ij| over boxes; a state-independent f or g (a tensor) is its own bound
-        f_da, g_da = isinstance(tay.f, DA), isinstance(tay.g, DA)
-        state_dep = [tay.f.coeffs] if f_da else []
+        f_da, g_da = isinstance(f_dyn, DA), isinstance(g_dyn, DA)
+        state_dep = [f_dyn.coeffs] if f_da else []
         if g_da:
-            state_dep.append(tay.g.coeffs.expand(B, n, m, -1).reshape(B, n * m, -1))
+            state_dep.append(g_dyn.coeffs.expand(B, n, m, -1).reshape(B, n * m, -1))
         fg = BoxBounds(torch.cat(state_dep, 1), basis, K) if state_dep else None  # exact to K
-        f_abs = None if f_da else tay.f.abs().expand(B, n)
-        g_abs = None if g_da else tay.g.abs().expand(B, n, m)
+        f_abs = None if f_da else f_dyn.abs().expand(B, n)
+        g_abs = None if g_da else g_dyn.abs().expand(B, n, m)
 
         def speed(r: Tensor) -> Tensor:
             a = fg.abs(monomial_weights(r, basis)) if fg is not None else None
@@ -340,20 +380,36 @@ class TimeSampledMargin:
             if dev.type == "cpu" and bool(closed.all()):
                 break
         s = torch.where(closed[:, None], s, speed(r))  # where not closed: at the last iterate
-
-        # ---- 2. gradient bounds over the box and the smoothness of the infima, all
-        # polynomials of all barriers in one bound: [grad L_f b_N, grad L_g b_N, grad b_N,
-        # L_g b_0 .. L_g b_{N-1}] per barrier, each with the degree it is exact to
         w = monomial_weights(torch.where(torch.isfinite(r), r, torch.zeros_like(r)), basis)
+
+        # ---- the hierarchy over the box, each smoothed infimum sized from the box
+        def eps_rule(j: int):
+            floor = self.smoothing[j]
+            if floor is None:
+                return lambda i, Lg: None
+
+            def rule(i: int, Lg: DA) -> Tensor:
+                lo, hi = BoxBounds(pad_da(Lg, basis), basis, K - i - 1)(w)  # (B, m)
+                return _smoothing_for_box(Lg.const, lo, hi, floor, self.convergence, sys.input_set)
+
+            return rule
+
+        tay = iccbf_hierarchy_da(sys, X, params, thetas, eps=eps_rule, fg=(f_dyn, g_dyn))
+
+        # ---- 2. gradient bounds over the box and the smoothness of the exact infima, all
+        # polynomials of all barriers in one bound: [grad L_f b_N, grad L_g b_N, grad b_N,
+        # L_g b_i of each exact infimum] per barrier, each with the degree it is exact to
         nb = sys.n_barriers
         parts, exact = [], []
         for j, N in enumerate(tay.orders):
-            parts += [gradient_da(tay.Lf_bN[j]).coeffs, gradient_da(tay.Lg_bN[j]).coeffs]
-            parts.append(gradient_da(tay.values[j][-1]).coeffs)
+            parts += [pad_da(gradient_da(tay.Lf_bN[j]), basis)]
+            parts += [pad_da(gradient_da(tay.Lg_bN[j]), basis)]
+            parts.append(pad_da(gradient_da(tay.values[j][-1]), basis))
             exact += [K - N - 2] * ((1 + m) * n) + [K - N - 1] * n
-            for i, Lg in enumerate(tay.Lg_levels[j]):
-                parts.append(Lg.coeffs)
-                exact += [K - i - 1] * m
+            for i, Lg, e in tay.Lg_levels[j]:
+                if e is None:
+                    parts.append(pad_da(Lg, basis))
+                    exact += [K - i - 1] * m
         polys = BoxBounds(torch.cat([c.reshape(B, -1, basis.size) for c in parts], 1), basis, exact)
         lo, hi = polys(w)
         mag = torch.maximum(lo.abs(), hi.abs())
@@ -361,17 +417,18 @@ class TimeSampledMargin:
         lip_f, lip_g, lip_b = [], [], []
         smooth = torch.ones(B, dtype=torch.bool, device=dev)
         k = 0
-        for N in tay.orders:
+        for j in range(nb):
             lip_f.append(mag[:, k : k + n])
             g_ij = mag[:, k + n : k + n + m * n].reshape(B, m, n).transpose(1, 2)  # (B, n, m)
             lip_g.append(dual_norm(g_ij, u_max, sys.input_set))
             lip_b.append(mag[:, k + n + m * n : k + 2 * n + m * n])
             k += (2 + m) * n
-            for _ in range(N):
-                smooth &= _infimum_smooth(
-                    lo[:, k : k + m], hi[:, k : k + m], zero[:, k : k + m], sys.input_set
-                )
-                k += m
+            for _, _, e in tay.Lg_levels[j]:
+                if e is None:
+                    smooth &= _infimum_smooth(
+                        lo[:, k : k + m], hi[:, k : k + m], zero[:, k : k + m], sys.input_set
+                    )
+                    k += m
         lip_f = torch.stack(lip_f, 1)  # (B, nb, n)
         lip_g = torch.stack(lip_g, 1)
         lip_b = torch.stack(lip_b, 1)
@@ -398,7 +455,77 @@ class TimeSampledMargin:
             lip_Lf=lip_f,
             lip_Lg=lip_g,
             lip_b=lip_b,
+            hierarchy=_hierarchy_at_centre(tay, finite_in),
+            smoothing=[[e for _, _, e in lv] for lv in tay.Lg_levels],
         )
+
+
+def _hierarchy_at_centre(tay, finite: Tensor) -> ICCBFResult:
+    """The DA's constant parts as an `ICCBFResult`; NaN for environments with non-finite
+    inputs (their state was replaced by zeros for the expansion)."""
+
+    def c(v: DA, lead: Tensor) -> Tensor:
+        val = v.const
+        mask = lead.reshape(-1, *([1] * (val.ndim - 1)))
+        return torch.where(mask, val, torch.full_like(val, float("nan")))
+
+    return ICCBFResult(
+        values=[torch.stack([c(v, finite) for v in lv], -1) for lv in tay.values],
+        b_N=torch.stack([c(lv[-1], finite) for lv in tay.values], -1),
+        Lf_bN=torch.stack([c(v, finite) for v in tay.Lf_bN], -1),
+        Lg_bN=torch.stack([c(v, finite) for v in tay.Lg_bN], -2),
+    )
+
+
+def smoothing_floors(
+    system: ControlAffineSystem, smoothing: float | Sequence[float | None] | None
+) -> list[float | None]:
+    """Per-barrier floors of the smooth infimum from a number, a list or ``None``.
+
+    ``None`` or ``0`` selects the exact infimum for that barrier.
+    """
+    nb = system.n_barriers
+    if smoothing is None or isinstance(smoothing, int | float):
+        vals = [smoothing] * nb
+    else:
+        vals = list(smoothing)
+    if len(vals) != nb:
+        raise ValueError(
+            f"{system.name}: smoothing needs one value per barrier {system.barrier_names} "
+            f"(or one number for all), got {smoothing}"
+        )
+    out = []
+    for v in vals:
+        if v is None or float(v) == 0.0:
+            out.append(None)
+        elif not float(v) > 0 or not torch.isfinite(torch.tensor(float(v))):
+            raise ValueError(f"smoothing must be >= 0 and finite, got {v}")
+        else:
+            out.append(float(v))
+    return out
+
+
+def _smoothing_for_box(
+    v0: Tensor, lo: Tensor, hi: Tensor, floor: float, rho: float, input_set: str
+) -> Tensor:
+    r"""$\varepsilon_k$ of one smoothed infimum: ``(B, m)`` (box) or ``(B,)`` (ball).
+
+    With $s = \|L_g b_i\|^2$ (ball) or $(L_g b_i)_j^2$ (box), $s_0$ its value at $x_k$ and
+    $[s_{lo}, s_{hi}]$ its range over the box (from the bounds ``lo, hi`` of $L_g b_i$),
+    the Taylor series of $\sqrt{s + \varepsilon^2}$ at $s_0 + \varepsilon^2$ converges over
+    the box with ratio $\rho$ when $\max(s_{hi} - s_0, s_0 - s_{lo}) \le
+    \rho (s_0 + \varepsilon^2)$: $\varepsilon^2 \ge \delta / \rho - s_0$.
+    """
+    straddle = (lo <= 0) & (hi >= 0)
+    sq_lo = torch.where(straddle, torch.zeros_like(lo), torch.minimum(lo * lo, hi * hi))
+    sq_hi = torch.maximum(lo * lo, hi * hi)
+    s0 = v0 * v0
+    if input_set == "ball":
+        sq_lo, sq_hi, s0 = sq_lo.sum(-1), sq_hi.sum(-1), s0.sum(-1)
+    delta = torch.maximum(sq_hi - s0, s0 - sq_lo).clamp(min=0.0)
+    need = (delta / rho - s0).clamp(min=0.0)
+    eps = torch.sqrt(torch.clamp(need, min=floor * floor))
+    return torch.where(torch.isfinite(eps), eps, torch.full_like(eps, floor))
 
 
 def _infimum_smooth(lo: Tensor, hi: Tensor, zero: Tensor, input_set: str) -> Tensor:

@@ -104,6 +104,10 @@ class ControlAffineSystem:
         control_dim: ``m``.
         input_set: ``"box"`` or ``"ball"``.
         barrier_names: names of the barriers ``h_j``.
+        relative_degrees: relative degree ``r_j`` of each barrier: ``L_g L_f^i h_j = 0``
+            for ``i < r_j - 1``. The ICCBF hierarchy skips the (identically zero) infimum
+            of those levels, and ``r_j`` is the default order ``N_j``: the lowest at which
+            the input bound enters the hierarchy. Empty: 1 for every barrier.
         has_clf: whether :meth:`clf` is defined.
         params: the hidden parameters and their nominal values and spreads.
     """
@@ -113,6 +117,7 @@ class ControlAffineSystem:
     control_dim: int = 1
     input_set: InputSet = "box"
     barrier_names: tuple[str, ...] = ()
+    relative_degrees: tuple[int, ...] = ()
     has_clf: bool = False
     params: Mapping[str, HiddenParam] = {}
 
@@ -123,6 +128,16 @@ class ControlAffineSystem:
     @property
     def n_barriers(self) -> int:
         return len(self.barrier_names)
+
+    def barrier_relative_degrees(self) -> list[int]:
+        """``r_j`` per barrier (see the class attributes); 1 where none is declared."""
+        rd = list(self.relative_degrees) or [1] * self.n_barriers
+        if len(rd) != self.n_barriers or min(rd, default=1) < 1:
+            raise ValueError(
+                f"{self.name}: relative_degrees must hold one int >= 1 per barrier "
+                f"{self.barrier_names}, got {self.relative_degrees}"
+            )
+        return [int(r) for r in rd]
 
     def f(self, x: Num, p: Mapping[str, Tensor]) -> Num:
         """Drift ``f(x)``: ``(B, n) -> (B, n)`` (tensor or DA, see the module doc)."""

@@ -48,6 +48,7 @@ class CruiseControl(ControlAffineSystem):
     control_dim = 1
     input_set = "box"
     barrier_names = ("headway",)
+    relative_degrees = (1,)
     has_clf = True
     params = {
         "mass": HiddenParam(1650.0, 0.2),

@@ -81,6 +81,7 @@ class Docking(ControlAffineSystem):
     control_dim = 2
     input_set = "ball"
     barrier_names = ("los_cone",)
+    relative_degrees = (2,)
     has_clf = True
     params = {
         "mass": HiddenParam(1000.0, 0.1),

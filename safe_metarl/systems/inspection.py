@@ -81,6 +81,7 @@ class Inspection(ControlAffineSystem):
     control_dim = 3
     input_set = "box"
     barrier_names = ("keep_out", "keep_in", "sun")
+    relative_degrees = (2, 2, 2)
     has_clf = False
     params = {
         "mass": HiddenParam(12.0, 0.1),

@@ -41,7 +41,7 @@ from torchrl.envs import Transform
 
 from safe_metarl import keys
 from safe_metarl.safety.iccbf import clf_lie_derivatives, iccbf_hierarchy
-from safe_metarl.safety.margin import TimeSampledMargin
+from safe_metarl.safety.margin import TimeSampledMargin, smoothing_floors
 from safe_metarl.safety.qp import QPProblem, QPStatus, make_qp_backend
 from safe_metarl.systems.base import ControlAffineSystem
 
@@ -54,7 +54,9 @@ class GainCodec:
 
     Args:
         system: the system (barrier count, CLF, control size).
-        orders: recursion depth ``N_j`` per barrier (an int applies to all barriers).
+        orders: recursion depth ``N_j`` per barrier (an int applies to all barriers);
+            ``None``: each barrier's relative degree, the lowest order at which the input
+            bound enters the hierarchy (the input-aware default).
         theta_range: ``(lo, hi)`` of every class-K gain ``θ``.
         cv_range: ``(lo, hi)`` of the CLF gain ``c_V``.
         nominal_control: whether the action ends with a nominal control.
@@ -63,12 +65,14 @@ class GainCodec:
     def __init__(
         self,
         system: ControlAffineSystem,
-        orders: int | Sequence[int],
+        orders: int | Sequence[int] | None = None,
         theta_range: Sequence[float] = (0.01, 10.0),
         cv_range: Sequence[float] = (0.01, 10.0),
         nominal_control: bool = False,
     ):
         nb = system.n_barriers
+        if orders is None:
+            orders = system.barrier_relative_degrees()
         self.orders = [int(orders)] * nb if isinstance(orders, int) else [int(o) for o in orders]
         if len(self.orders) != nb or min(self.orders) < 0:
             raise ValueError(
@@ -151,17 +155,28 @@ class SafetyFilter(Transform):
         theta_range, cv_range: gain ranges (see :class:`GainCodec`).
         nominal_control: the action carries a nominal control (inspection).
         qp: QP backend name (``"clarabel"``).
-        margin: ``"none"`` (plain sampled condition, ``ν = 0``) or ``"da"`` (the DA
-            time-sampled margin, :mod:`safe_metarl.safety.margin`).
+        margin: ``"none"`` (plain sampled condition, ``ν = 0``: no guarantee between
+            samples) or ``"da"`` (the DA time-sampled margin, `safe_metarl.safety.margin`;
+            the default of the packaged config, `conf/filter/default.yaml`).
         slack_weight: ``p`` of the CLF slack.
         param_source: ``"true"`` (the episode's parameters, as the reference) or
             ``"nominal"`` (the nominal parameters, for robustness studies).
         sample_time: control period ``T`` (s) for ``margin="da"``; ``None`` reads
-            ``settings.dt`` of the base env this transform is attached to.
+            ``settings.dt`` of the base env this transform is attached to. The margin is
+            computed for ``T / substeps``.
         margin_gradient_degree: ``q`` of :class:`~safe_metarl.safety.margin.TimeSampledMargin`
             (DA order ``max N + 2 + q``).
         margin_max_iter: iterations allowed for the reachable box to close.
         margin_growth: inflation ``γ`` of each reachable-box iterate.
+        smoothing: per barrier the smoothing $\varepsilon$ of the infima (a number for
+            all; ``None``/``0``: exact). Without the margin it is used as it is; with the
+            margin it is the floor of the per-step $\varepsilon_k$ sized from the
+            reachable box (`TimeSampledMargin`). Needed wherever ``L_g b_i`` can vanish
+            (the relative-degree-2 barriers of docking and inspection at ``N = 2``).
+        substeps: ``k``: the filter re-solves the QP every ``dt / k`` (with the margin of
+            ``dt / k``) while the policy's gains and nominal control are held for the
+            whole ``dt``; the base env calls back into the filter (see
+            `SafeControlEnv.set_controller`).
 
     Example:
         >>> from torchrl.envs import TransformedEnv
@@ -176,7 +191,7 @@ class SafetyFilter(Transform):
     def __init__(
         self,
         system: ControlAffineSystem,
-        orders: int | Sequence[int] = 1,
+        orders: int | Sequence[int] | None = None,
         theta_range: Sequence[float] = (0.01, 10.0),
         cv_range: Sequence[float] = (0.01, 10.0),
         nominal_control: bool = False,
@@ -188,6 +203,8 @@ class SafetyFilter(Transform):
         margin_gradient_degree: int = 1,
         margin_max_iter: int = 10,
         margin_growth: float = 0.1,
+        smoothing: float | Sequence[float | None] | None = None,
+        substeps: int = 1,
     ):
         if margin not in MARGINS:
             raise ValueError(f"unknown margin {margin!r}; valid choices: {list(MARGINS)}")
@@ -195,6 +212,8 @@ class SafetyFilter(Transform):
             raise ValueError(f"sample_time must be > 0 (s), got {sample_time}")
         if param_source not in PARAM_SOURCES:
             raise ValueError(f"param_source must be one of {PARAM_SOURCES}, got {param_source!r}")
+        if int(substeps) != substeps or int(substeps) < 1:
+            raise ValueError(f"substeps must be an int >= 1, got {substeps}")
         super().__init__(
             in_keys=[],
             out_keys=[],
@@ -213,10 +232,13 @@ class SafetyFilter(Transform):
                 gradient_degree=margin_gradient_degree,
                 max_iter=margin_max_iter,
                 growth=margin_growth,
+                smoothing=smoothing,
             )
             if margin == "da"
             else None
         )
+        self.smoothing = smoothing_floors(system, smoothing)
+        self.substeps = int(substeps)
         self.slack_weight = float(slack_weight)
         self.param_source = param_source
         self._recorded = [keys.CONTROL, keys.QP_STATUS, keys.GAINS, keys.ICCBF, keys.MARGIN]
@@ -225,7 +247,7 @@ class SafetyFilter(Transform):
     def _sample_time(self) -> float:
         """``T`` for the margin: the constructor's, else the base env's ``settings.dt``."""
         if self.sample_time is not None:
-            return self.sample_time
+            return self.sample_time / self.substeps
         try:
             parent = self.parent  # TorchRL caches it
         except AttributeError:
@@ -237,7 +259,14 @@ class SafetyFilter(Transform):
                 "margin='da' needs the control period: pass SafetyFilter(sample_time=...) "
                 "or attach the filter to an env whose settings have a dt"
             )
-        return float(dt)
+        return float(dt) / self.substeps
+
+    def _base_env(self):
+        try:
+            parent = self.parent
+        except AttributeError:
+            parent = None
+        return getattr(parent, "base_env", parent)
 
     def filter(
         self,
@@ -262,17 +291,21 @@ class SafetyFilter(Transform):
         if self.param_source == "nominal":
             params = self.system.nominal_params(B, device=x_meas.device)
         thetas, cv, u_frac = self.codec.decode(action)
-        res = iccbf_hierarchy(self.system, x_meas, params, [t[:, :-1] for t in thetas])
+        inner = [t[:, :-1] for t in thetas]
         theta_N = torch.stack([t[:, -1] for t in thetas], dim=-1)  # (B, n_barriers)
-        nu = torch.zeros_like(res.b_N)
         margin_ok = None
         if self.margin_fn is not None:
+            # one DA pass gives the margin and, in its constant parts, the QP row's values
+            # with this step's smoothing: no separate autograd pass
             T = self._sample_time() if sample_time is None else float(sample_time)
-            mres = self.margin_fn(x_meas, params, [t[:, :-1] for t in thetas], theta_N, T)
+            mres = self.margin_fn(x_meas, params, inner, theta_N, T)
+            res = mres.hierarchy
             margin_ok = mres.ok
             margin_out = mres.nu  # +inf where nothing is certified
             nu = torch.where(margin_ok[:, None], mres.nu, torch.zeros_like(mres.nu))
         else:
+            res = iccbf_hierarchy(self.system, x_meas, params, inner, eps=self.smoothing)
+            nu = torch.zeros_like(res.b_N)
             margin_out = nu
         u_max = self.system.u_max(params)
         u_nom = torch.zeros(B, self.system.control_dim, dtype=torch.float64, device=x_meas.device)
@@ -307,6 +340,14 @@ class SafetyFilter(Transform):
 
     # ------------------------------------------------------------------ TorchRL protocol
     def _inv_call(self, tensordict: TensorDictBase) -> TensorDictBase:
+        if self.substeps > 1:
+            base = self._base_env()
+            if not hasattr(base, "set_controller"):
+                raise ValueError(
+                    f"substeps={self.substeps} needs the filter attached to a SafeControlEnv "
+                    f"(which calls it back between samples), got {type(base).__name__}"
+                )
+            base.set_controller(self.filter, self.substeps)
         out = self.filter(
             tensordict.get(keys.ACTION),
             tensordict.get(keys.STATE_MEASURED),
@@ -316,8 +357,10 @@ class SafetyFilter(Transform):
         return tensordict
 
     def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
+        present = next_tensordict.keys()
         for k in self._recorded:
-            next_tensordict.set(k, tensordict.get(k))
+            if k not in present:  # with substeps the env records what the step did
+                next_tensordict.set(k, tensordict.get(k))
         return next_tensordict
 
     def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase):
