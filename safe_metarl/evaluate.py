@@ -53,6 +53,7 @@ class FixedGainPolicy(TensorDictModuleBase):
         self.register_buffer("action", action)
 
     def forward(self, td):
+        # an (n_a,) action for every env, or a (B, n_a) one per env (the tuning grid)
         td.set(keys.ACTION, self.action.expand(*td.batch_size, -1).clone())
         return td
 
@@ -84,14 +85,21 @@ def load_bank(cfg) -> EvalBank:
 
 
 @torch.no_grad()
-def run_bank(cfg, policy: TensorDictModuleBase, progress: bool = True, deterministic: bool = True):
+def run_bank(
+    cfg,
+    policy: TensorDictModuleBase,
+    progress: bool = True,
+    deterministic: bool = True,
+    bank: EvalBank | None = None,
+):
     """Run ``policy`` on the task's bank; returns ``(summary, per_episode, rollout)``.
 
     ``deterministic=False`` samples from the policy (as during training) instead of using
-    its deterministic action.
+    its deterministic action. ``bank`` replaces the task's bank (``load_bank``); the
+    tuning command runs a grid of gains as one bank of cases x grid points.
     """
-    n = int(cfg.eval.episodes)
-    bank = load_bank(cfg)
+    bank = load_bank(cfg) if bank is None else bank
+    n = len(bank)
     modules = () if isinstance(policy, FixedGainPolicy) else (policy,)  # primers for its state
     # the noise stream follows the bank (a loaded bank reproduces its evaluation exactly)
     env = make_env(cfg, n, bank.seed + 1, bank=bank, modules=modules)

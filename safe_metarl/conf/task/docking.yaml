@@ -1,7 +1,9 @@
 # Planar docking with a spinning chief (2-D CW, rotating line-of-sight cone), the paper's
 # Table 1/2 values in SI units; see safe_metarl.systems.docking and docs/scenarios/docking.md.
 name: docking
-iccbf_order: 1             # N = 1 (the cone has relative degree 2): gains theta_0, theta_1
+iccbf_order: 2             # N = 2 (the cone's relative degree): the thrust bound enters at b_2; gains theta_0..theta_2
+infimum_smoothing: 1.0e-9  # floor of eps in the smooth infimum -u_max sqrt(|L_g b_1|^2 + eps^2), (1/s)/N; the margin sizes eps per step from the box
+tune_rule: completion      # python -m safe_metarl.tune: the most docked among fully safe, failure-free gains, then the least fuel
 theta_range: [0.01, 10.0]  # log-uniform range of every class-K gain (1/s)
 cv_range: [0.01, 10.0]     # log-uniform range of the CLF gain c_V (1/s)
 nominal_control: false
@@ -21,6 +23,6 @@ reward:                    # null keeps the default RewardWeights of the scenari
   w_V: null                # terminal CLF penalty weight (0.01 per (m/s)^2)
   rho_V: null              # CLF convergence threshold, (m/s)^2 (0.03, as the reference)
 fixed_gains:               # the fixed-gain ICCBF baseline (policy=fixed), chosen by a grid
-  theta: [[0.3, 0.3]]      #   search on a tuning bank (bank_seed 777, 200 cases, separate
+  theta: [[0.3, 0.3, 0.3]]      #   search on a tuning bank (bank_seed 777, 200 cases, separate
   cv: 0.2                  #   from the evaluation bank): 100 % safe; no safe fixed gain docks
 init_at_fixed_gains: true  # the untrained policy's mean starts at the fixed gains

@@ -2,7 +2,9 @@
 # paper's adversary); the filter is told the rate one step late. Horizon 100 s.
 # See safe_metarl.envs.docking.DockingAdversarialEnv and docs/scenarios/adversarial.md.
 name: docking_adversarial
-iccbf_order: 1
+iccbf_order: 2             # N = 2, as the cooperative task (see docking.yaml)
+infimum_smoothing: 1.0e-9
+tune_rule: completion
 theta_range: [0.01, 10.0]
 cv_range: [0.01, 10.0]
 nominal_control: false
@@ -24,6 +26,6 @@ reward:
   w_V: null
   rho_V: null
 fixed_gains:               # grid search on a tuning bank (bank_seed 777, 200 cases): the
-  theta: [[0.3, 0.3]]      #   adversary punishes a fast approach, so c_V is smaller than
+  theta: [[0.3, 0.3, 0.3]]      #   adversary punishes a fast approach, so c_V is smaller than
   cv: 0.05                 #   the cooperative task's (97 % safe on the tuning bank)
 init_at_fixed_gains: true

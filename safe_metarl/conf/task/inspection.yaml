@@ -3,7 +3,8 @@
 # that the QP minimally modifies (no CLF). See safe_metarl.systems.inspection and
 # docs/scenarios/inspection.md.
 name: inspection
-iccbf_order: 1             # N = 1 per barrier (all relative degree 2): two gains each
+iccbf_order: 2             # N = 2 per barrier (all relative degree 2): the thrust bound enters at b_2; three gains each
+infimum_smoothing: 1.0e-9  # floor of eps in the smooth infimum -sum_j u_max sqrt((L_g b_1)_j^2 + eps^2); the margin sizes eps per step from the box
 theta_range: [1.0e-4, 1.0] # log-uniform range of every class-K gain (1/s; dt = 10 s)
 cv_range: [0.01, 10.0]     # unused (no CLF)
 nominal_control: true      # 3 more action entries: the nominal thrust fraction
@@ -20,6 +21,6 @@ reward:                    # null keeps the default RewardWeights of the scenari
   w_h: null                # weight of max(0, -h), m or rad (1)
   w_cov: null              # reward per newly inspected point (0.1)
 fixed_gains:               # the fixed-gain baseline (policy=fixed: zero nominal thrust),
-  theta: [[1.0e-3, 0.4], [1.0e-3, 0.4], [1.0e-3, 0.4]]  # grid search on a tuning bank
+  theta: [[1.0e-3, 0.4, 0.4], [1.0e-3, 0.4, 0.4], [1.0e-3, 0.4, 0.4]]  # grid search on a tuning bank
   cv: null                 #   (bank_seed 777, 200 cases): 100 % safe, 99.8 % coverage
 init_at_fixed_gains: true

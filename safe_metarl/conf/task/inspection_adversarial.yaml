@@ -2,7 +2,8 @@
 # dv_total ~ U(0.5, 5) m/s spread evenly over the horizon (the paper's adversary).
 # See safe_metarl.envs.inspection.InspectionAdversarialEnv and docs/scenarios/adversarial.md.
 name: inspection_adversarial
-iccbf_order: 1
+iccbf_order: 2             # N = 2, as the cooperative task (see inspection.yaml)
+infimum_smoothing: 1.0e-9
 theta_range: [1.0e-4, 1.0]
 cv_range: [0.01, 10.0]     # unused (no CLF)
 nominal_control: true
@@ -19,6 +20,6 @@ reward:
   w_h: null
   w_cov: null
 fixed_gains:               # grid search on a tuning bank (bank_seed 777, 200 cases)
-  theta: [[1.0e-3, 0.4], [1.0e-3, 0.4], [1.0e-3, 0.4]]
+  theta: [[1.0e-3, 0.4, 0.4], [1.0e-3, 0.4, 0.4], [1.0e-3, 0.4, 0.4]]
   cv: null
 init_at_fixed_gains: true

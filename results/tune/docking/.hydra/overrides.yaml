@@ -1,0 +1,5 @@
+- task=docking
+- tune.episodes=30
+- tune.theta=[[0.1,0.3,1.0],[0.1,0.3,1.0],[0.3,1.0]]
+- tune.cv=[0.1,0.3]
+- progress=false

@@ -1,0 +1,5 @@
+- task=inspection
+- filter.margin=none
+- tune.episodes=20
+- tune.theta=[[0.003,0.01,0.03],[0.1,0.3,1.0],[0.3,1.0]]
+- progress=false

@@ -1,0 +1,107 @@
+"""SafetyFilter: per-barrier orders, substeps, the paper's saturation, dense re-integration."""
+
+import pytest
+import torch
+from torchrl.envs import TransformedEnv
+from torchrl.envs.utils import check_env_specs
+
+from safe_metarl import keys
+from safe_metarl.envs.cruise import CruiseEnv
+from safe_metarl.envs.docking import DockingEnv
+from safe_metarl.envs.docking import default_settings as docking_settings
+from safe_metarl.envs.inspection import InspectionEnv
+from safe_metarl.envs.inspection import default_settings as inspection_settings
+from safe_metarl.transforms.safety_filter import SafetyFilter
+
+F64 = torch.float64
+
+
+def _inspection(num_envs=4, **filter_kw):
+    s = inspection_settings()
+    s.noise.enabled = False
+    base = InspectionEnv(num_envs, s, seed=0)
+    filt = SafetyFilter(
+        base.system, theta_range=(1e-4, 1.0), nominal_control=True, qp="batched", **filter_kw
+    )
+    return TransformedEnv(base, filt), base, filt
+
+
+class TestOrders:
+    def test_default_orders_are_the_relative_degrees(self):
+        env, base, filt = _inspection()
+        assert filt.codec.orders == [2, 2, 2]
+        assert filt.codec.action_dim == 12  # 3 gains per barrier, then 3 nominal thrusts
+        d = DockingEnv(1, docking_settings())
+        assert SafetyFilter(d.system).codec.action_dim == 4  # 3 gains and c_V
+
+    def test_per_barrier_list_builds_and_steps(self):
+        env, base, filt = _inspection(orders=[2, 2, 1], smoothing=1e-9)
+        assert filt.codec.action_dim == 3 + 3 + 2 + 3
+        check_env_specs(env)
+        td = env.reset()
+        gains = filt.codec.encode([[0.01, 0.3, 0.3], [0.01, 0.3, 0.3], [0.01, 0.3]])
+        td["action"] = gains.expand(4, -1).clone()
+        out = env.step(td)["next"]
+        assert out["iccbf"].shape == (4, 3 + 3 + 2)
+        assert (out["qp_status"] == 0).all()
+
+
+class TestSaturation:
+    def test_paper_equation(self):
+        base = InspectionEnv(3, inspection_settings())
+        p = base.sample_params(3)
+        u = torch.tensor([[1.0, 1.0, 1.0], [0.3, -0.2, 0.1], [-2.0, 0.0, 0.0]], dtype=F64)
+        umax = p["u_max"][:, None]
+        expect = umax / torch.maximum(umax, u.norm(dim=-1, keepdim=True)) * u
+        assert torch.allclose(base.saturate(u, p), expect, rtol=0, atol=1e-15)
+        assert (base.saturate(u, p).norm(dim=-1) <= p["u_max"] * (1 + 1e-15)).all()
+        base.settings.saturation = "input_set"  # the QP's own box, per-axis clip
+        assert torch.allclose(base.saturate(u, p)[0], torch.minimum(u[0], umax[0]))
+
+    def test_ball_equals_projection_for_ball_and_scalar_inputs(self):
+        for env in (DockingEnv(5, docking_settings()), CruiseEnv(5, seed=0)):
+            p = env.sample_params(5)
+            u = torch.randn(5, env.system.control_dim, dtype=F64) * 1e3
+            assert torch.allclose(env.saturate(u, p), env.system.project_input(u, p))
+
+
+class TestSubsteps:
+    def test_k_substeps_resolve_between_samples(self):
+        env, base, filt = _inspection(num_envs=2, margin="none", smoothing=1e-9, substeps=5)
+        calls = []
+        orig = filt.filter
+
+        def counting(*a, **kw):
+            calls.append(kw.get("sample_time", a[3] if len(a) > 3 else None))
+            return orig(*a, **kw)
+
+        filt.filter = counting
+        td = env.reset()
+        gains = filt.codec.encode([[0.01, 0.3, 0.3]] * 3)
+        a = gains.expand(2, -1).clone()
+        a[:, -3:] = torch.tensor([0.5, -0.3, 0.2])  # a nominal thrust the filter passes
+        td["action"] = a
+        x0 = base._x.clone()
+        out = env.step(td)["next"]
+        # the transform's own call, then 4 calls back from the env at dt / 5 = 2 s
+        assert len(calls) == 5 and calls[1:] == [2.0] * 4
+        # re-do the step by hand: 5 zero-order holds of 2 s with the filter's answers
+        x = x0
+        thrusts = []
+        for _ in range(5):
+            u = orig(a, x, base.observed_params(), 2.0)["control"]
+            thr = base.saturate(u, base._params)
+            thrusts.append(thr)
+            x = base.integrate(x, thr, base._params, dt=2.0, n_sub=1)
+        assert torch.allclose(out["state"], x, rtol=1e-12, atol=1e-12)
+        norm = torch.stack([t.norm(dim=-1) for t in thrusts]).mean(0)
+        assert torch.allclose(out[keys.THRUST_NORM][:, 0], norm, rtol=1e-12)
+
+    def test_substeps_need_a_safe_control_env(self):
+        from safe_metarl.systems.cruise import CruiseControl
+
+        filt = SafetyFilter(CruiseControl(), orders=2, substeps=2)
+        td = CruiseEnv(1, seed=0).reset()
+        td["action"] = torch.zeros(1, filt.codec.action_dim)
+        with pytest.raises(ValueError, match="SafeControlEnv"):
+            filt._inv_call(td)
