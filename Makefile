@@ -50,8 +50,27 @@ bench: install ## run the benchmarks (python -m safe_metarl.bench)
 report: install ## tables and figures from evaluated runs (ARGS: run directories, default multirun/paper outputs/eval/fixed)
 	$(PY) -m safe_metarl.report $(or $(ARGS),multirun/paper outputs/eval/fixed) --out report
 
-docs: install-docs ## build the docs site with --strict
+# KaTeX and iframe-worker ship with the site (copied from npm, pinned by the lock file), so
+# the maths and the search work offline and from file://. DOCS_CHECK_ALLOW: comma-separated page globs whose
+# unrendered markup is reported but does not fail (pages whose docstrings are still reST);
+# empty means strict.
+VENDOR     := docs/assets/vendor
+KATEX_DIR  := $(VENDOR)/katex
+ASSETS_NPM := tools/docs-assets
+DOCS_CHECK_ALLOW ?= api/systems.html,api/safety.html,api/envs.html,api/experiments.html,api/report.html,algorithms/*,scenarios/*
+
+$(KATEX_DIR)/katex.min.js: $(ASSETS_NPM)/package-lock.json
+	npm ci --prefix $(ASSETS_NPM) --no-audit --no-fund --loglevel=error
+	rm -rf $(KATEX_DIR) && mkdir -p $(KATEX_DIR)
+	cp -r $(ASSETS_NPM)/node_modules/katex/dist/{katex.min.css,fonts} $(ASSETS_NPM)/node_modules/katex/LICENSE $(KATEX_DIR)/
+	rm -rf $(VENDOR)/iframe-worker && mkdir -p $(VENDOR)/iframe-worker
+	cp $(ASSETS_NPM)/node_modules/iframe-worker/shim/index.js $(VENDOR)/iframe-worker/shim.js
+	cp $(ASSETS_NPM)/node_modules/iframe-worker/LICENSE $(VENDOR)/iframe-worker/
+	cp $(ASSETS_NPM)/node_modules/katex/dist/katex.min.js $@
+
+docs: install-docs $(KATEX_DIR)/katex.min.js ## build the docs site with --strict, then fail on unrendered markup (tools/check_site.py)
 	$(VENV)/bin/mkdocs build --strict
+	DOCS_CHECK_ALLOW='$(DOCS_CHECK_ALLOW)' $(PY) tools/check_site.py site
 
 clean: ## remove build outputs and run directories (keeps .venv)
 	rm -rf build dist *.egg-info outputs multirun report site .pytest_cache .ruff_cache

@@ -4,6 +4,7 @@ repo_url: ""
 theme:
   name: material
   features: [navigation.sections, content.code.copy]
+  font: false  # system fonts: the site loads nothing from the network
 markdown_extensions:
   - admonition
   - pymdownx.arithmatex:
@@ -11,10 +12,20 @@ markdown_extensions:
   - pymdownx.superfences
   - toc:
       permalink: true
+# KaTeX is copied from its npm package into docs/assets/vendor by `make docs` (not committed):
+# the maths renders offline and from file://.
 extra_javascript:
-  - https://unpkg.com/mathjax@3/es5/tex-mml-chtml.js
+  - assets/vendor/katex/katex.min.js
+  - assets/javascripts/katex-init.js
+extra:
+  # the offline plugin would load this worker shim from a CDN; ours is copied from npm
+  polyfills: [assets/vendor/iframe-worker/shim.js]
+extra_css:
+  - assets/vendor/katex/katex.min.css
+  - assets/stylesheets/extra.css
 plugins:
   - search
+  - offline  # search and links work when the site is opened from disk
   - mkdocstrings:
       handlers:
         python:
@@ -43,6 +54,7 @@ nav:
   - Sweeps and checkpoints: sweeps.md
   - Benchmarks: benchmarks.md
   - API:
+      - Tensordict keys: api/keys.md
       - Systems: api/systems.md
       - Safety: api/safety.md
       - Environments and filter: api/envs.md

@@ -1,22 +1,22 @@
 """Per-episode evaluation metrics, computed from a rollout tensordict.
 
-A rollout has batch shape ``(B, T)``; environment ``b`` runs one episode that ends at its
-first ``("next", "done")`` (steps after it, if any, belong to an auto-reset and are
+A rollout has batch shape `(B, T)`; environment `b` runs one episode that ends at its
+first `("next", "done")` (steps after it, if any, belong to an auto-reset and are
 ignored). Per episode:
 
-* ``fuel``: ``sum_k ||u_k|| dt`` of the executed thrust (``∫||u|| dt`` under a zero-order
-  hold). Cruise control's ``u`` is the paper's dimensionless thrust in units of ``g0``;
+* `fuel`: `sum_k ||u_k|| dt` of the executed thrust (`∫||u|| dt` under a zero-order
+  hold). Cruise control's `u` is the paper's dimensionless thrust in units of `g0`;
   for docking and inspection the thrust is a force and fuel is reported as total
-  ``Δv = sum_k ||u_k|| / m dt`` in m/s.
-* ``safe``: every barrier ``h_j >= 0`` at every sample of the episode *and* the episode ran
-  to its end: a QP failure terminates the episode (the paper's ``P_fail``), after which
+  `Δv = sum_k ||u_k|| / m dt` in m/s.
+* `safe`: every barrier `h_j >= 0` at every sample of the episode *and* the episode ran
+  to its end: a QP failure terminates the episode (the paper's `P_fail`), after which
   nothing certifies the rest of the horizon, so it does not count as safe.
-* ``violation``: some barrier was negative at a sample.
-* ``safe_continuous``: like ``safe`` but checked between samples too, on the RK4 substep
-  states of the integration (``("next", "h_intersample")``): what ``margin=none`` cannot
+* `violation`: some barrier was negative at a sample.
+* `safe_continuous`: like `safe` but checked between samples too, on the RK4 substep
+  states of the integration (`("next", "h_intersample")`): what `margin=none` cannot
   promise and the time-sampled margin should.
-* ``qp_failure``: the safety QP failed (infeasible or numerical) at least once.
-* ``length``: number of steps; ``return``: the undiscounted sum of rewards.
+* `qp_failure`: the safety QP failed (infeasible or numerical) at least once.
+* `length`: number of steps; `return`: the undiscounted sum of rewards.
 """
 
 from __future__ import annotations
@@ -28,7 +28,7 @@ from safe_metarl import keys
 
 
 def first_episode_mask(done: torch.Tensor) -> torch.Tensor:
-    """``(B, T)`` bool: steps up to and including the first ``done`` of each row."""
+    """`(B, T)` bool: steps up to and including the first `done` of each row."""
     d = done.reshape(done.shape[0], done.shape[1]).to(torch.int64)
     before = torch.cumsum(d, dim=1) - d  # number of dones strictly before t
     return before == 0
@@ -37,16 +37,16 @@ def first_episode_mask(done: torch.Tensor) -> torch.Tensor:
 def episode_metrics(
     rollout: TensorDictBase, dt: float, mass_normalised: bool = False
 ) -> dict[str, torch.Tensor]:
-    """Per-episode metrics of a ``(B, T)`` rollout.
+    """Per-episode metrics of a `(B, T)` rollout.
 
     Args:
-        rollout: a rollout with ``("next", "thrust" | "h" | "done")`` and, if filtered,
-            ``("next", "qp_status")``.
+        rollout: a rollout with `("next", "thrust" | "h" | "done")` and, if filtered,
+            `("next", "qp_status")`.
         dt: control period (s).
-        mass_normalised: report fuel as ``Δv`` (thrust divided by the episode's mass).
+        mass_normalised: report fuel as `Δv` (thrust divided by the episode's mass).
 
     Returns:
-        ``{"fuel", "safe", "qp_failure", "length"}``, each ``(B,)``.
+        `{"fuel", "safe", "qp_failure", "length"}`, each `(B,)`.
     """
     nxt = rollout.get("next")
     valid = first_episode_mask(nxt.get(keys.DONE))  # (B, T)
@@ -85,7 +85,7 @@ def episode_metrics(
 
 
 def summarize(per_episode: dict[str, torch.Tensor]) -> dict[str, float | None]:
-    """The ``eval.json`` statistics from per-episode metrics (rates are fractions)."""
+    """The `eval.json` statistics from per-episode metrics (rates are fractions)."""
     fuel = per_episode["fuel"].double()
     q = torch.quantile(fuel, torch.tensor([0.25, 0.5, 0.75], dtype=torch.float64))
     out = {

@@ -14,7 +14,7 @@ def interactive() -> bool:
 def progress_bar(
     iterable=None, total=None, desc: str = "", enabled: bool = True, unit: str = "it", initial=0
 ):
-    """A ``tqdm`` bar, disabled when ``enabled`` is false or output is not a terminal."""
+    """A `tqdm` bar, disabled when `enabled` is false or output is not a terminal."""
     return tqdm(
         iterable,
         total=total,

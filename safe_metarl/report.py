@@ -1,33 +1,35 @@
-"""The paper's Table 3 and figures from evaluation outputs: ``python -m safe_metarl.report``.
+"""The paper's Table 3 and figures from evaluation outputs: `python -m safe_metarl.report`.
 
-Usage::
+Usage:
 
-    python -m safe_metarl.report outputs --out report
-    python -m safe_metarl.report outputs/ppo outputs/eval/fixed --out report --trajectories 10
+```
+python -m safe_metarl.report outputs --out report
+python -m safe_metarl.report outputs/ppo outputs/eval/fixed --out report --trajectories 10
+```
 
-Every ``eval.json`` under the given directories (searched recursively) is one evaluation:
-a training run (``outputs/<algo>/<backbone>/<task>/seed<k>/``, with ``config.yaml``) or a
-fixed-gain baseline (``outputs/eval/fixed/<task>/``, ``algo: fixed``). Evaluations of the
+Every `eval.json` under the given directories (searched recursively) is one evaluation:
+a training run (`outputs/<algo>/<backbone>/<task>/seed<k>/`, with `config.yaml`) or a
+fixed-gain baseline (`outputs/eval/fixed/<task>/`, `algo: fixed`). Evaluations of the
 same task, algorithm and backbone are the seeds of one *case* (a row of the table).
-Written into ``--out`` (default ``report/``):
+Written into `--out` (default `report/`):
 
-* ``table3.md`` and ``table3.tex``: the paper's Table 3 layout, rows grouped by task, one
-  row per case: fuel mean ± std, quartiles ``[Q1, Q2, Q3]``, safe %, completion % (``--``
+* `table3.md` and `table3.tex`: the paper's Table 3 layout, rows grouped by task, one
+  row per case: fuel mean ± std, quartiles `[Q1, Q2, Q3]`, safe %, completion % (`--`
   where the task has none), and two columns the paper lacks: safe % checked between samples
-  too (``safe_continuous``) and QP-failure %. With one seed, fuel's ± is the spread over the
-  bank's episodes; with several, every column is the mean ± std (``ddof=1``) across seeds of
-  the per-seed values (quartiles: their mean across seeds) and ``Seeds`` counts them. The
+  too (`safe_continuous`) and QP-failure %. With one seed, fuel's ± is the spread over the
+  bank's episodes; with several, every column is the mean ± std (`ddof=1`) across seeds of
+  the per-seed values (quartiles: their mean across seeds) and `Seeds` counts them. The
   best value of each column within a task (lowest fuel and QP-failure %, highest safe and
   completion %), compared as displayed, is in bold where a task has two or more cases.
-* ``traj_<task>_<algo>.png``: the paper's trajectory panels from ``trajectories.npz``
-  (``python -m safe_metarl.evaluate ... save_trajectories=true``), one column per backbone
-  (the lowest seed that has trajectories): cruise control: the ``(d, v)`` phase plane
-  coloured by thrust, ``h(t)``, ``V(t)``; docking: the ``XY`` path with the line-of-sight
-  cone at the start and the end, ``h(t)``, ``V(t)``; inspection: the ``XY`` path over the
+* `traj_<task>_<algo>.png`: the paper's trajectory panels from `trajectories.npz`
+  (`python -m safe_metarl.evaluate ... save_trajectories=true`), one column per backbone
+  (the lowest seed that has trajectories): cruise control: the `(d, v)` phase plane
+  coloured by thrust, `h(t)`, `V(t)`; docking: the `XY` path with the line-of-sight
+  cone at the start and the end, `h(t)`, `V(t)`; inspection: the `XY` path over the
   keep-in annulus, the three barriers over time, coverage over time. Cases without
   trajectories are skipped with a printed note.
-* ``scatter_<task>.png``: fuel against safe % of every case, coloured by completion %; and
-  ``scatter_cooperative.png`` / ``scatter_adversarial.png``: all cases of the cooperative
+* `scatter_<task>.png`: fuel against safe % of every case, coloured by completion %; and
+  `scatter_cooperative.png` / `scatter_adversarial.png`: all cases of the cooperative
   (adversarial) tasks on one plot, marker by task, as the paper's Figs. 3 and 4.
 
 Numbers use three significant digits, as the paper. Only numpy and matplotlib (Agg, no
@@ -69,13 +71,13 @@ REQUIRED_RATES = ("safe_rate",)
 # ----------------------------------------------------------------------------- collecting
 @dataclass
 class EvalRecord:
-    """One ``eval.json``: a seed of a case.
+    """One `eval.json`: a seed of a case.
 
     Attributes:
-        path: the ``eval.json`` file.
+        path: the `eval.json` file.
         summary: its contents.
-        seed: the training seed (``config.yaml``'s ``seed``, else ``seed<k>`` in the
-            directory name); ``None`` for the fixed baseline or when unknown.
+        seed: the training seed (`config.yaml`'s `seed`, else `seed<k>` in the
+            directory name); `None` for the fixed baseline or when unknown.
     """
 
     path: Path
@@ -96,7 +98,7 @@ class EvalRecord:
 
     @property
     def trajectories(self) -> Path | None:
-        """``trajectories.npz`` beside the ``eval.json``, if it was written."""
+        """`trajectories.npz` beside the `eval.json`, if it was written."""
         p = self.path.parent / "trajectories.npz"
         return p if p.is_file() else None
 
@@ -114,7 +116,7 @@ def _seed_of(run_dir: Path) -> int | None:
 
 
 def load_record(path: Path) -> EvalRecord:
-    """Read one ``eval.json``; errors name the file and what is wrong with it."""
+    """Read one `eval.json`; errors name the file and what is wrong with it."""
     try:
         summary = json.loads(Path(path).read_text())
     except json.JSONDecodeError as e:
@@ -129,11 +131,11 @@ def load_record(path: Path) -> EvalRecord:
 
 
 def collect(dirs: Sequence[str | Path]) -> list[EvalRecord]:
-    """Every ``eval.json`` under ``dirs`` (recursively; a directory may also be the file).
+    """Every `eval.json` under `dirs` (recursively; a directory may also be the file).
 
     Raises:
-        FileNotFoundError: a directory does not exist, or none holds an ``eval.json``.
-        ValueError: an ``eval.json`` is malformed, or two files claim the same task,
+        FileNotFoundError: a directory does not exist, or none holds an `eval.json`.
+        ValueError: an `eval.json` is malformed, or two files claim the same task,
             algorithm, backbone and seed.
     """
     if not dirs:
@@ -181,7 +183,7 @@ class Case:
 
     @property
     def label(self) -> str:
-        """``"Mamba2+PPO"``, or ``"Fixed ICCBF"`` for the baseline."""
+        """`"Mamba2+PPO"`, or `"Fixed ICCBF"` for the baseline."""
         if self.algo == FIXED:
             return FIXED_LABEL
         b = BACKBONE_LABELS.get(self.backbone, self.backbone)
@@ -192,15 +194,15 @@ class Case:
         return len(self.records)
 
     def values(self, key: str) -> np.ndarray:
-        """``(n_seeds,)`` float: ``key`` of every seed (NaN where missing or null)."""
+        """`(n_seeds,)` float: `key` of every seed (NaN where missing or null)."""
         vals = [r.summary.get(key) for r in self.records]
         return np.array([np.nan if v is None else float(v) for v in vals], dtype=np.float64)
 
     def stat(self, key: str, spread_key: str | None = None) -> tuple[float, float | None]:
-        """``(value, spread)`` of a metric as the table shows it.
+        """`(value, spread)` of a metric as the table shows it.
 
-        One seed: its value and, if given, ``spread_key`` (fuel's std over episodes).
-        Several seeds: the mean across seeds and their sample std (``ddof=1``). The value
+        One seed: its value and, if given, `spread_key` (fuel's std over episodes).
+        Several seeds: the mean across seeds and their sample std (`ddof=1`). The value
         is NaN where no seed reports the metric.
         """
         v = self.values(key)
@@ -214,13 +216,13 @@ class Case:
 
     @property
     def trajectory_record(self) -> EvalRecord | None:
-        """The record of the lowest seed that saved trajectories (``None``: no seed did)."""
+        """The record of the lowest seed that saved trajectories (`None`: no seed did)."""
         with_traj = [r for r in self.records if r.trajectories is not None]
         return min(with_traj, key=lambda r: -1 if r.seed is None else r.seed, default=None)
 
 
 def group(records: Iterable[EvalRecord]) -> dict[str, list[Case]]:
-    """``{task: [Case, ...]}``: tasks in the paper's order, then the fixed baseline and the
+    """`{task: [Case, ...]}`: tasks in the paper's order, then the fixed baseline and the
     cases by backbone (LSTM, GRU, Mamba2, MLP) and algorithm (PPO, SAC), seeds ascending."""
     cases: dict[tuple, Case] = {}
     for r in records:
@@ -259,8 +261,8 @@ def bank_notes(groups: dict[str, list[Case]]) -> list[str]:
 
 # ---------------------------------------------------------------------------------- table
 def fmt(x: float | None, digits: int = 3) -> str:
-    """``x`` to ``digits`` significant digits, the paper's style (``0.440``, ``20.1``,
-    ``1043``); ``"--"`` for ``None`` or NaN."""
+    """`x` to `digits` significant digits, the paper's style (`0.440`, `20.1`,
+    `1043`); `"--"` for `None` or NaN."""
     if x is None or not math.isfinite(x):
         return "--"
     if x == 0:
@@ -274,8 +276,8 @@ def fmt(x: float | None, digits: int = 3) -> str:
 
 @dataclass
 class Column:
-    """A table column: ``key`` of ``eval.json``, shown as a percentage or not, and which
-    direction is best (``"min"``/``"max"``)."""
+    """A table column: `key` of `eval.json`, shown as a percentage or not, and which
+    direction is best (`"min"`/`"max"`)."""
 
     key: str
     best: str
@@ -302,7 +304,7 @@ HEADERS_TEX = (
 
 @dataclass
 class Entry:
-    """A cell of the table: a displayed value, its spread (or ``None``), and bold or not."""
+    """A cell of the table: a displayed value, its spread (or `None`), and bold or not."""
 
     value: str
     spread: str | None = None
@@ -324,7 +326,7 @@ class Entry:
 
 
 def _entries(cases: list[Case], col: Column, spread: bool = True) -> list[Entry]:
-    """The column's entries of one task (with their spread unless ``spread=False``), with
+    """The column's entries of one task (with their spread unless `spread=False`), with
     the best (as displayed) in bold."""
     scale = 100.0 if col.percent else 1.0
     out = []
@@ -341,8 +343,8 @@ def _entries(cases: list[Case], col: Column, spread: bool = True) -> list[Entry]
 
 
 def table_rows(groups: dict[str, list[Case]]) -> list[dict]:
-    """The table's content, one dict per case (``task``, ``case``, ``seeds``, ``fuel``,
-    ``quartiles`` (3 entries), ``rates`` (4 entries), ``unit``), grouped by task."""
+    """The table's content, one dict per case (`task`, `case`, `seeds`, `fuel`,
+    `quartiles` (3 entries), `rates` (4 entries), `unit`), grouped by task."""
     rows = []
     for task, cases in groups.items():
         fuel = _entries(cases, FUEL)
@@ -398,7 +400,7 @@ def _escape(s: str) -> str:
 
 
 def table_markdown(groups: dict[str, list[Case]]) -> str:
-    """Table 3 as a GitHub-flavoured Markdown table (bold as ``**...**``)."""
+    """Table 3 as a GitHub-flavoured Markdown table (bold as `**...**`)."""
     head = ["Task", "Case", "Seeds", "Fuel μ ± σ", "[Q1, Q2, Q3]", *HEADERS_MD]
     lines = [
         "# Table 3: performance summary",
@@ -421,7 +423,7 @@ def table_markdown(groups: dict[str, list[Case]]) -> str:
 
 
 def table_latex(groups: dict[str, list[Case]]) -> str:
-    """Table 3 as LaTeX in the paper's layout (needs ``\\usepackage{multirow}``)."""
+    r"""Table 3 as LaTeX in the paper's layout (needs `\usepackage{multirow}`)."""
     lines = [
         "% generated by `python -m safe_metarl.report`; needs \\usepackage{multirow}",
         r"\begin{table*}[hbt]",
@@ -599,7 +601,7 @@ def _clf_panel(z) -> list[tuple[str, Callable]]:
 
 
 def trajectory_panels(task: str, z) -> list[tuple[str, Callable]]:
-    """The rows of a task's trajectory figure, ``[(name, draw(ax, z, episodes)), ...]``:
+    """The rows of a task's trajectory figure, `[(name, draw(ax, z, episodes)), ...]`:
     the paper's layout for cruise control, docking and inspection, and the barriers (and
     the CLF) over time for any other task."""
     family = task.split("_")[0]
@@ -623,7 +625,7 @@ def trajectory_panels(task: str, z) -> list[tuple[str, Callable]]:
 
 
 def plot_trajectories(task: str, cases: list[Case], out: Path, n_traj: int) -> Path | None:
-    """One figure of ``cases`` (one algorithm of a task), one column per backbone; ``None``
+    """One figure of `cases` (one algorithm of a task), one column per backbone; `None`
     when no case saved trajectories."""
     cols = []
     for c in cases:
@@ -696,7 +698,7 @@ def plot_scatter(task: str, cases: list[Case], out: Path) -> Path:
 
 
 def plot_meta_scatter(groups: dict[str, list[Case]], tasks: Sequence[str], out: Path, name: str):
-    """All cases of ``tasks`` on one plot (the paper's Figs. 3 and 4): fuel (log scale, as
+    """All cases of `tasks` on one plot (the paper's Figs. 3 and 4): fuel (log scale, as
     the tasks' units differ) against safe %, marker by task, colour by case."""
     present = [t for t in tasks if t in groups]
     if not present:
@@ -755,12 +757,12 @@ def report(
     figures: bool = True,
     log: Callable[[str], None] = print,
 ) -> list[Path]:
-    """Collect the evaluations under ``dirs`` and write the tables and figures into ``out``.
+    """Collect the evaluations under `dirs` and write the tables and figures into `out`.
 
     Args:
-        dirs: directories searched recursively for ``eval.json``.
+        dirs: directories searched recursively for `eval.json`.
         out: output directory (created).
-        n_traj: episodes drawn per trajectory panel (the first ``n_traj`` of the bank).
+        n_traj: episodes drawn per trajectory panel (the first `n_traj` of the bank).
         figures: also write the PNG figures.
         log: where the notes and the written paths are printed.
 

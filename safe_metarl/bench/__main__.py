@@ -1,4 +1,4 @@
-"""``python -m safe_metarl.bench``: see :mod:`safe_metarl.bench`."""
+"""`python -m safe_metarl.bench`: see `safe_metarl.bench`."""
 
 from safe_metarl.bench.cli import main
 

@@ -1,4 +1,4 @@
-"""The command line of ``python -m safe_metarl.bench`` (see the package docstring)."""
+"""The command line of `python -m safe_metarl.bench` (see the package docstring)."""
 
 from __future__ import annotations
 

@@ -34,14 +34,14 @@ def compose_cfg(
     margin: str = "none",
     overrides: Sequence[str] = (),
 ):
-    """The project's Hydra config for one cell (``logger=none``), as ``train`` composes it.
+    """The project's Hydra config for one cell (`logger=none`), as `train` composes it.
 
     Args:
-        task: task name (see :data:`TASKS`).
-        backbone: backbone name (``gru | lstm | mamba2 | mlp``).
-        qp: ``filter.qp`` (``batched | clarabel``).
-        margin: ``filter.margin`` (``none | da``).
-        overrides: further Hydra overrides, e.g. ``["num_envs=256", "algo.epochs=10"]``.
+        task: task name (see `TASKS`).
+        backbone: backbone name (`gru | lstm | mamba2 | mlp`).
+        qp: `filter.qp` (`batched | clarabel`).
+        margin: `filter.margin` (`none | da`).
+        overrides: further Hydra overrides, e.g. `["num_envs=256", "algo.epochs=10"]`.
     """
     from hydra import compose, initialize_config_module
 
@@ -58,7 +58,7 @@ def compose_cfg(
 
 
 def parse_list(text: str, cast=str) -> list:
-    """``"1,32,256"`` -> ``[1, 32, 256]`` (with ``cast=int``)."""
+    """`"1,32,256"` -> `[1, 32, 256]` (with `cast=int`)."""
     return [cast(t.strip()) for t in str(text).split(",") if t.strip()]
 
 
@@ -75,7 +75,7 @@ def check_tasks(tasks: Sequence[str]) -> list[str]:
 
 @dataclass
 class Timing:
-    """Outcome of :func:`time_adaptive`: ``reps`` timed calls.
+    """Outcome of `time_adaptive`: `reps` timed calls.
 
     Attributes:
         reps: timed calls.
@@ -96,11 +96,11 @@ def time_adaptive(
     max_reps: int = 100_000,
     warmup: int = 1,
 ) -> Timing:
-    """Seconds per call of ``fn`` after ``warmup`` calls, repeating until the budget.
+    """Seconds per call of `fn` after `warmup` calls, repeating until the budget.
 
     Args:
         fn: the step to time (called for its side effects).
-        budget_s: stop once this much time has been spent timing (after ``min_reps``).
+        budget_s: stop once this much time has been spent timing (after `min_reps`).
         min_reps: fewest timed calls.
         max_reps: most timed calls.
         warmup: untimed calls first (allocator, caches, lazy specs).
@@ -119,7 +119,7 @@ class WallBudget:
     """A wall-clock allowance for a whole subcommand, so cells can be skipped, not overrun.
 
     Args:
-        seconds: the allowance; ``None`` or ``<= 0`` means unlimited.
+        seconds: the allowance; `None` or `<= 0` means unlimited.
     """
 
     def __init__(self, seconds: float | None):
@@ -157,7 +157,7 @@ def _hwm_bytes() -> int | None:
 
 
 def _trim_heap() -> None:
-    """Return freed heap pages to the OS (glibc ``malloc_trim``) so RSS deltas are honest."""
+    """Return freed heap pages to the OS (glibc `malloc_trim`) so RSS deltas are honest."""
     try:
         import ctypes
 
@@ -169,11 +169,11 @@ def _trim_heap() -> None:
 class PeakMemory:
     """Peak resident memory of a block, above the resident memory at its start.
 
-    Torch's CPU tensors are not Python objects that ``tracemalloc`` sees, so the peak is
+    Torch's CPU tensors are not Python objects that `tracemalloc` sees, so the peak is
     read from the kernel: on Linux the heap's free pages are handed back (glibc
-    ``malloc_trim``, so memory freed by an earlier block is not silently reused), the
-    high-water mark is reset to the current RSS (``/proc/self/clear_refs``, value 5) and
-    read back as ``VmHWM``; elsewhere the delta of ``getrusage`` ``ru_maxrss`` (which only
+    `malloc_trim`, so memory freed by an earlier block is not silently reused), the
+    high-water mark is reset to the current RSS (`/proc/self/clear_refs`, value 5) and
+    read back as `VmHWM`; elsewhere the delta of `getrusage` `ru_maxrss` (which only
     ever grows: run blocks in increasing size).
 
     Example:
@@ -222,7 +222,7 @@ class PeakMemory:
 
 # ------------------------------------------------------------------------------- machine
 def cpu_model() -> str:
-    """The CPU's model name (``lscpu``), or the platform's processor string."""
+    """The CPU's model name (`lscpu`), or the platform's processor string."""
     try:
         out = subprocess.run(["lscpu"], capture_output=True, text=True, timeout=5).stdout
         for line in out.splitlines():
@@ -249,7 +249,7 @@ def machine_info() -> dict:
 
 
 def finite_positive(x) -> bool:
-    """``x`` is a positive finite number (the contract of every ``ratio`` field)."""
+    """`x` is a positive finite number (the contract of every `ratio` field)."""
     return isinstance(x, (int, float)) and math.isfinite(x) and x > 0
 
 
@@ -261,7 +261,7 @@ def _fmt(v) -> str:
 
 
 def print_table(rows: Sequence[dict], title: str | None = None, file=None) -> None:
-    """A readable ``|``-separated table of ``rows`` (the union of their keys) on stderr."""
+    """A readable `|`-separated table of `rows` (the union of their keys) on stderr."""
     file = sys.stderr if file is None else file
     if not rows:
         return

@@ -1,16 +1,16 @@
-"""``bench env`` (and its one-task alias ``bench filter``): safety-filtered env steps/s.
+"""`bench env` (and its one-task alias `bench filter`): safety-filtered env steps/s.
 
-For every task, batch size and QP backend it times :meth:`EnvBase.step_and_maybe_reset`
-of the training env (``make_env``: scenario + :class:`SafetyFilter` + ``InitTracker``)
+For every task, batch size and QP backend it times `EnvBase.step_and_maybe_reset`
+of the training env (`make_env`: scenario + [`SafetyFilter`][safe_metarl.transforms.safety_filter.SafetyFilter] + `InitTracker`)
 under the task's fixed-gain action, and, in the same run, the reference way of stepping
-the same task: ``loop_envs`` copies at batch 1, each with its own filter solving one
-Clarabel QP per step, stepped one after the other in a Python loop. ``ratio`` is batched
+the same task: `loop_envs` copies at batch 1, each with its own filter solving one
+Clarabel QP per step, stepped one after the other in a Python loop. `ratio` is batched
 env steps/s over per-env-loop env steps/s.
 
-Each cell times steps until ``budget_s`` is spent (after one warm-up step and at least
-``min_reps`` steps). A cell is skipped, with the reason recorded, when its per-step time
+Each cell times steps until `budget_s` is spent (after one warm-up step and at least
+`min_reps` steps). A cell is skipped, with the reason recorded, when its per-step time
 predicted from the previous batch size of the same backend (linear in the batch: an upper
-bound, batched work grows sub-linearly) exceeds ``max_step_s``, or when the cell would not
+bound, batched work grows sub-linearly) exceeds `max_step_s`, or when the cell would not
 fit in what is left of the subcommand's wall-clock allowance.
 """
 
@@ -28,11 +28,11 @@ BACKENDS = ("batched", "clarabel")
 
 
 def batched_stepper(env, action: torch.Tensor):
-    """A closure that steps ``env`` once (auto-reset of finished envs) under ``action``.
+    """A closure that steps `env` once (auto-reset of finished envs) under `action`.
 
     Args:
-        env: a batched env, ``batch_size=(B,)``.
-        action: ``(B, n_a)`` the action every step applies.
+        env: a batched env, `batch_size=(B,)`.
+        action: `(B, n_a)` the action every step applies.
     """
     state = {"td": env.reset()}
 
@@ -45,12 +45,12 @@ def batched_stepper(env, action: torch.Tensor):
 
 
 def loop_stepper(cfg, n_envs: int, action: torch.Tensor):
-    """The reference way: ``n_envs`` batch-1 envs stepped one by one in a Python loop.
+    """The reference way: `n_envs` batch-1 envs stepped one by one in a Python loop.
 
     Args:
-        cfg: the project config (``filter.qp=clarabel`` for the reference).
-        n_envs: copies; copy ``i`` is seeded ``i``.
-        action: ``(n_a,)`` the action every copy applies.
+        cfg: the project config (`filter.qp=clarabel` for the reference).
+        n_envs: copies; copy `i` is seeded `i`.
+        action: `(n_a,)` the action every copy applies.
     """
     from safe_metarl.algos.common import make_env
 
@@ -82,19 +82,19 @@ def bench_env_task(
     Args:
         task: task name.
         batches: batch sizes (timed in increasing order).
-        backends: QP backends (``filter.qp``).
+        backends: QP backends (`filter.qp`).
         budget_s: timing budget per cell (s).
         min_reps: fewest timed steps per cell.
         loop_envs: copies in the per-env loop baseline.
-        margin: ``filter.margin`` (``none | da``).
+        margin: `filter.margin` (`none | da`).
         max_step_s: skip a cell whose predicted step time exceeds this (s).
         wall: the subcommand's wall-clock allowance (cells are skipped once spent).
 
     Returns:
-        ``{"task", "margin", "loop_envs", "per_env_loop_steps_per_s",
-        "per_env_loop_ms_per_env_step", "results": [row, ...]}``, one row per
-        ``(backend, batch)`` with ``env_steps_per_s``, ``us_per_env_step``, ``reps`` and
-        ``ratio`` (or ``skipped: True`` and a ``reason``).
+        `{"task", "margin", "loop_envs", "per_env_loop_steps_per_s",
+        "per_env_loop_ms_per_env_step", "results": [row, ...]}`, one row per
+        `(backend, batch)` with `env_steps_per_s`, `us_per_env_step`, `reps` and
+        `ratio` (or `skipped: True` and a `reason`).
     """
     from safe_metarl.algos.common import fixed_gain_action, make_env
 
@@ -158,7 +158,7 @@ def _skip_reason(B, prev, min_reps, budget_s, max_step_s, wall: WallBudget) -> s
 
 
 def summarise(tasks: list[dict], goal_batch: int = 1024, goal_ratio: float = 100.0) -> dict:
-    """The goal check: best ratio at ``goal_batch`` per task (not asserted anywhere)."""
+    """The goal check: best ratio at `goal_batch` per task (not asserted anywhere)."""
     per_task = {}
     for t in tasks:
         rows = [r for r in t["results"] if r["batch"] == goal_batch and not r.get("skipped", False)]
@@ -176,7 +176,7 @@ def summarise(tasks: list[dict], goal_batch: int = 1024, goal_ratio: float = 100
 
 
 def run(args) -> dict:
-    """``bench env``: every task (``--tasks``) at every batch and backend."""
+    """`bench env`: every task (`--tasks`) at every batch and backend."""
     wall = WallBudget(60.0 * args.max_minutes)
     tasks = [
         bench_env_task(

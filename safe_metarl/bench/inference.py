@@ -1,15 +1,15 @@
-"""``bench inference``: the onboard case, one env at batch 1 on one CPU thread.
+"""`bench inference`: the onboard case, one env at batch 1 on one CPU thread.
 
 Per task and backbone at the paper's sizes: parameter count, recurrent-state size in bytes,
-and the per-step latency of the deterministic policy alone (``policy_ms``), of the safety
-filter alone (``filter_ms``: decode gains, ICCBF hierarchy with its Lie derivatives, QP)
-and of both in sequence (``policy_plus_filter_ms``), which is what a flight computer runs
-every control period; each the median over ``reps`` steps. Two diagnostics split the
-cost: ``policy_plain_torch_ms`` runs the same actor weights through
-:class:`~safe_metarl.modules.onboard.OnboardPolicy` (plain torch, no TensorDict: the
-onboard export; ``onboard_policy_plus_filter_ms`` is it followed by the filter), and
-``filter_iccbf_ms`` is
-the hierarchy with its autograd Lie derivatives alone (the rest of ``filter_ms`` is the
+and the per-step latency of the deterministic policy alone (`policy_ms`), of the safety
+filter alone (`filter_ms`: decode gains, ICCBF hierarchy with its Lie derivatives, QP)
+and of both in sequence (`policy_plus_filter_ms`), which is what a flight computer runs
+every control period; each the median over `reps` steps. Two diagnostics split the
+cost: `policy_plain_torch_ms` runs the same actor weights through
+[`OnboardPolicy`][safe_metarl.modules.onboard.OnboardPolicy] (plain torch, no TensorDict: the
+onboard export; `onboard_policy_plus_filter_ms` is it followed by the filter), and
+`filter_iccbf_ms` is
+the hierarchy with its autograd Lie derivatives alone (the rest of `filter_ms` is the
 QP). The recurrent state is carried
 from step to step as in a rollout.
 """
@@ -30,7 +30,7 @@ BACKBONES = ("lstm", "gru", "mamba2", "mlp")
 
 
 def state_bytes(module) -> int:
-    """Bytes of the recurrent state ``module`` carries per env (its primers' specs)."""
+    """Bytes of the recurrent state `module` carries per env (its primers' specs)."""
     total = 0
     for m in module.modules():
         if hasattr(m, "make_tensordict_primer"):
@@ -41,7 +41,7 @@ def state_bytes(module) -> int:
 
 
 def _seconds(fn, reps: int) -> float:
-    """Median seconds per call over ``reps`` calls (see :func:`time_adaptive`)."""
+    """Median seconds per call over `reps` calls (see `time_adaptive`)."""
     return time_adaptive(fn, 0.0, min_reps=reps, max_reps=reps, warmup=0).seconds
 
 
@@ -57,7 +57,7 @@ def bench_inference(
         qp: the filter's QP backend.
 
     Returns:
-        ``{"threads": 1, "qp", "results": [row per (task, backbone)]}`` and, if Mamba2 is
+        `{"threads": 1, "qp", "results": [row per (task, backbone)]}` and, if Mamba2 is
         among the backbones, its scan-vs-step ratio at sequence length 256.
     """
     threads = torch.get_num_threads()
@@ -156,8 +156,8 @@ def _one(task: str, name: str, reps: int, qp: str) -> dict:
 
 
 def summarise(res: dict, target_ms: float = 1.0) -> dict:
-    """The onboard goal per row: policy + filter under ``target_ms`` (reported, not asserted),
-    with the TorchRL actor (``met``) and with the exported policy (``met_onboard``)."""
+    """The onboard goal per row: policy + filter under `target_ms` (reported, not asserted),
+    with the TorchRL actor (`met`) and with the exported policy (`met_onboard`)."""
     return {
         "target_ms": target_ms,
         "met": {

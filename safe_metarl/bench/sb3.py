@@ -1,18 +1,18 @@
 """Our safety-filtered envs as Stable-Baselines3 environments, and the reference learner.
 
-The reference pipeline trains SB3-contrib's ``RecurrentPPO`` (``MlpLstmPolicy``) on copies
+The reference pipeline trains SB3-contrib's `RecurrentPPO` (`MlpLstmPolicy`) on copies
 of one environment stepped in a Python loop. Two wrappers of *our* env (dynamics, noise,
 reward and safety filter unchanged) give it the same task:
 
-* :class:`GymEnv`: one copy as a ``gymnasium.Env`` (our env at batch 1, its filter solving
-  one Clarabel QP per step); ``n`` of them in SB3's ``DummyVecEnv`` are how a user runs
-  SB3, and the reference shape (``vec_env="loop"``, the default of ``bench train``);
-* :class:`BatchedVecEnv`: our batched env of ``n`` copies as one SB3 ``VecEnv`` (one
+* `GymEnv`: one copy as a `gymnasium.Env` (our env at batch 1, its filter solving
+  one Clarabel QP per step); `n` of them in SB3's `DummyVecEnv` are how a user runs
+  SB3, and the reference shape (`vec_env="loop"`, the default of `bench train`);
+* `BatchedVecEnv`: our batched env of `n` copies as one SB3 `VecEnv` (one
   batched filter call per step), which isolates SB3's learner from the env's cost
-  (``vec_env="batched"``).
+  (`vec_env="batched"`).
 
-``sb3-contrib`` and ``gymnasium`` are optional (``pip install 'safe_metarl[bench]'``);
-importing this module without them raises an ``ImportError`` that says so.
+`sb3-contrib` and `gymnasium` are optional (`pip install 'safe_metarl[bench]'`);
+importing this module without them raises an `ImportError` that says so.
 
 Example:
     >>> from safe_metarl.bench.common import compose_cfg
@@ -59,15 +59,15 @@ def _spaces(env) -> tuple[spaces.Box, spaces.Box]:
 
 
 class GymEnv(gymnasium.Env):
-    """One copy of a task as a ``gymnasium.Env``: our env at batch 1 with its filter.
+    """One copy of a task as a `gymnasium.Env`: our env at batch 1 with its filter.
 
-    Observations are the policy's ``"observation"`` ``(n_obs,)`` float32; actions the raw
-    policy output ``(n_a,)`` in ``[-1, 1]`` that the filter decodes into gains. Episodes end
-    as ours do (``terminated`` on a QP failure, an unsafe state or the goal; ``truncated``
+    Observations are the policy's `"observation"` `(n_obs,)` float32; actions the raw
+    policy output `(n_a,)` in `[-1, 1]` that the filter decodes into gains. Episodes end
+    as ours do (`terminated` on a QP failure, an unsafe state or the goal; `truncated`
     at the horizon).
 
     Args:
-        cfg: the project config (``task``, ``filter``); ``filter.qp=clarabel`` is the
+        cfg: the project config (`task`, `filter`); `filter.qp=clarabel` is the
             reference's one-QP-per-env-per-step.
         seed: seed of this copy's generator.
     """
@@ -101,7 +101,7 @@ class GymEnv(gymnasium.Env):
 
 
 class BatchedVecEnv(VecEnv):
-    """Our batched env of ``num_envs`` copies as one SB3 ``VecEnv`` (auto-reset inside).
+    """Our batched env of `num_envs` copies as one SB3 `VecEnv` (auto-reset inside).
 
     Args:
         cfg: the project config.
@@ -164,14 +164,14 @@ class BatchedVecEnv(VecEnv):
 
 
 def make_vec_env(cfg, num_envs: int, seed: int = 0, kind: str = "loop") -> VecEnv:
-    """``num_envs`` copies of the config's task for SB3.
+    """`num_envs` copies of the config's task for SB3.
 
     Args:
         cfg: the project config.
         num_envs: copies.
-        seed: copy ``i`` is seeded ``seed + i`` (``loop``), the batch ``seed`` (``batched``).
-        kind: ``"loop"`` (:class:`GymEnv` copies in a ``DummyVecEnv``) or ``"batched"``
-            (:class:`BatchedVecEnv`).
+        seed: copy `i` is seeded `seed + i` (`loop`), the batch `seed` (`batched`).
+        kind: `"loop"` (`GymEnv` copies in a `DummyVecEnv`) or `"batched"`
+            (`BatchedVecEnv`).
     """
     if kind == "loop":
         return DummyVecEnv([lambda i=i: GymEnv(cfg, seed + i) for i in range(num_envs)])
@@ -181,11 +181,11 @@ def make_vec_env(cfg, num_envs: int, seed: int = 0, kind: str = "loop") -> VecEn
 
 
 class MLPFeatures(BaseFeaturesExtractor):
-    """Our feature extractor in SB3: ``Linear -> Tanh`` per cell (ours: ``mlp_cells``).
+    """Our feature extractor in SB3: `Linear -> Tanh` per cell (ours: `mlp_cells`).
 
     Args:
-        observation_space: a flat ``Box``.
-        cells: layer widths; the features are ``cells[-1]`` wide.
+        observation_space: a flat `Box`.
+        cells: layer widths; the features are `cells[-1]` wide.
     """
 
     def __init__(self, observation_space: spaces.Box, cells=(64, 64)):
@@ -201,12 +201,12 @@ class MLPFeatures(BaseFeaturesExtractor):
 
 
 def policy_kwargs(hidden_size: int = 64, mlp_cells=(64, 64)) -> dict:
-    """``MlpLstmPolicy`` options matching our LSTM actor-critic layer for layer.
+    """`MlpLstmPolicy` options matching our LSTM actor-critic layer for layer.
 
-    Ours (``modules.backbones``): per actor and critic, an MLP over the observation
-    (``mlp_cells``, tanh), an LSTM of ``hidden_size`` and a linear head. SB3's default puts
+    Ours (`modules.backbones`): per actor and critic, an MLP over the observation
+    (`mlp_cells`, tanh), an LSTM of `hidden_size` and a linear head. SB3's default puts
     its MLP after the LSTM; here the MLP is the (unshared) features extractor before the
-    LSTMs and ``net_arch`` is empty, so the two have the same layers and widths (SB3's
+    LSTMs and `net_arch` is empty, so the two have the same layers and widths (SB3's
     log-std is a free parameter, ours a head output).
     """
     return {
@@ -241,10 +241,10 @@ class RolloutMarks(BaseCallback):
 
 
 def make_learner(venv: VecEnv, ppo, seed: int = 0, **policy) -> SB3RecurrentPPO:
-    """SB3-contrib ``RecurrentPPO`` with our PPO settings (``PPOSettings`` or the config).
+    """SB3-contrib `RecurrentPPO` with our PPO settings (`PPOSettings` or the config).
 
-    ``n_steps`` is our ``rollout_len``, ``n_epochs`` our ``epochs``; ``batch_size`` (frames
-    per minibatch) must be passed through ``ppo`` as ``batch_size``; no target-KL stop.
+    `n_steps` is our `rollout_len`, `n_epochs` our `epochs`; `batch_size` (frames
+    per minibatch) must be passed through `ppo` as `batch_size`; no target-KL stop.
     """
     return SB3RecurrentPPO(
         "MlpLstmPolicy",

@@ -1,19 +1,19 @@
-"""``bench scaling``: what a run costs as it grows, to size runs before launching them.
+"""`bench scaling`: what a run costs as it grows, to size runs before launching them.
 
 Four series, each a list of rows with a time per unit of work and the peak resident
-memory above the process's memory before the cell (:class:`PeakMemory`):
+memory above the process's memory before the cell (`PeakMemory`):
 
-* ``env_vs_batch``: µs per env step of the safety-filtered env against the batch size,
-  per task (``filter.qp`` as configured);
-* ``env_vs_episode_len``: the same at a fixed batch against the episode length
-  (``task.settings.horizon``): short episodes pay for more partial resets;
-* ``train_vs_rollout_len``: µs per training frame (collection + PPO update, as
-  ``bench train``) against the rollout length ``T`` at a fixed env count; the rollout
-  and its sequences are held in memory, so memory grows with ``num_envs * T``;
-* ``train_vs_envs``: the same against the env count at a fixed ``T``.
+* `env_vs_batch`: µs per env step of the safety-filtered env against the batch size,
+  per task (`filter.qp` as configured);
+* `env_vs_episode_len`: the same at a fixed batch against the episode length
+  (`task.settings.horizon`): short episodes pay for more partial resets;
+* `train_vs_rollout_len`: µs per training frame (collection + PPO update, as
+  `bench train`) against the rollout length `T` at a fixed env count; the rollout
+  and its sequences are held in memory, so memory grows with `num_envs * T`;
+* `train_vs_envs`: the same against the env count at a fixed `T`.
 
-Training cells use four minibatches per epoch (as ``bench train``'s best setting).
-``--plot PATH`` draws the four series into one PNG.
+Training cells use four minibatches per epoch (as `bench train`'s best setting).
+`--plot PATH` draws the four series into one PNG.
 """
 
 from __future__ import annotations
@@ -26,7 +26,7 @@ from safe_metarl.bench.env import batched_stepper
 
 
 def env_cell(cfg, batch: int, budget_s: float, min_reps: int) -> dict:
-    """Time and peak memory of stepping ``make_env(cfg, batch)`` (build included in memory)."""
+    """Time and peak memory of stepping `make_env(cfg, batch)` (build included in memory)."""
     from safe_metarl.algos.common import fixed_gain_action, make_env
 
     action = fixed_gain_action(cfg).expand(batch, -1).clone()
@@ -166,7 +166,7 @@ def bench_scaling(args) -> dict:
 
 
 def plot(res: dict, path) -> None:
-    """Draw the series of :func:`bench_scaling` into one PNG at ``path`` (2 x 3 panels)."""
+    """Draw the series of `bench_scaling` into one PNG at `path` (2 x 3 panels)."""
     import matplotlib
 
     matplotlib.use("Agg")

@@ -1,36 +1,36 @@
-"""``bench train``: end-to-end training frames/s, our PPO vs SB3-contrib ``RecurrentPPO``.
+"""`bench train`: end-to-end training frames/s, our PPO vs SB3-contrib `RecurrentPPO`.
 
-Ours is the project's own pipeline as ``python -m safe_metarl.train`` builds it
-(``RecurrentPPO.from_config``: batched env + filter + primers, TorchRL ``Collector``, the
-burn-in PPO update), driven by :meth:`RecurrentPPO.train`. The reference is SB3-contrib's
-``RecurrentPPO`` with ``MlpLstmPolicy`` on the same task (:mod:`safe_metarl.bench.sb3`):
-28 copies of our env at batch 1 in SB3's ``DummyVecEnv``, each filter solving one
-Clarabel QP per step, which is how a user runs SB3 (``loop``, the reference the goal is
-checked against), and our batched env of 28 as one SB3 ``VecEnv`` (``batched``), which
-separates SB3's learner from the env's cost; ``--sb3-env both`` (the default) times the
+Ours is the project's own pipeline as `python -m safe_metarl.train` builds it
+(`RecurrentPPO.from_config`: batched env + filter + primers, TorchRL `Collector`, the
+burn-in PPO update), driven by `RecurrentPPO.train`. The reference is SB3-contrib's
+`RecurrentPPO` with `MlpLstmPolicy` on the same task (`safe_metarl.bench.sb3`):
+28 copies of our env at batch 1 in SB3's `DummyVecEnv`, each filter solving one
+Clarabel QP per step, which is how a user runs SB3 (`loop`, the reference the goal is
+checked against), and our batched env of 28 as one SB3 `VecEnv` (`batched`), which
+separates SB3's learner from the env's cost; `--sb3-env both` (the default) times the
 two.
 
-Both sides: the same networks (MLP ``mlp_cells`` -> LSTM ``hidden_size`` -> linear head,
-separate actor and critic), rollouts of ``rollout_len`` steps per env, ``epochs`` passes
+Both sides: the same networks (MLP `mlp_cells` -> LSTM `hidden_size` -> linear head,
+separate actor and critic), rollouts of `rollout_len` steps per env, `epochs` passes
 per rollout, no target-KL early stop (so both run every epoch), one torch thread (the
-project's default). Frames/s is steady state: ``measure`` rollouts + updates after
-``warmup`` of them, wall clock from the end of the last warm-up update to the end of the
+project's default). Frames/s is steady state: `measure` rollouts + updates after
+`warmup` of them, wall clock from the end of the last warm-up update to the end of the
 last measured one (collection + update).
 
 Settings:
 
-* ``matched``: ours at SB3's shape: 28 envs, ``n_steps = rollout_len``, minibatches of
-  ``minibatch_chunks`` sequences of ``chunk_len`` steps, SB3's ``batch_size`` the same
+* `matched`: ours at SB3's shape: 28 envs, `n_steps = rollout_len`, minibatches of
+  `minibatch_chunks` sequences of `chunk_len` steps, SB3's `batch_size` the same
   number of frames;
-* ``best``: ours with ``best_envs`` batched envs and minibatches of
-  ``best_minibatch_chunks`` sequences (by default as many minibatches per epoch, hence
+* `best`: ours with `best_envs` batched envs and minibatches of
+  `best_minibatch_chunks` sequences (by default as many minibatches per epoch, hence
   gradient steps per rollout, as the matched setting and SB3), SB3 at 28 envs and the
-  fastest of the ``sb3_batches`` minibatch sizes.
+  fastest of the `sb3_batches` minibatch sizes.
 
 Network sizes, rollout and sequence lengths are the config's, per-task presets included
-(``conf/preset/``), for both sides; ``--hidden-size`` and ``--mlp-cells`` override them.
+(`conf/preset/`), for both sides; `--hidden-size` and `--mlp-cells` override them.
 
-``ratio_matched`` = ours matched / SB3; ``ratio_best`` = ours best / SB3 best, per task
+`ratio_matched` = ours matched / SB3; `ratio_best` = ours best / SB3 best, per task
 and backbone (our GRU and LSTM against SB3's LSTM).
 """
 
@@ -86,17 +86,17 @@ def run_ours(
         task, backbone: the grid cell.
         num_envs: batched envs.
         minibatch_chunks: sequences per minibatch.
-        rollout_len, chunk_len, burn_in: ``algo.*`` (``None``: the config's).
+        rollout_len, chunk_len, burn_in: `algo.*` (`None`: the config's).
         epochs: passes over each rollout.
         warmup: untimed rollout + update iterations first (>= 1).
         measure: timed iterations.
         seed: run seed.
         qp: the filter's QP backend.
-        overrides: further Hydra overrides (e.g. ``backbone.hidden_size=64``).
+        overrides: further Hydra overrides (e.g. `backbone.hidden_size=64`).
 
     Returns:
-        A row: the setting, ``frames``, ``seconds``, ``frames_per_s`` and its split into
-        ``collect_s`` and ``update_s``, minibatches per update, parameter count.
+        A row: the setting, `frames`, `seconds`, `frames_per_s` and its split into
+        `collect_s` and `update_s`, minibatches per update, parameter count.
     """
     from safe_metarl.algos.ppo import RecurrentPPO
 
@@ -174,23 +174,23 @@ def run_sb3(
     seed: int = 0,
     overrides: Sequence[str] = (),
 ) -> dict:
-    """Steady-state training frames/s of SB3-contrib ``RecurrentPPO`` (``MlpLstmPolicy``).
+    """Steady-state training frames/s of SB3-contrib `RecurrentPPO` (`MlpLstmPolicy`).
 
     Args:
         task: task name.
         num_envs: env copies.
-        rollout_len: ``n_steps``.
+        rollout_len: `n_steps`.
         batch_size: frames per minibatch.
-        epochs: ``n_epochs``.
+        epochs: `n_epochs`.
         warmup, measure: untimed and timed rollout + update iterations.
-        vec_env: ``"loop"`` (``DummyVecEnv`` of batch-1 copies, one Clarabel QP per env per
-            step) or ``"batched"`` (our batched env as one ``VecEnv``, batched QP backend).
+        vec_env: `"loop"` (`DummyVecEnv` of batch-1 copies, one Clarabel QP per env per
+            step) or `"batched"` (our batched env as one `VecEnv`, batched QP backend).
         seed: seed of the learner and the envs.
         overrides: further Hydra overrides (the network sizes come from the config's
             LSTM backbone, presets included, as ours).
 
     Returns:
-        A row like :func:`run_ours`'s.
+        A row like `run_ours`'s.
     """
     from omegaconf import OmegaConf
 
@@ -257,26 +257,26 @@ def bench_train(
     hidden_size: int | None = None,
     mlp_cells: Sequence[int] | None = None,
 ) -> dict:
-    """Ours (matched and best) and SB3 (per ``sb3_env``), with the ratios.
+    """Ours (matched and best) and SB3 (per `sb3_env`), with the ratios.
 
     Args:
         tasks, backbones: what to train (ours: each backbone; SB3: its LSTM).
         matched_envs, minibatch_chunks: the matched setting (SB3's env count and batch).
-        best_envs, best_minibatch_chunks: our best setting (``None``: as many minibatches
+        best_envs, best_minibatch_chunks: our best setting (`None`: as many minibatches
             per epoch as the matched setting).
-        rollout_len, chunk_len, burn_in: ``algo.*`` overrides (``None``: the config's).
+        rollout_len, chunk_len, burn_in: `algo.*` overrides (`None`: the config's).
         epochs: passes per rollout, both sides.
         warmup, measure: iterations before and inside the timed window.
-        sb3_env: ``"loop" | "batched" | "both"`` (see the module doc).
+        sb3_env: `"loop" | "batched" | "both"` (see the module doc).
         sb3_batches: SB3 minibatch sizes (frames) to try; the fastest is SB3's best
             (default: the matched batch only).
-        use_sb3: ``False`` times ours only (no ratios).
+        use_sb3: `False` times ours only (no ratios).
         seed: run seed.
-        hidden_size, mlp_cells: network sizes for both sides (``None``: the config's,
+        hidden_size, mlp_cells: network sizes for both sides (`None`: the config's,
             per-task presets included).
 
     Returns:
-        ``{"settings", "sb3", "results": [rows], "ratios": [per task and backbone]}``.
+        `{"settings", "sb3", "results": [rows], "ratios": [per task and backbone]}`.
     """
     if sb3_env not in SB3_ENVS:
         raise ValueError(f"unknown --sb3-env {sb3_env!r}; valid choices: {list(SB3_ENVS)}")
@@ -376,7 +376,7 @@ def bench_train(
 
 
 def _goal(ratios: list[dict], target: float = 10.0) -> dict:
-    """Training goal: ``ratio_best >= target`` against the reference-shaped SB3 (loop)."""
+    """Training goal: `ratio_best >= target` against the reference-shaped SB3 (loop)."""
     ref = [r for r in ratios if r["sb3_env"] == "loop"] or ratios
     return {
         "target_ratio_best": target,
@@ -386,7 +386,7 @@ def _goal(ratios: list[dict], target: float = 10.0) -> dict:
 
 
 def run(args) -> dict:
-    """``bench train`` from parsed arguments."""
+    """`bench train` from parsed arguments."""
     return bench_train(
         tasks=args.tasks,
         backbones=args.backbones,

@@ -1,12 +1,12 @@
 """Backbones behind one recurrent-state protocol, and the actor/critic factories.
 
-Every backbone is a :class:`tensordict.nn.TensorDictModuleBase` that reads an embedding and
-writes features; recurrent ones read their state from ``<prefix>_*`` keys, write the next
-state under ``("next", <prefix>_*)``, zero it where ``"is_init"`` is set, provide
-``make_tensordict_primer()``, and run step by step by default or over the last (time)
-dimension inside :func:`torchrl.modules.set_recurrent_mode`. GRU and LSTM wrap TorchRL's
-:class:`~torchrl.modules.GRUModule` and :class:`~torchrl.modules.LSTMModule`; Mamba2 is
-:mod:`safe_metarl.modules.mamba2`; the MLP baseline is memoryless.
+Every backbone is a `tensordict.nn.TensorDictModuleBase` that reads an embedding and
+writes features; recurrent ones read their state from `<prefix>_*` keys, write the next
+state under `("next", <prefix>_*)`, zero it where `"is_init"` is set, provide
+`make_tensordict_primer()`, and run step by step by default or over the last (time)
+dimension inside `torchrl.modules.set_recurrent_mode`. GRU and LSTM wrap TorchRL's
+`GRUModule` and `LSTMModule`; Mamba2 is
+`safe_metarl.modules.mamba2`; the MLP baseline is memoryless.
 
 The paper's network: actor and critic each have their own feature extractor (an MLP) and
 their own sequence module, followed by a linear head.
@@ -39,12 +39,12 @@ BACKBONES = ("gru", "lstm", "mamba2", "mlp")
 
 
 class BoundedNormalParams(nn.Module):
-    """Split ``(..., 2A)`` into ``loc`` and a scale squashed into ``(min_scale, max_scale)``.
+    """Split `(..., 2A)` into `loc` and a scale squashed into `(min_scale, max_scale)`.
 
-    ``scale = min + (max - min) * sigmoid(x + b)`` with ``b`` chosen so that ``x = 0`` gives
-    ``init_scale``: the exploration noise can never grow past ``max_scale``, whatever the
+    `scale = min + (max - min) * sigmoid(x + b)` with `b` chosen so that `x = 0` gives
+    `init_scale`: the exploration noise can never grow past `max_scale`, whatever the
     loss rewards (an off-policy critic that is convex in the action off its data pays the
-    actor for spreading; see ``docs/algorithms/sac.md``).
+    actor for spreading; see `docs/algorithms/sac.md`).
     """
 
     def __init__(self, init_scale: float, max_scale: float, min_scale: float = 1e-3):
@@ -77,15 +77,15 @@ def make_backbone(
     """Build a backbone by name.
 
     Args:
-        name: ``"gru" | "lstm" | "mamba2" | "mlp"``.
+        name: `"gru" | "lstm" | "mamba2" | "mlp"`.
         input_size: features in.
-        hidden_size: hidden / model size (``d_model`` for Mamba2); the features out.
-        in_key: input key (features, shape ``(..., input_size)``).
-        out_key: output key (``(..., hidden_size)``).
-        state_prefix: prefix of the recurrent-state keys (e.g. ``"actor_rs"``).
+        hidden_size: hidden / model size (`d_model` for Mamba2); the features out.
+        in_key: input key (features, shape `(..., input_size)`).
+        out_key: output key (`(..., hidden_size)`).
+        state_prefix: prefix of the recurrent-state keys (e.g. `"actor_rs"`).
         num_layers: stacked layers.
-        **kwargs: backbone-specific options (Mamba2: ``d_state``, ``headdim``, ``expand``,
-            ``d_conv``, ``chunk_size``; RNNs: ``recurrent_backend``).
+        **kwargs: backbone-specific options (Mamba2: `d_state`, `headdim`, `expand`,
+            `d_conv`, `chunk_size`; RNNs: `recurrent_backend`).
 
     Returns:
         A TensorDict module following the recurrent-state protocol.
@@ -141,7 +141,7 @@ def _trunk(
     backbone_kwargs: dict | None,
     obs_key: str = keys.OBS,
 ) -> list[TensorDictModuleBase]:
-    """Feature extractor (MLP) then sequence module: ``obs_key -> feat_key``."""
+    """Feature extractor (MLP) then sequence module: `obs_key -> feat_key`."""
     cells = list(mlp_cells)
     extractor = MLP(
         in_features=obs_dim,
@@ -159,8 +159,8 @@ def _trunk(
 
 
 def _scale_offsets(scales: torch.Tensor, base: float, max_scale: float | None) -> torch.Tensor:
-    """Head-bias offsets ``x_i`` with ``mapping(x_i) = scales_i`` for the scale mapping that
-    gives ``base`` at 0 (biased softplus, or :class:`BoundedNormalParams`)."""
+    """Head-bias offsets `x_i` with `mapping(x_i) = scales_i` for the scale mapping that
+    gives `base` at 0 (biased softplus, or [`BoundedNormalParams`][safe_metarl.modules.backbones.BoundedNormalParams])."""
     lo = 1e-3
     if max_scale is None:  # softplus(x + inv_softplus(base - lo)) + lo
 
@@ -188,29 +188,29 @@ def make_actor_critic(
 ) -> tuple[ProbabilisticActor, TensorDictSequential]:
     """The paper's actor and critic: separate feature extractors and sequence modules.
 
-    The actor outputs a ``TanhNormal`` over ``[-1, 1]^action_dim`` (``loc``, ``scale``);
-    its deterministic action is ``tanh(loc)``. The critic writes ``"state_value"``.
+    The actor outputs a `TanhNormal` over `[-1, 1]^action_dim` (`loc`, `scale`);
+    its deterministic action is `tanh(loc)`. The critic writes `"state_value"`.
 
     Args:
         obs_dim: observation size.
-        action_dim: action size (the filter's :attr:`GainCodec.action_dim`).
-        backbone: backbone name (see :data:`BACKBONES`).
+        action_dim: action size (the filter's `GainCodec.action_dim`).
+        backbone: backbone name (see `BACKBONES`).
         hidden_size: sequence-model size, matched across backbones.
         mlp_cells: feature-extractor layer sizes.
         backbone_kwargs: backbone-specific options.
         init_scale: initial policy std (before tanh): one for every action dimension, or
             one per dimension (e.g. explore the CLF gain, which cannot make the QP
             infeasible, wider than the class-K gains).
-        init_action: ``(action_dim,)`` action the untrained policy's mean starts at (e.g.
-            the fixed-gain baseline); ``None`` starts at the centre of the gain ranges.
-        critic_obs_dim: size of :data:`~safe_metarl.keys.CRITIC_OBS`; given, the critic
+        init_action: `(action_dim,)` action the untrained policy's mean starts at (e.g.
+            the fixed-gain baseline); `None` starts at the centre of the gain ranges.
+        critic_obs_dim: size of [`CRITIC_OBS`][safe_metarl.keys.CRITIC_OBS]; given, the critic
             reads that privileged input instead of the observation (asymmetric
-            actor-critic, see ``SafeControlEnv.critic_observe``).
-        max_scale: upper bound of the policy std (:class:`BoundedNormalParams`); ``None``
+            actor-critic, see `SafeControlEnv.critic_observe`).
+        max_scale: upper bound of the policy std ([`BoundedNormalParams`][safe_metarl.modules.backbones.BoundedNormalParams]); `None`
             leaves it unbounded (a biased softplus).
 
     Returns:
-        ``(actor, critic)``.
+        `(actor, critic)`.
 
     Example:
         >>> actor, critic = make_actor_critic(2, 4, "gru", hidden_size=16, mlp_cells=(16,))
@@ -292,32 +292,32 @@ def make_qcritic(
     prev_action_key: str = "prev_action",
     critic_obs_dim: int | None = None,
 ) -> TensorDictSequential:
-    """A recurrent Q critic ``Q(h_t, a_t)``: history trunk, then a head over the action.
+    """A recurrent Q critic `Q(h_t, a_t)`: history trunk, then a head over the action.
 
-    The feature extractor reads ``[observation_t, prev_action_t]`` (``prev_action_t`` is the
-    action actually taken at ``t - 1``, zero at an episode start), the sequence module turns
-    it into the history features ``h_t``, and a one-hidden-layer head maps
-    ``[h_t, action_t]`` to ``"state_action_value"``. The action being scored enters only
-    the head, never the recurrent state: a SAC loss replaces ``"action"`` with fresh policy
-    samples at every step of a sequence, and a trunk that read ``action_t`` would then carry
+    The feature extractor reads `[observation_t, prev_action_t]` (`prev_action_t` is the
+    action actually taken at `t - 1`, zero at an episode start), the sequence module turns
+    it into the history features `h_t`, and a one-hidden-layer head maps
+    `[h_t, action_t]` to `"state_action_value"`. The action being scored enters only
+    the head, never the recurrent state: a SAC loss replaces `"action"` with fresh policy
+    samples at every step of a sequence, and a trunk that read `action_t` would then carry
     a history of actions that were never taken (the observations came from the stored
-    ones). The history stays the replayed one, as in Algorithm 2's ``Q(s, a, C)``.
+    ones). The history stays the replayed one, as in Algorithm 2's `Q(s, a, C)`.
 
     Args:
         obs_dim: observation size.
         action_dim: action size.
-        backbone: backbone name (see :data:`BACKBONES`).
+        backbone: backbone name (see `BACKBONES`).
         hidden_size: sequence-model size.
         mlp_cells: feature-extractor layer sizes; the head's hidden layer has
-            ``mlp_cells[-1]`` units.
+            `mlp_cells[-1]` units.
         backbone_kwargs: backbone-specific options.
-        prev_action_key: key of the previous action, ``(..., action_dim)``.
-        critic_obs_dim: size of :data:`~safe_metarl.keys.CRITIC_OBS`; given, the trunk
+        prev_action_key: key of the previous action, `(..., action_dim)`.
+        critic_obs_dim: size of [`CRITIC_OBS`][safe_metarl.keys.CRITIC_OBS]; given, the trunk
             reads that privileged input instead of the observation.
 
     Returns:
-        A module reading ``observation``, ``prev_action_key``, ``action``, ``is_init`` and the
-        ``critic_rs_*`` states, writing ``"state_action_value"`` ``(..., 1)``.
+        A module reading `observation`, `prev_action_key`, `action`, `is_init` and the
+        `critic_rs_*` states, writing `"state_action_value"` `(..., 1)`.
 
     Example:
         >>> q = make_qcritic(2, 4, "gru", hidden_size=16, mlp_cells=(16,))

@@ -1,23 +1,25 @@
-"""Temporally correlated exploration: the policy's noise held for several steps.
+r"""Temporally correlated exploration: the policy's noise held for several steps.
 
 The policy's actions are class-K gains, slow variables whose effect on fuel and safety
 builds up over many steps. White noise (a fresh draw every step) perturbs a gain for one
-step only: its effect on the return is about ``1 / T`` of a persistent change, so the
+step only: its effect on the return is about `1 / T` of a persistent change, so the
 policy-gradient signal on "use a lower gain" is buried in the return's noise (measured on
 cruise control: PPO needs millions of frames to move a gain at all). Holding the standard
-normal draw for ``period`` steps,
+normal draw for `period` steps,
 
-.. math:: a_t = \\tanh(\\mu(h_t) + \\sigma(h_t)\\,\\varepsilon_{\\lfloor k_t / P \\rfloor}),
-          \\qquad \\varepsilon \\sim \\mathcal N(0, I),
+$$
+a_t = \tanh(\mu(h_t) + \sigma(h_t)\,\varepsilon_{\lfloor k_t / P \rfloor}),
+\qquad \varepsilon \sim \mathcal N(0, I),
+$$
 
-(``k_t`` the step in the episode, ``P = period``) perturbs the gain schedule over a whole
+(`k_t` the step in the episode, `P = period`) perturbs the gain schedule over a whole
 segment, so the return sees the effect of a persistent change. This is the "sticky" form of
 generalized state-dependent exploration (gSDE, Raffin et al. 2022): each step is still
-scored with the per-step ``TanhNormal(μ, σ)`` log-probability, which is what PPO's ratio and
-SAC's behaviour data need; ``period = 1`` is ordinary white noise.
+scored with the per-step `TanhNormal(μ, σ)` log-probability, which is what PPO's ratio and
+SAC's behaviour data need; `period = 1` is ordinary white noise.
 
-:class:`HeldNoise` runs after the actor in the collector's policy and replaces the actor's
-sample; the held draw lives in the tensordict (:data:`NOISE`, primed per env like a
+[`HeldNoise`][safe_metarl.modules.exploration.HeldNoise] runs after the actor in the collector's policy and replaces the actor's
+sample; the held draw lives in the tensordict (`NOISE`, primed per env like a
 recurrent state), so batched envs with different episode clocks each keep their own.
 """
 
@@ -37,19 +39,19 @@ NOISE = "exploration_noise"  # (A,) float32: the standard normal draw currently 
 
 
 class HeldNoise(TensorDictModuleBase):
-    """Replace the actor's sampled action by one whose noise is held for ``period`` steps.
+    """Replace the actor's sampled action by one whose noise is held for `period` steps.
 
-    Reads ``loc``, ``scale``, :data:`~safe_metarl.keys.STEP_COUNT` and the held draw
-    :data:`NOISE`; writes ``action``, its ``TanhNormal`` log-probability and
-    ``("next", NOISE)``. A fresh draw is taken where ``step_count % period == 0`` (so at
-    every episode start). It acts only under ``ExplorationType.RANDOM`` (as collectors set
+    Reads `loc`, `scale`, [`STEP_COUNT`][safe_metarl.keys.STEP_COUNT] and the held draw
+    `NOISE`; writes `action`, its `TanhNormal` log-probability and
+    `("next", NOISE)`. A fresh draw is taken where `step_count % period == 0` (so at
+    every episode start). It acts only under `ExplorationType.RANDOM` (as collectors set
     it); otherwise it leaves the actor's output untouched, so deterministic evaluation is
     unaffected.
 
     Args:
         action_dim: action size.
-        period: steps a draw is held (``>= 1``; ``1`` is white noise).
-        generator: optional ``torch.Generator`` of the draws (default: torch's global one).
+        period: steps a draw is held (`>= 1`; `1` is white noise).
+        generator: optional `torch.Generator` of the draws (default: torch's global one).
 
     Example:
         >>> import torch
@@ -95,6 +97,6 @@ class HeldNoise(TensorDictModuleBase):
         return tensordict
 
     def make_tensordict_primer(self) -> TensorDictPrimer:
-        """Prime :data:`NOISE` (zeros) in the env, like a recurrent state."""
+        """Prime `NOISE` (zeros) in the env, like a recurrent state."""
         spec = Composite({NOISE: Unbounded(shape=(self.action_dim,), dtype=torch.float32)})
         return TensorDictPrimer(spec, expand_specs=True)

@@ -2,36 +2,38 @@
 
 Mamba2 (Dao & Gu, 2024, "Transformers are SSMs") replaces the GRU/LSTM cell with a
 selective state space model whose per-head transition is a *scalar* decay
-``exp(dt * A)``. That makes two execution paths available from the same parameters:
+`exp(dt * A)`. That makes two execution paths available from the same parameters:
 
-* a single-step recurrence (:meth:`Mamba2Block.step`), used by collectors, and
-* a chunked parallel scan ("state space duality", :meth:`Mamba2Block.forward_sequence`),
-  used on whole ``(B, T)`` batches in losses / burn-in.
+* a single-step recurrence ([`Mamba2Block.step`][safe_metarl.modules.mamba2.Mamba2Block.step]), used by collectors, and
+* a chunked parallel scan ("state space duality", [`Mamba2Block.forward_sequence`][safe_metarl.modules.mamba2.Mamba2Block.forward_sequence]),
+  used on whole `(B, T)` batches in losses / burn-in.
 
 Both paths agree to float32 round-off, including across episode boundaries marked by
-``is_init``: a reset at step ``t`` means the recurrent state carried *into* step ``t`` is
+`is_init`: a reset at step `t` means the recurrent state carried *into* step `t` is
 zero, for the SSM state and for the short causal-convolution window alike.
 
-Letters in the shape comments (mamba2-minimal style)::
+Letters in the shape comments (mamba2-minimal style):
 
-    b: batch              l, s: time step (inside a chunk for the chunked tensors)
-    c: chunk index        z, y: chunk boundary index (c + 1 of them)
-    h: head               p: head dim           n: state dim (d_state)
-    g: group (ngroups)    k: conv tap (d_conv)  d: d_model / conv_dim / d_inner
+```
+b: batch              l, s: time step (inside a chunk for the chunked tensors)
+c: chunk index        z, y: chunk boundary index (c + 1 of them)
+h: head               p: head dim           n: state dim (d_state)
+g: group (ngroups)    k: conv tap (d_conv)  d: d_model / conv_dim / d_inner
+```
 
-:class:`Mamba2Module` wraps a stack of blocks as a drop-in for
-:class:`torchrl.modules.GRUModule` (same key conventions, same ``recurrent_mode``
-handling, a ``make_tensordict_primer`` method). Per environment, the recurrent state is two
+[`Mamba2Module`][safe_metarl.modules.mamba2.Mamba2Module] wraps a stack of blocks as a drop-in for
+`torchrl.modules.GRUModule` (same key conventions, same `recurrent_mode`
+handling, a `make_tensordict_primer` method). Per environment, the recurrent state is two
 tensors (not flattened):
 
-* conv state: ``(num_layers, conv_dim, d_conv)`` with
-  ``conv_dim = expand * hidden_size + 2 * ngroups * d_state``; the last ``d_conv`` raw inputs
+* conv state: `(num_layers, conv_dim, d_conv)` with
+  `conv_dim = expand * hidden_size + 2 * ngroups * d_state`; the last `d_conv` raw inputs
   of the causal depthwise convolution (oldest first);
-* ssm state: ``(num_layers, nheads, headdim, d_state)`` with
-  ``nheads = expand * hidden_size // headdim``.
+* ssm state: `(num_layers, nheads, headdim, d_state)` with
+  `nheads = expand * hidden_size // headdim`.
 
-If the optional ``mamba_ssm`` package imports and the inputs live on CUDA, the SSM part of
-the sequence path runs in its fused Triton kernel (``mamba_chunk_scan_combined``); everything
+If the optional `mamba_ssm` package imports and the inputs live on CUDA, the SSM part of
+the sequence path runs in its fused Triton kernel (`mamba_chunk_scan_combined`); everything
 else, and every CPU run, uses the pure-PyTorch code in this file.
 """
 
@@ -69,7 +71,7 @@ _mamba_import_failed = False
 
 
 def _load_mamba_kernel():
-    """Returns ``mamba_ssm``'s ``mamba_chunk_scan_combined`` or ``None`` if unusable."""
+    """Returns `mamba_ssm`'s `mamba_chunk_scan_combined` or `None` if unusable."""
     global _mamba_chunk_scan_combined, _mamba_import_failed
     if not _has_mamba_ssm or _mamba_import_failed:
         return None
@@ -87,9 +89,9 @@ def _load_mamba_kernel():
 # building blocks
 # ---------------------------------------------------------------------------------------
 class RMSNorm(nn.Module):
-    """RMS normalisation with an optional SiLU gate (Mamba2's ``RMSNormGated``).
+    """RMS normalisation with an optional SiLU gate (Mamba2's `RMSNormGated`).
 
-    With a gate ``z`` the input is first multiplied by ``silu(z)`` and then normalised
+    With a gate `z` the input is first multiplied by `silu(z)` and then normalised
     ("norm after gate", as in Mamba2).
 
     Args:
@@ -108,7 +110,7 @@ class RMSNorm(nn.Module):
         self.weight = nn.Parameter(torch.ones(d, device=device, dtype=dtype))  # (d,)
 
     def forward(self, x: Tensor, z: Tensor | None = None) -> Tensor:
-        """Normalises ``x`` (``(..., d)``), gated by ``silu(z)`` (``(..., d)``) if given."""
+        """Normalises `x` (`(..., d)`), gated by `silu(z)` (`(..., d)`) if given."""
         if z is not None:
             x = x * F.silu(z)  # (..., d)
         rms = torch.rsqrt(x.pow(2).mean(-1, keepdim=True) + self.eps)  # (..., 1)
@@ -118,16 +120,16 @@ class RMSNorm(nn.Module):
 def _segsum(a: Tensor) -> Tensor:
     """Segment sums of log-decays, finite everywhere.
 
-    ``out[..., i, j] = a[..., j + 1] + ... + a[..., i]`` for ``j <= i`` (0 on the diagonal)
+    `out[..., i, j] = a[..., j + 1] + ... + a[..., i]` for `j <= i` (0 on the diagonal)
     and 0 above the diagonal. Built from a cumulative sum of *finite* values only: callers
-    mask the entries they do not want with ``torch.where(valid, out, -inf)`` right before
-    ``exp``, so no ``-inf`` ever flows through a ``cumsum`` (that would give NaN gradients).
+    mask the entries they do not want with `torch.where(valid, out, -inf)` right before
+    `exp`, so no `-inf` ever flows through a `cumsum` (that would give NaN gradients).
 
     Args:
-        a: log-decays, shape ``(..., T)``.
+        a: log-decays, shape `(..., T)`.
 
     Returns:
-        Tensor of shape ``(..., T, T)``.
+        Tensor of shape `(..., T, T)`.
     """
     T = a.shape[-1]
     strict_lower = torch.ones(T, T, dtype=torch.bool, device=a.device).tril(-1)  # (T, T)
@@ -146,30 +148,30 @@ def ssd_chunked_scan(
     seg_id: Tensor | None = None,
     return_all_states: bool = False,
 ) -> tuple[Tensor, Tensor, Tensor | None]:
-    """Chunked SSD scan of ``h_t = exp(a_t) h_{t-1} + X_t B_t^T``, ``Y_t = h_t C_t``.
+    """Chunked SSD scan of `h_t = exp(a_t) h_{t-1} + X_t B_t^T`, `Y_t = h_t C_t`.
 
-    Resets: where ``seg_id`` (a non-decreasing count of resets up to and including each
-    step) changes between a source step ``s`` and a target step ``t``, the contribution of
-    ``s`` to ``t`` is cut; the initial state only reaches steps with ``seg_id == 0``. Cuts
-    are applied as masks on the segment-sum matrices right before ``exp``.
+    Resets: where `seg_id` (a non-decreasing count of resets up to and including each
+    step) changes between a source step `s` and a target step `t`, the contribution of
+    `s` to `t` is cut; the initial state only reaches steps with `seg_id == 0`. Cuts
+    are applied as masks on the segment-sum matrices right before `exp`.
 
-    Any length ``L`` is accepted (padded internally to a multiple of ``chunk_size`` with
+    Any length `L` is accepted (padded internally to a multiple of `chunk_size` with
     zero inputs and zero log-decays, which leaves outputs and final state untouched).
 
     Args:
-        X: inputs already scaled by ``dt``, shape ``(b, L, h, p)``.
-        a: log-decays ``dt * A`` (finite, ``<= 0``), shape ``(b, L, h)``.
-        B: input matrices, per head, shape ``(b, L, h, n)``.
-        C: output matrices, per head, shape ``(b, L, h, n)``.
-        chunk_size: the chunk length ``Q``.
-        initial_state: the state before step 0, shape ``(b, h, p, n)`` (zeros if None).
-        seg_id: reset counts, integer, shape ``(b, L)`` (no resets if None).
+        X: inputs already scaled by `dt`, shape `(b, L, h, p)`.
+        a: log-decays `dt * A` (finite, `<= 0`), shape `(b, L, h)`.
+        B: input matrices, per head, shape `(b, L, h, n)`.
+        C: output matrices, per head, shape `(b, L, h, n)`.
+        chunk_size: the chunk length `Q`.
+        initial_state: the state before step 0, shape `(b, h, p, n)` (zeros if None).
+        seg_id: reset counts, integer, shape `(b, L)` (no resets if None).
         return_all_states: also return the state after every step.
 
     Returns:
-        ``(Y, final_state, all_states)`` with ``Y`` of shape ``(b, L, h, p)`` (without the
-        ``D`` skip), ``final_state`` ``(b, h, p, n)`` and ``all_states``
-        ``(b, L, h, p, n)`` or ``None``.
+        `(Y, final_state, all_states)` with `Y` of shape `(b, L, h, p)` (without the
+        `D` skip), `final_state` `(b, h, p, n)` and `all_states`
+        `(b, L, h, p, n)` or `None`.
 
     Examples:
         >>> b, L, h, p, n = 2, 10, 3, 4, 5
@@ -262,29 +264,29 @@ def ssd_chunked_scan(
 class Mamba2Block(nn.Module):
     """One Mamba2 mixer: in-projection, causal depthwise conv, SSD, gated RMSNorm, out-projection.
 
-    ``in_proj`` maps ``d_model`` to ``[z, x, B, C, dt]``; ``x, B, C`` go through a causal
-    depthwise conv1d of width ``d_conv`` and SiLU; the SSM has one scalar decay per head
-    (``A = -exp(A_log)``, ``dt = softplus(dt + dt_bias)``), a ``D`` skip, output gating
-    ``y * silu(z)`` folded into an RMSNorm, and ``out_proj`` back to ``d_model``.
+    `in_proj` maps `d_model` to `[z, x, B, C, dt]`; `x, B, C` go through a causal
+    depthwise conv1d of width `d_conv` and SiLU; the SSM has one scalar decay per head
+    (`A = -exp(A_log)`, `dt = softplus(dt + dt_bias)`), a `D` skip, output gating
+    `y * silu(z)` folded into an RMSNorm, and `out_proj` back to `d_model`.
 
     Recurrent state (per batch row):
 
-    * ``conv_state``: ``(conv_dim, d_conv)``, the last ``d_conv`` conv inputs, oldest first;
-      ``conv_dim = d_inner + 2 * ngroups * d_state``.
-    * ``ssm_state``: ``(nheads, headdim, d_state)``.
+    * `conv_state`: `(conv_dim, d_conv)`, the last `d_conv` conv inputs, oldest first;
+      `conv_dim = d_inner + 2 * ngroups * d_state`.
+    * `ssm_state`: `(nheads, headdim, d_state)`.
 
     Args:
         d_model: input/output features.
-        d_state: SSM state size ``n`` per head.
-        headdim: head dim ``p``; ``expand * d_model`` must be a multiple of it.
-        expand: ``d_inner = expand * d_model``.
+        d_state: SSM state size `n` per head.
+        headdim: head dim `p`; `expand * d_model` must be a multiple of it.
+        expand: `d_inner = expand * d_model`.
         d_conv: causal conv width.
         chunk_size: chunk length of the parallel scan.
-        ngroups: number of ``B``/``C`` groups shared by ``nheads // ngroups`` heads.
-        dt_min, dt_max, dt_init_floor: range of the initial ``softplus(dt_bias)``.
-        A_init_range: range of the initial ``-A``.
+        ngroups: number of `B`/`C` groups shared by `nheads // ngroups` heads.
+        dt_min, dt_max, dt_init_floor: range of the initial `softplus(dt_bias)`.
+        A_init_range: range of the initial `-A`.
         norm_eps: RMSNorm epsilon.
-        use_fast_path: use ``mamba_ssm``'s kernel for the sequence path when it is
+        use_fast_path: use `mamba_ssm`'s kernel for the sequence path when it is
             installed and the input is on CUDA (falls back silently otherwise).
 
     Examples:
@@ -366,7 +368,7 @@ class Mamba2Block(nn.Module):
 
     # ---- helpers ------------------------------------------------------------------------
     def initial_state(self, batch: int, device=None, dtype=None) -> tuple[Tensor, Tensor]:
-        """Zero states: ``conv_state (batch, conv_dim, d_conv)``, ``ssm_state (batch, h, p, n)``."""
+        """Zero states: `conv_state (batch, conv_dim, d_conv)`, `ssm_state (batch, h, p, n)`."""
         p = self.in_proj.weight
         device = p.device if device is None else device
         dtype = p.dtype if dtype is None else dtype
@@ -406,14 +408,14 @@ class Mamba2Block(nn.Module):
         """One recurrent step.
 
         Args:
-            x: input, shape ``(b, d_model)``.
-            conv_state: shape ``(b, conv_dim, d_conv)``.
-            ssm_state: shape ``(b, nheads, headdim, d_state)``.
-            is_init: optional reset flags, shape ``(b,)`` or ``(b, 1)``: where True, both
+            x: input, shape `(b, d_model)`.
+            conv_state: shape `(b, conv_dim, d_conv)`.
+            ssm_state: shape `(b, nheads, headdim, d_state)`.
+            is_init: optional reset flags, shape `(b,)` or `(b, 1)`: where True, both
                 states are zeroed before the step.
 
         Returns:
-            ``(y, conv_state, ssm_state)``: ``y`` of shape ``(b, d_model)`` and the new states
+            `(y, conv_state, ssm_state)`: `y` of shape `(b, d_model)` and the new states
             (same shapes as the inputs).
         """
         bsz = x.shape[0]
@@ -448,11 +450,11 @@ class Mamba2Block(nn.Module):
         is_init: Tensor | None,
         return_all_states: bool,
     ) -> tuple[Tensor, Tensor]:
-        """Causal depthwise conv over a sequence, seeded with ``conv_state``, cut at resets.
+        """Causal depthwise conv over a sequence, seeded with `conv_state`, cut at resets.
 
-        Returns the (pre-activation) conv output ``(b, L, conv_dim)`` and either the final
-        window ``(b, conv_dim, k)`` or, with ``return_all_states``, every window
-        ``(b, L, conv_dim, k)``.
+        Returns the (pre-activation) conv output `(b, L, conv_dim)` and either the final
+        window `(b, conv_dim, k)` or, with `return_all_states`, every window
+        `(b, L, conv_dim, k)`.
         """
         L = xBC.shape[1]
         K = self.d_conv
@@ -495,24 +497,24 @@ class Mamba2Block(nn.Module):
     ) -> tuple[Tensor, Tensor, Tensor]:
         """Chunked parallel scan over a whole sequence.
 
-        Starts from the stored ``conv_state``/``ssm_state`` and, at each step where
-        ``is_init`` is True, restarts from zero states (the state carried *into* that step
-        is discarded, conv window included). Equals looping :meth:`step` (with
-        ``is_init``) to float32 round-off.
+        Starts from the stored `conv_state`/`ssm_state` and, at each step where
+        `is_init` is True, restarts from zero states (the state carried *into* that step
+        is discarded, conv window included). Equals looping [`step`][safe_metarl.modules.mamba2.Mamba2Block.step] (with
+        `is_init`) to float32 round-off.
 
         Args:
-            x: inputs, shape ``(b, L, d_model)``, any ``L >= 1``.
-            conv_state: shape ``(b, conv_dim, d_conv)`` (zeros if None).
-            ssm_state: shape ``(b, nheads, headdim, d_state)`` (zeros if None).
-            is_init: reset flags, bool, shape ``(b, L)`` or ``(b, L, 1)`` (no resets if None).
+            x: inputs, shape `(b, L, d_model)`, any `L >= 1`.
+            conv_state: shape `(b, conv_dim, d_conv)` (zeros if None).
+            ssm_state: shape `(b, nheads, headdim, d_state)` (zeros if None).
+            is_init: reset flags, bool, shape `(b, L)` or `(b, L, 1)` (no resets if None).
             return_all_states: return the states after *every* step instead of the final
-                ones (costs ``O(b L nheads headdim d_state)`` memory).
+                ones (costs `O(b L nheads headdim d_state)` memory).
 
         Returns:
-            ``(y, conv_state, ssm_state)``: ``y`` of shape ``(b, L, d_model)``; the final
-            states ``(b, conv_dim, d_conv)`` and ``(b, nheads, headdim, d_state)``, or with
-            ``return_all_states`` ``(b, L, conv_dim, d_conv)`` and
-            ``(b, L, nheads, headdim, d_state)``.
+            `(y, conv_state, ssm_state)`: `y` of shape `(b, L, d_model)`; the final
+            states `(b, conv_dim, d_conv)` and `(b, nheads, headdim, d_state)`, or with
+            `return_all_states` `(b, L, conv_dim, d_conv)` and
+            `(b, L, nheads, headdim, d_state)`.
         """
         bsz, L, _ = x.shape
         if conv_state is None or ssm_state is None:
@@ -569,11 +571,11 @@ class Mamba2Block(nn.Module):
         xBC: Tensor,
         ssm_state: Tensor,
     ) -> tuple[Tensor, Tensor]:
-        """``mamba_ssm`` kernel for the SSD part (no resets: step-0 resets are already applied).
+        """`mamba_ssm` kernel for the SSD part (no resets: step-0 resets are already applied).
 
-        ``xs`` ``(b, L, h, p)``, raw ``dt`` ``(b, L, h)``, ``A`` ``(h,)``, activated ``xBC``
-        ``(b, L, conv_dim)``; returns ``y`` ``(b, L, h, p)`` (``D`` skip included) and the
-        final ssm state ``(b, h, p, n)``.
+        `xs` `(b, L, h, p)`, raw `dt` `(b, L, h)`, `A` `(h,)`, activated `xBC`
+        `(b, L, conv_dim)`; returns `y` `(b, L, h, p)` (`D` skip included) and the
+        final ssm state `(b, h, p, n)`.
         """
         gn = self.ngroups * self.d_state
         _, B, C = torch.split(xBC, [self.d_inner, gn, gn], dim=-1)
@@ -602,7 +604,7 @@ class Mamba2Block(nn.Module):
         ssm_state: Tensor | None = None,
         is_init: Tensor | None = None,
     ) -> tuple[Tensor, Tensor, Tensor]:
-        """Alias of :meth:`forward_sequence` (final states)."""
+        """Alias of [`forward_sequence`][safe_metarl.modules.mamba2.Mamba2Block.forward_sequence] (final states)."""
         return self.forward_sequence(x, conv_state, ssm_state, is_init)
 
 
@@ -610,63 +612,63 @@ class Mamba2Block(nn.Module):
 # TorchRL module
 # ---------------------------------------------------------------------------------------
 class Mamba2Module(TensorDictModuleBase):
-    """A stack of Mamba2 blocks behind TorchRL's recurrent-module protocol (like ``GRUModule``).
+    """A stack of Mamba2 blocks behind TorchRL's recurrent-module protocol (like `GRUModule`).
 
-    ``input_size -> hidden_size`` Linear, then ``num_layers`` pre-norm residual blocks
-    ``h = h + block(RMSNorm(h))`` and a final RMSNorm; the output has ``hidden_size``
+    `input_size -> hidden_size` Linear, then `num_layers` pre-norm residual blocks
+    `h = h + block(RMSNorm(h))` and a final RMSNorm; the output has `hidden_size`
     features.
 
-    Keys (mirroring :class:`torchrl.modules.GRUModule`): ``in_keys = [input, conv_state,
-    ssm_state]`` (``"is_init"`` is appended and read), ``out_keys = [output,
-    ("next", conv_state), ("next", ssm_state)]``. Per environment the states are
-    ``conv_state (num_layers, conv_dim, d_conv)`` and
-    ``ssm_state (num_layers, nheads, headdim, d_state)`` with
-    ``conv_dim = expand * hidden_size + 2 * ngroups * d_state`` and
-    ``nheads = expand * hidden_size // headdim``. Missing states read as zeros.
+    Keys (mirroring `torchrl.modules.GRUModule`): `in_keys = [input, conv_state,
+    ssm_state]` (`"is_init"` is appended and read), `out_keys = [output,
+    ("next", conv_state), ("next", ssm_state)]`. Per environment the states are
+    `conv_state (num_layers, conv_dim, d_conv)` and
+    `ssm_state (num_layers, nheads, headdim, d_state)` with
+    `conv_dim = expand * hidden_size + 2 * ngroups * d_state` and
+    `nheads = expand * hidden_size // headdim`. Missing states read as zeros.
 
-    Modes (``recurrent_mode`` property: the :class:`torchrl.modules.set_recurrent_mode`
-    context manager wins, else ``default_recurrent_mode``, else False):
+    Modes (`recurrent_mode` property: the `torchrl.modules.set_recurrent_mode`
+    context manager wins, else `default_recurrent_mode`, else False):
 
     * **step** (default): every tensordict entry is an independent single step (any batch
-      shape); states are zeroed where ``is_init`` and the new states are written under
-      ``("next", ...)``.
+      shape); states are zeroed where `is_init` and the new states are written under
+      `("next", ...)`.
     * **recurrent**: the last tensordict dim is time (leading dims are batch). States are
-      read from the first time step only (zeroed where ``is_init`` there); ``is_init``
-      inside the sequence restarts from zero states. ``("next", state)`` is written for
-      every step according to ``next_states``:
+      read from the first time step only (zeroed where `is_init` there); `is_init`
+      inside the sequence restarts from zero states. `("next", state)` is written for
+      every step according to `next_states`:
 
-      - ``"all"`` (default): the true state after every step, i.e. exactly what a step-mode
+      - `"all"` (default): the true state after every step, i.e. exactly what a step-mode
         rollout writes (GRUModule writes zeros except at trajectory ends; these values
         agree with it there).
-      - ``"traj_end"``: GRUModule's layout: the state at the last step of each trajectory
-        (the step before an ``is_init`` and the final step), zeros elsewhere.
-      - ``"last"``: only the final step (zeros elsewhere); cheapest, no per-step state
-        materialisation; enough for ``BurnInTransform`` which reads
-        ``td["next"][..., -1]``.
+      - `"traj_end"`: GRUModule's layout: the state at the last step of each trajectory
+        (the step before an `is_init` and the final step), zeros elsewhere.
+      - `"last"`: only the final step (zeros elsewhere); cheapest, no per-step state
+        materialisation; enough for `BurnInTransform` which reads
+        `td["next"][..., -1]`.
 
     Args:
         input_size: input features.
-        hidden_size: ``d_model`` of the blocks and output features.
+        hidden_size: `d_model` of the blocks and output features.
         d_state: SSM state size per head.
         headdim: head dim.
         expand: inner expansion factor.
         d_conv: causal conv width.
         chunk_size: chunk length of the parallel scan.
         num_layers: number of stacked blocks.
-        ngroups: ``B``/``C`` groups.
+        ngroups: `B`/`C` groups.
 
     Keyword Args:
-        in_key: input key (the state keys default to ``"conv_state"``/``"ssm_state"``);
-            exclusive with ``in_keys``.
-        in_keys: ``[input_key, conv_state_key, ssm_state_key]`` (optionally ``"is_init"``
+        in_key: input key (the state keys default to `"conv_state"`/`"ssm_state"`);
+            exclusive with `in_keys`.
+        in_keys: `[input_key, conv_state_key, ssm_state_key]` (optionally `"is_init"`
             last).
-        out_key: output key (the state keys default to ``("next", "conv_state")`` /
-            ``("next", "ssm_state")``); exclusive with ``out_keys``.
-        out_keys: ``[output_key, ("next", conv_state_key), ("next", ssm_state_key)]``.
+        out_key: output key (the state keys default to `("next", "conv_state")` /
+            `("next", "ssm_state")`); exclusive with `out_keys`.
+        out_keys: `[output_key, ("next", conv_state_key), ("next", ssm_state_key)]`.
         device: parameter device.
         default_recurrent_mode: recurrent mode when no context manager is active.
-        next_states: ``"all"``, ``"traj_end"`` or ``"last"`` (see above).
-        use_fast_path: let blocks use ``mamba_ssm`` kernels on CUDA when available.
+        next_states: `"all"`, `"traj_end"` or `"last"` (see above).
+        use_fast_path: let blocks use `mamba_ssm` kernels on CUDA when available.
 
     Examples:
         >>> from tensordict import TensorDict
@@ -777,20 +779,20 @@ class Mamba2Module(TensorDictModuleBase):
     # ---- state shapes / primer ----------------------------------------------------------
     @property
     def conv_state_shape(self) -> torch.Size:
-        """Per-env conv state shape ``(num_layers, conv_dim, d_conv)``."""
+        """Per-env conv state shape `(num_layers, conv_dim, d_conv)`."""
         blk = self.layers[0]
         return torch.Size((self.num_layers, blk.conv_dim, blk.d_conv))
 
     @property
     def ssm_state_shape(self) -> torch.Size:
-        """Per-env ssm state shape ``(num_layers, nheads, headdim, d_state)``."""
+        """Per-env ssm state shape `(num_layers, nheads, headdim, d_state)`."""
         blk = self.layers[0]
         return torch.Size((self.num_layers, blk.nheads, blk.headdim, blk.d_state))
 
     def make_tensordict_primer(self):
-        """A :class:`~torchrl.envs.TensorDictPrimer` for both recurrent states.
+        """A `TensorDictPrimer` for both recurrent states.
 
-        Requires ``out_keys[1:] == [("next", in_keys[1]), ("next", in_keys[2])]``.
+        Requires `out_keys[1:] == [("next", in_keys[1]), ("next", in_keys[2])]`.
 
         Examples:
             >>> m = Mamba2Module(3, 16, d_state=8, headdim=8, in_key="obs", out_key="embed")
@@ -823,7 +825,7 @@ class Mamba2Module(TensorDictModuleBase):
     # ---- recurrent mode -----------------------------------------------------------------
     @property
     def recurrent_mode(self) -> bool:
-        """The :class:`~torchrl.modules.set_recurrent_mode` context, else the default."""
+        """The `set_recurrent_mode` context, else the default."""
         rm = _global_recurrent_mode()
         if rm is None:
             return bool(self._recurrent_mode)
@@ -837,10 +839,10 @@ class Mamba2Module(TensorDictModuleBase):
         )
 
     def set_recurrent_mode(self, mode: bool = True) -> Mamba2Module:
-        """Returns a shallow copy (sharing parameters) whose default recurrent mode is ``mode``.
+        """Returns a shallow copy (sharing parameters) whose default recurrent mode is `mode`.
 
-        (``torchrl`` 0.15 removed this method from ``GRUModule``; it is kept here as a
-        convenience. An active ``set_recurrent_mode`` context manager still wins.)
+        (`torchrl` 0.15 removed this method from `GRUModule`; it is kept here as a
+        convenience. An active `set_recurrent_mode` context manager still wins.)
         """
         if mode is self._recurrent_mode:
             return self
@@ -852,11 +854,11 @@ class Mamba2Module(TensorDictModuleBase):
     @dispatch
     @set_lazy_legacy(False)
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        """Reads ``in_keys`` (+ ``"is_init"``), writes ``out_keys`` in place; see the class doc.
+        """Reads `in_keys` (+ `"is_init"`), writes `out_keys` in place; see the class doc.
 
-        Step mode: any batch shape ``S``; input ``(*S, input_size)``, states
-        ``(*S, *conv_state_shape)`` / ``(*S, *ssm_state_shape)``. Recurrent mode: batch
-        shape ``(*S, T)`` with time last; only the ``t = 0`` states are read.
+        Step mode: any batch shape `S`; input `(*S, input_size)`, states
+        `(*S, *conv_state_shape)` / `(*S, *ssm_state_shape)`. Recurrent mode: batch
+        shape `(*S, T)` with time last; only the `t = 0` states are read.
         """
         shape = tensordict.shape
         recurrent = self.recurrent_mode
@@ -973,16 +975,16 @@ def benchmark_scan_vs_step(
         batch: batch size.
         d_model, d_state, headdim, chunk_size: block sizes.
         repeats: timed repetitions (the best is kept), after one warm-up.
-        backward: time forward + backward instead of forward under ``no_grad``.
-        reset_every: also mark ``is_init`` every that many steps (staggered across the
-            batch), which exercises the masked (reset-aware) scan; ``None``: only step 0.
-        num_threads: temporarily set ``torch.set_num_threads`` (CPU timings on a loaded
+        backward: time forward + backward instead of forward under `no_grad`.
+        reset_every: also mark `is_init` every that many steps (staggered across the
+            batch), which exercises the masked (reset-aware) scan; `None`: only step 0.
+        num_threads: temporarily set `torch.set_num_threads` (CPU timings on a loaded
             machine are much steadier with 1).
         device: where to run.
         seed: RNG seed.
 
     Returns:
-        ``time(step loop) / time(chunked scan)``: values above 1 mean the scan is faster.
+        `time(step loop) / time(chunked scan)`: values above 1 mean the scan is faster.
 
     Examples:
         >>> ratio = benchmark_scan_vs_step(L=64, batch=2, repeats=1)

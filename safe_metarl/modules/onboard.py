@@ -1,21 +1,23 @@
-"""The trained actor as a plain ``nn.Module`` for onboard use: no TensorDict, no TorchRL.
+"""The trained actor as a plain `nn.Module` for onboard use: no TensorDict, no TorchRL.
 
 A flight computer runs the deterministic policy once per control period at batch 1. The
 TorchRL actor pays for its generality there (key lookups, spec checks, distribution
 objects): most of its per-step time is bookkeeping, not arithmetic (see
-``python -m safe_metarl.bench inference``). :class:`OnboardPolicy` runs the *same
-parameters* (shared, not copied) as a plain module::
+`python -m safe_metarl.bench inference`). [`OnboardPolicy`][safe_metarl.modules.onboard.OnboardPolicy] runs the *same
+parameters* (shared, not copied) as a plain module:
 
-    policy = OnboardPolicy(actor)
-    state = policy.initial_state(batch=1)
-    action, state = policy(obs, state)          # obs (1, n_obs) -> action (1, n_a)
+```
+policy = OnboardPolicy(actor)
+state = policy.initial_state(batch=1)
+action, state = policy(obs, state)          # obs (1, n_obs) -> action (1, n_a)
+```
 
-Its action is the actor's deterministic one, ``tanh(loc)`` of the TanhNormal, so it decodes
-to the same gains through :class:`~safe_metarl.transforms.safety_filter.GainCodec`.
-Recurrent states are tuples of tensors: GRU ``(h,)`` and LSTM ``(h, c)`` in ``nn.GRU`` /
-``nn.LSTM`` layout ``(num_layers, b, hidden)``; Mamba2 ``(conv, ssm)`` in
-:class:`~safe_metarl.modules.mamba2.Mamba2Module`'s layout; the MLP ``()``. ``is_init``
-(``(b,)`` bool) zeroes the state first, as an episode start does in the env.
+Its action is the actor's deterministic one, `tanh(loc)` of the TanhNormal, so it decodes
+to the same gains through [`GainCodec`][safe_metarl.transforms.safety_filter.GainCodec].
+Recurrent states are tuples of tensors: GRU `(h,)` and LSTM `(h, c)` in `nn.GRU` /
+`nn.LSTM` layout `(num_layers, b, hidden)`; Mamba2 `(conv, ssm)` in
+[`Mamba2Module`][safe_metarl.modules.mamba2.Mamba2Module]'s layout; the MLP `()`. `is_init`
+(`(b,)` bool) zeroes the state first, as an episode start does in the env.
 """
 
 from __future__ import annotations
@@ -28,10 +30,10 @@ from safe_metarl.modules.mamba2 import Mamba2Module
 
 
 class OnboardPolicy(nn.Module):
-    """The deterministic actor of :func:`~safe_metarl.modules.backbones.make_actor_critic`.
+    """The deterministic actor of [`make_actor_critic`][safe_metarl.modules.backbones.make_actor_critic].
 
     Args:
-        actor: the ``ProbabilisticActor`` (trained or not); its parameters are shared.
+        actor: the `ProbabilisticActor` (trained or not); its parameters are shared.
 
     Example:
         >>> from safe_metarl.modules.backbones import make_actor_critic
@@ -65,7 +67,7 @@ class OnboardPolicy(nn.Module):
             raise TypeError(f"unsupported backbone module {type(backbone).__name__}")
 
     def initial_state(self, batch: int = 1) -> tuple[Tensor, ...]:
-        """Zero recurrent state for ``batch`` environments."""
+        """Zero recurrent state for `batch` environments."""
         w = self.head.weight
         if self.kind in ("gru", "lstm"):
             shape = (self.rnn.num_layers, batch, self.rnn.hidden_size)
@@ -82,7 +84,7 @@ class OnboardPolicy(nn.Module):
     def forward(
         self, obs: Tensor, state: tuple[Tensor, ...], is_init: Tensor | None = None
     ) -> tuple[Tensor, tuple[Tensor, ...]]:
-        """One control step: ``obs (b, n_obs)`` -> ``(action (b, n_a), next state)``."""
+        """One control step: `obs (b, n_obs)` -> `(action (b, n_a), next state)`."""
         e = self.extractor(obs)
         if self.kind in ("gru", "lstm"):
             if is_init is not None:
