@@ -769,7 +769,7 @@ def report(
     Returns:
         The paths written.
 
-    Example:
+    Examples:
         >>> from safe_metarl.report import report
         >>> paths = report(["outputs"], "report")  # doctest: +SKIP
     """

@@ -9,6 +9,7 @@ reports:
   a `.. math::` directive or a reST double-backtick literal;
 - a raw `\\(` / `\\[` maths delimiter, or `$...$` / `$$` that arithmatex did not pick up
   (e.g. a space after the opening dollar);
+- `>>>` doctest lines rendered as nested block quotes (outside an `Examples:` section);
 - a script or stylesheet loaded from the network (the site must work offline), and a
   missing copy of KaTeX.
 
@@ -110,6 +111,8 @@ def check_page(html: str) -> list[tuple[str, str]]:
             a, b = max(0, m.start() - 40), min(len(text), m.end() + 40)
             problems.append((kind, " ".join(text[a:b].split())))
     problems += [("network load", url) for url in parser.remote]
+    if re.search(r"<blockquote>\s*<blockquote>", html):
+        problems.append(("doctest as quotes", "`>>>` lines rendered as nested block quotes"))
     if "arithmatex" in html and not any(s.endswith("katex.min.js") for s in parser.scripts):
         problems.append(("maths without KaTeX", "the page has maths but loads no katex.min.js"))
     return problems

@@ -14,7 +14,9 @@ given Markdown files:
   documents (listed in the site's `objects.inv`), else to a backticked name;
 - double-backtick literals to single-backtick code (kept double when the text holds a
   backtick);
-- reST literal blocks (a paragraph ending in `::` and an indented block) to fenced code.
+- reST literal blocks (a paragraph ending in `::` and an indented block) to fenced code;
+- an `Example:` section holding doctests to `Examples:`, the Google-style section that
+  griffe renders as code (it reads `Example:` as an admonition of quoted text).
 
 Code is left alone: fenced blocks, doctest blocks (`>>>` up to the next blank line),
 existing `$$` blocks and inline code spans. A docstring whose text gains a backslash is
@@ -195,6 +197,13 @@ def math_blocks(first: str, body: list[str], pad: str) -> list[str]:
 def convert_text(text: str, ctx: Context) -> str:
     """Convert one docstring's (or one page's) text."""
     lines = text.split("\n")
+    for i, line in enumerate(lines):
+        # Google style's doctest section is "Examples:"; griffe reads "Example:" as an
+        # admonition, whose `>>>` lines Markdown then renders as nested block quotes.
+        if line.strip() == "Example:":
+            j = take_indented(lines, i + 1, indent_of(line))
+            if any(s.strip().startswith(">>>") for s in lines[i + 1 : j]):
+                lines[i] = line.replace("Example:", "Examples:")
     out: list[str] = []
     prose: list[str] = []
 

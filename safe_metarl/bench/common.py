@@ -176,7 +176,7 @@ class PeakMemory:
     read back as `VmHWM`; elsewhere the delta of `getrusage` `ru_maxrss` (which only
     ever grows: run blocks in increasing size).
 
-    Example:
+    Examples:
         >>> with PeakMemory() as mem:
         ...     x = torch.ones(1 << 20)
         >>> mem.method in ("vmhwm", "maxrss")

@@ -14,7 +14,7 @@ reward and safety filter unchanged) give it the same task:
 `sb3-contrib` and `gymnasium` are optional (`pip install 'safe_metarl[bench]'`);
 importing this module without them raises an `ImportError` that says so.
 
-Example:
+Examples:
     >>> from safe_metarl.bench.common import compose_cfg
     >>> venv = make_vec_env(compose_cfg("cruise", qp="clarabel"), 2, seed=0)
     >>> venv.reset().shape

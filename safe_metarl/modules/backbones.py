@@ -90,7 +90,7 @@ def make_backbone(
     Returns:
         A TensorDict module following the recurrent-state protocol.
 
-    Example:
+    Examples:
         >>> m = make_backbone("gru", 8, 16, "embed", "feat", "rs")
         >>> sorted(str(k) for k in m.out_keys)
         ["('next', 'rs_h')", 'feat']
@@ -212,7 +212,7 @@ def make_actor_critic(
     Returns:
         `(actor, critic)`.
 
-    Example:
+    Examples:
         >>> actor, critic = make_actor_critic(2, 4, "gru", hidden_size=16, mlp_cells=(16,))
         >>> print(" > ".join(type(m).__name__ for m in actor.module[0]))
         TensorDictModule > GRUModule > TensorDictModule > TensorDictModule
@@ -319,7 +319,7 @@ def make_qcritic(
         A module reading `observation`, `prev_action_key`, `action`, `is_init` and the
         `critic_rs_*` states, writing `"state_action_value"` `(..., 1)`.
 
-    Example:
+    Examples:
         >>> q = make_qcritic(2, 4, "gru", hidden_size=16, mlp_cells=(16,))
         >>> [type(m).__name__ for m in q]
         ['TensorDictModule', 'GRUModule', 'ValueOperator']

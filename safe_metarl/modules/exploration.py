@@ -53,7 +53,7 @@ class HeldNoise(TensorDictModuleBase):
         period: steps a draw is held (`>= 1`; `1` is white noise).
         generator: optional `torch.Generator` of the draws (default: torch's global one).
 
-    Example:
+    Examples:
         >>> import torch
         >>> from tensordict import TensorDict
         >>> from safe_metarl.modules.exploration import HeldNoise, NOISE

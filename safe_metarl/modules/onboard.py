@@ -35,7 +35,7 @@ class OnboardPolicy(nn.Module):
     Args:
         actor: the `ProbabilisticActor` (trained or not); its parameters are shared.
 
-    Example:
+    Examples:
         >>> from safe_metarl.modules.backbones import make_actor_critic
         >>> actor, _ = make_actor_critic(3, 2, "gru", hidden_size=8, mlp_cells=(8,))
         >>> policy = OnboardPolicy(actor)
