@@ -2,6 +2,7 @@
 
 import json
 import math
+import re
 
 import numpy as np
 import pytest
@@ -414,3 +415,132 @@ def test_report_on_two_small_trained_runs_and_the_fixed_baseline(tmp_path):
     assert rows[("Cruise Control (g0·s)", best)][1].startswith("**")
     for png in written - {"table3.md", "table3.tex"}:
         assert (out / png).stat().st_size > 5_000
+
+
+def _png_size(path):
+    """(width, height) in pixels from a PNG's IHDR chunk."""
+    head = path.read_bytes()[:24]
+    assert head[:8] == b"\x89PNG\r\n\x1a\n", path
+    return int.from_bytes(head[16:20], "big"), int.from_bytes(head[20:24], "big")
+
+
+class TestFigureOptions:
+    """`--format pdf|svg|png --dpi N`, labels with units, legends, panel letters."""
+
+    @pytest.mark.parametrize("format, magic", [("pdf", b"%PDF-"), ("svg", b"<?xml")])
+    def test_vector_formats(self, runs, tmp_path, format, magic):
+        out = tmp_path / format
+        assert main([str(runs), "--out", str(out), "--trajectories", "2", "--format", format]) == 0
+        names = ["traj_cruise_fixed", "traj_docking_ppo", "traj_inspection_fixed"]
+        names += ["scatter_cruise", "scatter_docking", "scatter_cooperative"]
+        for name in names:
+            data = (out / f"{name}.{format}").read_bytes()
+            assert data.startswith(magic), name
+            assert not (out / f"{name}.png").exists()
+        if format == "svg":
+            assert b"<svg" in (out / "scatter_cooperative.svg").read_bytes()
+
+    def test_dpi_scales_png(self, runs, tmp_path):
+        sizes = {}
+        for dpi in (100, 200):
+            out = tmp_path / str(dpi)
+            report([runs], out, n_traj=2, dpi=dpi, log=lambda s: None)
+            sizes[dpi] = _png_size(out / "scatter_cruise.png")
+        (w1, h1), (w2, h2) = sizes[100], sizes[200]
+        assert abs(w2 - 2 * w1) <= 2 and abs(h2 - 2 * h1) <= 2, sizes
+
+    def test_bad_format_and_dpi_name_the_choices(self, runs, tmp_path, capsys):
+        with pytest.raises(
+            ValueError, match=r"unknown figure format 'jpg'; valid choices: png, pdf, svg"
+        ):
+            report([runs], tmp_path / "x", format="jpg", log=lambda s: None)
+        assert main([str(runs), "--out", str(tmp_path / "y"), "--dpi", "0"]) == 1
+        assert "dpi must be a positive integer, got 0" in capsys.readouterr().err
+        with pytest.raises(SystemExit):
+            main([str(runs), "--format", "jpg"])  # argparse lists the choices
+        assert "invalid choice: 'jpg'" in capsys.readouterr().err
+
+    def test_labels_units_legends_and_letters(self, runs, tmp_path):
+        out = tmp_path / "svg"
+        report([runs], out, n_traj=2, format="svg", log=lambda s: None)
+
+        def text(name):
+            # plain text is a <text> element; maths is drawn glyph by glyph after a
+            # comment that holds its source string
+            svg = (out / f"{name}.svg").read_text()
+            found = re.findall(r">([^<>]+)</text>|<!-- (.*?) -->", svg)
+            return " ".join(a or b for a, b in found)
+
+        cruise = text("traj_cruise_fixed")
+        for label in ("headway margin", "(m)", "CLF", "m²/s²", "speed", "(m/s)", "time $t$ (s)"):
+            assert label in cruise, label
+        assert "h (headway)" not in cruise  # no code identifiers as labels
+        for letter in ("(a)", "(b)", "(c)"):
+            assert letter in cruise
+        for entry in ("safe episode", "initial state", "barrier boundary"):
+            assert entry in cruise, entry
+        docking = text("traj_docking_ppo")
+        for label in (
+            "line-of-sight cone margin",
+            "cone at start",
+            "target centre",
+            "initial position",
+        ):
+            assert label in docking, label
+        insp = text("traj_inspection_fixed")
+        for label in ("keep-out distance", "keep-in distance", "Sun-exclusion angle", "(rad)"):
+            assert label in insp, label
+        assert "keep-out zone" in insp and "keep-in annulus" in insp
+        # one panel per task, each fuel axis with its own unit; markers explained
+        coop = text("scatter_cooperative")
+        assert "g0·s" in coop and "m/s" in coop and "task units" not in coop
+        for entry in ("GRU", "LSTM", "Mamba2", "PPO", "SAC", "Fixed ICCBF", "(a)", "(b)", "(c)"):
+            assert entry in coop, entry
+        scatter = text("scatter_cruise")
+        assert "fuel per episode" in scatter and "g0·s" in scatter and "± 1 std" in scatter
+
+    def test_legends_stay_outside_the_axes(self, runs, tmp_path):
+        import matplotlib
+
+        matplotlib.use("Agg")
+        from safe_metarl import report as rep
+
+        saved = []
+        real = rep._save
+        rep._save = lambda fig, *a: (saved.append(fig), real(fig, *a))[1]
+        try:
+            report([runs], tmp_path / "rep", n_traj=2, log=lambda s: None)
+        finally:
+            rep._save = real
+        assert saved
+        for fig in saved:
+            fig.canvas.draw()
+            assert all(ax.get_legend() is None for ax in fig.axes)  # no legend inside a panel
+            assert fig.legends, fig
+            box = fig.legends[0].get_window_extent()
+            for ax in fig.axes:
+                if ax.axison and ax.get_label() != "<colorbar>":
+                    assert not box.overlaps(ax.get_window_extent()), ax.get_title()
+
+    def test_latex_lists_every_package_it_uses(self, runs, tmp_path):
+        report([runs], tmp_path / "rep", figures=False, log=lambda s: None)
+        tex = (tmp_path / "rep" / "table3.tex").read_text()
+        header = [ln for ln in tex.splitlines() if ln.startswith("%")]
+        listed = set(re.findall(r"\\usepackage\{(\w+)\}", "\n".join(header)))
+        assert {"multirow", "amsmath"} <= listed
+        body = "\n".join(ln for ln in tex.splitlines() if not ln.startswith("%"))
+        needs = {
+            r"\multirow": "multirow",
+            r"\boldsymbol": "amsmath",
+            r"\text{": "amsmath",
+            r"\toprule": "booktabs",
+            r"\midrule": "booktabs",
+            r"\bottomrule": "booktabs",
+            r"\cmidrule": "booktabs",
+            r"\makecell": "makecell",
+            r"\num{": "siunitx",
+        }
+        for cmd, pkg in needs.items():
+            if cmd in body:
+                assert pkg in listed, (cmd, pkg)
+        assert r"\multirow" in body and r"\boldsymbol" in body
