@@ -1,34 +1,46 @@
-"""The paper's Table 3 and figures from evaluation outputs: ``python -m safe_metarl.report``.
+"""The paper's Table 3 and figures from evaluation outputs: `python -m safe_metarl.report`.
 
-Usage::
+Usage:
 
-    python -m safe_metarl.report outputs --out report
-    python -m safe_metarl.report outputs/ppo outputs/eval/fixed --out report --trajectories 10
+```
+python -m safe_metarl.report outputs --out report
+python -m safe_metarl.report outputs/ppo outputs/eval/fixed --out report --trajectories 10
+python -m safe_metarl.report outputs --out paper --format pdf
+```
 
-Every ``eval.json`` under the given directories (searched recursively) is one evaluation:
-a training run (``outputs/<algo>/<backbone>/<task>/seed<k>/``, with ``config.yaml``) or a
-fixed-gain baseline (``outputs/eval/fixed/<task>/``, ``algo: fixed``). Evaluations of the
+Every `eval.json` under the given directories (searched recursively) is one evaluation:
+a training run (`outputs/<algo>/<backbone>/<task>/seed<k>/`, with `config.yaml`) or a
+fixed-gain baseline (`outputs/eval/fixed/<task>/`, `algo: fixed`). Evaluations of the
 same task, algorithm and backbone are the seeds of one *case* (a row of the table).
-Written into ``--out`` (default ``report/``):
+Written into `--out` (default `report/`):
 
-* ``table3.md`` and ``table3.tex``: the paper's Table 3 layout, rows grouped by task, one
-  row per case: fuel mean ± std, quartiles ``[Q1, Q2, Q3]``, safe %, completion % (``--``
+* `table3.md` and `table3.tex`: the paper's Table 3 layout, rows grouped by task, one
+  row per case: fuel mean ± std, quartiles `[Q1, Q2, Q3]`, safe %, completion % (`--`
   where the task has none), and two columns the paper lacks: safe % checked between samples
-  too (``safe_continuous``) and QP-failure %. With one seed, fuel's ± is the spread over the
-  bank's episodes; with several, every column is the mean ± std (``ddof=1``) across seeds of
-  the per-seed values (quartiles: their mean across seeds) and ``Seeds`` counts them. The
+  too (`safe_continuous`) and QP-failure %. With one seed, fuel's ± is the spread over the
+  bank's episodes; with several, every column is the mean ± std (`ddof=1`) across seeds of
+  the per-seed values (quartiles: their mean across seeds) and `Seeds` counts them. The
   best value of each column within a task (lowest fuel and QP-failure %, highest safe and
   completion %), compared as displayed, is in bold where a task has two or more cases.
-* ``traj_<task>_<algo>.png``: the paper's trajectory panels from ``trajectories.npz``
-  (``python -m safe_metarl.evaluate ... save_trajectories=true``), one column per backbone
-  (the lowest seed that has trajectories): cruise control: the ``(d, v)`` phase plane
-  coloured by thrust, ``h(t)``, ``V(t)``; docking: the ``XY`` path with the line-of-sight
-  cone at the start and the end, ``h(t)``, ``V(t)``; inspection: the ``XY`` path over the
-  keep-in annulus, the three barriers over time, coverage over time. Cases without
-  trajectories are skipped with a printed note.
-* ``scatter_<task>.png``: fuel against safe % of every case, coloured by completion %; and
-  ``scatter_cooperative.png`` / ``scatter_adversarial.png``: all cases of the cooperative
-  (adversarial) tasks on one plot, marker by task, as the paper's Figs. 3 and 4.
+* `traj_<task>_<algo>.<format>`: the paper's trajectory panels from `trajectories.npz`
+  (`python -m safe_metarl.evaluate ... save_trajectories=true`), one column per backbone
+  (the lowest seed that has trajectories): cruise control: the `(d, v)` phase plane
+  coloured by thrust, the headway margin $h(t)$, the CLF $V(t)$; docking: the `XY` path
+  with the line-of-sight cone at the start and the end, $h(t)$, $V(t)$; inspection: the
+  `XY` path over the keep-in annulus, the three barriers over time, coverage over time.
+  Cases without trajectories are skipped with a printed note.
+* `scatter_<task>.<format>`: fuel against safe % of every case, coloured by completion %,
+  marker by algorithm; and `scatter_cooperative` / `scatter_adversarial`: all cases of
+  the cooperative (adversarial) tasks, as the paper's Figs. 3 and 4, with **one panel per
+  task** so that every fuel axis has one unit ($g_0$ s for cruise control, m/s for the
+  spacecraft), colour by backbone and marker by algorithm.
+
+Figures are paper-ready: `--format png|pdf|svg` (SVG keeps its text as text), `--dpi N`
+(default 200) for raster output, axis labels in words with their units (barriers by what
+they measure, e.g. "keep-in distance $h$ (m)", and $V$ with its unit), panels lettered
+(a), (b), ..., and one legend below the panels that explains every line and marker and
+never covers data. `table3.tex` lists the LaTeX packages it needs in its comment header
+(`LATEX_PACKAGES`: multirow, amsmath).
 
 Numbers use three significant digits, as the paper. Only numpy and matplotlib (Agg, no
 display) are used.
@@ -61,6 +73,23 @@ BACKBONE_LABELS = {"lstm": "LSTM", "gru": "GRU", "mamba2": "Mamba2", "mlp": "MLP
 ALGO_LABELS = {"ppo": "PPO", "sac": "SAC"}
 FIXED = "fixed"
 FIXED_LABEL = "Fixed ICCBF"
+#: LaTeX packages Table 3 uses, with the commands that need them
+LATEX_PACKAGES = {
+    "multirow": r"\multirow (the task column)",
+    "amsmath": r"\boldsymbol (the header's maths)",
+}
+#: figure file formats `report` writes (`--format`)
+FORMATS = ("png", "pdf", "svg")
+#: barrier name (a system's `barrier_names`) -> (what it measures, in words; its unit)
+BARRIER_LABELS = {
+    "headway": ("headway margin", "m"),
+    "los_cone": ("line-of-sight cone margin", "-"),
+    "keep_out": ("keep-out distance", "m"),
+    "keep_in": ("keep-in distance", "m"),
+    "sun": ("Sun-exclusion angle", "rad"),
+}
+#: task family -> unit of its CLF `V`
+CLF_UNITS = {"cruise": "m²/s²", "docking": "m²/s²"}
 #: keys every eval.json must have
 REQUIRED = ("task", "algo", "backbone", "fuel_mean", "fuel_std", "fuel_q1", "fuel_q2", "fuel_q3")
 REQUIRED_RATES = ("safe_rate",)
@@ -69,13 +98,13 @@ REQUIRED_RATES = ("safe_rate",)
 # ----------------------------------------------------------------------------- collecting
 @dataclass
 class EvalRecord:
-    """One ``eval.json``: a seed of a case.
+    """One `eval.json`: a seed of a case.
 
     Attributes:
-        path: the ``eval.json`` file.
+        path: the `eval.json` file.
         summary: its contents.
-        seed: the training seed (``config.yaml``'s ``seed``, else ``seed<k>`` in the
-            directory name); ``None`` for the fixed baseline or when unknown.
+        seed: the training seed (`config.yaml`'s `seed`, else `seed<k>` in the
+            directory name); `None` for the fixed baseline or when unknown.
     """
 
     path: Path
@@ -96,7 +125,7 @@ class EvalRecord:
 
     @property
     def trajectories(self) -> Path | None:
-        """``trajectories.npz`` beside the ``eval.json``, if it was written."""
+        """`trajectories.npz` beside the `eval.json`, if it was written."""
         p = self.path.parent / "trajectories.npz"
         return p if p.is_file() else None
 
@@ -114,7 +143,7 @@ def _seed_of(run_dir: Path) -> int | None:
 
 
 def load_record(path: Path) -> EvalRecord:
-    """Read one ``eval.json``; errors name the file and what is wrong with it."""
+    """Read one `eval.json`; errors name the file and what is wrong with it."""
     try:
         summary = json.loads(Path(path).read_text())
     except json.JSONDecodeError as e:
@@ -129,11 +158,11 @@ def load_record(path: Path) -> EvalRecord:
 
 
 def collect(dirs: Sequence[str | Path]) -> list[EvalRecord]:
-    """Every ``eval.json`` under ``dirs`` (recursively; a directory may also be the file).
+    """Every `eval.json` under `dirs` (recursively; a directory may also be the file).
 
     Raises:
-        FileNotFoundError: a directory does not exist, or none holds an ``eval.json``.
-        ValueError: an ``eval.json`` is malformed, or two files claim the same task,
+        FileNotFoundError: a directory does not exist, or none holds an `eval.json`.
+        ValueError: an `eval.json` is malformed, or two files claim the same task,
             algorithm, backbone and seed.
     """
     if not dirs:
@@ -181,7 +210,7 @@ class Case:
 
     @property
     def label(self) -> str:
-        """``"Mamba2+PPO"``, or ``"Fixed ICCBF"`` for the baseline."""
+        """`"Mamba2+PPO"`, or `"Fixed ICCBF"` for the baseline."""
         if self.algo == FIXED:
             return FIXED_LABEL
         b = BACKBONE_LABELS.get(self.backbone, self.backbone)
@@ -192,15 +221,15 @@ class Case:
         return len(self.records)
 
     def values(self, key: str) -> np.ndarray:
-        """``(n_seeds,)`` float: ``key`` of every seed (NaN where missing or null)."""
+        """`(n_seeds,)` float: `key` of every seed (NaN where missing or null)."""
         vals = [r.summary.get(key) for r in self.records]
         return np.array([np.nan if v is None else float(v) for v in vals], dtype=np.float64)
 
     def stat(self, key: str, spread_key: str | None = None) -> tuple[float, float | None]:
-        """``(value, spread)`` of a metric as the table shows it.
+        """`(value, spread)` of a metric as the table shows it.
 
-        One seed: its value and, if given, ``spread_key`` (fuel's std over episodes).
-        Several seeds: the mean across seeds and their sample std (``ddof=1``). The value
+        One seed: its value and, if given, `spread_key` (fuel's std over episodes).
+        Several seeds: the mean across seeds and their sample std (`ddof=1`). The value
         is NaN where no seed reports the metric.
         """
         v = self.values(key)
@@ -214,13 +243,13 @@ class Case:
 
     @property
     def trajectory_record(self) -> EvalRecord | None:
-        """The record of the lowest seed that saved trajectories (``None``: no seed did)."""
+        """The record of the lowest seed that saved trajectories (`None`: no seed did)."""
         with_traj = [r for r in self.records if r.trajectories is not None]
         return min(with_traj, key=lambda r: -1 if r.seed is None else r.seed, default=None)
 
 
 def group(records: Iterable[EvalRecord]) -> dict[str, list[Case]]:
-    """``{task: [Case, ...]}``: tasks in the paper's order, then the fixed baseline and the
+    """`{task: [Case, ...]}`: tasks in the paper's order, then the fixed baseline and the
     cases by backbone (LSTM, GRU, Mamba2, MLP) and algorithm (PPO, SAC), seeds ascending."""
     cases: dict[tuple, Case] = {}
     for r in records:
@@ -259,8 +288,8 @@ def bank_notes(groups: dict[str, list[Case]]) -> list[str]:
 
 # ---------------------------------------------------------------------------------- table
 def fmt(x: float | None, digits: int = 3) -> str:
-    """``x`` to ``digits`` significant digits, the paper's style (``0.440``, ``20.1``,
-    ``1043``); ``"--"`` for ``None`` or NaN."""
+    """`x` to `digits` significant digits, the paper's style (`0.440`, `20.1`,
+    `1043`); `"--"` for `None` or NaN."""
     if x is None or not math.isfinite(x):
         return "--"
     if x == 0:
@@ -274,8 +303,8 @@ def fmt(x: float | None, digits: int = 3) -> str:
 
 @dataclass
 class Column:
-    """A table column: ``key`` of ``eval.json``, shown as a percentage or not, and which
-    direction is best (``"min"``/``"max"``)."""
+    """A table column: `key` of `eval.json`, shown as a percentage or not, and which
+    direction is best (`"min"`/`"max"`)."""
 
     key: str
     best: str
@@ -302,7 +331,7 @@ HEADERS_TEX = (
 
 @dataclass
 class Entry:
-    """A cell of the table: a displayed value, its spread (or ``None``), and bold or not."""
+    """A cell of the table: a displayed value, its spread (or `None`), and bold or not."""
 
     value: str
     spread: str | None = None
@@ -324,7 +353,7 @@ class Entry:
 
 
 def _entries(cases: list[Case], col: Column, spread: bool = True) -> list[Entry]:
-    """The column's entries of one task (with their spread unless ``spread=False``), with
+    """The column's entries of one task (with their spread unless `spread=False`), with
     the best (as displayed) in bold."""
     scale = 100.0 if col.percent else 1.0
     out = []
@@ -341,8 +370,8 @@ def _entries(cases: list[Case], col: Column, spread: bool = True) -> list[Entry]
 
 
 def table_rows(groups: dict[str, list[Case]]) -> list[dict]:
-    """The table's content, one dict per case (``task``, ``case``, ``seeds``, ``fuel``,
-    ``quartiles`` (3 entries), ``rates`` (4 entries), ``unit``), grouped by task."""
+    """The table's content, one dict per case (`task`, `case`, `seeds`, `fuel`,
+    `quartiles` (3 entries), `rates` (4 entries), `unit`), grouped by task."""
     rows = []
     for task, cases in groups.items():
         fuel = _entries(cases, FUEL)
@@ -398,7 +427,7 @@ def _escape(s: str) -> str:
 
 
 def table_markdown(groups: dict[str, list[Case]]) -> str:
-    """Table 3 as a GitHub-flavoured Markdown table (bold as ``**...**``)."""
+    """Table 3 as a GitHub-flavoured Markdown table (bold as `**...**`)."""
     head = ["Task", "Case", "Seeds", "Fuel μ ± σ", "[Q1, Q2, Q3]", *HEADERS_MD]
     lines = [
         "# Table 3: performance summary",
@@ -421,9 +450,11 @@ def table_markdown(groups: dict[str, list[Case]]) -> str:
 
 
 def table_latex(groups: dict[str, list[Case]]) -> str:
-    """Table 3 as LaTeX in the paper's layout (needs ``\\usepackage{multirow}``)."""
+    r"""Table 3 as LaTeX in the paper's layout; its comment header lists the packages it
+    needs (`LATEX_PACKAGES`)."""
     lines = [
-        "% generated by `python -m safe_metarl.report`; needs \\usepackage{multirow}",
+        "% generated by `python -m safe_metarl.report`; the preamble needs:",
+        *(f"%   \\usepackage{{{pkg}}}  % {why}" for pkg, why in LATEX_PACKAGES.items()),
         r"\begin{table*}[hbt]",
         r"\centering",
         r"\footnotesize",
@@ -475,6 +506,40 @@ def _figure(nrows: int, ncols: int, width: float = 3.6, height: float = 2.5):
     return fig, axes
 
 
+def _save(fig, out: Path, stem: str, format: str, dpi: int) -> Path:
+    path = out / f"{stem}.{format}"
+    # fixed metadata: the same data give the same file
+    meta = {"pdf": {"CreationDate": None}, "svg": {"Date": None}}.get(format)
+    import matplotlib
+
+    # SVG text stays text (editable, searchable) instead of glyph outlines
+    with matplotlib.rc_context({"svg.fonttype": "none"}):
+        fig.savefig(path, format=format, dpi=dpi, metadata=meta)
+    return path
+
+
+def _letter(ax, i: int) -> None:
+    """Panel letter (a), (b), ... at the top left of `ax`, outside the data."""
+    ax.set_title(f"({chr(ord('a') + i)})", loc="left", fontsize=9, fontweight="bold")
+
+
+def barrier_label(name: str) -> str:
+    """Axis label of barrier `name`: what it measures, in words, and its unit."""
+    words, unit = BARRIER_LABELS.get(name, (name.replace("_", " "), "-"))
+    return f"{words} $h$ ({unit})"
+
+
+def _episode_handles(z, sel) -> list:
+    """Legend entries of the trajectory colours and the start marker."""
+    from matplotlib.lines import Line2D
+
+    safe = [bool(z["episode_safe"][e]) if "episode_safe" in z else True for e in sel]
+    handles = [Line2D([], [], color="C0", lw=1.2, label="safe episode")]
+    if not all(safe):
+        handles.append(Line2D([], [], color="C3", lw=1.2, label="unsafe episode"))
+    return handles
+
+
 def _episode_colour(z, e: int) -> str:
     safe = z["episode_safe"][e] if "episode_safe" in z else True
     return "C0" if bool(safe) else "C3"
@@ -486,7 +551,7 @@ def _time_panel(ax, z, series: np.ndarray, sel, ylabel: str, zero_line: bool = T
         ax.plot(t, series[e], color=_episode_colour(z, e), lw=0.8, alpha=0.7)
     if zero_line:
         ax.axhline(0.0, color="k", ls="--", lw=0.8)
-    ax.set_xlabel("t (s)")
+    ax.set_xlabel("time $t$ (s)")
     ax.set_ylabel(ylabel)
 
 
@@ -509,10 +574,14 @@ def _cruise_phase(ax, z, sel) -> None:
     top = float(np.nanmax(z["u_max"][sel])) if "u_max" in z else float(mag.max(initial=0.0))
     lc.set_clim(0.0, top if top > 0 else 1.0)
     ax.add_collection(lc)
+    for e in sel:
+        ax.plot(
+            *z["state"][e, 0, :2], "o", color="k", mfc="w", ms=4, zorder=3, label="initial state"
+        )
     ax.autoscale()
-    ax.figure.colorbar(lc, ax=ax, label="|u| (g0)")
-    ax.set_xlabel("d (m)")
-    ax.set_ylabel("v (m/s)")
+    ax.figure.colorbar(lc, ax=ax, label="thrust $|u|$ ($g_0$)")
+    ax.set_xlabel("distance to the lead car $d$ (m)")
+    ax.set_ylabel("speed $v$ (m/s)")
 
 
 def _last_index(row: np.ndarray) -> int:
@@ -525,7 +594,7 @@ def _docking_xy(ax, z, sel) -> None:
     for e in sel:
         px, py = z["state"][e, :, 0], z["state"][e, :, 1]
         ax.plot(px, py, color=_episode_colour(z, e), lw=0.8, alpha=0.7)
-        ax.plot(px[0], py[0], "o", color=_episode_colour(z, e), ms=3)
+        ax.plot(px[0], py[0], "o", color=_episode_colour(z, e), ms=3, label="initial position")
         reach = max(reach, float(np.nanmax(np.hypot(px, py))))
     e = sel[0]
     rho, gamma = float(z["rho"][e]), float(z["gamma"][e])
@@ -544,10 +613,9 @@ def _docking_xy(ax, z, sel) -> None:
                 lw=1.0,
                 label=name if s > 0 else None,
             )
-    ax.plot(0.0, 0.0, "k+", ms=8)
+    ax.plot(0.0, 0.0, "k+", ms=8, label="target centre")
     ax.set_xlabel("$p_x$ (m)")
     ax.set_ylabel("$p_y$ (m)")
-    ax.legend(fontsize=7, loc="upper left")
 
 
 def _inspection_xy(ax, z, sel) -> None:
@@ -558,7 +626,9 @@ def _inspection_xy(ax, z, sel) -> None:
     for e in sel:
         x, y = z["state"][e, :, 0], z["state"][e, :, 1]
         ax.plot(x, y, color=_episode_colour(z, e), lw=0.8, alpha=0.8, zorder=2)
-        ax.plot(x[0], y[0], "o", color=_episode_colour(z, e), ms=3, zorder=2)
+        ax.plot(
+            x[0], y[0], "o", color=_episode_colour(z, e), ms=3, zorder=2, label="initial position"
+        )
         reach = max(reach, float(np.nanmax(np.hypot(x, y))))
     # zoom on the paths (the keep-in radius is ~10x the usual range), the annulus behind
     lim = min(1.15 * r_out, max(1.2 * reach, 3.0 * r_in))
@@ -572,13 +642,12 @@ def _inspection_xy(ax, z, sel) -> None:
         label=f"keep-in annulus ($R_{{max}}$ = {r_out:.0f} m)",
     )
     ax.plot(r_out * np.cos(a), r_out * np.sin(a), color="C2", lw=0.8)
-    ax.fill(r_in * np.cos(a), r_in * np.sin(a), color="0.5", alpha=0.6, lw=0, label="keep-out")
+    ax.fill(r_in * np.cos(a), r_in * np.sin(a), color="0.5", alpha=0.6, lw=0, label="keep-out zone")
     ax.set_xlim(-lim, lim)
     ax.set_ylim(-lim, lim)
     ax.set_aspect("equal")
-    ax.set_xlabel("x (m)")
-    ax.set_ylabel("y (m)")
-    ax.legend(fontsize=7, loc="upper right")
+    ax.set_xlabel("$x$ (m)")
+    ax.set_ylabel("$y$ (m)")
 
 
 def _barrier_panels(z) -> list[tuple[str, Callable]]:
@@ -586,27 +655,28 @@ def _barrier_panels(z) -> list[tuple[str, Callable]]:
     return [
         (
             f"h_{n}",
-            lambda ax, z, sel, j=j, n=n: _time_panel(ax, z, z["h"][..., j], sel, f"$h$ ({n})"),
+            lambda ax, z, sel, j=j, n=n: _time_panel(ax, z, z["h"][..., j], sel, barrier_label(n)),
         )
         for j, n in enumerate(names)
     ]
 
 
-def _clf_panel(z) -> list[tuple[str, Callable]]:
+def _clf_panel(z, task: str = "") -> list[tuple[str, Callable]]:
     if "clf" not in z:
         return []
-    return [("V", lambda ax, z, sel: _time_panel(ax, z, z["clf"], sel, "$V$", zero_line=False))]
+    label = f"CLF $V$ ({CLF_UNITS.get(task.split('_')[0], '-')})"
+    return [("V", lambda ax, z, sel: _time_panel(ax, z, z["clf"], sel, label, zero_line=False))]
 
 
 def trajectory_panels(task: str, z) -> list[tuple[str, Callable]]:
-    """The rows of a task's trajectory figure, ``[(name, draw(ax, z, episodes)), ...]``:
+    """The rows of a task's trajectory figure, `[(name, draw(ax, z, episodes)), ...]`:
     the paper's layout for cruise control, docking and inspection, and the barriers (and
     the CLF) over time for any other task."""
     family = task.split("_")[0]
     if family == "cruise" and z["state"].shape[-1] >= 2 and "control" in z:
-        return [("phase", _cruise_phase), *_barrier_panels(z), *_clf_panel(z)]
+        return [("phase", _cruise_phase), *_barrier_panels(z), *_clf_panel(z, task)]
     if family == "docking" and {"rho", "gamma", "port_angle"} <= set(z):
-        return [("xy", _docking_xy), *_barrier_panels(z), *_clf_panel(z)]
+        return [("xy", _docking_xy), *_barrier_panels(z), *_clf_panel(z, task)]
     if family == "inspection" and {"chief_radius", "keep_in_radius"} <= set(z):
         rows = [("xy", _inspection_xy), *_barrier_panels(z)]
         if "coverage" in z:
@@ -619,12 +689,18 @@ def trajectory_panels(task: str, z) -> list[tuple[str, Callable]]:
                 )
             )
         return rows
-    return [*_barrier_panels(z), *_clf_panel(z)]
+    return [*_barrier_panels(z), *_clf_panel(z, task)]
 
 
-def plot_trajectories(task: str, cases: list[Case], out: Path, n_traj: int) -> Path | None:
-    """One figure of ``cases`` (one algorithm of a task), one column per backbone; ``None``
-    when no case saved trajectories."""
+def plot_trajectories(
+    task: str, cases: list[Case], out: Path, n_traj: int, format: str = "png", dpi: int = 200
+) -> Path | None:
+    """One figure of `cases` (one algorithm of a task), one column per backbone; `None`
+    when no case saved trajectories.
+
+    Panels are lettered (a), (b), ... row by row; one legend below the panels explains
+    every line and marker (safe and unsafe episodes, initial positions, the barrier
+    boundary $h = 0$, the scenario's geometry)."""
     cols = []
     for c in cases:
         rec = c.trajectory_record
@@ -638,27 +714,73 @@ def plot_trajectories(task: str, cases: list[Case], out: Path, n_traj: int) -> P
     fig, axes = _figure(nrows, len(cols))
     n = min([n_traj, *(z["state"].shape[0] for _, _, z in cols)])
     sel = list(range(n))
+    from matplotlib.lines import Line2D
+
+    handles: dict[str, object] = {}
     for j, ((c, rec, z), rows) in enumerate(zip(cols, panels)):
         seed = "" if rec.seed is None else f" (seed {rec.seed})"
         axes[0, j].set_title(f"{c.label}{seed}", fontsize=10)
+        for h in _episode_handles(z, sel):
+            handles.setdefault(h.get_label(), h)
         for i in range(nrows):
             if i < len(rows):
                 rows[i][1](axes[i, j], z, sel)
+                for h, lab in zip(*axes[i, j].get_legend_handles_labels()):
+                    handles.setdefault(lab, h)
             else:
                 axes[i, j].set_axis_off()
+    if any(r[0].startswith("h_") for rows in panels for r in rows):
+        handles["barrier boundary $h = 0$"] = Line2D([], [], color="k", ls="--", lw=0.8)
+    k = 0
+    for i in range(nrows):
+        for j in range(len(cols)):
+            if axes[i, j].axison:
+                _letter(axes[i, j], k)
+                k += 1
+    fig.legend(
+        list(handles.values()),
+        list(handles),
+        loc="outside lower center",
+        ncols=min(2 * len(cols), len(handles)),  # about two entries per panel's width
+        fontsize=8,
+        frameon=False,
+    )
     label = TASK_LABELS.get(task, task)
-    fig.suptitle(f"{label}\nthe first {n} bank episodes (red: unsafe)", fontsize=10)
-    path = out / f"traj_{task}_{cases[0].algo}.png"
-    fig.savefig(path, dpi=110)
-    return path
+    fig.suptitle(f"{label}: the first {n} bank episodes", fontsize=10)
+    return _save(fig, out, f"traj_{task}_{cases[0].algo}", format, dpi)
 
 
 _MARKERS_ALGO = {"ppo": "o", "sac": "s", FIXED: "*"}
 _MARKERS_TASK = {"cruise": "^", "docking": "o", "inspection": "s"}
 
 
-def plot_scatter(task: str, cases: list[Case], out: Path) -> Path:
-    """Fuel against safe % of every case of a task, coloured by completion %."""
+def _algo_handles(cases: Iterable[Case]) -> list:
+    """Legend entries of the markers, one per algorithm present."""
+    from matplotlib.lines import Line2D
+
+    algos = dict.fromkeys(c.algo for c in cases)
+    return [
+        Line2D(
+            [],
+            [],
+            ls="",
+            marker=_MARKERS_ALGO.get(a, "D"),
+            color="w",
+            markeredgecolor="k",
+            ms=9 if a == FIXED else 7,
+            label=FIXED_LABEL if a == FIXED else ALGO_LABELS.get(a, a.upper()),
+        )
+        for a in algos
+    ]
+
+
+def plot_scatter(
+    task: str, cases: list[Case], out: Path, format: str = "png", dpi: int = 200
+) -> Path:
+    """Fuel against safe % of every case of a task, coloured by completion %, marker by
+    algorithm; bars are ± one std (across seeds, or across episodes for one seed)."""
+    from matplotlib.lines import Line2D
+
     fig, axes = _figure(1, 1, width=5.2, height=3.8)
     ax = axes[0, 0]
     comp = [c.stat("completion_rate")[0] for c in cases]
@@ -686,65 +808,86 @@ def plot_scatter(task: str, cases: list[Case], out: Path) -> Path:
     if has_comp and sc is not None:
         fig.colorbar(sc, ax=ax, label="completion (%)")
     unit = cases[0].records[0].summary.get("fuel_unit", "")
-    ax.set_xlabel(f"fuel ({_unit(str(unit), False)})")
-    ax.set_ylabel("safe (%)")
+    ax.set_xlabel(f"fuel per episode ({_unit(str(unit), False)})")
+    ax.set_ylabel("safe episodes (%)")
+    ax.margins(x=0.12)
     ax.set_ylim(top=101.0)
     ax.set_title(TASK_LABELS.get(task, task), fontsize=11)
-    path = out / f"scatter_{task}.png"
-    fig.savefig(path, dpi=110)
-    return path
+    bar = Line2D([], [], color="0.6", marker="|", ms=8, label="± 1 std")
+    fig.legend(
+        handles=[*_algo_handles(cases), bar],
+        loc="outside lower center",
+        ncols=4,
+        fontsize=8,
+        frameon=False,
+    )
+    return _save(fig, out, f"scatter_{task}", format, dpi)
 
 
-def plot_meta_scatter(groups: dict[str, list[Case]], tasks: Sequence[str], out: Path, name: str):
-    """All cases of ``tasks`` on one plot (the paper's Figs. 3 and 4): fuel (log scale, as
-    the tasks' units differ) against safe %, marker by task, colour by case."""
+def plot_meta_scatter(
+    groups: dict[str, list[Case]],
+    tasks: Sequence[str],
+    out: Path,
+    name: str,
+    format: str = "png",
+    dpi: int = 200,
+):
+    """All cases of `tasks` side by side (the paper's Figs. 3 and 4): one panel per task,
+    so that each fuel axis has one unit (the tasks' units differ: $g_0$ s for cruise
+    control, m/s for docking and inspection), fuel against safe %, colour by backbone and
+    marker by algorithm, explained in one legend below the panels. `None` when none of
+    `tasks` was evaluated."""
     present = [t for t in tasks if t in groups]
     if not present:
         return None
-    labels = sorted({c.label for t in present for c in groups[t]})
-    colours = {lab: f"C{i % 10}" for i, lab in enumerate(labels)}
-    fig, axes = _figure(1, 1, width=6.0, height=4.2)
-    ax = axes[0, 0]
-    for t in present:
+    from matplotlib.lines import Line2D
+
+    trained = (c for t in present for c in groups[t] if c.algo != FIXED)
+    backbones = list(dict.fromkeys(c.backbone for c in trained))
+    colours = {b: f"C{i % 10}" for i, b in enumerate(backbones)}
+    fig, axes = _figure(1, len(present), width=3.4, height=3.2)
+    for k, (t, ax) in enumerate(zip(present, axes[0])):
         for c in groups[t]:
             f, _ = c.stat("fuel_mean")
             s, _ = c.stat("safe_rate")
-            if not f > 0:
-                continue  # no place on a log axis (zero fuel, or not reported)
+            if not math.isfinite(f):
+                continue  # fuel not reported
             ax.scatter(
                 [f],
                 [100 * s],
-                marker=_MARKERS_TASK.get(t.split("_")[0], "D"),
-                color=colours[c.label],
+                marker=_MARKERS_ALGO.get(c.algo, "D"),
+                color="w" if c.algo == FIXED else colours[c.backbone],
                 edgecolors="k",
-                s=55,
+                s=110 if c.algo == FIXED else 55,
                 zorder=3,
             )
-    from matplotlib.lines import Line2D
-
+        unit = groups[t][0].records[0].summary.get("fuel_unit", "")
+        ax.set_xlabel(f"mean fuel per episode ({_unit(str(unit), False)})")
+        ax.set_ylabel("safe episodes (%)")
+        ax.margins(x=0.15, y=0.12)
+        ax.set_ylim(top=101.0)
+        ax.set_title(TASK_LABELS.get(t, t), fontsize=9)
+        _letter(ax, k)
     handles = [
-        Line2D([], [], ls="", marker="o", color=colours[lab], markeredgecolor="k", label=lab)
-        for lab in labels
-    ] + [
         Line2D(
             [],
             [],
             ls="",
-            marker=_MARKERS_TASK.get(t.split("_")[0], "D"),
-            color="w",
+            marker="o",
+            color=colours[b],
             markeredgecolor="k",
-            label=TASK_LABELS.get(t, t),
+            label=BACKBONE_LABELS.get(b, b),
         )
-        for t in present
-    ]
-    ax.legend(handles=handles, fontsize=7, loc="best")
-    ax.set_xscale("log")
-    ax.set_xlabel("mean fuel (task units, log scale)")
-    ax.set_ylabel("safe (%)")
-    ax.set_ylim(top=101.0)
-    path = out / f"scatter_{name}.png"
-    fig.savefig(path, dpi=110)
-    return path
+        for b in backbones
+    ] + _algo_handles(c for t in present for c in groups[t])
+    fig.legend(
+        handles=handles,
+        loc="outside lower center",
+        ncols=min(6, len(handles)),
+        fontsize=8,
+        frameon=False,
+    )
+    return _save(fig, out, f"scatter_{name}", format, dpi)
 
 
 # ---------------------------------------------------------------------------------- entry
@@ -754,25 +897,33 @@ def report(
     n_traj: int = 20,
     figures: bool = True,
     log: Callable[[str], None] = print,
+    format: str = "png",
+    dpi: int = 200,
 ) -> list[Path]:
-    """Collect the evaluations under ``dirs`` and write the tables and figures into ``out``.
+    """Collect the evaluations under `dirs` and write the tables and figures into `out`.
 
     Args:
-        dirs: directories searched recursively for ``eval.json``.
+        dirs: directories searched recursively for `eval.json`.
         out: output directory (created).
-        n_traj: episodes drawn per trajectory panel (the first ``n_traj`` of the bank).
-        figures: also write the PNG figures.
+        n_traj: episodes drawn per trajectory panel (the first `n_traj` of the bank).
+        figures: also write the figures.
         log: where the notes and the written paths are printed.
+        format: file format of the figures, one of `FORMATS` (`png`, `pdf`, `svg`).
+        dpi: resolution of raster output (`png`, and any rasterised part of a PDF/SVG).
 
     Returns:
         The paths written.
 
-    Example:
+    Examples:
         >>> from safe_metarl.report import report
         >>> paths = report(["outputs"], "report")  # doctest: +SKIP
     """
     if n_traj < 1:
         raise ValueError(f"n_traj must be >= 1, got {n_traj}")
+    if format not in FORMATS:
+        raise ValueError(f"unknown figure format {format!r}; valid choices: {', '.join(FORMATS)}")
+    if not (isinstance(dpi, int) and dpi > 0):
+        raise ValueError(f"dpi must be a positive integer, got {dpi!r}")
     records = collect(dirs)
     groups = group(records)
     out = Path(out)
@@ -788,7 +939,7 @@ def report(
         for task, cases in groups.items():
             for algo in dict.fromkeys(c.algo for c in cases):
                 sub = [c for c in cases if c.algo == algo]
-                path = plot_trajectories(task, sub, out, n_traj)
+                path = plot_trajectories(task, sub, out, n_traj, format, dpi)
                 if path is None:
                     dirs_s = ", ".join(str(r.path.parent) for c in sub for r in c.records)
                     log(
@@ -797,9 +948,9 @@ def report(
                     )
                 else:
                     written.append(path)
-            written.append(plot_scatter(task, cases, out))
+            written.append(plot_scatter(task, cases, out, format, dpi))
         for tasks, name in ((COOPERATIVE, "cooperative"), (ADVERSARIAL, "adversarial")):
-            path = plot_meta_scatter(groups, tasks, out, name)
+            path = plot_meta_scatter(groups, tasks, out, name, format, dpi)
             if path is not None:
                 written.append(path)
     for p in written:
@@ -823,9 +974,22 @@ def main(argv: Sequence[str] | None = None) -> int:
         help="bank episodes drawn per trajectory panel (default: 20)",
     )
     parser.add_argument("--no-figures", action="store_true", help="write the tables only")
+    parser.add_argument(
+        "--format", choices=FORMATS, default="png", help="figure file format (default: png)"
+    )
+    parser.add_argument(
+        "--dpi", type=int, default=200, metavar="N", help="raster resolution (default: 200)"
+    )
     args = parser.parse_args(argv)
     try:
-        report(args.dirs, args.out, n_traj=args.trajectories, figures=not args.no_figures)
+        report(
+            args.dirs,
+            args.out,
+            n_traj=args.trajectories,
+            figures=not args.no_figures,
+            format=args.format,
+            dpi=args.dpi,
+        )
     except (FileNotFoundError, ValueError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 1
