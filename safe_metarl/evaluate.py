@@ -40,7 +40,7 @@ from safe_metarl.algos.common import (
 from safe_metarl.envs.base import EvalBank, SafeControlEnv
 from safe_metarl.metrics import episode_metrics, first_episode_mask, summarize
 from safe_metarl.progress import progress_bar
-from safe_metarl.validate import check_config
+from safe_metarl.validate import ConfigError, check_config, exits_on_config_error
 
 
 class FixedGainPolicy(TensorDictModuleBase):
@@ -346,7 +346,10 @@ def evaluate(cfg: DictConfig) -> dict:
         out = Path(str(cfg.output_dir)) / "eval.json"
         task_cfg = cfg.task
     else:
-        raise ValueError("nothing to evaluate: give run_dir=DIR (a training run) or policy=fixed")
+        raise ConfigError(  # check_config reports it first; kept for callers that skip it
+            f"policy={policy_kind!r}: nothing to evaluate; give run_dir=DIR (a training run) or "
+            f"policy=fixed"
+        )
     out.parent.mkdir(parents=True, exist_ok=True)
     write_json(out, summary)
     print(format_row(summary))
@@ -368,6 +371,7 @@ def evaluate(cfg: DictConfig) -> dict:
 
 
 @hydra.main(version_base=None, config_path="conf", config_name="evaluate")
+@exits_on_config_error
 def main(cfg: DictConfig) -> None:
     evaluate(cfg)
 

@@ -47,6 +47,8 @@ from pathlib import Path
 
 import numpy as np
 
+from safe_metarl.errors import ConfigError, exits_on_config_error
+
 #: task name -> the table's row-group label, in the paper's order
 TASK_LABELS = {
     "cruise": "Cruise Control",
@@ -807,6 +809,7 @@ def report(
     return written
 
 
+@exits_on_config_error
 def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(
         prog="python -m safe_metarl.report",
@@ -824,9 +827,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     )
     parser.add_argument("--no-figures", action="store_true", help="write the tables only")
     args = parser.parse_args(argv)
+    if args.trajectories < 1:
+        parser.error(f"--trajectories must be >= 1, got {args.trajectories}")
     try:
         report(args.dirs, args.out, n_traj=args.trajectories, figures=not args.no_figures)
-    except (FileNotFoundError, ValueError) as e:
+    except ConfigError:
+        raise  # exit status 2 (exits_on_config_error)
+    except (FileNotFoundError, ValueError) as e:  # the data found: not a usage error
         print(f"error: {e}", file=sys.stderr)
         return 1
     return 0

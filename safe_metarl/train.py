@@ -11,6 +11,7 @@ Sweeps: ``python -m safe_metarl.train -m algo=ppo backbone=lstm,gru task=cruise 
 from __future__ import annotations
 
 import signal
+import sys
 import threading
 import time
 from pathlib import Path
@@ -29,7 +30,7 @@ from safe_metarl.algos.common import (
     write_json,
 )
 from safe_metarl.progress import progress_bar
-from safe_metarl.validate import check_config
+from safe_metarl.validate import budget_note, check_config, exits_on_config_error
 
 
 def _rollout_stats(data, dt: float) -> dict[str, float]:
@@ -131,7 +132,8 @@ def train(cfg: DictConfig) -> dict:
     """Train one grid cell as configured; returns the evaluation summary (or ``{}``)."""
     from safe_metarl.evaluate import format_paired, format_row, paired_vs_fixed, run_bank
 
-    check_config(cfg)
+    for note in check_config(cfg):
+        print(note, file=sys.stderr)
     algo_cls = get_algo(cfg.algo.name)
     set_threads(cfg)
     torch.manual_seed(int(cfg.seed))
@@ -139,6 +141,9 @@ def train(cfg: DictConfig) -> dict:
     run_dir.mkdir(parents=True, exist_ok=True)
     (run_dir / "config.yaml").write_text(OmegaConf.to_yaml(cfg, resolve=True))
     algo = algo_cls.from_config(cfg)
+    note = budget_note(cfg, algo.total_frames, algo.frames_per_batch)
+    if note:
+        print(note, file=sys.stderr)
     base = base_env_of(algo.env)
     dt = base.settings.dt
     ckpt_path = run_dir / "checkpoint.pt"
@@ -237,6 +242,7 @@ def train(cfg: DictConfig) -> dict:
 
 
 @hydra.main(version_base=None, config_path="conf", config_name="config")
+@exits_on_config_error
 def main(cfg: DictConfig) -> None:
     train(cfg)
 

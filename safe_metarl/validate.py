@@ -1,19 +1,44 @@
 """Checks of a composed config before anything is built: clear messages, not mid-run crashes.
 
 Hydra itself rejects an unknown group option (``algo=ppx`` lists the valid ones) and an
-unknown key. :func:`check_config` adds what only the whole config knows: values left
-missing (``???``), sizes that cannot fit together, and combinations that cannot work, each
-with the key to change and why.
+unknown key given without ``+``. `check_config` adds the rest, in two passes:
+
+1. **Schema.** Every key of every node must be a field of its schema
+   (`safe_metarl.algos.settings`: the algorithm's settings dataclass, the scenario's
+   `EnvSettings` and `RewardWeights`, `FilterConfig`, ...) and its value must fit the
+   field's annotation. So ``+algo.learning_rate=1e-3`` (a key nothing reads),
+   ``seed=1.5`` and ``total_frames=8k`` are refused with the key and the valid keys.
+2. **Cross-field.** Values left missing (``???``), sizes that cannot fit together and
+   combinations that cannot work, each with the key to change and why.
+
+The entry points wrap their ``main`` in `exits_on_config_error`: a `ConfigError` prints one
+line per mistake on stderr (no traceback) and exits with status 2.
 """
 
 from __future__ import annotations
 
+import dataclasses
+import typing
+from collections.abc import Iterable
+from pathlib import Path
+
 import torch
 from omegaconf import DictConfig, OmegaConf
 
+from safe_metarl.algos import settings as schema
+from safe_metarl.errors import EXIT_CONFIG_ERROR, ConfigError, exits_on_config_error
 
-class ConfigError(ValueError):
-    """A config that cannot run; the message names the key(s) and what to do."""
+__all__ = [
+    "EXIT_CONFIG_ERROR",
+    "ConfigError",
+    "budget_note",
+    "check_config",
+    "check_env_config",
+    "exits_on_config_error",
+    "iccbf_orders",
+    "schema_errors",
+    "task_schema",
+]
 
 
 def _missing_keys(cfg: DictConfig, prefix: str = "") -> list[str]:
@@ -31,33 +56,236 @@ def _missing_keys(cfg: DictConfig, prefix: str = "") -> list[str]:
     return out
 
 
-def check_config(cfg: DictConfig, training: bool = True) -> None:
-    """Raise :class:`ConfigError` for a config that cannot run; silent otherwise."""
+def check_config(cfg: DictConfig, training: bool = True) -> list[str]:
+    """Raise `ConfigError` for a config that cannot run.
+
+    Args:
+        cfg: a composed config (``train``'s ``config.yaml``, or ``evaluate.yaml`` with
+            ``training=False``).
+        training: check the training keys (budget, algorithm settings) too.
+
+    Returns:
+        Notes on keys this run ignores though another choice of its group reads them (an
+        experiment file that sets ``algo.rollout_len`` for PPO, run with ``algo=sac``);
+        the entry points print them.
+    """
     missing = [k for k in _missing_keys(cfg) if not k.startswith("hydra.")]
     if missing:
         raise ConfigError(
             f"missing required value(s): {', '.join(missing)}; set them on the command line, "
             f"e.g. `{missing[0]}=...`"
         )
-    errors: list[str] = []
+    notes: list[str] = []
+    errors = schema_errors(cfg, training, notes)
+    if errors:  # the cross-field checks below read these values: stop here
+        raise ConfigError(errors, header="invalid config")
     device = str(cfg.get("device", "cpu"))
     if device.startswith("cuda") and not torch.cuda.is_available():
         errors.append(f"device={device} but no CUDA device is visible to torch; use device=cpu")
     for key in ("num_envs", "total_frames") if training else ():
         if int(cfg.get(key, 1)) < 1:
             errors.append(f"{key} must be >= 1, got {cfg.get(key)}")
-    if not isinstance(cfg.eval.get("compare_fixed", True), bool):
-        errors.append(f"eval.compare_fixed must be true or false, got {cfg.eval.compare_fixed!r}")
     if int(cfg.eval.episodes) < 1:
         errors.append(f"eval.episodes must be >= 1, got {cfg.eval.episodes}")
     errors += _backbone_errors(cfg)
     if training:
         errors += _algo_errors(cfg)
-    errors += _task_filter_errors(cfg)
+    else:
+        errors += _evaluate_errors(cfg)
+    errors += _task_filter_errors(cfg, training)
     if errors:
-        raise ConfigError("invalid config:\n  - " + "\n  - ".join(errors))
+        raise ConfigError(errors, header="invalid config")
+    return notes
 
 
+# --------------------------------------------------------------------------- the schema
+def _node_schemas(cfg: DictConfig) -> tuple[dict[str, tuple[dict, str]], list[str]]:
+    """Each group node's schema ``{key: annotation}`` and its name in messages."""
+    errs: list[str] = []
+    out: dict[str, tuple[dict, str]] = {
+        "eval": (schema.hints(schema.EvalConfig), "eval"),
+        "filter": (schema.hints(schema.FilterConfig), "filter"),
+    }
+    if "logger" in cfg:
+        what = f"logger={cfg.logger.get('backend')}"
+        out["logger"] = (schema.hints(schema.LoggerConfig), what)
+    for node, make in (("algo", _algo_schema), ("backbone", _backbone_schema)):
+        if node in cfg:
+            fields, what, err = make(str(cfg[node].get("name")))
+            out[node] = (fields, what)
+            errs += err
+    fields, what, err = task_schema(str(cfg.task.get("name")))
+    out["task"] = (fields, what)
+    return out, errs + err
+
+
+def _algo_schema(algo: str) -> tuple[dict, str, list[str]]:
+    from safe_metarl.algos import ALGOS, algo_names
+
+    fields = {"name": str, **schema.hints(schema.ModelOptions)}
+    if algo not in ALGOS:
+        return (
+            fields,
+            f"algo={algo}",
+            [f"algo.name={algo!r}; valid choices: {', '.join(algo_names())}"],
+        )
+    return {**fields, **schema.hints(_settings_class(algo))}, f"algo={algo}", []
+
+
+def _backbone_schema(bb: str) -> tuple[dict, str, list[str]]:
+    from safe_metarl.modules.backbones import BACKBONES
+
+    errs = (
+        [] if bb in BACKBONES else [f"backbone.name={bb!r}; valid choices: {', '.join(BACKBONES)}"]
+    )
+    fields = schema.hints(schema.BackboneConfig)
+    fields["kwargs"] = _Nested(schema.backbone_kwargs(bb), f"backbone={bb}'s kwargs")
+    return fields, f"backbone={bb}", errs
+
+
+def task_schema(task: str) -> tuple[dict, str, list[str]]:
+    """The schema of ``task.*`` for task ``task``: ``(fields, name in messages, errors)``.
+
+    ``task.settings`` follows the scenario's settings dataclass and ``task.reward``
+    `RewardWeights`, every value nullable (``null`` keeps the scenario's default).
+    """
+    from safe_metarl.envs import TASKS, task_names
+    from safe_metarl.envs.base import RewardWeights
+
+    fields = schema.hints(schema.TaskConfig)
+    errs = []
+    if task in TASKS:
+        settings = TASKS[task][1]()
+        fields["settings"] = _Nested(
+            {
+                k: typing.Optional[tp]  # noqa: UP045 (null keeps the scenario's default)
+                for k, tp in schema.hints(type(settings)).items()
+                if k not in schema.DERIVED_SETTINGS
+            },
+            f"task={task}'s settings ({type(settings).__name__})",
+        )
+    else:
+        errs.append(f"task.name={task!r}; valid choices: {', '.join(task_names())}")
+        fields.pop("settings")
+    fields["reward"] = _Nested(
+        {k: float | None for k in schema.hints(RewardWeights)}, "RewardWeights"
+    )
+    return fields, f"task={task}", errs
+
+
+def check_env_config(cfg: DictConfig) -> None:
+    """Check the ``task`` and ``filter`` nodes alone (what building a filtered env reads);
+    raise `ConfigError` naming the keys."""
+    nodes, errors = _node_schemas(cfg)
+    for k in ("task", "filter"):
+        fields, what = nodes[k]
+        _check_node(cfg[k], fields, k, what, errors)
+    if not errors:
+        errors = _task_filter_errors(cfg, training=False)
+    if errors:
+        raise ConfigError(errors, header="invalid config")
+
+
+@dataclasses.dataclass
+class _Nested:
+    """A mapping-valued key whose own keys follow ``fields``."""
+
+    fields: dict
+    what: str
+
+
+def _settings_class(algo: str):
+    if algo == "ppo":
+        from safe_metarl.algos.ppo import PPOSettings
+
+        return PPOSettings
+    from safe_metarl.algos.sac import SACSettings
+
+    return SACSettings
+
+
+def schema_errors(
+    cfg: DictConfig, training: bool = True, notes: list[str] | None = None
+) -> list[str]:
+    """Keys that are no field of their schema, and values that do not fit their field.
+
+    An ``algo`` key that only another algorithm reads is not an error (experiment files
+    set them for a grid over both): its note is appended to ``notes``.
+    """
+    root = schema.hints(schema.RunConfig if training else schema.EvaluateConfig)
+    nodes, errors = _node_schemas(cfg)
+    valid_root = sorted([*root, *nodes])
+    for k in cfg.keys():
+        if k == "hydra":
+            continue
+        if k in nodes:
+            fields, what = nodes[k]
+            if isinstance(cfg[k], DictConfig):
+                ignored = _other_algo_keys(cfg) if k == "algo" else {}
+                if notes is not None:
+                    notes.extend(ignored.values())
+                fields = {**fields, **dict.fromkeys(ignored, typing.Any)}
+                _check_node(cfg[k], fields, str(k), what, errors)
+            else:
+                errors.append(f"{k} must be a mapping (the {k} group), got {cfg[k]!r}")
+        elif k in root:
+            _check_leaf(cfg, k, str(k), root[k], errors)
+        else:
+            errors.append(_unknown(str(k), "the root config", valid_root))
+    return errors
+
+
+def _other_algo_keys(cfg) -> dict[str, str]:
+    """``algo`` keys of this config that only other algorithms read -> a note on each."""
+    from safe_metarl.algos import ALGOS
+
+    algo = str(cfg.algo.get("name"))
+    if algo not in ALGOS:
+        return {}
+    own = {"name", *schema.hints(schema.ModelOptions), *schema.hints(_settings_class(algo))}
+    out = {}
+    for other in sorted(set(ALGOS) - {algo}):
+        for k in schema.hints(_settings_class(other)):
+            if k in cfg.algo and k not in own and k not in out:
+                out[k] = f"note: algo.{k} is an option of algo={other}; algo={algo} ignores it"
+    return out
+
+
+def _unknown(key: str, what: str, valid: Iterable[str]) -> str:
+    return f"{key} is not an option of {what}: nothing would read it; valid keys: " + ", ".join(
+        sorted(valid)
+    )
+
+
+def _check_node(node: DictConfig, fields: dict, path: str, what: str, errors: list) -> None:
+    for k in node.keys():
+        key = f"{path}.{k}"
+        if k not in fields:
+            errors.append(_unknown(key, what, fields))
+            continue
+        tp = fields[k]
+        if isinstance(tp, _Nested) or dataclasses.is_dataclass(tp):
+            nested = tp if isinstance(tp, _Nested) else _Nested(schema.hints(tp), key)
+            if node[k] is None:
+                continue
+            if isinstance(node[k], DictConfig):
+                _check_node(node[k], nested.fields, key, nested.what, errors)
+            else:
+                errors.append(f"{key} must be a mapping, got {node[k]!r}")
+            continue
+        _check_leaf(node, k, key, tp, errors)
+
+
+def _check_leaf(node: DictConfig, k, key: str, tp, errors: list) -> None:
+    if OmegaConf.is_interpolation(node, k):
+        return  # ${hydra:...} resolves only inside a Hydra run; its target is checked itself
+    try:
+        schema.check_value(key, node[k], tp)
+    except ValueError as e:
+        errors.append(str(e))
+
+
+# ------------------------------------------------------------------------ cross-field
 def _backbone_errors(cfg) -> list[str]:
     bb = cfg.backbone
     errs = []
@@ -81,19 +309,6 @@ def _backbone_errors(cfg) -> list[str]:
 
 def _algo_errors(cfg) -> list[str]:
     """The algorithm's own settings checks (``PPOSettings`` / ``SACSettings.validate``)."""
-    from safe_metarl.algos.ppo import PPOSettings
-    from safe_metarl.algos.sac import SACSettings
-    from safe_metarl.algos.settings import check_value
-
-    errs = []
-    for key, annotation in MODEL_OPTIONS.items():  # read by the model builders, not settings
-        if key in cfg.algo:
-            try:
-                check_value(f"algo.{key}", cfg.algo[key], annotation)
-            except ValueError as e:
-                errs.append(str(e))
-    if errs:
-        return errs
     errs = _per_dimension_errors(cfg)
     top, start = cfg.algo.get("max_scale"), cfg.algo.get("init_scale")
     if start is not None:
@@ -107,22 +322,29 @@ def _algo_errors(cfg) -> list[str]:
             f"algo.max_scale={top} must exceed algo.init_scale={start}: the bound caps the "
             f"policy std the actor starts at"
         )
-    settings = {"ppo": PPOSettings, "sac": SACSettings}.get(str(cfg.algo.name))
-    if settings is None:
-        return errs
     try:
-        settings.from_cfg(cfg.algo)
+        _settings_class(str(cfg.algo.name)).from_cfg(cfg.algo)
     except (ValueError, TypeError) as e:
         errs.append(str(e))
     return errs
 
 
-#: algo keys the model builders read (``algos.common``), with their types
-MODEL_OPTIONS = {
-    "privileged_critic": "bool",
-    "init_scale": "float | list[float]",
-    "max_scale": "float | None",
-}
+def _evaluate_errors(cfg) -> list[str]:
+    """``evaluate``: something to evaluate, and a run directory that is one."""
+    run_dir = cfg.get("run_dir_in")
+    if not run_dir:
+        if str(cfg.get("policy", "learned")) == "learned":
+            return [
+                "policy=learned needs run_dir=DIR (a training run directory, with its "
+                "config.yaml and checkpoint.pt); or policy=fixed for the task's fixed gains; "
+                f"valid policies: {', '.join(schema.POLICIES)}"
+            ]
+        return []
+    missing = [f for f in ("config.yaml", "checkpoint.pt") if not (Path(run_dir) / f).exists()]
+    if missing:
+        return [f"run_dir={run_dir} is not a training run directory: no {', '.join(missing)}"]
+    return []
+
 
 #: algo options that take one value or one per action dimension
 PER_DIMENSION = {"init_scale": "std", "anchor_coef": "weight"}
@@ -151,27 +373,78 @@ def _per_dimension_errors(cfg) -> list[str]:
     ]
 
 
-def _task_filter_errors(cfg) -> list[str]:
+def iccbf_orders(task_cfg) -> tuple[list[int] | None, str | None]:
+    """``task.iccbf_order`` as one order per barrier, or ``(None, error)``.
+
+    One int applies to every barrier; a list gives one order per barrier, in the order of
+    the system's ``barrier_names``.
+    """
+    from safe_metarl.envs import get_task
+
+    system = get_task(str(task_cfg.name))[0].system
+    names, nb = list(system.barrier_names), system.n_barriers
+    raw = task_cfg.iccbf_order
+    orders = [int(raw)] * nb if isinstance(raw, int) else [int(o) for o in raw]
+    if len(orders) != nb:
+        return None, (
+            f"task.iccbf_order={list(orders)} has {len(orders)} entries but task="
+            f"{task_cfg.name} has {nb} barrier(s) {names}; give one order for all or {nb}"
+        )
+    if min(orders) < 0:
+        return None, f"task.iccbf_order must be >= 0, got {raw}"
+    return orders, None
+
+
+def _fixed_gains_used(cfg, training: bool) -> list[str]:
+    """The keys that make the run read ``task.fixed_gains`` (empty: it is not read)."""
+    used = []
+    if training and cfg.task.get("init_at_fixed_gains", True):
+        used.append("task.init_at_fixed_gains")
+    if training and cfg.get("eval", {}).get("compare_fixed", True):  # evaluate: the run's own task
+        used.append("eval.compare_fixed")
+    if not training and not cfg.get("run_dir_in") and str(cfg.get("policy")) == "fixed":
+        used.append("policy=fixed")
+    return used
+
+
+def _task_filter_errors(cfg, training: bool = True) -> list[str]:
     errs = []
-    f = cfg.filter
-    if str(f.qp) not in ("batched", "clarabel"):
-        errs.append(f"filter.qp={f.qp!r}; valid choices: batched, clarabel")
-    if str(f.margin) not in ("none", "da"):
-        errs.append(f"filter.margin={f.margin!r}; valid choices: none, da")
-    if float(f.get("slack_weight", 1.0)) <= 0:
-        errs.append(f"filter.slack_weight must be > 0, got {f.slack_weight}")
+    if float(cfg.filter.slack_weight) <= 0:
+        errs.append(f"filter.slack_weight must be > 0, got {cfg.filter.slack_weight}")
     t = cfg.task
-    if int(t.iccbf_order) < 0:
-        errs.append(f"task.iccbf_order must be >= 0, got {t.iccbf_order}")
+    orders, err = iccbf_orders(t)
+    if err:
+        errs.append(err)
     for name in ("theta_range", "cv_range"):
-        lo, hi = (float(v) for v in t[name])
-        if not 0 < lo < hi:
+        rng = [float(v) for v in t[name]]
+        if len(rng) != 2 or not 0 < rng[0] < rng[1]:
             errs.append(f"task.{name} must be [lo, hi] with 0 < lo < hi, got {list(t[name])}")
+    used = _fixed_gains_used(cfg, training)
+    if orders is None or not used:
+        return errs
     theta = t.fixed_gains.theta
-    n_gain = int(t.iccbf_order) + 1
-    if any(len(row) != n_gain for row in theta):
+    want = [o + 1 for o in orders]
+    if [len(row) for row in theta] != want:
+        uniform = len(set(orders)) == 1
+        need = f"iccbf_order + 1 = {want[0]}" if uniform else f"iccbf_order + 1 = {want}"
         errs.append(
-            f"task.fixed_gains.theta rows must hold iccbf_order + 1 = {n_gain} gains each "
-            f"(one per level of the hierarchy), got {[len(r) for r in theta]}"
+            f"task.fixed_gains.theta must hold one row per barrier ({len(orders)}) of "
+            f"{need} gains each (one per level of the hierarchy), got rows of "
+            f"{[len(r) for r in theta]}; it is read by {', '.join(used)}"
         )
     return errs
+
+
+# --------------------------------------------------------------------------- the budget
+def budget_note(cfg, total_frames: int, frames_per_batch: int) -> str | None:
+    """What the run does when ``total_frames`` is not a whole number of iterations."""
+    asked = int(cfg.total_frames)
+    if total_frames == asked:
+        return None
+    per = "algo.rollout_len" if str(cfg.algo.name) == "ppo" else "algo.train_freq"
+    return (
+        f"note: total_frames={asked} is not a whole number of iterations of num_envs * {per} "
+        f"= {frames_per_batch} frames; training {total_frames} frames "
+        f"({total_frames // frames_per_batch} iterations). Set total_frames={total_frames} "
+        f"to silence this note"
+    )

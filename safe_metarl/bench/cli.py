@@ -12,6 +12,7 @@ import torch
 
 from safe_metarl.bench import common
 from safe_metarl.bench.common import TASKS, parse_list, print_table
+from safe_metarl.errors import ConfigError, exits_on_config_error
 
 
 def _ints(text: str) -> list[int]:
@@ -171,6 +172,33 @@ def _tables(res: dict, cmd: str) -> None:
         print_table(res.get("results", []), cmd)
 
 
+def _check_choices(args) -> None:
+    """Names given to list flags (``--tasks``, ``--backbones``, ``--backends``) must be known."""
+    from safe_metarl.envs import task_names
+    from safe_metarl.modules.backbones import BACKBONES
+    from safe_metarl.safety.qp import BACKENDS
+
+    valid = {"tasks": task_names(), "backbones": list(BACKBONES), "backends": sorted(BACKENDS)}
+    for flag in ("tasks", "task", "episode_task", "train_task", "backbones", "train_backbone"):
+        given = getattr(args, flag, None)
+        if given is None:
+            continue
+        names = [given] if isinstance(given, str) else list(given)
+        kind = "backbones" if "backbone" in flag else "tasks"
+        bad = [n for n in names if n not in valid[kind]]
+        if bad:
+            raise ConfigError(
+                f"--{flag.replace('_', '-')}: unknown {kind} {bad}; valid choices: "
+                f"{', '.join(valid[kind])}"
+            )
+    bad = [b for b in getattr(args, "backends", None) or () if b not in valid["backends"]]
+    if bad:
+        raise ConfigError(
+            f"--backends: unknown QP backends {bad}; valid choices: {', '.join(valid['backends'])}"
+        )
+
+
+@exits_on_config_error
 def main(argv=None) -> dict:
     """Run one subcommand; print its JSON on stdout (and tables on stderr); return it."""
     argv = sys.argv[1:] if argv is None else list(argv)
@@ -179,6 +207,7 @@ def main(argv=None) -> dict:
         for cmd, defaults in QUICK.items():
             subparsers[cmd].set_defaults(**defaults)
     args = ap.parse_args(argv)
+    _check_choices(args)
     threads = torch.get_num_threads()
     torch.set_num_threads(args.threads)
     t0 = time.perf_counter()
