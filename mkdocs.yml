@@ -29,6 +29,7 @@ nav:
   - Home: index.md
   - Getting started: getting-started.md
   - Concepts: concepts.md
+  - Using it from TorchRL: using-torchrl.md
   - Scenarios:
       - Cruise control: scenarios/cruise.md
       - Docking: scenarios/docking.md

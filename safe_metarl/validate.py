@@ -176,10 +176,10 @@ def task_schema(task: str) -> tuple[dict, str, list[str]]:
 def check_env_config(cfg: DictConfig) -> None:
     """Check the ``task`` and ``filter`` nodes alone (what building a filtered env reads);
     raise `ConfigError` naming the keys."""
-    nodes, errors = _node_schemas(cfg)
-    for k in ("task", "filter"):
-        fields, what = nodes[k]
-        _check_node(cfg[k], fields, k, what, errors)
+    fields, what, errors = task_schema(str(cfg.task.get("name")))
+    if not errors:
+        _check_node(cfg.task, fields, "task", what, errors)
+        _check_node(cfg.filter, schema.hints(schema.FilterConfig), "filter", "filter", errors)
     if not errors:
         errors = _task_filter_errors(cfg, training=False)
     if errors:

@@ -76,7 +76,9 @@ def test_impossible_combination_says_why(overrides, needle):
     assert needle in str(e.value)
 
 
-def test_train_entry_point_reports_the_config_error_before_building():
+def test_train_entry_point_reports_the_config_error_before_building(tmp_path):
+    """In a fresh process: one line on stderr, no traceback, exit status 2, nothing built."""
+    run = tmp_path / "run"
     r = subprocess.run(
         [
             sys.executable,
@@ -84,13 +86,170 @@ def test_train_entry_point_reports_the_config_error_before_building():
             "safe_metarl.train",
             "backbone=mamba2",
             "backbone.hidden_size=20",
-            "hydra.run.dir=/tmp/never",
+            f"hydra.run.dir={run}",
         ],
         capture_output=True,
         text=True,
         timeout=120,
     )
-    assert r.returncode != 0 and "headdim" in r.stderr
+    assert r.returncode == 2, r.stderr
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error: invalid config: backbone=mamba2")
+    assert "headdim" in lines[0] and "Traceback" not in r.stderr
+    assert not (run / "config.yaml").exists() and not (run / "checkpoint.pt").exists()
+
+
+# ------------------------------------------------------------------- strict config (schema)
+@pytest.mark.parametrize(
+    "overrides,needles",
+    [
+        (["+algo.learning_rate=1e-3"], ["algo.learning_rate is not an option of algo=ppo", "lr,"]),
+        (["algo=sac", "+algo.learnig_rate=1"], ["algo.learnig_rate is not an option of algo=sac"]),
+        (["+task.settings.horizn=5"], ["task.settings.horizn", "valid keys: dt, horizon"]),
+        (["+task.reward.w_x=1"], ["task.reward.w_x", "w_u"]),
+        (["+filter.margn=da"], ["filter.margn is not an option of filter", "margin"]),
+        (["+backbone.kwargs.d_stat=4", "backbone=mamba2"], ["backbone.kwargs.d_stat", "d_state"]),
+        (["+eval.episode=3"], ["eval.episode is not an option of eval", "episodes"]),
+        (["+sed=3"], ["sed is not an option of the root config", "seed"]),
+        (["seed=1.5"], ["seed must be an integer, got 1.5"]),
+        (["total_frames=8k"], ["total_frames must be an integer, got '8k'", "8000"]),
+        (["num_envs=2.0"], ["num_envs must be an integer, got 2.0"]),
+        (["progress=maybe"], ["progress must be true or false, got 'maybe'"]),
+        (["task.settings.horizon=abc"], ["task.settings.horizon must be an integer or null"]),
+        (["filter.margin=DA"], ["filter.margin='DA'; valid choices: da, none"]),
+        (["logger=wandb", "logger.mode=onlin"], ["logger.mode='onlin'; valid choices: offline"]),
+        (
+            ["task=inspection", "task.iccbf_order=[2,2]"],
+            ["task.iccbf_order=[2, 2] has 2 entries", "3 barrier(s)"],
+        ),
+        (["task=docking", "task.iccbf_order=[2,2,1]"], ["has 3 entries but task=docking has 1"]),
+        (["task.iccbf_order=two"], ["task.iccbf_order must be an integer or a list of integers"]),
+    ],
+)
+def test_strict_config_names_the_key_and_the_valid_keys(overrides, needles):
+    with pytest.raises(ConfigError) as e:
+        check_config(_cfg(*overrides))
+    assert len(e.value.errors) == 1, e.value.errors
+    (line,) = e.value.lines()
+    for needle in needles:
+        assert needle in line
+
+
+def test_evaluate_policy_choice_lists_the_choices():
+    with pytest.raises(ConfigError, match="policy='random'; valid choices: fixed, learned"):
+        check_config(_cfg("policy=random", name="evaluate"), training=False)
+    with pytest.raises(ConfigError, match="policy=learned needs run_dir=DIR"):
+        check_config(_cfg(name="evaluate"), training=False)
+    check_config(_cfg("policy=fixed", name="evaluate"), training=False)
+
+
+def test_per_barrier_iccbf_orders_pass_and_set_the_action_layout():
+    from safe_metarl.algos.common import action_dim
+
+    rows = "[[1e-3,0.4,0.4],[1e-3,0.4,0.4],[1e-3,0.4]]"
+    cfg = _cfg("task=inspection", "task.iccbf_order=[2,2,1]", f"task.fixed_gains.theta={rows}")
+    check_config(cfg)
+    assert action_dim(cfg) == 3 + 3 + 2 + 3  # gains per barrier, then the nominal thrust
+    # the fixed gains must follow the orders where they are read, and only there
+    with pytest.raises(ConfigError, match=r"iccbf_order \+ 1 = \[3, 3, 2\]"):
+        check_config(_cfg("task=inspection", "task.iccbf_order=[2,2,1]"))
+    off = ["task.init_at_fixed_gains=false", "eval.compare_fixed=false"]
+    check_config(_cfg("task=inspection", "task.iccbf_order=[2,2,1]", *off))
+
+
+def test_a_key_of_the_other_algorithm_is_a_note_not_an_error():
+    notes = check_config(_cfg("algo=sac", "+algo.rollout_len=40"))
+    assert notes == ["note: algo.rollout_len is an option of algo=ppo; algo=sac ignores it"]
+    assert check_config(_cfg()) == []
+
+
+def test_every_packaged_yaml_key_is_declared_in_the_schema():
+    """A key added to a packaged YAML file needs its field in the schema
+    (safe_metarl/algos/settings.py, or the algorithm / scenario dataclass)."""
+    from safe_metarl.validate import schema_errors
+
+    for task in (
+        "cruise",
+        "docking",
+        "inspection",
+        "docking_adversarial",
+        "inspection_adversarial",
+    ):
+        for algo in ("ppo", "sac"):
+            for logger in ("csv", "tensorboard", "wandb", "none"):
+                cfg = _cfg(f"task={task}", f"algo={algo}", f"logger={logger}", "backbone=mamba2")
+                assert schema_errors(cfg) == []
+        assert schema_errors(_cfg(f"task={task}", name="evaluate"), training=False) == []
+
+
+def test_total_frames_rounding_is_stated():
+    from safe_metarl.algos.ppo import RecurrentPPO
+    from safe_metarl.validate import budget_note
+    from tests.tiny import TINY
+
+    cfg = _cfg(*TINY, "total_frames=130")  # 3 envs x 40 steps = 120 frames per iteration
+    algo = RecurrentPPO.from_config(cfg)
+    assert algo.total_frames == 240
+    note = budget_note(cfg, algo.total_frames, algo.frames_per_batch)
+    assert "total_frames=130" in note and "training 240 frames (2 iterations)" in note
+    assert "num_envs * algo.rollout_len = 120" in note
+    assert budget_note(_cfg(*TINY), 120, 120) is None
+
+
+# --------------------------------------------------------- entry points: one line, status 2
+def _run_main(module, argv, monkeypatch, capsys):
+    monkeypatch.setattr(sys, "argv", ["prog", *argv])
+    with pytest.raises(SystemExit) as e:
+        module.main()
+    return e.value.code, capsys.readouterr().err
+
+
+@pytest.mark.parametrize(
+    "entry,argv,needle",
+    [
+        ("train", ["+algo.learning_rate=1e-3"], "algo.learning_rate is not an option"),
+        ("train", ["seed=1.5"], "seed must be an integer, got 1.5"),
+        ("train", ["total_frames=8k"], "total_frames must be an integer, got '8k'"),
+        ("train", ["task=inspection", "task.iccbf_order=[2,2]"], "task.iccbf_order=[2, 2]"),
+        ("evaluate", ["policy=random"], "policy='random'; valid choices: fixed, learned"),
+        ("evaluate", ["run_dir_in=/nonexistent"], "run_dir=/nonexistent is not a training run"),
+    ],
+)
+def test_hydra_entry_points_print_one_line_and_exit_2(
+    entry, argv, needle, tmp_path, monkeypatch, capsys
+):
+    import importlib
+
+    module = importlib.import_module(f"safe_metarl.{entry}")
+    run = tmp_path / "run"
+    code, err = _run_main(module, [*argv, f"hydra.run.dir={run}"], monkeypatch, capsys)
+    assert code == 2
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error: ") and needle in lines[0], err
+    assert not (run / "config.yaml").exists() and not (run / "checkpoint.pt").exists()
+    assert not (run / "eval.json").exists()
+
+
+def test_bench_choice_errors_list_the_choices(capsys):
+    from safe_metarl.bench.cli import main
+
+    for argv, needle in (
+        (["env", "--tasks", "dockin"], "--tasks: unknown tasks ['dockin']; valid choices: cruise"),
+        (["inference", "--backbones", "rnn"], "unknown backbones ['rnn']; valid choices: gru"),
+        (["env", "--backends", "osqp"], "unknown QP backends ['osqp']; valid choices: batched"),
+    ):
+        with pytest.raises(SystemExit) as e:
+            main(argv)
+        err = capsys.readouterr().err.strip().splitlines()
+        assert e.value.code == 2 and len(err) == 1 and needle in err[0], err
+
+
+def test_report_usage_errors_exit_2(capsys, tmp_path):
+    from safe_metarl.report import main
+
+    with pytest.raises(SystemExit) as e:
+        main([str(tmp_path), "--trajectories", "0"])
+    assert e.value.code == 2 and "--trajectories must be >= 1" in capsys.readouterr().err
 
 
 def test_every_cell_of_the_paper_experiment_is_valid():

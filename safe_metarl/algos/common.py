@@ -21,6 +21,7 @@ from torchrl.modules.utils import get_primers_from_module
 
 from safe_metarl.envs import EvalBank, get_task
 from safe_metarl.envs.base import SafeControlEnv
+from safe_metarl.envs.filtered import FilteredEnv
 from safe_metarl.modules.backbones import make_actor_critic
 from safe_metarl.transforms.safety_filter import SafetyFilter
 
@@ -116,9 +117,7 @@ def make_env(
         bank=bank,
         critic_observation=privileged_critic(cfg),
     )
-    env = TransformedEnv(
-        base, Compose(make_filter(base.system, cfg.task, cfg.filter), InitTracker())
-    )
+    env = FilteredEnv(base, Compose(make_filter(base.system, cfg.task, cfg.filter), InitTracker()))
     for m in modules:
         if m is None:
             continue

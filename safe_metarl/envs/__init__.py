@@ -1,9 +1,25 @@
-"""Batched TorchRL environments, one per scenario, and the task registry."""
+"""Batched TorchRL environments, one per scenario, and the task registry.
+
+Example:
+    >>> from torchrl.envs.utils import check_env_specs
+    >>> from safe_metarl.envs import DockingEnv
+    >>> check_env_specs(DockingEnv(num_envs=2, seed=0))  # the bare scenario (no filter)
+
+`safe_metarl.make_env` builds a scenario with its safety filter as training does.
+"""
 
 from __future__ import annotations
 
 from safe_metarl.envs import cruise, docking, inspection
 from safe_metarl.envs.base import EnvSettings, EvalBank, NoiseModel, RewardWeights, SafeControlEnv
+from safe_metarl.envs.cruise import CruiseEnv
+from safe_metarl.envs.docking import DockingAdversarialEnv, DockingEnv, DockingSettings
+from safe_metarl.envs.filtered import FilteredEnv, QPFailureWarning
+from safe_metarl.envs.inspection import (
+    InspectionAdversarialEnv,
+    InspectionEnv,
+    InspectionSettings,
+)
 
 #: task name -> (env class, settings factory)
 TASKS = {
@@ -31,9 +47,18 @@ def get_task(name: str):
 
 __all__ = [
     "TASKS",
+    "CruiseEnv",
+    "DockingAdversarialEnv",
+    "DockingEnv",
+    "DockingSettings",
     "EnvSettings",
     "EvalBank",
+    "FilteredEnv",
+    "InspectionAdversarialEnv",
+    "InspectionEnv",
+    "InspectionSettings",
     "NoiseModel",
+    "QPFailureWarning",
     "RewardWeights",
     "SafeControlEnv",
     "get_task",
