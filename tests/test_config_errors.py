@@ -176,10 +176,10 @@ def test_every_packaged_yaml_key_is_declared_in_the_schema():
         "inspection_adversarial",
     ):
         for algo in ("ppo", "sac"):
-            for logger in ("csv", "tensorboard", "wandb", "none"):
-                cfg = _cfg(f"task={task}", f"algo={algo}", f"logger={logger}", "backbone=mamba2")
-                assert schema_errors(cfg) == []
+            assert schema_errors(_cfg(f"task={task}", f"algo={algo}", "backbone=mamba2")) == []
         assert schema_errors(_cfg(f"task={task}", name="evaluate"), training=False) == []
+    for logger in ("csv", "tensorboard", "wandb", "none"):
+        assert schema_errors(_cfg(f"logger={logger}")) == []
 
 
 def test_total_frames_rounding_is_stated():
