@@ -138,6 +138,7 @@ class TestBench:
             for r in res[key] if isinstance(res[key], list) else []:
                 assert r["peak_mem_mb"] >= 0
 
-    def test_unknown_task_names_the_choices(self):
-        with pytest.raises(ValueError, match="valid choices"):
+    def test_unknown_task_names_the_choices(self, capsys):
+        with pytest.raises(SystemExit) as e:  # a config mistake: one line, status 2
             main(["env", "--quick", "--tasks", "nope"])
+        assert e.value.code == 2 and "valid choices" in capsys.readouterr().err
