@@ -59,6 +59,8 @@ from pathlib import Path
 
 import numpy as np
 
+from safe_metarl.errors import ConfigError, exits_on_config_error
+
 #: task name -> the table's row-group label, in the paper's order
 TASK_LABELS = {
     "cruise": "Cruise Control",
@@ -958,6 +960,7 @@ def report(
     return written
 
 
+@exits_on_config_error
 def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(
         prog="python -m safe_metarl.report",
@@ -981,6 +984,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         "--dpi", type=int, default=200, metavar="N", help="raster resolution (default: 200)"
     )
     args = parser.parse_args(argv)
+    if args.trajectories < 1:
+        parser.error(f"--trajectories must be >= 1, got {args.trajectories}")
     try:
         report(
             args.dirs,
@@ -990,7 +995,9 @@ def main(argv: Sequence[str] | None = None) -> int:
             format=args.format,
             dpi=args.dpi,
         )
-    except (FileNotFoundError, ValueError) as e:
+    except ConfigError:
+        raise  # exit status 2 (exits_on_config_error)
+    except (FileNotFoundError, ValueError) as e:  # the data found: not a usage error
         print(f"error: {e}", file=sys.stderr)
         return 1
     return 0
