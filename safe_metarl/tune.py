@@ -36,6 +36,7 @@ from omegaconf import DictConfig
 from safe_metarl.algos.common import make_base_env, make_filter, set_threads
 from safe_metarl.envs import get_task
 from safe_metarl.envs.base import EvalBank
+from safe_metarl.errors import exits_on_config_error
 from safe_metarl.evaluate import FixedGainPolicy, run_bank
 
 RULES = ("fuel", "completion")
@@ -166,6 +167,7 @@ def _print_table(out: dict) -> None:
     print("task YAML:\nfixed_gains:\n  theta: " + json.dumps(c["theta"]) + f"\n  cv: {c['cv']}")
 
 
+@exits_on_config_error
 @hydra.main(version_base=None, config_path="conf", config_name="tune")
 def main(cfg: DictConfig) -> None:
     tune(cfg)

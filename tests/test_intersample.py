@@ -50,6 +50,8 @@ class TestDenseReintegration:
         bad, steps, fails = dense_violations(task, "da", episodes=200)
         off = dense_violations(task, "none", episodes=200)
         with capsys.disabled():
-            print(f"\n{task}: margin da {bad}/{steps} violating intervals ({fails} QP failures);"
-                  f" margin none {off[0]}/{off[1]} ({off[2]} QP failures)")
+            print(
+                f"\n{task}: margin da {bad}/{steps} violating intervals ({fails} QP failures);"
+                f" margin none {off[0]}/{off[1]} ({off[2]} QP failures)"
+            )
         assert bad == 0

@@ -117,6 +117,8 @@ class TaskConfig:
     reward: dict = field(default_factory=dict)
     fixed_gains: FixedGains = field(default_factory=FixedGains)
     init_at_fixed_gains: bool = True
+    infimum_smoothing: float | list[float | None] | None = None
+    tune_rule: Literal["fuel", "completion"] = "fuel"
 
 
 @dataclass
@@ -124,9 +126,10 @@ class FilterConfig:
     """``filter.*``: the options of the `SafetyFilter` that are not the task's."""
 
     qp: Literal[QP_BACKENDS] = "batched"
-    margin: Literal[MARGINS] = "none"
+    margin: Literal[MARGINS] = "da"
     slack_weight: float = 100.0
     param_source: Literal[PARAM_SOURCES] = "true"
+    substeps: int = 1
 
 
 @dataclass

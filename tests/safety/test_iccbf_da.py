@@ -86,7 +86,9 @@ class TestICCBFOnDA:
         theta = torch.tensor([[3.0, 1.5]], dtype=F64).expand(8, 2)
         r, grads = autograd_reference(sys, x, p, theta)
         t = iccbf_hierarchy_da(sys, ops.expand_state(x, order=4), p, [theta])
-        assert torch.equal(t.Lg_levels[0][0][1].coeffs, torch.zeros_like(t.Lg_levels[0][0][1].coeffs))
+        assert torch.equal(
+            t.Lg_levels[0][0][1].coeffs, torch.zeros_like(t.Lg_levels[0][0][1].coeffs)
+        )
         assert torch.allclose(t.values[0][-1].const, r.b_N[:, 0], rtol=1e-13)
         assert torch.allclose(t.Lf_bN[0].const, r.Lf_bN[:, 0], rtol=1e-13, atol=1e-13)
         assert torch.allclose(t.Lg_bN[0].coeffs[..., 0], r.Lg_bN[:, 0], rtol=1e-13)

@@ -33,7 +33,9 @@ class TestSmoothInfimum:
     def test_lower_bound_of_exact_infimum(self, input_set, m):
         g = torch.Generator().manual_seed(0)
         B = 4000
-        Lg = torch.randn(B, m, generator=g, dtype=F64) * torch.logspace(-6, 1, B, dtype=F64)[:, None]
+        Lg = (
+            torch.randn(B, m, generator=g, dtype=F64) * torch.logspace(-6, 1, B, dtype=F64)[:, None]
+        )
         Lg[:200] = 0.0  # the kink itself
         u_max = torch.rand(B, m if input_set == "box" else 1, generator=g, dtype=F64) + 0.1
         eps = torch.rand(B, generator=g, dtype=F64) * 1e-3 + 1e-9
@@ -70,9 +72,7 @@ class TestSmoothInfimum:
         Lg = torch.tensor([[0.5, -2.0, 0.0]], dtype=F64)
         u = torch.tensor([[1.0, 2.0, 3.0]], dtype=F64)
         assert inf_over_input_set(Lg, u, "box").item() == pytest.approx(-4.5)
-        assert inf_over_input_set(Lg[:, :2], u[:, :1], "ball").item() == pytest.approx(
-            -(4.25**0.5)
-        )
+        assert inf_over_input_set(Lg[:, :2], u[:, :1], "ball").item() == pytest.approx(-(4.25**0.5))
 
 
 class TestRelativeDegrees:

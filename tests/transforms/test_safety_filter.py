@@ -28,14 +28,14 @@ def _inspection(num_envs=4, **filter_kw):
 
 class TestOrders:
     def test_default_orders_are_the_relative_degrees(self):
-        env, base, filt = _inspection()
+        _, _, filt = _inspection()
         assert filt.codec.orders == [2, 2, 2]
         assert filt.codec.action_dim == 12  # 3 gains per barrier, then 3 nominal thrusts
         d = DockingEnv(1, docking_settings())
         assert SafetyFilter(d.system).codec.action_dim == 4  # 3 gains and c_V
 
     def test_per_barrier_list_builds_and_steps(self):
-        env, base, filt = _inspection(orders=[2, 2, 1], smoothing=1e-9)
+        env, _, filt = _inspection(orders=[2, 2, 1], smoothing=1e-9)
         assert filt.codec.action_dim == 3 + 3 + 2 + 3
         check_env_specs(env)
         td = env.reset()

@@ -22,7 +22,7 @@ reward:                    # null keeps the default RewardWeights of the scenari
   w_h: null                # weight of max(0, -h) (100; h is a cosine difference, <= 0.015)
   w_V: null                # terminal CLF penalty weight (0.01 per (m/s)^2)
   rho_V: null              # CLF convergence threshold, (m/s)^2 (0.03, as the reference)
-fixed_gains:               # the fixed-gain ICCBF baseline (policy=fixed), chosen by a grid
-  theta: [[0.3, 0.3, 0.3]]      #   search on a tuning bank (bank_seed 777, 200 cases, separate
-  cv: 0.2                  #   from the evaluation bank): 100 % safe; no safe fixed gain docks
+fixed_gains:               # python -m safe_metarl.tune task=docking (results/tune/docking/tune.json):
+  theta: [[1.0, 0.3, 0.3]] #   tuning bank seed 777, 30 cases, margin on, noise on; rule "completion":
+  cv: 0.1                  #   fully safe, no QP failure, then least fuel (no safe constant gains dock)
 init_at_fixed_gains: true  # the untrained policy's mean starts at the fixed gains

@@ -25,7 +25,7 @@ reward:
   w_h: null
   w_V: null
   rho_V: null
-fixed_gains:               # grid search on a tuning bank (bank_seed 777, 200 cases): the
-  theta: [[0.3, 0.3, 0.3]]      #   adversary punishes a fast approach, so c_V is smaller than
-  cv: 0.05                 #   the cooperative task's (97 % safe on the tuning bank)
+fixed_gains:               # the cooperative task's tuned gains (results/tune/docking); not re-tuned
+  theta: [[1.0, 0.3, 0.3]] #   against the adversary yet
+  cv: 0.1
 init_at_fixed_gains: true

@@ -20,7 +20,7 @@ reward:                    # null keeps the default RewardWeights of the scenari
   w_fail: null             # QP-failure penalty (10)
   w_h: null                # weight of max(0, -h), m or rad (1)
   w_cov: null              # reward per newly inspected point (0.1)
-fixed_gains:               # the fixed-gain baseline (policy=fixed: zero nominal thrust),
-  theta: [[1.0e-3, 0.4, 0.4], [1.0e-3, 0.4, 0.4], [1.0e-3, 0.4, 0.4]]  # grid search on a tuning bank
-  cv: null                 #   (bank_seed 777, 200 cases): 100 % safe, 99.8 % coverage
+fixed_gains:               # python -m safe_metarl.tune task=inspection filter.margin=none (zero nominal
+  theta: [[0.003, 1.0, 0.3], [0.003, 1.0, 0.3], [0.003, 1.0, 0.3]]  # thrust; results/tune/
+  cv: null                 #   inspection_nomargin): 100 % safe, 0 QP failures, 100 % coverage, 20 cases
 init_at_fixed_gains: true

@@ -19,7 +19,7 @@ reward:
   w_fail: null
   w_h: null
   w_cov: null
-fixed_gains:               # grid search on a tuning bank (bank_seed 777, 200 cases)
-  theta: [[1.0e-3, 0.4, 0.4], [1.0e-3, 0.4, 0.4], [1.0e-3, 0.4, 0.4]]
+fixed_gains:               # the cooperative task's tuned gains (results/tune/inspection_nomargin)
+  theta: [[0.003, 1.0, 0.3], [0.003, 1.0, 0.3], [0.003, 1.0, 0.3]]
   cv: null
 init_at_fixed_gains: true
