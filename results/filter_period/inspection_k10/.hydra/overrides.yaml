@@ -1,0 +1,6 @@
+- task=inspection
+- policy=fixed
+- eval.episodes=20
+- eval.compare_fixed=false
+- filter.substeps=10
+- progress=false
