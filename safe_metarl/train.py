@@ -10,7 +10,9 @@ Sweeps: ``python -m safe_metarl.train -m algo=ppo backbone=lstm,gru task=cruise 
 
 from __future__ import annotations
 
+import logging
 import signal
+import sys
 import threading
 import time
 from pathlib import Path
@@ -22,18 +24,27 @@ from omegaconf import DictConfig, OmegaConf
 from safe_metarl.algos import get_algo
 from safe_metarl.algos.common import (
     base_env_of,
+    check_logger_available,
     close_logger,
-    log_scalars,
+    constant_metrics,
+    eval_metrics,
+    log_config,
+    log_metrics,
     make_logger,
+    periodic_eval,
     set_threads,
     write_json,
 )
-from safe_metarl.progress import progress_bar
+from safe_metarl.algos.loop import collector_state
+from safe_metarl.progress import TrainingProgress, format_duration
 from safe_metarl.validate import check_config
 
+log = logging.getLogger("safe_metarl.train")
 
-def _rollout_stats(data, dt: float) -> dict[str, float]:
-    """Training statistics of a ``(B, T)`` rollout (over the episodes that ended in it)."""
+
+def _rollout_stats(data, dt: float, margin: bool = True) -> dict[str, float]:
+    """Training statistics of a ``(B, T)`` rollout (over the episodes that ended in it);
+    ``margin=False`` (``filter.margin=none``: zero at every step) leaves the margin out."""
     nxt = data.get("next")
     done = nxt.get("done").squeeze(-1)
     ep_return = nxt.get("episode_reward", None)
@@ -45,8 +56,9 @@ def _rollout_stats(data, dt: float) -> dict[str, float]:
         "safety/b_N_min": float(nxt.get("iccbf").min()),
         "safety/gain_mean": float(nxt.get("gains").mean()),
     }
+    margin_on = margin
     margin = nxt.get("margin", None)  # the time-sampled margin nu_k (0 with margin=none)
-    if margin is not None:
+    if margin is not None and margin_on:
         m = margin[torch.isfinite(margin)]
         if m.numel():
             stats["safety/margin_mean"] = float(m.mean())
@@ -127,11 +139,25 @@ class PreemptionSignals:
         raise Preempted
 
 
+def _ensure_log_output() -> None:
+    """Under Hydra the job logging sends our lines to the console and `train.log`; called
+    as a function (a test, a notebook) with no logging set up, show them on stdout."""
+    if not logging.getLogger().handlers and not log.handlers:
+        handler = logging.StreamHandler(sys.stdout)
+        handler.setFormatter(logging.Formatter("%(message)s"))
+        log.addHandler(handler)
+        log.propagate = False
+    if log.getEffectiveLevel() > logging.INFO:
+        log.setLevel(logging.INFO)
+
+
 def train(cfg: DictConfig) -> dict:
     """Train one grid cell as configured; returns the evaluation summary (or ``{}``)."""
     from safe_metarl.evaluate import format_paired, format_row, paired_vs_fixed, run_bank
 
+    _ensure_log_output()
     check_config(cfg)
+    check_logger_available(cfg)  # before anything is written: a missing package says so now
     algo_cls = get_algo(cfg.algo.name)
     set_threads(cfg)
     torch.manual_seed(int(cfg.seed))
@@ -147,25 +173,37 @@ def train(cfg: DictConfig) -> dict:
         algo.load_state_dict(sd["algo"])
         torch.set_rng_state(sd["rng"]["torch"])
         base.rng.set_state(sd["rng"]["env"])
+        # the episodes in flight and the random streams, restored once the collector is
+        # built: the resumed run continues exactly where the checkpoint was taken
+        algo.resume_state = sd.get("runtime")
         trim_csv_logs(run_dir, algo.frames)
-        print(f"resumed from {ckpt_path} at {algo.frames} frames")
+        log.info(f"resumed from {ckpt_path} at {algo.frames} frames")
     logger = make_logger(cfg, run_dir)
-    bar = progress_bar(
+    log_config(logger, cfg)
+    progress = TrainingProgress(
         total=algo.total_frames,
         initial=algo.frames,
         desc=f"{cfg.algo.name}+{cfg.backbone.name} {cfg.task.name}",
         enabled=bool(cfg.progress),
-        unit="frames",
+        interval_s=float(cfg.get("progress_interval_s", 30.0)),
     )
     ckpt_every = int(cfg.get("checkpoint_every_frames", 0) or 0)
+    eval_every = int(cfg.eval.get("every_frames", 0) or 0)
+    eval_cases = int(cfg.eval.get("periodic_episodes", 32))
+    constants = constant_metrics(cfg)
+    margin_on = "safety/margin_mean" not in constants
     last_ckpt = [0]
+    last_eval = [0]
     t0 = time.perf_counter()
 
     def save_checkpoint():
+        collector = getattr(algo, "collector", None)
         state = {
             "algo": algo.state_dict(),
             "rng": {"torch": torch.get_rng_state(), "env": base.rng.get_state()},
             "cfg": OmegaConf.to_container(cfg, resolve=True),
+            # between batches only: the collector's carried state and the envs' episodes
+            "runtime": None if collector is None else collector_state(collector, algo),
         }
         torch.save(state, run_dir / "checkpoint.pt.tmp")
         (run_dir / "checkpoint.pt.tmp").replace(ckpt_path)  # atomic: never a torn checkpoint
@@ -173,15 +211,18 @@ def train(cfg: DictConfig) -> dict:
     signals = PreemptionSignals()
 
     def on_batch(algo, data, metrics):
-        metrics.update(_rollout_stats(data, dt))
+        metrics.update(_rollout_stats(data, dt, margin=margin_on))
         metrics["time/elapsed_s"] = time.perf_counter() - t0
-        log_scalars(logger, metrics, algo.frames)
-        bar.update(data.numel())
-        post = {"fps": f"{metrics['time/fps']:.0f}"}
-        if "train/return" in metrics:
-            post["return"] = f"{metrics['train/return']:.1f}"
-            post["safe"] = f"{100 * metrics['train/safe_rate']:.0f}%"
-        bar.set_postfix(post)
+        for k in constants:
+            metrics.pop(k, None)
+        if eval_every and algo.frames - last_eval[0] >= eval_every:
+            last_eval[0] = algo.frames - algo.frames % eval_every
+            if algo.frames < algo.total_frames or not cfg.eval.get("at_end", True):
+                t_eval = time.perf_counter()
+                metrics.update(eval_metrics(periodic_eval(cfg, algo.actor, eval_cases)))
+                metrics["time/eval_s"] = time.perf_counter() - t_eval
+        log_metrics(logger, metrics, algo.frames)  # one call: one history row per iteration
+        progress.update(algo.frames, metrics)
         if signals.pending or (ckpt_every and algo.frames - last_ckpt[0] >= ckpt_every):
             save_checkpoint()
             last_ckpt[0] = algo.frames
@@ -189,24 +230,30 @@ def train(cfg: DictConfig) -> dict:
             signals.handle()  # exits (SIGTERM), or hands over to submitit's requeue (USR2)
 
     last_ckpt[0] = algo.frames
+    last_eval[0] = algo.frames - algo.frames % eval_every if eval_every else 0
     try:
         if algo.frames < algo.total_frames:
             algo.train(on_batch)
     except Preempted:
-        bar.close()
+        progress.close()
         close_logger(logger)
-        print(
+        log.info(
             f"stop signal: checkpoint saved at {algo.frames} frames in {run_dir}; re-run to resume"
         )
         raise SystemExit(143) from None
     except SystemExit:  # submitit requeued the job after our checkpoint
-        bar.close()
+        progress.close()
         close_logger(logger)
-        print(f"requeued: checkpoint saved at {algo.frames} frames in {run_dir}")
+        log.info(f"requeued: checkpoint saved at {algo.frames} frames in {run_dir}")
         raise
     finally:
         signals.restore()
-    bar.close()
+    progress.close()
+    train_seconds = time.perf_counter() - t0
+    log.info(
+        f"trained {algo.frames:,} frames in {format_duration(train_seconds)}"
+        f" ({progress.fps():,.0f} fps)"
+    )
     save_checkpoint()
     summary = {}
     if cfg.eval.get("at_end", True):
@@ -219,20 +266,16 @@ def train(cfg: DictConfig) -> dict:
                 "backbone": cfg.backbone.name,
                 "seed": int(cfg.seed),
                 "frames": algo.frames,
-                "train_seconds": time.perf_counter() - t0,
+                "train_seconds": train_seconds,
             }
         )
         write_json(run_dir / "eval.json", summary)
-        log_scalars(
-            logger,
-            {f"eval/{k}": v for k, v in summary.items() if isinstance(v, int | float)},
-            algo.frames,
-        )
-        print(format_row(summary))
+        log_metrics(logger, eval_metrics(summary), algo.frames)
+        log.info(format_row(summary))
         if "vs_fixed_fuel_diff_mean" in summary:
-            print(format_paired(summary))
+            log.info(format_paired(summary))
     close_logger(logger)
-    print(f"run directory: {run_dir}")
+    log.info(f"run directory: {run_dir}")
     return summary
 
 

@@ -14,7 +14,7 @@ from collections.abc import Mapping
 from pathlib import Path
 
 import torch
-from omegaconf import DictConfig, OmegaConf
+from omegaconf import DictConfig, OmegaConf, open_dict
 from tensordict.nn import TensorDictModuleBase
 from torchrl.envs import Compose, InitTracker, TransformedEnv
 from torchrl.modules.utils import get_primers_from_module
@@ -23,6 +23,7 @@ from safe_metarl.envs import EvalBank, get_task
 from safe_metarl.envs.base import SafeControlEnv
 from safe_metarl.modules.backbones import make_actor_critic
 from safe_metarl.transforms.safety_filter import SafetyFilter
+from safe_metarl.validate import ConfigError
 
 
 def _as_dict(cfg) -> dict:
@@ -202,8 +203,42 @@ def base_env_of(env) -> SafeControlEnv:
 
 
 # ------------------------------------------------------------------------------ logging
+#: the package each logger backend needs, and the extra of `safe-metarl` that installs it
+LOGGER_PACKAGES = {"csv": None, "none": None, "tensorboard": "tensorboard", "wandb": "wandb"}
+
+
+class MissingLoggerError(ConfigError, ImportError):
+    """The chosen `logger.backend` needs a package that is not installed."""
+
+
+def check_logger_available(cfg) -> None:
+    """Fail before the run starts (before its directory is written) if the logger's
+    package is missing, naming the extra that installs it.
+
+    Raises:
+        ConfigError: an unknown backend (listing the valid ones).
+        MissingLoggerError: its package is not importable (a `ConfigError` and an
+            `ImportError`, printed as one line).
+    """
+    import importlib.util
+
+    backend = str(cfg.logger.backend)
+    if backend not in LOGGER_PACKAGES:
+        raise ConfigError(
+            f"logger.backend={backend!r} is not a logger; valid choices: "
+            f"{', '.join(LOGGER_PACKAGES)}"
+        )
+    package = LOGGER_PACKAGES[backend]
+    if package is not None and importlib.util.find_spec(package) is None:
+        raise MissingLoggerError(
+            f"logger={backend} needs the {package} package: pip install 'safe-metarl[{package}]' "
+            f"(or pip install {package}); logger=csv needs nothing"
+        )
+
+
 def make_logger(cfg, run_dir: Path):
     """TorchRL logger from ``cfg.logger`` (csv | tensorboard | wandb | none)."""
+    check_logger_available(cfg)
     lc = cfg.logger
     name = f"{cfg.algo.name}_{cfg.backbone.name}_{cfg.task.name}_seed{cfg.seed}"
     backend = lc.backend
@@ -214,32 +249,68 @@ def make_logger(cfg, run_dir: Path):
 
         return CSVLogger(exp_name="logs", log_dir=str(run_dir))
     if backend == "tensorboard":
-        import importlib.util
-
-        if importlib.util.find_spec("tensorboard") is None:
-            raise ImportError(
-                "logger=tensorboard needs the tensorboard package: `pip install tensorboard` "
-                "(or use logger=csv, the default, or logger=wandb)"
-            )
         from torchrl.record.loggers import TensorboardLogger
 
         return TensorboardLogger(exp_name="tb", log_dir=str(run_dir))
-    if backend == "wandb":
-        from torchrl.record.loggers import WandbLogger
+    from torchrl.record.loggers import WandbLogger
 
-        os.environ.setdefault("WANDB_SILENT", "true")
-        mode = str(lc.get("mode", "offline"))
-        if mode not in ("offline", "online"):
-            raise ValueError(f"logger.mode={mode!r}; valid choices: offline, online")
-        return WandbLogger(
-            exp_name=name,
-            offline=mode != "online",
-            save_dir=str(run_dir),
-            project=lc.project,
-            group=lc.get("group") or sweep_name(),
-            config=OmegaConf.to_container(cfg, resolve=True),
-        )
-    raise ValueError(f"unknown logger {backend!r}; valid choices: csv, tensorboard, wandb, none")
+    os.environ.setdefault("WANDB_SILENT", "true")
+    mode = str(lc.get("mode", "offline"))
+    if mode not in ("offline", "online"):
+        raise ConfigError(f"logger.mode={mode!r}; valid choices: offline, online")
+    return WandbLogger(
+        exp_name=name,
+        offline=mode != "online",
+        save_dir=str(run_dir),
+        project=lc.project,
+        group=lc.get("group") or sweep_name(),
+        config=OmegaConf.to_container(cfg, resolve=True),
+    )
+
+
+def flat_config(cfg) -> dict[str, int | float | str | bool]:
+    """The resolved config as ``{"algo.lr": 1e-4, ...}`` (lists and ``None`` as text), the
+    form TensorBoard's hparams table takes."""
+    out: dict = {}
+
+    def walk(node, prefix):
+        if isinstance(node, Mapping):
+            for k, v in node.items():
+                walk(v, f"{prefix}{k}.")
+        elif isinstance(node, bool | int | float | str):
+            out[prefix[:-1]] = node
+        else:
+            out[prefix[:-1]] = str(node)
+
+    walk(_as_dict(cfg), "")
+    return out
+
+
+def log_config(logger, cfg) -> None:
+    """Hyper-parameters and the resolved config, once per run.
+
+    TensorBoard: the flat config in its HPARAMS tab and the YAML under TEXT (`config`);
+    wandb: the run's config (also given at `wandb.init`) and the YAML as `config.yaml`
+    among the run's files; CSV: `texts/hparams.txt`.
+    """
+    if logger is None:
+        return
+    from torchrl.record.loggers import CSVLogger, TensorboardLogger, WandbLogger
+
+    yaml = OmegaConf.to_yaml(cfg, resolve=True) if isinstance(cfg, DictConfig) else str(cfg)
+    if isinstance(logger, TensorboardLogger):
+        writer = logger.experiment
+        writer.add_hparams(flat_config(cfg), metric_dict={}, run_name=".")
+        writer.add_text("config", "```yaml\n" + yaml + "\n```")
+        writer.flush()
+    elif isinstance(logger, WandbLogger):
+        logger.log_hparams(_as_dict(cfg))
+        run = logger.experiment
+        path = Path(run.dir) / "config.yaml"
+        path.write_text(yaml)
+        run.save(str(path), base_path=str(path.parent), policy="now")
+    elif isinstance(logger, CSVLogger):
+        logger.log_hparams(_as_dict(cfg))
 
 
 def sweep_name() -> str | None:
@@ -260,14 +331,80 @@ def close_logger(logger) -> None:
     exp = getattr(logger, "experiment", None)
     if exp is not None and hasattr(exp, "finish"):
         exp.finish()
+    elif exp is not None and hasattr(exp, "close"):  # TensorBoard's SummaryWriter
+        exp.close()
+
+
+def constant_metrics(cfg) -> set[str]:
+    """Metrics whose value the config fixes for the whole run: not logged as series.
+
+    The schedule's learning rate when it is constant, PPO's entropy term without an
+    entropy bonus, the time-sampled margin with ``filter.margin=none`` (zero at every
+    step). They are in the config (the hparams), not in the history.
+    """
+    out = set()
+    if str(cfg.algo.get("lr_schedule", "constant")) == "constant":
+        out.add("train/lr")
+    if cfg.algo.name == "ppo" and float(cfg.algo.get("entropy_coef", 0.0)) == 0.0:
+        out.add("loss/entropy")
+    if str(cfg.filter.get("margin", "none")) == "none":
+        out |= {"safety/margin_mean", "safety/margin_max"}
+    return out
+
+
+#: keys of an evaluation summary that describe it rather than measure the policy
+EVAL_DESCRIPTORS = frozenset({"episodes", "bank_seed", "seed", "frames", "train_seconds"})
+
+
+def eval_metrics(summary: Mapping, prefix: str = "eval/") -> dict[str, float]:
+    """The measurements of an evaluation summary as ``eval/<name>`` scalars (counts,
+    seeds, frame numbers and strings left out: they are not series)."""
+    return {
+        f"{prefix}{k}": float(v)
+        for k, v in summary.items()
+        if isinstance(v, int | float)
+        and not isinstance(v, bool)
+        and k not in EVAL_DESCRIPTORS
+        and not k.endswith("_defined")
+    }
+
+
+def log_metrics(logger, metrics: Mapping[str, float], step: int) -> None:
+    """All of one iteration's metrics in one call (one wandb history row per iteration)."""
+    if logger is None:
+        return
+    values = {k: float(v) for k, v in metrics.items() if v is not None}
+    if values:
+        logger.log_metrics(values, step=step)
 
 
 def log_scalars(logger, metrics: Mapping[str, float], step: int) -> None:
-    if logger is None:
-        return
-    for k, v in metrics.items():
-        if v is not None:
-            logger.log_scalar(k, float(v), step=step)
+    """Alias of :func:`log_metrics` (one call for the whole mapping)."""
+    log_metrics(logger, metrics, step)
+
+
+def periodic_eval(cfg, actor, episodes: int) -> dict:
+    """The deterministic policy on a small bank of ``episodes`` cases (``eval.bank_seed``)
+    during training; training's random streams are left untouched, so a run with periodic
+    evaluation trains exactly as one without.
+
+    Returns:
+        The bank's summary (as in `eval.json`, without the paired comparison).
+    """
+    from safe_metarl.evaluate import run_bank
+
+    small = cfg.copy()
+    with open_dict(small):
+        small.eval.episodes = int(episodes)
+        small.eval.bank_file = None
+    rng = torch.get_rng_state()
+    was_training = actor.training
+    try:
+        summary, _, _ = run_bank(small, actor.eval(), progress=False)
+    finally:
+        actor.train(was_training)
+        torch.set_rng_state(rng)
+    return summary
 
 
 def write_json(path: Path, obj) -> None:

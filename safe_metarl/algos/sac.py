@@ -558,6 +558,15 @@ class RecurrentSAC:
 
         run_collector(self, collector, step, on_batch)
 
+    def runtime_state(self) -> dict:
+        """What the next batch needs besides the models (read between batches by a
+        checkpoint, see `safe_metarl.algos.loop`): the chunk writer's pending tail."""
+        w = self.chunks
+        return {"pending": w._pending, "last_action": w._last_action}
+
+    def load_runtime_state(self, state: dict) -> None:
+        self.chunks._pending, self.chunks._last_action = state["pending"], state["last_action"]
+
     def buffer_nbytes(self) -> int:
         """Bytes held by the stored chunks (what a checkpoint of the buffer would write)."""
         if len(self.buffer) == 0:

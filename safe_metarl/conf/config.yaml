@@ -20,7 +20,8 @@ num_envs: 32               # batched environments
 seed: 0
 device: cpu
 threads: 1                 # torch intra-op threads (1 is as fast for these sizes and never stalls; null: torch default)
-progress: true             # progress bar (off automatically when stdout is not a TTY)
+progress: true             # progress bar in a terminal (not a TTY: a log line every progress_interval_s instead)
+progress_interval_s: 30    # least seconds between two progress lines in logs (piped output, Slurm, train.log)
 run_dir: ${hydra:runtime.output_dir}
 checkpoint_every_frames: 100_000
 resume: true               # a re-run of the same job continues from its last checkpoint
@@ -32,6 +33,8 @@ eval:
   bank_file: null          # a saved bank (.npz) to evaluate on instead of generating one
   save_bank: false         # evaluate: also write the bank used to bank.npz beside eval.json
   compare_fixed: true      # also run the fixed gains on the same cases: paired fuel difference (vs_fixed_*)
+  every_frames: 0          # also evaluate every this many frames during training, logged as eval/* (0: off)
+  periodic_episodes: 32    # cases in the periodic evaluation's bank (drawn from bank_seed)
 
 hydra:
   run:
