@@ -36,6 +36,9 @@ test: install ## run the default (fast, CPU) test suite and lint
 test-slow: install ## run the slow tests too (short training runs)
 	$(PY) -m pytest -m "not gpu" $(ARGS)
 
+test-slurm: install ## the Slurm test: starts a single-node Slurm here (root; tools/slurm_local.sh) and runs the smoke grid on it
+	$(PY) -m pytest -m slurm -rs $(ARGS)
+
 lint: install ## ruff check and format check
 	$(VENV)/bin/ruff check .
 	$(VENV)/bin/ruff format --check .
@@ -56,4 +59,4 @@ docs: install-docs ## build the docs site with --strict
 clean: ## remove build outputs and run directories (keeps .venv)
 	rm -rf build dist *.egg-info outputs multirun report site .pytest_cache .ruff_cache
 
-.PHONY: help install install-docs train test test-slow lint format bench report docs clean
+.PHONY: help install install-docs train test test-slow test-slurm lint format bench report docs clean

@@ -164,6 +164,7 @@ def train(cfg: DictConfig) -> dict:
     run_dir = Path(str(cfg.run_dir))
     run_dir.mkdir(parents=True, exist_ok=True)
     (run_dir / "config.yaml").write_text(OmegaConf.to_yaml(cfg, resolve=True))
+    log.info(f"{cfg.algo.name}+{cfg.backbone.name} {cfg.task.name} seed {cfg.seed}: {run_dir}")
     algo = algo_cls.from_config(cfg)
     base = base_env_of(algo.env)
     dt = base.settings.dt
