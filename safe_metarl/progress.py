@@ -25,11 +25,18 @@ def interactive() -> bool:
 
 
 def progress_bar(
-    iterable=None, total=None, desc: str = "", enabled: bool = True, unit: str = "it", initial=0
+    iterable=None,
+    total=None,
+    desc: str = "",
+    enabled: bool = True,
+    unit: str = "it",
+    initial=0,
+    file=None,
 ):
     """A ``tqdm`` bar, disabled when ``enabled`` is false or output is not a terminal."""
     return tqdm(
         iterable,
+        file=file,
         total=total,
         initial=initial,
         desc=desc,
@@ -68,6 +75,7 @@ class TrainingProgress:
         interval_s: least time between two log lines (the first comes after the first
             batch).
         clock: the time source (tests pass a fake one).
+        bar_file: where the bar is drawn (default: stderr).
 
     Example:
         >>> p = TrainingProgress(total=1000, enabled=False, interval_s=30.0)
@@ -83,6 +91,7 @@ class TrainingProgress:
         enabled: bool = True,
         interval_s: float = 30.0,
         clock=time.monotonic,
+        bar_file=None,
     ):
         self.total, self.initial = int(total), int(initial)
         self.frames = int(initial)
@@ -91,7 +100,9 @@ class TrainingProgress:
         self.t0 = clock()
         self.last_line: float | None = None
         self.latest: dict[str, float] = {}
-        self.bar = progress_bar(total=total, initial=initial, desc=desc, enabled=enabled)
+        self.bar = progress_bar(
+            total=total, initial=initial, desc=desc, enabled=enabled, unit="frames", file=bar_file
+        )
         bar_shown = not self.bar.disable
         self._filtered: list[logging.Handler] = []
         if bar_shown:  # the bar says it all on the terminal; the log files still get lines

@@ -87,7 +87,9 @@ def _job_of(sweep: Path, run_dir: Path) -> str | None:
 
 
 def _frames(run_dir: Path) -> list[int]:
-    return [int(r.split(",")[0]) for r in (run_dir / "logs/scalars/train/lr.csv").read_text().split()]
+    return [
+        int(r.split(",")[0]) for r in (run_dir / "logs/scalars/train/lr.csv").read_text().split()
+    ]
 
 
 def test_smoke_grid_on_slurm_with_a_preempted_job_resumes_exactly(cluster, tmp_path):

@@ -291,7 +291,7 @@ def log_config(logger, cfg) -> None:
 
     TensorBoard: the flat config in its HPARAMS tab and the YAML under TEXT (`config`);
     wandb: the run's config (also given at `wandb.init`) and the YAML as `config.yaml`
-    among the run's files; CSV: `texts/hparams.txt`.
+    among the run's files; CSV: `logs/texts/hparams0.txt`.
     """
     if logger is None:
         return
