@@ -42,9 +42,9 @@ from safe_metarl.validate import check_config
 log = logging.getLogger("safe_metarl.train")
 
 
-def _rollout_stats(data, dt: float, margin: bool = True) -> dict[str, float]:
+def _rollout_stats(data, dt: float, with_margin: bool = True) -> dict[str, float]:
     """Training statistics of a ``(B, T)`` rollout (over the episodes that ended in it);
-    ``margin=False`` (``filter.margin=none``: zero at every step) leaves the margin out."""
+    ``with_margin=False`` (``filter.margin=none``: zero at every step) leaves the margin out."""
     nxt = data.get("next")
     done = nxt.get("done").squeeze(-1)
     ep_return = nxt.get("episode_reward", None)
@@ -56,9 +56,8 @@ def _rollout_stats(data, dt: float, margin: bool = True) -> dict[str, float]:
         "safety/b_N_min": float(nxt.get("iccbf").min()),
         "safety/gain_mean": float(nxt.get("gains").mean()),
     }
-    margin_on = margin
     margin = nxt.get("margin", None)  # the time-sampled margin nu_k (0 with margin=none)
-    if margin is not None and margin_on:
+    if margin is not None and with_margin:
         m = margin[torch.isfinite(margin)]
         if m.numel():
             stats["safety/margin_mean"] = float(m.mean())
@@ -96,16 +95,22 @@ class PreemptionSignals:
       installs its own handlers before the job starts: USR2 (time-out or preemption,
       ``signal_delay_s`` before the kill) is passed on to submitit's handler, which
       requeues the job and exits; the requeued job resumes from the checkpoint. submitit
-      ignores SIGTERM on purpose (USR2 follows), so a SIGTERM there only checkpoints.
+      ignores SIGTERM on purpose (USR2 follows), so a SIGTERM there (``scancel``,
+      ``scontrol requeue``, preemption) checkpoints and then waits (up to
+      ``term_wait_s``) for Slurm's SIGKILL or a USR2; a job Slurm requeues then resumes
+      from that checkpoint, exactly
+      (the checkpoint holds the collector's and the envs' state, see
+      ``safe_metarl.algos.loop``).
 
     Handlers are installed only in the main thread (Python's rule); elsewhere nothing is.
     """
 
     SIGNALS = tuple(s for s in (signal.SIGTERM, getattr(signal, "SIGUSR2", None)) if s)
 
-    def __init__(self):
+    def __init__(self, term_wait_s: float = 300.0):
         self.previous: dict = {}
         self.received: list[int] = []
+        self.term_wait_s = float(term_wait_s)
         self._install()
 
     def _install(self) -> None:
@@ -135,8 +140,21 @@ class PreemptionSignals:
             self.restore()
             prev(signum, None)  # submitit: requeue + exit on USR2, log-and-ignore on SIGTERM
             self._install()  # still running (the launcher ignored it): listen again
+            if signum == signal.SIGTERM:
+                self._wait_after_term()
             return
         raise Preempted
+
+    def _wait_after_term(self) -> None:
+        """After a SIGTERM under submitit (the checkpoint is written): Slurm's SIGKILL
+        follows `KillWait` seconds later (``scancel``, ``scontrol requeue``, preemption) or
+        a USR2 does (time-out). Wait for it rather than train frames the resumed job would
+        discard; go on training if neither comes within `term_wait_s`."""
+        deadline = time.monotonic() + self.term_wait_s
+        while not self.received and time.monotonic() < deadline:
+            time.sleep(0.05)
+        if self.received:
+            self.handle()
 
 
 def _ensure_log_output() -> None:
@@ -212,7 +230,7 @@ def train(cfg: DictConfig) -> dict:
     signals = PreemptionSignals()
 
     def on_batch(algo, data, metrics):
-        metrics.update(_rollout_stats(data, dt, margin=margin_on))
+        metrics.update(_rollout_stats(data, dt, with_margin=margin_on))
         metrics["time/elapsed_s"] = time.perf_counter() - t0
         for k in constants:
             metrics.pop(k, None)

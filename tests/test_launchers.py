@@ -162,3 +162,29 @@ def test_signals_checkpoint_then_exit_or_hand_over(monkeypatch):
     finally:
         signal.signal(signal.SIGUSR2, old_usr2)
         signal.signal(signal.SIGTERM, old_term)
+
+
+def test_sigterm_under_a_launcher_waits_for_the_kill_or_usr2():
+    """submitit ignores SIGTERM; after the checkpoint training waits for what follows
+    (SIGKILL, or USR2 -> the launcher's requeue) instead of going on."""
+    import threading
+
+    calls = []
+    old_usr2 = signal.signal(signal.SIGUSR2, lambda s, f: calls.append(s))
+    old_term = signal.signal(signal.SIGTERM, lambda s, f: calls.append(s))  # submitit's bypass
+    try:
+        sig = PreemptionSignals(term_wait_s=0.3)
+        os.kill(os.getpid(), signal.SIGTERM)
+        t0 = time.monotonic()
+        sig.handle()  # nothing follows: back to training after term_wait_s
+        assert time.monotonic() - t0 >= 0.3 and calls == [signal.SIGTERM]
+        sig.term_wait_s = 30.0
+        os.kill(os.getpid(), signal.SIGTERM)
+        threading.Timer(0.2, os.kill, (os.getpid(), signal.SIGUSR2)).start()
+        t0 = time.monotonic()
+        sig.handle()  # USR2 comes during the wait: handed to the launcher at once
+        assert time.monotonic() - t0 < 10 and calls[1:] == [signal.SIGTERM, signal.SIGUSR2]
+        sig.restore()
+    finally:
+        signal.signal(signal.SIGUSR2, old_usr2)
+        signal.signal(signal.SIGTERM, old_term)

@@ -86,6 +86,21 @@ def _job_of(sweep: Path, run_dir: Path) -> str | None:
     return None
 
 
+def _start_now(job: str, timeout: float = 120.0) -> None:
+    """Slurm holds a requeued job back (`Reason=BeginTime`, eligible 120 s later): once it
+    is back in the queue, make it eligible now (a cluster would just wait)."""
+    t0 = time.time()
+    while time.time() - t0 < timeout:
+        show = subprocess.run(["scontrol", "show", "job", job], capture_output=True, text=True)
+        if "JobState=PENDING" in show.stdout and "Reason=BeginTime" in show.stdout:
+            subprocess.run(["scontrol", "update", f"JobId={job}", "StartTime=now"], check=True)
+            return
+        if "Restarts=1" in show.stdout and "JobState=RUNNING" in show.stdout:
+            return  # already restarted
+        time.sleep(0.2)
+    raise AssertionError(f"job {job} did not come back to the queue: {show.stdout}")
+
+
 def _frames(run_dir: Path) -> list[int]:
     return [
         int(r.split(",")[0]) for r in (run_dir / "logs/scalars/train/lr.csv").read_text().split()
@@ -106,6 +121,7 @@ def test_smoke_grid_on_slurm_with_a_preempted_job_resumes_exactly(cluster, tmp_p
         time.sleep(0.2)
     r = subprocess.run(["scontrol", "requeue", job], capture_output=True, text=True)
     assert r.returncode == 0, r.stderr
+    _start_now(job)
     out = grid.communicate(timeout=600)[0]
     assert grid.returncode == 0, out[-3000:]
 

@@ -378,11 +378,6 @@ def log_metrics(logger, metrics: Mapping[str, float], step: int) -> None:
         logger.log_metrics(values, step=step)
 
 
-def log_scalars(logger, metrics: Mapping[str, float], step: int) -> None:
-    """Alias of :func:`log_metrics` (one call for the whole mapping)."""
-    log_metrics(logger, metrics, step)
-
-
 def periodic_eval(cfg, actor, episodes: int) -> dict:
     """The deterministic policy on a small bank of ``episodes`` cases (``eval.bank_seed``)
     during training; training's random streams are left untouched, so a run with periodic
