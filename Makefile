@@ -47,6 +47,9 @@ format: install ## apply ruff's formatter and autofixes
 	$(VENV)/bin/ruff format .
 	$(VENV)/bin/ruff check --fix .
 
+study: install ## run the CPU study (python -m safe_metarl.study): skips finished cells, resumes, 2 at a time, commits each
+	$(PY) -m safe_metarl.study --jobs 2 --commit $(ARGS)
+
 bench: install ## run the benchmarks (python -m safe_metarl.bench)
 	$(PY) -m safe_metarl.bench $(ARGS)
 

@@ -46,6 +46,7 @@ class RunConfig:
     device: str = "cpu"
     threads: int | None = 1
     progress: bool = True
+    progress_interval_s: float = 30.0
     run_dir: str = "outputs"
     checkpoint_every_frames: int | None = 100_000
     resume: bool = True
@@ -71,6 +72,8 @@ class EvalConfig:
     bank_file: str | None = None
     save_bank: bool = False
     compare_fixed: bool = True
+    every_frames: int = 0
+    periodic_episodes: int = 32
 
 
 @dataclass

@@ -1,0 +1,183 @@
+"""`python -m safe_metarl.study`: the CPU study, resumable, two cells at a time.
+
+The grid (``conf/study.yaml``): PPO x {LSTM, GRU, Mamba2, MLP} on all five tasks, SAC x
+{LSTM, GRU, Mamba2} on the three cooperative tasks, extra seeds for PPO on docking and
+inspection, each cell at its task's frame budget. Every cell is one
+``python -m safe_metarl.train`` process writing to
+``<root>/<algo>/<backbone>/<task>/seed<s>/`` (``config.yaml``, ``checkpoint.pt``, logs and,
+when training and the 500-case evaluation paired with the fixed gains are done,
+``eval.json``).
+
+Stopping at any moment is safe: a cell with an ``eval.json`` is finished and skipped; a
+cell with a checkpoint resumes from it (``resume=true``, exact: the checkpoint holds the
+collector's and the environments' state); a cell with neither starts. ``--jobs`` cells run
+at once (one thread each). ``--commit`` commits each finished cell's small files (JSON,
+config, logs, the checkpoint when under ``--max-ckpt-mb``) as soon as it finishes.
+
+    python -m safe_metarl.study --list                 # the cells and their state
+    python -m safe_metarl.study --jobs 2 --commit      # run what is left (make study)
+    python -m safe_metarl.study --only 'ppo/*/docking/*' --frames 50000   # a subset, a budget
+"""
+
+from __future__ import annotations
+
+import argparse
+import fnmatch
+import subprocess
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+from omegaconf import OmegaConf
+
+from safe_metarl.errors import ConfigError, exits_on_config_error
+
+CONF = Path(__file__).parent / "conf" / "study.yaml"
+
+
+@dataclass(frozen=True)
+class Cell:
+    algo: str
+    backbone: str
+    task: str
+    seed: int
+    frames: int
+
+    @property
+    def name(self) -> str:
+        return f"{self.algo}/{self.backbone}/{self.task}/seed{self.seed}"
+
+    def run_dir(self, root: Path) -> Path:
+        return root / self.algo / self.backbone / self.task / f"seed{self.seed}"
+
+    def state(self, root: Path) -> str:
+        d = self.run_dir(root)
+        if (d / "eval.json").exists():
+            return "done"
+        if (d / "checkpoint.pt").exists():
+            return "resumable"
+        return "todo"
+
+
+def load_grid(path: Path = CONF, frames: int | None = None) -> tuple[list[Cell], dict]:
+    """The study's cells from its YAML (``frames`` overrides every cell's budget)."""
+    spec = OmegaConf.to_container(OmegaConf.load(path), resolve=True)
+    for key in ("budgets", "groups"):
+        if key not in spec:
+            raise ConfigError(f"{path}: missing '{key}'")
+    cells, seen = [], set()
+    for g in spec["groups"]:
+        for algo in g["algos"]:
+            for backbone in g["backbones"]:
+                for task in g["tasks"]:
+                    if task not in spec["budgets"]:
+                        raise ConfigError(
+                            f"{path}: no budget for task {task!r}; "
+                            f"budgets: {sorted(spec['budgets'])}"
+                        )
+                    for seed in g.get("seeds", [0]):
+                        c = Cell(
+                            algo, backbone, task, int(seed), int(frames or spec["budgets"][task])
+                        )
+                        if c.name not in seen:
+                            seen.add(c.name)
+                            cells.append(c)
+    return cells, spec
+
+
+def command(cell: Cell, root: Path, extra: list[str]) -> list[str]:
+    """The training command of one cell (one thread, no progress bar, resumable)."""
+    return [
+        sys.executable, "-m", "safe_metarl.train",
+        f"algo={cell.algo}", f"backbone={cell.backbone}", f"task={cell.task}",
+        f"seed={cell.seed}", f"total_frames={cell.frames}", "threads=1", "progress=false",
+        "resume=true", f"hydra.run.dir={cell.run_dir(root)}", *extra,
+    ]  # fmt: skip
+
+
+def commit_cell(cell: Cell, root: Path, max_ckpt_mb: float) -> None:
+    """``git add`` the cell's small files and commit them (nothing large, never a failure)."""
+    d = cell.run_dir(root)
+    files = [p for p in d.rglob("*") if p.is_file()]
+    keep = [
+        str(p)
+        for p in files
+        if p.suffix in (".json", ".yaml", ".csv", ".txt", ".log")
+        or (p.name == "checkpoint.pt" and p.stat().st_size <= max_ckpt_mb * 2**20)
+    ]
+    if not keep:
+        return
+    subprocess.run(["git", "add", "-f", *keep], check=False)
+    subprocess.run(["git", "commit", "-q", "-m", f"Study: {cell.name} finished", "--", *keep],
+                   check=False)  # fmt: skip
+
+
+def run(cells: list[Cell], root: Path, jobs: int, extra: list[str], commit: bool,
+        max_ckpt_mb: float, poll_s: float = 5.0) -> dict[str, int]:  # fmt: skip
+    """Run the unfinished cells, ``jobs`` at a time; returns ``{cell name: exit code}``."""
+    queue = [c for c in cells if c.state(root) != "done"]
+    running: dict[str, tuple[Cell, subprocess.Popen, float, object]] = {}
+    codes: dict[str, int] = {}
+    print(f"study: {len(cells) - len(queue)} of {len(cells)} cells done, {len(queue)} to run")
+    while queue or running:
+        while queue and len(running) < jobs:
+            cell = queue.pop(0)
+            d = cell.run_dir(root)
+            d.mkdir(parents=True, exist_ok=True)
+            print(f"start {cell.name} ({cell.state(root)}, {cell.frames} frames)", flush=True)
+            log = open(d / "study.log", "a")  # closed when the process ends
+            proc = subprocess.Popen(command(cell, root, extra), stdout=log, stderr=log)
+            running[cell.name] = (cell, proc, time.time(), log)
+        time.sleep(poll_s)
+        for name, (cell, proc, t0, log) in list(running.items()):
+            rc = proc.poll()
+            if rc is None:
+                continue
+            log.close()
+            del running[name]
+            codes[name] = rc
+            ok = rc == 0 and cell.state(root) == "done"
+            print(f"{'done' if ok else 'FAILED'} {name} in {(time.time() - t0) / 60:.1f} min "
+                  f"(exit {rc}; log {cell.run_dir(root) / 'study.log'})", flush=True)  # fmt: skip
+            if ok and commit:
+                commit_cell(cell, root, max_ckpt_mb)
+    return codes
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="python -m safe_metarl.study", description=__doc__.split("\n")[0]
+    )
+    p.add_argument("--root", type=Path, default=Path("results/study"), help="cells' run dirs")
+    p.add_argument("--jobs", type=int, default=2, help="cells at once (one thread each)")
+    p.add_argument("--only", default=None, help="glob on algo/backbone/task/seedS")
+    p.add_argument("--frames", type=int, default=None, help="override every cell's budget")
+    p.add_argument("--config", type=Path, default=CONF, help="the study grid (YAML)")
+    p.add_argument("--list", action="store_true", help="print the cells and their state")
+    p.add_argument("--commit", action="store_true", help="git commit each finished cell")
+    p.add_argument("--max-ckpt-mb", type=float, default=5.0, help="largest checkpoint committed")
+    p.add_argument("overrides", nargs="*", help="extra Hydra overrides for every cell")
+    return p
+
+
+@exits_on_config_error
+def main(argv: list[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
+    if args.jobs < 1:
+        raise ConfigError(f"--jobs must be >= 1, got {args.jobs}")
+    cells, _ = load_grid(args.config, args.frames)
+    if args.only:
+        cells = [c for c in cells if fnmatch.fnmatch(c.name, args.only)]
+        if not cells:
+            raise ConfigError(f"--only {args.only!r} matches no cell of {args.config}")
+    if args.list:
+        for c in cells:
+            print(f"{c.state(args.root):<10} {c.frames:>10} {c.name}")
+        return 0
+    codes = run(cells, args.root, args.jobs, args.overrides, args.commit, args.max_ckpt_mb)
+    return 0 if all(rc == 0 for rc in codes.values()) else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,53 @@
+"""The study runner: the grid, skipping finished cells, resuming checkpoints (tiny budget)."""
+
+import json
+
+import pytest
+
+from safe_metarl import study
+
+GRID = """
+budgets: {cruise: 240}
+groups:
+  - algos: [ppo]
+    backbones: [mlp, gru]
+    tasks: [cruise]
+    seeds: [0]
+"""
+SMALL = ["experiment=smoke", "checkpoint_every_frames=120", "eval.compare_fixed=false"]
+
+
+class TestStudy:
+    def test_packaged_grid(self):
+        cells, _ = study.load_grid()
+        names = {c.name for c in cells}
+        assert len(names) == len(cells) == 5 * 4 + 3 * 3 + 2 * 4 * 2
+        assert "sac/mamba2/inspection/seed0" in names
+        assert "sac/gru/docking_adversarial/seed0" not in names  # SAC: cooperative only
+        assert "ppo/mlp/inspection/seed2" in names  # the seed study
+
+    def test_unknown_task_budget_is_a_config_error(self, tmp_path):
+        bad = tmp_path / "g.yaml"
+        bad.write_text(GRID.replace("tasks: [cruise]", "tasks: [cruise, docking]"))
+        with pytest.raises(study.ConfigError, match="no budget for task 'docking'"):
+            study.load_grid(bad)
+
+    def test_runs_skips_and_resumes(self, tmp_path):
+        grid = tmp_path / "g.yaml"
+        grid.write_text(GRID)
+        root = tmp_path / "runs"
+        cells, _ = study.load_grid(grid)
+        # a half-run cell: trained to 120 frames with a checkpoint and no eval.json
+        half = study.Cell("ppo", "gru", "cruise", 0, 120)
+        assert study.run([half], root, 1, [*SMALL, "eval.at_end=false"], False, 5.0, 0.5) == {
+            half.name: 0
+        }
+        assert half.state(root) == "resumable"
+        codes = study.run(cells, root, 2, SMALL, False, 5.0, 0.5)
+        assert codes == {c.name: 0 for c in cells}
+        assert all(c.state(root) == "done" for c in cells)
+        log = (half.run_dir(root) / "study.log").read_text()
+        assert "resumed from" in log and "at 120 frames" in log
+        ev = json.loads((half.run_dir(root) / "eval.json").read_text())
+        assert ev["task"] == "cruise" and ev["episodes"] == 8
+        assert study.run(cells, root, 2, SMALL, False, 5.0, 0.5) == {}  # nothing left to run
