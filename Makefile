@@ -81,4 +81,4 @@ docs: install-docs $(KATEX_DIR)/katex.min.js ## build the docs site with --stric
 clean: ## remove build outputs and run directories (keeps .venv)
 	rm -rf build dist *.egg-info outputs multirun report site .pytest_cache .ruff_cache
 
-.PHONY: help install install-docs train test test-slow test-slurm lint format bench report docs clean
+.PHONY: help install install-docs train test test-slow test-slurm lint format study bench report docs clean
