@@ -44,6 +44,22 @@ def _conf_file(*parts: str) -> DictConfig:
         return OmegaConf.load(p)
 
 
+def _task_preset(task: str) -> DictConfig:
+    """``conf/preset/task/<task>.yaml`` (with the presets it lists as defaults): the
+    ``task`` and ``filter`` keys training's composition applies for ``task``."""
+    path = resources.files("safe_metarl.conf").joinpath("preset", "task", f"{task}.yaml")
+    if not path.is_file():
+        return OmegaConf.create({})
+    with resources.as_file(path) as p:
+        node = OmegaConf.load(p)
+    out = OmegaConf.create({})
+    for parent in node.get("defaults", []) or []:
+        if isinstance(parent, str) and parent != "_self_":
+            out = OmegaConf.merge(out, _task_preset(parent))
+    body = {k: node[k] for k in ("task", "filter") if k in node}
+    return OmegaConf.merge(out, body)
+
+
 def override_names(task: str) -> dict[str, str]:
     """Override name -> the config key it sets, for `make_env` on ``task``.
 
@@ -91,10 +107,13 @@ def _config(task: str, overrides: Mapping[str, Any], fixed_gains: bool = False) 
 
     get_task(task)  # unknown task: a ValueError with the valid choices
     names = override_names(task)
+    preset = _task_preset(task)
     cfg = OmegaConf.create(
         {
-            "task": _conf_file("task", f"{task}.yaml"),
-            "filter": _conf_file("filter", "default.yaml"),
+            "task": OmegaConf.merge(_conf_file("task", f"{task}.yaml"), preset.get("task", {})),
+            "filter": OmegaConf.merge(
+                _conf_file("filter", "default.yaml"), preset.get("filter", {})
+            ),
             "device": "cpu",
             "algo": {"privileged_critic": False},
         }

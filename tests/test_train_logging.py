@@ -40,7 +40,15 @@ def test_one_log_call_per_iteration_and_no_constants(tmp_path, monkeypatch):
         return real(self, metrics, step=step, **kw)
 
     monkeypatch.setattr(CSVLogger, "log_metrics", spy)
-    cfg = _compose([*TINY, "total_frames=360", f"run_dir={tmp_path}", "algo.lr_schedule=constant"])
+    cfg = _compose(
+        [
+            *TINY,
+            "total_frames=360",
+            f"run_dir={tmp_path}",
+            "algo.lr_schedule=constant",
+            "filter.margin=none",
+        ]
+    )
     train(cfg)
     # three iterations and the final evaluation: four calls (four wandb history rows)
     assert [s for s, _ in calls] == [120, 240, 360, 360]

@@ -112,12 +112,15 @@ class TestTrajectories:
         dw, w_max = np.deg2rad(0.02), np.deg2rad(0.7)
         step = np.abs(np.diff(z["omega"], axis=1))
         at_bound = np.isclose(z["omega"][:, 1:], w_max, rtol=1e-12)
-        assert (np.isclose(step, dw, rtol=1e-9) | (at_bound & (step <= dw * (1 + 1e-9)))).all()
+        live = np.isfinite(step)  # NaN after an episode's end (a QP failure ends it)
+        assert live[:, 0].all()
+        ok = np.isclose(step, dw, rtol=1e-9) | (at_bound & (step <= dw * (1 + 1e-9)))
+        assert ok[live].all()
         assert np.isclose(step, dw, rtol=1e-9).any()
         # phi integrates the rate: phi_{k+1} = phi_k + omega_k dt
-        np.testing.assert_allclose(
-            np.diff(z["port_angle"], axis=1), z["omega"] * 0.1, rtol=1e-9, atol=1e-15
-        )
+        dphi = np.diff(z["port_angle"], axis=1)
+        both = np.isfinite(dphi) & np.isfinite(z["omega"])
+        np.testing.assert_allclose(dphi[both], (z["omega"] * 0.1)[both], rtol=1e-9, atol=1e-15)
         for name in ("mass", "u_max", "rho", "orbit_radius", "gamma"):
             assert z[name].shape == (E,)
             np.testing.assert_array_equal(z[name], bank.params[name].numpy())
@@ -128,7 +131,7 @@ class TestTrajectories:
         assert z["state"].shape == (E, T + 1, 6)
         assert list(z["state_names"]) == ["x", "y", "z", "vx", "vy", "vz"]
         assert z["control"].shape == (E, T, 3) and z["h"].shape == (E, T + 1, 3)
-        assert "clf" not in z and z["gains"].shape == (E, T, 6)
+        assert "clf" not in z and z["gains"].shape == (E, T, 9)  # N = 2: 3 gains x 3 barriers
         x0 = bank.x0.numpy()
         np.testing.assert_array_equal(z["state"][:, 0], x0[:, :6])
         np.testing.assert_array_equal(z["sun_angle"][:, 0], x0[:, 6])

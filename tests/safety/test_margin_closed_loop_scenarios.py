@@ -62,7 +62,15 @@ def _run(task, margin, episodes, overrides, nominal=None):
     }
 
 
-DOCK = ["task.settings.substeps=20", "task.settings.init_cone_fraction=0.95"]
+# these cases pin the high-order CBF (N = 1, gains (theta_0, theta_1)) they were measured at;
+# the input-aware default (N = 2) is checked by tests/test_intersample.py
+DOCK = [
+    "task.iccbf_order=1",
+    "task.fixed_gains.theta=[[0.3,0.3]]",
+    "task.fixed_gains.cv=0.2",
+    "task.settings.substeps=20",
+    "task.settings.init_cone_fraction=0.95",
+]
 
 
 def test_docking_at_the_papers_step_no_violation():
@@ -100,6 +108,8 @@ def test_docking_long_step_violates_without_the_margin_never_with_it():
 
 
 INSPECT = [
+    "task.iccbf_order=1",
+    "task.settings.saturation=input_set",
     "task.settings.substeps=20",
     "task.settings.dt=1.0",
     "task.settings.horizon=150",

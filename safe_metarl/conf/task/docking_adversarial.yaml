@@ -19,6 +19,7 @@ settings:                  # null keeps the scenario default (safe_metarl.envs.d
   dock_speed: null         # m/s (0.5)
   omega_step: null         # the adversary's probe and rate step, rad/s (0.02 deg/s)
   omega_max: null          # its largest spin rate, rad/s (0.7 deg/s; the smallest is 0)
+  saturation: null         # executed command after thrust noise: ball (the paper's, default) | input_set
 reward:
   w_u: null
   w_fail: null

@@ -14,6 +14,7 @@ settings:                  # null keeps the scenario default (safe_metarl.envs.i
   horizon: null            # steps per episode (1224); the push is spread over it
   substeps: null           # RK4 substeps per control step (5)
   n_points: null           # surface points (100)
+  saturation: null         # executed command after thrust noise: ball (the paper's, default) | input_set
 reward:
   w_u: null
   w_fail: null
