@@ -260,16 +260,26 @@ class ClarabelBackend:
 
 
 def _batched_backend(**kwargs):
-    from safe_metarl.safety.qp_batched import BatchedBackend  # imports this module
+    from safe_metarl.safety.qp_active import ActiveSetBackend  # imports this module
 
-    return BatchedBackend(**kwargs)
+    return ActiveSetBackend(**kwargs)
 
 
-BACKENDS = {"clarabel": ClarabelBackend, "batched": _batched_backend}
+def _enumerate_backend(**kwargs):
+    from safe_metarl.safety.qp_batched import EnumerationBackend  # imports this module
+
+    return EnumerationBackend(**kwargs)
+
+
+BACKENDS = {
+    "clarabel": ClarabelBackend,
+    "batched": _batched_backend,
+    "enumerate": _enumerate_backend,
+}
 
 
 def make_qp_backend(name: str, **kwargs):
-    """Build a QP backend by name (``qp=clarabel|batched``)."""
+    """Build a QP backend by name (``qp=batched|enumerate|clarabel``)."""
     if name not in BACKENDS:
         raise ValueError(f"unknown QP backend {name!r}; valid choices: {sorted(BACKENDS)}")
     return BACKENDS[name](**kwargs)

@@ -96,7 +96,7 @@ from safe_metarl.safety.qp import (
     screen,
 )
 
-__all__ = ["BatchedBackend", "benchmark", "random_problem"]
+__all__ = ["EnumerationBackend", "benchmark", "random_problem"]
 
 
 # ------------------------------------------------------------------------------ candidates
@@ -210,8 +210,11 @@ def _secular_root(A: Tensor, Bc: Tensor, d: Tensor, rho2: Tensor, iters: int) ->
 
 
 # ---------------------------------------------------------------------------------- backend
-class BatchedBackend:
+class EnumerationBackend:
     """Exact active-set enumeration of a batch of safety QPs in torch (see the module doc).
+
+    `qp: enumerate`; the default `qp: batched` (`safe_metarl.safety.qp_active`) uses it as
+    its fallback and for the 2-norm ball.
 
     Args:
         tol: relative primal feasibility tolerance (default ``1e-9`` in float64, ``1e-5`` in
@@ -231,16 +234,16 @@ class BatchedBackend:
     Example:
         >>> import torch
         >>> from safe_metarl.safety.qp import QPProblem
-        >>> from safe_metarl.safety.qp_batched import BatchedBackend
+        >>> from safe_metarl.safety.qp_batched import EnumerationBackend
         >>> f64 = dict(dtype=torch.float64)
         >>> pb = QPProblem(G=torch.tensor([[[2.0]]], **f64), lb=torch.tensor([[1.0]], **f64),
         ...                u_max=torch.tensor([[3.0]], **f64), input_set="box",
         ...                u_nom=torch.zeros(1, 1, **f64))
-        >>> BatchedBackend().solve(pb).u
+        >>> EnumerationBackend().solve(pb).u
         tensor([[0.5000]], dtype=torch.float64)
     """
 
-    name = "batched"
+    name = "enumerate"
 
     def __init__(
         self,
@@ -551,7 +554,7 @@ def random_problem(
 
 
 def benchmark(B: int = 1024, reps: int = 20, shape: str = "cruise", seed: int = 0) -> dict:
-    """Time one solve of a batch by :class:`BatchedBackend` and by the Clarabel backend.
+    """Time one solve of a batch by `EnumerationBackend` and by the Clarabel backend.
 
     Args:
         B: batch size.
@@ -565,7 +568,7 @@ def benchmark(B: int = 1024, reps: int = 20, shape: str = "cruise", seed: int = 
         disagreement between the two on environments both solved.
     """
     pb = random_problem(B, shape, seed)
-    batched, clar = BatchedBackend(), ClarabelBackend()
+    batched, clar = EnumerationBackend(), ClarabelBackend()
 
     def timed(backend):
         times, sol = [], None

@@ -29,7 +29,7 @@ from safe_metarl.safety.qp import (
     row_max_over_input_set,
     screen,
 )
-from safe_metarl.safety.qp_batched import BatchedBackend, benchmark
+from safe_metarl.safety.qp_batched import EnumerationBackend, benchmark
 
 F64 = torch.float64
 AGREE_TOL = 1e-6  # relative to max(1, ||u_max||, ||u_nom||, |eps|)
@@ -163,14 +163,15 @@ def polish(pb: QPProblem, i: int, u0: np.ndarray, e0: float):
     return res.x[:m], float(res.x[m]) if clf else 0.0
 
 
-def clarabel_reference(pb: QPProblem, ours):
+def clarabel_reference(pb: QPProblem, ours, agree_tol: float = AGREE_TOL):
     """Clarabel's ``(u, eps, status)`` for every environment (see the module doc).
 
     Stacks of 250 at a tight tolerance where the batched solver found a solution, one call
     (env by env inside) for the environments it calls infeasible or failed, then a lone
     re-solve of every environment whose stacked answer disagrees with ``ours`` by more than
-    the tolerance (other settings where Clarabel reports a numerical failure: it occasionally
-    cycles), and last an SLSQP polish of Clarabel's solution where that still disagrees.
+    tolerance `agree_tol` (other settings where Clarabel reports a numerical failure: it
+    occasionally cycles), and last an SLSQP polish of Clarabel's solution where that still
+    disagrees.
 
     Returns:
         ``u, eps, status``, the number of lone re-solves, the number of polished solutions and
@@ -196,7 +197,7 @@ def clarabel_reference(pb: QPProblem, ours):
     rest = torch.nonzero(ours.status != QPStatus.SOLVED).squeeze(-1)
     if rest.numel():
         put(rest, stacked.solve(pb.subset(rest)))
-    again = (disagreement(pb, ours, u, eps, status) > AGREE_TOL) | (status == QPStatus.FAILED)
+    again = (disagreement(pb, ours, u, eps, status) > agree_tol) | (status == QPStatus.FAILED)
     for i in torch.nonzero(again).squeeze(-1).tolist():
         idx = torch.tensor([i])
         for backend in lone:
@@ -204,7 +205,7 @@ def clarabel_reference(pb: QPProblem, ours):
             if int(status[i]) != QPStatus.FAILED:
                 break
     err = disagreement(pb, ours, u, eps, status)
-    to_polish = (err > AGREE_TOL) & torch.isfinite(err)  # both solved, answers differ
+    to_polish = (err > agree_tol) & torch.isfinite(err)  # both solved, answers differ
     # where Clarabel's own answer is off, ours must be at least as good as it: an objective no
     # higher, or Clarabel's point infeasible
     f_ours, f_cl = objective(pb, ours.u, ours.eps), objective(pb, u, eps)
@@ -331,7 +332,7 @@ class TestBatchedQP:
     def test_agrees_with_clarabel(self, shape):
         input_set, m, r, clf = shape
         pb = make_instances(n_instances(shape), input_set, m, r, clf, seed=1 + SHAPES.index(shape))
-        ours = BatchedBackend().solve(pb)
+        ours = EnumerationBackend().solve(pb)
         u, eps, status, n_lone, n_polished, n_worse = clarabel_reference(pb, ours)
         err = disagreement(pb, ours, u, eps, status)
         worst = int(err.argmax())
@@ -361,7 +362,7 @@ class TestBatchedQP:
     @pytest.mark.parametrize("shape", [CRUISE, ("ball", 2, 1, True)], ids=["cruise", "docking"])
     def test_agrees_with_clarabel_other_slack_weights(self, shape, p):
         pb = make_instances(2_000, *shape, seed=77, slack_weight=p)
-        ours = BatchedBackend().solve(pb)
+        ours = EnumerationBackend().solve(pb)
         u, eps, status, _, _, n_worse = clarabel_reference(pb, ours)
         assert float(disagreement(pb, ours, u, eps, status).max()) <= AGREE_TOL
         # with p = 0.01 Clarabel leaves eps ~1e-4 where it is 0 (a quarter of the docking
@@ -382,7 +383,7 @@ class TestBatchedQP:
             seed=101 + SHAPES.index(shape),
             slack_weight=3.0 if clf and m == 2 else 100.0,
         )
-        sol = BatchedBackend().solve(pb)
+        sol = EnumerationBackend().solve(pb)
         idx = torch.nonzero(sol.status == QPStatus.SOLVED).squeeze(-1)[:200].tolist()
         viol, stat = kkt_residuals(pb, sol, idx)
         assert viol <= 1e-9
@@ -401,7 +402,7 @@ class TestBatchedQP:
             clf_c=t([5.0]),
             slack_weight=10.0,
         )
-        sol = BatchedBackend().solve(pb)
+        sol = EnumerationBackend().solve(pb)
         assert int(sol.status) == QPStatus.SOLVED
         torch.testing.assert_close(sol.u, pb.u_nom, rtol=0, atol=1e-14)
         assert float(sol.eps) == 0.0
@@ -414,7 +415,7 @@ class TestBatchedQP:
             input_set="box",
             u_nom=t([[0.0], [0.0]]),
         )
-        sol = BatchedBackend().solve(pb)
+        sol = EnumerationBackend().solve(pb)
         torch.testing.assert_close(sol.u, t([[0.5], [-0.25]]), rtol=0, atol=1e-14)
 
     def test_box_clipping(self):
@@ -425,7 +426,7 @@ class TestBatchedQP:
             input_set="box",
             u_nom=t([[3.0, -5.0]]),
         )
-        sol = BatchedBackend().solve(pb)
+        sol = EnumerationBackend().solve(pb)
         torch.testing.assert_close(sol.u, t([[1.0, -2.0]]), rtol=0, atol=1e-14)
 
     @pytest.mark.parametrize("lo,R,y", [(0.6, 1.0, 2.0), (0.3, 2.0, 5.0), (-0.5, 1.5, 3.0)])
@@ -437,14 +438,14 @@ class TestBatchedQP:
         pb = QPProblem(
             G=t([[[1.0, 0.0]]]), lb=t([[lo]]), u_max=t([[R]]), input_set="ball", u_nom=t([[0.0, y]])
         )
-        sol = BatchedBackend().solve(pb)
+        sol = EnumerationBackend().solve(pb)
         expected = t([[lo, (R * R - lo * lo) ** 0.5]]) if lo > 0 else t([[0.0, R]])
         torch.testing.assert_close(sol.u, expected, rtol=0, atol=1e-12)
 
     def test_ball_row_and_clf_3d(self):
         # the row and the CLF pin u_1 = l and u_2 = eps + c/a (eps >= 0 costs p eps^2);
         # with u_nom = (l, 0, y) and y large the ball is active too
-        sol = BatchedBackend().solve(
+        sol = EnumerationBackend().solve(
             QPProblem(
                 G=t([[[1.0, 0.0, 0.0]]]),
                 lb=t([[0.5]]),
@@ -487,7 +488,7 @@ class TestBatchedQP:
             clf_c=t([-1.0]),
             slack_weight=p,
         )
-        sol = BatchedBackend().solve(pb)
+        sol = EnumerationBackend().solve(pb)
         assert abs(float(sol.u) + 2 * p / (1 + 2 * p)) < 1e-14
         assert abs(float(sol.eps) - 1 / (1 + 2 * p)) < 1e-14
 
@@ -500,7 +501,7 @@ class TestBatchedQP:
             input_set="box",
             u_nom=t([[0.0, 0.0], [-1.0, 0.7]]),
         )
-        sol = BatchedBackend().solve(pb)
+        sol = EnumerationBackend().solve(pb)
         assert sol.status.tolist() == [QPStatus.SOLVED, QPStatus.SOLVED]
         torch.testing.assert_close(sol.u, t([[0.5, 0.5], [0.3, 0.7]]), rtol=0, atol=1e-12)
 
@@ -513,7 +514,7 @@ class TestBatchedQP:
             input_set="box",
             u_nom=t([[0.0], [0.0]]),
         )
-        sol = BatchedBackend().solve(pb)
+        sol = EnumerationBackend().solve(pb)
         assert sol.status.tolist() == [QPStatus.INFEASIBLE, QPStatus.SOLVED]
         torch.testing.assert_close(sol.u[0], best_effort_control(pb)[0])
         assert abs(float(sol.u[1, 0]) - 0.1) < 1e-14
@@ -522,7 +523,7 @@ class TestBatchedQP:
     @pytest.mark.parametrize("input_set", ["box", "ball"])
     def test_nan_fails_only_its_environment(self, input_set):
         pb = make_instances(64, input_set, 2, 1 if input_set == "ball" else 2, True, seed=3)
-        clean = BatchedBackend().solve(pb)
+        clean = EnumerationBackend().solve(pb)
         G, lb, u_max = pb.G.clone(), pb.lb.clone(), pb.u_max.clone()
         u_nom, a, c = pb.u_nom.clone(), pb.clf_a.clone(), pb.clf_c.clone()
         G[3, 0, 1] = float("nan")
@@ -532,7 +533,7 @@ class TestBatchedQP:
         a[40, 1] = float("nan")
         u_max[50, 0] = float("nan")
         bad = [3, 10, 20, 30, 40, 50]
-        sol = BatchedBackend().solve(QPProblem(G, lb, u_max, input_set, u_nom, a, c, 100.0))
+        sol = EnumerationBackend().solve(QPProblem(G, lb, u_max, input_set, u_nom, a, c, 100.0))
         assert torch.all(sol.status[bad] == QPStatus.FAILED)
         keep = torch.ones(64, dtype=torch.bool)
         keep[bad] = False
@@ -543,8 +544,11 @@ class TestBatchedQP:
 
     def test_chunking_matches_one_pass(self):
         pb = make_instances(120, "box", 3, 3, True, seed=11)
-        one = BatchedBackend(chunk_elements=1 << 24).solve(pb)  # a single chunk
-        for backend in (BatchedBackend(), BatchedBackend(chunk_elements=1)):  # ~25 / 1 per chunk
+        one = EnumerationBackend(chunk_elements=1 << 24).solve(pb)  # a single chunk
+        for backend in (
+            EnumerationBackend(),
+            EnumerationBackend(chunk_elements=1),
+        ):  # ~25 / 1 per chunk
             sol = backend.solve(pb)
             assert torch.equal(one.status, sol.status)
             torch.testing.assert_close(one.u, sol.u, rtol=0, atol=1e-13)
@@ -563,7 +567,7 @@ class TestBatchedQP:
             pb.clf_c[half] = pb.clf_c[half].abs() + 1.0
         trivial = nominal_is_optimal(pb)
         assert trivial[half].all() and 0 < int(trivial.sum()) < 400
-        backend = BatchedBackend()
+        backend = EnumerationBackend()
         sol = backend.solve(pb)
         u_all, eps_all, found = backend._solve_clean(pb)  # the enumeration on every env
         ok = sol.status == QPStatus.SOLVED
@@ -574,7 +578,7 @@ class TestBatchedQP:
 
     def test_float32_close_to_float64(self):
         pb = make_instances(500, "ball", 2, 1, True, seed=5)
-        sol64 = BatchedBackend().solve(pb)
+        sol64 = EnumerationBackend().solve(pb)
         pb32 = QPProblem(
             *(x.float() for x in (pb.G, pb.lb, pb.u_max)),
             pb.input_set,
@@ -583,15 +587,15 @@ class TestBatchedQP:
             pb.clf_c.float(),
             pb.slack_weight,
         )
-        sol32 = BatchedBackend().solve(pb32)
+        sol32 = EnumerationBackend().solve(pb32)
         both = (sol32.status == QPStatus.SOLVED) & (sol64.status == QPStatus.SOLVED)
         assert float(both.double().mean()) > 0.95
         err = (sol32.u.double() - sol64.u).abs().amax(-1) / env_scale(pb)
         assert float(err[both].max()) < 1e-3
 
     def test_empty_batch_and_registry(self):
-        backend = make_qp_backend("batched", tol=1e-10)
-        assert isinstance(backend, BatchedBackend) and backend.name == "batched"
+        backend = make_qp_backend("enumerate", tol=1e-10)
+        assert isinstance(backend, EnumerationBackend) and backend.name == "enumerate"
         pb = make_instances(4, "box", 2, 2, False, seed=0).subset(torch.zeros(0, dtype=torch.long))
         sol = backend.solve(pb)
         assert sol.u.shape == (0, 2) and sol.status.shape == (0,)

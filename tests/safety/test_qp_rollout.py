@@ -6,7 +6,7 @@ from torchrl.envs.utils import step_mdp
 
 from safe_metarl.envs.cruise import CruiseEnv
 from safe_metarl.safety.qp import QPProblem
-from safe_metarl.safety.qp_batched import BatchedBackend
+from safe_metarl.safety.qp_batched import EnumerationBackend
 from safe_metarl.transforms.safety_filter import SafetyFilter
 from tests.safety.test_qp_batched import AGREE_TOL, clarabel_reference, disagreement
 
@@ -17,7 +17,7 @@ class _Recorder:
     name = "recorder"
 
     def __init__(self):
-        self.inner, self.problems = BatchedBackend(), []
+        self.inner, self.problems = EnumerationBackend(), []
 
     def solve(self, problem):
         self.problems.append(problem)
@@ -52,7 +52,7 @@ def test_batched_matches_clarabel_on_rollout_states():
         td["action"] = torch.rand(B, filt.codec.action_dim, generator=gen) * 2 - 1
         td = step_mdp(env.step(td))
     pb = _cat(rec.problems)
-    ours = BatchedBackend().solve(pb)
+    ours = EnumerationBackend().solve(pb)
     u, eps, status, *_ = clarabel_reference(pb, ours)
     assert (status == ours.status).all()
     assert float(disagreement(pb, ours, u, eps, status).max()) <= AGREE_TOL
