@@ -12,6 +12,7 @@ import torch
 
 from safe_metarl.bench import common
 from safe_metarl.bench.common import TASKS, parse_list, print_table
+from safe_metarl.safety.qp import BACKENDS as QP_BACKENDS
 
 
 def _ints(text: str) -> list[int]:
@@ -63,11 +64,27 @@ def _parser() -> tuple[argparse.ArgumentParser, dict[str, argparse.ArgumentParse
     f.add_argument("--margin", default="none", choices=["none", "da"], help="filter.margin")
     f.add_argument("--max-step-s", type=float, default=5.0)
 
+    q = sub.add_parser(
+        "qp", parents=[shared], help="the QP alone and the env, two QP backends, one batch"
+    )
+    q.add_argument("--task", default="inspection")
+    q.add_argument("--batch", type=int, default=1024)
+    q.add_argument(
+        "--backends", type=_strs, default=["enumerate", "batched"], help="first = baseline"
+    )
+    q.add_argument("--regimes", type=_strs, default=["fixed_gains", "random_gains"])
+    q.add_argument("--steps", type=int, default=10, help="recorded env steps (QPs) per regime")
+    q.add_argument("--warmup-steps", type=int, default=10, help="env steps before recording")
+    q.add_argument("--reps", type=int, default=5, help="timed passes over the recorded QPs")
+    q.add_argument("--budget", type=float, default=2.0, help="env timing budget per cell (s)")
+    q.add_argument("--env-repeats", type=int, default=3, help="env timings per backend (best)")
+    q.add_argument("--min-reps", type=int, default=3, help="fewest timed env steps per cell")
+
     i = sub.add_parser("inference", parents=[shared], help="batch-1 policy + filter latency")
     i.add_argument("--tasks", "--task", type=_strs, default=None, help="default: every task")
     i.add_argument("--backbones", type=_strs, default=["lstm", "gru", "mamba2", "mlp"])
     i.add_argument("--reps", type=int, default=200)
-    i.add_argument("--qp", default="batched", choices=["batched", "clarabel"], help="filter.qp")
+    i.add_argument("--qp", default="batched", choices=sorted(QP_BACKENDS), help="filter.qp")
 
     t = sub.add_parser("train", parents=[shared], help="training frames/s vs SB3 RecurrentPPO")
     t.add_argument("--tasks", type=_strs, default=["cruise", "docking"])
@@ -99,7 +116,7 @@ def _parser() -> tuple[argparse.ArgumentParser, dict[str, argparse.ArgumentParse
     s = sub.add_parser("scaling", parents=[shared], help="cost and memory vs batch and horizon")
     s.add_argument("--tasks", type=_strs, default=["cruise", "docking", "inspection"])
     s.add_argument("--batches", type=_ints, default=[1, 16, 256, 1024, 4096, 16384])
-    s.add_argument("--qp", default="batched", choices=["batched", "clarabel"], help="filter.qp")
+    s.add_argument("--qp", default="batched", choices=sorted(QP_BACKENDS), help="filter.qp")
     s.add_argument("--episode-task", default="cruise")
     s.add_argument("--episode-batch", type=int, default=1024)
     s.add_argument("--episode-lens", type=_ints, default=[10, 50, 200, 1000])
@@ -123,6 +140,15 @@ def _parser() -> tuple[argparse.ArgumentParser, dict[str, argparse.ArgumentParse
 QUICK = {
     "env": {"batches": [1, 8], "budget": 0.0, "min_reps": 2, "loop_envs": 3},
     "filter": {"batches": [1, 8], "budget": 0.0, "steps": 3, "loop_envs": 4},
+    "qp": {
+        "batch": 8,
+        "steps": 2,
+        "warmup_steps": 1,
+        "reps": 1,
+        "budget": 0.0,
+        "env_repeats": 1,
+        "min_reps": 1,
+    },
     "inference": {"reps": 5, "tasks": ["cruise"]},
     "train": {
         "tasks": ["cruise"],
@@ -161,6 +187,9 @@ def _tables(res: dict, cmd: str) -> None:
         print_table(res["results"], "batched env steps/s (ratio = vs the per-env loop)")
         rows = [{"task": k, **v} for k, v in res["goal"]["per_task"].items()]
         print_table(rows, f"goal: ratio >= {res['goal']['target_ratio']:g} at batch 1024")
+    elif cmd == "qp":
+        print_table(res["results"], "QP alone (ms per solve of the batch) and env steps/s")
+        print_table(res["ratios"], "ratios (baseline time / backend time), agreement")
     elif cmd == "train":
         print_table(res["results"], "training frames/s")
         print_table(res["ratios"], "ratios")
@@ -218,6 +247,22 @@ def _dispatch(args) -> dict:
             loop_envs=args.loop_envs,
             margin=args.margin,
             max_step_s=args.max_step_s,
+        )
+    if args.cmd == "qp":
+        from safe_metarl.bench import qp
+
+        common.check_tasks([args.task])
+        return qp.bench_qp(
+            args.task,
+            args.batch,
+            args.backends,
+            args.regimes,
+            steps=args.steps,
+            warmup_steps=args.warmup_steps,
+            reps=args.reps,
+            env_budget_s=args.budget,
+            env_repeats=args.env_repeats,
+            min_reps=args.min_reps,
         )
     if args.cmd == "inference":
         from safe_metarl.bench import inference

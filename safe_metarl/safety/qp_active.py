@@ -148,6 +148,27 @@ def _cholesky_solve(factor, b: list[Tensor]) -> list[Tensor]:
     return x
 
 
+def _norm0(x: Tensor) -> Tensor:
+    """Euclidean norm over the leading dimension (`(n, B) -> (B,)`)."""
+    return (x * x).sum(0).sqrt()
+
+
+_CONSTANTS: dict = {}
+
+
+def _constants(k: int, hinv: tuple, dt, dev):
+    """`H^{-1}` as `(n, 1)` and the Gram matrix's lower-triangle index pairs (cached)."""
+    key = (k, hinv, dt, str(dev))
+    if key not in _CONSTANTS:
+        pairs = [(i, j) for i in range(k) for j in range(i + 1)]
+        _CONSTANTS[key] = (
+            torch.tensor(hinv, dtype=dt, device=dev)[:, None],
+            torch.tensor([i for i, _ in pairs], device=dev),
+            torch.tensor([j for _, j in pairs], device=dev),
+        )
+    return _CONSTANTS[key]
+
+
 class _Data:
     """The problem in the method's form (see the module doc), batch dimension *last*.
 
@@ -162,34 +183,30 @@ class _Data:
         dt, dev = pb.G.dtype, pb.G.device
         tiny = torch.finfo(dt).tiny
         p = float(pb.slack_weight)
-        gn = pb.G.norm(dim=-1)
-        ginv = torch.where(gn > 0, 1.0 / gn.clamp_min(tiny), torch.zeros_like(gn))
-        A, b = pb.G * ginv[..., None], pb.lb * ginv  # (B, r, m), (B, r)
-        self.scale = pb.u_max.norm(dim=-1) + pb.u_nom.norm(dim=-1) + tiny  # (B,)
-        lo, hi, z_nom = -pb.u_max, pb.u_max, pb.u_nom
+        G = pb.G.permute(1, 2, 0)  # (r, m, B)
+        gn2 = (G * G).sum(1)
+        ginv = torch.where(gn2 > 0, gn2.clamp_min(tiny).rsqrt(), torch.zeros_like(gn2))
+        A, b = G * ginv[:, None], pb.lb.T * ginv  # (r, m, B), (r, B)
+        lo, hi, z_nom = -pb.u_max.T, pb.u_max.T, pb.u_nom.T  # (m, B)
+        self.scale = _norm0(hi) + _norm0(z_nom) + tiny  # (B,)
         hinv = [1.0] * m
         if pb.has_clf:  # eps - a.u >= -c, of unit H^{-1} norm; z = (u, eps), eps >= 0
-            zeros = torch.zeros(B, 1, dtype=dt, device=dev)
-            cn = ((pb.clf_a * pb.clf_a).sum(-1, keepdim=True) + 1.0 / (2.0 * p)).sqrt()
-            clf_row = torch.cat((-pb.clf_a, torch.ones_like(zeros)), -1) / cn  # (B, n)
-            A = torch.cat(
-                (torch.cat((A, zeros[..., None].expand(B, r, 1)), -1), clf_row[:, None]), 1
-            )
-            b = torch.cat((b, -pb.clf_c[:, None] / cn), 1)
-            lo = torch.cat((lo, zeros), -1)
-            hi = torch.cat((hi, torch.full_like(zeros, float("inf"))), -1)
-            z_nom = torch.cat((z_nom, zeros), -1)
+            a = pb.clf_a.T  # (m, B)
+            inv_cn = ((a * a).sum(0) + 1.0 / (2.0 * p)).rsqrt()
+            zeros = torch.zeros(1, B, dtype=dt, device=dev)
+            clf_row = torch.cat((-a, torch.ones_like(zeros)), 0) * inv_cn  # (n, B)
+            A = torch.cat((torch.cat((A, zeros[None].expand(r, 1, B)), 1), clf_row[None]), 0)
+            b = torch.cat((b, (-pb.clf_c * inv_cn)[None]), 0)
+            lo = torch.cat((lo, zeros), 0)
+            hi = torch.cat((hi, torch.full_like(zeros, float("inf"))), 0)
+            z_nom = torch.cat((z_nom, zeros), 0)
             hinv.append(1.0 / (2.0 * p))
-        self.k, self.n = A.shape[1], A.shape[2]
-        k = self.k
-        self.A = A.permute(1, 2, 0).contiguous()  # (k, n, B)
-        self.b = b.T.contiguous()
-        self.lo, self.hi, self.z_nom = lo.T.contiguous(), hi.T.contiguous(), z_nom.T.contiguous()
-        self.hinv = torch.tensor(hinv, dtype=dt, device=dev)[:, None]  # (n, 1)
+        self.k, self.n = A.shape[0], A.shape[1]
+        self.A, self.b = A.contiguous(), b.contiguous()  # (k, n, B), (k, B)
+        self.lo, self.hi, self.z_nom = lo.contiguous(), hi.contiguous(), z_nom.contiguous()
+        self.hinv, pi, pj = _constants(self.k, tuple(hinv), dt, dev)  # (n, 1), (pairs,) x 2
         # the Gram matrix M_ij = sum_c D_c hinv_c A_ic A_jc from its per-coordinate terms
-        self.pairs = [(i, j) for i in range(k) for j in range(i + 1)]
-        pi = torch.tensor([i for i, _ in self.pairs], device=dev)
-        pj = torch.tensor([j for _, j in self.pairs], device=dev)
+        self.pairs = [(i, j) for i in range(self.k) for j in range(i + 1)]
         self.pair_i, self.pair_j = pi, pj
         self.O = self.hinv[:, None, :] * self.A[pi].transpose(0, 1) * self.A[pj].transpose(0, 1)
         self.rhs = torch.cat((self.b, self.lo, -self.hi), 0)  # (K, B); -inf: eps has no top
@@ -281,12 +298,41 @@ class ActiveSetBackend:
         # by up to the tolerance times the CLF's scale
         self.select_tol = 1e-3
         self.enumeration = EnumerationBackend(tol=tol, dual_tol=dual_tol, **(fallback or {}))
-        #: the last call's final working sets (`ActiveSet`, full batch; empty where the
-        #: nominal control was optimal or the method did not settle the environment)
-        self.last_active: ActiveSet | None = None
-        #: counts of the last call: `{"trivial", "active_set", "infeasible", "fallback",
-        #: "iterations"}` (environments; iterations of the batched loop)
-        self.last_stats: dict[str, int] = {}
+        self._last: tuple | None = None  # what `last_active` and `last_stats` are built from
+
+    @property
+    def last_active(self) -> ActiveSet | None:
+        """The last call's final working sets (full batch; empty where the nominal control
+        was optimal or the method did not settle the environment), `None` after a call
+        that went to the enumeration whole. Built on access: a filter's step never pays."""
+        if self._last is None or self._last[0] is None:
+            return None
+        B, k, n, dev, rest, w, _ = self._last[0]
+        final = ActiveSet.empty(B, k, n, dev)
+        if rest is not None:
+            final.put(rest, w)
+        return final
+
+    @property
+    def last_stats(self) -> dict[str, int]:
+        """Counts of the last call: environments `trivial` (the nominal control is optimal),
+        `active_set` (settled by the method), `infeasible` (certified by it), `fallback`
+        (settled by the enumeration), `iterations` of the batched loop; or `enumerated`
+        (the whole batch went to the enumeration)."""
+        if self._last is None:
+            return {}
+        info, stats = self._last
+        if info is None:
+            return dict(stats)
+        *_, verdict = info
+        out = {k: int(v) if isinstance(v, Tensor) else v for k, v in stats.items()}
+        if verdict is not None:
+            out.update(
+                active_set=int((verdict == 0).sum()),
+                infeasible=int((verdict == 1).sum()),
+                fallback=int((verdict == 2).sum()),
+            )
+        return out
 
     # -- public ------------------------------------------------------------------------------
     def solve(self, problem: QPProblem, active: ActiveSet | None = None) -> QPSolution:
@@ -309,39 +355,36 @@ class ActiveSetBackend:
             problem.input_set == "ball"
             or self._candidates(m, r, problem.has_clf) <= self.enumerate_below
         ):
-            self.last_active, self.last_stats = None, {"enumerated": B}
+            self._last = (None, {"enumerated": B})
             return self.enumeration.solve(problem)
         k, n = r + int(problem.has_clf), m + int(problem.has_clf)
-        if active is None and self.warm_start and self.last_active is not None:
-            if self.last_active.shape == (B, k, n) and self.last_active.rows.device == dev:
-                active = self.last_active
+        if active is None and self.warm_start:
+            last = self.last_active
+            if last is not None and last.shape == (B, k, n) and last.rows.device == dev:
+                active = last
         with torch.no_grad():
             status = screen(problem)
             failed = status == QPStatus.FAILED
             clean = _sanitise(problem, ~failed) if bool(failed.any()) else problem
-            final = ActiveSet.empty(B, k, n, dev)
             todo = status == QPStatus.SOLVED
             trivial = nominal_is_optimal(clean) & todo
             u = torch.where(trivial[:, None], clean.u_nom, torch.zeros_like(clean.u_nom))
             eps = torch.zeros(B, dtype=dt, device=dev)
             rest = torch.nonzero(todo & ~trivial).squeeze(-1)
-            stats = {"trivial": int(trivial.sum()), "active_set": 0, "infeasible": 0}
-            stats.update(fallback=0, iterations=0)
+            stats = {"trivial": trivial.sum(), "active_set": 0, "infeasible": 0, "fallback": 0}
+            stats["iterations"] = 0
+            info = (B, k, n, dev, None, None, None)
             if rest.numel():
                 sub = clean.subset(rest)
                 start = None if active is None else active.subset(rest)
                 z, verdict, w, iters = self._solve_clean(sub, start)
                 stats["iterations"] = iters
+                info = (B, k, n, dev, rest, w, verdict)
                 u[rest] = z[:, :m]
                 if n > m:
                     eps[rest] = z[:, m]
-                final.put(rest, w)
-                infeasible = verdict == 1
-                status[rest[infeasible]] = QPStatus.INFEASIBLE
+                status[rest[verdict == 1]] = QPStatus.INFEASIBLE
                 back = rest[verdict == 2]
-                stats["active_set"] = int((verdict == 0).sum())
-                stats["infeasible"] = int(infeasible.sum())
-                stats["fallback"] = int(back.numel())
                 if back.numel():  # the exact enumeration settles what the method did not
                     u_b, e_b, found = self.enumeration._solve_clean(clean.subset(back))
                     u[back], eps[back] = u_b, e_b
@@ -351,7 +394,7 @@ class ActiveSetBackend:
                 u = torch.where(ok[:, None], u, best_effort_control(problem))
                 eps = torch.where(ok, eps, torch.zeros_like(eps))
             eps = eps.clamp_min(0.0)
-            self.last_active, self.last_stats = final, stats
+            self._last = (info, stats)
         return QPSolution(u=u, eps=eps, status=status)
 
     def _candidates(self, m: int, r: int, has_clf: bool) -> int:
@@ -419,7 +462,7 @@ class ActiveSetBackend:
             s_r, s_l, s_u = start.rows.T, start.lower.T, start.upper.T
             z_w, mu, nu, indep = self._equality_solution(d, s_r, s_l, s_u, tiny)
             # (multipliers of weakly active constraints may round below 0: accepted as 0)
-            floor = -dual_tol * (d.scale + ((z_w - d.z_nom) / d.hinv).norm(dim=0))
+            floor = -dual_tol * (d.scale + _norm0((z_w - d.z_nom) / d.hinv))
             good = indep & (mu >= floor).all(0) & (nu >= floor).all(0) & ~(s_l & s_u).any(0)
             rows, lower, upper = s_r & good, s_l & good, s_u & good
             z = torch.where(good, z_w, z)
@@ -509,7 +552,7 @@ class ActiveSetBackend:
         # ---- settle: re-solve the final working set from scratch and check it ------------------
         z_f, mu, nu, indep = self._equality_solution(d, rows, lower, upper, tiny)
         s = d.slacks(z_f)
-        grad = ((z_f - d.z_nom) / d.hinv).norm(dim=0)
+        grad = _norm0((z_f - d.z_nom) / d.hinv)
         lam_tol = -dual_tol * (d.scale + grad)
         kkt = (
             (s >= -d.tol).all(0)

@@ -484,7 +484,10 @@ def nominal_is_optimal(pb: QPProblem) -> Tensor:
         inside = (u0.abs() <= pb.u_max).all(-1)
     else:
         inside = (u0 * u0).sum(-1) <= pb.u_max[:, 0] ** 2
-    rows = (torch.einsum("brm,bm->br", pb.G, u0) >= pb.lb).all(-1)
+    Gu = pb.G[..., 0] * u0[:, None, 0]  # (unrolled: einsum's dispatch costs ~0.1 ms here)
+    for i in range(1, pb.m):
+        Gu = Gu + pb.G[..., i] * u0[:, None, i]
+    rows = (Gu >= pb.lb).all(-1)
     ok = inside & rows
     if pb.clf_a is not None:
         ok = ok & ((pb.clf_a * u0).sum(-1) <= pb.clf_c)
