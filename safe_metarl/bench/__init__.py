@@ -1,4 +1,4 @@
-"""Benchmarks: ``python -m safe_metarl.bench {env,filter,inference,train,scaling} [--quick]``.
+"""Benchmarks: ``python -m safe_metarl.bench {env,filter,qp,inference,train,scaling} [--quick]``.
 
 Every subcommand prints JSON on stdout (``--json PATH`` also writes it) and a readable
 table on stderr. Speed-ups are ratios (fields named ``ratio*``) of two figures measured in
@@ -10,6 +10,10 @@ under ``goal``, not asserted. Every subcommand runs on one torch thread unless
   backend (``filter.qp=batched|clarabel``), against the same task stepped the reference
   way (one batch-1 env per copy in a Python loop, one Clarabel QP per env per step):
   :mod:`safe_metarl.bench.env`. ``filter`` is the same for one task.
+* ``qp``: for one task and batch (default inspection, 1024 envs), the QP alone (recorded
+  from the filtered env under the fixed gains and under random gains) and the env steps/s
+  for two QP backends (default ``enumerate`` against ``batched``), with their ratios and
+  agreement: :mod:`safe_metarl.bench.qp`.
 * ``inference``: per task and backbone, parameters, recurrent-state bytes and the
   batch-1, one-thread latency of the policy, the filter and both (the onboard case):
   :mod:`safe_metarl.bench.inference`.

@@ -17,8 +17,12 @@ with :math:`G_r = L_g b_N`, :math:`l_r = \nu - L_f b_N - \theta_N b_N`,
 Backends take a :class:`QPProblem` (batched tensors) and return a :class:`QPSolution` with a
 per-environment :class:`QPStatus`; a failure is recorded, never raised.
 
-``batched`` (:mod:`safe_metarl.safety.qp_batched`, the default): exact active-set
-enumeration in torch for the whole batch at once.
+``batched`` (`safe_metarl.safety.qp_active`, the default): a batched dual active-set
+(Goldfarb--Idnani) method in torch for the whole batch at once, exact, with the
+enumeration as its fallback and for small shapes and the 2-norm ball.
+
+``enumerate`` (`safe_metarl.safety.qp_batched`): exact active-set enumeration in torch
+(every candidate active set in closed form; the default before ``batched``).
 
 ``clarabel``: one stacked block-diagonal problem per call (one interior-point solve for the
 whole batch). Its stopping tolerance applies to the duality gap summed over the stack, so

@@ -209,6 +209,8 @@ class _Data:
         self.pairs = [(i, j) for i in range(self.k) for j in range(i + 1)]
         self.pair_i, self.pair_j = pi, pj
         self.O = self.hinv[:, None, :] * self.A[pi].transpose(0, 1) * self.A[pj].transpose(0, 1)
+        # "no direction" (and the smallest usable pivot): 1e-12, or rounding in float32
+        self.dir_tol = max(1e-12, 1e3 * torch.finfo(dt).eps)
         self.rhs = torch.cat((self.b, self.lo, -self.hi), 0)  # (K, B); -inf: eps has no top
         self.tol = tol * (self.scale + torch.where(torch.isfinite(self.rhs), self.rhs.abs(), 0.0))
 
@@ -437,7 +439,7 @@ class ActiveSetBackend:
         At_mu = (d.A * mu[:, None, :]).sum(0)  # (n, B)
         sigma = torch.where(upper, -1.0, 1.0).to(z.dtype)
         nu = torch.where(fixed, sigma * ((z - d.z_nom) / d.hinv - At_mu), torch.zeros_like(z))
-        return z, mu, nu, min_pivot > self.pivot_tol
+        return z, mu, nu, min_pivot > max(self.pivot_tol, d.dir_tol)
 
     def _solve_clean(self, pb: QPProblem, start: ActiveSet | None):
         """The dual active-set method on finite, non-trivial box problems.
@@ -511,7 +513,7 @@ class ActiveSetBackend:
             sigma = torch.where(upper, -1.0, 1.0).to(dt)
             rho_b = torch.where(fixed, sigma * (n_p - At_rho), torch.zeros_like(n_p))
             ndz = (n_p * dz).sum(0)
-            no_dir = ndz <= 1e-12 * (d.hinv * n_p * n_p).sum(0)
+            no_dir = ndz <= d.dir_tol * (d.hinv * n_p * n_p).sum(0)
             t2 = torch.where(no_dir, inf, (-s_p).clamp_min(0.0) / torch.where(no_dir, 1.0, ndz))
             ratio = torch.cat(
                 (

@@ -1,5 +1,9 @@
 r"""A torch-native, loop-free solver for a whole batch of safety QPs: exact active-set enumeration.
 
+This is `qp: enumerate`. The default `qp: batched` (`safe_metarl.safety.qp_active`, a dual
+active-set method whose cost follows the active constraints) falls back to it, and hands it
+the shapes where it is cheaper (cruise's 8 candidates, docking's ball).
+
 Per environment the QP of :mod:`safe_metarl.safety.qp` is
 
 .. math::

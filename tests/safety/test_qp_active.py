@@ -152,6 +152,21 @@ class TestActiveSetQP:
         torch.testing.assert_close(sol.eps[keep], clean.eps[keep], rtol=0, atol=1e-13)
         assert torch.isfinite(sol.u).all() and torch.isfinite(sol.eps).all()
 
+    def test_float32_close_to_float64(self):
+        pb = make_instances(500, *INSPECTION, seed=5)
+        sol64 = method().solve(pb)
+        pb32 = QPProblem(
+            pb.G.float(), pb.lb.float(), pb.u_max.float(), pb.input_set, pb.u_nom.float()
+        )
+        backend = method()
+        sol32 = backend.solve(pb32)
+        assert sol32.u.dtype == torch.float32
+        both = (sol32.status == QPStatus.SOLVED) & (sol64.status == QPStatus.SOLVED)
+        assert float(both.double().mean()) > 0.95
+        err = (sol32.u.double() - sol64.u).abs().amax(-1) / env_scale(pb)
+        assert float(err[both].max()) < 1e-4
+        assert backend.last_stats["active_set"] > 0.5 * pb.batch
+
     def test_closed_form_vertex(self):
         # min ||u||^2 s.t. u_0 + u_1 >= 1.5, |u_0| <= 0.6: the row and the bound are active
         pb = QPProblem(
