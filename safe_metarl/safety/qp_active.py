@@ -55,7 +55,9 @@ otherwise. The optimum is unique, so warm and cold starts return the same soluti
 
 **Input sets.** The method is for the box (inspection, cruise); a 2-norm ball (docking) is
 not a set of linear constraints, and its problems go to the enumeration, which needs only
-8 candidates for docking's shape (one row, a CLF, a disk).
+8 candidates for docking's shape (one row, a CLF, a disk). So do box shapes with few
+candidates (`enumerate_below`), shapes without rows, and a CLF with `slack_weight <= 0`
+(a singular $H$).
 """
 
 from __future__ import annotations
@@ -356,6 +358,8 @@ class ActiveSetBackend:
         if (
             problem.input_set == "ball"
             or self._candidates(m, r, problem.has_clf) <= self.enumerate_below
+            or r + int(problem.has_clf) == 0  # no rows: nothing to be active
+            or (problem.has_clf and not float(problem.slack_weight) > 0)  # H singular
         ):
             self._last = (None, {"enumerated": B})
             return self.enumeration.solve(problem)

@@ -58,6 +58,16 @@ class TestActiveSetQP:
             assert backend.last_stats["fallback"] <= 0.03 * pb.batch, backend.last_stats
             assert backend.last_stats["active_set"] >= 0.3 * pb.batch, backend.last_stats
 
+    @pytest.mark.parametrize("p", [0.01, 1e4])
+    @pytest.mark.parametrize("shape", [("box", 1, 1, True), ("box", 3, 3, True)], ids=ids)
+    def test_agrees_with_clarabel_other_slack_weights(self, shape, p):
+        pb = make_instances(300, *shape, seed=77, slack_weight=p)
+        ours = method().solve(pb)
+        u, eps, status, _, _, n_worse = clarabel_reference(pb, ours, agree_tol=TOL)
+        assert torch.equal(status, ours.status)
+        assert float(disagreement(pb, ours, u, eps, status).max()) <= TOL
+        assert n_worse == 0
+
     @pytest.mark.parametrize("shape", [INSPECTION, ("box", 2, 3, True)], ids=ids)
     def test_infeasible_statuses_match_clarabel(self, shape):
         """Jointly infeasible rows (not caught by the per-row screen) are certified."""
