@@ -154,8 +154,10 @@ def _per_dimension_errors(cfg) -> list[str]:
 def _task_filter_errors(cfg) -> list[str]:
     errs = []
     f = cfg.filter
-    if str(f.qp) not in ("batched", "clarabel"):
-        errs.append(f"filter.qp={f.qp!r}; valid choices: batched, clarabel")
+    from safe_metarl.safety.qp import BACKENDS  # the QP registry
+
+    if str(f.qp) not in BACKENDS:
+        errs.append(f"filter.qp={f.qp!r}; valid choices: {', '.join(sorted(BACKENDS))}")
     if str(f.margin) not in ("none", "da"):
         errs.append(f"filter.margin={f.margin!r}; valid choices: none, da")
     if float(f.get("slack_weight", 1.0)) <= 0:

@@ -206,3 +206,14 @@ class TestActiveSetQP:
         assert backend.last_stats["active_set"] > 0
         empty = make_instances(4, *INSPECTION, seed=0).subset(torch.zeros(0, dtype=torch.long))
         assert backend.solve(empty).u.shape == (0, 3)
+
+
+def test_config_accepts_every_registered_backend():
+    from safe_metarl.bench.common import compose_cfg
+    from safe_metarl.safety.qp import BACKENDS
+    from safe_metarl.validate import check_config
+
+    for name in BACKENDS:
+        check_config(compose_cfg("inspection", qp=name))  # raises on an invalid config
+    with pytest.raises(ValueError, match="valid choices: batched, clarabel, enumerate"):
+        check_config(compose_cfg("inspection", qp="osqp"))
