@@ -192,6 +192,38 @@ class TestActiveSetQP:
         w = backend.last_active
         assert w.rows.tolist() == [[True]] and w.upper.tolist() == [[True, False]]
 
+    def test_degenerate_rows(self):
+        # duplicated row, zero row with a slack bound, two opposite rows pinning u_0 = 0.3
+        t = lambda v: torch.tensor(v, dtype=F64)  # noqa: E731
+        pb = QPProblem(
+            G=t([[[1.0, 1.0], [1.0, 1.0], [0.0, 0.0]], [[1.0, 0.0], [-1.0, 0.0], [0.0, 0.0]]]),
+            lb=t([[1.0, 1.0, -1.0], [0.3, -0.3, 0.0]]),
+            u_max=t([[2.0, 2.0], [1.0, 1.0]]),
+            input_set="box",
+            u_nom=t([[0.0, 0.0], [-1.0, 0.7]]),
+        )
+        backend = method()
+        sol = backend.solve(pb)
+        assert sol.status.tolist() == [QPStatus.SOLVED, QPStatus.SOLVED]
+        assert backend.last_stats["active_set"] == 2
+        torch.testing.assert_close(sol.u, t([[0.5, 0.5], [0.3, 0.7]]), rtol=0, atol=1e-14)
+
+    def test_joint_infeasibility_is_certified(self):
+        # u >= 0.5 and u <= 0.2: each row is feasible alone in |u| <= 1, not together
+        t = lambda v: torch.tensor(v, dtype=F64)  # noqa: E731
+        pb = QPProblem(
+            G=t([[[1.0], [-1.0]], [[1.0], [-1.0]]]),
+            lb=t([[0.5, -0.2], [0.1, -0.2]]),
+            u_max=t([[1.0], [1.0]]),
+            input_set="box",
+            u_nom=t([[0.0], [0.0]]),
+        )
+        backend = method()
+        sol = backend.solve(pb)
+        assert sol.status.tolist() == [QPStatus.INFEASIBLE, QPStatus.SOLVED]
+        assert backend.last_stats["infeasible"] == 1 and backend.last_stats["fallback"] == 0
+        assert abs(float(sol.u[1, 0]) - 0.1) < 1e-15
+
     def test_registry_and_dispatch(self):
         backend = make_qp_backend("batched")
         assert isinstance(backend, ActiveSetBackend) and backend.name == "batched"
