@@ -75,7 +75,7 @@ def _parser() -> tuple[argparse.ArgumentParser, dict[str, argparse.ArgumentParse
     q.add_argument("--regimes", type=_strs, default=["fixed_gains", "random_gains"])
     q.add_argument("--steps", type=int, default=10, help="recorded env steps (QPs) per regime")
     q.add_argument("--warmup-steps", type=int, default=10, help="env steps before recording")
-    q.add_argument("--reps", type=int, default=5, help="timed passes over the recorded QPs")
+    q.add_argument("--reps", type=int, default=10, help="timed passes over the recorded QPs")
     q.add_argument("--budget", type=float, default=2.0, help="env timing budget per cell (s)")
     q.add_argument("--env-repeats", type=int, default=3, help="env timings per backend (best)")
     q.add_argument("--min-reps", type=int, default=3, help="fewest timed env steps per cell")

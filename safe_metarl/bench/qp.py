@@ -8,8 +8,8 @@ For one task and batch size (default inspection at 1024 envs) and each of two re
 
 it records the QPs the filter builds over ``steps`` env steps (after ``warmup_steps``), then
 times each backend solving them (seconds per solve of the whole batch: the best, over
-``reps`` passes, of the mean over the recorded problems -- on a shared machine the best is
-the least disturbed), checks that the backends agree (statuses, scaled ``|du|``), and times
+``reps`` passes with the backends alternating, of the mean over the recorded problems -- on
+a shared machine the best is the least disturbed), checks that the backends agree (statuses, scaled ``|du|``), and times
 the filtered env stepping under the same actions (`env steps/s`: the best of ``env_repeats``
 medians, the backends interleaved). ``ratio_*`` fields are the first backend's time over
 each other backend's: with the default ``enumerate,batched`` the speed-up of ``qp:
@@ -77,16 +77,21 @@ def record_problems(task: str, batch: int, regime: str, steps: int, warmup_steps
     return rec.problems
 
 
-def time_solves(backend, problems: Sequence[QPProblem], reps: int) -> float:
-    """Seconds per solve: the best over `reps` passes of the mean over `problems`."""
-    for pb in problems[:1]:
-        backend.solve(pb)  # warm-up (tables, allocator)
-    best = float("inf")
+def time_solves(backends: dict, problems: Sequence[QPProblem], reps: int) -> dict[str, float]:
+    """Seconds per solve per backend: the best over `reps` passes of the mean over `problems`.
+
+    The passes of the backends alternate, so a burst of load on a shared machine falls on
+    all of them alike rather than on the one being timed.
+    """
+    best = {name: float("inf") for name in backends}
+    for solver in backends.values():
+        solver.solve(problems[0])  # warm-up (tables, allocator)
     for _ in range(max(1, reps)):
-        t0 = time.perf_counter()
-        for pb in problems:
-            backend.solve(pb)
-        best = min(best, (time.perf_counter() - t0) / len(problems))
+        for name, solver in backends.items():
+            t0 = time.perf_counter()
+            for pb in problems:
+                solver.solve(pb)
+            best[name] = min(best[name], (time.perf_counter() - t0) / len(problems))
     return best
 
 
@@ -111,7 +116,7 @@ def bench_qp(
     regimes: Sequence[str] = REGIMES,
     steps: int = 10,
     warmup_steps: int = 10,
-    reps: int = 5,
+    reps: int = 10,
     env_budget_s: float = 2.0,
     env_repeats: int = 3,
     min_reps: int = 3,
@@ -135,8 +140,9 @@ def bench_qp(
         problems = record_problems(task, batch, regime, steps, warmup_steps)
         solvers = {name: make_qp_backend(name) for name in backends}
         rows = {}
+        qp_times = time_solves(solvers, problems, reps)
         for name, solver in solvers.items():
-            qp_s = time_solves(solver, problems, reps)
+            qp_s = qp_times[name]
             row = {
                 "task": task,
                 "regime": regime,
