@@ -306,9 +306,11 @@ class ActiveSetBackend:
 
     @property
     def last_active(self) -> ActiveSet | None:
-        """The last call's final working sets (full batch; empty where the nominal control
-        was optimal or the method did not settle the environment), `None` after a call
-        that went to the enumeration whole. Built on access: a filter's step never pays."""
+        """The last call's final working sets, full batch (built on access).
+
+        Empty where the nominal control was optimal or the method did not settle the
+        environment; `None` after a call that went to the enumeration whole.
+        """
         if self._last is None or self._last[0] is None:
             return None
         B, k, n, dev, rest, w, _ = self._last[0]
@@ -319,10 +321,13 @@ class ActiveSetBackend:
 
     @property
     def last_stats(self) -> dict[str, int]:
-        """Counts of the last call: environments `trivial` (the nominal control is optimal),
-        `active_set` (settled by the method), `infeasible` (certified by it), `fallback`
-        (settled by the enumeration), `iterations` of the batched loop; or `enumerated`
-        (the whole batch went to the enumeration)."""
+        """Counts of the last call (built on access).
+
+        Environments `trivial` (the nominal control is optimal), `active_set` (settled by
+        the method), `infeasible` (certified by it), `fallback` (settled by the
+        enumeration), and the `iterations` of the batched loop; or `enumerated` (the whole
+        batch went to the enumeration).
+        """
         if self._last is None:
             return {}
         info, stats = self._last
@@ -433,9 +438,9 @@ class ActiveSetBackend:
         L, min_pivot = d.gram(rows, ~fixed, tiny)
         mu = torch.zeros_like(d.b)
         z = z0
-        # one step of iterative refinement, accumulated in z: where a CLF row is nearly parallel to a
-        # barrier row the multipliers reach 1e7 (the slack carries the difference), and z
-        # recomputed from them would lose 9 digits to cancellation
+        # a solve and one step of iterative refinement, accumulated in z: where a CLF row is
+        # nearly parallel to a barrier row the multipliers reach 1e7 (the slack carries the
+        # difference), and z recomputed from them would lose 9 digits to cancellation
         for _ in range(2):
             dmu = d.row_solve(L, rows, d.b - (d.A * z[None]).sum(1))
             mu = mu + dmu
