@@ -512,6 +512,20 @@ class ActiveSetBackend:
             e_p = (ar_n == coord).to(dt) * torch.where(p < k + n, 1.0, -1.0).to(dt)
             n_p = torch.where(is_row, a_p, e_p)  # (n, B)
             s_p = s.gather(0, p[None]).squeeze(0)
+            add_row = work & (ar_k == pend)
+            add_bnd = work & ~is_row & (ar_n == coord)
+            add_lo = add_bnd & (p < k + n)
+            if iters == 1 and start is None:
+                # a cold start's first step, with every working set empty: d = H^{-1} n_p,
+                # no multiplier to fall, always a full step (the general step, shortened)
+                dz = d.hinv * n_p
+                t = torch.where(work, (-s_p).clamp_min(0.0) / (n_p * dz).sum(0), 0.0)
+                z = z + t * dz
+                rows, lower, upper = add_row, add_lo, add_bnd & ~add_lo
+                lam_r = torch.where(add_row, t, lam_r)
+                lam_b = torch.where(add_bnd, t, lam_b)
+                pend = torch.where(work, torch.full_like(pend, -1), pend)
+                continue
             fixed = lower | upper
             free = ~fixed
             y = torch.where(free, d.hinv * n_p, torch.zeros_like(n_p))
@@ -552,10 +566,8 @@ class ActiveSetBackend:
             lam_r = torch.where(drop_row, torch.zeros_like(lam_r), lam_r)
             lam_b = torch.where(drop_bnd, torch.zeros_like(lam_b), lam_b)
             # add (a full step): the pending constraint joins the working set
-            add_row = add & (ar_k == pend)
-            add_bnd = add & ~is_row & (ar_n == coord)
-            add_lo = add_bnd & (p < k + n)
-            add_up = add_bnd & (p >= k + n)
+            add_row, add_bnd, add_lo = add_row & add, add_bnd & add, add_lo & add
+            add_up = add_bnd & ~add_lo
             rows, lower, upper = rows | add_row, lower | add_lo, upper | add_up
             lam_r = torch.where(add_row, lam_p, lam_r)
             lam_b = torch.where(add_bnd, lam_p, lam_b)
