@@ -17,8 +17,12 @@ with :math:`G_r = L_g b_N`, :math:`l_r = \nu - L_f b_N - \theta_N b_N`,
 Backends take a :class:`QPProblem` (batched tensors) and return a :class:`QPSolution` with a
 per-environment :class:`QPStatus`; a failure is recorded, never raised.
 
-``batched`` (:mod:`safe_metarl.safety.qp_batched`, the default): exact active-set
-enumeration in torch for the whole batch at once.
+``batched`` (`safe_metarl.safety.qp_active`, the default): a batched dual active-set
+(Goldfarb--Idnani) method in torch for the whole batch at once, exact, with the
+enumeration as its fallback and for small shapes and the 2-norm ball.
+
+``enumerate`` (`safe_metarl.safety.qp_batched`): exact active-set enumeration in torch
+(every candidate active set in closed form; the default before ``batched``).
 
 ``clarabel``: one stacked block-diagonal problem per call (one interior-point solve for the
 whole batch). Its stopping tolerance applies to the duality gap summed over the stack, so
@@ -260,16 +264,26 @@ class ClarabelBackend:
 
 
 def _batched_backend(**kwargs):
-    from safe_metarl.safety.qp_batched import BatchedBackend  # imports this module
+    from safe_metarl.safety.qp_active import ActiveSetBackend  # imports this module
 
-    return BatchedBackend(**kwargs)
+    return ActiveSetBackend(**kwargs)
 
 
-BACKENDS = {"clarabel": ClarabelBackend, "batched": _batched_backend}
+def _enumerate_backend(**kwargs):
+    from safe_metarl.safety.qp_batched import EnumerationBackend  # imports this module
+
+    return EnumerationBackend(**kwargs)
+
+
+BACKENDS = {
+    "clarabel": ClarabelBackend,
+    "batched": _batched_backend,
+    "enumerate": _enumerate_backend,
+}
 
 
 def make_qp_backend(name: str, **kwargs):
-    """Build a QP backend by name (``qp=clarabel|batched``)."""
+    """Build a QP backend by name (``qp=batched|enumerate|clarabel``)."""
     if name not in BACKENDS:
         raise ValueError(f"unknown QP backend {name!r}; valid choices: {sorted(BACKENDS)}")
     return BACKENDS[name](**kwargs)
