@@ -63,7 +63,7 @@ report: install ## tables and figures from evaluated runs (ARGS: run directories
 VENDOR     := docs/assets/vendor
 KATEX_DIR  := $(VENDOR)/katex
 ASSETS_NPM := tools/docs-assets
-DOCS_CHECK_ALLOW ?= api/systems.html,api/safety.html,api/envs.html,api/experiments.html,api/report.html,algorithms/*,scenarios/*
+DOCS_CHECK_ALLOW ?=
 
 $(KATEX_DIR)/katex.min.js: $(ASSETS_NPM)/package-lock.json
 	npm ci --prefix $(ASSETS_NPM) --no-audit --no-fund --loglevel=error

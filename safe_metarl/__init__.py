@@ -17,7 +17,7 @@ From Python (no Hydra):
     >>> env = safe_metarl.make_env("cruise", num_envs=4, seed=0)
     >>> td = env.rollout(50, safe_metarl.fixed_gain_policy("cruise"))
 
-The names below are imported on first use, so ``import safe_metarl`` stays light.
+The names below are imported on first use, so `import safe_metarl` stays light.
 """
 
 from __future__ import annotations

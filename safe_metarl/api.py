@@ -3,7 +3,7 @@
 `make_env` builds the environment that training and evaluation build (the scenario, the
 `SafetyFilter` with the task's ICCBF orders, gain ranges, nominal control and filter
 settings, `InitTracker`, the primers of any recurrent modules) from the packaged YAML
-defaults (``safe_metarl/conf/task/<task>.yaml`` and ``conf/filter/default.yaml``, read
+defaults (`safe_metarl/conf/task/<task>.yaml` and `conf/filter/default.yaml`, read
 with OmegaConf: no Hydra run, so it works in notebooks, tests and inside your own Hydra
 app), with keyword overrides applied and checked against the config schema:
 
@@ -15,12 +15,12 @@ app), with keyword overrides applied and checked against the config schema:
 
 Override names (`override_names` lists them for a task):
 
-- a key of ``task`` (``iccbf_order``, ``theta_range``, ``cv_range``, ``nominal_control``,
-  ``noise``, ``randomize_params``, ``fixed_gains``, ``init_at_fixed_gains``);
-- a key of ``filter`` (``qp``, ``margin``, ``slack_weight``, ``param_source``, ...);
-- a field of the scenario's settings (``dt``, ``horizon``, ``substeps``, ...) or of its
-  reward weights (``w_u``, ``w_fail``, ...), by name;
-- ``settings={...}``, ``reward={...}``, ``filter={...}``: several at once (and the way to
+- a key of `task` (`iccbf_order`, `theta_range`, `cv_range`, `nominal_control`,
+  `noise`, `randomize_params`, `fixed_gains`, `init_at_fixed_gains`);
+- a key of `filter` (`qp`, `margin`, `slack_weight`, `param_source`, ...);
+- a field of the scenario's settings (`dt`, `horizon`, `substeps`, ...) or of its
+  reward weights (`w_u`, `w_fail`, ...), by name;
+- `settings={...}`, `reward={...}`, `filter={...}`: several at once (and the way to
   say which one a name means if two places have it).
 """
 
@@ -45,8 +45,8 @@ def _conf_file(*parts: str) -> DictConfig:
 
 
 def _task_preset(task: str) -> DictConfig:
-    """``conf/preset/task/<task>.yaml`` (with the presets it lists as defaults): the
-    ``task`` and ``filter`` keys training's composition applies for ``task``."""
+    """`conf/preset/task/<task>.yaml` (with the presets it lists as defaults): the
+    `task` and `filter` keys training's composition applies for `task`."""
     path = resources.files("safe_metarl.conf").joinpath("preset", "task", f"{task}.yaml")
     if not path.is_file():
         return OmegaConf.create({})
@@ -61,10 +61,10 @@ def _task_preset(task: str) -> DictConfig:
 
 
 def override_names(task: str) -> dict[str, str]:
-    """Override name -> the config key it sets, for `make_env` on ``task``.
+    """Override name -> the config key it sets, for `make_env` on `task`.
 
-    A name two places share (none today) is left out: pass it inside ``settings={...}``,
-    ``reward={...}`` or ``filter={...}``.
+    A name two places share (none today) is left out: pass it inside `settings={...}`,
+    `reward={...}` or `filter={...}`.
     """
     from safe_metarl.validate import task_schema
 
@@ -86,16 +86,16 @@ def override_names(task: str) -> dict[str, str]:
 
 
 def env_config(task: str = "cruise", **overrides: Any) -> DictConfig:
-    """The ``task`` and ``filter`` config training composes for ``task``, overridden.
+    """The `task` and `filter` config training composes for `task`, overridden.
 
     Args:
-        task: a task name (``safe_metarl.envs.task_names()``).
-        **overrides: see the module docstring; unknown names raise a ``ValueError``
+        task: a task name (`safe_metarl.envs.task_names()`).
+        **overrides: see the module docstring; unknown names raise a `ValueError`
             listing the valid ones, and values are checked against the config schema
-            (`safe_metarl.validate.ConfigError`, a ``ValueError``, naming the key).
+            (`safe_metarl.validate.ConfigError`, a `ValueError`, naming the key).
 
     Returns:
-        ``{"task": ..., "filter": ..., "device": "cpu", "algo": {...}}``, what
+        `{"task": ..., "filter": ..., "device": "cpu", "algo": {...}}`, what
         `safe_metarl.algos.common.make_env` reads.
     """
     return _config(task, overrides)
@@ -153,17 +153,17 @@ def make_env(
     critic_observation: bool = False,
     **overrides: Any,
 ):
-    """The filtered env of ``task``, built as ``train`` builds it.
+    """The filtered env of `task`, built as `train` builds it.
 
     Args:
-        task: a task name (``safe_metarl.envs.task_names()``).
-        num_envs: batch size (``batch_size=(num_envs,)``).
+        task: a task name (`safe_metarl.envs.task_names()`).
+        num_envs: batch size (`batch_size=(num_envs,)`).
         seed: seed of the env's generator (initial states, hidden parameters, noise).
         device: torch device of the env.
-        bank: an `EvalBank` to reset to (``num_envs`` must equal its size).
+        bank: an `EvalBank` to reset to (`num_envs` must equal its size).
         modules: policy/critic modules whose recurrent-state primers to append (e.g.
             the actor of `safe_metarl.modules.make_actor_critic`).
-        critic_observation: also emit ``"critic_observation"`` (the privileged
+        critic_observation: also emit `"critic_observation"` (the privileged
             critic's input: true state, hidden parameters, time left).
         **overrides: config overrides (module docstring; `override_names`).
 
@@ -181,11 +181,11 @@ def make_env(
 
 def fixed_gain_policy(task: str = "cruise", **overrides: Any):
     """The fixed-gain baseline as a TorchRL policy: writes the action that decodes to
-    ``task.fixed_gains`` (zero nominal thrust where the action has one) for every env.
+    `task.fixed_gains` (zero nominal thrust where the action has one) for every env.
 
     Pass the overrides given to `make_env` (the orders and gain ranges fix the action
-    layout); ``fixed_gains={"theta": [[...], ...], "cv": ...}`` sets other gains. Works with
-    ``env.rollout(n, policy)`` and a `Collector`; move it with ``.to(device)``.
+    layout); `fixed_gains={"theta": [[...], ...], "cv": ...}` sets other gains. Works with
+    `env.rollout(n, policy)` and a `Collector`; move it with `.to(device)`.
     """
     from safe_metarl.algos.common import fixed_gain_action
     from safe_metarl.evaluate import FixedGainPolicy

@@ -1,6 +1,6 @@
 """`ConfigError` and the entry points' handling of it (light: no torch, no Hydra).
 
-Every entry point (``train``, ``evaluate``, ``report``, ``bench``) wraps its ``main`` in
+Every entry point (`train`, `evaluate`, `report`, `bench`) wraps its `main` in
 `exits_on_config_error`: a config mistake prints one line per mistake on stderr, no
 traceback, and exits with status 2 (argparse's status for usage errors).
 """
@@ -20,7 +20,7 @@ class ConfigError(ValueError):
 
     Args:
         errors: one message, or several (one per mistake).
-        header: prefix of each message (``"invalid config"``), or ``None``.
+        header: prefix of each message (`"invalid config"`), or `None`.
     """
 
     def __init__(self, errors: str | Iterable[str], header: str | None = None):
@@ -42,7 +42,7 @@ class ConfigError(ValueError):
 
 
 def exits_on_config_error(fn: Callable) -> Callable:
-    """Decorate an entry point's ``main``: a `ConfigError` prints ``error: ...`` (one line
+    """Decorate an entry point's `main`: a `ConfigError` prints `error: ...` (one line
     per mistake) on stderr, no traceback, and exits with status 2."""
 
     @functools.wraps(fn)

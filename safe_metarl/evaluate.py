@@ -1,17 +1,19 @@
-"""Evaluation on a task's fixed bank of cases: ``python -m safe_metarl.evaluate``.
+"""Evaluation on a task's fixed bank of cases: `python -m safe_metarl.evaluate`.
 
-Usage::
+Usage:
 
-    python -m safe_metarl.evaluate run_dir=outputs/ppo/gru/cruise/seed0   # a trained run
-    python -m safe_metarl.evaluate task=cruise policy=fixed               # the fixed-gain ICCBF
-    python -m safe_metarl.evaluate task=docking policy=fixed save_trajectories=true
+```
+python -m safe_metarl.evaluate run_dir=outputs/ppo/gru/cruise/seed0   # a trained run
+python -m safe_metarl.evaluate task=cruise policy=fixed               # the fixed-gain ICCBF
+python -m safe_metarl.evaluate task=docking policy=fixed save_trajectories=true
+```
 
-The bank (initial states and hidden parameters of ``eval.episodes`` cases) is generated
-from ``eval.bank_seed`` and is the same for every policy. Policies run deterministically
-(PPO: the TanhNormal's ``tanh(loc)``). Results go to ``eval.json`` in the run directory (or
-``outputs/eval/<policy>/<task>`` for the fixed baseline). With ``save_trajectories=true``
-the rollout is also written, next to ``eval.json``, as ``trajectories.npz`` (see
-:func:`trajectory_arrays` for its arrays), which ``python -m safe_metarl.report`` plots.
+The bank (initial states and hidden parameters of `eval.episodes` cases) is generated
+from `eval.bank_seed` and is the same for every policy. Policies run deterministically
+(PPO: the TanhNormal's `tanh(loc)`). Results go to `eval.json` in the run directory (or
+`outputs/eval/<policy>/<task>` for the fixed baseline). With `save_trajectories=true`
+the rollout is also written, next to `eval.json`, as `trajectories.npz` (see
+[`trajectory_arrays`][safe_metarl.evaluate.trajectory_arrays] for its arrays), which `python -m safe_metarl.report` plots.
 """
 
 from __future__ import annotations
@@ -59,15 +61,15 @@ class FixedGainPolicy(TensorDictModuleBase):
 
 
 def fixed_policy(cfg) -> FixedGainPolicy:
-    """The fixed-gain baseline of ``task.fixed_gains``."""
+    """The fixed-gain baseline of `task.fixed_gains`."""
     return FixedGainPolicy(fixed_gain_action(cfg))
 
 
 def load_bank(cfg) -> EvalBank:
-    """The task's evaluation bank: from ``eval.bank_file`` if set, else from ``bank_seed``.
+    """The task's evaluation bank: from `eval.bank_file` if set, else from `bank_seed`.
 
-    A bank file (written by :meth:`EvalBank.save`, e.g. with ``eval.save_bank=true``) must
-    belong to the task and hold ``eval.episodes`` cases.
+    A bank file (written by `EvalBank.save`, e.g. with `eval.save_bank=true`) must
+    belong to the task and hold `eval.episodes` cases.
     """
     n, seed = int(cfg.eval.episodes), int(cfg.eval.bank_seed)
     path = cfg.eval.get("bank_file")
@@ -92,10 +94,10 @@ def run_bank(
     deterministic: bool = True,
     bank: EvalBank | None = None,
 ):
-    """Run ``policy`` on the task's bank; returns ``(summary, per_episode, rollout)``.
+    """Run `policy` on the task's bank; returns `(summary, per_episode, rollout)`.
 
-    ``deterministic=False`` samples from the policy (as during training) instead of using
-    its deterministic action. ``bank`` replaces the task's bank (``load_bank``); the
+    `deterministic=False` samples from the policy (as during training) instead of using
+    its deterministic action. `bank` replaces the task's bank (`load_bank`); the
     tuning command runs a grid of gains as one bank of cases x grid points.
     """
     bank = load_bank(cfg) if bank is None else bank
@@ -150,42 +152,42 @@ def trajectory_arrays(
     task: str | None = None,
     per_episode: dict[str, torch.Tensor] | None = None,
 ) -> dict[str, np.ndarray]:
-    """The arrays of ``trajectories.npz`` from a ``(E, T)`` bank rollout of :func:`run_bank`.
+    """The arrays of `trajectories.npz` from a `(E, T)` bank rollout of `run_bank`.
 
-    Time ``k`` runs over the ``T + 1`` samples ``t_k = k dt`` (the reset state and the state
-    after each step), step ``k`` over the ``T`` control periods, ``T`` the task's horizon.
-    Every value after an episode's end (its first ``done``) is NaN: the sample of the
+    Time `k` runs over the `T + 1` samples `t_k = k dt` (the reset state and the state
+    after each step), step `k` over the `T` control periods, `T` the task's horizon.
+    Every value after an episode's end (its first `done`) is NaN: the sample of the
     terminal step is the last finite one. The arrays (float64 unless noted):
 
-    * ``t`` ``(T+1,)`` seconds, ``dt`` scalar;
-    * ``state`` ``(E, T+1, n)``: the true state (inspection: the six CW states
-      ``[x, y, z, vx, vy, vz]``, the Sun angle is ``sun_angle``), ``state_names``;
-    * ``control`` ``(E, T, m)``: the thrust actually applied (after noise and saturation),
-      ``qp_status`` ``(E, T)`` (0: solved);
-    * ``h`` ``(E, T+1, n_barriers)``, ``h_intersample`` ``(E, T, n_barriers)`` (the minimum
-      over the step's RK4 substeps), ``barrier_names``;
-    * ``clf`` ``(E, T+1)``: ``V(x_k)`` where the task has a CLF;
-    * ``gains`` ``(E, T, n_gains)``: the decoded class-K gains (and ``c_V``) of each step,
+    * `t` `(T+1,)` seconds, `dt` scalar;
+    * `state` `(E, T+1, n)`: the true state (inspection: the six CW states
+      `[x, y, z, vx, vy, vz]`, the Sun angle is `sun_angle`), `state_names`;
+    * `control` `(E, T, m)`: the thrust actually applied (after noise and saturation),
+      `qp_status` `(E, T)` (0: solved);
+    * `h` `(E, T+1, n_barriers)`, `h_intersample` `(E, T, n_barriers)` (the minimum
+      over the step's RK4 substeps), `barrier_names`;
+    * `clf` `(E, T+1)`: `V(x_k)` where the task has a CLF;
+    * `gains` `(E, T, n_gains)`: the decoded class-K gains (and `c_V`) of each step,
       where the safety filter recorded them;
-    * one array per hidden parameter, named as in the task (``param_names``): ``(E,)``, or
-      ``(E, T)`` if it changes during episodes (adversarial docking's spin rate ``omega``:
-      entry ``k`` is the rate the chief spun at during step ``k``);
-    * scenario extras: ``coverage`` ``(E, T+1)`` (fraction of points inspected) and
-      ``sun_angle`` ``(E, T+1)`` (rad) for inspection, ``port_angle`` ``(E, T+1)`` (rad)
+    * one array per hidden parameter, named as in the task (`param_names`): `(E,)`, or
+      `(E, T)` if it changes during episodes (adversarial docking's spin rate `omega`:
+      entry `k` is the rate the chief spun at during step `k`);
+    * scenario extras: `coverage` `(E, T+1)` (fraction of points inspected) and
+      `sun_angle` `(E, T+1)` (rad) for inspection, `port_angle` `(E, T+1)` (rad)
       for docking;
-    * ``task``, ``fuel_unit`` (strings) and ``episode_*`` ``(E,)``.
+    * `task`, `fuel_unit` (strings) and `episode_*` `(E,)`.
 
     Args:
-        rollout: ``(E, T)`` rollout (root and ``("next", ...)`` entries of every step).
+        rollout: `(E, T)` rollout (root and `("next", ...)` entries of every step).
         base: the base env of the task (its system, settings and scenario keys).
-        task: the task's name, stored as ``task`` (default: the system's name).
-        per_episode: optional per-episode metrics (:func:`episode_metrics`); each is stored
-            as ``episode_<name>`` ``(E,)``.
+        task: the task's name, stored as `task` (default: the system's name).
+        per_episode: optional per-episode metrics ([`episode_metrics`][safe_metarl.metrics.episode_metrics]); each is stored
+            as `episode_<name>` `(E,)`.
 
     Returns:
-        ``{name: array}``, the arrays listed above.
+        `{name: array}`, the arrays listed above.
 
-    Example:
+    Examples:
         >>> from safe_metarl.envs.cruise import CruiseEnv, default_settings
         >>> env = CruiseEnv(num_envs=2, settings=default_settings(horizon=4), seed=0)
         >>> z = trajectory_arrays(env.rollout(4), env, task="cruise")
@@ -255,7 +257,7 @@ def trajectory_arrays(
 
 
 def save_trajectories(path: Path, arrays: dict[str, np.ndarray]) -> None:
-    """Write ``arrays`` to ``path`` as a compressed ``.npz`` (atomically)."""
+    """Write `arrays` to `path` as a compressed `.npz` (atomically)."""
     tmp = Path(str(path) + ".tmp")
     with open(tmp, "wb") as f:
         np.savez_compressed(f, **arrays)
@@ -268,7 +270,7 @@ def paired_vs_fixed(cfg, per: dict[str, torch.Tensor], progress: bool = False) -
     The baseline runs on the same bank with the same noise stream (common random numbers),
     so the per-episode fuel difference removes the spread between cases: its mean and
     standard error say whether a policy that is "0.5 % better on average" is better at all.
-    Returns the ``vs_fixed_*`` entries of ``eval.json`` (fuel differences in the task's
+    Returns the `vs_fixed_*` entries of `eval.json` (fuel differences in the task's
     fuel unit; negative is better).
     """
     import math
@@ -286,7 +288,7 @@ def paired_vs_fixed(cfg, per: dict[str, torch.Tensor], progress: bool = False) -
 
 
 def format_paired(summary: dict) -> str:
-    """One line on the paired comparison with the fixed gains (``paired_vs_fixed``)."""
+    """One line on the paired comparison with the fixed gains (`paired_vs_fixed`)."""
     d, se = summary["vs_fixed_fuel_diff_mean"], summary["vs_fixed_fuel_diff_se"]
     z = d / se if se > 0 else float("nan")
     return (
@@ -311,7 +313,7 @@ def format_row(summary: dict) -> str:
 
 
 def load_run(run_dir: Path):
-    """``(cfg, actor)`` of a finished or checkpointed training run."""
+    """`(cfg, actor)` of a finished or checkpointed training run."""
     cfg_path, ckpt_path = run_dir / "config.yaml", run_dir / "checkpoint.pt"
     for p in (cfg_path, ckpt_path):
         if not p.exists():
@@ -324,9 +326,9 @@ def load_run(run_dir: Path):
 
 
 def evaluate(cfg: DictConfig) -> dict:
-    """The ``evaluate`` entry point's body (Hydra-free: pass any composed config).
+    """The `evaluate` entry point's body (Hydra-free: pass any composed config).
 
-    Writes ``eval.json`` and, with ``save_trajectories``, ``trajectories.npz`` beside it.
+    Writes `eval.json` and, with `save_trajectories`, `trajectories.npz` beside it.
     """
     check_config(cfg, training=False)
     set_threads(cfg)

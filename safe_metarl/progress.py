@@ -2,7 +2,7 @@
 
 In a terminal, training shows a `tqdm` bar. When stdout is not a terminal (piped, a batch
 log, `make train | tee`, a Slurm job's output), a bar would print nothing useful, so
-:class:`TrainingProgress` writes a line through `logging` at most every `interval_s`
+`TrainingProgress` writes a line through `logging` at most every `interval_s`
 seconds instead (`frames 12,800/300,000 (4%) | 1,230 fps | return -12.3 | safe 98% |
 ETA 3m52s`). The lines go through the `safe_metarl.train` logger, so under Hydra they
 also land in the run's `train.log`; while a bar is on screen they are kept off the
@@ -48,7 +48,7 @@ def progress_bar(
 
 
 def format_duration(seconds: float) -> str:
-    """``3725`` -> ``"1h02m"``, ``232`` -> ``"3m52s"``, ``9`` -> ``"9s"``."""
+    """`3725` -> `"1h02m"`, `232` -> `"3m52s"`, `9` -> `"9s"`."""
     s = max(0, round(seconds))
     if s >= 3600:
         return f"{s // 3600}h{s % 3600 // 60:02d}m"
@@ -77,7 +77,7 @@ class TrainingProgress:
         clock: the time source (tests pass a fake one).
         bar_file: where the bar is drawn (default: stderr).
 
-    Example:
+    Examples:
         >>> p = TrainingProgress(total=1000, enabled=False, interval_s=30.0)
         >>> p.line(250, {"train/return": -3.5, "train/safe_rate": 1.0}, fps=100.0)
         'frames 250/1,000 (25%) | 100 fps | return -3.50 | safe 100% | ETA 8s'

@@ -1,18 +1,18 @@
 """`python -m safe_metarl.study`: the CPU study, resumable, two cells at a time.
 
-The grid (``conf/study.yaml``): PPO x {LSTM, GRU, Mamba2, MLP} on all five tasks, SAC x
+The grid (`conf/study.yaml`): PPO x {LSTM, GRU, Mamba2, MLP} on all five tasks, SAC x
 {LSTM, GRU, Mamba2} on the three cooperative tasks, extra seeds for PPO on docking and
 inspection, each cell at its task's frame budget. Every cell is one
-``python -m safe_metarl.train`` process writing to
-``<root>/<algo>/<backbone>/<task>/seed<s>/`` (``config.yaml``, ``checkpoint.pt``, logs and,
+`python -m safe_metarl.train` process writing to
+`<root>/<algo>/<backbone>/<task>/seed<s>/` (`config.yaml`, `checkpoint.pt`, logs and,
 when training and the 500-case evaluation paired with the fixed gains are done,
-``eval.json``).
+`eval.json`).
 
-Stopping at any moment is safe: a cell with an ``eval.json`` is finished and skipped; a
-cell with a checkpoint resumes from it (``resume=true``, exact: the checkpoint holds the
-collector's and the environments' state); a cell with neither starts. ``--jobs`` cells run
-at once (one thread each). ``--commit`` commits each finished cell's small files (JSON,
-config, logs, the checkpoint when under ``--max-ckpt-mb``) as soon as it finishes.
+Stopping at any moment is safe: a cell with an `eval.json` is finished and skipped; a
+cell with a checkpoint resumes from it (`resume=true`, exact: the checkpoint holds the
+collector's and the environments' state); a cell with neither starts. `--jobs` cells run
+at once (one thread each). `--commit` commits each finished cell's small files (JSON,
+config, logs, the checkpoint when under `--max-ckpt-mb`) as soon as it finishes.
 
     python -m safe_metarl.study --list                 # the cells and their state
     python -m safe_metarl.study --jobs 2 --commit      # run what is left (make study)
@@ -61,7 +61,7 @@ class Cell:
 
 
 def load_grid(path: Path = CONF, frames: int | None = None) -> tuple[list[Cell], dict]:
-    """The study's cells from its YAML (``frames`` overrides every cell's budget)."""
+    """The study's cells from its YAML (`frames` overrides every cell's budget)."""
     spec = OmegaConf.to_container(OmegaConf.load(path), resolve=True)
     for key in ("budgets", "groups"):
         if key not in spec:
@@ -97,7 +97,7 @@ def command(cell: Cell, root: Path, extra: list[str]) -> list[str]:
 
 
 def commit_cell(cell: Cell, root: Path, max_ckpt_mb: float) -> None:
-    """``git add`` the cell's small files and commit them (nothing large, never a failure)."""
+    """`git add` the cell's small files and commit them (nothing large, never a failure)."""
     d = cell.run_dir(root)
     files = [p for p in d.rglob("*") if p.is_file()]
     keep = [
@@ -115,7 +115,7 @@ def commit_cell(cell: Cell, root: Path, max_ckpt_mb: float) -> None:
 
 def run(cells: list[Cell], root: Path, jobs: int, extra: list[str], commit: bool,
         max_ckpt_mb: float, poll_s: float = 5.0) -> dict[str, int]:  # fmt: skip
-    """Run the unfinished cells, ``jobs`` at a time; returns ``{cell name: exit code}``."""
+    """Run the unfinished cells, `jobs` at a time; returns `{cell name: exit code}`."""
     queue = [c for c in cells if c.state(root) != "done"]
     running: dict[str, tuple[Cell, subprocess.Popen, float, object]] = {}
     codes: dict[str, int] = {}

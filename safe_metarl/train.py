@@ -1,11 +1,11 @@
-"""Training entry point: ``python -m safe_metarl.train algo=ppo backbone=gru task=cruise``.
+"""Training entry point: `python -m safe_metarl.train algo=ppo backbone=gru task=cruise`.
 
 With no arguments it trains the embedded default (cruise control, PPO + GRU), then
 evaluates the deterministic policy on the task's fixed bank and prints the row. The run
-directory (``outputs/<algo>/<backbone>/<task>/seed<seed>``) holds the resolved
-``config.yaml``, ``checkpoint.pt``, the metrics log (``logs/``) and ``eval.json``.
+directory (`outputs/<algo>/<backbone>/<task>/seed<seed>`) holds the resolved
+`config.yaml`, `checkpoint.pt`, the metrics log (`logs/`) and `eval.json`.
 
-Sweeps: ``python -m safe_metarl.train -m algo=ppo backbone=lstm,gru task=cruise seed=0,1``.
+Sweeps: `python -m safe_metarl.train -m algo=ppo backbone=lstm,gru task=cruise seed=0,1`.
 """
 
 from __future__ import annotations
@@ -43,8 +43,8 @@ log = logging.getLogger("safe_metarl.train")
 
 
 def _rollout_stats(data, dt: float, with_margin: bool = True) -> dict[str, float]:
-    """Training statistics of a ``(B, T)`` rollout (over the episodes that ended in it);
-    ``with_margin=False`` (``filter.margin=none``: zero at every step) leaves the margin out."""
+    """Training statistics of a `(B, T)` rollout (over the episodes that ended in it);
+    `with_margin=False` (`filter.margin=none`: zero at every step) leaves the margin out."""
     nxt = data.get("next")
     done = nxt.get("done").squeeze(-1)
     ep_return = nxt.get("episode_reward", None)
@@ -71,7 +71,7 @@ def _rollout_stats(data, dt: float, with_margin: bool = True) -> dict[str, float
 
 
 def trim_csv_logs(run_dir: Path, frames: int) -> None:
-    """Drop CSV rows logged after ``frames`` (a killed job re-runs them after resuming)."""
+    """Drop CSV rows logged after `frames` (a killed job re-runs them after resuming)."""
     for f in (run_dir / "logs" / "scalars").rglob("*.csv"):
         rows = [
             r for r in f.read_text().splitlines() if r and int(float(r.split(",")[0])) <= frames
@@ -87,20 +87,20 @@ class PreemptionSignals:
     """SIGTERM / SIGUSR2 become "checkpoint at the next batch, then stop or requeue".
 
     A signal handler only sets a flag: the checkpoint is written between batches, so it is
-    never taken from a half-finished update. Then :meth:`handle`:
+    never taken from a half-finished update. Then [`handle`][safe_metarl.train.PreemptionSignals.handle]:
 
-    * plain runs (SIGTERM from Slurm, ``kill``, Ctrl-C's cousin): raise :class:`Preempted`,
+    * plain runs (SIGTERM from Slurm, `kill`, Ctrl-C's cousin): raise `Preempted`,
       which exits with code 143 after the checkpoint; re-running the job resumes;
-    * under submitit (Hydra's ``submitit_slurm`` / ``submitit_local`` launchers), which
+    * under submitit (Hydra's `submitit_slurm` / `submitit_local` launchers), which
       installs its own handlers before the job starts: USR2 (time-out or preemption,
-      ``signal_delay_s`` before the kill) is passed on to submitit's handler, which
+      `signal_delay_s` before the kill) is passed on to submitit's handler, which
       requeues the job and exits; the requeued job resumes from the checkpoint. submitit
-      ignores SIGTERM on purpose (USR2 follows), so a SIGTERM there (``scancel``,
-      ``scontrol requeue``, preemption) checkpoints and then waits (up to
-      ``term_wait_s``) for Slurm's SIGKILL or a USR2; a job Slurm requeues then resumes
+      ignores SIGTERM on purpose (USR2 follows), so a SIGTERM there (`scancel`,
+      `scontrol requeue`, preemption) checkpoints and then waits (up to
+      `term_wait_s`) for Slurm's SIGKILL or a USR2; a job Slurm requeues then resumes
       from that checkpoint, exactly
       (the checkpoint holds the collector's and the envs' state, see
-      ``safe_metarl.algos.loop``).
+      `safe_metarl.algos.loop`).
 
     Handlers are installed only in the main thread (Python's rule); elsewhere nothing is.
     """
@@ -147,7 +147,7 @@ class PreemptionSignals:
 
     def _wait_after_term(self) -> None:
         """After a SIGTERM under submitit (the checkpoint is written): Slurm's SIGKILL
-        follows `KillWait` seconds later (``scancel``, ``scontrol requeue``, preemption) or
+        follows `KillWait` seconds later (`scancel`, `scontrol requeue`, preemption) or
         a USR2 does (time-out). Wait for it rather than train frames the resumed job would
         discard; go on training if neither comes within `term_wait_s`."""
         deadline = time.monotonic() + self.term_wait_s
@@ -170,7 +170,7 @@ def _ensure_log_output() -> None:
 
 
 def train(cfg: DictConfig) -> dict:
-    """Train one grid cell as configured; returns the evaluation summary (or ``{}``)."""
+    """Train one grid cell as configured; returns the evaluation summary (or `{}`)."""
     from safe_metarl.evaluate import format_paired, format_row, paired_vs_fixed, run_bank
 
     _ensure_log_output()

@@ -2,23 +2,23 @@
 
 Every fixed-gain row of the docs comes from this command. The grid is the Cartesian
 product of the candidate gains of each hierarchy level (shared by all barriers: one
-triple $(\theta_0, \theta_1, \theta_2)$ for every barrier at $N = 2$) and, where the task
+triple $(	heta_0, 	heta_1, 	heta_2)$ for every barrier at $N = 2$) and, where the task
 has a CLF, of the CLF gain $c_V$. All grid points run on the same tuning bank (seed
-``tune.bank_seed``, separate from the evaluation bank) and the same noise stream, as one
-batched rollout of ``points x cases`` environments.
+`tune.bank_seed`, separate from the evaluation bank) and the same noise stream, as one
+batched rollout of `points x cases` environments.
 
-The rule (``tune.rule``, default the task's ``tune_rule``):
+The rule (`tune.rule`, default the task's `tune_rule`):
 
-* ``fuel``: among the points with no QP failure and every episode safe between samples
-  (``safe_rate_continuous = 1``), the least mean fuel;
-* ``completion``: among the same points, the highest completion rate, ties broken by the
+* `fuel`: among the points with no QP failure and every episode safe between samples
+  (`safe_rate_continuous = 1`), the least mean fuel;
+* `completion`: among the same points, the highest completion rate, ties broken by the
   least fuel (docking: no safe constant gains dock in the paper's setting, so "the gains
   that get closest to docking safely" is the only meaningful baseline there, and fuel alone
   would pick the gains that never approach).
 
 When no point qualifies, the one with the fewest QP failures, then the most safe episodes,
-then the least fuel is reported as the best available and ``qualified`` is false: the
-result is written, never hidden. Writes ``tune.json`` (settings, every point's metrics, the
+then the least fuel is reported as the best available and `qualified` is false: the
+result is written, never hidden. Writes `tune.json` (settings, every point's metrics, the
 choice) in the output directory and prints the table and the YAML lines to commit.
 """
 
@@ -44,7 +44,7 @@ DEFAULT_CANDIDATES = (0.1, 0.3, 1.0)
 
 
 def grid_points(cfg) -> list[tuple[list[list[float]], float | None]]:
-    """The grid: a list of ``(theta per barrier, c_V or None)``."""
+    """The grid: a list of `(theta per barrier, c_V or None)`."""
     env_cls, _ = get_task(cfg.task.name)
     codec = make_filter(env_cls.system, cfg.task, cfg.filter).codec
     levels = max(codec.orders) + 1
@@ -90,7 +90,7 @@ def _choose(rows: list[dict], rule: str) -> tuple[int, bool]:
 
 
 def tune(cfg: DictConfig) -> dict:
-    """The ``tune`` entry point's body (Hydra-free: pass any composed config)."""
+    """The `tune` entry point's body (Hydra-free: pass any composed config)."""
     set_threads(cfg)
     rule = cfg.tune.get("rule") or cfg.task.get("tune_rule", "fuel")
     if rule not in RULES:

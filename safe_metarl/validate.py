@@ -1,17 +1,17 @@
 """Checks of a composed config before anything is built: clear messages, not mid-run crashes.
 
-Hydra itself rejects an unknown group option (``algo=ppx`` lists the valid ones) and an
-unknown key given without ``+``. `check_config` adds the rest, in two passes:
+Hydra itself rejects an unknown group option (`algo=ppx` lists the valid ones) and an
+unknown key given without `+`. `check_config` adds the rest, in two passes:
 
 1. **Schema.** Every key of every node must be a field of its schema
    (`safe_metarl.algos.settings`: the algorithm's settings dataclass, the scenario's
    `EnvSettings` and `RewardWeights`, `FilterConfig`, ...) and its value must fit the
-   field's annotation. So ``+algo.learning_rate=1e-3`` (a key nothing reads),
-   ``seed=1.5`` and ``total_frames=8k`` are refused with the key and the valid keys.
-2. **Cross-field.** Values left missing (``???``), sizes that cannot fit together and
+   field's annotation. So `+algo.learning_rate=1e-3` (a key nothing reads),
+   `seed=1.5` and `total_frames=8k` are refused with the key and the valid keys.
+2. **Cross-field.** Values left missing (`???`), sizes that cannot fit together and
    combinations that cannot work, each with the key to change and why.
 
-The entry points wrap their ``main`` in `exits_on_config_error`: a `ConfigError` prints one
+The entry points wrap their `main` in `exits_on_config_error`: a `ConfigError` prints one
 line per mistake on stderr (no traceback) and exits with status 2.
 """
 
@@ -60,13 +60,13 @@ def check_config(cfg: DictConfig, training: bool = True) -> list[str]:
     """Raise `ConfigError` for a config that cannot run.
 
     Args:
-        cfg: a composed config (``train``'s ``config.yaml``, or ``evaluate.yaml`` with
-            ``training=False``).
+        cfg: a composed config (`train`'s `config.yaml`, or `evaluate.yaml` with
+            `training=False`).
         training: check the training keys (budget, algorithm settings) too.
 
     Returns:
         Notes on keys this run ignores though another choice of its group reads them (an
-        experiment file that sets ``algo.rollout_len`` for PPO, run with ``algo=sac``);
+        experiment file that sets `algo.rollout_len` for PPO, run with `algo=sac`);
         the entry points print them.
     """
     missing = [k for k in _missing_keys(cfg) if not k.startswith("hydra.")]
@@ -100,7 +100,7 @@ def check_config(cfg: DictConfig, training: bool = True) -> list[str]:
 
 # --------------------------------------------------------------------------- the schema
 def _node_schemas(cfg: DictConfig) -> tuple[dict[str, tuple[dict, str]], list[str]]:
-    """Each group node's schema ``{key: annotation}`` and its name in messages."""
+    """Each group node's schema `{key: annotation}` and its name in messages."""
     errs: list[str] = []
     out: dict[str, tuple[dict, str]] = {
         "eval": (schema.hints(schema.EvalConfig), "eval"),
@@ -144,10 +144,10 @@ def _backbone_schema(bb: str) -> tuple[dict, str, list[str]]:
 
 
 def task_schema(task: str) -> tuple[dict, str, list[str]]:
-    """The schema of ``task.*`` for task ``task``: ``(fields, name in messages, errors)``.
+    """The schema of `task.*` for task `task`: `(fields, name in messages, errors)`.
 
-    ``task.settings`` follows the scenario's settings dataclass and ``task.reward``
-    `RewardWeights`, every value nullable (``null`` keeps the scenario's default).
+    `task.settings` follows the scenario's settings dataclass and `task.reward`
+    `RewardWeights`, every value nullable (`null` keeps the scenario's default).
     """
     from safe_metarl.envs import TASKS, task_names
     from safe_metarl.envs.base import RewardWeights
@@ -174,7 +174,7 @@ def task_schema(task: str) -> tuple[dict, str, list[str]]:
 
 
 def check_env_config(cfg: DictConfig) -> None:
-    """Check the ``task`` and ``filter`` nodes alone (what building a filtered env reads);
+    """Check the `task` and `filter` nodes alone (what building a filtered env reads);
     raise `ConfigError` naming the keys."""
     fields, what, errors = task_schema(str(cfg.task.get("name")))
     if not errors:
@@ -188,7 +188,7 @@ def check_env_config(cfg: DictConfig) -> None:
 
 @dataclasses.dataclass
 class _Nested:
-    """A mapping-valued key whose own keys follow ``fields``."""
+    """A mapping-valued key whose own keys follow `fields`."""
 
     fields: dict
     what: str
@@ -209,8 +209,8 @@ def schema_errors(
 ) -> list[str]:
     """Keys that are no field of their schema, and values that do not fit their field.
 
-    An ``algo`` key that only another algorithm reads is not an error (experiment files
-    set them for a grid over both): its note is appended to ``notes``.
+    An `algo` key that only another algorithm reads is not an error (experiment files
+    set them for a grid over both): its note is appended to `notes`.
     """
     root = schema.hints(schema.RunConfig if training else schema.EvaluateConfig)
     nodes, errors = _node_schemas(cfg)
@@ -236,7 +236,7 @@ def schema_errors(
 
 
 def _other_algo_keys(cfg) -> dict[str, str]:
-    """``algo`` keys of this config that only other algorithms read -> a note on each."""
+    """`algo` keys of this config that only other algorithms read -> a note on each."""
     from safe_metarl.algos import ALGOS
 
     algo = str(cfg.algo.get("name"))
@@ -308,7 +308,7 @@ def _backbone_errors(cfg) -> list[str]:
 
 
 def _algo_errors(cfg) -> list[str]:
-    """The algorithm's own settings checks (``PPOSettings`` / ``SACSettings.validate``)."""
+    """The algorithm's own settings checks (`PPOSettings` / `SACSettings.validate`)."""
     errs = _per_dimension_errors(cfg)
     top, start = cfg.algo.get("max_scale"), cfg.algo.get("init_scale")
     if start is not None:
@@ -330,7 +330,7 @@ def _algo_errors(cfg) -> list[str]:
 
 
 def _evaluate_errors(cfg) -> list[str]:
-    """``evaluate``: something to evaluate, and a run directory that is one."""
+    """`evaluate`: something to evaluate, and a run directory that is one."""
     run_dir = cfg.get("run_dir_in")
     if not run_dir:
         if str(cfg.get("policy", "learned")) == "learned":
@@ -351,7 +351,7 @@ PER_DIMENSION = {"init_scale": "std", "anchor_coef": "weight"}
 
 
 def _per_dimension_errors(cfg) -> list[str]:
-    """Lists given for :data:`PER_DIMENSION` options must have one entry per action dim."""
+    """Lists given for `PER_DIMENSION` options must have one entry per action dim."""
     lists = {
         k: cfg.algo[k]
         for k in PER_DIMENSION
@@ -374,10 +374,10 @@ def _per_dimension_errors(cfg) -> list[str]:
 
 
 def iccbf_orders(task_cfg) -> tuple[list[int] | None, str | None]:
-    """``task.iccbf_order`` as one order per barrier, or ``(None, error)``.
+    """`task.iccbf_order` as one order per barrier, or `(None, error)`.
 
     One int applies to every barrier; a list gives one order per barrier, in the order of
-    the system's ``barrier_names``.
+    the system's `barrier_names`.
     """
     from safe_metarl.envs import get_task
 
@@ -396,7 +396,7 @@ def iccbf_orders(task_cfg) -> tuple[list[int] | None, str | None]:
 
 
 def _fixed_gains_used(cfg, training: bool) -> list[str]:
-    """The keys that make the run read ``task.fixed_gains`` (empty: it is not read)."""
+    """The keys that make the run read `task.fixed_gains` (empty: it is not read)."""
     used = []
     if training and cfg.task.get("init_at_fixed_gains", True):
         used.append("task.init_at_fixed_gains")
@@ -437,7 +437,7 @@ def _task_filter_errors(cfg, training: bool = True) -> list[str]:
 
 # --------------------------------------------------------------------------- the budget
 def budget_note(cfg, total_frames: int, frames_per_batch: int) -> str | None:
-    """What the run does when ``total_frames`` is not a whole number of iterations."""
+    """What the run does when `total_frames` is not a whole number of iterations."""
     asked = int(cfg.total_frames)
     if total_frames == asked:
         return None

@@ -1,5 +1,5 @@
-"""Training algorithms. Each exposes ``from_config(cfg)``, ``train(on_batch)``, ``actor``,
-``frames``, ``total_frames``, ``state_dict()`` and ``load_state_dict()``."""
+"""Training algorithms. Each exposes `from_config(cfg)`, `train(on_batch)`, `actor`,
+`frames`, `total_frames`, `state_dict()` and `load_state_dict()`."""
 
 from __future__ import annotations
 
@@ -24,7 +24,7 @@ def algo_names() -> list[str]:
 
 
 def get_algo(name: str):
-    """The algorithm class of ``algo=<name>``."""
+    """The algorithm class of `algo=<name>`."""
     if name not in ALGOS:
         raise ValueError(f"unknown algo {name!r}; valid choices: {algo_names()}")
     return ALGOS[name]()

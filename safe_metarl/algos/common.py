@@ -1,8 +1,8 @@
 """Builders shared by the training loops and entry points: config in, components out.
 
 This is the one place that turns a Hydra config into TorchRL components (env + safety
-filter + init tracker + recurrent primers, actor and critic, logger), so ``train``,
-``evaluate`` and every algorithm build them identically.
+filter + init tracker + recurrent primers, actor and critic, logger), so `train`,
+`evaluate` and every algorithm build them identically.
 """
 
 from __future__ import annotations
@@ -36,7 +36,7 @@ def _as_dict(cfg) -> dict:
 
 
 def make_settings(task_cfg):
-    """The task's :class:`EnvSettings` with the config's overrides applied."""
+    """The task's `EnvSettings` with the config's overrides applied."""
     _, settings_factory = get_task(task_cfg.name)
     settings = settings_factory()
     for k, v in _as_dict(task_cfg.get("settings")).items():
@@ -73,12 +73,12 @@ def make_base_env(
 
 
 def privileged_critic(cfg) -> bool:
-    """``algo.privileged_critic``: the critic reads :data:`~safe_metarl.keys.CRITIC_OBS`."""
+    """`algo.privileged_critic`: the critic reads [`CRITIC_OBS`][safe_metarl.keys.CRITIC_OBS]."""
     return bool(cfg.algo.get("privileged_critic", False))
 
 
 def critic_obs_dim(cfg) -> int | None:
-    """Size of the privileged critic's input, or ``None`` when the critic reads the obs."""
+    """Size of the privileged critic's input, or `None` when the critic reads the obs."""
     if not privileged_critic(cfg):
         return None
     env_cls, _ = get_task(cfg.task.name)
@@ -104,7 +104,7 @@ def make_filter(system, task_cfg, filter_cfg) -> SafetyFilter:
 
 
 def _smoothing(spec):
-    """``task.infimum_smoothing``: a number, a per-barrier list, or null (exact)."""
+    """`task.infimum_smoothing`: a number, a per-barrier list, or null (exact)."""
     if spec is None or isinstance(spec, int | float):
         return spec
     return [None if v is None else float(v) for v in spec]
@@ -117,8 +117,8 @@ def make_env(
     bank: EvalBank | None = None,
     modules: tuple[TensorDictModuleBase, ...] = (),
 ) -> TransformedEnv:
-    """Base env + :class:`SafetyFilter` + :class:`InitTracker` + primers of ``modules``
-    (``None`` entries, e.g. an absent exploration module, are skipped)."""
+    """Base env + [`SafetyFilter`][safe_metarl.transforms.safety_filter.SafetyFilter] + `InitTracker` + primers of `modules`
+    (`None` entries, e.g. an absent exploration module, are skipped)."""
     base = make_base_env(
         cfg.task,
         num_envs,
@@ -150,7 +150,7 @@ def obs_dim(cfg) -> int:
 
 
 def fixed_gain_action(cfg) -> torch.Tensor:
-    """The action that decodes to the task's fixed gains (``task.fixed_gains``)."""
+    """The action that decodes to the task's fixed gains (`task.fixed_gains`)."""
     env_cls, _ = get_task(cfg.task.name)
     codec = make_filter(env_cls.system, cfg.task, cfg.filter).codec
     fg = cfg.task.fixed_gains
@@ -158,9 +158,9 @@ def fixed_gain_action(cfg) -> torch.Tensor:
 
 
 def make_models(cfg):
-    """Actor and critic for the config's backbone (see :func:`make_actor_critic`).
+    """Actor and critic for the config's backbone (see [`make_actor_critic`][safe_metarl.modules.backbones.make_actor_critic]).
 
-    With ``task.init_at_fixed_gains`` the untrained policy's mean is the fixed-gain
+    With `task.init_at_fixed_gains` the untrained policy's mean is the fixed-gain
     baseline, so learning starts from a known-feasible filter instead of from random gains
     that mostly make the QP infeasible at the first step.
     """
@@ -175,7 +175,7 @@ def make_models(cfg):
 
 
 def init_scale(cfg) -> float | list[float]:
-    """``algo.init_scale``: one std, or a list of one per action dimension."""
+    """`algo.init_scale`: one std, or a list of one per action dimension."""
     v = cfg.algo.get("init_scale", 0.1)
     if isinstance(v, int | float):
         return float(v)
@@ -183,7 +183,7 @@ def init_scale(cfg) -> float | list[float]:
 
 
 def make_exploration(cfg, period: int):
-    """:class:`~safe_metarl.modules.exploration.HeldNoise` for ``period > 1``, else ``None``."""
+    """[`HeldNoise`][safe_metarl.modules.exploration.HeldNoise] for `period > 1`, else `None`."""
     if int(period) <= 1:
         return None
     from safe_metarl.modules.exploration import HeldNoise
@@ -192,7 +192,7 @@ def make_exploration(cfg, period: int):
 
 
 def model_args(cfg) -> dict:
-    """Sizes and backbone options shared by every network factory of ``modules.backbones``."""
+    """Sizes and backbone options shared by every network factory of `modules.backbones`."""
     b = cfg.backbone
     return {
         "obs_dim": obs_dim(cfg),
@@ -245,7 +245,7 @@ def check_logger_available(cfg) -> None:
 
 
 def make_logger(cfg, run_dir: Path):
-    """TorchRL logger from ``cfg.logger`` (csv | tensorboard | wandb | none)."""
+    """TorchRL logger from `cfg.logger` (csv | tensorboard | wandb | none)."""
     check_logger_available(cfg)
     lc = cfg.logger
     name = f"{cfg.algo.name}_{cfg.backbone.name}_{cfg.task.name}_seed{cfg.seed}"
@@ -277,7 +277,7 @@ def make_logger(cfg, run_dir: Path):
 
 
 def flat_config(cfg) -> dict[str, int | float | str | bool]:
-    """The resolved config as ``{"algo.lr": 1e-4, ...}`` (lists and ``None`` as text), the
+    """The resolved config as `{"algo.lr": 1e-4, ...}` (lists and `None` as text), the
     form TensorBoard's hparams table takes."""
     out: dict = {}
 
@@ -322,7 +322,7 @@ def log_config(logger, cfg) -> None:
 
 
 def sweep_name() -> str | None:
-    """The multirun's sweep directory name (the wandb group of its jobs), else ``None``."""
+    """The multirun's sweep directory name (the wandb group of its jobs), else `None`."""
     from hydra.core.hydra_config import HydraConfig
     from hydra.types import RunMode
 
@@ -347,7 +347,7 @@ def constant_metrics(cfg) -> set[str]:
     """Metrics whose value the config fixes for the whole run: not logged as series.
 
     The schedule's learning rate when it is constant, PPO's entropy term without an
-    entropy bonus, the time-sampled margin with ``filter.margin=none`` (zero at every
+    entropy bonus, the time-sampled margin with `filter.margin=none` (zero at every
     step). They are in the config (the hparams), not in the history.
     """
     out = set()
@@ -365,7 +365,7 @@ EVAL_DESCRIPTORS = frozenset({"episodes", "bank_seed", "seed", "frames", "train_
 
 
 def eval_metrics(summary: Mapping, prefix: str = "eval/") -> dict[str, float]:
-    """The measurements of an evaluation summary as ``eval/<name>`` scalars (counts,
+    """The measurements of an evaluation summary as `eval/<name>` scalars (counts,
     seeds, frame numbers and strings left out: they are not series)."""
     return {
         f"{prefix}{k}": float(v)
@@ -387,7 +387,7 @@ def log_metrics(logger, metrics: Mapping[str, float], step: int) -> None:
 
 
 def periodic_eval(cfg, actor, episodes: int) -> dict:
-    """The deterministic policy on a small bank of ``episodes`` cases (``eval.bank_seed``)
+    """The deterministic policy on a small bank of `episodes` cases (`eval.bank_seed`)
     during training; training's random streams are left untouched, so a run with periodic
     evaluation trains exactly as one without.
 

@@ -1,7 +1,7 @@
 """The collect-then-update loop every algorithm shares (timing, metrics, resume, shutdown).
 
 A checkpoint taken between two batches holds the models and optimisers (the algorithm's
-`state_dict`) and, from :func:`collector_state`, everything the next batch depends on
+`state_dict`) and, from `collector_state`, everything the next batch depends on
 besides them: the collector's carried tensordict (observations, recurrent states,
 running episode returns, trajectory ids), the tensors of the episodes in flight inside
 the base env (state, hidden parameters, step counts, scenario state such as the points
@@ -98,12 +98,12 @@ def load_collector_state(collector, state: dict, algo=None) -> None:
 
 
 def run_collector(algo, collector, update: Callable, on_batch=None) -> None:
-    """Iterate ``collector``; ``update(data) -> metrics`` advances the algorithm.
+    """Iterate `collector`; `update(data) -> metrics` advances the algorithm.
 
-    Adds ``time/collect_s``, ``time/update_s`` and ``time/fps`` to the metrics, then calls
-    ``on_batch(algo, data, metrics)``; the collector is shut down whatever happens.
-    While it runs, ``algo.collector`` is the collector (a checkpoint reads its state with
-    `collector_state`); a ``algo.resume_state`` left by a resumed run is restored
+    Adds `time/collect_s`, `time/update_s` and `time/fps` to the metrics, then calls
+    `on_batch(algo, data, metrics)`; the collector is shut down whatever happens.
+    While it runs, `algo.collector` is the collector (a checkpoint reads its state with
+    `collector_state`); a `algo.resume_state` left by a resumed run is restored
     into it first.
     """
     resume = getattr(algo, "resume_state", None)

@@ -1,37 +1,37 @@
-"""Recurrent PPO with burn-in: the paper's Algorithm 1 on TorchRL's ``ClipPPOLoss``.
+"""Recurrent PPO with burn-in: the paper's Algorithm 1 on TorchRL's `ClipPPOLoss`.
 
 Implementation details (each one is a choice a reader should know about):
 
-1. **Rollouts.** A :class:`torchrl.collectors.Collector` steps ``num_envs`` batched envs for
-   ``T = rollout_len`` steps with the actor *and* the critic in step mode, so the critic's
-   value ``v_t`` and recurrent state are recorded at every step, as in Algorithm 1. Hidden
-   states are zeroed at episode starts through ``is_init``.
-2. **GAE across episode ends.** ``V(s_{t+1})`` is one batched step of the critic from the
-   recorded state after step ``t`` (``("next", "critic_rs_*")``) on the next observation:
-   exact for every ``t``, including the last step of the rollout and truncated episodes,
+1. **Rollouts.** A `torchrl.collectors.Collector` steps `num_envs` batched envs for
+   `T = rollout_len` steps with the actor *and* the critic in step mode, so the critic's
+   value `v_t` and recurrent state are recorded at every step, as in Algorithm 1. Hidden
+   states are zeroed at episode starts through `is_init`.
+2. **GAE across episode ends.** `V(s_{t+1})` is one batched step of the critic from the
+   recorded state after step `t` (`("next", "critic_rs_*")`) on the next observation:
+   exact for every `t`, including the last step of the rollout and truncated episodes,
    with no sequence re-run. Advantages then come from TorchRL's
-   ``vec_generalized_advantage_estimate`` with ``done``/``terminated`` masks (bootstrap on
-   truncation, not on termination; ``bootstrap_truncation=false`` treats the horizon as
+   `vec_generalized_advantage_estimate` with `done`/`terminated` masks (bootstrap on
+   truncation, not on termination; `bootstrap_truncation=false` treats the horizon as
    the end of the task, which is what the evaluation measures and is only consistent
    with a critic that sees the time left, e.g. the privileged one). Rewards are
-   multiplied by ``reward_scale`` first.
-2b. **Privileged critic** (``privileged_critic=true``): the critic reads
-   :data:`~safe_metarl.keys.CRITIC_OBS` (true state, hidden parameters, time left, the
+   multiplied by `reward_scale` first.
+2b. **Privileged critic** (`privileged_critic=true`): the critic reads
+   [`CRITIC_OBS`][safe_metarl.keys.CRITIC_OBS] (true state, hidden parameters, time left, the
    running CLF minimum) instead of the noisy observation; the actor is unchanged, so the
    deployed policy still infers the hidden parameters from its history.
-2c. **Exploration.** ``init_scale`` may give one std per action dimension;
-   ``noise_period > 1`` holds each noise draw for that many steps
-   (:mod:`safe_metarl.modules.exploration`); ``max_scale`` bounds the std.
-3. **Sequences with burn-in.** The rollout is cut into chunks of ``L = chunk_len`` steps;
-   each chunk is preceded by the ``K = burn_in`` steps before it (for the first chunk, the
-   tail of the previous rollout, which Algorithm 1 saves as its context ``C``). Every
+2c. **Exploration.** `init_scale` may give one std per action dimension;
+   `noise_period > 1` holds each noise draw for that many steps
+   ([`safe_metarl.modules.exploration`][safe_metarl.modules.exploration]); `max_scale` bounds the std.
+3. **Sequences with burn-in.** The rollout is cut into chunks of `L = chunk_len` steps;
+   each chunk is preceded by the `K = burn_in` steps before it (for the first chunk, the
+   tail of the previous rollout, which Algorithm 1 saves as its context `C`). Every
    minibatch burns its context in from a zero state without gradient (TorchRL's
-   ``BurnInTransform``), then computes the loss over the chunk in recurrent mode.
-4. **Loss.** ``ClipPPOLoss`` (clip 0.2, entropy bonus 0.01 with a one-sample estimate for
+   `BurnInTransform`), then computes the loss over the chunk in recurrent mode.
+4. **Loss.** `ClipPPOLoss` (clip 0.2, entropy bonus 0.01 with a one-sample estimate for
    the TanhNormal, value loss weight 0.5, advantage normalised per minibatch).
-5. **Updates.** ``epochs`` passes over shuffled minibatches of ``minibatch_chunks`` chunks;
-   gradient norm clipped at ``max_grad_norm``; the epoch loop stops once the minibatch's
-   approximate KL exceeds ``target_kl``. Optional linear learning-rate decay.
+5. **Updates.** `epochs` passes over shuffled minibatches of `minibatch_chunks` chunks;
+   gradient norm clipped at `max_grad_norm`; the epoch loop stops once the minibatch's
+   approximate KL exceeds `target_kl`. Optional linear learning-rate decay.
 """
 
 from __future__ import annotations
@@ -76,7 +76,7 @@ class PPOSettings:
 
     @classmethod
     def from_cfg(cls, cfg) -> PPOSettings:
-        """From ``cfg.algo``: every field's type checked (:mod:`safe_metarl.algos.settings`)."""
+        """From `cfg.algo`: every field's type checked ([`safe_metarl.algos.settings`][safe_metarl.algos.settings])."""
         return settings_from_cfg(cls, cfg)
 
     def validate(self) -> None:
@@ -100,7 +100,7 @@ class PPOSettings:
 
 
 def recurrent_state_keys(module) -> list:
-    """Keys of the recurrent states a module writes under ``"next"``."""
+    """Keys of the recurrent states a module writes under `"next"`."""
     return [k[1] for k in module.out_keys if isinstance(k, tuple) and k[0] == "next"]
 
 
@@ -108,10 +108,10 @@ class RecurrentPPO:
     """Algorithm 1: rollout, GAE, updates over burnt-in sequences.
 
     Args:
-        env: the (transformed, primed) training env, ``batch_size=(num_envs,)``.
-        actor: probabilistic actor (``ProbabilisticActor``) whose trunk is recurrent.
-        critic: value module writing ``"state_value"``.
-        settings: :class:`PPOSettings`.
+        env: the (transformed, primed) training env, `batch_size=(num_envs,)`.
+        actor: probabilistic actor (`ProbabilisticActor`) whose trunk is recurrent.
+        critic: value module writing `"state_value"`.
+        settings: `PPOSettings`.
         total_frames: training budget in environment steps.
     """
 
@@ -179,7 +179,7 @@ class RecurrentPPO:
     # ------------------------------------------------------------------------------ GAE
     @torch.no_grad()
     def compute_advantage(self, data: TensorDictBase) -> TensorDictBase:
-        """Write ``advantage`` and ``value_target`` into a ``(B, T)`` rollout."""
+        """Write `advantage` and `value_target` into a `(B, T)` rollout."""
         nxt = data.get("next")
         step_in = TensorDict(
             {
@@ -206,7 +206,7 @@ class RecurrentPPO:
 
     # ------------------------------------------------------------------------- chunking
     def make_chunks(self, data: TensorDictBase) -> TensorDictBase:
-        """``(B, T)`` rollout -> ``(B * T / L, K + L)`` sequences whose first K steps are context."""
+        """`(B, T)` rollout -> `(B * T / L, K + L)` sequences whose first K steps are context."""
         K, L = self.s.burn_in, self.s.chunk_len
         fields = [
             keys.OBS,
@@ -242,7 +242,7 @@ class RecurrentPPO:
         """Zero the burnt-in state where the first loss step starts an episode.
 
         TorchRL's GRU/LSTM modules in recurrent mode take the stored state of step 0 as is,
-        even when ``is_init`` is set there, so a context from the previous episode would leak
+        even when `is_init` is set there, so a context from the previous episode would leak
         into the new one.
         """
         start = batch.get(keys.IS_INIT)[:, 0].reshape(-1)  # (n,)
@@ -305,7 +305,7 @@ class RecurrentPPO:
 
     # ------------------------------------------------------------------------ training
     def train(self, on_batch=None) -> None:
-        """Run until ``total_frames``; ``on_batch(self, data, metrics)`` after every update."""
+        """Run until `total_frames`; `on_batch(self, data, metrics)` after every update."""
         collector = self.make_collector()
 
         def step(data):

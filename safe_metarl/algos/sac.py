@@ -1,91 +1,91 @@
-"""Recurrent SAC with burn-in: the paper's Algorithm 2 on TorchRL's ``SACLoss``.
+"""Recurrent SAC with burn-in: the paper's Algorithm 2 on TorchRL's `SACLoss`.
 
 Implementation details (each one is a choice a reader should know about):
 
-1. **Collection.** The first ``init_random_frames`` (rounded up to whole batches) take
-   uniform actions in ``[-1, 1]^n`` (the :class:`~torchrl.collectors.Collector`'s
-   ``init_random_frames``: ``env.rand_action``); afterwards the recurrent actor samples
+1. **Collection.** The first `init_random_frames` (rounded up to whole batches) take
+   uniform actions in `[-1, 1]^n` (the `Collector`'s
+   `init_random_frames`: `env.rand_action`); afterwards the recurrent actor samples
    from its TanhNormal in step mode, its hidden state zeroed at episode starts through
-   ``is_init``. One batch is ``train_freq`` batched steps of the ``num_envs`` envs
-   (``frames_per_batch = num_envs * train_freq``), after which ``gradient_steps`` updates
-   run (once ``init_random_frames`` are in and the buffer holds ``batch_size`` chunks).
-2. **Replay of chunks.** :class:`ChunkWriter` keeps each env's contiguous time series
-   across collector batches and cuts it into chunks of ``K + L + 1`` steps whose starts are
-   ``L`` apart, so every stored transition is a loss step of exactly one chunk. Chunks go
-   to a ``LazyTensorStorage`` (``buffer_size // L`` chunks, i.e. ``buffer_size``
-   transitions as loss steps) with a ``RandomSampler``. A chunk may contain episode
-   boundaries: the step after ``("next", "done")`` is the collector's reset step and
-   carries ``is_init``, which every backbone honours mid-sequence, so no sequence mixes
-   episodes unmarked. Why not ``SliceSampler``: slices that may not cross
-   ``("collector", "traj_ids")`` give the first steps of every episode a short or padded
-   context, need ``strict_length``/padding masks, and the shifted next sequence of item 4
+   `is_init`. One batch is `train_freq` batched steps of the `num_envs` envs
+   (`frames_per_batch = num_envs * train_freq`), after which `gradient_steps` updates
+   run (once `init_random_frames` are in and the buffer holds `batch_size` chunks).
+2. **Replay of chunks.** `ChunkWriter` keeps each env's contiguous time series
+   across collector batches and cuts it into chunks of `K + L + 1` steps whose starts are
+   `L` apart, so every stored transition is a loss step of exactly one chunk. Chunks go
+   to a `LazyTensorStorage` (`buffer_size // L` chunks, i.e. `buffer_size`
+   transitions as loss steps) with a `RandomSampler`. A chunk may contain episode
+   boundaries: the step after `("next", "done")` is the collector's reset step and
+   carries `is_init`, which every backbone honours mid-sequence, so no sequence mixes
+   episodes unmarked. Why not `SliceSampler`: slices that may not cross
+   `("collector", "traj_ids")` give the first steps of every episode a short or padded
+   context, need `strict_length`/padding masks, and the shifted next sequence of item 4
    would have to be reassembled from neighbouring slices; the stream of chunks gives it
-   for free, at the price of storing each step about ``(K + L + 1) / L`` times.
-3. **Burn-in inside each network.** :class:`BurnIn` wraps the actor's trunk and each Q
-   critic: in recurrent mode it runs the first ``K`` steps of a sequence without gradient,
-   carries the final recurrent state into step ``K`` (zeroed if ``is_init`` is set there)
-   and runs the last ``L`` steps with gradient. The loss is reduced over the last ``L``
-   steps only (``SACLoss.loss_mask_key``). Why not ``BurnInTransform`` on the sampled
-   batch: ``SACLoss`` runs *four* critics through one functional module (Q1, Q2 and their
+   for free, at the price of storing each step about `(K + L + 1) / L` times.
+3. **Burn-in inside each network.** `BurnIn` wraps the actor's trunk and each Q
+   critic: in recurrent mode it runs the first `K` steps of a sequence without gradient,
+   carries the final recurrent state into step `K` (zeroed if `is_init` is set there)
+   and runs the last `L` steps with gradient. The loss is reduced over the last `L`
+   steps only (`SACLoss.loss_mask_key`). Why not `BurnInTransform` on the sampled
+   batch: `SACLoss` runs *four* critics through one functional module (Q1, Q2 and their
    Polyak targets, stacked parameters) and each needs its own burnt-in state; a single
    precomputed state would give all of them Q1's. Running the burn-in inside the module
    gives every parameter set, the target ones included, its own.
-4. **Next sequence.** A chunk ``c`` of ``K + L + 1`` steps gives the loss batch
-   ``root = c[0 : K+L]`` and ``next = c[1 : K+L+1]`` (:func:`make_loss_batch`): the next
-   observation of step ``t`` is the root step ``t + 1``, with its ``is_init`` (Algorithm 2's
-   "context shifted by 1"). Both are burnt in over their first ``K`` steps, so the next pass
-   of step ``t`` has the same amount of context as the root pass of step ``t``.
-5. **Target.** ``y = R + gamma (1 - d) [min_i Qbar_i(s', a') - alpha log pi(a'|s')]`` with
-   ``a' ~ pi(.|s')`` from the current actor (TorchRL's SAC v2 with ``TD0``) and
-   ``d = done`` (``set_keys(terminated="done")``), as in Algorithm 2: truncated episodes
+4. **Next sequence.** A chunk `c` of `K + L + 1` steps gives the loss batch
+   `root = c[0 : K+L]` and `next = c[1 : K+L+1]` (`make_loss_batch`): the next
+   observation of step `t` is the root step `t + 1`, with its `is_init` (Algorithm 2's
+   "context shifted by 1"). Both are burnt in over their first `K` steps, so the next pass
+   of step `t` has the same amount of context as the root pass of step `t`.
+5. **Target.** `y = R + gamma (1 - d) [min_i Qbar_i(s', a') - alpha log pi(a'|s')]` with
+   `a' ~ pi(.|s')` from the current actor (TorchRL's SAC v2 with `TD0`) and
+   `d = done` (`set_keys(terminated="done")`), as in Algorithm 2: truncated episodes
    are *not* bootstrapped, because after a boundary the shifted next sequence holds the
    reset step of the new episode, not the final observation of the old one. With the
-   cruise-control observation ``[d, v]`` (no time) the time limit is not observable anyway.
-   With ``lmbda > 0`` the target is TD(λ) along the replayed sequence instead (TorchRL's
-   ``TDLambda`` estimator, cut at every ``done``): ``y_t = r_t + γ (1 - d_t) [(1 - λ)
-   V̄(s_{t+1}) + λ y_{t+1}]``, bootstrapped at the chunk's end. Uncorrected for the policy
+   cruise-control observation `[d, v]` (no time) the time limit is not observable anyway.
+   With `lmbda > 0` the target is TD(λ) along the replayed sequence instead (TorchRL's
+   `TDLambda` estimator, cut at every `done`): `y_t = r_t + γ (1 - d_t) [(1 - λ)
+   V̄(s_{t+1}) + λ y_{t+1}]`, bootstrapped at the chunk's end. Uncorrected for the policy
    change since the data were collected (as R2D2's n-step returns): the price of seeing
    consequences tens of steps away in one update instead of learning them through a chain
    of bootstrapped critics, which on cruise control points the actor the wrong way
-   (see ``docs/algorithms/sac.md``).
-6. **Critics.** Twin Q critics (:func:`~safe_metarl.modules.backbones.make_qcritic`),
-   independently initialised, each with its own extractor over ``[observation,
-   prev_action]`` and sequence module; the action being scored enters a head after the
+   (see `docs/algorithms/sac.md`).
+6. **Critics.** Twin Q critics (`make_qcritic`),
+   independently initialised, each with its own extractor over `[observation,
+   prev_action]` and sequence module; the action being scored enters a head after the
    recurrent state, so the replayed history is never replaced by the loss's resampled
-   actions. MSE loss (``"l2"``), Polyak targets (``SoftUpdate``, ``tau``).
-7. **Entropy.** Automatic tuning of ``log alpha`` towards ``-action_dim`` (or
-   ``target_entropy``), ``alpha`` clamped at ``min_alpha`` (``SACLoss(min_alpha=...)``).
-8. **Updates.** One backward of ``loss_actor + loss_qvalue + loss_alpha`` (the actor loss
+   actions. MSE loss (`"l2"`), Polyak targets (`SoftUpdate`, `tau`).
+7. **Entropy.** Automatic tuning of `log alpha` towards `-action_dim` (or
+   `target_entropy`), `alpha` clamped at `min_alpha` (`SACLoss(min_alpha=...)`).
+8. **Updates.** One backward of `loss_actor + loss_qvalue + loss_alpha` (the actor loss
    reads detached critic parameters, the critic target is computed without gradient, so
    the three gradients are disjoint), three Adam optimisers, gradient norms of actor and
-   critics clipped at ``max_grad_norm`` separately; the actor step therefore uses the
+   critics clipped at `max_grad_norm` separately; the actor step therefore uses the
    critic before this step's critic update (TorchRL's SAC scripts do the same; Algorithm 2
-   updates the critic first). Rewards are multiplied by ``reward_scale``. Recurrent
-   critics run with ``deactivate_vmap=True`` (a loop over the twin parameter sets).
-9. **Evaluation.** ``actor`` is the plain actor of :func:`make_models` (same parameters as
-   the loss's burn-in view of it); under ``ExplorationType.DETERMINISTIC`` it outputs
-   ``tanh(loc)``, the paper's "exploration noise disabled".
-10. **Scales (measured on cruise control, GRU).** With the paper's ``3e-4`` for actor and
-    critics, ``alpha_init = 1`` and 10k random frames, the policy reached the maximal
+   updates the critic first). Rewards are multiplied by `reward_scale`. Recurrent
+   critics run with `deactivate_vmap=True` (a loop over the twin parameter sets).
+9. **Evaluation.** `actor` is the plain actor of `make_models` (same parameters as
+   the loss's burn-in view of it); under `ExplorationType.DETERMINISTIC` it outputs
+   `tanh(loc)`, the paper's "exploration noise disabled".
+10. **Scales (measured on cruise control, GRU).** With the paper's `3e-4` for actor and
+    critics, `alpha_init = 1` and 10k random frames, the policy reached the maximal
     entropy (uniform gains, a QP failure in every episode) within about 15k policy frames,
-    for ``alpha`` anywhere between 1 and the 0.05 floor and for ``reward_scale`` 1 or 10:
+    for `alpha` anywhere between 1 and the 0.05 floor and for `reward_scale` 1 or 10:
     Adam normalises step sizes, so a consistent entropy gradient moves the actor at the
     learning rate's pace while the critic's action gradient is still noise (the random
     warm-up fails almost everywhere, so Q is flat in the action). The defaults let the
-    critic lead: critics at ``1e-3``, the actor at ``1e-4``, ``alpha`` starting at its
-    floor, a 2048-frame warm-up. ``reward_scale`` 10 stalls the critic (QP-failure
+    critic lead: critics at `1e-3`, the actor at `1e-4`, `alpha` starting at its
+    floor, a 2048-frame warm-up. `reward_scale` 10 stalls the critic (QP-failure
     targets of -1000). Rewards here are small (fuel about 0.02 per step against a -100
     QP-failure penalty), so at the floor the entropy term still outweighs fuel savings,
-    and for a narrow policy ``-alpha log pi < 0`` makes every surviving step cost more
+    and for a narrow policy `-alpha log pi < 0` makes every surviving step cost more
     than its fuel: SAC on this task trades fuel for entropy, as the paper's SAC rows do.
-    Measured with these defaults (``python -m safe_metarl.train algo=sac backbone=gru
-    task=cruise total_frames=200000 threads=1 seed=0``, 2 busy CPU cores, 11.6 min): the
+    Measured with these defaults (`python -m safe_metarl.train algo=sac backbone=gru
+    task=cruise total_frames=200000 threads=1 seed=0`, 2 busy CPU cores, 11.6 min): the
     stochastic training policy went from 0 % to 40-100 % safe episodes, but the
     deterministic policy is safe on 40.6 % of the 500-case bank (59.4 % QP failures;
-    42.0 % after 100k frames) against 100 % for ``policy=fixed``: not yet a usable policy.
+    42.0 % after 100k frames) against 100 % for `policy=fixed`: not yet a usable policy.
 
 Sequences start from zero recurrent states at the chunk's first step (as Algorithm 1's
-burn-in does); the replay buffer is not part of :meth:`RecurrentSAC.state_dict`.
+burn-in does); the replay buffer is not part of `RecurrentSAC.state_dict`.
 """
 
 from __future__ import annotations
@@ -155,7 +155,7 @@ class SACSettings:
 
     @classmethod
     def from_cfg(cls, cfg) -> SACSettings:
-        """From ``cfg.algo``: every field's type checked (:mod:`safe_metarl.algos.settings`)."""
+        """From `cfg.algo`: every field's type checked ([`safe_metarl.algos.settings`][safe_metarl.algos.settings])."""
         return settings_from_cfg(cls, cfg)
 
     def validate(self) -> None:
@@ -180,7 +180,7 @@ class SACSettings:
             raise ValueError(f"algo.min_alpha must be >= 0 or null, got {self.min_alpha}")
 
     def anchor_coefs(self) -> list[float]:
-        """``anchor_coef`` as a list: one weight, or one per action dimension."""
+        """`anchor_coef` as a list: one weight, or one per action dimension."""
         c = self.anchor_coef
         return [float(c)] if isinstance(c, int | float) else [float(x) for x in c]
 
@@ -191,22 +191,22 @@ class SACSettings:
 
 # ------------------------------------------------------------------------------- burn-in
 class BurnIn(TensorDictModuleBase):
-    """Runs ``module`` over ``(..., K + L)`` sequences, the first ``K`` steps without gradient.
+    """Runs `module` over `(..., K + L)` sequences, the first `K` steps without gradient.
 
-    Outside recurrent mode (collection, evaluation) it is ``module`` itself. In recurrent
-    mode (the time dim is the last batch dim) it runs ``module`` on steps ``[0, K)`` under
-    ``torch.no_grad()``, sets each recurrent state of step ``K`` to the state after step
-    ``K - 1`` (zero where ``is_init`` is set at step ``K``: GRU/LSTM in recurrent mode read
-    the first state as given), runs ``module`` on steps ``[K, K + L)`` and writes the
-    outputs of all ``K + L`` steps (the burn-in ones detached). Mask the burn-in steps out
+    Outside recurrent mode (collection, evaluation) it is `module` itself. In recurrent
+    mode (the time dim is the last batch dim) it runs `module` on steps `[0, K)` under
+    `torch.no_grad()`, sets each recurrent state of step `K` to the state after step
+    `K - 1` (zero where `is_init` is set at step `K`: GRU/LSTM in recurrent mode read
+    the first state as given), runs `module` on steps `[K, K + L)` and writes the
+    outputs of all `K + L` steps (the burn-in ones detached). Mask the burn-in steps out
     of the loss.
 
     Args:
         module: a module following the recurrent-state protocol (states read from
-            ``<prefix>_*``, written under ``("next", <prefix>_*)``); memoryless is fine.
-        burn_in: ``K``.
+            `<prefix>_*`, written under `("next", <prefix>_*)`); memoryless is fine.
+        burn_in: `K`.
 
-    Example:
+    Examples:
         >>> from safe_metarl.modules.backbones import make_qcritic
         >>> q = BurnIn(make_qcritic(2, 1, "gru", hidden_size=8, mlp_cells=(8,)), burn_in=3)
         >>> obs = torch.randn(4, 7, 2, requires_grad=True)
@@ -258,18 +258,18 @@ class BurnIn(TensorDictModuleBase):
 
 # -------------------------------------------------------------------------------- replay
 class ChunkWriter:
-    """Cuts each env's contiguous time series into chunks of ``length`` steps, ``stride`` apart.
+    """Cuts each env's contiguous time series into chunks of `length` steps, `stride` apart.
 
-    Feed it the collector's ``(num_envs, T)`` batches in order; it keeps the tail that the
-    next chunk still needs, writes ``prev_action`` (the action of the previous step, zero
-    where ``is_init``) and returns the chunks completed so far, ``(num_envs * n, length)``
-    (or ``None``). Episode boundaries inside a chunk are marked by the collector's
-    ``is_init`` on the step after ``("next", "done")``.
+    Feed it the collector's `(num_envs, T)` batches in order; it keeps the tail that the
+    next chunk still needs, writes `prev_action` (the action of the previous step, zero
+    where `is_init`) and returns the chunks completed so far, `(num_envs * n, length)`
+    (or `None`). Episode boundaries inside a chunk are marked by the collector's
+    `is_init` on the step after `("next", "done")`.
 
     Args:
-        length: steps per chunk (``K + L + 1``).
-        stride: steps between chunk starts (``L``).
-        fields: keys to keep (:data:`CHUNK_FIELDS`).
+        length: steps per chunk (`K + L + 1`).
+        stride: steps between chunk starts (`L`).
+        fields: keys to keep (`CHUNK_FIELDS`).
     """
 
     def __init__(self, length: int, stride: int, fields=CHUNK_FIELDS):
@@ -304,12 +304,12 @@ class ChunkWriter:
 
 
 def make_loss_batch(chunks: TensorDictBase, burn_in: int, reward_scale: float = 1.0):
-    """``(B, K + L + 1)`` chunks -> the ``(B, K + L)`` batch ``SACLoss`` reads.
+    """`(B, K + L + 1)` chunks -> the `(B, K + L)` batch `SACLoss` reads.
 
-    Root step ``t`` is chunk step ``t``; its ``"next"`` entries (observation, ``is_init``,
-    ``prev_action``) are chunk step ``t + 1``, the root sequence shifted by one; reward and
-    done are those of the transition ``t -> t + 1``. :data:`LOSS_MASK` is False on the
-    first ``burn_in`` steps.
+    Root step `t` is chunk step `t`; its `"next"` entries (observation, `is_init`,
+    `prev_action`) are chunk step `t + 1`, the root sequence shifted by one; reward and
+    done are those of the transition `t -> t + 1`. `LOSS_MASK` is False on the
+    first `burn_in` steps.
     """
     B, S = chunks.shape
     root, nxt = chunks[:, :-1], chunks[:, 1:]
@@ -345,11 +345,11 @@ class RecurrentSAC:
     """Algorithm 2: random warm-up, collection, replayed burnt-in sequences, SAC updates.
 
     Args:
-        env: the (transformed, primed) training env, ``batch_size=(num_envs,)``.
-        actor: probabilistic actor (``ProbabilisticActor`` whose ``module[0]`` is the
-            recurrent trunk + head and ``module[-1]`` the TanhNormal module).
-        qvalues: the twin Q critics (:func:`~safe_metarl.modules.backbones.make_qcritic`).
-        settings: :class:`SACSettings`.
+        env: the (transformed, primed) training env, `batch_size=(num_envs,)`.
+        actor: probabilistic actor (`ProbabilisticActor` whose `module[0]` is the
+            recurrent trunk + head and `module[-1]` the TanhNormal module).
+        qvalues: the twin Q critics (`make_qcritic`).
+        settings: `SACSettings`.
         total_frames: training budget in environment steps.
     """
 
@@ -514,11 +514,11 @@ class RecurrentSAC:
         }
 
     def anchor_penalty(self, batch: TensorDictBase) -> torch.Tensor:
-        """``sum_i c_i (loc_i - anchor_i)^2`` over action dims ``i``, mean over loss steps.
+        """`sum_i c_i (loc_i - anchor_i)^2` over action dims `i`, mean over loss steps.
 
-        ``c_i`` from ``anchor_coef`` (one weight, or one per dimension: e.g. hold the
+        `c_i` from `anchor_coef` (one weight, or one per dimension: e.g. hold the
         class-K gains, whose wrong step makes the QP infeasible, and leave the CLF gain,
-        whose row has a slack, free), ``loc`` the policy mean before tanh, the burn-in
+        whose row has a slack, free), `loc` the policy mean before tanh, the burn-in
         steps masked. A trust region in action space
         around a known-safe controller (the fixed gains): SAC has no clip or KL limit, and on
         a thin feasible set one confident critic step can carry the mean across the
@@ -538,7 +538,7 @@ class RecurrentSAC:
 
     # ------------------------------------------------------------------------ training
     def train(self, on_batch=None) -> None:
-        """Run until ``total_frames``; ``on_batch(self, data, metrics)`` after every batch."""
+        """Run until `total_frames`; `on_batch(self, data, metrics)` after every batch."""
         collector = self.make_collector()
         self.chunks.reset()
 
@@ -576,11 +576,11 @@ class RecurrentSAC:
         return int(per_chunk * len(self.buffer))
 
     def state_dict(self) -> dict:
-        """Models, optimisers, counters and (``checkpoint_buffer``, size permitting) the buffer.
+        """Models, optimisers, counters and (`checkpoint_buffer`, size permitting) the buffer.
 
-        The replay buffer goes into the checkpoint when ``algo.checkpoint_buffer`` is set and
-        it holds at most ``algo.checkpoint_buffer_max_mb``; otherwise the checkpoint says why
-        it left it out (``buffer_skipped``) and a resumed run refills it from fresh
+        The replay buffer goes into the checkpoint when `algo.checkpoint_buffer` is set and
+        it holds at most `algo.checkpoint_buffer_max_mb`; otherwise the checkpoint says why
+        it left it out (`buffer_skipped`) and a resumed run refills it from fresh
         experience (its random warm-up is not repeated).
         """
         sd = self._model_state()

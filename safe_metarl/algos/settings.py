@@ -1,10 +1,10 @@
 """The config's schema: a dataclass per config node, and the type checks that read it.
 
-Hydra passes whatever the command line says (``algo.lmbda=abc``, ``seed=1.5``,
-``total_frames=8k``, ``+algo.learning_rate=1e-3``); a dataclass does not check its
-annotations, and a key added with ``+`` is simply never read. The dataclasses here (and the
-algorithms' own ``PPOSettings`` / ``SACSettings``, the scenarios' ``EnvSettings`` and
-``RewardWeights``) are the schema: `safe_metarl.validate.check_config` refuses a key that
+Hydra passes whatever the command line says (`algo.lmbda=abc`, `seed=1.5`,
+`total_frames=8k`, `+algo.learning_rate=1e-3`); a dataclass does not check its
+annotations, and a key added with `+` is simply never read. The dataclasses here (and the
+algorithms' own `PPOSettings` / `SACSettings`, the scenarios' `EnvSettings` and
+`RewardWeights`) are the schema: `safe_metarl.validate.check_config` refuses a key that
 is not a field, naming the valid ones, and a value that does not fit the field's annotation.
 The packaged YAML files hold the defaults; every key they set must be declared here (a test
 checks it).
@@ -38,7 +38,7 @@ POLICIES = ("learned", "fixed")
 # ---------------------------------------------------------------------------- the schema
 @dataclass
 class RunConfig:
-    """The root keys of ``config.yaml`` (``python -m safe_metarl.train``)."""
+    """The root keys of `config.yaml` (`python -m safe_metarl.train`)."""
 
     total_frames: int = 300_000
     num_envs: int = 32
@@ -54,7 +54,7 @@ class RunConfig:
 
 @dataclass
 class EvaluateConfig(RunConfig):
-    """The root keys of ``evaluate.yaml`` (``python -m safe_metarl.evaluate``)."""
+    """The root keys of `evaluate.yaml` (`python -m safe_metarl.evaluate`)."""
 
     policy: Literal[POLICIES] = "learned"
     run_dir_in: str | None = None
@@ -64,7 +64,7 @@ class EvaluateConfig(RunConfig):
 
 @dataclass
 class EvalConfig:
-    """``eval.*``: the evaluation bank and what runs on it."""
+    """`eval.*`: the evaluation bank and what runs on it."""
 
     episodes: int = 500
     bank_seed: int = 2026
@@ -78,7 +78,7 @@ class EvalConfig:
 
 @dataclass
 class ModelOptions:
-    """``algo.*`` keys read by the model builders (`safe_metarl.algos.common`)."""
+    """`algo.*` keys read by the model builders (`safe_metarl.algos.common`)."""
 
     privileged_critic: bool = False
     init_scale: float | list[float] = 0.1
@@ -87,7 +87,7 @@ class ModelOptions:
 
 @dataclass
 class BackboneConfig:
-    """``backbone.*``; ``kwargs`` are the backbone's own options (:data:`BACKBONE_KWARGS`)."""
+    """`backbone.*`; `kwargs` are the backbone's own options (`BACKBONE_KWARGS`)."""
 
     name: str = "gru"
     hidden_size: int = 64
@@ -98,7 +98,7 @@ class BackboneConfig:
 
 @dataclass
 class FixedGains:
-    """``task.fixed_gains``: the fixed-gain baseline, ``theta`` one row per barrier."""
+    """`task.fixed_gains`: the fixed-gain baseline, `theta` one row per barrier."""
 
     theta: list[list[float]] = field(default_factory=list)
     cv: float | None = None
@@ -106,8 +106,8 @@ class FixedGains:
 
 @dataclass
 class TaskConfig:
-    """``task.*``; ``settings`` and ``reward`` follow the scenario's dataclasses
-    (`EnvSettings` subclass and `RewardWeights`), ``null`` keeping the default."""
+    """`task.*`; `settings` and `reward` follow the scenario's dataclasses
+    (`EnvSettings` subclass and `RewardWeights`), `null` keeping the default."""
 
     name: str = "cruise"
     iccbf_order: int | list[int] = 1
@@ -126,7 +126,7 @@ class TaskConfig:
 
 @dataclass
 class FilterConfig:
-    """``filter.*``: the options of the `SafetyFilter` that are not the task's."""
+    """`filter.*`: the options of the `SafetyFilter` that are not the task's."""
 
     qp: Literal[QP_BACKENDS] = "batched"
     margin: Literal[MARGINS] = "da"
@@ -137,7 +137,7 @@ class FilterConfig:
 
 @dataclass
 class LoggerConfig:
-    """``logger.*``."""
+    """`logger.*`."""
 
     backend: Literal[LOGGER_BACKENDS] = "csv"
     project: str = "safe_metarl"
@@ -166,7 +166,7 @@ _KWARGS_EXCLUDED = {
 
 @functools.cache
 def backbone_kwargs(name: str) -> dict[str, Any]:
-    """``backbone.kwargs`` keys of backbone ``name`` and their types."""
+    """`backbone.kwargs` keys of backbone `name` and their types."""
     if name == "mamba2":
         from safe_metarl.modules.mamba2 import Mamba2Module
 
@@ -178,7 +178,7 @@ def backbone_kwargs(name: str) -> dict[str, Any]:
 
 
 def hints(cls) -> dict[str, Any]:
-    """Field name -> resolved annotation of dataclass ``cls``."""
+    """Field name -> resolved annotation of dataclass `cls`."""
     resolved = typing.get_type_hints(cls)
     return {f.name: resolved[f.name] for f in dataclasses.fields(cls)}
 
@@ -195,7 +195,7 @@ def _plain(value: Any) -> Any:
 
 
 def accepts(value: Any, tp: Any) -> bool:
-    """Whether ``value`` (plain Python, as YAML/Hydra parse it) fits annotation ``tp``."""
+    """Whether `value` (plain Python, as YAML/Hydra parse it) fits annotation `tp`."""
     origin = typing.get_origin(tp)
     if tp is Any:
         return True
@@ -229,7 +229,7 @@ _PLURAL = {bool: "booleans", int: "integers", float: "numbers", str: "strings"}
 
 
 def describe(tp: Any, plural: bool = False) -> str:
-    """What annotation ``tp`` asks for, in words (``float | None`` -> "a number or null")."""
+    """What annotation `tp` asks for, in words (`float | None` -> "a number or null")."""
     origin = typing.get_origin(tp)
     if tp is type(None) or tp is None:
         return "null"
@@ -252,8 +252,8 @@ _SUFFIXED = re.compile(r"^\s*\d+(\.\d+)?\s*[kKmM]\s*$")
 
 
 def check_value(key: str, value: Any, annotation: Any) -> None:
-    """Raise ``ValueError`` naming ``key`` if ``value`` does not fit ``annotation`` (a type,
-    e.g. ``float | None``, as `hints` returns them)."""
+    """Raise `ValueError` naming `key` if `value` does not fit `annotation` (a type,
+    e.g. `float | None`, as `hints` returns them)."""
     value = _plain(value)
     if accepts(value, annotation):
         return
@@ -267,7 +267,7 @@ def check_value(key: str, value: Any, annotation: Any) -> None:
 
 
 def settings_from_cfg(cls, cfg: Mapping, prefix: str = "algo"):
-    """``cls(**fields of cfg)`` with every field's type checked, then ``validate()``d."""
+    """`cls(**fields of cfg)` with every field's type checked, then `validate()`d."""
     kw = {}
     for name, tp in hints(cls).items():
         if name not in cfg:

@@ -202,7 +202,7 @@ def _tables(res: dict, cmd: str) -> None:
 
 
 def _check_choices(args) -> None:
-    """Names given to list flags (``--tasks``, ``--backbones``, ``--backends``) must be known."""
+    """Names given to list flags (`--tasks`, `--backbones`, `--backends`) must be known."""
     from safe_metarl.envs import task_names
     from safe_metarl.modules.backbones import BACKBONES
     from safe_metarl.safety.qp import BACKENDS

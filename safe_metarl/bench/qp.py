@@ -1,19 +1,19 @@
-"""``bench qp``: the safety QP alone and the filtered env, for two QP backends in one run.
+"""`bench qp`: the safety QP alone and the filtered env, for two QP backends in one run.
 
 For one task and batch size (default inspection at 1024 envs) and each of two regimes,
 
-* ``fixed_gains``: every env applies the task's fixed gains (what ``bench env`` steps);
-* ``random_gains``: every env holds its own uniformly random action in ``[-1, 1]`` (gains
+* `fixed_gains`: every env applies the task's fixed gains (what `bench env` steps);
+* `random_gains`: every env holds its own uniformly random action in `[-1, 1]` (gains
   spread over their whole range, as an untrained policy explores),
 
-it records the QPs the filter builds over ``steps`` env steps (after ``warmup_steps``), then
+it records the QPs the filter builds over `steps` env steps (after `warmup_steps`), then
 times each backend solving them (seconds per solve of the whole batch: the best, over
-``reps`` passes with the backends alternating, of the mean over the recorded problems -- on
-a shared machine the best is the least disturbed), checks that the backends agree (statuses, scaled ``|du|``), and times
-the filtered env stepping under the same actions (`env steps/s`: the best of ``env_repeats``
-medians, the backends interleaved). ``ratio_*`` fields are the first backend's time over
-each other backend's: with the default ``enumerate,batched`` the speed-up of ``qp:
-batched`` over the active-set enumeration it replaced.
+`reps` passes with the backends alternating, of the mean over the recorded problems -- on
+a shared machine the best is the least disturbed), checks that the backends agree (statuses, scaled `|du|`), and times
+the filtered env stepping under the same actions (`env steps/s`: the best of `env_repeats`
+medians, the backends interleaved). `ratio_*` fields are the first backend's time over
+each other backend's: with the default `enumerate,batched` the speed-up of `qp:
+batched` over the active-set enumeration it replaced.
 """
 
 from __future__ import annotations
@@ -124,11 +124,11 @@ def bench_qp(
     """The QP alone and the env, per regime and backend (see the module doc).
 
     Returns:
-        ``{"settings", "results": [row, ...], "ratios": [row, ...]}``: one result row per
-        ``(regime, backend)`` with ``qp_ms`` (per solve of the batch), ``qp_us_per_env``,
-        ``env_steps_per_s`` and the batched backend's counts (``trivial``, ``active_set``,
-        ``infeasible``, ``fallback`` per solve, averaged); one ratio row per regime and
-        further backend with ``ratio_qp`` and ``ratio_env`` (the first backend's time over
+        `{"settings", "results": [row, ...], "ratios": [row, ...]}`: one result row per
+        `(regime, backend)` with `qp_ms` (per solve of the batch), `qp_us_per_env`,
+        `env_steps_per_s` and the batched backend's counts (`trivial`, `active_set`,
+        `infeasible`, `fallback` per solve, averaged); one ratio row per regime and
+        further backend with `ratio_qp` and `ratio_env` (the first backend's time over
         this one's) and the agreement of the two backends' solutions.
     """
     from safe_metarl.algos.common import make_env

@@ -1,6 +1,6 @@
 """Batched TorchRL environments, one per scenario, and the task registry.
 
-Example:
+Examples:
     >>> from torchrl.envs.utils import check_env_specs
     >>> from safe_metarl.envs import DockingEnv
     >>> check_env_specs(DockingEnv(num_envs=2, seed=0))  # the bare scenario (no filter)
@@ -39,7 +39,7 @@ def task_names() -> list[str]:
 
 
 def get_task(name: str):
-    """``(env_class, settings_factory)`` of a task, with a clear error for unknown names."""
+    """`(env_class, settings_factory)` of a task, with a clear error for unknown names."""
     if name not in TASKS:
         raise ValueError(f"unknown task {name!r}; valid choices: {task_names()}")
     return TASKS[name]

@@ -1,15 +1,15 @@
-"""A batched TorchRL environment over any :class:`~safe_metarl.systems.base.ControlAffineSystem`.
+"""A batched TorchRL environment over any [`ControlAffineSystem`][safe_metarl.systems.base.ControlAffineSystem].
 
 Everything a scenario shares lives here: hidden-parameter sampling (the paper's Eq. for
-``p_i ~ U[(1-δ)p̄, (1+δ)p̄]``), initial-state sampling, evaluation banks, state noise
+`p_i ~ U[(1-δ)p̄, (1+δ)p̄]`), initial-state sampling, evaluation banks, state noise
 (additive Gaussian) and thrust noise (magnitude and direction errors, then saturation),
 float64 RK4 integration with substeps under a zero-order hold, min-max scaled observations,
-the paper's reward and termination, and partial resets through the ``"_reset"`` mask.
+the paper's reward and termination, and partial resets through the `"_reset"` mask.
 
-The env's action is the *control* ``u`` (key :data:`safe_metarl.keys.CONTROL`); the
-:class:`~safe_metarl.transforms.safety_filter.SafetyFilter` transform maps the policy's
-class-K gains to it. When the filter reports a QP failure (key ``qp_status``) the episode
-terminates with the failure penalty, as the paper's ``P_fail``.
+The env's action is the *control* `u` (key [`safe_metarl.keys.CONTROL`][safe_metarl.keys.CONTROL]); the
+[`SafetyFilter`][safe_metarl.transforms.safety_filter.SafetyFilter] transform maps the policy's
+class-K gains to it. When the filter reports a QP failure (key `qp_status`) the episode
+terminates with the failure penalty, as the paper's `P_fail`.
 
 All per-step work is batched over environments: no Python loop over envs.
 """
@@ -29,10 +29,10 @@ from safe_metarl.systems.base import ControlAffineSystem
 
 @dataclass
 class RewardWeights:
-    """Weights of the paper's reward ``r_k = -w_u||u*|| - w_fail P_fail - w_h max(0, -h)``.
+    """Weights of the paper's reward `r_k = -w_u||u*|| - w_fail P_fail - w_h max(0, -h)`.
 
-    ``w_V`` scales the terminal CLF penalty ``P_V = min_j V(x_j)`` if that exceeds ``rho_V``;
-    ``w_cov`` rewards each newly inspected point (inspection only).
+    `w_V` scales the terminal CLF penalty `P_V = min_j V(x_j)` if that exceeds `rho_V`;
+    `w_cov` rewards each newly inspected point (inspection only).
     """
 
     w_u: float = 1.0
@@ -45,7 +45,7 @@ class RewardWeights:
 
 @dataclass
 class EvalBank:
-    """A fixed bank of evaluation cases: initial states ``(K, n)`` and parameters ``(K,)`` each."""
+    """A fixed bank of evaluation cases: initial states `(K, n)` and parameters `(K,)` each."""
 
     x0: torch.Tensor
     params: dict[str, torch.Tensor]
@@ -55,7 +55,7 @@ class EvalBank:
         return self.x0.shape[0]
 
     def save(self, path, task: str) -> None:
-        """Write the bank to ``path`` (``.npz``: ``x0``, ``param_<name>``, ``seed``, ``task``)."""
+        """Write the bank to `path` (`.npz`: `x0`, `param_<name>`, `seed`, `task`)."""
         import numpy as np
 
         arrays = {"x0": self.x0.cpu().numpy(), "seed": np.int64(self.seed), "task": np.str_(task)}
@@ -65,7 +65,7 @@ class EvalBank:
 
     @classmethod
     def load(cls, path, task: str | None = None) -> EvalBank:
-        """Read a bank written by :meth:`save`; ``task`` checks it belongs to that task."""
+        """Read a bank written by `save`; `task` checks it belongs to that task."""
         import numpy as np
 
         with np.load(path, allow_pickle=False) as z:
@@ -82,7 +82,7 @@ class EvalBank:
 
 @dataclass
 class NoiseModel:
-    """Standard deviations of the paper's Table 2. ``enabled=False`` switches all noise off."""
+    """Standard deviations of the paper's Table 2. `enabled=False` switches all noise off."""
 
     sigma_state: tuple[float, ...] = ()
     sigma_u: float = 0.0  # relative thrust-magnitude error
@@ -117,20 +117,20 @@ class EnvSettings:
 class SafeControlEnv(EnvBase):
     """Batched environment of a control-affine system with hidden parameters.
 
-    Subclasses set :attr:`system` and the default :class:`EnvSettings`; they may override
-    :meth:`sample_initial_state`, :meth:`observe` (with :meth:`observation_size`),
-    :meth:`extra_reward`, :meth:`completion` and the scenario hooks :meth:`goal_reached`
-    (terminal success), :meth:`external_force` (disturbances), :meth:`observed_params`
-    (what the filter is told), :meth:`episode_extras` (extra metrics), :meth:`_on_reset`
-    and :meth:`_on_step` (scenario state such as coverage or an adversary).
+    Subclasses set `system` and the default `EnvSettings`; they may override
+    [`sample_initial_state`][safe_metarl.envs.base.SafeControlEnv.sample_initial_state], [`observe`][safe_metarl.envs.base.SafeControlEnv.observe] (with [`observation_size`][safe_metarl.envs.base.SafeControlEnv.observation_size]),
+    [`extra_reward`][safe_metarl.envs.base.SafeControlEnv.extra_reward], [`completion`][safe_metarl.envs.base.SafeControlEnv.completion] and the scenario hooks [`goal_reached`][safe_metarl.envs.base.SafeControlEnv.goal_reached]
+    (terminal success), [`external_force`][safe_metarl.envs.base.SafeControlEnv.external_force] (disturbances), [`observed_params`][safe_metarl.envs.base.SafeControlEnv.observed_params]
+    (what the filter is told), [`episode_extras`][safe_metarl.envs.base.SafeControlEnv.episode_extras] (extra metrics), `_on_reset`
+    and `_on_step` (scenario state such as coverage or an adversary).
 
     Args:
         num_envs: batch size.
         settings: scenario settings (see the subclass for defaults).
         device: torch device.
         seed: seed of the env's generator.
-        bank: optional :class:`EvalBank`; environment ``i`` then always resets to case
-            ``i`` of the bank (``num_envs`` must equal the bank size).
+        bank: optional `EvalBank`; environment `i` then always resets to case
+            `i` of the bank (`num_envs` must equal the bank size).
     """
 
     system: ControlAffineSystem
@@ -200,19 +200,19 @@ class SafeControlEnv(EnvBase):
 
     @classmethod
     def critic_observation_size(cls) -> int:
-        """Size of :data:`~safe_metarl.keys.CRITIC_OBS`: observation, hidden params, time
+        """Size of [`CRITIC_OBS`][safe_metarl.keys.CRITIC_OBS]: observation, hidden params, time
         left and (with a CLF) the running minimum of the CLF."""
         return cls.observation_size() + len(cls.system.params) + 1 + int(cls.system.has_clf)
 
     def critic_observe(self) -> torch.Tensor:
-        """The privileged critic's input ``(B, critic_observation_size)`` (float32).
+        """The privileged critic's input `(B, critic_observation_size)` (float32).
 
-        ``[observe(x_true), (p - p̄) / (δ p̄) per hidden parameter, 1 - 2 k / horizon,
-        log(1 + min_j V(x_j))]``: what the simulator knows and the policy must infer. A
+        `[observe(x_true), (p - p̄) / (δ p̄) per hidden parameter, 1 - 2 k / horizon,
+        log(1 + min_j V(x_j))]`: what the simulator knows and the policy must infer. A
         critic is only used in training, so it may see it (asymmetric actor-critic); the
-        policy still reads only :data:`~safe_metarl.keys.OBS`. The time left and the
+        policy still reads only [`OBS`][safe_metarl.keys.OBS]. The time left and the
         running CLF minimum (tasks with a CLF) make the reward Markov in this input: the
-        terminal penalty ``w_V P_V`` depends on both, and on nothing else of the past.
+        terminal penalty `w_V P_V` depends on both, and on nothing else of the past.
         """
         cols = [self.observe(self._x)]
         for k, hp in self.system.params.items():
@@ -270,7 +270,7 @@ class SafeControlEnv(EnvBase):
         return low + (high - low) * r
 
     def sample_params(self, n: int) -> dict[str, torch.Tensor]:
-        """Draw hidden parameters for ``n`` episodes: ``{name: (n,)}``."""
+        """Draw hidden parameters for `n` episodes: `{name: (n,)}`."""
         out = {}
         for k, hp in self.system.params.items():
             if self.settings.randomize_params and hp.delta > 0:
@@ -280,11 +280,11 @@ class SafeControlEnv(EnvBase):
         return out
 
     def sample_initial_state(self, n: int, params: dict[str, torch.Tensor]) -> torch.Tensor:
-        """Draw ``(n, state_dim)`` initial states, uniform over the ``init_low/high`` box."""
+        """Draw `(n, state_dim)` initial states, uniform over the `init_low/high` box."""
         return self._uniform((n, self.system.state_dim), self._init_low, self._init_high)
 
     def make_bank(self, size: int, seed: int) -> EvalBank:
-        """A reproducible bank of ``size`` cases from ``seed`` (independent of this env's RNG)."""
+        """A reproducible bank of `size` cases from `seed` (independent of this env's RNG)."""
         saved = self.rng.get_state()
         self.rng.manual_seed(seed)
         params = self.sample_params(size)
@@ -294,7 +294,7 @@ class SafeControlEnv(EnvBase):
 
     # ----------------------------------------------------------------------------- noise
     def measure(self, x: torch.Tensor) -> torch.Tensor:
-        """The noisy state ``x^E = x + N(0, σ_x²)``: ``(B, n)``."""
+        """The noisy state `x^E = x + N(0, σ_x²)`: `(B, n)`."""
         if not self.settings.noise.enabled:
             return x.clone()
         noise = torch.randn(x.shape, generator=self.rng, dtype=x.dtype, device=x.device)
@@ -303,9 +303,9 @@ class SafeControlEnv(EnvBase):
     def actuate(self, u: torch.Tensor, params: dict[str, torch.Tensor]) -> torch.Tensor:
         """Executed thrust: magnitude and direction errors of the paper, then saturation.
 
-        For ``m = 1`` only the magnitude error applies; for ``m = 2`` the in-plane angle
-        ``γ = atan2(u_x, u_y)``; for ``m = 3`` also the out-of-plane angle
-        ``β = asin(u_z / ||u||)``.
+        For `m = 1` only the magnitude error applies; for `m = 2` the in-plane angle
+        `γ = atan2(u_x, u_y)`; for `m = 3` also the out-of-plane angle
+        `β = asin(u_z / ||u||)`.
         """
         nz = self.settings.noise
         if nz.enabled and (nz.sigma_u > 0 or nz.sigma_gamma > 0 or nz.sigma_beta > 0):
@@ -335,11 +335,11 @@ class SafeControlEnv(EnvBase):
         return self.saturate(u, params)
 
     def saturate(self, u: torch.Tensor, params: dict[str, torch.Tensor]) -> torch.Tensor:
-        r"""The executed command's saturation (``settings.saturation``): ``(B, m) -> (B, m)``.
+        r"""The executed command's saturation (`settings.saturation`): `(B, m) -> (B, m)`.
 
-        ``"ball"``: $u \leftarrow \bar u\, u / \max(\bar u, \|u\|_2)$ with $\bar u$ the
-        largest per-axis bound (the paper's executed-command equation); for ``m = 1`` and
-        for a ball input set it is the projection onto $U$. ``"input_set"``: the projection
+        `"ball"`: $u \leftarrow \bar u\, u / \max(\bar u, \|u\|_2)$ with $\bar u$ the
+        largest per-axis bound (the paper's executed-command equation); for `m = 1` and
+        for a ball input set it is the projection onto $U$. `"input_set"`: the projection
         onto the system's input set.
         """
         if self.settings.saturation == "input_set":
@@ -349,12 +349,12 @@ class SafeControlEnv(EnvBase):
 
     # ---------------------------------------------------------------- filter substeps
     def set_controller(self, controller, substeps: int) -> None:
-        """Let a safety filter re-solve between samples (``SafetyFilter(substeps=k)``).
+        """Let a safety filter re-solve between samples (`SafetyFilter(substeps=k)`).
 
         Args:
-            controller: ``controller(action, x_meas, params, sample_time) -> dict`` with
+            controller: `controller(action, x_meas, params, sample_time) -> dict` with
                 the filter's outputs (`SafetyFilter.filter`).
-            substeps: ``k``: each step integrates ``k`` sub-intervals of ``dt / k``; the
+            substeps: `k`: each step integrates `k` sub-intervals of `dt / k`; the
                 first uses the control in the step's input, each later one the controller's
                 answer at a fresh measurement (gains and nominal control held).
         """
@@ -373,11 +373,11 @@ class SafeControlEnv(EnvBase):
         track: bool = False,
         n_sub: int | None = None,
     ):
-        """RK4 over one control step under a zero-order hold, ``substeps`` stages.
+        """RK4 over one control step under a zero-order hold, `substeps` stages.
 
-        Returns the state ``(B, n)``; with ``track=True`` also the minimum of each barrier
-        over the substep states (``(B, n_barriers)``), the between-samples safety check.
-        ``n_sub`` overrides the number of RK4 stages (default ``settings.substeps``).
+        Returns the state `(B, n)`; with `track=True` also the minimum of each barrier
+        over the substep states (`(B, n_barriers)`), the between-samples safety check.
+        `n_sub` overrides the number of RK4 stages (default `settings.substeps`).
         """
         dt = self.settings.dt if dt is None else dt
         n_sub = self.settings.substeps if n_sub is None else int(n_sub)
@@ -397,26 +397,26 @@ class SafeControlEnv(EnvBase):
 
     # ----------------------------------------------------------------------- observation
     def observe(self, x_meas: torch.Tensor) -> torch.Tensor:
-        """Min-max scaled observation ``2 (S - S_min) / (S_max - S_min) - 1`` (float32)."""
+        """Min-max scaled observation `2 (S - S_min) / (S_max - S_min) - 1` (float32)."""
         s = 2.0 * (x_meas - self._obs_low) / (self._obs_high - self._obs_low) - 1.0
         return s.to(torch.float32)
 
     def completion(self, rollout: TensorDictBase) -> torch.Tensor | None:
-        """Per-episode task completion of a ``(B, T)`` rollout (``None``: the task has none)."""
+        """Per-episode task completion of a `(B, T)` rollout (`None`: the task has none)."""
         return None
 
     def extra_reward(self, x_prev, x_next) -> torch.Tensor | None:
-        """Scenario-specific reward term (e.g. inspection coverage); ``(B,)`` or ``None``."""
+        """Scenario-specific reward term (e.g. inspection coverage); `(B,)` or `None`."""
         return None
 
     def goal_reached(self, x: torch.Tensor) -> torch.Tensor | None:
-        """``(B,)`` bool: the task's goal is reached at ``x`` (e.g. docked); the episode then
-        terminates without penalty. ``None``: the task has no terminal goal."""
+        """`(B,)` bool: the task's goal is reached at `x` (e.g. docked); the episode then
+        terminates without penalty. `None`: the task has no terminal goal."""
         return None
 
     def external_force(self, x: torch.Tensor) -> torch.Tensor | None:
-        """A disturbance ``(B, m)`` in control units (e.g. an adversary's push), added to the
-        executed thrust for the integration only (not counted as fuel); ``None``: none."""
+        """A disturbance `(B, m)` in control units (e.g. an adversary's push), added to the
+        executed thrust for the integration only (not counted as fuel); `None`: none."""
         return None
 
     def observed_params(self) -> dict[str, torch.Tensor]:
@@ -425,7 +425,7 @@ class SafeControlEnv(EnvBase):
         return self._params
 
     def episode_extras(self, rollout: TensorDictBase) -> dict[str, torch.Tensor]:
-        """Scenario-specific per-episode metrics of a ``(B, T)`` rollout (``{name: (B,)}``)."""
+        """Scenario-specific per-episode metrics of a `(B, T)` rollout (`{name: (B,)}`)."""
         return {}
 
     #: state components that are not the vehicle's own state, saved in ``trajectories.npz``
@@ -435,14 +435,14 @@ class SafeControlEnv(EnvBase):
     trajectory_named_states: dict[str, str] = {}
 
     def trajectory_extras(self, over_time) -> dict:
-        """Scenario arrays for ``trajectories.npz``.
+        """Scenario arrays for `trajectories.npz`.
 
         Args:
-            over_time: ``over_time(key) -> (E, T+1, ...)`` array of a rollout key (the reset
+            over_time: `over_time(key) -> (E, T+1, ...)` array of a rollout key (the reset
                 sample, then every step's), NaN after each episode's end.
 
         Returns:
-            ``{name: array}`` (inspection: ``coverage``, the fraction of points inspected).
+            `{name: array}` (inspection: `coverage`, the fraction of points inspected).
         """
         return {}
 

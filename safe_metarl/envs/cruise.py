@@ -1,9 +1,9 @@
-"""Cruise control as a batched TorchRL environment (see :mod:`safe_metarl.systems.cruise`).
+"""Cruise control as a batched TorchRL environment (see [`safe_metarl.systems.cruise`][safe_metarl.systems.cruise]).
 
-Defaults: ``dt = 0.1 s``, horizon 20 s (200 steps), initial state ``[d, v]`` uniform in
-``[90, 110] m x [18, 22] m/s`` around the paper's ``[100, 20]``, state noise ``σ_d = 2 m``,
-``σ_v = 0.5 m/s`` and a 10 % thrust-magnitude error (Table 2), observation ``[d, v]``
-scaled from ``[0, 150] m x [0, 35] m/s`` to ``[-1, 1]``.
+Defaults: `dt = 0.1 s`, horizon 20 s (200 steps), initial state `[d, v]` uniform in
+`[90, 110] m x [18, 22] m/s` around the paper's `[100, 20]`, state noise `σ_d = 2 m`,
+`σ_v = 0.5 m/s` and a 10 % thrust-magnitude error (Table 2), observation `[d, v]`
+scaled from `[0, 150] m x [0, 35] m/s` to `[-1, 1]`.
 """
 
 from __future__ import annotations
@@ -13,7 +13,7 @@ from safe_metarl.systems.cruise import CruiseControl
 
 
 def default_settings(**overrides) -> EnvSettings:
-    """Cruise-control settings; keyword overrides replace fields of :class:`EnvSettings`."""
+    """Cruise-control settings; keyword overrides replace fields of `EnvSettings`."""
     s = EnvSettings(
         dt=0.1,
         horizon=200,
@@ -33,7 +33,7 @@ def default_settings(**overrides) -> EnvSettings:
 class CruiseEnv(SafeControlEnv):
     """Batched cruise-control environment.
 
-    Example:
+    Examples:
         >>> from safe_metarl.envs.cruise import CruiseEnv
         >>> env = CruiseEnv(num_envs=4, seed=0)
         >>> td = env.rollout(3)  # random controls, no safety filter

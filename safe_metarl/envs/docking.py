@@ -1,27 +1,27 @@
 """Docking with a spinning chief as a batched TorchRL environment (see
-:mod:`safe_metarl.systems.docking`), and its adversarial variant.
+[`safe_metarl.systems.docking`][safe_metarl.systems.docking]), and its adversarial variant.
 
 Defaults (the paper's Tables 1 and 2; SI units):
 
-* ``dt = 0.1 s``, horizon 50 s (500 steps), RK4 with 4 substeps per step (float64);
-* initial state ``[100 m, p_y, 0, 0, 0]`` with ``p_y ~ U[-w, w]``,
-  ``w = 0.7 (100 m - rho) tan(gamma)`` of the episode's port offset and cone: the chaser
+* `dt = 0.1 s`, horizon 50 s (500 steps), RK4 with 4 substeps per step (float64);
+* initial state `[100 m, p_y, 0, 0, 0]` with `p_y ~ U[-w, w]`,
+  `w = 0.7 (100 m - rho) tan(gamma)` of the episode's port offset and cone: the chaser
   starts at rest inside the cone, at most 70 % of the cone's half-width off its axis (see
-  ``docs/scenarios/docking.md`` for why not closer to the edge);
-* state noise ``sigma_r = 0.1 m``, ``sigma_v = 2 mm/s`` per axis (``phi`` is measured
+  `docs/scenarios/docking.md` for why not closer to the edge);
+* state noise `sigma_r = 0.1 m`, `sigma_v = 2 mm/s` per axis (`phi` is measured
   exactly: Table 2 lists no attitude error), thrust magnitude error 5 %, in-plane direction
   error 0.1 deg;
-* success ("docked", the port's capture range): ``||r_cp|| <= dock_radius`` (3 m) with a
-  speed relative to the port of at most ``dock_speed`` (0.5 m/s), inside the cone; the
+* success ("docked", the port's capture range): `||r_cp|| <= dock_radius` (3 m) with a
+  speed relative to the port of at most `dock_speed` (0.5 m/s), inside the cone; the
   episode then terminates (the goal), so safety is judged "until the goal was reached" as
   in the paper's protocol. 3 m is what the CLF can reach in 50 s: the QP never closes
-  faster than its guidance law ``v = -r_cp / 10 s``, and the CLF-only QP (no cone, no
+  faster than its guidance law `v = -r_cp / 10 s`, and the CLF-only QP (no cone, no
   noise, a slack weight suited to newtons) reaches 3 m after 39 s in the median case but
-  is still 0.8 m away at 50 s (see ``docs/scenarios/docking.md``);
-* fuel as total ``Δv`` (m/s); extra metrics (:meth:`DockingEnv.episode_extras`): time of
+  is still 0.8 m away at 50 s (see `docs/scenarios/docking.md`);
+* fuel as total `Δv` (m/s); extra metrics (`DockingEnv.episode_extras`): time of
   flight to the dock (s) and the approach-angle error at the dock (deg).
 
-The adversarial variant (:class:`DockingAdversarialEnv`) lets the chief steer its spin rate
+The adversarial variant ([`DockingAdversarialEnv`][safe_metarl.envs.docking.DockingAdversarialEnv]) lets the chief steer its spin rate
 against the chaser (the paper's adversary) and tells the safety filter the rate one step
 late; horizon 100 s.
 """
@@ -42,16 +42,16 @@ from safe_metarl.systems.docking import Docking
 
 @dataclass
 class DockingSettings(EnvSettings):
-    """:class:`EnvSettings` plus the docking geometry of the initial states and of success.
+    """`EnvSettings` plus the docking geometry of the initial states and of success.
 
     Attributes:
-        init_range: initial ``p_x`` (m).
-        init_cone_fraction: ``p_y`` is uniform within this fraction of the cone's
-            half-width at ``p_x = init_range``.
-        dock_radius: success tolerance on ``||r_cp||`` (m).
+        init_range: initial `p_x` (m).
+        init_cone_fraction: `p_y` is uniform within this fraction of the cone's
+            half-width at `p_x = init_range`.
+        dock_radius: success tolerance on `||r_cp||` (m).
         dock_speed: success tolerance on the speed relative to the port (m/s).
         omega_min, omega_max: admissible spin rates of the adversary (rad/s).
-        omega_step: the adversary's probe ``Δω`` and rate step ``Δω_max`` (rad/s).
+        omega_step: the adversary's probe `Δω` and rate step `Δω_max` (rad/s).
     """
 
     init_range: float = 100.0
@@ -64,7 +64,7 @@ class DockingSettings(EnvSettings):
 
 
 def default_settings(**overrides) -> DockingSettings:
-    """Docking settings; keyword overrides replace fields of :class:`DockingSettings`."""
+    """Docking settings; keyword overrides replace fields of `DockingSettings`."""
     s = DockingSettings(
         dt=0.1,
         horizon=500,
@@ -94,7 +94,7 @@ def adversarial_settings(**overrides) -> DockingSettings:
 class DockingEnv(SafeControlEnv):
     """Batched planar docking environment.
 
-    Example:
+    Examples:
         >>> from safe_metarl.envs.docking import DockingEnv
         >>> env = DockingEnv(num_envs=4, seed=0)
         >>> td = env.rollout(3)  # random thrusts, no safety filter
@@ -114,7 +114,7 @@ class DockingEnv(SafeControlEnv):
 
     # ------------------------------------------------------------------------ sampling
     def sample_initial_state(self, n: int, params: dict[str, torch.Tensor]) -> torch.Tensor:
-        """``[init_range, p_y, 0, 0, 0]`` with ``p_y`` uniform inside the episode's cone."""
+        """`[init_range, p_y, 0, 0, 0]` with `p_y` uniform inside the episode's cone."""
         s = self.settings
         half = s.init_cone_fraction * (s.init_range - params["rho"]) * torch.tan(params["gamma"])
         py = self._uniform((n,), -1.0, 1.0) * half
@@ -125,7 +125,7 @@ class DockingEnv(SafeControlEnv):
 
     # --------------------------------------------------------------------------- success
     def docked(self, x: torch.Tensor, params: dict[str, torch.Tensor]) -> torch.Tensor:
-        """``(B,)`` bool: within ``dock_radius`` of the port, slower than ``dock_speed``
+        """`(B,)` bool: within `dock_radius` of the port, slower than `dock_speed`
         relative to it, and inside the cone."""
         dist, speed, _ = self.system.docking_errors(x, params)
         inside = (self.system.barriers(x, params) >= 0).all(-1)
@@ -136,7 +136,7 @@ class DockingEnv(SafeControlEnv):
         return self.docked(x, self.observed_params())
 
     def _docking_steps(self, rollout: TensorDictBase):
-        """Per step of a ``(B, T)`` rollout: valid mask, docked flag, errors (flattened)."""
+        """Per step of a `(B, T)` rollout: valid mask, docked flag, errors (flattened)."""
         nxt = rollout.get("next")
         B, T = rollout.batch_size[:2]
         x = nxt.get(keys.STATE).reshape(B * T, -1)
@@ -150,13 +150,13 @@ class DockingEnv(SafeControlEnv):
         return valid, docked & valid, dist.reshape(B, T), ang.reshape(B, T)
 
     def completion(self, rollout: TensorDictBase) -> torch.Tensor:
-        """Docking success per episode (float ``(B,)``, 1 = docked before any violation)."""
+        """Docking success per episode (float `(B,)`, 1 = docked before any violation)."""
         _, docked, _, _ = self._docking_steps(rollout)
         return docked.any(-1).to(torch.float64)
 
     def episode_extras(self, rollout: TensorDictBase) -> dict[str, torch.Tensor]:
-        """``tof`` (s) and ``dock_angle_error`` (deg) of docked episodes (NaN otherwise), and
-        ``final_distance`` (m) to the port at the episode's last step."""
+        """`tof` (s) and `dock_angle_error` (deg) of docked episodes (NaN otherwise), and
+        `final_distance` (m) to the port at the episode's last step."""
         valid, docked, dist, ang = self._docking_steps(rollout)
         T = valid.shape[1]
         steps = torch.arange(1, T + 1, device=valid.device).expand_as(valid)
@@ -173,23 +173,23 @@ class DockingEnv(SafeControlEnv):
 
 
 class DockingAdversarialEnv(DockingEnv):
-    """Docking against a chief that steers its spin rate to reduce the chaser's safety.
+    r"""Docking against a chief that steers its spin rate to reduce the chaser's safety.
 
     After each step the chief probes the cone barrier one step ahead with its rate perturbed
-    by ``±Δω``,
+    by `±Δω`,
 
-    .. math::
+    $$
+    h^\pm = h\big(p_{k+1}, v_{k+1}, \phi_{k+1} + (\omega_k \pm \Delta\omega) T\big),
+    $$
 
-        h^\\pm = h\\big(p_{k+1}, v_{k+1}, \\phi_{k+1} + (\\omega_k \\pm \\Delta\\omega) T\\big),
-
-    steps its rate towards the lower value, ``ω_{k+1} = ω_k - Δω_max`` if ``h^- < h^+`` else
-    ``ω_k + Δω_max``, and clips it to ``[ω_min, ω_max] = [0, 0.7] deg/s``
-    (``Δω = Δω_max = 0.02 deg/s``). The safety filter reads the parameters from the
-    tensordict, where this env reports the rate one step late: at step ``k`` it sees
-    ``ω_{k-1}`` (at the first step the initial rate). The initial rate is the episode's
+    steps its rate towards the lower value, `ω_{k+1} = ω_k - Δω_max` if `h^- < h^+` else
+    `ω_k + Δω_max`, and clips it to `[ω_min, ω_max] = [0, 0.7] deg/s`
+    (`Δω = Δω_max = 0.02 deg/s`). The safety filter reads the parameters from the
+    tensordict, where this env reports the rate one step late: at step `k` it sees
+    `ω_{k-1}` (at the first step the initial rate). The initial rate is the episode's
     hidden parameter (0.6 deg/s ±10 %). Horizon 100 s.
 
-    Example:
+    Examples:
         >>> from safe_metarl.envs.docking import DockingAdversarialEnv
         >>> env = DockingAdversarialEnv(num_envs=2, seed=0)
         >>> td = env.rollout(2)
@@ -211,7 +211,7 @@ class DockingAdversarialEnv(DockingEnv):
         self._omega_seen = w.clone() if mask is None else torch.where(mask, w, self._omega_seen)
 
     def adversary_rate(self, x_next: torch.Tensor, omega: torch.Tensor) -> torch.Tensor:
-        """The chief's next spin rate ``(B,)`` from the state after the step ``(B, 5)``."""
+        """The chief's next spin rate `(B,)` from the state after the step `(B, 5)`."""
         s = self.settings
         phi = x_next[:, 4]
         h = []

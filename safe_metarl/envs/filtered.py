@@ -4,10 +4,10 @@ build (a scenario, the `SafetyFilter`, `InitTracker`, any primers).
 It differs from `TransformedEnv` in one thing a TorchRL user meets first: a rollout that
 a failed QP cut short says so. A random policy draws random class-K gains, the QP is
 often infeasible for them at the first steps, and a QP failure terminates the episode
-(the paper's $P_{fail}$), so ``env.rollout(50)`` returns after a few steps. When that
-happens and the caller left ``break_when_any_done`` at its default, `FilteredEnv.rollout`
+(the paper's $P_{fail}$), so `env.rollout(50)` returns after a few steps. When that
+happens and the caller left `break_when_any_done` at its default, `FilteredEnv.rollout`
 warns (`QPFailureWarning`, once per calling line as Python's warnings do) with
-``qp_status`` and what to do. The check runs once after the rollout, never inside a step.
+`qp_status` and what to do. The check runs once after the rollout, never inside a step.
 """
 
 from __future__ import annotations
@@ -28,7 +28,7 @@ class QPFailureWarning(UserWarning):
 class FilteredEnv(TransformedEnv):
     """A `TransformedEnv` whose `rollout` explains an episode cut short by a failed QP.
 
-    Example:
+    Examples:
         >>> import warnings
         >>> from safe_metarl import make_env
         >>> env = make_env("cruise", num_envs=2)

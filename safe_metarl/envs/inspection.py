@@ -1,30 +1,30 @@
 """Inspection of a spherical chief as a batched TorchRL environment (see
-:mod:`safe_metarl.systems.inspection`), and its adversarial variant.
+[`safe_metarl.systems.inspection`][safe_metarl.systems.inspection]), and its adversarial variant.
 
 Defaults (the paper's Tables 1 and 2; SI units):
 
-* ``dt = 10 s``; horizon 1224 steps (3.4 h, about two revolutions of the Sun in the LVLH
+* `dt = 10 s`; horizon 1224 steps (3.4 h, about two revolutions of the Sun in the LVLH
   frame at the nominal mean motion), as the reference; RK4 with 5 substeps of 2 s (float64);
-* initial state: range ``U[50, 100] m`` in a direction uniform on the sphere, at rest, Sun
-  angle ``θ_S ~ U[0, 2π)``; a position whose boresight is within 40 deg of the Sun is
+* initial state: range `U[50, 100] m` in a direction uniform on the sphere, at rest, Sun
+  angle `θ_S ~ U[0, 2π)`; a position whose boresight is within 40 deg of the Sun is
   mirrored through the chief (as the reference), so every episode starts with a Sun angle
-  ``θ_b >= 40 deg`` (the barrier needs ``>= 30 deg``);
+  `θ_b >= 40 deg` (the barrier needs `>= 30 deg`);
 * 100 surface points on the chief's sphere (Fibonacci lattice, scaled by the episode's
   chief radius); a point is *inspected* once it is in the sensor's 60 deg field of view,
-  faces the deputy and is lit by the Sun (:func:`~safe_metarl.systems.inspection.visible_points`);
-* observation (11-D, min-max scaled): the noisy ``[x, y, z, v_x, v_y, v_z]``, the Sun angle
-  ``θ_S`` wrapped to ``[0, 2π)``, the number of inspected points, and the unit vector from
+  faces the deputy and is lit by the Sun (`visible_points`);
+* observation (11-D, min-max scaled): the noisy `[x, y, z, v_x, v_y, v_z]`, the Sun angle
+  `θ_S` wrapped to `[0, 2π)`, the number of inspected points, and the unit vector from
   the deputy to the largest cluster of uninspected points (batched, deterministic K-means
-  with 4 clusters, :func:`~safe_metarl.systems.inspection.largest_cluster_direction`);
-* state noise ``σ_r = 0.1 m``, ``σ_v = 2 mm/s`` per axis (the Sun angle is known exactly),
+  with 4 clusters, `largest_cluster_direction`);
+* state noise `σ_r = 0.1 m`, `σ_v = 2 mm/s` per axis (the Sun angle is known exactly),
   thrust magnitude error 5 %, in-plane and out-of-plane direction errors 0.1 deg;
-* action: the ICCBF gains (two per barrier) and a nominal thrust ``u_nom = a u_max`` that
-  the QP minimally modifies (``nominal_control: true``); no CLF;
-* reward: the paper's per-step terms plus ``w_cov`` per newly inspected point;
+* action: the ICCBF gains (two per barrier) and a nominal thrust `u_nom = a u_max` that
+  the QP minimally modifies (`nominal_control: true`); no CLF;
+* reward: the paper's per-step terms plus `w_cov` per newly inspected point;
   completion: the fraction of points inspected by the end of the episode.
 
-The adversarial variant (:class:`InspectionAdversarialEnv`) pushes the deputy away from
-the chief with a per-episode budget ``Δv_total ~ U(0.5, 5) m/s``.
+The adversarial variant ([`InspectionAdversarialEnv`][safe_metarl.envs.inspection.InspectionAdversarialEnv]) pushes the deputy away from
+the chief with a per-episode budget `Δv_total ~ U(0.5, 5) m/s`.
 """
 
 from __future__ import annotations
@@ -55,13 +55,13 @@ POINTS_INSPECTED = "points_inspected"
 
 @dataclass
 class InspectionSettings(EnvSettings):
-    """:class:`EnvSettings` plus the inspection geometry.
+    """`EnvSettings` plus the inspection geometry.
 
     Attributes:
         n_points: surface points on the chief.
         n_clusters, kmeans_iters: K-means of the uninspected points (observation).
-        init_range: ``(min, max)`` initial range (m).
-        init_sun_angle: smallest initial boresight-Sun angle ``θ_b`` (rad); closer
+        init_range: `(min, max)` initial range (m).
+        init_sun_angle: smallest initial boresight-Sun angle `θ_b` (rad); closer
             positions are mirrored through the chief.
     """
 
@@ -73,7 +73,7 @@ class InspectionSettings(EnvSettings):
 
 
 def default_settings(**overrides) -> InspectionSettings:
-    """Inspection settings; keyword overrides replace fields of :class:`InspectionSettings`."""
+    """Inspection settings; keyword overrides replace fields of `InspectionSettings`."""
     s = InspectionSettings(
         dt=10.0,
         horizon=1224,
@@ -99,7 +99,7 @@ def default_settings(**overrides) -> InspectionSettings:
 class InspectionEnv(SafeControlEnv):
     """Batched 3-D inspection environment.
 
-    Example:
+    Examples:
         >>> from safe_metarl.envs.inspection import InspectionEnv
         >>> env = InspectionEnv(num_envs=4, seed=0)
         >>> td = env.rollout(3)  # random thrusts, no safety filter
@@ -144,8 +144,8 @@ class InspectionEnv(SafeControlEnv):
 
     # ------------------------------------------------------------------------ sampling
     def sample_initial_state(self, n: int, params: dict[str, torch.Tensor]) -> torch.Tensor:
-        """Range ``U[50, 100]`` m, uniform direction, at rest, ``θ_S ~ U[0, 2π)``; mirrored
-        through the chief where the boresight would be within ``init_sun_angle`` of the Sun."""
+        """Range `U[50, 100]` m, uniform direction, at rest, `θ_S ~ U[0, 2π)`; mirrored
+        through the chief where the boresight would be within `init_sun_angle` of the Sun."""
         s = self.settings
         f64 = dict(dtype=torch.float64, device=self.device)
         rng = self._uniform((n,), s.init_range[0], s.init_range[1])
@@ -162,7 +162,7 @@ class InspectionEnv(SafeControlEnv):
 
     # ------------------------------------------------------------------------ coverage
     def visible(self, x: torch.Tensor) -> torch.Tensor:
-        """``(B, N)`` bool: points the sensor inspects at the true state ``x``."""
+        """`(B, N)` bool: points the sensor inspects at the true state `x`."""
         return visible_points(
             x[:, :3], x[:, 6], self._normals, self._params["chief_radius"], self.system.fov
         )
@@ -186,12 +186,12 @@ class InspectionEnv(SafeControlEnv):
         self._inspected = self._inspected | seen
 
     def extra_reward(self, x_prev, x_next) -> torch.Tensor:
-        """``w_cov`` times the number of points inspected for the first time this step."""
+        """`w_cov` times the number of points inspected for the first time this step."""
         return self.settings.reward.w_cov * self._n_new
 
     # ----------------------------------------------------------------------- observation
     def observe(self, x_meas: torch.Tensor) -> torch.Tensor:
-        """``[x, y, z, v_x, v_y, v_z, θ_S mod 2π, n_inspected, d̂]`` scaled to ``[-1, 1]``."""
+        """`[x, y, z, v_x, v_y, v_z, θ_S mod 2π, n_inspected, d̂]` scaled to `[-1, 1]`."""
         s = self.settings
         remaining = ~self._inspected
         if bool(self._stale.any()):  # re-cluster only the envs whose coverage changed
@@ -216,7 +216,7 @@ class InspectionEnv(SafeControlEnv):
         return out
 
     def completion(self, rollout: TensorDictBase) -> torch.Tensor:
-        """Fraction of the surface points inspected by the end of each episode: ``(B,)``."""
+        """Fraction of the surface points inspected by the end of each episode: `(B,)`."""
         nxt = rollout.get("next")
         valid = first_episode_mask(nxt.get(keys.DONE))
         last = (valid.sum(-1) - 1).clamp(min=0).unsqueeze(-1)
@@ -233,18 +233,18 @@ class InspectionAdversarialEnv(InspectionEnv):
     """Inspection of a chief that pushes the deputy away (the paper's adversarial target).
 
     The paper writes the push on the discrete CW dynamics as
-    ``x_{k+1} = Φ(T) x_k + Γ(T) u_k - Γ(T) d_k`` with ``d_k = -Δv_k r_k / ||r_k||``, and a
-    per-episode budget ``Δv_total ~ U(0.5, 5) m/s`` spread evenly over the ``N``-step
-    horizon, ``Δv_k = Δv_total / N``. Here ``Γ(T)`` is the zero-order-hold input matrix of an
-    *acceleration*, so ``d_k`` is taken as an acceleration of magnitude ``Δv_k / T`` held
-    over the step, directed along ``r_k / ||r_k||`` at the sample: each step then changes the
-    velocity by exactly ``Δv_k`` (in the absence of other forces) and the pushes of a full
-    episode add up to ``Δv_total``. It enters the RK4 integration as the external force
-    ``m Δv_k / T r̂_k`` (:meth:`external_force`), which is not the deputy's fuel and which the
-    safety filter does not model. ``Δv_total`` is the episode's hidden parameter
-    ``push_dv_total``; ``N`` is the configured horizon.
+    `x_{k+1} = Φ(T) x_k + Γ(T) u_k - Γ(T) d_k` with `d_k = -Δv_k r_k / ||r_k||`, and a
+    per-episode budget `Δv_total ~ U(0.5, 5) m/s` spread evenly over the `N`-step
+    horizon, `Δv_k = Δv_total / N`. Here `Γ(T)` is the zero-order-hold input matrix of an
+    *acceleration*, so `d_k` is taken as an acceleration of magnitude `Δv_k / T` held
+    over the step, directed along `r_k / ||r_k||` at the sample: each step then changes the
+    velocity by exactly `Δv_k` (in the absence of other forces) and the pushes of a full
+    episode add up to `Δv_total`. It enters the RK4 integration as the external force
+    `m Δv_k / T r̂_k` ([`external_force`][safe_metarl.envs.base.SafeControlEnv.external_force]), which is not the deputy's fuel and which the
+    safety filter does not model. `Δv_total` is the episode's hidden parameter
+    `push_dv_total`; `N` is the configured horizon.
 
-    Example:
+    Examples:
         >>> from safe_metarl.envs.inspection import InspectionAdversarialEnv
         >>> env = InspectionAdversarialEnv(num_envs=2, seed=0)
         >>> td = env.reset()
@@ -258,7 +258,7 @@ class InspectionAdversarialEnv(InspectionEnv):
         super().__init__(num_envs, settings or adversarial_settings(), **kwargs)
 
     def push_per_step(self) -> torch.Tensor:
-        """``Δv_k = Δv_total / N`` of each environment (m/s): ``(B,)``."""
+        """`Δv_k = Δv_total / N` of each environment (m/s): `(B,)`."""
         return self._params["push_dv_total"] / self.settings.horizon
 
     def external_force(self, x: torch.Tensor) -> torch.Tensor:

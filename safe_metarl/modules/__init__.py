@@ -1,6 +1,6 @@
 """Backbones (GRU, LSTM from TorchRL, our Mamba2, an MLP) and the actor/critic factories.
 
-Example:
+Examples:
     >>> from safe_metarl.modules import make_actor_critic
     >>> actor, critic = make_actor_critic(obs_dim=2, action_dim=4, backbone="gru")
     >>> primer = actor.module[0][1].make_tensordict_primer()  # the GRU's state primer

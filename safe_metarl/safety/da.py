@@ -1,49 +1,48 @@
 r"""Batched Differential Algebra: truncated multivariate Taylor polynomials in PyTorch.
 
-A DA number of order :math:`N` in :math:`n` variables is a polynomial
+A DA number of order $N$ in $n$ variables is a polynomial
 
-.. math::
+$$
+a(\delta) = \sum_{|\alpha| \le N} a_\alpha \, \delta^\alpha,
+\qquad \delta^\alpha = \delta_0^{\alpha_0} \cdots \delta_{n-1}^{\alpha_{n-1}},
+$$
 
-    a(\delta) = \sum_{|\alpha| \le N} a_\alpha \, \delta^\alpha,
-    \qquad \delta^\alpha = \delta_0^{\alpha_0} \cdots \delta_{n-1}^{\alpha_{n-1}},
+stored as the vector of its coefficients $a_\alpha$ over a fixed monomial basis
+([`DABasis`][safe_metarl.safety.da.DABasis]). Arithmetic is polynomial arithmetic truncated at total degree
+$N$: the product keeps only the pairs of monomials whose degrees add up to at most
+$N$. Every DA here carries a batch of such polynomials, `coeffs` of shape
+`(*batch, n_monomials)` in float64, and every operation is vectorised over the batch.
 
-stored as the vector of its coefficients :math:`a_\alpha` over a fixed monomial basis
-(:class:`DABasis`). Arithmetic is polynomial arithmetic truncated at total degree
-:math:`N`: the product keeps only the pairs of monomials whose degrees add up to at most
-:math:`N`. Every DA here carries a batch of such polynomials, ``coeffs`` of shape
-``(*batch, n_monomials)`` in float64, and every operation is vectorised over the batch.
+Elementary functions use the standard DA construction. Write $a = a_0 + \bar a$ with
+$a_0$ the constant part and $\bar a$ the rest; $\bar a$ is nilpotent in the
+truncated algebra ($\bar a^{N+1} = 0$), so
 
-Elementary functions use the standard DA construction. Write :math:`a = a_0 + \bar a` with
-:math:`a_0` the constant part and :math:`\bar a` the rest; :math:`\bar a` is nilpotent in the
-truncated algebra (:math:`\bar a^{N+1} = 0`), so
+$$
+f(a) = \sum_{k=0}^{N} \frac{f^{(k)}(a_0)}{k!} \, \bar a^k
+$$
 
-.. math::
+exactly (to truncation order). The powers $\bar a^k$ come from `N - 1` truncated
+products, each over only the monomial pairs that can be non-zero ($\bar a^{k-1}$ has
+no terms below degree $k - 1$). `atan` and `atan2` reduce to the odd series of $\arctan$ at zero through
+$\arctan a = \arctan a_0 + \arctan\frac{a - a_0}{1 + a_0 a}$ and
+$\operatorname{atan2}(y, x) = \operatorname{atan2}(y_0, x_0) + \arctan\frac{x_0 y - y_0 x}{x_0 x + y_0 y}$, valid in every quadrant.
 
-    f(a) = \sum_{k=0}^{N} \frac{f^{(k)}(a_0)}{k!} \, \bar a^k
-
-exactly (to truncation order). The powers :math:`\bar a^k` come from ``N - 1`` truncated
-products, each over only the monomial pairs that can be non-zero (:math:`\bar a^{k-1}` has
-no terms below degree :math:`k - 1`). ``atan`` and ``atan2`` reduce to the odd series of :math:`\arctan` at zero through
-:math:`\arctan a = \arctan a_0 + \arctan\frac{a - a_0}{1 + a_0 a}` and
-:math:`\operatorname{atan2}(y, x) = \operatorname{atan2}(y_0, x_0)
-+ \arctan\frac{x_0 y - y_0 x}{x_0 x + y_0 y}`, valid in every quadrant.
-
-The DA variables are :math:`\delta_i \in [-1, 1]`: :meth:`DA.variables` builds
-:math:`x_i = c_i + s_i \delta_i`, so a polynomial over :math:`[-1, 1]^n` is a polynomial over
-the box :math:`c \pm s`. :func:`bound` reproduces DACE's ``DA::bound()`` exactly: the constant
-term, plus :math:`\pm|a_\alpha|` for each monomial with an odd exponent, plus
-:math:`[\min(a_\alpha, 0), \max(a_\alpha, 0)]` for each non-constant monomial whose exponents
+The DA variables are $\delta_i \in [-1, 1]$: [`DA.variables`][safe_metarl.safety.da.DA.variables] builds
+$x_i = c_i + s_i \delta_i$, so a polynomial over $[-1, 1]^n$ is a polynomial over
+the box $c \pm s$. [`bound`][safe_metarl.safety.da.bound] reproduces DACE's `DA::bound()` exactly: the constant
+term, plus $\pm|a_\alpha|$ for each monomial with an odd exponent, plus
+$[\min(a_\alpha, 0), \max(a_\alpha, 0)]$ for each non-constant monomial whose exponents
 are all even. It bounds the *polynomial* only; there is no remainder for the truncated terms.
 
-Public API: :class:`DABasis` (``DABasis.get(order, nvars, device)``), :class:`DA`
-(``DA.constant``, ``DA.variables``, arithmetic ``+ - * / **`` with DA, tensors and numbers
-on either side, methods ``sqrt exp log sin cos atan atan2 abs reciprocal deriv evaluate
-bound linear coefficient``), and module functions of the same names (``sqrt exp log sin
-cos atan atan2 abs`` also accept tensors and numbers) plus :func:`stack`.
+Public API: [`DABasis`][safe_metarl.safety.da.DABasis] (`DABasis.get(order, nvars, device)`), [`DA`][safe_metarl.safety.da.DA]
+(`DA.constant`, `DA.variables`, arithmetic `+ - * / **` with DA, tensors and numbers
+on either side, methods `sqrt exp log sin cos atan atan2 abs reciprocal deriv evaluate
+bound linear coefficient`), and module functions of the same names (`sqrt exp log sin
+cos atan atan2 abs` also accept tensors and numbers) plus [`stack`][safe_metarl.safety.da.stack].
 
-Conventions follow DACE (the C library behind ``daceypy``, used as the test oracle), except
-that variables are numbered from 0 (DACE numbers them from 1) and :func:`abs` is the
-sign-flip :math:`a \operatorname{sign}(a_0)` (DACE's ``abs`` is a norm).
+Conventions follow DACE (the C library behind `daceypy`, used as the test oracle), except
+that variables are numbered from 0 (DACE numbers them from 1) and [`abs`][safe_metarl.safety.da.DA.abs] is the
+sign-flip $a \operatorname{sign}(a_0)$ (DACE's `abs` is a norm).
 """
 
 from __future__ import annotations
@@ -83,7 +82,7 @@ _CPU_CHUNK_ELEMS = 1 << 20
 
 
 def _graded_exponents(order: int, nvars: int) -> list[tuple[int, ...]]:
-    """All exponent tuples of total degree <= order, in the basis order of :class:`DABasis`."""
+    """All exponent tuples of total degree <= order, in the basis order of [`DABasis`][safe_metarl.safety.da.DABasis]."""
 
     def compositions(total: int, nparts: int):
         if nparts == 1:
@@ -100,29 +99,27 @@ def _graded_exponents(order: int, nvars: int) -> list[tuple[int, ...]]:
 
 
 class DABasis:
-    r"""The monomial basis of total degree <= ``order`` in ``nvars`` variables, with index tables.
+    r"""The monomial basis of total degree <= `order` in `nvars` variables, with index tables.
 
     Basis order: monomials sorted by increasing total degree; within one degree, exponent
-    tuples :math:`(\alpha_0, \dots, \alpha_{n-1})` in *decreasing* lexicographic order.
-    Index 0 is the constant, indices ``1 .. nvars`` are :math:`\delta_0, \dots,
-    \delta_{n-1}`, and e.g. for ``nvars = 3`` degree 2 reads
-    :math:`\delta_0^2, \delta_0\delta_1, \delta_0\delta_2, \delta_1^2, \delta_1\delta_2,
-    \delta_2^2`. The number of monomials is :math:`\binom{N + n}{n}`.
+    tuples $(\alpha_0, \dots, \alpha_{n-1})$ in *decreasing* lexicographic order.
+    Index 0 is the constant, indices `1 .. nvars` are $\delta_0, \dots, \delta_{n-1}$, and e.g. for `nvars = 3` degree 2 reads
+    $\delta_0^2, \delta_0\delta_1, \delta_0\delta_2, \delta_1^2, \delta_1\delta_2, \delta_2^2$. The number of monomials is $\binom{N + n}{n}$.
 
-    Build bases with :meth:`DABasis.get`, which caches one per ``(order, nvars, device)``.
+    Build bases with [`DABasis.get`][safe_metarl.safety.da.DABasis.get], which caches one per `(order, nvars, device)`.
 
     Attributes:
-        order: truncation order ``N`` (maximum total degree).
-        nvars: number of DA variables ``n``.
+        order: truncation order `N` (maximum total degree).
+        nvars: number of DA variables `n`.
         device: device of every index table.
-        size: number of monomials ``M``.
-        exponents: LongTensor ``(M, nvars)``, the exponents of each monomial.
-        degrees: LongTensor ``(M,)``, the total degree of each monomial.
-        mul_left, mul_right, mul_out: LongTensors ``(P,)``: for every pair of monomials
-            ``(i, j)`` with ``deg_i + deg_j <= order``, ``mul_out`` is the index of the product
-            monomial. The truncated product is ``c[mul_out] += a[mul_left] * b[mul_right]``.
-        odd_mask: float64 ``(M,)``, 1 for monomials with at least one odd exponent.
-        even_mask: float64 ``(M,)``, 1 for non-constant monomials with all exponents even.
+        size: number of monomials `M`.
+        exponents: LongTensor `(M, nvars)`, the exponents of each monomial.
+        degrees: LongTensor `(M,)`, the total degree of each monomial.
+        mul_left, mul_right, mul_out: LongTensors `(P,)`: for every pair of monomials
+            `(i, j)` with `deg_i + deg_j <= order`, `mul_out` is the index of the product
+            monomial. The truncated product is `c[mul_out] += a[mul_left] * b[mul_right]`.
+        odd_mask: float64 `(M,)`, 1 for monomials with at least one odd exponent.
+        even_mask: float64 `(M,)`, 1 for non-constant monomials with all exponents even.
     """
 
     def __init__(self, order: int, nvars: int, device: torch.device | str | None = None):
@@ -178,7 +175,7 @@ class DABasis:
     def _mul_table(
         self, min_left: int = 0, min_right: int = 0
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """Product pairs restricted to ``deg_left >= min_left`` and ``deg_right >= min_right``."""
+        """Product pairs restricted to `deg_left >= min_left` and `deg_right >= min_right`."""
         key = (min_left, min_right)
         table = self._mul_tables.get(key)
         if table is None:
@@ -191,7 +188,7 @@ class DABasis:
 
     @classmethod
     def get(cls, order: int, nvars: int, device: torch.device | str | None = None) -> DABasis:
-        """Return the cached basis for ``(order, nvars, device)``, building it on first use.
+        """Return the cached basis for `(order, nvars, device)`, building it on first use.
 
         Args:
             order: truncation order (maximum total degree), >= 1.
@@ -199,7 +196,7 @@ class DABasis:
             device: device of the index tables (default CPU).
 
         Returns:
-            The shared :class:`DABasis`.
+            The shared [`DABasis`][safe_metarl.safety.da.DABasis].
         """
         dev = torch.device("cpu") if device is None else torch.device(device)
         if dev.type == "cuda" and dev.index is None:
@@ -212,18 +209,18 @@ class DABasis:
         return basis
 
     def to(self, device: torch.device | str) -> DABasis:
-        """The cached basis with the same ``(order, nvars)`` on ``device``."""
+        """The cached basis with the same `(order, nvars)` on `device`."""
         return DABasis.get(self.order, self.nvars, device)
 
     def index(self, exponents: Sequence[int]) -> int:
-        """Position in the basis of the monomial with the given exponents (length ``nvars``)."""
+        """Position in the basis of the monomial with the given exponents (length `nvars`)."""
         key = tuple(int(e) for e in exponents)
         if len(key) != self.nvars or key not in self._lookup:
             raise KeyError(f"no monomial with exponents {key} in {self!r}")
         return self._lookup[key]
 
     def same_algebra(self, other: DABasis) -> bool:
-        """Whether ``other`` has the same ``(order, nvars)``."""
+        """Whether `other` has the same `(order, nvars)`."""
         return self.order == other.order and self.nvars == other.nvars
 
     def __repr__(self) -> str:
@@ -243,7 +240,7 @@ def _mul_coeffs(
 ) -> torch.Tensor:
     """Truncated product of two coefficient tensors (broadcast over the batch).
 
-    ``min_left`` / ``min_right`` promise that ``a`` / ``b`` have no terms below that degree,
+    `min_left` / `min_right` promise that `a` / `b` have no terms below that degree,
     so that a smaller pair table serves (used for the powers of a nilpotent argument).
     """
     a, b = torch.broadcast_tensors(a, b)
@@ -280,23 +277,23 @@ def _mul_coeffs(
 
 
 def _add_const(coeffs: torch.Tensor, value: torch.Tensor | float, basis: DABasis) -> torch.Tensor:
-    """Add ``value`` (shape broadcastable to the batch) to the constant part."""
+    """Add `value` (shape broadcastable to the batch) to the constant part."""
     if isinstance(value, torch.Tensor):
         return coeffs + value.unsqueeze(-1) * basis._e0
     return coeffs + value * basis._e0
 
 
 def _compose(x: DA, series: torch.Tensor) -> DA:
-    """``sum_k series[..., k] * xbar**k`` with ``xbar = x - x.const``.
+    """`sum_k series[..., k] * xbar**k` with `xbar = x - x.const`.
 
-    ``xbar**k`` has no terms below degree ``k``, so each power is one product over the pairs
-    with ``deg_left >= k - 1`` and ``deg_right >= 1`` only (about half the work of Horner's
+    `xbar**k` has no terms below degree `k`, so each power is one product over the pairs
+    with `deg_left >= k - 1` and `deg_right >= 1` only (about half the work of Horner's
     rule over full products at order 4).
 
     Args:
         x: the DA argument.
-        series: Taylor coefficients ``f^(k)(x0) / k!``, shape ``(*batch, order + 1)``
-            broadcastable with ``x``'s batch (or ``(order + 1,)``).
+        series: Taylor coefficients `f^(k)(x0) / k!`, shape `(*batch, order + 1)`
+            broadcastable with `x`'s batch (or `(order + 1,)`).
     """
     basis = x.basis
     xbar = x.coeffs * basis._nonconst
@@ -314,7 +311,7 @@ def _factorials(order: int, device: torch.device) -> torch.Tensor:
 
 
 def _geometric(r: torch.Tensor, order: int) -> torch.Tensor:
-    """``[1, r, r**2, ..., r**order]`` stacked on a new last axis."""
+    """`[1, r, r**2, ..., r**order]` stacked on a new last axis."""
     powers = [torch.ones_like(r)]
     for _ in range(order):
         powers.append(powers[-1] * r)
@@ -322,7 +319,7 @@ def _geometric(r: torch.Tensor, order: int) -> torch.Tensor:
 
 
 def _atan_nilpotent(z: DA) -> DA:
-    """``atan(z)`` for a DA whose constant part is zero (the odd series at 0)."""
+    """`atan(z)` for a DA whose constant part is zero (the odd series at 0)."""
     order = z.basis.order
     series = [0.0 if k % 2 == 0 else (-1.0) ** ((k - 1) // 2) / k for k in range(order + 1)]
     return _compose(z, torch.tensor(series, dtype=_DTYPE, device=z.coeffs.device))
@@ -336,12 +333,12 @@ def _atan_nilpotent(z: DA) -> DA:
 class DA:
     """A batch of truncated multivariate Taylor polynomials (DA numbers).
 
-    ``coeffs`` has shape ``(*batch, basis.size)`` (float64) with monomials in
-    :class:`DABasis` order. Arithmetic with another DA (same order and nvars), a tensor of
-    shape broadcastable to ``batch``, or a Python number broadcasts like torch. All the
+    `coeffs` has shape `(*batch, basis.size)` (float64) with monomials in
+    [`DABasis`][safe_metarl.safety.da.DABasis] order. Arithmetic with another DA (same order and nvars), a tensor of
+    shape broadcastable to `batch`, or a Python number broadcasts like torch. All the
     operations are differentiable with autograd.
 
-    Example:
+    Examples:
         >>> import torch
         >>> from safe_metarl.safety.da import DA, DABasis
         >>> basis = DABasis.get(order=3, nvars=2)
@@ -359,8 +356,8 @@ class DA:
         (torch.Size([2]), torch.Size([2]))
 
     Args:
-        coeffs: coefficient tensor ``(*batch, basis.size)``; converted to float64 on
-            ``basis.device``.
+        coeffs: coefficient tensor `(*batch, basis.size)`; converted to float64 on
+            `basis.device`.
         basis: the monomial basis.
     """
 
@@ -384,11 +381,11 @@ class DA:
         """A constant DA.
 
         Args:
-            value: tensor of shape ``(*batch,)`` or a number.
+            value: tensor of shape `(*batch,)` or a number.
             basis: the monomial basis.
 
         Returns:
-            DA of batch shape ``value.shape`` whose only non-zero coefficient is the constant.
+            DA of batch shape `value.shape` whose only non-zero coefficient is the constant.
         """
         value = torch.as_tensor(value, dtype=_DTYPE, device=basis.device)
         return DA(value.unsqueeze(-1) * basis._e0, basis)
@@ -399,19 +396,19 @@ class DA:
         basis: DABasis,
         scale: torch.Tensor | Sequence[Any] | float | None = None,
     ) -> list[DA]:
-        """The ``nvars`` expansion variables ``x_i = center_i + scale_i * dx_i``.
+        """The `nvars` expansion variables `x_i = center_i + scale_i * dx_i`.
 
-        With ``dx`` ranging over ``[-1, 1]^nvars`` (the domain of :meth:`bound`), ``x`` ranges
-        over the box ``center +- scale``.
+        With `dx` ranging over `[-1, 1]^nvars` (the domain of [`bound`][safe_metarl.safety.da.DA.bound]), `x` ranges
+        over the box `center +- scale`.
 
         Args:
-            center: tensor ``(*batch, nvars)``, or a sequence of ``nvars`` tensors ``(*batch,)``
+            center: tensor `(*batch, nvars)`, or a sequence of `nvars` tensors `(*batch,)`
                 or numbers, or one number for every variable.
-            basis: the monomial basis (``basis.nvars`` variables).
-            scale: same forms as ``center`` (default 1). Batch shapes broadcast.
+            basis: the monomial basis (`basis.nvars` variables).
+            scale: same forms as `center` (default 1). Batch shapes broadcast.
 
         Returns:
-            List of ``nvars`` DA objects sharing one broadcast batch shape.
+            List of `nvars` DA objects sharing one broadcast batch shape.
         """
         centers = _split_vars(center, basis, "center")
         scales = _split_vars(1.0 if scale is None else scale, basis, "scale")
@@ -430,20 +427,20 @@ class DA:
 
     @property
     def const(self) -> torch.Tensor:
-        """Constant part, shape ``(*batch,)`` (the value at ``dx = 0``)."""
+        """Constant part, shape `(*batch,)` (the value at `dx = 0`)."""
         return self.coeffs[..., 0]
 
     def linear(self) -> torch.Tensor:
-        """Coefficients of ``dx_0 .. dx_{n-1}`` (the gradient at ``dx = 0``), ``(*batch, nvars)``."""
+        """Coefficients of `dx_0 .. dx_{n-1}` (the gradient at `dx = 0`), `(*batch, nvars)`."""
         return self.coeffs[..., 1 : 1 + self.basis.nvars]
 
     def coefficient(self, exponents: Sequence[int]) -> torch.Tensor:
-        """Coefficient of the monomial with the given exponents, shape ``(*batch,)``."""
+        """Coefficient of the monomial with the given exponents, shape `(*batch,)`."""
         return self.coeffs[..., self.basis.index(exponents)]
 
     @property
     def shape(self) -> torch.Size:
-        """Batch shape (``coeffs.shape[:-1]``)."""
+        """Batch shape (`coeffs.shape[:-1]`)."""
         return self.coeffs.shape[:-1]
 
     @property
@@ -457,7 +454,7 @@ class DA:
         return self.basis.nvars
 
     def to(self, device: torch.device | str) -> DA:
-        """Copy to ``device`` (with the cached basis there)."""
+        """Copy to `device` (with the cached basis there)."""
         basis = self.basis.to(device)
         return DA(self.coeffs.to(basis.device), basis)
 
@@ -466,7 +463,7 @@ class DA:
         return DA(self.coeffs.detach(), self.basis)
 
     def __getitem__(self, index: Any) -> DA:
-        """Index the batch dimensions (``x[0]``, ``x[..., 1]``, ``x[mask]``)."""
+        """Index the batch dimensions (`x[0]`, `x[..., 1]`, `x[mask]`)."""
         if not isinstance(index, tuple):
             index = (index,)
         return DA(self.coeffs[(*index, slice(None))], self.basis)
@@ -550,18 +547,18 @@ class DA:
         return self.reciprocal() * o
 
     def reciprocal(self) -> DA:
-        """``1 / x`` via the series of ``1/t`` at the constant part (which must be non-zero)."""
+        """`1 / x` via the series of `1/t` at the constant part (which must be non-zero)."""
         inv = 1.0 / self.const
         return _compose(self, inv.unsqueeze(-1) * _geometric(-inv, self.order))
 
     def __pow__(self, p: Any) -> DA:
-        """``x ** p``.
+        """`x ** p`.
 
-        * ``int`` ``p``: exact repeated truncated products (``p < 0``: of ``1 / x``); ``p = 0``
+        * `int` `p`: exact repeated truncated products (`p < 0`: of `1 / x`); `p = 0`
           gives 1.
-        * ``float`` or tensor ``p`` (shape broadcastable to the batch): the binomial series at
-          the constant part, which must be > 0 (else NaN), as DACE's ``pow(double)``.
-        * DA ``p``: ``exp(p * log(x))``.
+        * `float` or tensor `p` (shape broadcastable to the batch): the binomial series at
+          the constant part, which must be > 0 (else NaN), as DACE's `pow(double)`.
+        * DA `p`: `exp(p * log(x))`.
         """
         if isinstance(p, DA):
             return (p * self.log()).exp()
@@ -572,7 +569,7 @@ class DA:
         return NotImplemented
 
     def __rpow__(self, base: Any) -> DA:
-        """``base ** x = exp(x * log(base))`` for a number or tensor ``base > 0``."""
+        """`base ** x = exp(x * log(base))` for a number or tensor `base > 0`."""
         b = self._coerce(base)
         if b is None:
             return NotImplemented
@@ -627,7 +624,7 @@ class DA:
         return _compose(self, series)
 
     def _sincos_series(self, phase: int) -> torch.Tensor:
-        """Taylor coefficients of ``sin(t + phase * pi / 2)`` at the constant part."""
+        """Taylor coefficients of `sin(t + phase * pi / 2)` at the constant part."""
         a0 = self.const
         cycle = [torch.sin(a0), torch.cos(a0), -torch.sin(a0), -torch.cos(a0)]
         terms = [cycle[(k + phase) % 4] for k in range(self.order + 1)]
@@ -642,16 +639,16 @@ class DA:
         return _compose(self, self._sincos_series(1))
 
     def atan(self) -> DA:
-        """Arctangent, via ``atan(x0) + atan((x - x0) / (1 + x0 x))``."""
+        """Arctangent, via `atan(x0) + atan((x - x0) / (1 + x0 x))`."""
         a0 = self.const
         z = (self - a0) / (self * a0 + 1.0)
         return _atan_nilpotent(z) + torch.atan(a0)
 
     def atan2(self, x: Any) -> DA:
-        """Four-quadrant arctangent ``atan2(self, x)`` (``self`` is ``y``, as in DACE).
+        """Four-quadrant arctangent `atan2(self, x)` (`self` is `y`, as in DACE).
 
-        The constant part is ``torch.atan2(y0, x0)`` in ``(-pi, pi]``; ``(x0, y0)`` must not be
-        ``(0, 0)`` (else NaN).
+        The constant part is `torch.atan2(y0, x0)` in `(-pi, pi]`; `(x0, y0)` must not be
+        `(0, 0)` (else NaN).
         """
         o = self._coerce(x)
         if o is None:
@@ -663,7 +660,7 @@ class DA:
         return _atan_nilpotent(z) + torch.atan2(y0, x0)
 
     def abs(self) -> DA:
-        """``x * sign(x0)``, with ``sign(0) = +1`` (a DA of ``|x|`` away from ``x0 = 0``)."""
+        """`x * sign(x0)`, with `sign(0) = +1` (a DA of `|x|` away from `x0 = 0`)."""
         sign = torch.where(self.const >= 0, 1.0, -1.0).to(_DTYPE)
         return DA(self.coeffs * sign.unsqueeze(-1), self.basis)
 
@@ -672,11 +669,11 @@ class DA:
     # -- calculus, evaluation, bounds -----------------------------------------------------------
 
     def deriv(self, i: int) -> DA:
-        """Partial derivative with respect to DA variable ``dx_i`` (0-based).
+        """Partial derivative with respect to DA variable `dx_i` (0-based).
 
-        As DACE's ``deriv`` (1-based there): each monomial ``c dx^a`` with ``a_i > 0`` becomes
-        ``c a_i dx^(a - e_i)``; the result has degree <= ``order - 1`` and keeps all of it (its
-        top-degree terms come from the top-degree terms of ``self``).
+        As DACE's `deriv` (1-based there): each monomial `c dx^a` with `a_i > 0` becomes
+        `c a_i dx^(a - e_i)`; the result has degree <= `order - 1` and keeps all of it (its
+        top-degree terms come from the top-degree terms of `self`).
         """
         if not 0 <= i < self.nvars:
             raise IndexError(f"variable index {i} out of range for nvars={self.nvars}")
@@ -686,14 +683,14 @@ class DA:
         return DA(out, b)
 
     def evaluate(self, point: torch.Tensor | Sequence[float]) -> torch.Tensor:
-        """Value of the polynomial at ``dx = point``.
+        """Value of the polynomial at `dx = point`.
 
         Args:
-            point: tensor ``(*batch, nvars)`` in DA variables (``x_i = c_i + s_i point_i``);
+            point: tensor `(*batch, nvars)` in DA variables (`x_i = c_i + s_i point_i`);
                 its batch shape broadcasts with the DA's.
 
         Returns:
-            Tensor of shape ``(*broadcast batch,)``.
+            Tensor of shape `(*broadcast batch,)`.
         """
         b = self.basis
         point = torch.as_tensor(point, dtype=_DTYPE, device=b.device)
@@ -704,14 +701,14 @@ class DA:
         return (self.coeffs * monomials).sum(-1)
 
     def bound(self) -> tuple[torch.Tensor, torch.Tensor]:
-        """Lower and upper bounds of the polynomial over ``dx in [-1, 1]^nvars``, as DACE.
+        """Lower and upper bounds of the polynomial over `dx in [-1, 1]^nvars`, as DACE.
 
-        Constant, plus ``+-|c|`` for every monomial with an odd exponent, plus
-        ``[min(c, 0), max(c, 0)]`` for every non-constant all-even monomial. No remainder for
+        Constant, plus `+-|c|` for every monomial with an odd exponent, plus
+        `[min(c, 0), max(c, 0)]` for every non-constant all-even monomial. No remainder for
         the truncation error is added.
 
         Returns:
-            ``(lower, upper)``, each of shape ``(*batch,)``.
+            `(lower, upper)`, each of shape `(*batch,)`.
         """
         b = self.basis
         c = self.coeffs
@@ -722,7 +719,7 @@ class DA:
 
 
 def _split_vars(value: Any, basis: DABasis, name: str) -> list[torch.Tensor]:
-    """Per-variable tensors ``(*batch,)`` from a ``(*batch, nvars)`` tensor, a sequence or a number."""
+    """Per-variable tensors `(*batch,)` from a `(*batch, nvars)` tensor, a sequence or a number."""
     n = basis.nvars
     if isinstance(value, Sequence) and not isinstance(value, str):
         if len(value) != n:
@@ -768,9 +765,9 @@ abs = _unary("abs", torch.abs, builtins.abs)
 
 
 def atan2(y: Any, x: Any) -> Any:
-    """Four-quadrant arctangent of ``y / x``; a DA if either argument is a DA.
+    """Four-quadrant arctangent of `y / x`; a DA if either argument is a DA.
 
-    See :meth:`DA.atan2`. Tensors use ``torch.atan2``, numbers ``math.atan2``.
+    See [`DA.atan2`][safe_metarl.safety.da.DA.atan2]. Tensors use `torch.atan2`, numbers `math.atan2`.
     """
     if isinstance(y, DA):
         return y.atan2(x)
@@ -782,30 +779,30 @@ def atan2(y: Any, x: Any) -> Any:
 
 
 def deriv(x: DA, i: int) -> DA:
-    """Partial derivative of ``x`` with respect to DA variable ``dx_i`` (0-based); see
-    :meth:`DA.deriv`."""
+    """Partial derivative of `x` with respect to DA variable `dx_i` (0-based); see
+    [`DA.deriv`][safe_metarl.safety.da.DA.deriv]."""
     return x.deriv(i)
 
 
 def evaluate(x: DA, point: torch.Tensor | Sequence[float]) -> torch.Tensor:
-    """Value of ``x`` at ``dx = point`` (``(*batch, nvars)``); see :meth:`DA.evaluate`."""
+    """Value of `x` at `dx = point` (`(*batch, nvars)`); see [`DA.evaluate`][safe_metarl.safety.da.DA.evaluate]."""
     return x.evaluate(point)
 
 
 def bound(x: DA) -> tuple[torch.Tensor, torch.Tensor]:
-    """DACE-style ``(lower, upper)`` bounds of ``x`` over ``[-1, 1]^nvars``; see :meth:`DA.bound`."""
+    """DACE-style `(lower, upper)` bounds of `x` over `[-1, 1]^nvars`; see [`DA.bound`][safe_metarl.safety.da.DA.bound]."""
     return x.bound()
 
 
 def stack(xs: Sequence[DA], dim: int = 0) -> DA:
-    """Stack DA objects of equal batch shape along a new batch dimension ``dim``.
+    """Stack DA objects of equal batch shape along a new batch dimension `dim`.
 
     Args:
-        xs: DA objects of one algebra and one batch shape ``(*batch,)``.
-        dim: position of the new batch axis, in ``[-(len(batch) + 1), len(batch)]``.
+        xs: DA objects of one algebra and one batch shape `(*batch,)`.
+        dim: position of the new batch axis, in `[-(len(batch) + 1), len(batch)]`.
 
     Returns:
-        DA of batch shape with ``len(xs)`` inserted at ``dim``.
+        DA of batch shape with `len(xs)` inserted at `dim`.
     """
     if not xs:
         raise ValueError("stack needs at least one DA")

@@ -1,39 +1,39 @@
 r"""The input-constrained CBF (ICCBF) recursion, batched and generic.
 
-Starting from :math:`b_0 = h`, each barrier's hierarchy is
+Starting from $b_0 = h$, each barrier's hierarchy is
 
-.. math::
+$$
+b_{i+1}(x) = \inf_{u \in U} \big[ L_f b_i(x) + L_g b_i(x)\, u \big] + \theta_i\, b_i(x),
+\qquad i = 0, \dots, N - 1,
+$$
 
-    b_{i+1}(x) = \inf_{u \in U} \big[ L_f b_i(x) + L_g b_i(x)\, u \big] + \theta_i\, b_i(x),
-    \qquad i = 0, \dots, N - 1,
-
-with linear class-K functions :math:`\alpha_i(s) = \theta_i s` whose gains the policy
+with linear class-K functions $\alpha_i(s) = \theta_i s$ whose gains the policy
 chooses. The infimum has a closed form for the input sets we use:
 
-* box :math:`|u_j| \le \bar u_j`: :math:`\inf_u L_g b\, u = -\sum_j \bar u_j |(L_g b)_j|`;
-* 2-norm ball :math:`\|u\|_2 \le \bar u`: :math:`\inf_u L_g b\, u = -\bar u \|L_g b\|_2`.
+* box $|u_j| \le \bar u_j$: $\inf_u L_g b\, u = -\sum_j \bar u_j |(L_g b)_j|$;
+* 2-norm ball $\|u\|_2 \le \bar u$: $\inf_u L_g b\, u = -\bar u \|L_g b\|_2$.
 
-The final condition the QP enforces is :math:`L_f b_N + L_g b_N u + \theta_N b_N \ge \nu`.
+The final condition the QP enforces is $L_f b_N + L_g b_N u + \theta_N b_N \ge \nu$.
 
-One recursion (:func:`_recursion`), two ways to differentiate, both over the system's own
-``f``, ``g`` and ``barriers`` (written once, see :mod:`safe_metarl.systems.base`):
+One recursion (`_recursion`), two ways to differentiate, both over the system's own
+`f`, `g` and `barriers` (written once, see [`safe_metarl.systems.base`][safe_metarl.systems.base]):
 
-* :func:`iccbf_hierarchy`: values at points, Lie derivatives by autograd (environments
+* [`iccbf_hierarchy`][safe_metarl.safety.iccbf.iccbf_hierarchy]: values at points, Lie derivatives by autograd (environments
   are independent, so the gradient of the batch sum is every environment's gradient);
-* :func:`iccbf_hierarchy_da`: Taylor polynomials over a box, on a DA state
-  :math:`x = x_k + r \odot \delta x`, derivatives by DA ``deriv`` times :math:`1/r_i`. The
-  infimum's :math:`|L_g b|` is the branch of the constant part's sign (DACE's ``abs``) and
-  the 2-norm is ``sqrt`` of the sum of squares: Taylor models only where :math:`L_g b_i`
+* [`iccbf_hierarchy_da`][safe_metarl.safety.iccbf.iccbf_hierarchy_da]: Taylor polynomials over a box, on a DA state
+  $x = x_k + r \odot \delta x$, derivatives by DA `deriv` times $1/r_i$. The
+  infimum's $|L_g b|$ is the branch of the constant part's sign (DACE's `abs`) and
+  the 2-norm is `sqrt` of the sum of squares: Taylor models only where $L_g b_i$
   keeps its sign (box) or stays non-zero (ball) over the box, which
-  :mod:`safe_metarl.safety.margin` checks.
+  `safe_metarl.safety.margin` checks.
 
-DA order. Each derivative costs one degree of exactness: with a DA of order :math:`K`,
-:math:`b_i` is exact to degree :math:`K - i`, :math:`L_f b_N` and :math:`L_g b_N` to
-:math:`K - N - 1`, and their gradients to :math:`K - N - 2` (coefficients above that degree
-are incomplete and must not be used). So the values of :math:`b_N, L_f b_N, L_g b_N` need
-:math:`K \ge N + 1`, their gradients at the centre :math:`K \ge N + 2`, and a gradient
-polynomial of degree :math:`q` over the box (what the margin bounds) :math:`K = N + 2 + q`
-(:func:`da_order`).
+DA order. Each derivative costs one degree of exactness: with a DA of order $K$,
+$b_i$ is exact to degree $K - i$, $L_f b_N$ and $L_g b_N$ to
+$K - N - 1$, and their gradients to $K - N - 2$ (coefficients above that degree
+are incomplete and must not be used). So the values of $b_N, L_f b_N, L_g b_N$ need
+$K \ge N + 1$, their gradients at the centre $K \ge N + 2$, and a gradient
+polynomial of degree $q$ over the box (what the margin bounds) $K = N + 2 + q$
+([`da_order`][safe_metarl.safety.iccbf.da_order]).
 """
 
 from __future__ import annotations
@@ -51,13 +51,13 @@ from safe_metarl.systems.base import ControlAffineSystem
 
 @dataclass
 class ICCBFResult:
-    """Outputs of :func:`iccbf_hierarchy` (float64; detached unless ``differentiable``).
+    """Outputs of [`iccbf_hierarchy`][safe_metarl.safety.iccbf.iccbf_hierarchy] (float64; detached unless `differentiable`).
 
     Attributes:
-        values: per barrier ``j`` a ``(B, N_j + 1)`` tensor of ``b_0 .. b_{N_j}``.
-        b_N: ``(B, n_barriers)`` last function of each hierarchy.
-        Lf_bN: ``(B, n_barriers)``.
-        Lg_bN: ``(B, n_barriers, m)``.
+        values: per barrier `j` a `(B, N_j + 1)` tensor of `b_0 .. b_{N_j}`.
+        b_N: `(B, n_barriers)` last function of each hierarchy.
+        Lf_bN: `(B, n_barriers)`.
+        Lg_bN: `(B, n_barriers, m)`.
     """
 
     values: list[Tensor]
@@ -66,25 +66,25 @@ class ICCBFResult:
     Lg_bN: Tensor
 
     def flat_values(self) -> Tensor:
-        """All hierarchy values concatenated: ``(B, sum_j (N_j + 1))``."""
+        """All hierarchy values concatenated: `(B, sum_j (N_j + 1))`."""
         return torch.cat(self.values, dim=-1)
 
 
 @dataclass
 class ICCBFTaylor:
-    """Outputs of :func:`iccbf_hierarchy_da`: DA polynomials in the box variables ``dx``.
+    """Outputs of [`iccbf_hierarchy_da`][safe_metarl.safety.iccbf.iccbf_hierarchy_da]: DA polynomials in the box variables `dx`.
 
     Attributes:
-        values: per barrier ``j`` the DA ``b_0 .. b_{N_j}``, each of batch ``(B,)``.
-        Lf_bN: per barrier a DA of batch ``(B,)``.
-        Lg_bN: per barrier a DA of batch ``(B, m)``.
-        Lg_levels: per barrier ``[(i, L_g b_i, eps_i)]`` for the levels ``i < N_j`` with an
-            infimum (``i >= r_j - 1``; ``L_g b_i`` a DA ``(B, m)``, ``eps_i`` its smoothing
-            or ``None``): the arguments of the infima, whose sign (box) or non-vanishing
+        values: per barrier `j` the DA `b_0 .. b_{N_j}`, each of batch `(B,)`.
+        Lf_bN: per barrier a DA of batch `(B,)`.
+        Lg_bN: per barrier a DA of batch `(B, m)`.
+        Lg_levels: per barrier `[(i, L_g b_i, eps_i)]` for the levels `i < N_j` with an
+            infimum (`i >= r_j - 1`; `L_g b_i` a DA `(B, m)`, `eps_i` its smoothing
+            or `None`): the arguments of the infima, whose sign (box) or non-vanishing
             (ball) over the box keeps an exact infimum smooth.
-        f: the drift on the expansion, ``(B, n)`` (DA, or a tensor if state-independent).
-        g: the input matrix, ``(B, n, m)`` (DA or tensor).
-        orders: ``N_j`` per barrier.
+        f: the drift on the expansion, `(B, n)` (DA, or a tensor if state-independent).
+        g: the input matrix, `(B, n, m)` (DA or tensor).
+        orders: `N_j` per barrier.
     """
 
     values: list[list[DA]]
@@ -97,23 +97,23 @@ class ICCBFTaylor:
 
     @property
     def order(self) -> int:
-        """The DA's truncation order ``K``."""
+        """The DA's truncation order `K`."""
         return self.values[0][0].order
 
     def exact_degree(self, derivatives: int) -> int:
-        """Degree up to which a quantity built with ``derivatives`` derivatives is exact."""
+        """Degree up to which a quantity built with `derivatives` derivatives is exact."""
         return self.order - derivatives
 
 
 def da_order(max_recursion: int, gradient_degree: int = 1) -> int:
-    """DA order for gradients of ``L_f b_N, L_g b_N`` exact to ``gradient_degree`` (see module).
+    """DA order for gradients of `L_f b_N, L_g b_N` exact to `gradient_degree` (see module).
 
     Args:
-        max_recursion: the largest ``N_j``.
-        gradient_degree: ``q``; 0 gives the gradients at the centre only.
+        max_recursion: the largest `N_j`.
+        gradient_degree: `q`; 0 gives the gradients at the centre only.
 
     Returns:
-        ``K = N + 2 + q``.
+        `K = N + 2 + q`.
     """
     if max_recursion < 0 or gradient_degree < 0:
         raise ValueError(
@@ -124,10 +124,10 @@ def da_order(max_recursion: int, gradient_degree: int = 1) -> int:
 
 
 def inf_over_input_set(Lg, u_max: Tensor, input_set: str, eps=None):
-    r"""``inf_{u in U} Lg u`` in closed form, or its smooth lower bound, for tensors or DA.
+    r"""`inf_{u in U} Lg u` in closed form, or its smooth lower bound, for tensors or DA.
 
-    Exact (``eps=None``): box $-\sum_j \bar u_j |(L_g b)_j|$, ball $-\bar u \|L_g b\|_2$,
-    non-smooth where a component (box) or the vector (ball) vanishes. Smooth (``eps``
+    Exact (`eps=None`): box $-\sum_j \bar u_j |(L_g b)_j|$, ball $-\bar u \|L_g b\|_2$,
+    non-smooth where a component (box) or the vector (ball) vanishes. Smooth (`eps`
     given, $\varepsilon > 0$):
 
     $$
@@ -142,14 +142,14 @@ def inf_over_input_set(Lg, u_max: Tensor, input_set: str, eps=None):
     safe set inside the exact one (see `docs/concepts.md`, "The smooth infimum").
 
     Args:
-        Lg: ``(B, m)`` tensor, or DA of batch ``(B, m)``.
-        u_max: ``(B, m)`` for a box, ``(B, 1)`` for a ball.
-        input_set: ``"box"`` or ``"ball"``.
-        eps: ``None`` (exact), or $\varepsilon > 0$ in the units of ``Lg``: a number or a
-            tensor broadcastable to ``(B, m)`` (box) or ``(B,)`` (ball).
+        Lg: `(B, m)` tensor, or DA of batch `(B, m)`.
+        u_max: `(B, m)` for a box, `(B, 1)` for a ball.
+        input_set: `"box"` or `"ball"`.
+        eps: `None` (exact), or $\varepsilon > 0$ in the units of `Lg`: a number or a
+            tensor broadcastable to `(B, m)` (box) or `(B,)` (ball).
 
     Returns:
-        ``(B,)`` (a DA for a DA ``Lg``).
+        `(B,)` (a DA for a DA `Lg`).
     """
     if input_set not in ("box", "ball"):
         raise ValueError(f"unknown input set {input_set!r}; valid: 'box', 'ball'")
@@ -175,18 +175,18 @@ def _recursion(
     """One barrier's hierarchy with either backend.
 
     Args:
-        b0: ``h_j`` (``(B,)`` tensor or DA).
-        theta: ``(B, N)`` recursion gains.
+        b0: `h_j` (`(B,)` tensor or DA).
+        theta: `(B, N)` recursion gains.
         lie: the differentiation backend.
         u_max, input_set: the input set.
-        first_input: the first level whose ``L_g b_i`` is not identically zero
+        first_input: the first level whose `L_g b_i` is not identically zero
             (relative degree - 1); the infima of the levels below are exactly zero and
             skipped.
-        eps_fn: the smoothing of each level's infimum (``None``: exact).
+        eps_fn: the smoothing of each level's infimum (`None`: exact).
 
     Returns:
-        ``([b_0 .. b_N], L_f b_N, L_g b_N, [(i, L_g b_i, eps_i) for the levels with an
-        infimum])``.
+        `([b_0 .. b_N], L_f b_N, L_g b_N, [(i, L_g b_i, eps_i) for the levels with an
+        infimum])`.
     """
     order = theta.shape[-1]
     b, level, lg_levels = b0, [b0], []
@@ -208,10 +208,10 @@ def _recursion(
 
 
 def _fixed_eps(eps, j: int, first_input: int) -> EpsFn:
-    """The smoothing of barrier ``j`` from a per-barrier spec (``None``: exact everywhere).
+    """The smoothing of barrier `j` from a per-barrier spec (`None`: exact everywhere).
 
-    ``eps[j]`` is ``None``/``0`` (exact), a number or tensor (every level), or a list with
-    one entry per level that has an infimum (levels ``first_input, first_input + 1, ...``).
+    `eps[j]` is `None`/`0` (exact), a number or tensor (every level), or a list with
+    one entry per level that has an infimum (levels `first_input, first_input + 1, ...`).
     """
     e = None if eps is None else eps[j]
     if isinstance(e, list | tuple):
@@ -242,24 +242,24 @@ def iccbf_hierarchy(
     differentiable: bool = False,
     eps: Sequence[float | Tensor | None] | None = None,
 ) -> ICCBFResult:
-    """Build ``b_0 .. b_N`` for every barrier and the Lie derivatives of ``b_N`` (autograd).
+    """Build `b_0 .. b_N` for every barrier and the Lie derivatives of `b_N` (autograd).
 
     Args:
         system: the control-affine system.
-        x: ``(B, n)`` float64 state (the measured state in the filter).
-        params: physical parameters, each ``(B,)``.
-        thetas: per barrier ``j`` a ``(B, N_j)`` tensor of the gains ``θ_0 .. θ_{N_j - 1}``
-            used inside the recursion (``N_j = 0`` gives a plain CBF).
-        differentiable: keep the graph to ``x`` (which must require grad) so that the
+        x: `(B, n)` float64 state (the measured state in the filter).
+        params: physical parameters, each `(B,)`.
+        thetas: per barrier `j` a `(B, N_j)` tensor of the gains `θ_0 .. θ_{N_j - 1}`
+            used inside the recursion (`N_j = 0` gives a plain CBF).
+        differentiable: keep the graph to `x` (which must require grad) so that the
             outputs can be differentiated again (tests, sensitivity studies).
-        eps: per barrier the smoothing $\varepsilon$ of its infima
-            ([`inf_over_input_set`][safe_metarl.safety.iccbf.inf_over_input_set]): ``None``
-            or ``0`` for the exact infimum, a number, or a tensor; ``None``: all exact.
+        eps: per barrier the smoothing $arepsilon$ of its infima
+            ([`inf_over_input_set`][safe_metarl.safety.iccbf.inf_over_input_set]): `None`
+            or `0` for the exact infimum, a number, or a tensor; `None`: all exact.
 
     Returns:
-        An :class:`ICCBFResult`.
+        An [`ICCBFResult`][safe_metarl.safety.iccbf.ICCBFResult].
 
-    Example:
+    Examples:
         >>> import torch
         >>> from safe_metarl.systems.cruise import CruiseControl
         >>> sys = CruiseControl()
@@ -310,12 +310,12 @@ def iccbf_hierarchy(
 
 
 def gradient_da(b: DA, inv_scale: Tensor | None = None) -> DA:
-    """``∇_x b`` of a DA ``b`` (batch ``S``) as a DA of batch ``(*S, n)``.
+    """`∇_x b` of a DA `b` (batch `S`) as a DA of batch `(*S, n)`.
 
     Args:
-        b: a DA in the box variables ``dx``.
-        inv_scale: ``1 / r`` broadcastable to ``(*S, n)`` for ``x = x_k + r dx``;
-            ``None`` when ``dx`` is in physical units (``r = 1``).
+        b: a DA in the box variables `dx`.
+        inv_scale: `1 / r` broadcastable to `(*S, n)` for `x = x_k + r dx`;
+            `None` when `dx` is in physical units (`r = 1`).
     """
     coeffs = torch.stack([b.deriv(i).coeffs for i in range(b.nvars)], -2)
     if inv_scale is not None:
@@ -324,7 +324,7 @@ def gradient_da(b: DA, inv_scale: Tensor | None = None) -> DA:
 
 
 def truncate_da(v, order: int):
-    """``v`` in the basis of truncation order ``order`` (``<=`` its own; a tensor passes).
+    """`v` in the basis of truncation order `order` (`<=` its own; a tensor passes).
 
     The graded basis of a lower order is a prefix of the higher one, so this is a slice.
     """
@@ -335,7 +335,7 @@ def truncate_da(v, order: int):
 
 
 def pad_da(v, basis: DABasis) -> Tensor:
-    """Coefficients of ``v`` (a DA of order ``<= basis.order``) in ``basis``: ``(..., M)``."""
+    """Coefficients of `v` (a DA of order `<= basis.order`) in `basis`: `(..., M)`."""
     c = v.coeffs
     if c.shape[-1] == basis.size:
         return c
@@ -355,23 +355,23 @@ def iccbf_hierarchy_da(
 
     Args:
         system: the control-affine system.
-        x: DA state of batch ``(B, n)``, ``x = x_k + scale * dx``
-            (:func:`safe_metarl.systems.ops.expand_state`), of order ``K >= N + 1``.
-        params: physical parameters, each ``(B,)``.
-        thetas: per barrier a ``(B, N_j)`` tensor of recursion gains.
-        scale: ``(B, n)`` or ``(n,)`` half-widths ``r`` of the expansion (``None``: 1). Only
-            used to turn ``d/d(dx_i)`` into ``d/dx_i``; must be non-zero.
+        x: DA state of batch `(B, n)`, `x = x_k + scale * dx`
+            (`safe_metarl.systems.ops.expand_state`), of order `K >= N + 1`.
+        params: physical parameters, each `(B,)`.
+        thetas: per barrier a `(B, N_j)` tensor of recursion gains.
+        scale: `(B, n)` or `(n,)` half-widths `r` of the expansion (`None`: 1). Only
+            used to turn `d/d(dx_i)` into `d/dx_i`; must be non-zero.
         eps: the smoothing of the infima: per barrier as in `iccbf_hierarchy`, or a
-            callable ``eps(j) -> eps_fn`` giving barrier ``j`` a rule
-            ``eps_fn(level, L_g b_level) -> eps`` that may look at the DA of ``L_g b_i``
-            (the time-sampled margin sizes $\varepsilon$ from the reachable box this way).
-        fg: ``(f, g)`` already evaluated on ``x`` (saves recomputing them).
+            callable `eps(j) -> eps_fn` giving barrier `j` a rule
+            `eps_fn(level, L_g b_level) -> eps` that may look at the DA of `L_g b_i`
+            (the time-sampled margin sizes $arepsilon$ from the reachable box this way).
+        fg: `(f, g)` already evaluated on `x` (saves recomputing them).
 
     Returns:
-        An :class:`ICCBFTaylor`; its constant parts equal :func:`iccbf_hierarchy` at ``x_k``
-        and its linear parts the gradients times ``scale``.
+        An [`ICCBFTaylor`][safe_metarl.safety.iccbf.ICCBFTaylor]; its constant parts equal [`iccbf_hierarchy`][safe_metarl.safety.iccbf.iccbf_hierarchy] at `x_k`
+        and its linear parts the gradients times `scale`.
 
-    Example:
+    Examples:
         >>> import torch
         >>> from safe_metarl.systems import ops
         >>> from safe_metarl.systems.cruise import CruiseControl
@@ -438,7 +438,7 @@ def iccbf_hierarchy_da(
 def clf_lie_derivatives(
     system: ControlAffineSystem, x: Tensor, params: Mapping[str, Tensor]
 ) -> tuple[Tensor, Tensor, Tensor]:
-    """``V``, ``Lf V`` and ``Lg V`` of the system's CLF: ``(B,)``, ``(B,)``, ``(B, m)``."""
+    """`V`, `Lf V` and `Lg V` of the system's CLF: `(B,)`, `(B,)`, `(B, m)`."""
     with torch.enable_grad():
         xg = x.detach().requires_grad_(True)
         V = system.clf(xg, params)

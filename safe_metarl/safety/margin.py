@@ -1,79 +1,75 @@
-r"""The time-sampled margin :math:`\nu_k` (Breeden, Garg & Panagou 2022), from DA bounds.
+r"""The time-sampled margin $\nu_k$ (Breeden, Garg & Panagou 2022), from DA bounds.
 
-Under a zero-order hold the QP enforces, at the sample :math:`x_k` only,
+Under a zero-order hold the QP enforces, at the sample $x_k$ only,
 
-.. math::
+$$
+c_u(x_k) \ge \nu_k, \qquad
+c_u(x) = L_f b_N(x) + L_g b_N(x)\, u + \theta_N\, b_N(x).
+$$
 
-    c_u(x_k) \ge \nu_k, \qquad
-    c_u(x) = L_f b_N(x) + L_g b_N(x)\, u + \theta_N\, b_N(x).
+This module computes, per environment and barrier, a $\nu_k$ such that
+$c_{u_k}(x(t)) \ge 0$ for all $t \in [t_k, t_k + T]$, in three steps.
 
-This module computes, per environment and barrier, a :math:`\nu_k` such that
-:math:`c_{u_k}(x(t)) \ge 0` for all :math:`t \in [t_k, t_k + T]`, in three steps.
-
-**1. The one-step reachable box** :math:`R = x_k \pm r`. If
-:math:`S_i(r) \ge \sup_{x \in R,\, u \in U} |f_i(x) + g_i(x) u|` and :math:`T S_i(r) \le r_i`
-for every component, then every solution from :math:`x_k` with :math:`u(t) \in U` stays in
-:math:`R` for :math:`T` seconds (a first exit at :math:`\tau < T` would need
-:math:`|x_i(\tau) - x_{k,i}| = r_i`, but it is at most :math:`\tau S_i < r_i`). We bound
-:math:`|f_i|` and :math:`|g_{ij}|` over :math:`R` with DA bounds, take
-:math:`S_i = \sup|f_i| + \sum_j \bar u_j \sup|g_{ij}|` (box) or
-:math:`\sup|f_i| + \bar u\, (\sum_j \sup|g_{ij}|^2)^{1/2}` (ball), and iterate
-:math:`r \leftarrow \max(r, (1 + \gamma)\, T S(r))` from the point bound
-:math:`r = (1 + \gamma) T S(0)` until the bound closes. With
-:math:`S(r) \lesssim S(0) + L r` (componentwise Lipschitz matrix :math:`L` of the speed
-bound) the iteration converges iff :math:`\rho((1 + \gamma) T L) < 1`: the componentwise
-form of the self-consistency condition :math:`1 - (l_f + l_g \|\bar u\|) T > 0` of the
-scalar bound :math:`\Delta \le (\|f(x_k)\| + \|g(x_k)\| \|\bar u\|) / (1 - (l_f + l_g
-\|\bar u\|) T)`. When it does not close within ``max_iter`` iterations the step is too long
-for the model: :attr:`MarginStatus.STEP_TOO_LONG`, never a made-up box.
+**1. The one-step reachable box** $R = x_k \pm r$. If
+$S_i(r) \ge \sup_{x \in R,\, u \in U} |f_i(x) + g_i(x) u|$ and $T S_i(r) \le r_i$
+for every component, then every solution from $x_k$ with $u(t) \in U$ stays in
+$R$ for $T$ seconds (a first exit at $\tau < T$ would need
+$|x_i(\tau) - x_{k,i}| = r_i$, but it is at most $\tau S_i < r_i$). We bound
+$|f_i|$ and $|g_{ij}|$ over $R$ with DA bounds, take
+$S_i = \sup|f_i| + \sum_j \bar u_j \sup|g_{ij}|$ (box) or
+$\sup|f_i| + \bar u\, (\sum_j \sup|g_{ij}|^2)^{1/2}$ (ball), and iterate
+$r \leftarrow \max(r, (1 + \gamma)\, T S(r))$ from the point bound
+$r = (1 + \gamma) T S(0)$ until the bound closes. With
+$S(r) \lesssim S(0) + L r$ (componentwise Lipschitz matrix $L$ of the speed
+bound) the iteration converges iff $\rho((1 + \gamma) T L) < 1$: the componentwise
+form of the self-consistency condition $1 - (l_f + l_g \|\bar u\|) T > 0$ of the
+scalar bound $\Delta \le (\|f(x_k)\| + \|g(x_k)\| \|\bar u\|) / (1 - (l_f + l_g \|\bar u\|) T)$. When it does not close within `max_iter` iterations the step is too long
+for the model: `MarginStatus.STEP_TOO_LONG`, never a made-up box.
 
 **2. Gradient bounds over the box.** From one DA expansion of the ICCBF hierarchy
-(:func:`~safe_metarl.safety.iccbf.iccbf_hierarchy_da`) we bound, componentwise over
-:math:`R`, :math:`A_i = \sup|\partial_i L_f b_N|`, :math:`G_{ij} = \sup|\partial_i (L_g
-b_N)_j|` and :math:`B_i = \sup|\partial_i b_N|`.
+([`iccbf_hierarchy_da`][safe_metarl.safety.iccbf.iccbf_hierarchy_da]) we bound, componentwise over
+$R$, $A_i = \sup|\partial_i L_f b_N|$, $G_{ij} = \sup|\partial_i (L_g b_N)_j|$ and $B_i = \sup|\partial_i b_N|$.
 
 **3. The margin.**
 
-.. math::
+$$
+\nu_k = \sum_i \Big(A_i + \|G_{i\cdot}\|_{U^*} + \theta_N B_i\Big)\, r_i,
+\qquad \|G_{i\cdot}\|_{U^*} = \sum_j \bar u_j G_{ij}\ \text{(box)},\quad
+\bar u \|G_{i\cdot}\|_2\ \text{(ball)}.
+$$
 
-    \nu_k = \sum_i \Big(A_i + \|G_{i\cdot}\|_{U^*} + \theta_N B_i\Big)\, r_i,
-    \qquad \|G_{i\cdot}\|_{U^*} = \sum_j \bar u_j G_{ij}\ \text{(box)},\quad
-    \bar u \|G_{i\cdot}\|_2\ \text{(ball)}.
-
-*Why it is sound.* For :math:`t \in [t_k, t_k + T]`, :math:`x(t) \in R` and so is the segment
-from :math:`x_k` to :math:`x(t)` (a box is convex). By the mean-value theorem on that segment,
-:math:`c_u(x(t)) \ge c_u(x_k) - \sum_i \sup_R |\partial_i c_u|\, |x_i(t) - x_{k,i}|`, and
-:math:`\sup_R|\partial_i c_u| \le A_i + \sum_j |u_j| G_{ij} + \theta_N B_i`, where
-:math:`\sum_j |u_j| G_{ij} \le \|G_{i\cdot}\|_{U^*}` for every :math:`u \in U` (Hölder:
-:math:`\ell_\infty/\ell_1` for a box, Cauchy-Schwarz for a ball). Hence
-:math:`c_{u_k}(x(t)) \ge c_{u_k}(x_k) - \nu_k \ge 0` whenever the QP row holds, i.e.
-:math:`\dot b_N \ge -\theta_N b_N` on the whole interval, so :math:`b_N(x(t)) \ge
-e^{-\theta_N (t - t_k)} b_N(x_k) \ge 0`; and :math:`b_{i+1} \ge 0` gives :math:`\dot b_i \ge
--\theta_i b_i` for *any* :math:`u \in U`, down to :math:`h`. This is Breeden-Garg-Panagou's
-:math:`(L_{L_f b} + L_{L_g b} \|\bar u\| + \theta L_b) \Delta T` written component by
-component: with the same componentwise gradient bounds, their :math:`\infty`-norm form is
-:math:`(\sum_i A_i + \dots)\max_i r_i`, never smaller than ours.
+*Why it is sound.* For $t \in [t_k, t_k + T]$, $x(t) \in R$ and so is the segment
+from $x_k$ to $x(t)$ (a box is convex). By the mean-value theorem on that segment,
+$c_u(x(t)) \ge c_u(x_k) - \sum_i \sup_R |\partial_i c_u|\, |x_i(t) - x_{k,i}|$, and
+$\sup_R|\partial_i c_u| \le A_i + \sum_j |u_j| G_{ij} + \theta_N B_i$, where
+$\sum_j |u_j| G_{ij} \le \|G_{i\cdot}\|_{U^*}$ for every $u \in U$ (Hölder:
+$\ell_\infty/\ell_1$ for a box, Cauchy-Schwarz for a ball). Hence
+$c_{u_k}(x(t)) \ge c_{u_k}(x_k) - \nu_k \ge 0$ whenever the QP row holds, i.e.
+$\dot b_N \ge -\theta_N b_N$ on the whole interval, so $b_N(x(t)) \ge e^{-\theta_N (t - t_k)} b_N(x_k) \ge 0$; and $b_{i+1} \ge 0$ gives $\dot b_i \ge -\theta_i b_i$ for *any* $u \in U$, down to $h$. This is Breeden-Garg-Panagou's
+$(L_{L_f b} + L_{L_g b} \|\bar u\| + \theta L_b) \Delta T$ written component by
+component: with the same componentwise gradient bounds, their $\infty$-norm form is
+$(\sum_i A_i + \dots)\max_i r_i$, never smaller than ours.
 
 What the DA bounds do and do not cover. DACE's bound (reproduced here, over the rescaled
 box) bounds a *polynomial*: the Taylor polynomial to the degree the DA computes exactly
-(each derivative costs one degree; see :mod:`safe_metarl.safety.iccbf`). We drop the
+(each derivative costs one degree; see [`safe_metarl.safety.iccbf`][safe_metarl.safety.iccbf]). We drop the
 incomplete higher coefficients and add, as an estimate of the truncated tail, the size of
 the highest exact degree once more (tail <= last retained degree: valid when the box is
 small against the Taylor series' radius of convergence). It is not a rigorous remainder
 (that needs Taylor models); for polynomial systems such as cruise control a
-``gradient_degree`` of ``N + 1`` makes the polynomials exact. The abs and 2-norm of the
-infima are Taylor models only where :math:`L_g b_i` keeps its sign (box) or stays away
-from zero (ball) over :math:`R`; otherwise :math:`b_{i+1}` has a kink in the box, no
-Lipschitz gradient, and the step is flagged :attr:`MarginStatus.NONSMOOTH`.
+`gradient_degree` of `N + 1` makes the polynomials exact. The abs and 2-norm of the
+infima are Taylor models only where $L_g b_i$ keeps its sign (box) or stays away
+from zero (ball) over $R$; otherwise $b_{i+1}$ has a kink in the box, no
+Lipschitz gradient, and the step is flagged `MarginStatus.NONSMOOTH`.
 
 The guarantee is for the state the filter sees and the control it commands: state noise
 and thrust errors need their own robustness terms.
 
-DA order: ``K = max_j N_j + 2 + gradient_degree`` (default ``gradient_degree = 1``: the
-gradients of ``L_f b_N`` and ``L_g b_N`` are affine over the box). One DA pass per step at
-``x_k`` with physical increments (``x = x_k + dx``) serves every box of the iteration:
-the bound over :math:`x_k \pm r` is the bound over :math:`[-1, 1]^n` of the polynomial with
-coefficients :math:`c_\alpha r^\alpha`. Everything is batched over environments.
+DA order: `K = max_j N_j + 2 + gradient_degree` (default `gradient_degree = 1`: the
+gradients of `L_f b_N` and `L_g b_N` are affine over the box). One DA pass per step at
+`x_k` with physical increments (`x = x_k + dx`) serves every box of the iteration:
+the bound over $x_k \pm r$ is the bound over $[-1, 1]^n$ of the polynomial with
+coefficients $c_\alpha r^\alpha$. Everything is batched over environments.
 """
 
 from __future__ import annotations
@@ -110,23 +106,23 @@ class MarginStatus(enum.IntEnum):
 
 @dataclass
 class MarginResult:
-    """Outputs of :class:`TimeSampledMargin` (float64 unless stated).
+    """Outputs of `TimeSampledMargin` (float64 unless stated).
 
     Attributes:
-        nu: ``(B, n_barriers)`` margins; ``+inf`` where ``status != OK`` (no finite margin
+        nu: `(B, n_barriers)` margins; `+inf` where `status != OK` (no finite margin
             is certified there).
-        status: ``(B,)`` int64 :class:`MarginStatus`.
-        radius: ``(B, n)`` half-widths ``r`` of the reachable box (the last iterate where
+        status: `(B,)` int64 `MarginStatus`.
+        radius: `(B, n)` half-widths `r` of the reachable box (the last iterate where
             the bound did not close).
-        speed: ``(B, n)`` the speed bounds ``S(r)`` over the final box.
-        iterations: ``(B,)`` int64 speed-bound evaluations until the box closed.
-        lip_Lf: ``(B, n_barriers, n)`` bounds of ``|d L_f b_N / dx_i|`` over the box.
-        lip_Lg: ``(B, n_barriers, n)`` the input-set dual norms of ``d L_g b_N / dx_i``.
-        lip_b: ``(B, n_barriers, n)`` bounds of ``|d b_N / dx_i|``.
-        hierarchy: the `ICCBFResult` at ``x_k`` (values, ``b_N``, ``L_f b_N``,
-            ``L_g b_N``) of the same hierarchy, from the DA's constant parts.
-        smoothing: per barrier, per level with an infimum, the $\varepsilon_k$ used
-            (``None``: exact).
+        speed: `(B, n)` the speed bounds `S(r)` over the final box.
+        iterations: `(B,)` int64 speed-bound evaluations until the box closed.
+        lip_Lf: `(B, n_barriers, n)` bounds of `|d L_f b_N / dx_i|` over the box.
+        lip_Lg: `(B, n_barriers, n)` the input-set dual norms of `d L_g b_N / dx_i`.
+        lip_b: `(B, n_barriers, n)` bounds of `|d b_N / dx_i|`.
+        hierarchy: the `ICCBFResult` at `x_k` (values, `b_N`, `L_f b_N`,
+            `L_g b_N`) of the same hierarchy, from the DA's constant parts.
+        smoothing: per barrier, per level with an infimum, the $arepsilon_k$ used
+            (`None`: exact).
     """
 
     nu: Tensor
@@ -142,13 +138,13 @@ class MarginResult:
 
     @property
     def ok(self) -> Tensor:
-        """``(B,)`` bool: the margin is certified."""
+        """`(B,)` bool: the margin is certified."""
         return self.status == MarginStatus.OK
 
 
 # ---------------------------------------------------------------------------- DA helpers
 def monomial_weights(r: Tensor, basis: DABasis) -> Tensor:
-    """``r^alpha`` for every monomial: ``(B, n) -> (B, M)`` (``0^0 = 1``)."""
+    """`r^alpha` for every monomial: `(B, n) -> (B, M)` (`0^0 = 1`)."""
     powers = [torch.ones_like(r)]
     for _ in range(basis.order):
         powers.append(powers[-1] * r)
@@ -160,27 +156,27 @@ def monomial_weights(r: Tensor, basis: DABasis) -> Tensor:
 
 
 def _coeffs(v: DA | Tensor, basis: DABasis) -> Tensor:
-    """Coefficients ``(..., M)`` of a DA, or of a tensor as a constant polynomial."""
+    """Coefficients `(..., M)` of a DA, or of a tensor as a constant polynomial."""
     if isinstance(v, DA):
         return v.coeffs
     return v.to(_F64).unsqueeze(-1) * basis._e0
 
 
 class BoxBounds:
-    """DACE-style bounds over boxes ``x_k +- r`` of polynomials in physical increments.
+    """DACE-style bounds over boxes `x_k +- r` of polynomials in physical increments.
 
-    The bound of ``sum_a c_a dx^a`` over ``|dx_i| <= r_i`` is DACE's bound over
-    ``[-1, 1]^n`` of the polynomial with coefficients ``c_a r^a``: the constant, plus
-    ``+-|c_a| r^a`` for monomials with an odd exponent, plus ``[min(c_a, 0), max(c_a, 0)]
-    r^a`` for the other non-constant ones. Coefficients above degree ``exact`` are dropped
-    (incomplete after derivatives) and the degree-``exact`` part is added once more as the
+    The bound of `sum_a c_a dx^a` over `|dx_i| <= r_i` is DACE's bound over
+    `[-1, 1]^n` of the polynomial with coefficients `c_a r^a`: the constant, plus
+    `+-|c_a| r^a` for monomials with an odd exponent, plus `[min(c_a, 0), max(c_a, 0)]
+    r^a` for the other non-constant ones. Coefficients above degree `exact` are dropped
+    (incomplete after derivatives) and the degree-`exact` part is added once more as the
     estimate of the truncated tail. Built once per step; each box then costs one batched
     product with the monomial weights.
 
     Args:
-        coeffs: ``(B, P, M)`` Taylor coefficients at ``x_k`` of ``P`` polynomials.
+        coeffs: `(B, P, M)` Taylor coefficients at `x_k` of `P` polynomials.
         basis: the DA basis.
-        exact: the degree up to which ``coeffs`` are exact: one for all, or ``P`` of them.
+        exact: the degree up to which `coeffs` are exact: one for all, or `P` of them.
     """
 
     def __init__(self, coeffs: Tensor, basis: DABasis, exact: int | Sequence[int]):
@@ -209,24 +205,24 @@ class BoxBounds:
         self.coeffs = c
 
     def __call__(self, w: Tensor) -> tuple[Tensor, Tensor]:
-        """``(lower, upper)``, each ``(B, P)``, over the box with weights ``w (B, M)``."""
+        """`(lower, upper)`, each `(B, P)`, over the box with weights `w (B, M)`."""
         lin = torch.bmm(w[:, : self.size].unsqueeze(1), self._slopes).squeeze(1)  # (B, 2P)
         P = self.const.shape[-1]
         return self.const + lin[:, :P], self.const + lin[:, P:]
 
     def abs(self, w: Tensor) -> Tensor:
-        """Upper bound of ``|p|`` over the box: ``(B, P)``."""
+        """Upper bound of `|p|` over the box: `(B, P)`."""
         lo, hi = self(w)
         return torch.maximum(lo.abs(), hi.abs())
 
 
 def dual_norm(a: Tensor, u_max: Tensor, input_set: str) -> Tensor:
-    """``sup_{u in U} sum_j |u_j| a_j`` over the last axis of ``a >= 0``.
+    """`sup_{u in U} sum_j |u_j| a_j` over the last axis of `a >= 0`.
 
     Args:
-        a: ``(B, ..., m)`` non-negative.
-        u_max: ``(B, m)`` (box) or ``(B, 1)`` (ball).
-        input_set: ``"box"`` or ``"ball"``.
+        a: `(B, ..., m)` non-negative.
+        u_max: `(B, m)` (box) or `(B, 1)` (ball).
+        input_set: `"box"` or `"ball"`.
     """
     um = u_max.reshape(u_max.shape[0], *([1] * (a.ndim - 2)), u_max.shape[-1])
     if input_set == "box":
@@ -242,22 +238,22 @@ class TimeSampledMargin:
 
     Args:
         system: the control-affine system (written with `safe_metarl.systems.ops`).
-        orders: ICCBF recursion depth ``N_j`` per barrier (an int for all).
-        gradient_degree: degree ``q >= 1`` of the gradient polynomials that are bounded
-            over the box; the DA order is ``max N_j + 2 + q``.
+        orders: ICCBF recursion depth `N_j` per barrier (an int for all).
+        gradient_degree: degree `q >= 1` of the gradient polynomials that are bounded
+            over the box; the DA order is `max N_j + 2 + q`.
         max_iter: speed-bound evaluations allowed for the reachable box to close.
-        growth: ``γ > 0``, the inflation of each box iterate.
+        growth: `γ > 0`, the inflation of each box iterate.
         smoothing: per barrier the floor $\varepsilon_{\min}$ of the smooth infimum
-            (``None`` or ``0``: the exact infimum, whose kinks are flagged
+            (`None` or `0`: the exact infimum, whose kinks are flagged
             `MarginStatus.NONSMOOTH`); a number applies to every barrier. With a floor,
             each step uses $\varepsilon_k = \max(\varepsilon_{\min}, \varepsilon_{req})$,
             where $\varepsilon_{req}$ is the least value for which the Taylor model of
             the smoothed infimum converges over the reachable box with ratio
-            ``convergence`` (see "The smooth infimum" in `docs/concepts.md`).
+            `convergence` (see "The smooth infimum" in `docs/concepts.md`).
         convergence: $\rho \in (0, 1)$: the variation of $\|L_g b_i\|^2$ over the box is
             at most $\rho (\|L_g b_i(x_k)\|^2 + \varepsilon^2)$.
 
-    Example:
+    Examples:
         >>> import torch
         >>> from safe_metarl.systems.cruise import CruiseControl
         >>> sys = CruiseControl()
@@ -315,15 +311,15 @@ class TimeSampledMargin:
         """Margins for a batch.
 
         Args:
-            x: ``(B, n)`` float64 state at the sample.
-            params: ``(B,)`` float64 physical parameters.
-            thetas: per barrier the ``(B, N_j)`` recursion gains.
-            theta_N: ``(B, n_barriers)`` gains of the final condition.
-            sample_time: ``T`` (s), a number or a ``(B,)`` tensor.
+            x: `(B, n)` float64 state at the sample.
+            params: `(B,)` float64 physical parameters.
+            thetas: per barrier the `(B, N_j)` recursion gains.
+            theta_N: `(B, n_barriers)` gains of the final condition.
+            sample_time: `T` (s), a number or a `(B,)` tensor.
 
         Returns:
-            A `MarginResult`; its ``hierarchy`` holds the values and Lie derivatives at
-            ``x_k`` with this step's smoothing (the QP row must use these).
+            A `MarginResult`; its `hierarchy` holds the values and Lie derivatives at
+            `x_k` with this step's smoothing (the QP row must use these).
         """
         sys = self.system
         if [int(t.shape[-1]) for t in thetas] != self.orders:
@@ -480,9 +476,9 @@ def _hierarchy_at_centre(tay, finite: Tensor) -> ICCBFResult:
 def smoothing_floors(
     system: ControlAffineSystem, smoothing: float | Sequence[float | None] | None
 ) -> list[float | None]:
-    """Per-barrier floors of the smooth infimum from a number, a list or ``None``.
+    """Per-barrier floors of the smooth infimum from a number, a list or `None`.
 
-    ``None`` or ``0`` selects the exact infimum for that barrier.
+    `None` or `0` selects the exact infimum for that barrier.
     """
     nb = system.n_barriers
     if smoothing is None or isinstance(smoothing, int | float):
@@ -508,10 +504,10 @@ def smoothing_floors(
 def _smoothing_for_box(
     v0: Tensor, lo: Tensor, hi: Tensor, floor: float, rho: float, input_set: str
 ) -> Tensor:
-    r"""$\varepsilon_k$ of one smoothed infimum: ``(B, m)`` (box) or ``(B,)`` (ball).
+    r"""$\varepsilon_k$ of one smoothed infimum: `(B, m)` (box) or `(B,)` (ball).
 
     With $s = \|L_g b_i\|^2$ (ball) or $(L_g b_i)_j^2$ (box), $s_0$ its value at $x_k$ and
-    $[s_{lo}, s_{hi}]$ its range over the box (from the bounds ``lo, hi`` of $L_g b_i$),
+    $[s_{lo}, s_{hi}]$ its range over the box (from the bounds `lo, hi` of $L_g b_i$),
     the Taylor series of $\sqrt{s + \varepsilon^2}$ at $s_0 + \varepsilon^2$ converges over
     the box with ratio $\rho$ when $\max(s_{hi} - s_0, s_0 - s_{lo}) \le
     \rho (s_0 + \varepsilon^2)$: $\varepsilon^2 \ge \delta / \rho - s_0$.
@@ -529,14 +525,14 @@ def _smoothing_for_box(
 
 
 def _infimum_smooth(lo: Tensor, hi: Tensor, zero: Tensor, input_set: str) -> Tensor:
-    """``(B,)`` bool: the infimum over ``U`` of ``L_g b_i u`` is smooth over the box.
+    """`(B,)` bool: the infimum over `U` of `L_g b_i u` is smooth over the box.
 
     Args:
-        lo, hi: ``(B, m)`` bounds of ``L_g b_i`` over the box.
-        zero: ``(B, m)`` whether each component is identically zero.
-        input_set: ``"box"`` or ``"ball"``.
+        lo, hi: `(B, m)` bounds of `L_g b_i` over the box.
+        zero: `(B, m)` whether each component is identically zero.
+        input_set: `"box"` or `"ball"`.
 
-    Box: every component of ``L_g b_i`` keeps one sign over the box or is identically zero.
+    Box: every component of `L_g b_i` keeps one sign over the box or is identically zero.
     Ball: some component stays away from zero, or the vector is identically zero.
     """
     signed = (lo > 0) | (hi < 0)

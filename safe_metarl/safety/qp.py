@@ -2,33 +2,33 @@ r"""The safety filter's quadratic program and its solver backends.
 
 Per environment the paper's QP is
 
-.. math::
+$$
+\min_{u,\ \epsilon \ge 0}\ \tfrac12 \|u - u_{\mathrm{nom}}\|^2 + p\, \epsilon^2
+\quad \text{s.t.} \quad
+G_r u \ge l_r \ (\text{one row per barrier}),\quad
+a^\top u - \epsilon \le c \ (\text{CLF, where one exists}),\quad
+u \in U,
+$$
 
-    \min_{u,\ \epsilon \ge 0}\ \tfrac12 \|u - u_{\mathrm{nom}}\|^2 + p\, \epsilon^2
-    \quad \text{s.t.} \quad
-    G_r u \ge l_r \ (\text{one row per barrier}),\quad
-    a^\top u - \epsilon \le c \ (\text{CLF, where one exists}),\quad
-    u \in U,
-
-with :math:`G_r = L_g b_N`, :math:`l_r = \nu - L_f b_N - \theta_N b_N`,
-:math:`a = L_g V`, :math:`c = -L_f V - c_V V`, and :math:`U` a box or a 2-norm ball kept
+with $G_r = L_g b_N$, $l_r = \nu - L_f b_N - \theta_N b_N$,
+$a = L_g V$, $c = -L_f V - c_V V$, and $U$ a box or a 2-norm ball kept
 *inside* the QP (the reference code clipped after the QP, which can break the barrier row).
 
-Backends take a :class:`QPProblem` (batched tensors) and return a :class:`QPSolution` with a
-per-environment :class:`QPStatus`; a failure is recorded, never raised.
+Backends take a [`QPProblem`][safe_metarl.safety.qp.QPProblem] (batched tensors) and return a [`QPSolution`][safe_metarl.safety.qp.QPSolution] with a
+per-environment [`QPStatus`][safe_metarl.safety.qp.QPStatus]; a failure is recorded, never raised.
 
-``batched`` (`safe_metarl.safety.qp_active`, the default): a batched dual active-set
+`batched` (`safe_metarl.safety.qp_active`, the default): a batched dual active-set
 (Goldfarb--Idnani) method in torch for the whole batch at once, exact, with the
 enumeration as its fallback and for small shapes and the 2-norm ball.
 
-``enumerate`` (`safe_metarl.safety.qp_batched`): exact active-set enumeration in torch
-(every candidate active set in closed form; the default before ``batched``).
+`enumerate` (`safe_metarl.safety.qp_batched`): exact active-set enumeration in torch
+(every candidate active set in closed form; the default before `batched`).
 
-``clarabel``: one stacked block-diagonal problem per call (one interior-point solve for the
+`clarabel`: one stacked block-diagonal problem per call (one interior-point solve for the
 whole batch). Its stopping tolerance applies to the duality gap summed over the stack, so
-individual environments can be off by up to ~1e-2 in ``u`` where the optimum sits on a
-flat spot (measured against single-environment solves at tol 1e-10); use ``batched`` for
-accuracy and speed, ``clarabel`` as the independent reference. Rows that are infeasible on their own (``max_{u in U} G_r u < l_r``, closed
+individual environments can be off by up to ~1e-2 in `u` where the optimum sits on a
+flat spot (measured against single-environment solves at tol 1e-10); use `batched` for
+accuracy and speed, `clarabel` as the independent reference. Rows that are infeasible on their own (`max_{u in U} G_r u < l_r`, closed
 form) are screened out first so one bad environment cannot poison the stack; if the stacked
 solve still fails (joint infeasibility of several rows), the remaining environments are
 solved one by one to attribute the failure.
@@ -61,14 +61,14 @@ class QPProblem:
     """A batch of safety QPs with a fixed shape.
 
     Attributes:
-        G: ``(B, r, m)`` barrier rows ``G u >= lb``.
-        lb: ``(B, r)``.
-        u_max: ``(B, m)`` for a box, ``(B, 1)`` for a ball.
-        input_set: ``"box"`` or ``"ball"``.
-        u_nom: ``(B, m)`` nominal control (zeros: minimum effort).
-        clf_a: ``(B, m)`` CLF row ``a u - eps <= c``, or ``None`` without a CLF.
-        clf_c: ``(B,)`` or ``None``.
-        slack_weight: ``p`` in ``p eps^2``.
+        G: `(B, r, m)` barrier rows `G u >= lb`.
+        lb: `(B, r)`.
+        u_max: `(B, m)` for a box, `(B, 1)` for a ball.
+        input_set: `"box"` or `"ball"`.
+        u_nom: `(B, m)` nominal control (zeros: minimum effort).
+        clf_a: `(B, m)` CLF row `a u - eps <= c`, or `None` without a CLF.
+        clf_c: `(B,)` or `None`.
+        slack_weight: `p` in `p eps^2`.
     """
 
     G: Tensor
@@ -93,7 +93,7 @@ class QPProblem:
         return self.clf_a is not None
 
     def subset(self, idx: Tensor | slice) -> QPProblem:
-        """The problems of the environments ``idx`` (a LongTensor, or a slice: views)."""
+        """The problems of the environments `idx` (a LongTensor, or a slice: views)."""
         return QPProblem(
             G=self.G[idx],
             lb=self.lb[idx],
@@ -108,7 +108,7 @@ class QPProblem:
 
 @dataclass
 class QPSolution:
-    """``u (B, m)`` (a best-effort control where not solved), ``eps (B,)``, ``status (B,)``."""
+    """`u (B, m)` (a best-effort control where not solved), `eps (B,)`, `status (B,)`."""
 
     u: Tensor
     eps: Tensor
@@ -116,7 +116,7 @@ class QPSolution:
 
 
 def row_max_over_input_set(G: Tensor, u_max: Tensor, input_set: str) -> Tensor:
-    """``max_{u in U} G_r u`` for every row: ``(B, r)``."""
+    """`max_{u in U} G_r u` for every row: `(B, r)`."""
     if input_set == "box":
         return (G.abs() * u_max.unsqueeze(-2)).sum(-1)
     return G.norm(dim=-1) * u_max
@@ -126,7 +126,7 @@ def best_effort_control(problem: QPProblem) -> Tensor:
     """The control that maximises the tightest barrier row: the fallback where no QP solves.
 
     Returns:
-        ``(B, m)``; zeros where the data are not finite.
+        `(B, m)`; zeros where the data are not finite.
     """
     slack = row_max_over_input_set(problem.G, problem.u_max, problem.input_set) - problem.lb
     worst = slack.argmin(dim=-1)  # (B,)
@@ -139,7 +139,7 @@ def best_effort_control(problem: QPProblem) -> Tensor:
 
 
 def screen(problem: QPProblem) -> Tensor:
-    """Per-environment status decidable without solving: ``(B,)`` int64."""
+    """Per-environment status decidable without solving: `(B,)` int64."""
     finite = torch.ones(problem.batch, dtype=torch.bool, device=problem.G.device)
     for t in (problem.G, problem.lb, problem.u_max, problem.u_nom, problem.clf_a, problem.clf_c):
         if t is not None:
@@ -283,7 +283,7 @@ BACKENDS = {
 
 
 def make_qp_backend(name: str, **kwargs):
-    """Build a QP backend by name (``qp=batched|enumerate|clarabel``)."""
+    """Build a QP backend by name (`qp=batched|enumerate|clarabel`)."""
     if name not in BACKENDS:
         raise ValueError(f"unknown QP backend {name!r}; valid choices: {sorted(BACKENDS)}")
     return BACKENDS[name](**kwargs)

@@ -266,7 +266,7 @@ class ActiveSetBackend:
             method's iterations (measured: 2x faster on cruise). `0`: the method always.
         fallback: keyword arguments of the `EnumerationBackend` used as the fallback.
 
-    Example:
+    Examples:
         >>> import torch
         >>> from safe_metarl.safety.qp import QPProblem
         >>> from safe_metarl.safety.qp_active import ActiveSetBackend

@@ -4,83 +4,81 @@ This is `qp: enumerate`. The default `qp: batched` (`safe_metarl.safety.qp_activ
 active-set method whose cost follows the active constraints) falls back to it, and hands it
 the shapes where it is cheaper (cruise's 8 candidates, docking's ball).
 
-Per environment the QP of :mod:`safe_metarl.safety.qp` is
+Per environment the QP of [`safe_metarl.safety.qp`][safe_metarl.safety.qp] is
 
-.. math::
+$$
+\min_{u,\ \epsilon \ge 0}\ \tfrac12 \|u - u_{\mathrm{nom}}\|^2 + p\, \epsilon^2
+\quad \text{s.t.} \quad G u \ge l,\quad a^\top u - \epsilon \le c,\quad u \in U,
+$$
 
-    \min_{u,\ \epsilon \ge 0}\ \tfrac12 \|u - u_{\mathrm{nom}}\|^2 + p\, \epsilon^2
-    \quad \text{s.t.} \quad G u \ge l,\quad a^\top u - \epsilon \le c,\quad u \in U,
-
-with :math:`U` a box :math:`|u_i| \le \bar u_i` or a ball :math:`\|u\|_2 \le \bar u`. The
-shapes are tiny (``m <= 3`` controls, ``r <= 3`` barrier rows) and the batch is large, so
+with $U$ a box $|u_i| \le \bar u_i$ or a ball $\|u\|_2 \le \bar u$. The
+shapes are tiny (`m <= 3` controls, `r <= 3` barrier rows) and the batch is large, so
 instead of iterating an interior-point method per environment we enumerate, for every
 environment at once, *all* the candidate active sets and solve each one in closed form.
 
-**Eliminating the slack.** For fixed :math:`u` the best slack is
-:math:`\epsilon = \max(0, a^\top u - c)`, so the problem is
-:math:`\min_u \tfrac12\|u - u_{\mathrm{nom}}\|^2 + p \max(0, a^\top u - c)^2` over
-:math:`\{G u \ge l\} \cap U` -- strictly convex with a :math:`C^1` objective. A *CLF state*
-picks one of its two quadratic pieces: "off" (:math:`\epsilon = 0`, objective
-:math:`\tfrac12\|u-u_{\mathrm{nom}}\|^2`, feasibility requires :math:`a^\top u \le c`) or
-"on" (:math:`\epsilon = a^\top u - c \ge 0`, Hessian :math:`Q = I + 2p\,a a^\top`). At the
+**Eliminating the slack.** For fixed $u$ the best slack is
+$\epsilon = \max(0, a^\top u - c)$, so the problem is
+$\min_u \tfrac12\|u - u_{\mathrm{nom}}\|^2 + p \max(0, a^\top u - c)^2$ over
+$\{G u \ge l\} \cap U$ -- strictly convex with a $C^1$ objective. A *CLF state*
+picks one of its two quadratic pieces: "off" ($\epsilon = 0$, objective
+$\tfrac12\|u-u_{\mathrm{nom}}\|^2$, feasibility requires $a^\top u \le c$) or
+"on" ($\epsilon = a^\top u - c \ge 0$, Hessian $Q = I + 2p\,a a^\top$). At the
 optimum the gradients of both pieces agree wherever they meet, so the optimum is the KKT point
 of (at least) one piece.
 
-**Candidates.** The linear rows are the ``r`` barrier rows plus, for a box, the ``2m`` bound
-rows :math:`\pm u_i \ge -\bar u_i`. A candidate is a set :math:`S` of at most ``m`` of them
+**Candidates.** The linear rows are the `r` barrier rows plus, for a box, the `2m` bound
+rows $\pm u_i \ge -\bar u_i$. A candidate is a set $S$ of at most `m` of them
 (never both bounds of one coordinate) taken as equalities, a CLF state, and for a ball a
-ball state ("off", or "on": :math:`\|u\| = \bar u`, then :math:`|S| \le m - 1`). With rows
-normalised to unit length, :math:`u_0 = G_S^\top (G_S G_S^\top)^{-1} l_S` is the
-minimum-norm point of the affine set and :math:`\Pi = I - G_S^\top (G_S G_S^\top)^{-1} G_S`
-projects onto its direction space; writing :math:`u = u_0 + w` with :math:`w = \Pi w`, the
-stationarity condition with ball multiplier :math:`\nu` (:math:`s = 1 + 2\nu`) reads
+ball state ("off", or "on": $\|u\| = \bar u$, then $|S| \le m - 1$). With rows
+normalised to unit length, $u_0 = G_S^\top (G_S G_S^\top)^{-1} l_S$ is the
+minimum-norm point of the affine set and $\Pi = I - G_S^\top (G_S G_S^\top)^{-1} G_S$
+projects onto its direction space; writing $u = u_0 + w$ with $w = \Pi w$, the
+stationarity condition with ball multiplier $\nu$ ($s = 1 + 2\nu$) reads
 
-.. math::
+$$
+(s I + \kappa\, \hat a \hat a^\top \|\Pi a\|^2)\, w = g, \qquad
+g = \Pi u_{\mathrm{nom}} + \kappa (c - a^\top u_0)\, \Pi a,
+$$
 
-    (s I + \kappa\, \hat a \hat a^\top \|\Pi a\|^2)\, w = g, \qquad
-    g = \Pi u_{\mathrm{nom}} + \kappa (c - a^\top u_0)\, \Pi a,
-
-with :math:`\kappa = 2p` for the CLF "on" state (0 for "off") and
-:math:`\hat a = \Pi a / \|\Pi a\|`: the identity plus a rank-one term, solved in closed form,
-:math:`w = (g - \beta \hat a)/s + \beta \hat a / (s + d)` with :math:`\beta = g^\top \hat a`,
-:math:`d = \kappa \|\Pi a\|^2`. Ball "off" is :math:`s = 1`. Ball "on" needs
-:math:`\|w\|^2 = \bar u^2 - \|u_0\|^2 =: \rho^2` (:math:`u_0 \perp w`), the trust-region
-*secular equation* :math:`A/s^2 + \beta^2/(s+d)^2 = \rho^2` with
-:math:`A = \|g - \beta \hat a\|^2` (computed from :math:`\Pi u_{\mathrm{nom}}`'s component
-orthogonal to :math:`\hat a`, never as a difference of squares: :math:`|g|` can be
-:math:`10^4` times :math:`|w|`). :math:`1/\sqrt{\cdot}` of its left side is concave and
-increasing in :math:`s` (Moré--Sorensen), so Newton's method started from a lower bound of
+with $\kappa = 2p$ for the CLF "on" state (0 for "off") and
+$\hat a = \Pi a / \|\Pi a\|$: the identity plus a rank-one term, solved in closed form,
+$w = (g - \beta \hat a)/s + \beta \hat a / (s + d)$ with $\beta = g^\top \hat a$,
+$d = \kappa \|\Pi a\|^2$. Ball "off" is $s = 1$. Ball "on" needs
+$\|w\|^2 = \bar u^2 - \|u_0\|^2 =: \rho^2$ ($u_0 \perp w$), the trust-region
+*secular equation* $A/s^2 + \beta^2/(s+d)^2 = \rho^2$ with
+$A = \|g - \beta \hat a\|^2$ (computed from $\Pi u_{\mathrm{nom}}$'s component
+orthogonal to $\hat a$, never as a difference of squares: $|g|$ can be
+$10^4$ times $|w|$). $1/\sqrt{\cdot}$ of its left side is concave and
+increasing in $s$ (Moré--Sorensen), so Newton's method started from a lower bound of
 the root increases monotonically to it, never overshooting; a few batched iterations reach
-machine precision, and :math:`s` is clamped to :math:`\ge 1` (:math:`\nu \ge 0`).
+machine precision, and $s$ is clamped to $\ge 1$ ($\nu \ge 0$).
 
 **Selection, and why it is exact.** The multipliers of the active rows follow from the
-stationarity condition, :math:`\lambda_S = (G_S G_S^\top)^{-1} G_S (\nabla f + (s-1) u)
-= s\,x_l - x_u + 2p\epsilon\, x_a` with :math:`x_{l,u,a} = (G_S G_S^\top)^{-1}
-[l_S, G_S u_{\mathrm{nom}}, G_S a]` (already solved for :math:`u_0` and :math:`\Pi`).
+stationarity condition, $\lambda_S = (G_S G_S^\top)^{-1} G_S (\nabla f + (s-1) u) = s\,x_l - x_u + 2p\epsilon\, x_a$ with $x_{l,u,a} = (G_S G_S^\top)^{-1} [l_S, G_S u_{\mathrm{nom}}, G_S a]$ (already solved for $u_0$ and $\Pi$).
 A candidate is *primal feasible* if it satisfies every row, the box or ball and its CLF
 state's sign condition (relative tolerance), and a *KKT point* if moreover
-:math:`\lambda_S \ge 0`. The problem is strictly convex, so its optimum :math:`u^*` is its
+$\lambda_S \ge 0$. The problem is strictly convex, so its optimum $u^*$ is its
 unique KKT point; its active rows carry nonnegative multipliers, and by Carathéodory's theorem
 for cones a linearly independent subset of them does too, which is one of the enumerated
-sets; for that set (with the CLF state of :math:`u^*` and its ball state) the closed form above
-returns exactly :math:`u^*`. Every primal-feasible candidate is a feasible point, whose
-objective is :math:`\ge` the optimum. So the solver returns the primal-feasible KKT candidate
+sets; for that set (with the CLF state of $u^*$ and its ball state) the closed form above
+returns exactly $u^*$. Every primal-feasible candidate is a feasible point, whose
+objective is $\ge$ the optimum. So the solver returns the primal-feasible KKT candidate
 of least objective (all such candidates are approximate KKT points of a strictly convex
-problem, hence within solver tolerance of :math:`u^*`), falling back to the least-objective
+problem, hence within solver tolerance of $u^*$), falling back to the least-objective
 primal-feasible candidate if rounding spoiled every multiplier check; an environment with no
 primal-feasible candidate has no feasible point at all (joint infeasibility of several rows
-within :math:`U`) and is reported :attr:`~safe_metarl.safety.qp.QPStatus.INFEASIBLE`.
+within $U$) and is reported `INFEASIBLE`.
 Candidates whose rows are (numerically) linearly dependent are discarded; the theorem above
 says an independent set always suffices.
 
-Everything is vectorised over ``(environment, candidate)``: the only Python loops run over the
-``<= m`` rows of the tiny Gram matrices (an unrolled Cholesky factorisation), over the Newton
-iterations (stopped once converged) and over chunks of environments (see ``chunk_elements``:
+Everything is vectorised over `(environment, candidate)`: the only Python loops run over the
+`<= m` rows of the tiny Gram matrices (an unrolled Cholesky factorisation), over the Newton
+iterations (stopped once converged) and over chunks of environments (see `chunk_elements`:
 on CPU each chunk's tensors stay below ATen's intra-op grain). Candidate counts
-(sets x CLF/ball states): 8 for the cruise shape (box, ``m = r = 1``, CLF), 40 for a box with
-``m = r = 2`` and a CLF, 212 for ``m = r = 3`` and a CLF, 8 for a ball with ``r = 1`` and a
-CLF. Any ``m`` and ``r`` work, but the count grows combinatorially. Rows are normalised to
-unit length and every tolerance is relative (``G ~ 1e3``, ``lb ~ 1e4`` are fine).
+(sets x CLF/ball states): 8 for the cruise shape (box, `m = r = 1`, CLF), 40 for a box with
+`m = r = 2` and a CLF, 212 for `m = r = 3` and a CLF, 8 for a ball with `r = 1` and a
+CLF. Any `m` and `r` work, but the count grows combinatorially. Rows are normalised to
+unit length and every tolerance is relative (`G ~ 1e3`, `lb ~ 1e4` are fine).
 """
 
 from __future__ import annotations
@@ -107,14 +105,14 @@ __all__ = ["EnumerationBackend", "benchmark", "random_problem"]
 def _candidate_tables(input_set: str, m: int, r: int, has_clf: bool):
     """Enumerate the active sets of a problem shape.
 
-    Row numbering: ``0..r-1`` barrier rows; for a box, ``r + 2 i`` is ``u_i >= -u_max_i`` and
-    ``r + 2 i + 1`` is ``-u_i >= -u_max_i``; ``K`` (the number of rows) is the all-zero padding
+    Row numbering: `0..r-1` barrier rows; for a box, `r + 2 i` is `u_i >= -u_max_i` and
+    `r + 2 i + 1` is `-u_i >= -u_max_i`; `K` (the number of rows) is the all-zero padding
     row.
 
     Returns:
-        ``idx (C, m)`` int64 row indices (padded with ``K``), ``real (C, m)`` bool (not
-        padding), ``size (C,)`` int64 set sizes, ``variants`` a list of
-        ``(clf_on, ball_on)`` pairs, and ``K``.
+        `idx (C, m)` int64 row indices (padded with `K`), `real (C, m)` bool (not
+        padding), `size (C,)` int64 set sizes, `variants` a list of
+        `(clf_on, ball_on)` pairs, and `K`.
     """
     n_box = m if input_set == "box" else 0
     K = r + 2 * n_box
@@ -138,26 +136,26 @@ def _candidate_tables(input_set: str, m: int, r: int, has_clf: bool):
 
 # ---------------------------------------------------------- unrolled tiny SPD linear algebra
 def _sqrt(x: Tensor) -> Tensor:
-    """``sqrt`` of a tensor ``>= 0`` as ``x * rsqrt(x)`` (0 at 0).
+    """`sqrt` of a tensor `>= 0` as `x * rsqrt(x)` (0 at 0).
 
-    On CPU ``torch.sqrt`` of float64 goes through MKL's vector library, which opens a
+    On CPU `torch.sqrt` of float64 goes through MKL's vector library, which opens a
     thread-parallel region from a few hundred elements on; on an oversubscribed machine every
     such region can stall for a scheduler time slice (we measured 10 ms per call on 2 busy
-    cores), while ``rsqrt`` and the arithmetic used elsewhere stay below the intra-op grain.
+    cores), while `rsqrt` and the arithmetic used elsewhere stay below the intra-op grain.
     """
     return torch.where(x > 0, x * torch.rsqrt(x), torch.zeros_like(x))
 
 
 def _cholesky(M: list[list[Tensor]], tiny: float):
-    """Cholesky factor of a symmetric ``k x k`` matrix given entry by entry.
+    """Cholesky factor of a symmetric `k x k` matrix given entry by entry.
 
     Args:
-        M: ``M[i][j]`` (``j <= i``) tensors of a common shape ``(...)``.
+        M: `M[i][j]` (`j <= i`) tensors of a common shape `(...)`.
         tiny: floor of the pivots (a singular matrix yields finite garbage, flagged below).
 
     Returns:
-        ``L`` (lower triangle, entry by entry) and the smallest pivot ``(...)`` before the
-        square root (``<= 0`` or tiny: numerically singular).
+        `L` (lower triangle, entry by entry) and the smallest pivot `(...)` before the
+        square root (`<= 0` or tiny: numerically singular).
     """
     k = len(M)
     L: list[list[Tensor | None]] = [[None] * k for _ in range(k)]
@@ -173,7 +171,7 @@ def _cholesky(M: list[list[Tensor]], tiny: float):
 
 
 def _cholesky_solve(L: list[list[Tensor]], b: list[Tensor]) -> list[Tensor]:
-    """Solve ``L L^T x = b`` with ``b`` given row by row (entries broadcast against ``L``)."""
+    """Solve `L L^T x = b` with `b` given row by row (entries broadcast against `L`)."""
     k = len(L)
     y: list[Tensor] = []
     for i in range(k):
@@ -185,17 +183,17 @@ def _cholesky_solve(L: list[list[Tensor]], b: list[Tensor]) -> list[Tensor]:
 
 
 def _secular_root(A: Tensor, Bc: Tensor, d: Tensor, rho2: Tensor, iters: int) -> Tensor:
-    r"""Root ``s >= 1`` of ``A / s^2 + Bc / (s + d)^2 = rho2`` (``s = 1`` if the root is below 1).
+    r"""Root `s >= 1` of `A / s^2 + Bc / (s + d)^2 = rho2` (`s = 1` if the root is below 1).
 
-    ``phi(s) = f(s)^{-1/2}`` is concave and increasing for ``s > 0`` (``A, Bc, d >= 0``), so
-    Newton's method on ``phi = 1/sqrt(rho2)`` from a lower bound of the root is monotone.
+    `phi(s) = f(s)^{-1/2}` is concave and increasing for `s > 0` (`A, Bc, d >= 0`), so
+    Newton's method on `phi = 1/sqrt(rho2)` from a lower bound of the root is monotone.
 
     Args:
-        A, Bc, d, rho2: broadcastable ``(...)`` tensors, ``rho2 > 0`` and ``A + Bc > 0``.
+        A, Bc, d, rho2: broadcastable `(...)` tensors, `rho2 > 0` and `A + Bc > 0`.
         iters: maximal number of Newton steps (it stops earlier once converged).
 
     Returns:
-        ``s (...)``.
+        `s (...)`.
     """
     lo1 = _sqrt(A / rho2)
     lo2 = _sqrt((A + Bc) / rho2) - d
@@ -221,21 +219,21 @@ class EnumerationBackend:
     its fallback and for the 2-norm ball.
 
     Args:
-        tol: relative primal feasibility tolerance (default ``1e-9`` in float64, ``1e-5`` in
-            float32), scaled by ``||u_max|| + ||u_nom||`` and the row's own right-hand side.
-        dual_tol: relative tolerance of the multiplier signs (default ``1e-7`` / ``1e-4``).
+        tol: relative primal feasibility tolerance (default `1e-9` in float64, `1e-5` in
+            float32), scaled by `||u_max|| + ||u_nom||` and the row's own right-hand side.
+        dual_tol: relative tolerance of the multiplier signs (default `1e-7` / `1e-4`).
         pivot_tol: candidates whose normalised Gram matrix has a pivot below this are
             treated as linearly dependent and discarded.
         newton_iters: maximal Newton steps of the ball's secular equation.
         chunk_elements: environments are processed in chunks whose largest intermediate
-            tensor has at most about this many elements. The default (``None``) is
-            ``24576`` on CPU -- below ATen's intra-op grain (32768), so every op runs on one
+            tensor has at most about this many elements. The default (`None`) is
+            `24576` on CPU -- below ATen's intra-op grain (32768), so every op runs on one
             thread from cache: on a busy machine a thread-parallel region can stall for a
             scheduler time slice (we measured 100x slowdowns on 2 shared cores), while the
-            loss of intra-op parallelism costs at most the core count -- and ``1 << 24``
+            loss of intra-op parallelism costs at most the core count -- and `1 << 24`
             elsewhere (one chunk: a GPU wants the whole batch at once).
 
-    Example:
+    Examples:
         >>> import torch
         >>> from safe_metarl.safety.qp import QPProblem
         >>> from safe_metarl.safety.qp_batched import EnumerationBackend
@@ -276,11 +274,11 @@ class EnumerationBackend:
         """Solve every environment's QP at once; never raises on bad data.
 
         Args:
-            problem: a batch of ``B`` QPs (see :class:`~safe_metarl.safety.qp.QPProblem`).
+            problem: a batch of `B` QPs (see [`QPProblem`][safe_metarl.safety.qp.QPProblem]).
 
         Returns:
-            ``u (B, m)`` (the best-effort control where not solved), ``eps (B,)`` (0 where not
-            solved or without a CLF) and ``status (B,)`` int64 :class:`QPStatus` codes.
+            `u (B, m)` (the best-effort control where not solved), `eps (B,)` (0 where not
+            solved or without a CLF) and `status (B,)` int64 [`QPStatus`][safe_metarl.safety.qp.QPStatus] codes.
         """
         if problem.input_set not in ("box", "ball"):
             raise ValueError(f"unknown input set {problem.input_set!r}; valid: 'box', 'ball'")
@@ -330,10 +328,10 @@ class EnumerationBackend:
         """Enumerate and select on finite data.
 
         Args:
-            pb: ``B`` environments with finite data.
+            pb: `B` environments with finite data.
 
         Returns:
-            ``u (B, m)``, ``eps (B,)`` of the selected candidates and ``found (B,)``: whether
+            `u (B, m)`, `eps (B,)` of the selected candidates and `found (B,)`: whether
             any candidate is primal feasible.
         """
         B, r, m = pb.G.shape
@@ -477,10 +475,10 @@ class EnumerationBackend:
 
 
 def nominal_is_optimal(pb: QPProblem) -> Tensor:
-    """``(B,)`` bool: ``u_nom`` lies in U and meets every row with ``eps = 0``.
+    """`(B,)` bool: `u_nom` lies in U and meets every row with `eps = 0`.
 
-    There ``(u_nom, 0)`` is the QP's unique optimum: the objective
-    ``||u - u_nom||^2 + p eps^2`` is 0 at it and positive at every other point. The checks
+    There `(u_nom, 0)` is the QP's unique optimum: the objective
+    `||u - u_nom||^2 + p eps^2` is 0 at it and positive at every other point. The checks
     are exact (no tolerance), so the early exit never changes a solution.
     """
     u0 = pb.u_nom
@@ -499,7 +497,7 @@ def nominal_is_optimal(pb: QPProblem) -> Tensor:
 
 
 def _sanitise(pb: QPProblem, finite: Tensor) -> QPProblem:
-    """A copy of ``pb`` whose non-finite environments are replaced by a harmless problem."""
+    """A copy of `pb` whose non-finite environments are replaced by a harmless problem."""
 
     def fix(t: Tensor | None, fill: float) -> Tensor | None:
         if t is None:
@@ -523,17 +521,17 @@ def _sanitise(pb: QPProblem, finite: Tensor) -> QPProblem:
 def random_problem(
     B: int, shape: str = "cruise", seed: int = 0, dtype: torch.dtype = torch.float64
 ) -> QPProblem:
-    """A random batch of QPs shaped like a task's safety filter (for :func:`benchmark`).
+    """A random batch of QPs shaped like a task's safety filter (for `benchmark`).
 
     Args:
         B: batch size.
-        shape: ``"cruise"`` (box, ``m = r = 1``, CLF: magnitudes of the cruise-control
-            filter) or ``"docking"`` (2-norm ball, ``m = 2``, ``r = 1``, CLF).
+        shape: `"cruise"` (box, `m = r = 1`, CLF: magnitudes of the cruise-control
+            filter) or `"docking"` (2-norm ball, `m = 2`, `r = 1`, CLF).
         seed: RNG seed.
         dtype: floating dtype.
 
     Returns:
-        A :class:`QPProblem` with ``B`` environments.
+        A [`QPProblem`][safe_metarl.safety.qp.QPProblem] with `B` environments.
     """
     gen = torch.Generator().manual_seed(seed)
 
@@ -565,13 +563,13 @@ def benchmark(B: int = 1024, reps: int = 20, shape: str = "cruise", seed: int = 
 
     Args:
         B: batch size.
-        reps: repetitions (the median is reported; Clarabel gets at most ``reps`` too).
-        shape: ``"cruise"`` or ``"docking"`` (see :func:`random_problem`).
+        reps: repetitions (the median is reported; Clarabel gets at most `reps` too).
+        shape: `"cruise"` or `"docking"` (see `random_problem`).
         seed: RNG seed of the problem.
 
     Returns:
-        ``{"B", "shape", "batched_s", "clarabel_s", "speedup", "max_abs_diff_u"}``: median
-        seconds per solve of the whole batch, their ratio, and the largest ``|u|``
+        `{"B", "shape", "batched_s", "clarabel_s", "speedup", "max_abs_diff_u"}`: median
+        seconds per solve of the whole batch, their ratio, and the largest `|u|`
         disagreement between the two on environments both solved.
     """
     pb = random_problem(B, shape, seed)

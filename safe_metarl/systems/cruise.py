@@ -1,21 +1,21 @@
 r"""Adaptive cruise control (Agrawal & Panagou 2021), the paper's 1-D didactic benchmark.
 
-A follower at speed :math:`v` keeps a headway :math:`d` to a lead vehicle moving at the
-constant speed :math:`v_0`:
+A follower at speed $v$ keeps a headway $d$ to a lead vehicle moving at the
+constant speed $v_0$:
 
-.. math::
+$$
+\begin{bmatrix}\dot d \\ \dot v\end{bmatrix} =
+\begin{bmatrix} v_0 - v \\ -F(v)/m \end{bmatrix} +
+\begin{bmatrix} 0 \\ g_0 \end{bmatrix} u,
+\qquad F(v) = 0.1 + 5 v + 0.25 v^2, \qquad |u| \le u_{\max},
+$$
 
-    \begin{bmatrix}\dot d \\ \dot v\end{bmatrix} =
-    \begin{bmatrix} v_0 - v \\ -F(v)/m \end{bmatrix} +
-    \begin{bmatrix} 0 \\ g_0 \end{bmatrix} u,
-    \qquad F(v) = 0.1 + 5 v + 0.25 v^2, \qquad |u| \le u_{\max},
+with $u$ in units of $g_0 = 9.81\,\mathrm{m\,s^{-2}}$. Safety is a two-second-ish
+headway rule, $h(x) = d - 1.8 v \ge 0$; the CLF drives the speed to the limit,
+$V(x) = (v - v_{\max})^2$.
 
-with :math:`u` in units of :math:`g_0 = 9.81\,\mathrm{m\,s^{-2}}`. Safety is a two-second-ish
-headway rule, :math:`h(x) = d - 1.8 v \ge 0`; the CLF drives the speed to the limit,
-:math:`V(x) = (v - v_{\max})^2`.
-
-Hidden parameters (Table 1 of the paper): mass 1650 kg ±20 %, :math:`u_{\max}` 0.25 ±20 %,
-:math:`v_{\max}` 24 m/s ±20 %, :math:`v_0` 13.89 m/s ±10 %.
+Hidden parameters (Table 1 of the paper): mass 1650 kg ±20 %, $u_{\max}$ 0.25 ±20 %,
+$v_{\max}$ 24 m/s ±20 %, $v_0$ 13.89 m/s ±10 %.
 """
 
 from __future__ import annotations
@@ -31,9 +31,9 @@ G0 = 9.81
 
 
 class CruiseControl(ControlAffineSystem):
-    """Cruise control: state ``[d, v]``, one control in units of ``g0``, one barrier, a CLF.
+    """Cruise control: state `[d, v]`, one control in units of `g0`, one barrier, a CLF.
 
-    Example:
+    Examples:
         >>> import torch
         >>> from safe_metarl.systems.cruise import CruiseControl
         >>> sys = CruiseControl()
@@ -63,7 +63,7 @@ class CruiseControl(ControlAffineSystem):
 
     @staticmethod
     def drag(v: Num) -> Num:
-        """Resistive force ``F(v) = 0.1 + 5 v + 0.25 v^2`` (N); ``v`` a tensor or a DA."""
+        """Resistive force `F(v) = 0.1 + 5 v + 0.25 v^2` (N); `v` a tensor or a DA."""
         return 0.1 + 5.0 * v + 0.25 * v * v
 
     # Written once with safe_metarl.systems.ops: the same code runs on (B, n) tensors

@@ -1,38 +1,38 @@
 r"""Planar docking with a spinning chief: Clohessy-Wiltshire motion and a rotating approach cone.
 
-A chaser of mass :math:`m` moves in the chief's orbital plane (LVLH frame, :math:`x` radial,
-:math:`y` along-track) towards a docking port at distance :math:`\rho` from the chief's
-centre; the chief spins at :math:`\omega`, so the port's direction
-:math:`\hat e = [\cos\phi, \sin\phi]` turns with :math:`\dot\phi = \omega`. State
-:math:`x = [p_x, p_y, v_x, v_y, \phi]` (m, m/s, rad), thrust :math:`u` (N) in a 2-norm ball:
+A chaser of mass $m$ moves in the chief's orbital plane (LVLH frame, $x$ radial,
+$y$ along-track) towards a docking port at distance $\rho$ from the chief's
+centre; the chief spins at $\omega$, so the port's direction
+$\hat e = [\cos\phi, \sin\phi]$ turns with $\dot\phi = \omega$. State
+$x = [p_x, p_y, v_x, v_y, \phi]$ (m, m/s, rad), thrust $u$ (N) in a 2-norm ball:
 
-.. math::
+$$
+\dot p_x = v_x,\quad \dot p_y = v_y,\quad
+\dot v_x = 3 n^2 p_x + 2 n v_y + \frac{u_x}{m},\quad
+\dot v_y = -2 n v_x + \frac{u_y}{m},\quad \dot\phi = \omega,
+\qquad \|u\|_2 \le u_{\max},
+$$
 
-    \dot p_x = v_x,\quad \dot p_y = v_y,\quad
-    \dot v_x = 3 n^2 p_x + 2 n v_y + \frac{u_x}{m},\quad
-    \dot v_y = -2 n v_x + \frac{u_y}{m},\quad \dot\phi = \omega,
-    \qquad \|u\|_2 \le u_{\max},
-
-with the mean motion :math:`n = \sqrt{\mu / r^3}` of the chief's circular orbit of radius
-:math:`r`. The chaser must stay inside the line-of-sight cone of half-angle :math:`\gamma`
+with the mean motion $n = \sqrt{\mu / r^3}$ of the chief's circular orbit of radius
+$r$. The chaser must stay inside the line-of-sight cone of half-angle $\gamma$
 whose apex is the port,
 
-.. math::
-
-    h(x) = \frac{\bar r_{cp} \cdot \hat e}{\|\bar r_{cp}\|} - \cos\gamma \ge 0, \qquad
-    \bar r_{cp} = [p_x - \rho\cos\phi,\ p_y - \rho\sin\phi],
+$$
+h(x) = \frac{\bar r_{cp} \cdot \hat e}{\|\bar r_{cp}\|} - \cos\gamma \ge 0, \qquad
+\bar r_{cp} = [p_x - \rho\cos\phi,\ p_y - \rho\sin\phi],
+$$
 
 (relative degree 2: the thrust enters through the velocities), and the CLF of the paper
-asks the velocity to follow the guidance law :math:`v = -\bar r_{cp} / \tau` (``tau``
-:math:`= 10` s), which brings the chaser to the port exponentially:
+asks the velocity to follow the guidance law $v = -\bar r_{cp} / \tau$ (`tau`
+$= 10$ s), which brings the chaser to the port exponentially:
 
-.. math::
+$$
+V(x) = \Big\|v + \frac{\bar r_{cp}}{\tau}\Big\|_2^2 .
+$$
 
-    V(x) = \Big\|v + \frac{\bar r_{cp}}{\tau}\Big\|_2^2 .
-
-Hidden parameters (Table 1 of the paper, all ±10 %): mass 1000 kg, :math:`u_{\max}`
-0.25 kN = 250 N, port offset :math:`\rho` 2.4 m (Table 1 calls it the chief radius),
-spin rate 0.6 deg/s, orbit radius 6771 km (:math:`n \approx 1.13 \times 10^{-3}` rad/s at
+Hidden parameters (Table 1 of the paper, all ±10 %): mass 1000 kg, $u_{\max}$
+0.25 kN = 250 N, port offset $\rho$ 2.4 m (Table 1 calls it the chief radius),
+spin rate 0.6 deg/s, orbit radius 6771 km ($n \approx 1.13 \times 10^{-3}$ rad/s at
 the nominal radius), cone half-angle 10 deg. Units are SI throughout (the reference code
 worked in km).
 """
@@ -53,19 +53,19 @@ MU_EARTH = 3.986e14
 
 
 def mean_motion(orbit_radius: Tensor, mu: float = MU_EARTH) -> Tensor:
-    """Mean motion ``n = sqrt(mu / r^3)`` (rad/s) of a circular orbit of radius ``r`` (m)."""
+    """Mean motion `n = sqrt(mu / r^3)` (rad/s) of a circular orbit of radius `r` (m)."""
     return torch.sqrt(mu / orbit_radius**3)
 
 
 class Docking(ControlAffineSystem):
-    """Planar CW docking: state ``[px, py, vx, vy, phi]``, 2-norm thrust ball, one cone
+    """Planar CW docking: state `[px, py, vx, vy, phi]`, 2-norm thrust ball, one cone
     barrier, the paper's CLF.
 
     Args:
-        approach_time: ``tau`` (s) of the CLF's guidance law ``v = -r_cp / tau``.
+        approach_time: `tau` (s) of the CLF's guidance law `v = -r_cp / tau`.
         mu: gravitational parameter (m^3/s^2).
 
-    Example:
+    Examples:
         >>> import torch
         >>> from safe_metarl.systems.docking import Docking
         >>> sys = Docking()
@@ -99,12 +99,12 @@ class Docking(ControlAffineSystem):
         self.mu = float(mu)
 
     def mean_motion(self, p: Mapping[str, Tensor]) -> Tensor:
-        """``n`` (rad/s) of each environment: ``(B,)``."""
+        """`n` (rad/s) of each environment: `(B,)`."""
         return mean_motion(p["orbit_radius"], self.mu)
 
     @staticmethod
     def port_vector(x: Num, p: Mapping[str, Tensor]):
-        """``(r_cp, e)``: port-to-chaser vector and cone axis, each ``(B, 2)`` (tensor or DA)."""
+        """`(r_cp, e)`: port-to-chaser vector and cone axis, each `(B, 2)` (tensor or DA)."""
         phi = x[..., 4]
         c, s = ops.cos(phi), ops.sin(phi)
         rho = p["rho"]
@@ -139,8 +139,8 @@ class Docking(ControlAffineSystem):
 
     # ------------------------------------------------------------------ tensor-side helpers
     def docking_errors(self, x: Tensor, p: Mapping[str, Tensor]) -> tuple[Tensor, Tensor, Tensor]:
-        """Distance to the port ``||r_cp||`` (m), speed relative to the port (m/s) and the
-        approach-angle error ``angle(r_cp, e)`` (rad), each ``(B,)`` (tensors only)."""
+        """Distance to the port `||r_cp||` (m), speed relative to the port (m/s) and the
+        approach-angle error `angle(r_cp, e)` (rad), each `(B,)` (tensors only)."""
         r_cp, e = self.port_vector(x, p)
         dist = r_cp.norm(dim=-1)
         # the port moves with velocity rho * omega * [-sin(phi), cos(phi)]

@@ -1,46 +1,45 @@
 r"""Inspection of a spherical chief: 3-D Clohessy-Wiltshire motion, keep-out, keep-in and Sun
 exclusion.
 
-A deputy of mass :math:`m` moves in the chief's LVLH frame (:math:`x` radial, :math:`y`
-along-track, :math:`z` orbit normal) under the Clohessy-Wiltshire equations, with a thrust
-:math:`u` (N) bounded per axis:
+A deputy of mass $m$ moves in the chief's LVLH frame ($x$ radial, $y$
+along-track, $z$ orbit normal) under the Clohessy-Wiltshire equations, with a thrust
+$u$ (N) bounded per axis:
 
-.. math::
+$$
+\ddot x = 3 n^2 x + 2 n \dot y + \frac{u_x}{m},\qquad
+\ddot y = -2 n \dot x + \frac{u_y}{m},\qquad
+\ddot z = -n^2 z + \frac{u_z}{m},\qquad \|u\|_\infty \le u_{\max},
+$$
 
-    \ddot x = 3 n^2 x + 2 n \dot y + \frac{u_x}{m},\qquad
-    \ddot y = -2 n \dot x + \frac{u_y}{m},\qquad
-    \ddot z = -n^2 z + \frac{u_z}{m},\qquad \|u\|_\infty \le u_{\max},
-
-:math:`n = \sqrt{\mu / r^3}`. The Sun lies in the chief's orbital plane and, seen from the
-rotating LVLH frame, turns at :math:`-n` about :math:`z`: its direction is
-:math:`\hat s = [\cos\theta_S, \sin\theta_S, 0]` with :math:`\dot\theta_S = -n`. The Sun
-angle :math:`\theta_S` is the seventh state component, so the state is
-:math:`[x, y, z, v_x, v_y, v_z, \theta_S]`: the Sun-exclusion barrier then depends on the
+$n = \sqrt{\mu / r^3}$. The Sun lies in the chief's orbital plane and, seen from the
+rotating LVLH frame, turns at $-n$ about $z$: its direction is
+$\hat s = [\cos\theta_S, \sin\theta_S, 0]$ with $\dot\theta_S = -n$. The Sun
+angle $\theta_S$ is the seventh state component, so the state is
+$[x, y, z, v_x, v_y, v_z, \theta_S]$: the Sun-exclusion barrier then depends on the
 state only, and the ICCBF's Lie derivatives include the Sun's motion (a barrier that
-depended on time through a frozen parameter would miss :math:`\partial h/\partial t`, which
+depended on time through a frozen parameter would miss $\partial h/\partial t$, which
 is of the same order as the deputy's own contribution).
 
-Barriers (relative degree 2 each), with :math:`r = \|\mathbf r\|`:
+Barriers (relative degree 2 each), with $r = \|\mathbf r\|$:
 
-.. math::
+$$
+h_1 = r - (R_C + R_D) \ \text{(keep-out)},\qquad
+h_2 = R_{\max} - r \ \text{(keep-in)},\qquad
+h_3 = \theta_b - \alpha_{\mathrm{FOV}}/2 \ \text{(Sun exclusion)},
+$$
 
-    h_1 = r - (R_C + R_D) \ \text{(keep-out)},\qquad
-    h_2 = R_{\max} - r \ \text{(keep-in)},\qquad
-    h_3 = \theta_b - \alpha_{\mathrm{FOV}}/2 \ \text{(Sun exclusion)},
-
-where :math:`\theta_b` is the angle between the sensor boresight, which points from the
-deputy at the chief (:math:`\hat b = -\mathbf r / r`), and the Sun direction :math:`\hat s`,
-written smoothly as :math:`\theta_b = \operatorname{atan2}(\|\hat b \times \hat s\|,\ \hat b
-\cdot \hat s)` (well conditioned near 0 and :math:`\pi`; not differentiable only where the
-boresight is exactly parallel to the Sun line). :math:`\alpha_{\mathrm{FOV}} = 60` deg is
+where $\theta_b$ is the angle between the sensor boresight, which points from the
+deputy at the chief ($\hat b = -\mathbf r / r$), and the Sun direction $\hat s$,
+written smoothly as $\theta_b = \operatorname{atan2}(\|\hat b \times \hat s\|,\ \hat b \cdot \hat s)$ (well conditioned near 0 and $\pi$; not differentiable only where the
+boresight is exactly parallel to the Sun line). $\alpha_{\mathrm{FOV}} = 60$ deg is
 the sensor's full field of view.
 
-Hidden parameters (Table 1 of the paper, all ±10 %): mass 12 kg, :math:`u_{\max}` 1 N,
-deputy radius :math:`R_D` 5 m, chief radius :math:`R_C` 10 m, orbit radius 6771 km
-(:math:`n \approx 1.13 \times 10^{-3}` rad/s; the reference code used 1.027e-3, the mean
-motion of a 7227 km orbit), keep-in radius :math:`R_{\max}` 800 m.
+Hidden parameters (Table 1 of the paper, all ±10 %): mass 12 kg, $u_{\max}$ 1 N,
+deputy radius $R_D$ 5 m, chief radius $R_C$ 10 m, orbit radius 6771 km
+($n \approx 1.13 \times 10^{-3}$ rad/s; the reference code used 1.027e-3, the mean
+motion of a 7227 km orbit), keep-in radius $R_{\max}$ 800 m.
 
-Surface points (:func:`fibonacci_sphere`) and their inspection (:func:`visible_points`) live
+Surface points (`fibonacci_sphere`) and their inspection (`visible_points`) live
 here too: they are geometry, not RL.
 """
 
@@ -58,14 +57,14 @@ from safe_metarl.systems.docking import MU_EARTH, mean_motion
 
 
 class Inspection(ControlAffineSystem):
-    """3-D CW inspection: state ``[x, y, z, vx, vy, vz, theta_s]``, per-axis thrust box,
+    """3-D CW inspection: state `[x, y, z, vx, vy, vz, theta_s]`, per-axis thrust box,
     barriers keep-out, keep-in and Sun exclusion; no CLF.
 
     Args:
-        fov: the sensor's full field of view ``alpha_FOV`` (rad).
+        fov: the sensor's full field of view `alpha_FOV` (rad).
         mu: gravitational parameter (m^3/s^2).
 
-    Example:
+    Examples:
         >>> import math, torch
         >>> from safe_metarl.systems.inspection import Inspection
         >>> sys = Inspection()
@@ -99,17 +98,17 @@ class Inspection(ControlAffineSystem):
         self.mu = float(mu)
 
     def mean_motion(self, p: Mapping[str, Tensor]) -> Tensor:
-        """``n`` (rad/s) of each environment: ``(B,)``."""
+        """`n` (rad/s) of each environment: `(B,)`."""
         return mean_motion(p["orbit_radius"], self.mu)
 
     @staticmethod
     def sun_direction(theta_s):
-        """``s = [cos θ_S, sin θ_S, 0]`` as a tuple of components (tensor or DA)."""
+        """`s = [cos θ_S, sin θ_S, 0]` as a tuple of components (tensor or DA)."""
         return ops.cos(theta_s), ops.sin(theta_s), 0.0
 
     @staticmethod
     def boresight_sun_angle(x: Num) -> Num:
-        """``θ_b``: angle between the boresight ``-r`` and the Sun direction, ``(B,)``."""
+        """`θ_b`: angle between the boresight `-r` and the Sun direction, `(B,)`."""
         px, py, pz = x[..., 0], x[..., 1], x[..., 2]
         c, s = ops.cos(x[..., 6]), ops.sin(x[..., 6])
         # b = -r; b x s = (z s, -z c, y c - x s); b . s = -(x c + y s)
@@ -150,10 +149,10 @@ class Inspection(ControlAffineSystem):
 
 
 class InspectionAdversarial(Inspection):
-    """:class:`Inspection` with the adversary's per-episode push budget as a hidden parameter.
+    """`Inspection` with the adversary's per-episode push budget as a hidden parameter.
 
-    ``push_dv_total ~ U(0.5, 5) m/s`` (the paper's ``Δv_total``); the maths are those of
-    :class:`Inspection` (the safety filter does not model the push).
+    `push_dv_total ~ U(0.5, 5) m/s` (the paper's `Δv_total`); the maths are those of
+    `Inspection` (the safety filter does not model the push).
     """
 
     name = "inspection_adversarial"
@@ -165,10 +164,10 @@ class InspectionAdversarial(Inspection):
 
 # ------------------------------------------------------------------------------- surface
 def fibonacci_sphere(n_points: int, dtype=torch.float64, device=None) -> Tensor:
-    """``n_points`` nearly evenly spread unit vectors (Fibonacci lattice): ``(N, 3)``.
+    """`n_points` nearly evenly spread unit vectors (Fibonacci lattice): `(N, 3)`.
 
-    Point ``i`` has ``z_i = 1 - (2 i + 1) / N`` and longitude ``i`` times the golden angle
-    ``π (3 - √5)``.
+    Point `i` has `z_i = 1 - (2 i + 1) / N` and longitude `i` times the golden angle
+    `π (3 - √5)`.
     """
     if n_points < 1:
         raise ValueError(f"n_points must be >= 1, got {n_points}")
@@ -186,20 +185,20 @@ def visible_points(
     chief_radius: Tensor,
     fov: float,
 ) -> Tensor:
-    """Which surface points the deputy's sensor inspects now: ``(B, N)`` bool.
+    """Which surface points the deputy's sensor inspects now: `(B, N)` bool.
 
-    A point ``p = R_C n`` (unit normal ``n``) is inspected when it is
+    A point `p = R_C n` (unit normal `n`) is inspected when it is
 
-    * in the field of view: the angle between the boresight ``-r`` and the line of sight
-      ``p - r`` is at most ``fov / 2``;
-    * facing the deputy: ``n · (r - p) > 0``;
-    * lit: ``n · s > 0`` for the Sun direction ``s = [cos θ_S, sin θ_S, 0]``.
+    * in the field of view: the angle between the boresight `-r` and the line of sight
+      `p - r` is at most `fov / 2`;
+    * facing the deputy: `n · (r - p) > 0`;
+    * lit: `n · s > 0` for the Sun direction `s = [cos θ_S, sin θ_S, 0]`.
 
     Args:
-        r: ``(B, 3)`` deputy position (m).
-        theta_s: ``(B,)`` Sun angle (rad).
-        normals: ``(N, 3)`` unit normals of the surface points.
-        chief_radius: ``(B,)`` chief radius (m).
+        r: `(B, 3)` deputy position (m).
+        theta_s: `(B,)` Sun angle (rad).
+        normals: `(N, 3)` unit normals of the surface points.
+        chief_radius: `(B,)` chief radius (m).
         fov: full field of view (rad).
     """
     pts = chief_radius[:, None, None] * normals[None]  # (B, N, 3)
@@ -217,19 +216,19 @@ def largest_cluster_centroid(
     remaining: Tensor, normals: Tensor, n_clusters: int = 4, iters: int = 10
 ) -> Tensor:
     """Centroid of the largest cluster of uninspected points, by batched K-means (Lloyd) on
-    the unit normals: ``(B, 3)``, on the unit sphere's scale (multiply by the chief radius).
+    the unit normals: `(B, 3)`, on the unit sphere's scale (multiply by the chief radius).
 
     Initialisation is deterministic (no random draw, so the result depends on the inputs
     only): the first centroid is the lowest-index uninspected point, each further one the
     uninspected point farthest from the centroids chosen so far (maximin, the deterministic
     cousin of k-means++). An empty cluster keeps its centroid; ties in size go to the lowest
     cluster index. Lloyd's iterations stop early once no assignment changes. Rows without
-    any uninspected point give an arbitrary centroid (mask them with ``remaining.any(-1)``).
+    any uninspected point give an arbitrary centroid (mask them with `remaining.any(-1)`).
 
     Args:
-        remaining: ``(B, N)`` bool, points not yet inspected.
-        normals: ``(N, 3)`` unit normals.
-        n_clusters: ``K``.
+        remaining: `(B, N)` bool, points not yet inspected.
+        normals: `(N, 3)` unit normals.
+        n_clusters: `K`.
         iters: at most this many Lloyd iterations.
     """
     B = remaining.shape[0]
@@ -262,8 +261,8 @@ def largest_cluster_centroid(
 def cluster_direction(
     r: Tensor, centroid: Tensor, chief_radius: Tensor, any_remaining: Tensor
 ) -> Tensor:
-    """Unit vector ``(B, 3)`` from the deputy at ``r`` to ``chief_radius * centroid``; zero
-    where ``any_remaining (B,)`` is false."""
+    """Unit vector `(B, 3)` from the deputy at `r` to `chief_radius * centroid`; zero
+    where `any_remaining (B,)` is false."""
     v = centroid * chief_radius[:, None] - r
     unit = v / v.norm(dim=-1, keepdim=True).clamp_min(1e-300)
     return torch.where(any_remaining[:, None], unit, torch.zeros_like(unit))
@@ -278,14 +277,14 @@ def largest_cluster_direction(
     iters: int = 10,
 ) -> Tensor:
     """Unit vector from the deputy to the centroid of the largest cluster of uninspected
-    points (:func:`largest_cluster_centroid`): ``(B, 3)``, zero where none remain.
+    points (`largest_cluster_centroid`): `(B, 3)`, zero where none remain.
 
     Args:
-        r: ``(B, 3)`` deputy position (m).
-        remaining: ``(B, N)`` bool, points not yet inspected.
-        normals: ``(N, 3)`` unit normals.
-        chief_radius: ``(B,)`` (m).
-        n_clusters: ``K``.
+        r: `(B, 3)` deputy position (m).
+        remaining: `(B, N)` bool, points not yet inspected.
+        normals: `(N, 3)` unit normals.
+        chief_radius: `(B,)` (m).
+        n_clusters: `K`.
         iters: at most this many Lloyd iterations.
     """
     c = largest_cluster_centroid(remaining, normals, n_clusters, iters)

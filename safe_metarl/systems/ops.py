@@ -1,31 +1,31 @@
 r"""Polymorphic maths for system definitions: one formula, two number types.
 
-A system's ``f``, ``g``, barriers and CLF are written once with these functions and Python
-operators. Called with a plain ``torch.Tensor`` state they are ordinary (fast, autograd-able)
-torch code; called with a :class:`~safe_metarl.safety.da.DA` state they return truncated
+A system's `f`, `g`, barriers and CLF are written once with these functions and Python
+operators. Called with a plain `torch.Tensor` state they are ordinary (fast, autograd-able)
+torch code; called with a [`DA`][safe_metarl.safety.da.DA] state they return truncated
 Taylor polynomials of the same quantities, which the DA ICCBF recursion and the time-sampled
-margin (:mod:`safe_metarl.safety.margin`) differentiate and bound.
+margin (`safe_metarl.safety.margin`) differentiate and bound.
 
 The two state types share one interface:
 
-* ``x[..., i]`` is component ``i``: a ``(B,)`` tensor, or a DA of batch shape ``(B,)``
-  (a DA state is a DA of batch shape ``(B, n)``; :func:`expand_state` builds one);
-* ``+ - * /``, ``**`` with an ``int`` or ``float`` exponent, and mixing either with numbers
-  and ``(B,)`` parameter tensors;
-* the functions below (``sqrt sin cos exp log atan atan2 asin acos norm dot sum stack
-  matrix``), which dispatch on their argument's type.
+* `x[..., i]` is component `i`: a `(B,)` tensor, or a DA of batch shape `(B,)`
+  (a DA state is a DA of batch shape `(B, n)`; `expand_state` builds one);
+* `+ - * /`, `**` with an `int` or `float` exponent, and mixing either with numbers
+  and `(B,)` parameter tensors;
+* the functions below (`sqrt sin cos exp log atan atan2 asin acos norm dot sum stack
+  matrix`), which dispatch on their argument's type.
 
 Rules for system code (anything else breaks the DA path or is not smooth):
 
-* no ``torch.*`` call on a state-dependent quantity (use this module), no in-place writes,
-  no ``torch.where``/``clamp``/``abs``/``max`` on the state (the ICCBF needs smooth
+* no `torch.*` call on a state-dependent quantity (use this module), no in-place writes,
+  no `torch.where`/`clamp`/`abs`/`max` on the state (the ICCBF needs smooth
   functions; DA numbers have no branches);
-* assemble outputs with :func:`stack` (vectors) and :func:`matrix` (``g``); their entries
-  may be numbers, ``(B,)`` tensors or DA, and a result is a DA only when some entry is,
-  so a state-independent ``g`` stays a cheap tensor even on the DA path;
-* parameters ``p[name]`` are ``(B,)`` tensors on both paths.
+* assemble outputs with [`stack`][safe_metarl.safety.da.stack] (vectors) and `matrix` (`g`); their entries
+  may be numbers, `(B,)` tensors or DA, and a result is a DA only when some entry is,
+  so a state-independent `g` stays a cheap tensor even on the DA path;
+* parameters `p[name]` are `(B,)` tensors on both paths.
 
-Example:
+Examples:
     >>> import torch
     >>> from safe_metarl.systems import ops
     >>> x = torch.tensor([[3.0, 4.0]], dtype=torch.float64)
@@ -78,20 +78,20 @@ _CONSTANTS: dict[tuple, Tensor] = {}
 
 
 def is_da(x: Any) -> bool:
-    """Whether ``x`` is a DA number (else a tensor or a Python number)."""
+    """Whether `x` is a DA number (else a tensor or a Python number)."""
     return isinstance(x, DA)
 
 
 def expand_state(center: Tensor, order: int, scale: Tensor | float | None = None) -> DA:
-    """The DA state ``x = center + scale * dx`` of batch shape ``(B, n)``.
+    """The DA state `x = center + scale * dx` of batch shape `(B, n)`.
 
     Args:
-        center: ``(B, n)`` expansion point.
+        center: `(B, n)` expansion point.
         order: truncation order of the DA.
-        scale: ``(B, n)``, ``(n,)`` or a number (default 1: ``dx`` in physical units).
+        scale: `(B, n)`, `(n,)` or a number (default 1: `dx` in physical units).
 
     Returns:
-        A DA with ``n`` variables whose ``[..., i]`` is ``center_i + scale_i dx_i``.
+        A DA with `n` variables whose `[..., i]` is `center_i + scale_i dx_i`.
     """
     n = center.shape[-1]
     basis = DABasis.get(order, n, center.device)
@@ -137,7 +137,7 @@ def atan(x):
 
 
 def atan2(y, x):
-    """Four-quadrant ``atan2(y, x)``; a DA if either argument is one."""
+    """Four-quadrant `atan2(y, x)`; a DA if either argument is one."""
     if isinstance(y, DA):
         return y.atan2(x)
     if isinstance(x, DA):
@@ -146,24 +146,24 @@ def atan2(y, x):
 
 
 def asin(x):
-    """Arcsine, as ``atan2(x, sqrt(1 - x^2))`` on DA (``|x0| < 1``)."""
+    """Arcsine, as `atan2(x, sqrt(1 - x^2))` on DA (`|x0| < 1`)."""
     if isinstance(x, DA):
         return x.atan2(sqrt(1.0 - x * x))
     return torch.asin(x)
 
 
 def acos(x):
-    """Arccosine, as ``atan2(sqrt(1 - x^2), x)`` on DA (``|x0| < 1``)."""
+    """Arccosine, as `atan2(sqrt(1 - x^2), x)` on DA (`|x0| < 1`)."""
     if isinstance(x, DA):
         return sqrt(1.0 - x * x).atan2(x)
     return torch.acos(x)
 
 
 def abs(x):
-    """``|x|``; on DA the branch of the constant part's sign (as DACE's ``abs``).
+    """`|x|`; on DA the branch of the constant part's sign (as DACE's `abs`).
 
-    Only valid as a Taylor model where ``x`` keeps its sign; the ICCBF's infimum over a box
-    uses it, and the margin checks the sign over the box (see :mod:`safe_metarl.safety.margin`).
+    Only valid as a Taylor model where `x` keeps its sign; the ICCBF's infimum over a box
+    uses it, and the margin checks the sign over the box (see `safe_metarl.safety.margin`).
     Not for system code (non-smooth).
     """
     return x.abs() if isinstance(x, DA) else torch.abs(x)
@@ -171,25 +171,25 @@ def abs(x):
 
 # ------------------------------------------------------------------------ reductions
 def sum(x, dim: int = -1):
-    """Sum over batch dimension ``dim`` (as ``torch.sum``; shadows the builtin here)."""
+    """Sum over batch dimension `dim` (as `torch.sum`; shadows the builtin here)."""
     if isinstance(x, DA):
         return DA(x.coeffs.sum(dim if dim >= 0 else dim - 1), x.basis)
     return x.sum(dim)
 
 
 def dot(a, b, dim: int = -1):
-    """``sum(a * b, dim)``."""
+    """`sum(a * b, dim)`."""
     return sum(a * b, dim)
 
 
 def norm(x, dim: int = -1):
-    """Euclidean norm over ``dim``.
+    """Euclidean norm over `dim`.
 
     On tensors the zero vector gets the value 0 and zero derivatives of every order (torch's
-    ``vector_norm`` has a NaN second derivative there, which poisons the ICCBF recursion of a
-    relative-degree-2 barrier under a ball input, where ``L_g h = 0`` but depends on ``x``).
-    On DA: ``sqrt`` of the sum of squares. The norm of a vector that is identically zero (all
-    coefficients zero, e.g. ``L_g h`` of a relative-degree-2 barrier) is the zero DA; where the
+    `vector_norm` has a NaN second derivative there, which poisons the ICCBF recursion of a
+    relative-degree-2 barrier under a ball input, where `L_g h = 0` but depends on `x`).
+    On DA: `sqrt` of the sum of squares. The norm of a vector that is identically zero (all
+    coefficients zero, e.g. `L_g h` of a relative-degree-2 barrier) is the zero DA; where the
     sum of squares has a zero constant part but is not zero, the norm is not analytic and
     the result is NaN (reported, not hidden).
     """
@@ -207,7 +207,7 @@ def norm(x, dim: int = -1):
 
 # ------------------------------------------------------------------------ assembling outputs
 def _batch_of(entries) -> tuple[DA | None, torch.Size | None, torch.device | None]:
-    """The first DA among ``entries`` and the broadcast batch shape of DA and tensor entries."""
+    """The first DA among `entries` and the broadcast batch shape of DA and tensor entries."""
     first = None
     shapes = []
     device = None
@@ -224,7 +224,7 @@ def _batch_of(entries) -> tuple[DA | None, torch.Size | None, torch.device | Non
 
 
 def _promote(value, like: DA, shape: torch.Size | None = None) -> DA:
-    """``value`` (number, tensor or DA) as a DA of ``like``'s algebra and batch ``shape``."""
+    """`value` (number, tensor or DA) as a DA of `like`'s algebra and batch `shape`."""
     shape = like.shape if shape is None else shape
     if isinstance(value, DA):
         if value.shape != shape:
@@ -235,7 +235,7 @@ def _promote(value, like: DA, shape: torch.Size | None = None) -> DA:
 
 
 def stack(xs: Sequence[Any], dim: int = -1):
-    """Stack entries (numbers, tensors, DA) along a new batch axis ``dim``.
+    """Stack entries (numbers, tensors, DA) along a new batch axis `dim`.
 
     A DA if any entry is one (the others become constants), else a float64 tensor; numbers
     are broadcast to the tensors' batch shape.
@@ -256,15 +256,15 @@ def stack(xs: Sequence[Any], dim: int = -1):
 
 
 def matrix(rows: Sequence[Sequence[Any]], like) -> Tensor | DA:
-    """An ``(B, r, c)`` matrix from nested entries (numbers, ``(B,)`` tensors or DA).
+    """An `(B, r, c)` matrix from nested entries (numbers, `(B,)` tensors or DA).
 
     Args:
-        rows: ``r`` rows of ``c`` entries.
-        like: a ``(B,)`` quantity (tensor or DA) that fixes the batch shape and device; a
-            DA ``like`` does not make the result a DA by itself.
+        rows: `r` rows of `c` entries.
+        like: a `(B,)` quantity (tensor or DA) that fixes the batch shape and device; a
+            DA `like` does not make the result a DA by itself.
 
     Returns:
-        A DA of batch shape ``(B, r, c)`` if any entry is a DA, else a float64 tensor (for
+        A DA of batch shape `(B, r, c)` if any entry is a DA, else a float64 tensor (for
         all-number entries a broadcast view: read-only).
     """
     flat = [e for row in rows for e in row]
@@ -291,13 +291,13 @@ def matrix(rows: Sequence[Sequence[Any]], like) -> Tensor | DA:
 
 
 def zeros_like(x) -> Tensor:
-    """A float64 zero tensor of ``x``'s batch shape (a DA ``x`` gives a tensor too)."""
+    """A float64 zero tensor of `x`'s batch shape (a DA `x` gives a tensor too)."""
     if isinstance(x, DA):
         return torch.zeros(x.shape, dtype=_F64, device=x.basis.device)
     return torch.zeros_like(x)
 
 
 def constant(value: float | Tensor, like) -> Tensor:
-    """``value`` broadcast to ``like``'s batch shape as a float64 tensor."""
+    """`value` broadcast to `like`'s batch shape as a float64 tensor."""
     device = like.basis.device if isinstance(like, DA) else like.device
     return torch.as_tensor(value, dtype=_F64, device=device).expand(like.shape)

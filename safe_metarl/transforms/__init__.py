@@ -1,6 +1,6 @@
 """TorchRL transforms: the ICCBF-QP safety filter and its action codec.
 
-Example:
+Examples:
     >>> from torchrl.envs import TransformedEnv
     >>> from safe_metarl.envs import CruiseEnv
     >>> from safe_metarl.transforms import SafetyFilter

@@ -1,31 +1,31 @@
 r"""The ICCBF-QP safety filter as a TorchRL transform on the action path.
 
-The policy emits an action :math:`a \in [-1, 1]^{n_a}`; the filter decodes it into positive
+The policy emits an action $a \in [-1, 1]^{n_a}$; the filter decodes it into positive
 gains (log-uniformly over configured ranges), builds every barrier's ICCBF hierarchy at the
-*measured* state (:mod:`safe_metarl.safety.iccbf`), and solves one QP per environment
-(:mod:`safe_metarl.safety.qp`) for the control the base environment applies.
+*measured* state ([`safe_metarl.safety.iccbf`][safe_metarl.safety.iccbf]), and solves one QP per environment
+([`safe_metarl.safety.qp`][safe_metarl.safety.qp]) for the control the base environment applies.
 
 Action layout, in order:
 
-1. for each barrier ``j``: ``θ_{j,0} .. θ_{j,N_j}`` (``N_j`` recursion gains, then the
-   gain of the final condition ``L_f b_N + L_g b_N u + θ_N b_N >= ν``);
-2. ``c_V`` if the system has a CLF;
-3. a nominal control ``u_nom = a * u_max`` (``m`` entries) if ``nominal_control`` is on
+1. for each barrier `j`: `θ_{j,0} .. θ_{j,N_j}` (`N_j` recursion gains, then the
+   gain of the final condition `L_f b_N + L_g b_N u + θ_N b_N >= ν`);
+2. `c_V` if the system has a CLF;
+3. a nominal control `u_nom = a * u_max` (`m` entries) if `nominal_control` is on
    (inspection, where a learned nominal thrust replaces the CLF).
 
-What is stored: the raw ``"action"`` stays as the policy produced it (PPO's ratios need it).
-Next to it, under ``("next", ...)`` of each step, the filter writes the commanded control
-``"control"``, ``"qp_status"`` (:class:`~safe_metarl.safety.qp.QPStatus`), the decoded
-``"gains"``, the hierarchy values ``"iccbf"`` (``b_0..b_N`` of every barrier, flattened) and
-the margin ``"margin"``. A QP failure is a recorded status, never an exception; the env
+What is stored: the raw `"action"` stays as the policy produced it (PPO's ratios need it).
+Next to it, under `("next", ...)` of each step, the filter writes the commanded control
+`"control"`, `"qp_status"` ([`QPStatus`][safe_metarl.safety.qp.QPStatus]), the decoded
+`"gains"`, the hierarchy values `"iccbf"` (`b_0..b_N` of every barrier, flattened) and
+the margin `"margin"`. A QP failure is a recorded status, never an exception; the env
 then terminates the episode with the failure penalty.
 
-``margin="none"`` enforces the plain sampled condition (``ν = 0``): no guarantee between
-samples. ``margin="da"`` adds the DA time-sampled margin of
-:mod:`safe_metarl.safety.margin`, computed per environment at the measured state with the
+`margin="none"` enforces the plain sampled condition (`ν = 0`): no guarantee between
+samples. `margin="da"` adds the DA time-sampled margin of
+`safe_metarl.safety.margin`, computed per environment at the measured state with the
 filter's parameters and gains; where no finite margin can be certified (the step is too
 long for the model, a non-smooth infimum in the reachable box, non-finite data) the step
-records ``qp_status = FAILED`` and ``margin = +inf`` (the QP still returns its ``ν = 0``
+records `qp_status = FAILED` and `margin = +inf` (the QP still returns its `ν = 0`
 control for that step, and the env terminates the episode).
 """
 
@@ -50,15 +50,15 @@ PARAM_SOURCES = ("true", "nominal")
 
 
 class GainCodec:
-    """Maps actions in ``[-1, 1]`` to gains and back (log-uniform over ``[lo, hi]``).
+    """Maps actions in `[-1, 1]` to gains and back (log-uniform over `[lo, hi]`).
 
     Args:
         system: the system (barrier count, CLF, control size).
-        orders: recursion depth ``N_j`` per barrier (an int applies to all barriers);
-            ``None``: each barrier's relative degree, the lowest order at which the input
+        orders: recursion depth `N_j` per barrier (an int applies to all barriers);
+            `None`: each barrier's relative degree, the lowest order at which the input
             bound enters the hierarchy (the input-aware default).
-        theta_range: ``(lo, hi)`` of every class-K gain ``θ``.
-        cv_range: ``(lo, hi)`` of the CLF gain ``c_V``.
+        theta_range: `(lo, hi)` of every class-K gain `θ`.
+        cv_range: `(lo, hi)` of the CLF gain `c_V`.
         nominal_control: whether the action ends with a nominal control.
     """
 
@@ -108,8 +108,8 @@ class GainCodec:
         return 2.0 * (torch.log(g) - lo) / (hi - lo) - 1.0
 
     def decode(self, action: torch.Tensor):
-        """``action (B, n_a)`` -> (per-barrier ``(B, N_j+1)`` gains, ``c_V (B,)`` or None,
-        ``u_nom`` fraction ``(B, m)`` or None), float64."""
+        """`action (B, n_a)` -> (per-barrier `(B, N_j+1)` gains, `c_V (B,)` or None,
+        `u_nom` fraction `(B, m)` or None), float64."""
         a = action.to(torch.float64)
         a = torch.where(torch.isfinite(a), a, torch.zeros_like(a))
         thetas, i = [], 0
@@ -124,7 +124,7 @@ class GainCodec:
         return thetas, cv, u_frac
 
     def encode(self, thetas: Sequence[Sequence[float]], cv: float | None = None) -> torch.Tensor:
-        """Fixed gains -> the action that decodes to them: ``(n_a,)`` float32 (zero u_nom)."""
+        """Fixed gains -> the action that decodes to them: `(n_a,)` float32 (zero u_nom)."""
         if len(thetas) != len(self.orders) or any(
             len(t) != o + 1 for t, o in zip(thetas, self.orders)
         ):
@@ -150,35 +150,35 @@ class SafetyFilter(Transform):
     """Class-K gains in, safe control out: the ICCBF-QP filter on the inverse path.
 
     Args:
-        system: the scenario's :class:`ControlAffineSystem`.
-        orders: ICCBF recursion depth ``N`` per barrier.
-        theta_range, cv_range: gain ranges (see :class:`GainCodec`).
+        system: the scenario's [`ControlAffineSystem`][safe_metarl.systems.base.ControlAffineSystem].
+        orders: ICCBF recursion depth `N` per barrier.
+        theta_range, cv_range: gain ranges (see [`GainCodec`][safe_metarl.transforms.safety_filter.GainCodec]).
         nominal_control: the action carries a nominal control (inspection).
-        qp: QP backend name (``"clarabel"``).
-        margin: ``"none"`` (plain sampled condition, ``ν = 0``: no guarantee between
-            samples) or ``"da"`` (the DA time-sampled margin, `safe_metarl.safety.margin`;
+        qp: QP backend name (`"clarabel"`).
+        margin: `"none"` (plain sampled condition, `ν = 0`: no guarantee between
+            samples) or `"da"` (the DA time-sampled margin, `safe_metarl.safety.margin`;
             the default of the packaged config, `conf/filter/default.yaml`).
-        slack_weight: ``p`` of the CLF slack.
-        param_source: ``"true"`` (the episode's parameters, as the reference) or
-            ``"nominal"`` (the nominal parameters, for robustness studies).
-        sample_time: control period ``T`` (s) for ``margin="da"``; ``None`` reads
-            ``settings.dt`` of the base env this transform is attached to. The margin is
-            computed for ``T / substeps``.
-        margin_gradient_degree: ``q`` of :class:`~safe_metarl.safety.margin.TimeSampledMargin`
-            (DA order ``max N + 2 + q``).
+        slack_weight: `p` of the CLF slack.
+        param_source: `"true"` (the episode's parameters, as the reference) or
+            `"nominal"` (the nominal parameters, for robustness studies).
+        sample_time: control period `T` (s) for `margin="da"`; `None` reads
+            `settings.dt` of the base env this transform is attached to. The margin is
+            computed for `T / substeps`.
+        margin_gradient_degree: `q` of `TimeSampledMargin`
+            (DA order `max N + 2 + q`).
         margin_max_iter: iterations allowed for the reachable box to close.
-        margin_growth: inflation ``γ`` of each reachable-box iterate.
-        smoothing: per barrier the smoothing $\varepsilon$ of the infima (a number for
-            all; ``None``/``0``: exact). Without the margin it is used as it is; with the
-            margin it is the floor of the per-step $\varepsilon_k$ sized from the
-            reachable box (`TimeSampledMargin`). Needed wherever ``L_g b_i`` can vanish
-            (the relative-degree-2 barriers of docking and inspection at ``N = 2``).
-        substeps: ``k``: the filter re-solves the QP every ``dt / k`` (with the margin of
-            ``dt / k``) while the policy's gains and nominal control are held for the
-            whole ``dt``; the base env calls back into the filter (see
+        margin_growth: inflation `γ` of each reachable-box iterate.
+        smoothing: per barrier the smoothing $arepsilon$ of the infima (a number for
+            all; `None`/`0`: exact). Without the margin it is used as it is; with the
+            margin it is the floor of the per-step $arepsilon_k$ sized from the
+            reachable box (`TimeSampledMargin`). Needed wherever `L_g b_i` can vanish
+            (the relative-degree-2 barriers of docking and inspection at `N = 2`).
+        substeps: `k`: the filter re-solves the QP every `dt / k` (with the margin of
+            `dt / k`) while the policy's gains and nominal control are held for the
+            whole `dt`; the base env calls back into the filter (see
             `SafeControlEnv.set_controller`).
 
-    Example:
+    Examples:
         >>> from torchrl.envs import TransformedEnv
         >>> from safe_metarl.envs.cruise import CruiseEnv
         >>> base = CruiseEnv(num_envs=2, seed=0)
@@ -245,7 +245,7 @@ class SafetyFilter(Transform):
 
     # ----------------------------------------------------------------------- the filter
     def _sample_time(self) -> float:
-        """``T`` for the margin: the constructor's, else the base env's ``settings.dt``."""
+        """`T` for the margin: the constructor's, else the base env's `settings.dt`."""
         if self.sample_time is not None:
             return self.sample_time / self.substeps
         try:
@@ -275,17 +275,17 @@ class SafetyFilter(Transform):
         params,
         sample_time: float | None = None,
     ) -> dict[str, torch.Tensor]:
-        """Compute the safe control for a batch: all tensors ``(B, ...)``.
+        """Compute the safe control for a batch: all tensors `(B, ...)`.
 
         Args:
-            action: ``(B, n_a)`` raw policy output in ``[-1, 1]``.
-            x_meas: ``(B, n)`` float64 measured state.
-            params: mapping of ``(B,)`` float64 physical parameters.
-            sample_time: ``T`` for ``margin="da"`` (default: see the constructor).
+            action: `(B, n_a)` raw policy output in `[-1, 1]`.
+            x_meas: `(B, n)` float64 measured state.
+            params: mapping of `(B,)` float64 physical parameters.
+            sample_time: `T` for `margin="da"` (default: see the constructor).
 
         Returns:
-            ``{"control": (B, m), "qp_status": (B, 1), "gains": (B, n_g), "iccbf": (B, n_b),
-            "margin": (B, n_barriers)}``.
+            `{"control": (B, m), "qp_status": (B, 1), "gains": (B, n_g), "iccbf": (B, n_b),
+            "margin": (B, n_barriers)}`.
         """
         B = x_meas.shape[0]
         if self.param_source == "nominal":
