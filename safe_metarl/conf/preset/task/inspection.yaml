@@ -5,7 +5,8 @@ backbone:
   hidden_size: 64
   mlp_cells: [256, 256, 256]
 filter:
-  # not yet the margin: at the paper's 10 s period the sound margin asks more than 1 N can
-  # give (every QP infeasible); filter.margin=da filter.substeps=10 is feasible (docs/filter.md)
-  # but costs about 8x the filter per policy step, too slow for training here so far
-  margin: none
+  # the sound margin at the paper's 10 s policy period needs the filter to re-solve every
+  # 1 s: with the tuned fixed gains, substeps 1 / 5 / 10 gave 100 % / 60 % / 0 % episodes
+  # ending in a QP failure (docs/filter.md); the policy still acts every 10 s
+  margin: da
+  substeps: 10
