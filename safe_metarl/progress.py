@@ -109,7 +109,7 @@ class TrainingProgress:
             for h in logging.getLogger().handlers:
                 stream = getattr(h, "stream", None)
                 if isinstance(h, logging.StreamHandler) and getattr(stream, "isatty", None):
-                    if stream.isatty():
+                    if _is_tty(stream):
                         h.addFilter(_filter)
                         self._filtered.append(h)
 
@@ -154,3 +154,12 @@ class TrainingProgress:
 
 
 _filter = _NotOnTerminal()
+
+
+def _is_tty(stream) -> bool:
+    """``stream.isatty()``, false for a closed stream (a handler left by someone else)."""
+    try:
+        return bool(stream.isatty())
+    except ValueError:
+        return False
+

@@ -133,7 +133,14 @@ def test_inspection_one_second_step_pushed_at_the_chief():
 
 @pytest.mark.parametrize("dt,feasible", [(1.0, True), (10.0, False)])
 def test_inspection_margin_outgrows_the_thrust_at_ten_seconds(dt, feasible):
-    res = _run("inspection", "da", 8, ["task.settings.horizon=2", f"task.settings.dt={dt}"])
+    pinned = [  # the single-rate, N = 1 filter this case measures (no filter substeps)
+        "filter.substeps=1",
+        "task.iccbf_order=1",
+        "task.fixed_gains.theta=[[1.0e-3,0.4],[1.0e-3,0.4],[1.0e-3,0.4]]",
+    ]
+    res = _run(
+        "inspection", "da", 8, [*pinned, "task.settings.horizon=2", f"task.settings.dt={dt}"]
+    )
     if feasible:
         assert (res["first_status"] == QPStatus.SOLVED).all()
     else:  # recorded, never raised: the episode ends with the failure penalty
