@@ -162,4 +162,3 @@ def _is_tty(stream) -> bool:
         return bool(stream.isatty())
     except ValueError:
         return False
-

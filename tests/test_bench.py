@@ -55,6 +55,13 @@ class TestHelpers:
 
 
 class TestBench:
+    def test_margin_quick(self):
+        res = main(["margin", "--quick"])
+        rows = res["results"]
+        assert [(r["task"], r["batch"]) for r in rows] == [("cruise", 4), ("docking", 4)]
+        assert all(r["ms_da"] > 0 and r["ms_none"] > 0 for r in rows)
+        assert all(abs(r["ratio"] - r["ms_da"] / r["ms_none"]) < 1e-12 for r in rows)
+
     def test_filter_quick(self):
         res = main(["filter", "--quick", "--backends", "clarabel"])
         _check_common(res)

@@ -53,6 +53,14 @@ def _parser() -> tuple[argparse.ArgumentParser, dict[str, argparse.ArgumentParse
     e.add_argument("--max-step-s", type=float, default=5.0, help="skip cells predicted slower")
     e.add_argument("--max-minutes", type=float, default=9.0, help="wall-clock allowance")
 
+    mg = sub.add_parser(
+        "margin", parents=[shared], help="filtered env step time, margin on vs off (one run)"
+    )
+    mg.add_argument("--tasks", type=_strs, default=list(TASKS))
+    mg.add_argument("--batches", type=_ints, default=[32, 1024])
+    mg.add_argument("--budget", type=float, default=2.0, help="timing budget per cell (s)")
+    mg.add_argument("--min-reps", type=int, default=3, help="fewest timed steps per cell")
+
     f = sub.add_parser(
         "filter", parents=[shared], help="`env` for one task (the original subcommand)"
     )
@@ -139,6 +147,7 @@ def _parser() -> tuple[argparse.ArgumentParser, dict[str, argparse.ArgumentParse
 #: ``--quick`` defaults per subcommand (seconds-long sizes, for the test suite); flags
 #: given on the command line still win
 QUICK = {
+    "margin": {"tasks": ["cruise", "docking"], "batches": [4], "budget": 0.0, "min_reps": 2},
     "env": {"batches": [1, 8], "budget": 0.0, "min_reps": 2, "loop_envs": 3},
     "filter": {"batches": [1, 8], "budget": 0.0, "steps": 3, "loop_envs": 4},
     "qp": {
@@ -188,6 +197,8 @@ def _tables(res: dict, cmd: str) -> None:
         print_table(res["results"], "batched env steps/s (ratio = vs the per-env loop)")
         rows = [{"task": k, **v} for k, v in res["goal"]["per_task"].items()]
         print_table(rows, f"goal: ratio >= {res['goal']['target_ratio']:g} at batch 1024")
+    elif cmd == "margin":
+        print_table(res["results"], "margin cost: ms per filtered env step (goal ratio <= 2)")
     elif cmd == "qp":
         print_table(res["results"], "QP alone (ms per solve of the batch) and env steps/s")
         print_table(res["ratios"], "ratios (baseline time / backend time), agreement")
@@ -263,6 +274,11 @@ def _dispatch(args) -> dict:
 
         common.check_tasks(args.tasks)
         return env.run(args)
+    if args.cmd == "margin":
+        from safe_metarl.bench.env import bench_margin
+
+        common.check_tasks(args.tasks)
+        return bench_margin(args.tasks, args.batches, args.budget, args.min_reps)
     if args.cmd == "filter":
         from safe_metarl.bench.env import bench_env_task
 

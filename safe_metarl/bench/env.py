@@ -218,3 +218,48 @@ def run(args) -> dict:
         "results": [r for t in tasks for r in t["results"]],
         "goal": summarise(tasks),
     }
+
+
+def bench_margin(
+    tasks: Sequence[str],
+    batches: Sequence[int] = (32, 1024),
+    budget_s: float = 2.0,
+    min_reps: int = 3,
+) -> dict:
+    """The time-sampled margin's cost: filtered env steps with `filter.margin` none vs da.
+
+    Both configurations of a cell run in the same process, alternately timed, with the
+    task's fixed gains and its packaged filter settings (inspection: `substeps=10` on both
+    sides, so the ratio is the margin's alone). The goal of the issue "The paper's filter"
+    is `ratio <= 2` at batch 1024.
+
+    Returns:
+        `{"results": [{"task", "batch", "ms_none", "ms_da", "ratio"}, ...]}`.
+    """
+    from safe_metarl.algos.common import fixed_gain_action, make_env
+
+    rows = []
+    for task in tasks:
+        cfgs = {m: compose_cfg(task, qp="batched", margin=m) for m in ("none", "da")}
+        action = fixed_gain_action(cfgs["da"])
+        for B in batches:
+            ms = {}
+            for m, cfg in cfgs.items():
+                env = make_env(cfg, B, 0)
+                t = time_adaptive(
+                    batched_stepper(env, action.expand(B, -1).clone()), budget_s, min_reps=min_reps
+                )
+                ms[m] = 1e3 * t.seconds
+                del env
+            rows.append(
+                {
+                    "task": task,
+                    "batch": B,
+                    "substeps": int(cfgs["da"].filter.get("substeps", 1)),
+                    "ms_none": ms["none"],
+                    "ms_da": ms["da"],
+                    "ratio": ms["da"] / ms["none"],
+                    "goal_met": ms["da"] / ms["none"] <= 2.0,
+                }
+            )
+    return {"results": rows, "goal": "ratio = ms_da / ms_none <= 2 at batch 1024"}
