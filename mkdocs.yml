@@ -53,6 +53,7 @@ nav:
   - Backbones: backbones.md
   - Evaluation: evaluation.md
   - Reproducing the paper: reproduce.md
+  - Results (the CPU study): results.md
   - Sweeps and checkpoints: sweeps.md
   - Benchmarks: benchmarks.md
   - API:
