@@ -1,0 +1,8 @@
+- algo=ppo
+- backbone=mamba2
+- task=docking
+- seed=0
+- total_frames=1000000
+- threads=1
+- progress=false
+- resume=true
