@@ -1,0 +1,11 @@
+- algo=ppo
+- backbone=gru
+- task=docking
+- seed=0
+- total_frames=1001600
+- threads=1
+- progress=false
+- algo.privileged_critic=true
+- algo.init_scale=0.05
+- algo.entropy_coef=0
+- algo.max_scale=0.1
