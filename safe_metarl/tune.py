@@ -36,7 +36,7 @@ from omegaconf import DictConfig
 from safe_metarl.algos.common import make_base_env, make_filter, set_threads
 from safe_metarl.envs import get_task
 from safe_metarl.envs.base import EvalBank
-from safe_metarl.errors import exits_on_config_error
+from safe_metarl.errors import ConfigError, exits_on_config_error
 from safe_metarl.evaluate import FixedGainPolicy, run_bank
 
 RULES = ("fuel", "completion")
@@ -51,7 +51,7 @@ def grid_points(cfg) -> list[tuple[list[list[float]], float | None]]:
     theta = cfg.tune.get("theta")
     theta = [list(DEFAULT_CANDIDATES)] * levels if theta is None else [list(t) for t in theta]
     if len(theta) != levels:
-        raise ValueError(
+        raise ConfigError(
             f"tune.theta needs {levels} candidate lists (one per hierarchy level "
             f"theta_0..theta_{levels - 1}), got {len(theta)}"
         )
@@ -94,7 +94,7 @@ def tune(cfg: DictConfig) -> dict:
     set_threads(cfg)
     rule = cfg.tune.get("rule") or cfg.task.get("tune_rule", "fuel")
     if rule not in RULES:
-        raise ValueError(f"tune.rule must be one of {list(RULES)}, got {rule!r}")
+        raise ConfigError(f"tune.rule must be one of {list(RULES)}, got {rule!r}")
     points = grid_points(cfg)
     env_cls, _ = get_task(cfg.task.name)
     codec = make_filter(env_cls.system, cfg.task, cfg.filter).codec

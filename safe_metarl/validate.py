@@ -411,7 +411,14 @@ def _task_filter_errors(cfg, training: bool = True) -> list[str]:
     errs = []
     if float(cfg.filter.slack_weight) <= 0:
         errs.append(f"filter.slack_weight must be > 0, got {cfg.filter.slack_weight}")
+    if int(cfg.filter.get("substeps", 1)) < 1:
+        errs.append(f"filter.substeps must be an int >= 1, got {cfg.filter.substeps}")
     t = cfg.task
+    smoothing = t.get("infimum_smoothing")
+    if smoothing is not None:
+        vals = [smoothing] if isinstance(smoothing, int | float) else list(smoothing)
+        if any(v is not None and not float(v) >= 0 for v in vals):
+            errs.append(f"task.infimum_smoothing must be >= 0 (null: exact), got {smoothing}")
     orders, err = iccbf_orders(t)
     if err:
         errs.append(err)

@@ -263,3 +263,33 @@ def test_every_cell_of_the_paper_experiment_is_valid():
         cfg = _cfg("experiment=paper", f"task={task}", f"algo={algo}", f"backbone={backbone}")
         assert cfg.total_frames == 20_000_000 and cfg.eval.episodes == 500
         check_config(cfg)
+
+
+@pytest.mark.parametrize(
+    ("override", "message"),
+    [
+        ("filter.substeps=0", "filter.substeps must be an int >= 1"),
+        ("task.infimum_smoothing=-1.0", "task.infimum_smoothing must be >= 0"),
+    ],
+)
+def test_filter_options_of_the_papers_filter_are_checked(override, message):
+    from hydra import compose, initialize_config_module
+
+    from safe_metarl.validate import ConfigError, check_config
+
+    with initialize_config_module("safe_metarl.conf", version_base=None):
+        cfg = compose("config", overrides=["task=docking", override])
+    with pytest.raises(ConfigError, match=message):
+        check_config(cfg)
+
+
+def test_tune_rule_is_a_config_error():
+    from hydra import compose, initialize_config_module
+
+    from safe_metarl.tune import tune
+    from safe_metarl.validate import ConfigError
+
+    with initialize_config_module("safe_metarl.conf", version_base=None):
+        cfg = compose("tune", overrides=["task=cruise", "tune.rule=cheapest", "output_dir=/tmp/x"])
+    with pytest.raises(ConfigError, match=r"tune.rule must be one of \['fuel', 'completion'\]"):
+        tune(cfg)

@@ -108,7 +108,7 @@ class EnvSettings:
     #: ball of radius ``u_max`` (the paper's ``u <- u_max / max(u_max, ||u||_2) u``, every
     #: task); ``"input_set"`` projects onto the filter's own input set (a box clips per axis)
     saturation: str = "ball"
-    #: also emit :data:`~safe_metarl.keys.CRITIC_OBS` for an asymmetric (privileged) critic
+    #: also emit `safe_metarl.keys.CRITIC_OBS` for an asymmetric (privileged) critic
     critic_observation: bool = False
     noise: NoiseModel = field(default_factory=NoiseModel)
     reward: RewardWeights = field(default_factory=RewardWeights)

@@ -749,8 +749,8 @@ def _unary(name: str, torch_fn, math_fn):
     fn.__name__ = name
     fn.__qualname__ = name
     fn.__doc__ = (
-        f"``{name}`` of a DA (see :meth:`DA.{name}`); tensors use ``torch.{name}`` and numbers "
-        f"``math.{name}``, so one function serves both DA and plain evaluation."
+        f"`{name}` of a DA (see `DA.{name}`); tensors use `torch.{name}` and numbers "
+        f"`math.{name}`, so one function serves both DA and plain evaluation."
     )
     return fn
 

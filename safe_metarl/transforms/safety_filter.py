@@ -248,12 +248,7 @@ class SafetyFilter(Transform):
         """`T` for the margin: the constructor's, else the base env's `settings.dt`."""
         if self.sample_time is not None:
             return self.sample_time / self.substeps
-        try:
-            parent = self.parent  # TorchRL caches it
-        except AttributeError:
-            parent = None
-        base = getattr(parent, "base_env", parent)
-        dt = getattr(getattr(base, "settings", None), "dt", None)
+        dt = getattr(getattr(self._base_env(), "settings", None), "dt", None)
         if dt is None:
             raise ValueError(
                 "margin='da' needs the control period: pass SafetyFilter(sample_time=...) "
@@ -263,7 +258,7 @@ class SafetyFilter(Transform):
 
     def _base_env(self):
         try:
-            parent = self.parent
+            parent = self.parent  # TorchRL caches it
         except AttributeError:
             parent = None
         return getattr(parent, "base_env", parent)
