@@ -33,6 +33,13 @@ class RewardWeights:
 
     `w_V` scales the terminal CLF penalty `P_V = min_j V(x_j)` if that exceeds `rho_V`;
     `w_cov` rewards each newly inspected point (inspection only).
+
+    Two training aids that are not the paper's (both 0 by default): `w_goal` is paid once
+    when the task's goal is reached (docking: docked), and `w_progress` per unit of
+    decrease of the task's distance to its goal, `w_progress (d(x_k) - d(x_{k+1}))`
+    (`SafeControlEnv.goal_distance`; a potential-based shaping term, so it changes the
+    return by `w_progress (d(x_0) - d(x_T))` only and not which policies are optimal
+    for a fixed start and end).
     """
 
     w_u: float = 1.0
@@ -41,6 +48,8 @@ class RewardWeights:
     w_V: float = 1.0
     rho_V: float = 1.0
     w_cov: float = 0.0
+    w_goal: float = 0.0
+    w_progress: float = 0.0
 
 
 @dataclass
@@ -414,6 +423,11 @@ class SafeControlEnv(EnvBase):
         terminates without penalty. `None`: the task has no terminal goal."""
         return None
 
+    def goal_distance(self, x: torch.Tensor) -> torch.Tensor | None:
+        """`(B,)` distance from `x` to the task's goal, for the `w_progress` shaping term
+        (`RewardWeights`); `None`: the task has no goal distance."""
+        return None
+
     def external_force(self, x: torch.Tensor) -> torch.Tensor | None:
         """A disturbance `(B, m)` in control units (e.g. an adversary's push), added to the
         executed thrust for the integration only (not counted as fuel); `None`: none."""
@@ -586,6 +600,16 @@ class SafeControlEnv(EnvBase):
         extra = self.extra_reward(x_prev, self._x)
         if extra is not None:
             reward = reward + extra
+        if rw.w_goal != 0.0 and goal is not None:
+            reward = reward + rw.w_goal * (goal & ~fail & ~unsafe).to(torch.float64)
+        if rw.w_progress != 0.0:
+            d_prev, d_next = self.goal_distance(x_prev), self.goal_distance(self._x)
+            if d_prev is None:
+                raise ValueError(
+                    f"task.reward.w_progress={rw.w_progress}: {type(self).__name__} has no "
+                    f"goal distance (goal_distance returns None); set it to 0"
+                )
+            reward = reward + rw.w_progress * (d_prev - d_next).nan_to_num(0.0)
         x_meas = self.measure(self._x)
         out = self._observation_td(x_meas, thrust, thrust_norm)
         out[keys.BARRIER_INTERSAMPLE] = h_between

@@ -135,6 +135,10 @@ class DockingEnv(SafeControlEnv):
         # the reported parameters, as the rollout records them (see completion)
         return self.docked(x, self.observed_params())
 
+    def goal_distance(self, x: torch.Tensor) -> torch.Tensor:
+        """`||r_cp||` (m), the distance to the port, with the reported parameters."""
+        return self.system.docking_errors(x, self.observed_params())[0]
+
     def _docking_steps(self, rollout: TensorDictBase):
         """Per step of a `(B, T)` rollout: valid mask, docked flag, errors (flattened)."""
         nxt = rollout.get("next")

@@ -113,6 +113,40 @@ class TestDockingEnv:
         assert 0.0 < ex["dock_angle_error"][0].item() < 0.2  # the port turned 0.06 deg
         assert ex["final_distance"][2].item() == pytest.approx(20.0, abs=0.01)
 
+    def test_goal_bonus_and_progress_shaping(self):
+        """`w_goal` is paid once, on the docking step; `w_progress` pays the decrease of
+        the distance to the port; with both 0 the reward is the paper's."""
+        x = torch.zeros(3, 5, dtype=F64)
+        rewards = {}
+        for w in (0.0, 1.0):
+            s = _quiet()
+            s.reward.w_goal, s.reward.w_progress = 10.0 * w, 0.5 * w
+            env = DockingEnv(3, s, seed=0)
+            env.reset()
+            rho = env._params["rho"]
+            x[:, 0] = rho + torch.tensor([2.0, 2.0, 20.0], dtype=F64)
+            x[1, 2] = -1.0  # too fast to dock
+            env._x = x.clone()
+            d0 = env.goal_distance(env._x)
+            nxt = env.step(_control(3))["next"]
+            d1 = env.goal_distance(env._x)
+            rewards[w] = (nxt["reward"][:, 0].double(), d0 - d1)
+        base, (shaped, dd) = rewards[0.0][0], rewards[1.0]
+        assert dd[1] > 0.05  # env 1 closed in at 1 m/s
+        want = base + 0.5 * dd + torch.tensor([10.0, 0.0, 0.0], dtype=F64)
+        torch.testing.assert_close(shaped, want, rtol=0, atol=1e-5)
+
+    def test_progress_shaping_needs_a_goal_distance(self):
+        from safe_metarl.envs.cruise import CruiseEnv
+        from safe_metarl.envs.cruise import default_settings as cruise_settings
+
+        s = cruise_settings()
+        s.reward.w_progress = 1.0
+        env = CruiseEnv(2, s, seed=0)
+        env.reset()
+        with pytest.raises(ValueError, match=r"w_progress=1\.0.*no goal distance"):
+            env.step(TensorDict({"control": torch.zeros(2, 1, dtype=F64)}, batch_size=[2]))
+
 
 class TestDockingAdversary:
     def test_rate_update_and_clipping(self):

@@ -23,6 +23,8 @@ reward:                    # null keeps the default RewardWeights of the scenari
   w_h: null                # weight of max(0, -h) (100; h is a cosine difference, <= 0.015)
   w_V: null                # terminal CLF penalty weight (0.01 per (m/s)^2)
   rho_V: null              # CLF convergence threshold, (m/s)^2 (0.03, as the reference)
+  w_goal: null              # paid once on docking (0; training aid, not the paper's; see RewardWeights)
+  w_progress: null          # per metre of approach to the port (0; potential-based shaping, training aid)
 fixed_gains:               # python -m safe_metarl.tune task=docking (results/tune/docking/tune.json):
   theta: [[1.0, 0.3, 0.3]] #   tuning bank seed 777, 30 cases, margin on, noise on; rule "completion":
   cv: 0.1                  #   fully safe, no QP failure, then least fuel (no safe constant gains dock)

@@ -26,6 +26,8 @@ reward:
   w_h: null
   w_V: null
   rho_V: null
+  w_goal: null
+  w_progress: null
 fixed_gains:               # the cooperative task's tuned gains (results/tune/docking); not re-tuned
   theta: [[1.0, 0.3, 0.3]] #   against the adversary yet
   cv: 0.1
