@@ -44,7 +44,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from safe_metarl.safety.da import DA, DABasis
+from safe_metarl.maths.da import DA, DABasis
 from safe_metarl.systems import ops
 from safe_metarl.systems.base import ControlAffineSystem
 

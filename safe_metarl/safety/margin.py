@@ -81,7 +81,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from safe_metarl.safety.da import DA, DABasis
+from safe_metarl.maths.da import DA, DABasis
 from safe_metarl.safety.iccbf import (
     ICCBFResult,
     da_order,

@@ -66,7 +66,7 @@ from typing import Literal
 import torch
 from torch import Tensor
 
-from safe_metarl.safety.da import DA
+from safe_metarl.maths.da import DA
 
 InputSet = Literal["box", "ball"]
 #: a state or a state-dependent quantity: a float64 tensor or a DA of the same batch shape

@@ -2,7 +2,7 @@ r"""Polymorphic maths for system definitions: one formula, two number types.
 
 A system's `f`, `g`, barriers and CLF are written once with these functions and Python
 operators. Called with a plain `torch.Tensor` state they are ordinary (fast, autograd-able)
-torch code; called with a [`DA`][safe_metarl.safety.da.DA] state they return truncated
+torch code; called with a [`DA`][safe_metarl.maths.da.DA] state they return truncated
 Taylor polynomials of the same quantities, which the DA ICCBF recursion and the time-sampled
 margin (`safe_metarl.safety.margin`) differentiate and bound.
 
@@ -20,7 +20,7 @@ Rules for system code (anything else breaks the DA path or is not smooth):
 * no `torch.*` call on a state-dependent quantity (use this module), no in-place writes,
   no `torch.where`/`clamp`/`abs`/`max` on the state (the ICCBF needs smooth
   functions; DA numbers have no branches);
-* assemble outputs with [`stack`][safe_metarl.safety.da.stack] (vectors) and `matrix` (`g`); their entries
+* assemble outputs with [`stack`][safe_metarl.maths.da.stack] (vectors) and `matrix` (`g`); their entries
   may be numbers, `(B,)` tensors or DA, and a result is a DA only when some entry is,
   so a state-independent `g` stays a cheap tensor even on the DA path;
 * parameters `p[name]` are `(B,)` tensors on both paths.
@@ -46,7 +46,7 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from safe_metarl.safety.da import DA, DABasis
+from safe_metarl.maths.da import DA, DABasis
 
 __all__ = [
     "DA",

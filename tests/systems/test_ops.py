@@ -5,7 +5,7 @@ import math
 import pytest
 import torch
 
-from safe_metarl.safety.da import DA
+from safe_metarl.maths.da import DA
 from safe_metarl.systems import ops
 from safe_metarl.systems.cruise import CruiseControl
 

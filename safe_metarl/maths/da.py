@@ -8,7 +8,7 @@ a(\delta) = \sum_{|\alpha| \le N} a_\alpha \, \delta^\alpha,
 $$
 
 stored as the vector of its coefficients $a_\alpha$ over a fixed monomial basis
-([`DABasis`][safe_metarl.safety.da.DABasis]). Arithmetic is polynomial arithmetic truncated at total degree
+([`DABasis`][safe_metarl.maths.da.DABasis]). Arithmetic is polynomial arithmetic truncated at total degree
 $N$: the product keeps only the pairs of monomials whose degrees add up to at most
 $N$. Every DA here carries a batch of such polynomials, `coeffs` of shape
 `(*batch, n_monomials)` in float64, and every operation is vectorised over the batch.
@@ -27,21 +27,21 @@ no terms below degree $k - 1$). `atan` and `atan2` reduce to the odd series of $
 $\arctan a = \arctan a_0 + \arctan\frac{a - a_0}{1 + a_0 a}$ and
 $\operatorname{atan2}(y, x) = \operatorname{atan2}(y_0, x_0) + \arctan\frac{x_0 y - y_0 x}{x_0 x + y_0 y}$, valid in every quadrant.
 
-The DA variables are $\delta_i \in [-1, 1]$: [`DA.variables`][safe_metarl.safety.da.DA.variables] builds
+The DA variables are $\delta_i \in [-1, 1]$: [`DA.variables`][safe_metarl.maths.da.DA.variables] builds
 $x_i = c_i + s_i \delta_i$, so a polynomial over $[-1, 1]^n$ is a polynomial over
-the box $c \pm s$. [`bound`][safe_metarl.safety.da.bound] reproduces DACE's `DA::bound()` exactly: the constant
+the box $c \pm s$. [`bound`][safe_metarl.maths.da.bound] reproduces DACE's `DA::bound()` exactly: the constant
 term, plus $\pm|a_\alpha|$ for each monomial with an odd exponent, plus
 $[\min(a_\alpha, 0), \max(a_\alpha, 0)]$ for each non-constant monomial whose exponents
 are all even. It bounds the *polynomial* only; there is no remainder for the truncated terms.
 
-Public API: [`DABasis`][safe_metarl.safety.da.DABasis] (`DABasis.get(order, nvars, device)`), [`DA`][safe_metarl.safety.da.DA]
+Public API: [`DABasis`][safe_metarl.maths.da.DABasis] (`DABasis.get(order, nvars, device)`), [`DA`][safe_metarl.maths.da.DA]
 (`DA.constant`, `DA.variables`, arithmetic `+ - * / **` with DA, tensors and numbers
 on either side, methods `sqrt exp log sin cos atan atan2 abs reciprocal deriv evaluate
 bound linear coefficient`), and module functions of the same names (`sqrt exp log sin
-cos atan atan2 abs` also accept tensors and numbers) plus [`stack`][safe_metarl.safety.da.stack].
+cos atan atan2 abs` also accept tensors and numbers) plus [`stack`][safe_metarl.maths.da.stack].
 
 Conventions follow DACE (the C library behind `daceypy`, used as the test oracle), except
-that variables are numbered from 0 (DACE numbers them from 1) and [`abs`][safe_metarl.safety.da.DA.abs] is the
+that variables are numbered from 0 (DACE numbers them from 1) and [`abs`][safe_metarl.maths.da.DA.abs] is the
 sign-flip $a \operatorname{sign}(a_0)$ (DACE's `abs` is a norm).
 """
 
@@ -82,7 +82,7 @@ _CPU_CHUNK_ELEMS = 1 << 20
 
 
 def _graded_exponents(order: int, nvars: int) -> list[tuple[int, ...]]:
-    """All exponent tuples of total degree <= order, in the basis order of [`DABasis`][safe_metarl.safety.da.DABasis]."""
+    """All exponent tuples of total degree <= order, in the basis order of [`DABasis`][safe_metarl.maths.da.DABasis]."""
 
     def compositions(total: int, nparts: int):
         if nparts == 1:
@@ -106,7 +106,7 @@ class DABasis:
     Index 0 is the constant, indices `1 .. nvars` are $\delta_0, \dots, \delta_{n-1}$, and e.g. for `nvars = 3` degree 2 reads
     $\delta_0^2, \delta_0\delta_1, \delta_0\delta_2, \delta_1^2, \delta_1\delta_2, \delta_2^2$. The number of monomials is $\binom{N + n}{n}$.
 
-    Build bases with [`DABasis.get`][safe_metarl.safety.da.DABasis.get], which caches one per `(order, nvars, device)`.
+    Build bases with [`DABasis.get`][safe_metarl.maths.da.DABasis.get], which caches one per `(order, nvars, device)`.
 
     Attributes:
         order: truncation order `N` (maximum total degree).
@@ -196,7 +196,7 @@ class DABasis:
             device: device of the index tables (default CPU).
 
         Returns:
-            The shared [`DABasis`][safe_metarl.safety.da.DABasis].
+            The shared [`DABasis`][safe_metarl.maths.da.DABasis].
         """
         dev = torch.device("cpu") if device is None else torch.device(device)
         if dev.type == "cuda" and dev.index is None:
@@ -334,13 +334,13 @@ class DA:
     """A batch of truncated multivariate Taylor polynomials (DA numbers).
 
     `coeffs` has shape `(*batch, basis.size)` (float64) with monomials in
-    [`DABasis`][safe_metarl.safety.da.DABasis] order. Arithmetic with another DA (same order and nvars), a tensor of
+    [`DABasis`][safe_metarl.maths.da.DABasis] order. Arithmetic with another DA (same order and nvars), a tensor of
     shape broadcastable to `batch`, or a Python number broadcasts like torch. All the
     operations are differentiable with autograd.
 
     Examples:
         >>> import torch
-        >>> from safe_metarl.safety.da import DA, DABasis
+        >>> from safe_metarl.maths.da import DA, DABasis
         >>> basis = DABasis.get(order=3, nvars=2)
         >>> center = torch.tensor([[1.0, 0.5], [2.0, -0.5]], dtype=torch.float64)  # 2 points
         >>> x, y = DA.variables(center, basis, scale=0.1)          # x = 1 + 0.1 dx, ...
@@ -398,7 +398,7 @@ class DA:
     ) -> list[DA]:
         """The `nvars` expansion variables `x_i = center_i + scale_i * dx_i`.
 
-        With `dx` ranging over `[-1, 1]^nvars` (the domain of [`bound`][safe_metarl.safety.da.DA.bound]), `x` ranges
+        With `dx` ranging over `[-1, 1]^nvars` (the domain of [`bound`][safe_metarl.maths.da.DA.bound]), `x` ranges
         over the box `center +- scale`.
 
         Args:
@@ -767,7 +767,7 @@ abs = _unary("abs", torch.abs, builtins.abs)
 def atan2(y: Any, x: Any) -> Any:
     """Four-quadrant arctangent of `y / x`; a DA if either argument is a DA.
 
-    See [`DA.atan2`][safe_metarl.safety.da.DA.atan2]. Tensors use `torch.atan2`, numbers `math.atan2`.
+    See [`DA.atan2`][safe_metarl.maths.da.DA.atan2]. Tensors use `torch.atan2`, numbers `math.atan2`.
     """
     if isinstance(y, DA):
         return y.atan2(x)
@@ -780,17 +780,17 @@ def atan2(y: Any, x: Any) -> Any:
 
 def deriv(x: DA, i: int) -> DA:
     """Partial derivative of `x` with respect to DA variable `dx_i` (0-based); see
-    [`DA.deriv`][safe_metarl.safety.da.DA.deriv]."""
+    [`DA.deriv`][safe_metarl.maths.da.DA.deriv]."""
     return x.deriv(i)
 
 
 def evaluate(x: DA, point: torch.Tensor | Sequence[float]) -> torch.Tensor:
-    """Value of `x` at `dx = point` (`(*batch, nvars)`); see [`DA.evaluate`][safe_metarl.safety.da.DA.evaluate]."""
+    """Value of `x` at `dx = point` (`(*batch, nvars)`); see [`DA.evaluate`][safe_metarl.maths.da.DA.evaluate]."""
     return x.evaluate(point)
 
 
 def bound(x: DA) -> tuple[torch.Tensor, torch.Tensor]:
-    """DACE-style `(lower, upper)` bounds of `x` over `[-1, 1]^nvars`; see [`DA.bound`][safe_metarl.safety.da.DA.bound]."""
+    """DACE-style `(lower, upper)` bounds of `x` over `[-1, 1]^nvars`; see [`DA.bound`][safe_metarl.maths.da.DA.bound]."""
     return x.bound()
 
 

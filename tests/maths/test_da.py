@@ -18,8 +18,8 @@ import numpy as np
 import pytest
 import torch
 
-import safe_metarl.safety.da as da
-from safe_metarl.safety.da import DA, DABasis
+import safe_metarl.maths.da as da
+from safe_metarl.maths.da import DA, DABasis
 
 F64 = torch.float64
 CONFIGS = [(2, 2), (3, 3), (4, 2), (3, 5), (1, 3)]
