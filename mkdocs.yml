@@ -58,6 +58,7 @@ nav:
   - Benchmarks: benchmarks.md
   - API:
       - Tensordict keys: api/keys.md
+      - Maths: api/maths.md
       - Systems: api/systems.md
       - Safety: api/safety.md
       - Environments and filter: api/envs.md

@@ -27,7 +27,7 @@ from typing import Any, Literal, Union
 
 from omegaconf import DictConfig, ListConfig, OmegaConf
 
-from safe_metarl.safety.qp import BACKENDS
+from safe_metarl.safety.qp_backends import BACKENDS
 from safe_metarl.transforms.safety_filter import MARGINS, PARAM_SOURCES
 
 QP_BACKENDS = tuple(sorted(BACKENDS))

@@ -13,7 +13,7 @@ import torch
 from safe_metarl.bench import common
 from safe_metarl.bench.common import TASKS, parse_list, print_table
 from safe_metarl.errors import ConfigError, exits_on_config_error
-from safe_metarl.safety.qp import BACKENDS as QP_BACKENDS
+from safe_metarl.safety.qp_backends import BACKENDS as QP_BACKENDS
 
 
 def _ints(text: str) -> list[int]:
@@ -216,7 +216,7 @@ def _check_choices(args) -> None:
     """Names given to list flags (`--tasks`, `--backbones`, `--backends`) must be known."""
     from safe_metarl.envs import task_names
     from safe_metarl.modules.backbones import BACKBONES
-    from safe_metarl.safety.qp import BACKENDS
+    from safe_metarl.safety.qp_backends import BACKENDS
 
     valid = {"tasks": task_names(), "backbones": list(BACKBONES), "backends": sorted(BACKENDS)}
     for flag in ("tasks", "task", "episode_task", "train_task", "backbones", "train_backbone"):

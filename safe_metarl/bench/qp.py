@@ -25,7 +25,8 @@ import torch
 
 from safe_metarl.bench.common import compose_cfg, time_adaptive
 from safe_metarl.bench.env import batched_stepper
-from safe_metarl.safety.qp import QPProblem, QPStatus, make_qp_backend
+from safe_metarl.safety.qp import QPProblem, QPStatus
+from safe_metarl.safety.qp_backends import make_qp_backend
 
 REGIMES = ("fixed_gains", "random_gains")
 

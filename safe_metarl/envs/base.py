@@ -24,6 +24,7 @@ from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
 from safe_metarl import keys
+from safe_metarl.maths.sets import Ball
 from safe_metarl.systems.base import ControlAffineSystem
 
 
@@ -345,7 +346,7 @@ class SafeControlEnv(EnvBase):
         if self.settings.saturation == "input_set":
             return self.system.project_input(u, params)
         umax = self.system.u_max(params).to(u.dtype).amax(-1, keepdim=True)  # (B, 1)
-        return u * (umax / torch.maximum(u.norm(dim=-1, keepdim=True), umax))
+        return Ball().project(u, umax)
 
     # ---------------------------------------------------------------- filter substeps
     def set_controller(self, controller, substeps: int) -> None:

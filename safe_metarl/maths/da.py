@@ -38,7 +38,8 @@ Public API: [`DABasis`][safe_metarl.maths.da.DABasis] (`DABasis.get(order, nvars
 (`DA.constant`, `DA.variables`, arithmetic `+ - * / **` with DA, tensors and numbers
 on either side, methods `sqrt exp log sin cos atan atan2 abs reciprocal deriv evaluate
 bound linear coefficient`), and module functions of the same names (`sqrt exp log sin
-cos atan atan2 abs` also accept tensors and numbers) plus [`stack`][safe_metarl.maths.da.stack].
+cos atan atan2 abs` also accept tensors and numbers), the reductions [`sum`][safe_metarl.maths.da.sum]
+and [`norm`][safe_metarl.maths.da.norm] (DA or tensor) and [`stack`][safe_metarl.maths.da.stack].
 
 Conventions follow DACE (the C library behind `daceypy`, used as the test oracle), except
 that variables are numbered from 0 (DACE numbers them from 1) and [`abs`][safe_metarl.maths.da.DA.abs] is the
@@ -67,9 +68,11 @@ __all__ = [
     "evaluate",
     "exp",
     "log",
+    "norm",
     "sin",
     "sqrt",
     "stack",
+    "sum",
 ]
 
 _DTYPE = torch.float64
@@ -792,6 +795,36 @@ def evaluate(x: DA, point: torch.Tensor | Sequence[float]) -> torch.Tensor:
 def bound(x: DA) -> tuple[torch.Tensor, torch.Tensor]:
     """DACE-style `(lower, upper)` bounds of `x` over `[-1, 1]^nvars`; see [`DA.bound`][safe_metarl.maths.da.DA.bound]."""
     return x.bound()
+
+
+def sum(x: Any, dim: int = -1) -> Any:
+    """Sum over batch dimension `dim` of a DA or a tensor (as `torch.sum`; shadows the builtin)."""
+    if isinstance(x, DA):
+        return DA(x.coeffs.sum(dim if dim >= 0 else dim - 1), x.basis)
+    return x.sum(dim)
+
+
+def norm(x: Any, dim: int = -1) -> Any:
+    """Euclidean norm over batch dimension `dim` of a DA or a tensor.
+
+    On tensors the zero vector gets the value 0 and zero derivatives of every order (torch's
+    `vector_norm` has a NaN second derivative there, which poisons the ICCBF recursion of a
+    relative-degree-2 barrier under a ball input, where `L_g h = 0` but depends on `x`).
+    On DA: `sqrt` of the sum of squares. The norm of a vector that is identically zero (all
+    coefficients zero, e.g. `L_g h` of a relative-degree-2 barrier) is the zero DA; where the
+    sum of squares has a zero constant part but is not zero, the norm is not analytic and
+    the result is NaN (reported, not hidden).
+    """
+    if not isinstance(x, DA):
+        sq = (x * x).sum(dim)
+        pos = sq > 0
+        root = torch.sqrt(torch.where(pos, sq, torch.ones_like(sq)))
+        return torch.where(pos, root, torch.zeros_like(sq))
+    s = sum(x * x, dim)
+    zero = (s.coeffs == 0).all(-1, keepdim=True)
+    safe = torch.where(zero, s.basis._e0, s.coeffs)
+    root = DA(safe, s.basis).sqrt().coeffs
+    return DA(torch.where(zero, torch.zeros_like(root), root), s.basis)
 
 
 def stack(xs: Sequence[DA], dim: int = 0) -> DA:

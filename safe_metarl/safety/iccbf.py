@@ -8,10 +8,15 @@ b_{i+1}(x) = \inf_{u \in U} \big[ L_f b_i(x) + L_g b_i(x)\, u \big] + \theta_i\,
 $$
 
 with linear class-K functions $\alpha_i(s) = \theta_i s$ whose gains the policy
-chooses. The infimum has a closed form for the input sets we use:
+chooses. The infimum is the input set's own
+([`InputSet.infimum`][safe_metarl.maths.sets.InputSet.infimum], minus its support function):
 
 * box $|u_j| \le \bar u_j$: $\inf_u L_g b\, u = -\sum_j \bar u_j |(L_g b)_j|$;
-* 2-norm ball $\|u\|_2 \le \bar u$: $\inf_u L_g b\, u = -\bar u \|L_g b\|_2$.
+* 2-norm ball $\|u\|_2 \le \bar u$: $\inf_u L_g b\, u = -\bar u \|L_g b\|_2$;
+
+where it can vanish, its smooth lower bound ($\sqrt{a^2 + \varepsilon^2}$ in place of
+$|a|$: an inner safe set inside the exact one, see `docs/concepts.md`, "The smooth
+infimum").
 
 The final condition the QP enforces is $L_f b_N + L_g b_N u + \theta_N b_N \ge \nu$.
 
@@ -45,6 +50,7 @@ import torch
 from torch import Tensor
 
 from safe_metarl.maths.da import DA, DABasis
+from safe_metarl.maths.sets import InputSet
 from safe_metarl.systems import ops
 from safe_metarl.systems.base import ControlAffineSystem
 
@@ -123,46 +129,6 @@ def da_order(max_recursion: int, gradient_degree: int = 1) -> int:
     return max_recursion + 2 + gradient_degree
 
 
-def inf_over_input_set(Lg, u_max: Tensor, input_set: str, eps=None):
-    r"""`inf_{u in U} Lg u` in closed form, or its smooth lower bound, for tensors or DA.
-
-    Exact (`eps=None`): box $-\sum_j \bar u_j |(L_g b)_j|$, ball $-\bar u \|L_g b\|_2$,
-    non-smooth where a component (box) or the vector (ball) vanishes. Smooth (`eps`
-    given, $\varepsilon > 0$):
-
-    $$
-    \psi_\varepsilon = -\sum_j \bar u_j \sqrt{(L_g b)_j^2 + \varepsilon_j^2}\ \text{(box)},
-    \qquad
-    \psi_\varepsilon = -\bar u \sqrt{\|L_g b\|_2^2 + \varepsilon^2}\ \text{(ball)},
-    $$
-
-    analytic everywhere and a lower bound of the exact infimum, by at most
-    $\sum_j \bar u_j \varepsilon_j$ (box) or $\bar u \varepsilon$ (ball): since
-    $\sqrt{a^2 + \varepsilon^2} \ge |a|$. The hierarchy built with it defines an inner
-    safe set inside the exact one (see `docs/concepts.md`, "The smooth infimum").
-
-    Args:
-        Lg: `(B, m)` tensor, or DA of batch `(B, m)`.
-        u_max: `(B, m)` for a box, `(B, 1)` for a ball.
-        input_set: `"box"` or `"ball"`.
-        eps: `None` (exact), or $\varepsilon > 0$ in the units of `Lg`: a number or a
-            tensor broadcastable to `(B, m)` (box) or `(B,)` (ball).
-
-    Returns:
-        `(B,)` (a DA for a DA `Lg`).
-    """
-    if input_set not in ("box", "ball"):
-        raise ValueError(f"unknown input set {input_set!r}; valid: 'box', 'ball'")
-    if eps is None:
-        if input_set == "box":
-            return -ops.sum(ops.abs(Lg) * u_max, -1)
-        return -u_max[..., 0] * ops.norm(Lg, -1)
-    e2 = eps * eps
-    if input_set == "box":
-        return -ops.sum(ops.sqrt(Lg * Lg + e2) * u_max, -1)
-    return -u_max[..., 0] * ops.sqrt(ops.sum(Lg * Lg, -1) + e2)
-
-
 #: ``lie(b, last) -> (L_f b, L_g b)``: one differentiation backend.
 LieFn = Callable[[object, bool], tuple[object, object]]
 #: ``eps_fn(level, L_g b_level) -> eps or None``: the smoothing of one level's infimum.
@@ -170,7 +136,13 @@ EpsFn = Callable[[int, object], object]
 
 
 def _recursion(
-    b0, theta: Tensor, lie: LieFn, u_max: Tensor, input_set: str, first_input: int, eps_fn: EpsFn
+    b0,
+    theta: Tensor,
+    lie: LieFn,
+    u_max: Tensor,
+    input_set: InputSet,
+    first_input: int,
+    eps_fn: EpsFn,
 ):
     """One barrier's hierarchy with either backend.
 
@@ -201,7 +173,7 @@ def _recursion(
         if i >= first_input:
             eps = eps_fn(i, Lg)
             lg_levels.append((i, Lg, eps))
-            b_next = b_next + inf_over_input_set(Lg, u_max, input_set, eps)
+            b_next = b_next + input_set.infimum(Lg, u_max, eps)
         b = b_next
         level.append(b)
     return level, Lf, Lg, lg_levels
@@ -252,8 +224,8 @@ def iccbf_hierarchy(
             used inside the recursion (`N_j = 0` gives a plain CBF).
         differentiable: keep the graph to `x` (which must require grad) so that the
             outputs can be differentiated again (tests, sensitivity studies).
-        eps: per barrier the smoothing $arepsilon$ of its infima
-            ([`inf_over_input_set`][safe_metarl.safety.iccbf.inf_over_input_set]): `None`
+        eps: per barrier the smoothing $\\varepsilon$ of its infima
+            ([`InputSet.infimum`][safe_metarl.maths.sets.InputSet.infimum]): `None`
             or `0` for the exact infimum, a number, or a tensor; `None`: all exact.
 
     Returns:
@@ -364,7 +336,7 @@ def iccbf_hierarchy_da(
         eps: the smoothing of the infima: per barrier as in `iccbf_hierarchy`, or a
             callable `eps(j) -> eps_fn` giving barrier `j` a rule
             `eps_fn(level, L_g b_level) -> eps` that may look at the DA of `L_g b_i`
-            (the time-sampled margin sizes $arepsilon$ from the reachable box this way).
+            (the time-sampled margin sizes $\\varepsilon$ from the reachable box this way).
         fg: `(f, g)` already evaluated on `x` (saves recomputing them).
 
     Returns:

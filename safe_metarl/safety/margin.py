@@ -82,6 +82,7 @@ import torch
 from torch import Tensor
 
 from safe_metarl.maths.da import DA, DABasis
+from safe_metarl.maths.sets import InputSet
 from safe_metarl.safety.iccbf import (
     ICCBFResult,
     da_order,
@@ -121,7 +122,7 @@ class MarginResult:
         lip_b: `(B, n_barriers, n)` bounds of `|d b_N / dx_i|`.
         hierarchy: the `ICCBFResult` at `x_k` (values, `b_N`, `L_f b_N`,
             `L_g b_N`) of the same hierarchy, from the DA's constant parts.
-        smoothing: per barrier, per level with an infimum, the $arepsilon_k$ used
+        smoothing: per barrier, per level with an infimum, the $\\varepsilon_k$ used
             (`None`: exact).
     """
 
@@ -214,22 +215,6 @@ class BoxBounds:
         """Upper bound of `|p|` over the box: `(B, P)`."""
         lo, hi = self(w)
         return torch.maximum(lo.abs(), hi.abs())
-
-
-def dual_norm(a: Tensor, u_max: Tensor, input_set: str) -> Tensor:
-    """`sup_{u in U} sum_j |u_j| a_j` over the last axis of `a >= 0`.
-
-    Args:
-        a: `(B, ..., m)` non-negative.
-        u_max: `(B, m)` (box) or `(B, 1)` (ball).
-        input_set: `"box"` or `"ball"`.
-    """
-    um = u_max.reshape(u_max.shape[0], *([1] * (a.ndim - 2)), u_max.shape[-1])
-    if input_set == "box":
-        return (a * um).sum(-1)
-    if input_set == "ball":
-        return um[..., 0] * torch.linalg.vector_norm(a, dim=-1)
-    raise ValueError(f"unknown input set {input_set!r}; valid: 'box', 'ball'")
 
 
 # ---------------------------------------------------------------------------- the margin
@@ -357,7 +342,7 @@ class TimeSampledMargin:
             a = fg.abs(monomial_weights(r, basis)) if fg is not None else None
             fa = a[:, :n] if f_da else f_abs
             ga = a[:, -n * m :].reshape(B, n, m) if g_da else g_abs
-            return fa + dual_norm(ga, u_max, sys.input_set)
+            return fa + sys.input_set.support(ga, u_max)  # the dual norm (ga >= 0)
 
         # ---- 1. the reachable box, closed self-consistently
         r = (1.0 + self.growth) * T * speed(torch.zeros_like(xs))  # point bound at x_k
@@ -416,13 +401,13 @@ class TimeSampledMargin:
         for j in range(nb):
             lip_f.append(mag[:, k : k + n])
             g_ij = mag[:, k + n : k + n + m * n].reshape(B, m, n).transpose(1, 2)  # (B, n, m)
-            lip_g.append(dual_norm(g_ij, u_max, sys.input_set))
+            lip_g.append(sys.input_set.support(g_ij, u_max))  # the dual norm (g_ij >= 0)
             lip_b.append(mag[:, k + n + m * n : k + 2 * n + m * n])
             k += (2 + m) * n
             for _, _, e in tay.Lg_levels[j]:
                 if e is None:
-                    smooth &= _infimum_smooth(
-                        lo[:, k : k + m], hi[:, k : k + m], zero[:, k : k + m], sys.input_set
+                    smooth &= sys.input_set.infimum_is_smooth(
+                        lo[:, k : k + m], hi[:, k : k + m], zero[:, k : k + m]
                     )
                     k += m
         lip_f = torch.stack(lip_f, 1)  # (B, nb, n)
@@ -502,11 +487,12 @@ def smoothing_floors(
 
 
 def _smoothing_for_box(
-    v0: Tensor, lo: Tensor, hi: Tensor, floor: float, rho: float, input_set: str
+    v0: Tensor, lo: Tensor, hi: Tensor, floor: float, rho: float, input_set: InputSet
 ) -> Tensor:
     r"""$\varepsilon_k$ of one smoothed infimum: `(B, m)` (box) or `(B,)` (ball).
 
-    With $s = \|L_g b_i\|^2$ (ball) or $(L_g b_i)_j^2$ (box), $s_0$ its value at $x_k$ and
+    With $s$ each square under the smooth infimum's roots (`InputSet.smooth_groups`:
+    $\|L_g b_i\|^2$ for a ball, $(L_g b_i)_j^2$ for a box), $s_0$ its value at $x_k$ and
     $[s_{lo}, s_{hi}]$ its range over the box (from the bounds `lo, hi` of $L_g b_i$),
     the Taylor series of $\sqrt{s + \varepsilon^2}$ at $s_0 + \varepsilon^2$ converges over
     the box with ratio $\rho$ when $\max(s_{hi} - s_0, s_0 - s_{lo}) \le
@@ -516,26 +502,9 @@ def _smoothing_for_box(
     sq_lo = torch.where(straddle, torch.zeros_like(lo), torch.minimum(lo * lo, hi * hi))
     sq_hi = torch.maximum(lo * lo, hi * hi)
     s0 = v0 * v0
-    if input_set == "ball":
-        sq_lo, sq_hi, s0 = sq_lo.sum(-1), sq_hi.sum(-1), s0.sum(-1)
+    group = input_set.smooth_groups  # one root per component (box), of the sum (ball)
+    sq_lo, sq_hi, s0 = group(sq_lo), group(sq_hi), group(s0)
     delta = torch.maximum(sq_hi - s0, s0 - sq_lo).clamp(min=0.0)
     need = (delta / rho - s0).clamp(min=0.0)
     eps = torch.sqrt(torch.clamp(need, min=floor * floor))
     return torch.where(torch.isfinite(eps), eps, torch.full_like(eps, floor))
-
-
-def _infimum_smooth(lo: Tensor, hi: Tensor, zero: Tensor, input_set: str) -> Tensor:
-    """`(B,)` bool: the infimum over `U` of `L_g b_i u` is smooth over the box.
-
-    Args:
-        lo, hi: `(B, m)` bounds of `L_g b_i` over the box.
-        zero: `(B, m)` whether each component is identically zero.
-        input_set: `"box"` or `"ball"`.
-
-    Box: every component of `L_g b_i` keeps one sign over the box or is identically zero.
-    Ball: some component stays away from zero, or the vector is identically zero.
-    """
-    signed = (lo > 0) | (hi < 0)
-    if input_set == "box":
-        return (signed | zero).all(-1)
-    return signed.any(-1) | zero.all(-1)

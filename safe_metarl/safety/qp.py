@@ -11,8 +11,13 @@ u \in U,
 $$
 
 with $G_r = L_g b_N$, $l_r = \nu - L_f b_N - \theta_N b_N$,
-$a = L_g V$, $c = -L_f V - c_V V$, and $U$ a box or a 2-norm ball kept
+$a = L_g V$, $c = -L_f V - c_V V$, and $U$ the system's
+[`InputSet`][safe_metarl.maths.sets.InputSet] (a box or a 2-norm ball) kept
 *inside* the QP (the reference code clipped after the QP, which can break the barrier row).
+
+This module holds the problem ([`QPProblem`][safe_metarl.safety.qp.QPProblem], the screens
+every backend shares) and the Clarabel backend; `safe_metarl.safety.qp_backends` builds a
+backend by name (`qp=batched|enumerate|clarabel`).
 
 Backends take a [`QPProblem`][safe_metarl.safety.qp.QPProblem] (batched tensors) and return a [`QPSolution`][safe_metarl.safety.qp.QPSolution] with a
 per-environment [`QPStatus`][safe_metarl.safety.qp.QPStatus]; a failure is recorded, never raised.
@@ -45,6 +50,8 @@ import scipy.sparse as sp
 import torch
 from torch import Tensor
 
+from safe_metarl.maths.sets import InputSet
+
 FEAS_TOL = 1e-9
 
 
@@ -63,8 +70,9 @@ class QPProblem:
     Attributes:
         G: `(B, r, m)` barrier rows `G u >= lb`.
         lb: `(B, r)`.
-        u_max: `(B, m)` for a box, `(B, 1)` for a ball.
-        input_set: `"box"` or `"ball"`.
+        u_max: `(B, k)` bounds of the input set (`k = input_set.bound_size(m)`: `m` for
+            a box, 1 for a ball).
+        input_set: the input set `U`.
         u_nom: `(B, m)` nominal control (zeros: minimum effort).
         clf_a: `(B, m)` CLF row `a u - eps <= c`, or `None` without a CLF.
         clf_c: `(B,)` or `None`.
@@ -74,11 +82,18 @@ class QPProblem:
     G: Tensor
     lb: Tensor
     u_max: Tensor
-    input_set: str
+    input_set: InputSet
     u_nom: Tensor
     clf_a: Tensor | None = None
     clf_c: Tensor | None = None
     slack_weight: float = 100.0
+
+    def __post_init__(self):
+        if not isinstance(self.input_set, InputSet):
+            raise TypeError(
+                f"input_set must be an InputSet (safe_metarl.maths.sets: Box(), Ball(), ...), "
+                f"got {self.input_set!r}"
+            )
 
     @property
     def batch(self) -> int:
@@ -115,26 +130,16 @@ class QPSolution:
     status: Tensor
 
 
-def row_max_over_input_set(G: Tensor, u_max: Tensor, input_set: str) -> Tensor:
-    """`max_{u in U} G_r u` for every row: `(B, r)`."""
-    if input_set == "box":
-        return (G.abs() * u_max.unsqueeze(-2)).sum(-1)
-    return G.norm(dim=-1) * u_max
-
-
 def best_effort_control(problem: QPProblem) -> Tensor:
     """The control that maximises the tightest barrier row: the fallback where no QP solves.
 
     Returns:
         `(B, m)`; zeros where the data are not finite.
     """
-    slack = row_max_over_input_set(problem.G, problem.u_max, problem.input_set) - problem.lb
+    slack = problem.input_set.support(problem.G, problem.u_max) - problem.lb
     worst = slack.argmin(dim=-1)  # (B,)
     row = problem.G.gather(-2, worst[:, None, None].expand(-1, 1, problem.m)).squeeze(-2)
-    if problem.input_set == "box":
-        u = problem.u_max * torch.sign(row)
-    else:
-        u = problem.u_max * row / row.norm(dim=-1, keepdim=True).clamp_min(1e-300)
+    u = problem.input_set.support_point(row, problem.u_max)
     return torch.where(torch.isfinite(u), u, torch.zeros_like(u))
 
 
@@ -144,7 +149,7 @@ def screen(problem: QPProblem) -> Tensor:
     for t in (problem.G, problem.lb, problem.u_max, problem.u_nom, problem.clf_a, problem.clf_c):
         if t is not None:
             finite &= torch.isfinite(t).reshape(problem.batch, -1).all(-1) if t.numel() else finite
-    reach = row_max_over_input_set(problem.G, problem.u_max, problem.input_set)
+    reach = problem.input_set.support(problem.G, problem.u_max)  # max_{u in U} G_r u
     feasible = (reach >= problem.lb - FEAS_TOL * (1.0 + problem.lb.abs())).all(-1)
     status = torch.full_like(finite, QPStatus.SOLVED, dtype=torch.int64)
     status = torch.where(feasible, status, torch.full_like(status, QPStatus.INFEASIBLE))
@@ -187,19 +192,9 @@ class ClarabelBackend:
             a[:, 1, m] = -1.0  # -eps <= 0
             A_rows.append(a)
             b_rows.append(np.stack([pb.clf_c.detach().cpu().numpy(), np.zeros(B)], -1))
-        if pb.input_set == "box":
-            eye = np.zeros((B, 2 * m, nz))
-            eye[:, :m, :m] = np.eye(m)
-            eye[:, m:, :m] = -np.eye(m)
-            A_rows.append(eye)
-            b_rows.append(np.concatenate([umax, umax], -1))
-            A_soc, b_soc = np.zeros((B, 0, nz)), np.zeros((B, 0))
-        elif pb.input_set == "ball":
-            A_soc = np.zeros((B, m + 1, nz))
-            A_soc[:, 1:, :m] = -np.eye(m)  # s = (u_max, u) in SOC
-            b_soc = np.concatenate([umax[:, :1], np.zeros((B, m))], -1)
-        else:
-            raise ValueError(f"unknown input set {pb.input_set!r}; valid: 'box', 'ball'")
+        A_set, b_set, A_soc, b_soc = pb.input_set.clarabel_rows(umax, m, nz)
+        A_rows.append(A_set)
+        b_rows.append(b_set)
         return P, q, np.concatenate(A_rows, 1), np.concatenate(b_rows, 1), A_soc, b_soc
 
     def _solve_stack(self, pb: QPProblem):
@@ -261,29 +256,3 @@ class ClarabelBackend:
         u[idx] = zt[:, :m]
         if zt.shape[1] > m:
             eps[idx] = zt[:, m]
-
-
-def _batched_backend(**kwargs):
-    from safe_metarl.safety.qp_active import ActiveSetBackend  # imports this module
-
-    return ActiveSetBackend(**kwargs)
-
-
-def _enumerate_backend(**kwargs):
-    from safe_metarl.safety.qp_batched import EnumerationBackend  # imports this module
-
-    return EnumerationBackend(**kwargs)
-
-
-BACKENDS = {
-    "clarabel": ClarabelBackend,
-    "batched": _batched_backend,
-    "enumerate": _enumerate_backend,
-}
-
-
-def make_qp_backend(name: str, **kwargs):
-    """Build a QP backend by name (`qp=batched|enumerate|clarabel`)."""
-    if name not in BACKENDS:
-        raise ValueError(f"unknown QP backend {name!r}; valid choices: {sorted(BACKENDS)}")
-    return BACKENDS[name](**kwargs)

@@ -65,10 +65,12 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
+from safe_metarl.maths.sets import Box
 from safe_metarl.safety.qp import QPProblem, QPSolution, QPStatus, best_effort_control, screen
 from safe_metarl.safety.qp_batched import (
     EnumerationBackend,
     _candidate_tables,
+    _geometry,
     _sanitise,
     nominal_is_optimal,
 )
@@ -268,11 +270,12 @@ class ActiveSetBackend:
 
     Examples:
         >>> import torch
+        >>> from safe_metarl.maths.sets import Box
         >>> from safe_metarl.safety.qp import QPProblem
         >>> from safe_metarl.safety.qp_active import ActiveSetBackend
         >>> f64 = dict(dtype=torch.float64)
         >>> pb = QPProblem(G=torch.tensor([[[1.0, 1.0]]], **f64), lb=torch.tensor([[1.5]], **f64),
-        ...                u_max=torch.tensor([[0.6, 2.0]], **f64), input_set="box",
+        ...                u_max=torch.tensor([[0.6, 2.0]], **f64), input_set=Box(),
         ...                u_nom=torch.zeros(1, 2, **f64))
         >>> ActiveSetBackend().solve(pb).u  # the row and the bound u_0 <= 0.6 are active
         tensor([[0.6000, 0.9000]], dtype=torch.float64)
@@ -356,12 +359,11 @@ class ActiveSetBackend:
             `u (B, m)` (the best-effort control where not solved), `eps (B,)` (0 where not
             solved or without a CLF) and `status (B,)` int64 `QPStatus` codes.
         """
-        if problem.input_set not in ("box", "ball"):
-            raise ValueError(f"unknown input set {problem.input_set!r}; valid: 'box', 'ball'")
+        bound_rows, _ = _geometry(problem.input_set)  # refuses a set without a closed form
         B, m, r = problem.batch, problem.m, problem.G.shape[1]
         dev, dt = problem.G.device, problem.G.dtype
         if (
-            problem.input_set == "ball"
+            not bound_rows  # a ball: not linear constraints, the enumeration's sphere state
             or self._candidates(m, r, problem.has_clf) <= self.enumerate_below
             or r + int(problem.has_clf) == 0  # no rows: nothing to be active
             or (problem.has_clf and not float(problem.slack_weight) > 0)  # H singular
@@ -412,7 +414,7 @@ class ActiveSetBackend:
         """The enumeration's candidate count for a box shape (sets times CLF states)."""
         key = (m, r, has_clf)
         if key not in self._counts:
-            idx, _, _, variants, _ = _candidate_tables("box", m, r, has_clf)
+            idx, _, _, variants, _ = _candidate_tables(Box(), m, r, has_clf)
             self._counts[key] = idx.shape[0] * len(variants)
         return self._counts[key]
 

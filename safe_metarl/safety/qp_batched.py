@@ -89,6 +89,7 @@ import time
 import torch
 from torch import Tensor
 
+from safe_metarl.maths.sets import Ball, Box, InputSet
 from safe_metarl.safety.qp import (
     ClarabelBackend,
     QPProblem,
@@ -102,7 +103,23 @@ __all__ = ["EnumerationBackend", "benchmark", "random_problem"]
 
 
 # ------------------------------------------------------------------------------ candidates
-def _candidate_tables(input_set: str, m: int, r: int, has_clf: bool):
+def _geometry(input_set: InputSet) -> tuple[bool, bool]:
+    """`(bound_rows, sphere)`: how the enumeration treats `U` (its closed forms know two sets).
+
+    A `Box` enters as `2 m` linear bound rows, a `Ball` as a sphere state of each candidate
+    (the secular equation); any other set is refused with the backend that solves it.
+    """
+    if isinstance(input_set, Box):
+        return True, False
+    if isinstance(input_set, Ball):
+        return False, True
+    raise ValueError(
+        f"the batched QP backends have closed forms for Box and Ball input sets only, got "
+        f"{input_set!r}; use filter.qp=clarabel (any set with `clarabel_rows`)"
+    )
+
+
+def _candidate_tables(input_set: InputSet, m: int, r: int, has_clf: bool):
     """Enumerate the active sets of a problem shape.
 
     Row numbering: `0..r-1` barrier rows; for a box, `r + 2 i` is `u_i >= -u_max_i` and
@@ -114,7 +131,8 @@ def _candidate_tables(input_set: str, m: int, r: int, has_clf: bool):
         padding), `size (C,)` int64 set sizes, `variants` a list of
         `(clf_on, ball_on)` pairs, and `K`.
     """
-    n_box = m if input_set == "box" else 0
+    bound_rows, sphere = _geometry(input_set)
+    n_box = m if bound_rows else 0
     K = r + 2 * n_box
     sets = []
     for box_state in itertools.product((None, 0, 1), repeat=n_box):
@@ -129,7 +147,7 @@ def _candidate_tables(input_set: str, m: int, r: int, has_clf: bool):
     variants = [
         (clf_on, ball_on)
         for clf_on in ((False, True) if has_clf else (False,))
-        for ball_on in ((False, True) if input_set == "ball" else (False,))
+        for ball_on in ((False, True) if sphere else (False,))
     ]
     return idx, real, real.sum(-1), variants, K
 
@@ -235,11 +253,12 @@ class EnumerationBackend:
 
     Examples:
         >>> import torch
+        >>> from safe_metarl.maths.sets import Box
         >>> from safe_metarl.safety.qp import QPProblem
         >>> from safe_metarl.safety.qp_batched import EnumerationBackend
         >>> f64 = dict(dtype=torch.float64)
         >>> pb = QPProblem(G=torch.tensor([[[2.0]]], **f64), lb=torch.tensor([[1.0]], **f64),
-        ...                u_max=torch.tensor([[3.0]], **f64), input_set="box",
+        ...                u_max=torch.tensor([[3.0]], **f64), input_set=Box(),
         ...                u_nom=torch.zeros(1, 1, **f64))
         >>> EnumerationBackend().solve(pb).u
         tensor([[0.5000]], dtype=torch.float64)
@@ -262,7 +281,7 @@ class EnumerationBackend:
         self.chunk_elements = chunk_elements
         self._tables: dict = {}
 
-    def _get_tables(self, input_set: str, m: int, r: int, has_clf: bool, device):
+    def _get_tables(self, input_set: InputSet, m: int, r: int, has_clf: bool, device):
         key = (input_set, m, r, has_clf, str(device))
         if key not in self._tables:
             idx, real, size, variants, K = _candidate_tables(input_set, m, r, has_clf)
@@ -280,8 +299,7 @@ class EnumerationBackend:
             `u (B, m)` (the best-effort control where not solved), `eps (B,)` (0 where not
             solved or without a CLF) and `status (B,)` int64 [`QPStatus`][safe_metarl.safety.qp.QPStatus] codes.
         """
-        if problem.input_set not in ("box", "ball"):
-            raise ValueError(f"unknown input set {problem.input_set!r}; valid: 'box', 'ball'")
+        _geometry(problem.input_set)  # refuses a set without a closed form here
         B, m = problem.batch, problem.m
         dev, dt = problem.G.device, problem.G.dtype
         if B == 0:
@@ -342,7 +360,7 @@ class EnumerationBackend:
         tiny = torch.finfo(dt).tiny
         idx, real, size, variants, K = self._get_tables(pb.input_set, m, r, pb.has_clf, dev)
         p = float(pb.slack_weight)
-        ball = pb.input_set == "ball"
+        bound_rows, ball = _geometry(pb.input_set)
         u_nom = pb.u_nom
         a = pb.clf_a if pb.has_clf else torch.zeros(B, m, dtype=dt, device=dev)
         c = pb.clf_c if pb.has_clf else torch.zeros(B, dtype=dt, device=dev)
@@ -353,7 +371,7 @@ class EnumerationBackend:
         binv = torch.where(bnorm > 0, 1.0 / bnorm.clamp_min(tiny), torch.zeros_like(bnorm))
         Gn, ln = pb.G * binv[..., None], pb.lb * binv  # (B, r, m), (B, r); zero rows stay 0
         rows, rhs = [Gn], [ln]
-        if not ball:
+        if bound_rows:
             eye = torch.eye(m, dtype=dt, device=dev)
             rows.append(torch.stack((eye, -eye), 1).reshape(2 * m, m).expand(B, 2 * m, m))
             rhs.append(-pb.u_max.repeat_interleave(2, dim=-1))
@@ -482,10 +500,7 @@ def nominal_is_optimal(pb: QPProblem) -> Tensor:
     are exact (no tolerance), so the early exit never changes a solution.
     """
     u0 = pb.u_nom
-    if pb.input_set == "box":
-        inside = (u0.abs() <= pb.u_max).all(-1)
-    else:
-        inside = (u0 * u0).sum(-1) <= pb.u_max[:, 0] ** 2
+    inside = pb.input_set.contains(u0, pb.u_max)
     Gu = pb.G[..., 0] * u0[:, None, 0]  # (unrolled: einsum's dispatch costs ~0.1 ms here)
     for i in range(1, pb.m):
         Gu = Gu + pb.G[..., i] * u0[:, None, i]
@@ -545,7 +560,7 @@ def random_problem(
         u_nom = U(-1.0, 1.0, B, 1) * u_max
         clf_a = U(-300.0, 300.0, B, 1)
         clf_c = U(-50.0, 50.0, B)
-        return QPProblem(G, lb, u_max, "box", u_nom, clf_a, clf_c, 100.0)
+        return QPProblem(G, lb, u_max, Box(), u_nom, clf_a, clf_c, 100.0)
     if shape == "docking":
         m = 2
         u_max = U(0.5, 1.5, B, 1)
@@ -554,7 +569,7 @@ def random_problem(
         u_nom = torch.randn(B, m, generator=gen, dtype=dtype) * u_max
         clf_a = torch.randn(B, m, generator=gen, dtype=dtype) * 5.0
         clf_c = U(-5.0, 5.0, B)
-        return QPProblem(G, lb, u_max, "ball", u_nom, clf_a, clf_c, 100.0)
+        return QPProblem(G, lb, u_max, Ball(), u_nom, clf_a, clf_c, 100.0)
     raise ValueError(f"unknown benchmark shape {shape!r}; valid: 'cruise', 'docking'")
 
 

@@ -2,8 +2,11 @@
 
 A system is the maths of a scenario and nothing else: drift `f(x, p)`, input matrix
 `g(x, p)`, barrier functions `h_j(x, p)` (safe where `h_j >= 0`), an optional control
-Lyapunov function `V(x, p)` and an input set `U` (a box `|u_i| <= u_max_i` or a 2-norm
-ball `||u||_2 <= u_max`). Systems know nothing of RL or TorchRL.
+Lyapunov function `V(x, p)` and an input set `U`, an
+[`InputSet`][safe_metarl.maths.sets.InputSet] object (a [`Box`][safe_metarl.maths.sets.Box]
+`|u_i| <= u_max_i` or a 2-norm [`Ball`][safe_metarl.maths.sets.Ball] `||u||_2 <= u_max`)
+scaled by the bound [`u_max`][safe_metarl.systems.base.ControlAffineSystem.u_max]. Systems know
+nothing of RL or TorchRL.
 
 One definition, two number types
 --------------------------------
@@ -61,14 +64,13 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import Literal
 
 import torch
 from torch import Tensor
 
 from safe_metarl.maths.da import DA
+from safe_metarl.maths.sets import Box, InputSet
 
-InputSet = Literal["box", "ball"]
 #: a state or a state-dependent quantity: a float64 tensor or a DA of the same batch shape
 Num = Tensor | DA
 
@@ -104,7 +106,8 @@ class ControlAffineSystem:
         name: scenario name.
         state_names: names of the `n` state components.
         control_dim: `m`.
-        input_set: `"box"` or `"ball"`.
+        input_set: the input set `U` (an `InputSet`: `Box()`, `Ball()`, ...), scaled by
+            `u_max`.
         barrier_names: names of the barriers `h_j`.
         relative_degrees: relative degree `r_j` of each barrier: `L_g L_f^i h_j = 0`
             for `i < r_j - 1`. The ICCBF hierarchy skips the (identically zero) infimum
@@ -117,7 +120,7 @@ class ControlAffineSystem:
     name: str = "system"
     state_names: tuple[str, ...] = ()
     control_dim: int = 1
-    input_set: InputSet = "box"
+    input_set: InputSet = Box()
     barrier_names: tuple[str, ...] = ()
     relative_degrees: tuple[int, ...] = ()
     has_clf: bool = False
@@ -174,12 +177,8 @@ class ControlAffineSystem:
         return self.f(x, p) + (self.g(x, p) @ u.unsqueeze(-1)).squeeze(-1)
 
     def project_input(self, u: Tensor, p: Mapping[str, Tensor]) -> Tensor:
-        """Saturate `u (B, m)` onto `U` (clip for a box, radial scaling for a ball)."""
-        umax = self.u_max(p).to(u.dtype)
-        if self.input_set == "box":
-            return torch.maximum(torch.minimum(u, umax), -umax)
-        norm = u.norm(dim=-1, keepdim=True)
-        return u * (umax / torch.maximum(norm, umax))
+        """Saturate `u (B, m)` onto `U`: its projection (`InputSet.project`)."""
+        return self.input_set.project(u, self.u_max(p).to(u.dtype))
 
     def input_norm(self, u: Tensor) -> Tensor:
         """The norm fuel is measured in: `||u||_2` (`(B, m) -> (B,)`)."""

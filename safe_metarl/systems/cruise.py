@@ -24,6 +24,7 @@ from collections.abc import Mapping
 
 from torch import Tensor
 
+from safe_metarl.maths.sets import Box
 from safe_metarl.systems import ops
 from safe_metarl.systems.base import ControlAffineSystem, HiddenParam, Num
 
@@ -46,7 +47,7 @@ class CruiseControl(ControlAffineSystem):
     name = "cruise"
     state_names = ("d", "v")
     control_dim = 1
-    input_set = "box"
+    input_set = Box()
     barrier_names = ("headway",)
     relative_degrees = (1,)
     has_clf = True

@@ -45,6 +45,7 @@ from collections.abc import Mapping
 import torch
 from torch import Tensor
 
+from safe_metarl.maths.sets import Ball
 from safe_metarl.systems import ops
 from safe_metarl.systems.base import ControlAffineSystem, HiddenParam, Num
 
@@ -79,7 +80,7 @@ class Docking(ControlAffineSystem):
     name = "docking"
     state_names = ("px", "py", "vx", "vy", "phi")
     control_dim = 2
-    input_set = "ball"
+    input_set = Ball()
     barrier_names = ("los_cone",)
     relative_degrees = (2,)
     has_clf = True

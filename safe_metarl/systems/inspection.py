@@ -51,6 +51,7 @@ from collections.abc import Mapping
 import torch
 from torch import Tensor
 
+from safe_metarl.maths.sets import Box
 from safe_metarl.systems import ops
 from safe_metarl.systems.base import ControlAffineSystem, HiddenParam, Num
 from safe_metarl.systems.docking import MU_EARTH, mean_motion
@@ -78,7 +79,7 @@ class Inspection(ControlAffineSystem):
     name = "inspection"
     state_names = ("x", "y", "z", "vx", "vy", "vz", "theta_s")
     control_dim = 3
-    input_set = "box"
+    input_set = Box()
     barrier_names = ("keep_out", "keep_in", "sun")
     relative_degrees = (2, 2, 2)
     has_clf = False

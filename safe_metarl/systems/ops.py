@@ -46,7 +46,7 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from safe_metarl.maths.da import DA, DABasis
+from safe_metarl.maths.da import DA, DABasis, norm, sum
 
 __all__ = [
     "DA",
@@ -170,39 +170,12 @@ def abs(x):
 
 
 # ------------------------------------------------------------------------ reductions
-def sum(x, dim: int = -1):
-    """Sum over batch dimension `dim` (as `torch.sum`; shadows the builtin here)."""
-    if isinstance(x, DA):
-        return DA(x.coeffs.sum(dim if dim >= 0 else dim - 1), x.basis)
-    return x.sum(dim)
+# `sum` and `norm` (DA or tensor) live with the algebra, which the input sets use too
 
 
 def dot(a, b, dim: int = -1):
     """`sum(a * b, dim)`."""
     return sum(a * b, dim)
-
-
-def norm(x, dim: int = -1):
-    """Euclidean norm over `dim`.
-
-    On tensors the zero vector gets the value 0 and zero derivatives of every order (torch's
-    `vector_norm` has a NaN second derivative there, which poisons the ICCBF recursion of a
-    relative-degree-2 barrier under a ball input, where `L_g h = 0` but depends on `x`).
-    On DA: `sqrt` of the sum of squares. The norm of a vector that is identically zero (all
-    coefficients zero, e.g. `L_g h` of a relative-degree-2 barrier) is the zero DA; where the
-    sum of squares has a zero constant part but is not zero, the norm is not analytic and
-    the result is NaN (reported, not hidden).
-    """
-    if not isinstance(x, DA):
-        sq = (x * x).sum(dim)
-        pos = sq > 0
-        root = torch.sqrt(torch.where(pos, sq, torch.ones_like(sq)))
-        return torch.where(pos, root, torch.zeros_like(sq))
-    s = sum(x * x, dim)
-    zero = (s.coeffs == 0).all(-1, keepdim=True)
-    safe = torch.where(zero, s.basis._e0, s.coeffs)
-    root = DA(safe, s.basis).sqrt().coeffs
-    return DA(torch.where(zero, torch.zeros_like(root), root), s.basis)
 
 
 # ------------------------------------------------------------------------ assembling outputs

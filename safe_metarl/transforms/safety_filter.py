@@ -42,7 +42,8 @@ from torchrl.envs import Transform
 from safe_metarl import keys
 from safe_metarl.safety.iccbf import clf_lie_derivatives, iccbf_hierarchy
 from safe_metarl.safety.margin import TimeSampledMargin, smoothing_floors
-from safe_metarl.safety.qp import QPProblem, QPStatus, make_qp_backend
+from safe_metarl.safety.qp import QPProblem, QPStatus
+from safe_metarl.safety.qp_backends import make_qp_backend
 from safe_metarl.systems.base import ControlAffineSystem
 
 MARGINS = ("none", "da")

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 import torch
 
-from safe_metarl.safety.iccbf import clf_lie_derivatives, iccbf_hierarchy, inf_over_input_set
+from safe_metarl.safety.iccbf import clf_lie_derivatives, iccbf_hierarchy
 from safe_metarl.systems.cruise import CruiseControl
 
 G0 = 9.81
@@ -93,15 +93,6 @@ class TestICCBF:
             # nested central differences lose accuracy level by level
             tol = np.array([1e-12, 1e-7, 1e-5, 1e-4])[: N + 1]
             assert np.all(np.abs(got - ref) / scale < tol), (got, ref)
-
-    def test_inf_box_and_ball_hand_cases(self):
-        Lg = torch.tensor([[3.0, -4.0]], dtype=torch.float64)
-        box = inf_over_input_set(Lg, torch.tensor([[1.0, 2.0]], dtype=torch.float64), "box")
-        ball = inf_over_input_set(Lg, torch.tensor([[2.0]], dtype=torch.float64), "ball")
-        assert box.item() == pytest.approx(-(3 * 1 + 4 * 2))
-        assert ball.item() == pytest.approx(-2 * 5)
-        with pytest.raises(ValueError, match="valid"):
-            inf_over_input_set(Lg, Lg, "simplex")
 
     def test_ball_hierarchy_hand_derived(self):
         """Double integrator in 2-D with a wall, ball inputs: b1 = Lf h - u||Lg h|| + θ h."""

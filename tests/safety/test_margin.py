@@ -6,6 +6,7 @@ from torchrl.envs import TransformedEnv
 from torchrl.envs.utils import check_env_specs
 
 from safe_metarl.envs.cruise import CruiseEnv, default_settings
+from safe_metarl.maths.sets import Box
 from safe_metarl.safety.iccbf import iccbf_hierarchy
 from safe_metarl.safety.margin import MarginStatus, TimeSampledMargin
 from safe_metarl.safety.qp import QPStatus
@@ -101,7 +102,7 @@ class Kink(ControlAffineSystem):
     name = "kink"
     state_names = ("x",)
     control_dim = 1
-    input_set = "box"
+    input_set = Box()
     barrier_names = ("h",)
     params = {"u_max": HiddenParam(1.0)}
 

@@ -3,7 +3,9 @@
 import pytest
 import torch
 
-from safe_metarl.safety.qp import QPProblem, QPStatus, make_qp_backend
+from safe_metarl.maths.sets import Ball, Box
+from safe_metarl.safety.qp import QPProblem, QPStatus
+from safe_metarl.safety.qp_backends import make_qp_backend
 from safe_metarl.systems.cruise import CruiseControl
 from safe_metarl.transforms.safety_filter import SafetyFilter
 
@@ -51,7 +53,7 @@ class TestClarabelQP:
         G = torch.tensor([[[1.0]], [[2.0]], [[-1.0]]], dtype=f64)
         lb = torch.tensor([[-5.0], [0.2], [-1.0]], dtype=f64)
         u_nom = torch.tensor([[0.3], [0.0], [0.5]], dtype=f64)
-        pb = QPProblem(G=G, lb=lb, u_max=torch.ones(B, 1, dtype=f64), input_set="box", u_nom=u_nom)
+        pb = QPProblem(G=G, lb=lb, u_max=torch.ones(B, 1, dtype=f64), input_set=Box(), u_nom=u_nom)
         sol = make_qp_backend("clarabel").solve(pb)
         assert (sol.status == QPStatus.SOLVED).all()
         # env 0: inactive -> u_nom; env 1: active -> lb/G = 0.1; env 2: -u >= -1 inactive
@@ -62,7 +64,7 @@ class TestClarabelQP:
             G=torch.tensor([[[1.0]]], dtype=f64),
             lb=torch.tensor([[0.9]], dtype=f64),
             u_max=torch.tensor([[1.0]], dtype=f64),
-            input_set="box",
+            input_set=Box(),
             u_nom=torch.tensor([[3.0]], dtype=f64),
         )
         sol = make_qp_backend("clarabel").solve(pb)
@@ -76,7 +78,7 @@ class TestClarabelQP:
             G=G,
             lb=lb,
             u_max=torch.ones(B, 1, dtype=f64),
-            input_set="box",
+            input_set=Box(),
             u_nom=torch.zeros(B, 1, dtype=f64),
         )
         sol = make_qp_backend("clarabel").solve(pb)
@@ -91,7 +93,7 @@ class TestClarabelQP:
             G=torch.zeros(1, 1, 1, dtype=f64),
             lb=torch.full((1, 1), -1.0, dtype=f64),
             u_max=torch.full((1, 1), 2.0, dtype=f64),
-            input_set="box",
+            input_set=Box(),
             u_nom=torch.zeros(1, 1, dtype=f64),
             clf_a=torch.ones(1, 1, dtype=f64),
             clf_c=torch.full((1,), -1.0, dtype=f64),
@@ -107,7 +109,7 @@ class TestClarabelQP:
             G=torch.tensor([[[1.0, 1.0]]], dtype=f64),
             lb=torch.tensor([[1.0]], dtype=f64),
             u_max=torch.tensor([[1.0]], dtype=f64),
-            input_set="ball",
+            input_set=Ball(),
             u_nom=torch.tensor([[-3.0, 0.0]], dtype=f64),
         )
         sol = make_qp_backend("clarabel").solve(pb)

@@ -8,8 +8,10 @@ from __future__ import annotations
 import pytest
 import torch
 
-from safe_metarl.safety.qp import QPProblem, QPSolution, QPStatus, make_qp_backend, screen
+from safe_metarl.maths.sets import Box
+from safe_metarl.safety.qp import QPProblem, QPSolution, QPStatus, screen
 from safe_metarl.safety.qp_active import ActiveSet, ActiveSetBackend
+from safe_metarl.safety.qp_backends import make_qp_backend
 from safe_metarl.safety.qp_batched import EnumerationBackend
 from tests.safety.test_qp_batched import (
     activity,
@@ -183,7 +185,7 @@ class TestActiveSetQP:
             G=torch.tensor([[[1.0, 1.0]]], dtype=F64),
             lb=torch.tensor([[1.5]], dtype=F64),
             u_max=torch.tensor([[0.6, 2.0]], dtype=F64),
-            input_set="box",
+            input_set=Box(),
             u_nom=torch.zeros(1, 2, dtype=F64),
         )
         backend = method()
@@ -199,7 +201,7 @@ class TestActiveSetQP:
             G=t([[[1.0, 1.0], [1.0, 1.0], [0.0, 0.0]], [[1.0, 0.0], [-1.0, 0.0], [0.0, 0.0]]]),
             lb=t([[1.0, 1.0, -1.0], [0.3, -0.3, 0.0]]),
             u_max=t([[2.0, 2.0], [1.0, 1.0]]),
-            input_set="box",
+            input_set=Box(),
             u_nom=t([[0.0, 0.0], [-1.0, 0.7]]),
         )
         backend = method()
@@ -215,7 +217,7 @@ class TestActiveSetQP:
             G=t([[[1.0], [-1.0]], [[1.0], [-1.0]]]),
             lb=t([[0.5, -0.2], [0.1, -0.2]]),
             u_max=t([[1.0], [1.0]]),
-            input_set="box",
+            input_set=Box(),
             u_nom=t([[0.0], [0.0]]),
         )
         backend = method()
@@ -242,7 +244,7 @@ class TestActiveSetQP:
 
 def test_config_accepts_every_registered_backend():
     from safe_metarl.bench.common import compose_cfg
-    from safe_metarl.safety.qp import BACKENDS
+    from safe_metarl.safety.qp_backends import BACKENDS
     from safe_metarl.validate import check_config
 
     for name in BACKENDS:

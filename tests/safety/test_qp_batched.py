@@ -20,15 +20,15 @@ import pytest
 import torch
 from scipy.optimize import minimize, nnls
 
+from safe_metarl.maths.sets import Ball, Box, input_set
 from safe_metarl.safety.qp import (
     ClarabelBackend,
     QPProblem,
     QPStatus,
     best_effort_control,
-    make_qp_backend,
-    row_max_over_input_set,
     screen,
 )
+from safe_metarl.safety.qp_backends import make_qp_backend
 from safe_metarl.safety.qp_batched import EnumerationBackend, benchmark
 
 F64 = torch.float64
@@ -49,7 +49,7 @@ def t(values) -> torch.Tensor:
 
 # ------------------------------------------------------------------------------- instances
 def make_instances(
-    n: int, input_set: str, m: int, r: int, clf: bool, seed: int, slack_weight: float = 100.0
+    n: int, set_name: str, m: int, r: int, clf: bool, seed: int, slack_weight: float = 100.0
 ) -> QPProblem:
     """Random QPs with a spread of magnitudes (``|G|`` up to ``1e3``, ``|lb|`` up to ``1e4``).
 
@@ -63,8 +63,9 @@ def make_instances(
     def U(lo, hi, *size):
         return lo + (hi - lo) * torch.rand(*size, generator=gen, dtype=F64)
 
+    U_set = input_set(set_name)
     size = 10.0 ** U(-0.5, 0.5, n, 1)  # control magnitudes ~ 0.3 .. 3
-    if input_set == "box":
+    if set_name == "box":
         u_max = size * U(0.5, 1.5, n, m)
         u_nom = u_max * U(-1.4, 1.4, n, m)
     else:
@@ -75,12 +76,12 @@ def make_instances(
     G = G / G.norm(dim=-1, keepdim=True) * 10.0 ** U(-1.0, 3.0, n, r, 1)
     tight = torch.rand(n, r, generator=gen, dtype=F64) < 0.25 / r
     frac = torch.where(tight, U(-0.3, 1.03, n, r), U(-1.0, -0.6, n, r))
-    lb = frac * row_max_over_input_set(G, u_max, input_set)
+    lb = frac * U_set.support(G, u_max)
     clf_a = clf_c = None
     if clf:
         clf_a = torch.randn(n, m, generator=gen, dtype=F64) * 10.0 ** U(-1.0, 2.0, n, 1)
         clf_c = (clf_a * u_nom).sum(-1) + clf_a.norm(dim=-1) * size[:, 0] * U(-0.7, 1.0, n)
-    return QPProblem(G, lb, u_max, input_set, u_nom, clf_a, clf_c, slack_weight)
+    return QPProblem(G, lb, u_max, U_set, u_nom, clf_a, clf_c, slack_weight)
 
 
 def env_scale(pb: QPProblem) -> torch.Tensor:
@@ -137,7 +138,7 @@ def polish(pb: QPProblem, i: int, u0: np.ndarray, e0: float):
             }
         )
     umax = pb.u_max[i].numpy()
-    if pb.input_set == "box":
+    if isinstance(pb.input_set, Box):
         bounds = [(-x, x) for x in umax] + ([(0.0, None)] if clf else [])
     else:
         R = float(umax[0])
@@ -226,7 +227,7 @@ def violation(pb: QPProblem, u: torch.Tensor, eps: torch.Tensor) -> torch.Tensor
     """Largest scaled constraint violation (rows and CLF normalised, over ``env_scale``)."""
     rows = (pb.lb - (pb.G * u[:, None, :]).sum(-1)) / pb.G.norm(dim=-1).clamp_min(1e-300)
     v = rows.clamp_min(0).amax(-1)
-    if pb.input_set == "box":
+    if isinstance(pb.input_set, Box):
         v = torch.maximum(v, (u.abs() - pb.u_max).clamp_min(0).amax(-1))
     else:
         v = torch.maximum(v, (u.norm(dim=-1) - pb.u_max[:, 0]).clamp_min(0))
@@ -252,7 +253,7 @@ def activity(pb: QPProblem, sol) -> dict[str, float]:
     sc = env_scale(pb)
     row_slack = ((pb.G * sol.u[:, None, :]).sum(-1) - pb.lb) / pb.G.norm(dim=-1)
     act_row = (row_slack <= 1e-7 * sc[:, None]).any(-1)
-    if pb.input_set == "box":
+    if isinstance(pb.input_set, Box):
         act_u = ((pb.u_max - sol.u.abs()) <= 1e-7 * sc[:, None]).any(-1)
     else:
         act_u = pb.u_max[:, 0] - sol.u.norm(dim=-1) <= 1e-7 * sc
@@ -295,7 +296,7 @@ def kkt_residuals(pb: QPProblem, sol, idx: list[int]):
             cons.append((c - a @ u + e, np.concatenate([-a, [1.0]])))
             cons.append((e, np.concatenate([np.zeros(m), [1.0]])))
         umax = pb.u_max[i].numpy()
-        if pb.input_set == "box":
+        if isinstance(pb.input_set, Box):
             for k in range(m):
                 ek = np.zeros(n)
                 ek[k] = 1.0
@@ -330,8 +331,8 @@ class TestBatchedQP:
         "shape", SHAPES, ids=lambda s: f"{s[0]}-m{s[1]}-r{s[2]}-clf{int(s[3])}"
     )
     def test_agrees_with_clarabel(self, shape):
-        input_set, m, r, clf = shape
-        pb = make_instances(n_instances(shape), input_set, m, r, clf, seed=1 + SHAPES.index(shape))
+        set_name, m, r, clf = shape
+        pb = make_instances(n_instances(shape), set_name, m, r, clf, seed=1 + SHAPES.index(shape))
         ours = EnumerationBackend().solve(pb)
         u, eps, status, n_lone, n_polished, n_worse = clarabel_reference(pb, ours)
         err = disagreement(pb, ours, u, eps, status)
@@ -373,10 +374,10 @@ class TestBatchedQP:
         "shape", SHAPES, ids=lambda s: f"{s[0]}-m{s[1]}-r{s[2]}-clf{int(s[3])}"
     )
     def test_kkt_conditions_hold(self, shape):
-        input_set, m, r, clf = shape
+        set_name, m, r, clf = shape
         pb = make_instances(
             400,
-            input_set,
+            set_name,
             m,
             r,
             clf,
@@ -396,7 +397,7 @@ class TestBatchedQP:
             G=t([[[1.0, 2.0]]]),
             lb=t([[-100.0]]),
             u_max=t([[1.0, 1.0]]),
-            input_set="box",
+            input_set=Box(),
             u_nom=t([[0.3, -0.4]]),
             clf_a=t([[1.0, 0.0]]),
             clf_c=t([5.0]),
@@ -412,7 +413,7 @@ class TestBatchedQP:
             G=t([[[2.0]], [[-4.0]]]),
             lb=t([[1.0], [1.0]]),
             u_max=t([[3.0], [3.0]]),
-            input_set="box",
+            input_set=Box(),
             u_nom=t([[0.0], [0.0]]),
         )
         sol = EnumerationBackend().solve(pb)
@@ -423,7 +424,7 @@ class TestBatchedQP:
             G=t([[[0.0, 1.0]]]),
             lb=t([[-10.0]]),
             u_max=t([[1.0, 2.0]]),
-            input_set="box",
+            input_set=Box(),
             u_nom=t([[3.0, -5.0]]),
         )
         sol = EnumerationBackend().solve(pb)
@@ -436,7 +437,7 @@ class TestBatchedQP:
         # (lo, sqrt(R^2 - lo^2)); stationarity (lo, h - y) = lam (1, 0) - 2 nu (lo, h) gives
         # nu = (y - h) / (2 h) >= 0 and lam = lo (1 + 2 nu) >= 0. When lo < 0 the row is slack.
         pb = QPProblem(
-            G=t([[[1.0, 0.0]]]), lb=t([[lo]]), u_max=t([[R]]), input_set="ball", u_nom=t([[0.0, y]])
+            G=t([[[1.0, 0.0]]]), lb=t([[lo]]), u_max=t([[R]]), input_set=Ball(), u_nom=t([[0.0, y]])
         )
         sol = EnumerationBackend().solve(pb)
         expected = t([[lo, (R * R - lo * lo) ** 0.5]]) if lo > 0 else t([[0.0, R]])
@@ -450,7 +451,7 @@ class TestBatchedQP:
                 G=t([[[1.0, 0.0, 0.0]]]),
                 lb=t([[0.5]]),
                 u_max=t([[1.0]]),
-                input_set="ball",
+                input_set=Ball(),
                 u_nom=t([[0.5, 0.0, 3.0]]),
                 clf_a=t([[0.0, -1.0, 0.0]]),
                 clf_c=t([-0.4]),
@@ -466,7 +467,7 @@ class TestBatchedQP:
                 G=t([[[1.0, 0.0, 0.0]]]),
                 lb=t([[0.5]]),
                 u_max=t([[1.0]]),
-                input_set="ball",
+                input_set=Ball(),
                 u_nom=t([[0.5, 0.0, 3.0]]),
                 clf_a=t([[0.0, -1.0, 0.0]]),
                 clf_c=t([-0.4]),
@@ -482,7 +483,7 @@ class TestBatchedQP:
             G=t([[[1.0]]]),
             lb=t([[-10.0]]),
             u_max=t([[5.0]]),
-            input_set="box",
+            input_set=Box(),
             u_nom=t([[0.0]]),
             clf_a=t([[1.0]]),
             clf_c=t([-1.0]),
@@ -498,7 +499,7 @@ class TestBatchedQP:
             G=t([[[1.0, 1.0], [1.0, 1.0], [0.0, 0.0]], [[1.0, 0.0], [-1.0, 0.0], [0.0, 0.0]]]),
             lb=t([[1.0, 1.0, -1.0], [0.3, -0.3, 0.0]]),
             u_max=t([[2.0, 2.0], [1.0, 1.0]]),
-            input_set="box",
+            input_set=Box(),
             u_nom=t([[0.0, 0.0], [-1.0, 0.7]]),
         )
         sol = EnumerationBackend().solve(pb)
@@ -511,7 +512,7 @@ class TestBatchedQP:
             G=t([[[1.0], [-1.0]], [[1.0], [-1.0]]]),
             lb=t([[0.5, -0.2], [0.1, -0.2]]),
             u_max=t([[1.0], [1.0]]),
-            input_set="box",
+            input_set=Box(),
             u_nom=t([[0.0], [0.0]]),
         )
         sol = EnumerationBackend().solve(pb)
@@ -520,9 +521,9 @@ class TestBatchedQP:
         assert abs(float(sol.u[1, 0]) - 0.1) < 1e-14
 
     # -- robustness ---------------------------------------------------------------------
-    @pytest.mark.parametrize("input_set", ["box", "ball"])
-    def test_nan_fails_only_its_environment(self, input_set):
-        pb = make_instances(64, input_set, 2, 1 if input_set == "ball" else 2, True, seed=3)
+    @pytest.mark.parametrize("set_name", ["box", "ball"])
+    def test_nan_fails_only_its_environment(self, set_name):
+        pb = make_instances(64, set_name, 2, 1 if set_name == "ball" else 2, True, seed=3)
         clean = EnumerationBackend().solve(pb)
         G, lb, u_max = pb.G.clone(), pb.lb.clone(), pb.u_max.clone()
         u_nom, a, c = pb.u_nom.clone(), pb.clf_a.clone(), pb.clf_c.clone()
@@ -533,7 +534,7 @@ class TestBatchedQP:
         a[40, 1] = float("nan")
         u_max[50, 0] = float("nan")
         bad = [3, 10, 20, 30, 40, 50]
-        sol = EnumerationBackend().solve(QPProblem(G, lb, u_max, input_set, u_nom, a, c, 100.0))
+        sol = EnumerationBackend().solve(QPProblem(G, lb, u_max, pb.input_set, u_nom, a, c, 100.0))
         assert torch.all(sol.status[bad] == QPStatus.FAILED)
         keep = torch.ones(64, dtype=torch.bool)
         keep[bad] = False
@@ -554,12 +555,12 @@ class TestBatchedQP:
             torch.testing.assert_close(one.u, sol.u, rtol=0, atol=1e-13)
             torch.testing.assert_close(one.eps, sol.eps, rtol=0, atol=1e-13)
 
-    @pytest.mark.parametrize("input_set,m,r,clf", [("box", 3, 3, False), ("ball", 2, 1, True)])
-    def test_early_exit_matches_the_enumeration(self, input_set, m, r, clf):
+    @pytest.mark.parametrize("set_name,m,r,clf", [("box", 3, 3, False), ("ball", 2, 1, True)])
+    def test_early_exit_matches_the_enumeration(self, set_name, m, r, clf):
         """Where the nominal control is feasible it is returned; elsewhere nothing changes."""
         from safe_metarl.safety.qp_batched import nominal_is_optimal
 
-        pb = make_instances(400, input_set, m, r, clf, seed=3)
+        pb = make_instances(400, set_name, m, r, clf, seed=3)
         half = torch.arange(400) % 2 == 0  # make half the nominals feasible: u_nom = 0, rows slack
         pb.u_nom[half] = 0.0
         pb.lb[half] = -1.0 - pb.lb[half].abs()

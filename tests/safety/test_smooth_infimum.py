@@ -1,9 +1,11 @@
-"""The smooth infimum, the relative degrees and the input-aware hierarchy (N = r_j)."""
+"""The relative degrees and the input-aware hierarchy (N = r_j), with the smooth infimum.
+
+The smooth infimum itself is tested with the input sets (`tests/maths/test_sets.py`)."""
 
 import pytest
 import torch
 
-from safe_metarl.safety.iccbf import iccbf_hierarchy, inf_over_input_set
+from safe_metarl.safety.iccbf import iccbf_hierarchy
 from safe_metarl.safety.margin import TimeSampledMargin
 from safe_metarl.systems.cruise import CruiseControl
 from safe_metarl.systems.docking import Docking
@@ -26,53 +28,6 @@ def _states(sys, B, seed):
         pos = x[:, :3] / x[:, :3].norm(dim=-1, keepdim=True) * 60.0
         return torch.cat([pos, 0.1 * x[:, 3:6], x[:, 6:7]], -1)
     return torch.tensor([100.0, 20.0], dtype=F64) + torch.randn(B, 2, generator=g, dtype=F64)
-
-
-class TestSmoothInfimum:
-    @pytest.mark.parametrize("input_set,m", [("box", 3), ("ball", 2), ("box", 1)])
-    def test_lower_bound_of_exact_infimum(self, input_set, m):
-        g = torch.Generator().manual_seed(0)
-        B = 4000
-        Lg = (
-            torch.randn(B, m, generator=g, dtype=F64) * torch.logspace(-6, 1, B, dtype=F64)[:, None]
-        )
-        Lg[:200] = 0.0  # the kink itself
-        u_max = torch.rand(B, m if input_set == "box" else 1, generator=g, dtype=F64) + 0.1
-        eps = torch.rand(B, generator=g, dtype=F64) * 1e-3 + 1e-9
-        eps = eps[:, None] if input_set == "box" else eps
-        exact = inf_over_input_set(Lg, u_max, input_set)
-        smooth = inf_over_input_set(Lg, u_max, input_set, eps)
-        # the exact infimum, by brute force over U's extreme points, equals the closed form
-        assert (smooth <= exact + 1e-15).all()
-        gap = (u_max * eps).sum(-1) if input_set == "box" else u_max[:, 0] * eps
-        assert (exact - smooth <= gap * (1 + 1e-12)).all()  # at most u_max * eps below
-        assert ((exact - smooth)[:200] - gap[:200]).abs().max() < 1e-15  # tight at the kink
-
-    @pytest.mark.parametrize("input_set,m", [("box", 3), ("ball", 2)])
-    def test_derivatives_match_finite_differences(self, input_set, m):
-        g = torch.Generator().manual_seed(1)
-        Lg = torch.randn(64, m, generator=g, dtype=F64) * 0.01
-        Lg[:8] = 0.0  # smooth at the kink too
-        u_max = torch.full((64, m if input_set == "box" else 1), 2.0, dtype=F64)
-        eps = 1e-3
-        x = Lg.clone().requires_grad_(True)
-        (grad,) = torch.autograd.grad(inf_over_input_set(x, u_max, input_set, eps).sum(), x)
-        h = 1e-7
-        for j in range(m):
-            d = torch.zeros_like(Lg)
-            d[:, j] = h
-            fd = (
-                inf_over_input_set(Lg + d, u_max, input_set, eps)
-                - inf_over_input_set(Lg - d, u_max, input_set, eps)
-            ) / (2 * h)
-            assert torch.allclose(grad[:, j], fd, rtol=1e-6, atol=1e-8)
-        assert torch.isfinite(grad).all()
-
-    def test_exact_branch_unchanged(self):
-        Lg = torch.tensor([[0.5, -2.0, 0.0]], dtype=F64)
-        u = torch.tensor([[1.0, 2.0, 3.0]], dtype=F64)
-        assert inf_over_input_set(Lg, u, "box").item() == pytest.approx(-4.5)
-        assert inf_over_input_set(Lg[:, :2], u[:, :1], "ball").item() == pytest.approx(-(4.25**0.5))
 
 
 class TestRelativeDegrees:

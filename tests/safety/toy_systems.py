@@ -1,5 +1,6 @@
 """Small control-affine systems with closed-form barriers, shared by the safety tests."""
 
+from safe_metarl.maths.sets import Ball
 from safe_metarl.systems import ops
 from safe_metarl.systems.base import ControlAffineSystem, HiddenParam
 
@@ -7,13 +8,13 @@ from safe_metarl.systems.base import ControlAffineSystem, HiddenParam
 class Wall(ControlAffineSystem):
     """2-D double integrator with a wall ``h = 10 - x - y`` and a 2-norm ball input.
 
-    Written with :mod:`safe_metarl.systems.ops`, so it runs on tensors and on DA states.
+    Written with `safe_metarl.systems.ops`, so it runs on tensors and on DA states.
     """
 
     name = "wall"
     state_names = ("x", "y", "vx", "vy")
     control_dim = 2
-    input_set = "ball"
+    input_set = Ball()
     barrier_names = ("wall",)
     params = {"u_max": HiddenParam(2.0)}
 

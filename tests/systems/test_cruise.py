@@ -1,11 +1,11 @@
 """Cruise-control maths against independent computations."""
 
 import numpy as np
-import pytest
 import torch
 from scipy.integrate import solve_ivp
 
 from safe_metarl.envs.cruise import CruiseEnv, default_settings
+from safe_metarl.maths.sets import Box
 from safe_metarl.systems.cruise import CruiseControl
 
 
@@ -76,9 +76,9 @@ class TestCruiseControl:
         e2 = (env.integrate(x, u, p, dt=20.0) - ref).abs().max()
         assert 8 < e1 / e2 < 24  # fourth order: ~16x per halving of the substep
 
-    @pytest.mark.parametrize("input_set", ["box"])
-    def test_project_input(self, input_set):
+    def test_project_input(self):
         sys = CruiseControl()
+        assert sys.input_set == Box()
         p = sys.nominal_params(3)
         u = torch.tensor([[1.0], [-1.0], [0.1]], dtype=torch.float64)
         assert torch.allclose(

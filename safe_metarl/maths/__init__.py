@@ -1,0 +1,1 @@
+"""Maths below the systems: the Differential Algebra (`da`) and the input sets (`sets`)."""
