@@ -15,8 +15,9 @@ What a set provides:
 
 | method | maths |
 |---|---|
-| `support(a, u_max)` | $\sigma_U(a) = \sup_{u \in U} a^\top u$ (for $a \ge 0$ the dual norm $\sup_{u \in U} \sum_j a_j \lvert u_j \rvert$) |
-| `infimum(a, u_max, eps)` | $\inf_{u \in U} a^\top u = -\sigma_U(a)$, or its smooth lower bound |
+| `support(a, u_max)` | $\sigma_U(a) = \sup_{u \in U} a^\top u$ |
+| `infimum(a, u_max, eps)` | $\inf_{u \in U} a^\top u = -\sigma_U(-a)$, or its smooth lower bound |
+| `dual_norm(a, u_max)` | $\sup_{u \in U} \sum_j a_j \lvert u_j \rvert$ for $a \ge 0$ (the margin's Hölder bound) |
 | `support_point(a, u_max)` | a maximiser of $a^\top u$ over $U$ ($-a$: a minimiser) |
 | `project(u, u_max)` | the Euclidean projection onto $U$ (saturation) |
 | `contains(u, u_max, slack)` | $u \in U$, up to an absolute slack |
@@ -66,13 +67,20 @@ def _over(u_max: Tensor, a: Any) -> Tensor:
 
 
 class InputSet(abc.ABC):
-    """An input set $U \\subset \\mathbb{R}^m$ scaled by a batched bound (see the module doc).
+    r"""An input set $U \subset \mathbb{R}^m$ scaled by a batched bound (see the module doc).
 
     Subclasses are frozen dataclasses (equal when of one class and fields, hashable: they
     key caches) and implement every abstract method; `name` is the config string.
+
+    Attributes:
+        symmetric: `U` is unchanged by flipping the sign of any coordinate (a box, a ball).
+            Then $\inf_U a^\top u = -\sigma_U(a)$ and the margin's dual norm
+            $\sup_U \sum_j a_j |u_j|$ is $\sigma_U(a)$ for $a \ge 0$; otherwise the
+            infimum is $-\sigma_U(-a)$ and `dual_norm` must be overridden.
     """
 
     name: ClassVar[str]
+    symmetric: ClassVar[bool] = False
 
     @abc.abstractmethod
     def bound_size(self, m: int) -> int:
@@ -90,6 +98,18 @@ class InputSet(abc.ABC):
     def smooth_support(self, a: Any, u_max: Tensor, eps: Any) -> Any:
         """An analytic upper bound of `support`, by at most `support(eps)` (see `infimum`)."""
 
+    def dual_norm(self, a: Tensor, u_max: Tensor) -> Tensor:
+        r"""$\sup_{u \in U} \sum_j a_j |u_j|$ for `a (B, ..., m) >= 0`: `(B, ...)`.
+
+        The Hölder bound of the time-sampled margin ($\ell_\infty/\ell_1$ for a box,
+        Cauchy-Schwarz for a ball): the support function when `symmetric`.
+        """
+        if not self.symmetric:
+            raise NotImplementedError(
+                f"{self!r} is not sign-symmetric: it must define dual_norm (the margin needs it)"
+            )
+        return self.support(a, u_max)
+
     def infimum(self, a: Any, u_max: Tensor, eps: Any = None) -> Any:
         r"""$\inf_{u \in U} a^\top u = -\sigma_U(a)$, or its smooth lower bound: `(B, ..., m) -> (B, ...)`.
 
@@ -101,9 +121,10 @@ class InputSet(abc.ABC):
                 `(B,)` for a ball). The smooth form is analytic everywhere and below the
                 exact infimum (see the subclasses).
         """
+        b = a if self.symmetric else -a  # inf_U a.u = -sup_U (-a).u
         if eps is None:
-            return -self.support(a, u_max)
-        return -self.smooth_support(a, u_max, eps)
+            return -self.support(b, u_max)
+        return -self.smooth_support(b, u_max, eps)
 
     @abc.abstractmethod
     def support_point(self, a: Tensor, u_max: Tensor) -> Tensor:
@@ -160,6 +181,7 @@ class Box(InputSet):
     """
 
     name: ClassVar[str] = "box"
+    symmetric: ClassVar[bool] = True
 
     def bound_size(self, m: int) -> int:
         return m
@@ -207,6 +229,7 @@ class Ball(InputSet):
     """
 
     name: ClassVar[str] = "ball"
+    symmetric: ClassVar[bool] = True
 
     def bound_size(self, m: int) -> int:
         return 1

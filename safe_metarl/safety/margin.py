@@ -342,7 +342,7 @@ class TimeSampledMargin:
             a = fg.abs(monomial_weights(r, basis)) if fg is not None else None
             fa = a[:, :n] if f_da else f_abs
             ga = a[:, -n * m :].reshape(B, n, m) if g_da else g_abs
-            return fa + sys.input_set.support(ga, u_max)  # the dual norm (ga >= 0)
+            return fa + sys.input_set.dual_norm(ga, u_max)
 
         # ---- 1. the reachable box, closed self-consistently
         r = (1.0 + self.growth) * T * speed(torch.zeros_like(xs))  # point bound at x_k
@@ -401,7 +401,7 @@ class TimeSampledMargin:
         for j in range(nb):
             lip_f.append(mag[:, k : k + n])
             g_ij = mag[:, k + n : k + n + m * n].reshape(B, m, n).transpose(1, 2)  # (B, n, m)
-            lip_g.append(sys.input_set.support(g_ij, u_max))  # the dual norm (g_ij >= 0)
+            lip_g.append(sys.input_set.dual_norm(g_ij, u_max))
             lip_b.append(mag[:, k + n + m * n : k + 2 * n + m * n])
             k += (2 + m) * n
             for _, _, e in tay.Lg_levels[j]:

@@ -233,6 +233,7 @@ class Diamond(InputSet):
     """A third set for the tests, the 1-norm ball `||u||_1 <= u_max`: one class, nothing else."""
 
     name: ClassVar[str] = "diamond"
+    symmetric: ClassVar[bool] = True
 
     def bound_size(self, m):
         return 1
@@ -300,6 +301,60 @@ class TestAThirdSet:
     def test_the_infimum_is_minus_its_support(self):
         a = torch.tensor([[3.0, -4.0]], dtype=F64)
         assert Diamond().infimum(a, torch.tensor([[2.0]], dtype=F64)).item() == -8.0
+
+
+@dataclass(frozen=True)
+class Ray(InputSet):
+    """`0 <= u <= u_max` in one dimension: not symmetric, so the infimum is `-support(-a)`."""
+
+    name: ClassVar[str] = "ray"
+
+    def bound_size(self, m):
+        return 1
+
+    def support(self, a, u_max):
+        return (a * u_max).clamp_min(0.0)[..., 0]
+
+    def smooth_support(self, a, u_max, eps):
+        raise NotImplementedError
+
+    def support_point(self, a, u_max):
+        return torch.where(a > 0, u_max, torch.zeros_like(a))
+
+    def project(self, u, u_max):
+        return torch.minimum(u.clamp_min(0.0), u_max)
+
+    def contains(self, u, u_max, slack=None):
+        return ((u >= 0) & (u <= u_max)).all(-1)
+
+    def clarabel_rows(self, u_max, m, nz):
+        raise NotImplementedError
+
+    def smooth_groups(self, sq):
+        raise NotImplementedError
+
+    def infimum_is_smooth(self, lo, hi, zero):
+        raise NotImplementedError
+
+
+class TestSymmetry:
+    def test_an_asymmetric_set_takes_the_infimum_on_the_other_side(self):
+        a, um = torch.tensor([[-2.0], [3.0]], dtype=F64), torch.ones(2, 1, dtype=F64)
+        assert Ray().infimum(a, um).tolist() == [-2.0, 0.0]  # u = 1 and u = 0
+        assert Ray().support(a, um).tolist() == [0.0, 3.0]
+        with pytest.raises(NotImplementedError, match="dual_norm"):
+            Ray().dual_norm(a.abs(), um)
+
+    @pytest.mark.parametrize("U,m", CASES, ids=ids)
+    def test_dual_norm_is_the_hoelder_bound(self, U, m):
+        """`sup_U sum_j a_j |u_j|` for `a >= 0`: the support (sign-symmetric sets)."""
+        gen = torch.Generator().manual_seed(5)
+        a = torch.rand(50, m, generator=gen, dtype=F64)
+        u_max = _bounds(U, 50, m, gen)
+        pts = _points(U, u_max, m, 20_000, gen)
+        brute = (pts.abs() * a[:, None, :]).sum(-1).amax(-1)
+        dual = U.dual_norm(a, u_max)
+        assert (brute <= dual * (1 + 1e-12)).all() and ((dual - brute) <= 0.1 * dual).all()
 
 
 class TestNames:
