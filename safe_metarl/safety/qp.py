@@ -30,7 +30,7 @@ enumeration as its fallback and for small shapes and the 2-norm ball.
 (every candidate active set in closed form; the default before `batched`).
 
 `clarabel`: one stacked block-diagonal problem per call (one interior-point solve for the
-whole batch). Its stopping tolerance applies to the duality gap summed over the stack, so
+whole batch), with $U$ from the set's own cone rows (`InputSet.clarabel_rows`: any set). Its stopping tolerance applies to the duality gap summed over the stack, so
 individual environments can be off by up to ~1e-2 in `u` where the optimum sits on a
 flat spot (measured against single-environment solves at tol 1e-10); use `batched` for
 accuracy and speed, `clarabel` as the independent reference. Rows that are infeasible on their own (`max_{u in U} G_r u < l_r`, closed

@@ -57,7 +57,8 @@ otherwise. The optimum is unique, so warm and cold starts return the same soluti
 not a set of linear constraints, and its problems go to the enumeration, which needs only
 8 candidates for docking's shape (one row, a CLF, a disk). So do box shapes with few
 candidates (`enumerate_below`), shapes without rows, and a CLF with `slack_weight <= 0`
-(a singular $H$).
+(a singular $H$). Other input sets have no closed form here (nor in the enumeration) and are
+refused with a pointer to `qp: clarabel`, which takes any set through its cone rows.
 """
 
 from __future__ import annotations
