@@ -228,28 +228,41 @@ class TestClarabelCones:
         assert A_lin.shape[1] == 0 and A_soc.shape == (2, 3, 3) and b_soc[:, 0].tolist() == [2, 2]
 
 
+class _TestSet(InputSet):
+    """A test set's scaffold: one-radius bound, and what a test does not need raises."""
+
+    def bound_size(self, m):
+        return 1
+
+    def smooth_support(self, a, u_max, eps):
+        raise NotImplementedError
+
+    def project(self, u, u_max):
+        raise NotImplementedError
+
+    def clarabel_rows(self, u_max, m, nz):
+        raise NotImplementedError
+
+    def smooth_groups(self, sq):
+        raise NotImplementedError
+
+    def infimum_is_smooth(self, lo, hi, zero):
+        raise NotImplementedError
+
+
 @dataclass(frozen=True)
-class Diamond(InputSet):
+class Diamond(_TestSet):
     """A third set for the tests, the 1-norm ball `||u||_1 <= u_max`: one class, nothing else."""
 
     name: ClassVar[str] = "diamond"
     symmetric: ClassVar[bool] = True
 
-    def bound_size(self, m):
-        return 1
-
     def support(self, a, u_max):
         return u_max[..., 0] * a.abs().amax(-1)
-
-    def smooth_support(self, a, u_max, eps):
-        raise NotImplementedError("not smooth")
 
     def support_point(self, a, u_max):
         j = a.abs().argmax(-1, keepdim=True)
         return torch.zeros_like(a).scatter(-1, j, torch.sign(a.gather(-1, j))) * u_max
-
-    def project(self, u, u_max):
-        raise NotImplementedError
 
     def contains(self, u, u_max, slack=None):
         return u.abs().sum(-1) <= u_max[..., 0] + (0.0 if slack is None else slack)
@@ -264,12 +277,6 @@ class Diamond(InputSet):
             np.zeros((len(u_max), 0, nz)),
             np.zeros((len(u_max), 0)),
         )
-
-    def smooth_groups(self, sq):
-        raise NotImplementedError
-
-    def infimum_is_smooth(self, lo, hi, zero):
-        raise NotImplementedError
 
 
 class TestAThirdSet:
@@ -304,19 +311,13 @@ class TestAThirdSet:
 
 
 @dataclass(frozen=True)
-class Ray(InputSet):
+class Ray(_TestSet):
     """`0 <= u <= u_max` in one dimension: not symmetric, so the infimum is `-support(-a)`."""
 
     name: ClassVar[str] = "ray"
 
-    def bound_size(self, m):
-        return 1
-
     def support(self, a, u_max):
         return (a * u_max).clamp_min(0.0)[..., 0]
-
-    def smooth_support(self, a, u_max, eps):
-        raise NotImplementedError
 
     def support_point(self, a, u_max):
         return torch.where(a > 0, u_max, torch.zeros_like(a))
@@ -326,15 +327,6 @@ class Ray(InputSet):
 
     def contains(self, u, u_max, slack=None):
         return ((u >= 0) & (u <= u_max)).all(-1)
-
-    def clarabel_rows(self, u_max, m, nz):
-        raise NotImplementedError
-
-    def smooth_groups(self, sq):
-        raise NotImplementedError
-
-    def infimum_is_smooth(self, lo, hi, zero):
-        raise NotImplementedError
 
 
 class TestSymmetry:
