@@ -24,9 +24,11 @@ Implementation details (each one is a choice a reader should know about):
    ([`safe_metarl.modules.exploration`][safe_metarl.modules.exploration]); `max_scale` bounds the std.
 3. **Sequences with burn-in.** The rollout is cut into chunks of `L = chunk_len` steps;
    each chunk is preceded by the `K = burn_in` steps before it (for the first chunk, the
-   tail of the previous rollout, which Algorithm 1 saves as its context `C`). Every
-   minibatch burns its context in from a zero state without gradient (TorchRL's
-   `BurnInTransform`), then computes the loss over the chunk in recurrent mode.
+   tail of the previous rollout, which Algorithm 1 saves as its context `C`;
+   [`SequenceWindows`][safe_metarl.algos.sequences.SequenceWindows]). Every minibatch
+   burns its context in from a zero state without gradient, the state zeroed where the
+   chunk starts an episode ([`split_burn_in`][safe_metarl.algos.sequences.split_burn_in], shared with
+   SAC), then computes the loss over the chunk in recurrent mode.
 4. **Loss.** `ClipPPOLoss` (clip 0.2, entropy bonus 0.01 with a one-sample estimate for
    the TanhNormal, value loss weight 0.5, advantage normalised per minibatch).
 5. **Updates.** `epochs` passes over shuffled minibatches of `minibatch_chunks` chunks;
@@ -43,7 +45,6 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictSequential
 from torchrl.collectors import Collector
-from torchrl.envs import BurnInTransform
 from torchrl.envs.utils import ExplorationType
 from torchrl.modules import set_recurrent_mode
 from torchrl.objectives import ClipPPOLoss
@@ -51,6 +52,7 @@ from torchrl.objectives.value.functional import vec_generalized_advantage_estima
 
 from safe_metarl import keys
 from safe_metarl.algos.loop import run_collector
+from safe_metarl.algos.sequences import SequenceWindows, split_burn_in, zero_first_states
 from safe_metarl.algos.settings import settings_from_cfg
 
 
@@ -140,11 +142,8 @@ class RecurrentPPO:
         # the critic's input: the observation, or the privileged CRITIC_OBS
         self.critic_obs = keys.CRITIC_OBS if keys.CRITIC_OBS in critic.in_keys else keys.OBS
         self.actor_rs = recurrent_state_keys(actor)
-        trunks = [m for m in (actor, critic)]
-        self.burn_in = (
-            BurnInTransform(modules=trunks, burn_in=settings.burn_in) if settings.burn_in else None
-        )
-        self._context: TensorDictBase | None = None
+        K, L = settings.burn_in, settings.chunk_len
+        self.windows = SequenceWindows(K + L, L, pad_first=True)
         self.frames = 0
         self.updates = 0
 
@@ -207,7 +206,6 @@ class RecurrentPPO:
     # ------------------------------------------------------------------------- chunking
     def make_chunks(self, data: TensorDictBase) -> TensorDictBase:
         """`(B, T)` rollout -> `(B * T / L, K + L)` sequences whose first K steps are context."""
-        K, L = self.s.burn_in, self.s.chunk_len
         fields = [
             keys.OBS,
             *([self.critic_obs] if self.critic_obs != keys.OBS else []),
@@ -220,38 +218,16 @@ class RecurrentPPO:
             *self.actor_rs,
             *self.critic_rs,
         ]
-        cur = data.select(*fields)
-        if K:
-            ctx = self._context
-            if ctx is None:  # first rollout: a context of resets (it carries no information)
-                ctx = cur[:, :1].expand(cur.shape[0], K).clone()
-                ctx.set(keys.IS_INIT, torch.ones_like(ctx.get(keys.IS_INIT)))
-            self._context = cur[:, -K:].clone()
-            ext = torch.cat([ctx, cur], dim=1)
-        else:
-            ext = cur
-        T = cur.shape[1]
-        windows = [ext[:, c : c + K + L] for c in range(0, T, L)]
-        chunks = torch.stack(windows, dim=1).reshape(-1, K + L)
-        # Algorithm 1 runs the burn-in from a zero state
-        for k in (*self.actor_rs, *self.critic_rs):
-            chunks.get(k)[:, 0].zero_()
-        return chunks
+        chunks = self.windows(data.select(*fields))
+        return zero_first_states(chunks, (*self.actor_rs, *self.critic_rs))
 
-    def reset_at_episode_start(self, batch: TensorDictBase) -> TensorDictBase:
-        """Zero the burnt-in state where the first loss step starts an episode.
-
-        TorchRL's GRU/LSTM modules in recurrent mode take the stored state of step 0 as is,
-        even when `is_init` is set there, so a context from the previous episode would leak
-        into the new one.
-        """
-        start = batch.get(keys.IS_INIT)[:, 0].reshape(-1)  # (n,)
-        for k in (*self.actor_rs, *self.critic_rs):
-            state = batch.get(k)
-            first = state[:, 0]
-            mask = start.reshape(-1, *([1] * (first.dim() - 1)))
-            state[:, 0] = torch.where(mask, torch.zeros_like(first), first)
-        return batch
+    def burn_in(self, batch: TensorDictBase) -> TensorDictBase:
+        """Burn actor and critic in over the first K steps of `(n, K + L)` sequences
+        ([`split_burn_in`][safe_metarl.algos.sequences.split_burn_in]); returns the last L steps."""
+        _, rest = split_burn_in(
+            batch, self.s.burn_in, (self.actor, self.critic), (*self.actor_rs, *self.critic_rs)
+        )
+        return rest
 
     # --------------------------------------------------------------------------- update
     def update(self, data: TensorDictBase) -> dict[str, float]:
@@ -266,8 +242,8 @@ class RecurrentPPO:
             for i in range(0, n - mb + 1, mb):
                 batch = chunks[perm[i : i + mb]]
                 with set_recurrent_mode(True):
-                    if self.burn_in is not None:
-                        batch = self.reset_at_episode_start(self.burn_in(batch.clone()))
+                    if self.s.burn_in:
+                        batch = self.burn_in(batch.clone())
                     out = self.loss(batch)
                 loss = out["loss_objective"] + out["loss_critic"]
                 if "loss_entropy" in out.keys():
@@ -325,7 +301,8 @@ class RecurrentPPO:
             "optim": self.optim.state_dict(),
             "frames": self.frames,
             "updates": self.updates,
-            "context": None if self._context is None else self._context.to_dict(),
+            # the last K steps of the previous rollout (Algorithm 1's context C)
+            "context": None if self.windows.tail is None else self.windows.tail.to_dict(),
         }
 
     def load_state_dict(self, sd: dict) -> None:
@@ -335,4 +312,4 @@ class RecurrentPPO:
         self.frames = sd["frames"]
         self.updates = sd["updates"]
         ctx = sd.get("context")
-        self._context = None if ctx is None else TensorDict.from_dict(ctx, batch_dims=2)
+        self.windows.tail = None if ctx is None else TensorDict.from_dict(ctx, batch_dims=2)

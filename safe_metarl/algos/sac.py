@@ -110,6 +110,7 @@ from torchrl.objectives import SACLoss, SoftUpdate, ValueEstimators
 from safe_metarl import keys
 from safe_metarl.algos.loop import run_collector
 from safe_metarl.algos.ppo import recurrent_state_keys
+from safe_metarl.algos.sequences import SequenceWindows, split_burn_in
 from safe_metarl.algos.settings import settings_from_cfg
 
 PREV_ACTION = "prev_action"  # the action taken at t - 1 (zero at an episode start)
@@ -198,8 +199,9 @@ class BurnIn(TensorDictModuleBase):
     `torch.no_grad()`, sets each recurrent state of step `K` to the state after step
     `K - 1` (zero where `is_init` is set at step `K`: GRU/LSTM in recurrent mode read
     the first state as given), runs `module` on steps `[K, K + L)` and writes the
-    outputs of all `K + L` steps (the burn-in ones detached). Mask the burn-in steps out
-    of the loss.
+    outputs of all `K + L` steps (the burn-in ones detached;
+    [`split_burn_in`][safe_metarl.algos.sequences.split_burn_in], shared with PPO). Mask
+    the burn-in steps out of the loss.
 
     Args:
         module: a module following the recurrent-state protocol (states read from
@@ -229,28 +231,12 @@ class BurnIn(TensorDictModuleBase):
         self.state_keys = recurrent_state_keys(module)
 
     def forward(self, tensordict: TensorDictBase, *args, **kwargs) -> TensorDictBase:
-        K = self.burn_in
-        if not K or not recurrent_mode():
+        if not self.burn_in or not recurrent_mode():
             return self.module(tensordict)
-        if tensordict.ndim < 1 or tensordict.shape[-1] <= K:
-            raise ValueError(
-                f"BurnIn(burn_in={K}) needs sequences longer than {K} steps along the last "
-                f"batch dim, got batch shape {tuple(tensordict.shape)}"
-            )
-        t = tensordict.ndim - 1  # time dim
         src = tensordict.select(*self.in_keys, strict=False)
-        warm, rest = src[..., :K], src[..., K:]
-        with torch.no_grad():
-            warm = self.module(warm)
-        reset = tensordict.get(keys.IS_INIT)[..., K, :] if self.state_keys else None  # (*B, 1)
-        for k in self.state_keys:
-            state = warm.get(("next", k)).select(t, K - 1)  # (*B, *S)
-            state = torch.where(
-                reset.reshape(*reset.shape[:-1], *[1] * (state.ndim - t)), 0.0, state
-            )
-            pad = state.new_zeros(*state.shape[:t], rest.shape[-1] - 1, *state.shape[t:])
-            rest.set(k, torch.cat([state.unsqueeze(t), pad], t))  # (*B, L, *S)
+        warm, rest = split_burn_in(src, self.burn_in, [self.module], self.state_keys)
         rest = self.module(rest)
+        t = tensordict.ndim - 1  # time dim
         out = torch.cat([warm.select(*self.out_keys), rest.select(*self.out_keys)], t)
         tensordict.update(out)
         return tensordict
@@ -261,7 +247,8 @@ class ChunkWriter:
     """Cuts each env's contiguous time series into chunks of `length` steps, `stride` apart.
 
     Feed it the collector's `(num_envs, T)` batches in order; it keeps the tail that the
-    next chunk still needs, writes `prev_action` (the action of the previous step, zero
+    next chunk still needs ([`SequenceWindows`][safe_metarl.algos.sequences.SequenceWindows]),
+    writes `prev_action` (the action of the previous step, zero
     where `is_init`) and returns the chunks completed so far, `(num_envs * n, length)`
     (or `None`). Episode boundaries inside a chunk are marked by the collector's
     `is_init` on the step after `("next", "done")`.
@@ -273,14 +260,13 @@ class ChunkWriter:
     """
 
     def __init__(self, length: int, stride: int, fields=CHUNK_FIELDS):
-        if not 1 <= stride <= length:
-            raise ValueError(f"ChunkWriter needs 1 <= stride <= length, got {stride}, {length}")
+        self.windows = SequenceWindows(length, stride)
         self.length, self.stride, self.fields = int(length), int(stride), list(fields)
         self.reset()
 
     def reset(self) -> None:
         """Forget the pending tail (a new collector starts new episodes)."""
-        self._pending: TensorDictBase | None = None
+        self.windows.reset()
         self._last_action: torch.Tensor | None = None
 
     def __call__(self, data: TensorDictBase) -> TensorDictBase | None:
@@ -292,15 +278,7 @@ class ChunkWriter:
         prev = torch.cat([last.unsqueeze(1), action[:, :-1]], 1)  # (N, T, A)
         data.set(PREV_ACTION, torch.where(data.get(keys.IS_INIT), 0.0, prev))
         self._last_action = action[:, -1]
-        pend = data if self._pending is None else torch.cat([self._pending, data], 1)
-        n = (pend.shape[1] - self.length) // self.stride + 1 if pend.shape[1] >= self.length else 0
-        if n == 0:
-            self._pending = pend
-            return None
-        starts = range(0, n * self.stride, self.stride)
-        chunks = torch.stack([pend[:, s : s + self.length] for s in starts], 1)  # (N, n, length)
-        self._pending = pend[:, n * self.stride :].clone()
-        return chunks.reshape(-1, self.length)
+        return self.windows(data)
 
 
 def make_loss_batch(chunks: TensorDictBase, burn_in: int, reward_scale: float = 1.0):
@@ -562,10 +540,11 @@ class RecurrentSAC:
         """What the next batch needs besides the models (read between batches by a
         checkpoint, see `safe_metarl.algos.loop`): the chunk writer's pending tail."""
         w = self.chunks
-        return {"pending": w._pending, "last_action": w._last_action}
+        return {"pending": w.windows.tail, "last_action": w._last_action}
 
     def load_runtime_state(self, state: dict) -> None:
-        self.chunks._pending, self.chunks._last_action = state["pending"], state["last_action"]
+        self.chunks.windows.tail = state["pending"]
+        self.chunks._last_action = state["last_action"]
 
     def buffer_nbytes(self) -> int:
         """Bytes held by the stored chunks (what a checkpoint of the buffer would write)."""

@@ -165,7 +165,7 @@ def test_burn_in_state_zeroed_at_episode_start():
     from torchrl.modules import set_recurrent_mode
 
     with set_recurrent_mode(True):
-        out = algo.reset_at_episode_start(algo.burn_in(batch.clone()))
+        out = algo.burn_in(batch.clone())
     for k in recurrent_state_keys(algo.actor):
         first = out[k][:, 0].reshape(4, -1)
         assert torch.all(first[0] == 0) and torch.all(first[2] == 0)
