@@ -58,7 +58,7 @@ _EXPORTS = {
     "Mamba2Module": "safe_metarl.modules",
     "HeldNoise": "safe_metarl.modules",
     "OnboardPolicy": "safe_metarl.modules",
-    "BACKBONES": "safe_metarl.modules",
+    "backbone_names": "safe_metarl.modules",
 }
 
 __all__ = ["__version__", *sorted(_EXPORTS)]

@@ -133,11 +133,10 @@ def _algo_schema(algo: str) -> tuple[dict, str, list[str]]:
 
 
 def _backbone_schema(bb: str) -> tuple[dict, str, list[str]]:
-    from safe_metarl.modules.backbones import BACKBONES
+    from safe_metarl.modules.registry import backbone_names
 
-    errs = (
-        [] if bb in BACKBONES else [f"backbone.name={bb!r}; valid choices: {', '.join(BACKBONES)}"]
-    )
+    valid = backbone_names()
+    errs = [] if bb in valid else [f"backbone.name={bb!r}; valid choices: {', '.join(valid)}"]
     fields = schema.hints(schema.BackboneConfig)
     fields["kwargs"] = _Nested(schema.backbone_kwargs(bb), f"backbone={bb}'s kwargs")
     return fields, f"backbone={bb}", errs

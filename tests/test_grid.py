@@ -9,7 +9,7 @@ from hydra import compose, initialize_config_module
 
 from safe_metarl.algos import algo_names, get_algo
 from safe_metarl.envs import task_names
-from safe_metarl.modules.backbones import BACKBONES
+from safe_metarl.modules.registry import backbone_names
 from safe_metarl.validate import check_config
 
 # hidden 32: Mamba2 on inspection has heads of 64 channels (expand 2 x 32)
@@ -17,7 +17,7 @@ SMALL = ["num_envs=2", "backbone.hidden_size=32", "backbone.mlp_cells=[8]", "log
 
 
 @pytest.mark.parametrize(
-    "algo,backbone,task", list(itertools.product(algo_names(), BACKBONES, task_names()))
+    "algo,backbone,task", list(itertools.product(algo_names(), backbone_names(), task_names()))
 )
 def test_cell_builds(algo, backbone, task):
     with initialize_config_module(config_module="safe_metarl.conf", version_base=None):
@@ -48,5 +48,5 @@ def test_smoke_experiment_runs_every_cell(tmp_path):
         timeout=900,
     )
     assert r.returncode == 0, r.stderr[-2000:]
-    n_cells = len(algo_names()) * len(BACKBONES)
+    n_cells = len(algo_names()) * len(backbone_names())
     assert len(list(tmp_path.rglob("eval.json"))) == n_cells, r.stdout[-2000:]

@@ -11,7 +11,7 @@ from pathlib import Path
 import pytest
 
 from safe_metarl.algos import algo_names
-from safe_metarl.modules.backbones import BACKBONES
+from safe_metarl.modules.registry import backbone_names
 from safe_metarl.train import Preempted, PreemptionSignals
 
 pytest.importorskip("hydra_plugins.hydra_submitit_launcher")
@@ -41,7 +41,7 @@ def test_smoke_grid_with_submitit_local(tmp_path):
     want = sorted(
         (tmp_path / a / b / "cruise" / "seed0").relative_to(tmp_path)
         for a in algo_names()
-        for b in BACKBONES
+        for b in backbone_names()
     )
     assert runs == want
     for run in runs:  # each job wrote its resolved config and checkpoint

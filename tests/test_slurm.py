@@ -22,7 +22,7 @@ from pathlib import Path
 import pytest
 
 from safe_metarl.algos import algo_names
-from safe_metarl.modules.backbones import BACKBONES
+from safe_metarl.modules.registry import backbone_names
 
 pytestmark = [pytest.mark.slurm, pytest.mark.timeout(900)]
 pytest.importorskip("hydra_plugins.hydra_submitit_launcher")
@@ -127,7 +127,7 @@ def test_smoke_grid_on_slurm_with_a_preempted_job_resumes_exactly(cluster, tmp_p
 
     # every cell of the grid finished on Slurm
     runs = sorted(p.parent.relative_to(sweep).as_posix() for p in sweep.rglob("eval.json"))
-    assert runs == sorted(f"{a}/{b}/cruise/seed0" for a in algo_names() for b in BACKBONES)
+    assert runs == sorted(f"{a}/{b}/cruise/seed0" for a in algo_names() for b in backbone_names())
     # the preempted job ran twice and the second run resumed mid-way from the checkpoint
     show = subprocess.run(["scontrol", "show", "job", job], capture_output=True, text=True).stdout
     assert re.search(r"Restarts=1\b", show), show

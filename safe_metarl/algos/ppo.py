@@ -54,6 +54,7 @@ from safe_metarl import keys
 from safe_metarl.algos.loop import run_collector
 from safe_metarl.algos.sequences import SequenceWindows, split_burn_in, zero_first_states
 from safe_metarl.algos.settings import settings_from_cfg
+from safe_metarl.modules.registry import recurrent_state_keys
 
 
 @dataclass
@@ -99,11 +100,6 @@ class PPOSettings:
             )
         if self.lr_schedule not in ("constant", "linear"):
             raise ValueError(f"algo.lr_schedule must be constant|linear, got {self.lr_schedule!r}")
-
-
-def recurrent_state_keys(module) -> list:
-    """Keys of the recurrent states a module writes under `"next"`."""
-    return [k[1] for k in module.out_keys if isinstance(k, tuple) and k[0] == "next"]
 
 
 class RecurrentPPO:

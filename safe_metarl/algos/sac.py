@@ -109,9 +109,9 @@ from torchrl.objectives import SACLoss, SoftUpdate, ValueEstimators
 
 from safe_metarl import keys
 from safe_metarl.algos.loop import run_collector
-from safe_metarl.algos.ppo import recurrent_state_keys
 from safe_metarl.algos.sequences import SequenceWindows, split_burn_in
 from safe_metarl.algos.settings import settings_from_cfg
+from safe_metarl.modules.registry import recurrent_state_keys
 
 PREV_ACTION = "prev_action"  # the action taken at t - 1 (zero at an episode start)
 LOSS_MASK = "loss_mask"  # (B, K + L, 1) bool: False on the burn-in steps

@@ -17,7 +17,6 @@ lists the valid ones) can be used.
 from __future__ import annotations
 
 import dataclasses
-import functools
 import re
 import types
 import typing
@@ -27,6 +26,7 @@ from typing import Any, Literal, Union
 
 from omegaconf import DictConfig, ListConfig, OmegaConf
 
+from safe_metarl.modules.registry import backbone_names, get_backbone
 from safe_metarl.safety.qp import BACKENDS
 from safe_metarl.transforms.safety_filter import MARGINS, PARAM_SOURCES
 
@@ -149,32 +149,13 @@ class LoggerConfig:
 #: ``algo.privileged_critic``): not ``task.settings.*`` keys
 DERIVED_SETTINGS = ("noise", "reward", "randomize_params", "critic_observation")
 
-#: backbone name -> the constructor whose keyword options ``backbone.kwargs`` may set, and
-#: the parameters the factory fills itself
-_KWARGS_EXCLUDED = {
-    "self",
-    "input_size",
-    "hidden_size",
-    "num_layers",
-    "in_key",
-    "in_keys",
-    "out_key",
-    "out_keys",
-    "device",
-}
 
-
-@functools.cache
 def backbone_kwargs(name: str) -> dict[str, Any]:
-    """`backbone.kwargs` keys of backbone `name` and their types."""
-    if name == "mamba2":
-        from safe_metarl.modules.mamba2 import Mamba2Module
-
-        hints = typing.get_type_hints(Mamba2Module.__init__)
-        return {k: v for k, v in hints.items() if k not in _KWARGS_EXCLUDED and k != "return"}
-    if name in ("gru", "lstm"):
-        return {"recurrent_backend": str}
-    return {}
+    """`backbone.kwargs` keys of backbone `name` and their types (its registry entry's
+    options; none for an unknown name, which `validate` reports)."""
+    if name not in backbone_names():
+        return {}
+    return get_backbone(name).options()
 
 
 def hints(cls) -> dict[str, Any]:

@@ -215,10 +215,10 @@ def _tables(res: dict, cmd: str) -> None:
 def _check_choices(args) -> None:
     """Names given to list flags (`--tasks`, `--backbones`, `--backends`) must be known."""
     from safe_metarl.envs import task_names
-    from safe_metarl.modules.backbones import BACKBONES
+    from safe_metarl.modules.registry import backbone_names
     from safe_metarl.safety.qp import BACKENDS
 
-    valid = {"tasks": task_names(), "backbones": list(BACKBONES), "backends": sorted(BACKENDS)}
+    valid = {"tasks": task_names(), "backbones": backbone_names(), "backends": sorted(BACKENDS)}
     for flag in ("tasks", "task", "episode_task", "train_task", "backbones", "train_backbone"):
         given = getattr(args, flag, None)
         if given is None:

@@ -25,8 +25,7 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 from safe_metarl import keys
 from safe_metarl.bench.common import compose_cfg, time_adaptive
 from safe_metarl.modules.onboard import OnboardPolicy
-
-BACKBONES = ("lstm", "gru", "mamba2", "mlp")
+from safe_metarl.modules.registry import recurrent_state_keys
 
 
 def state_bytes(module) -> int:
@@ -68,7 +67,7 @@ def bench_inference(
             for name in backbones:
                 out["results"].append(_one(task, name, reps, qp))
         if "mamba2" in backbones:
-            from safe_metarl.modules.mamba2 import benchmark_scan_vs_step
+            from safe_metarl.bench.mamba2 import benchmark_scan_vs_step
 
             kw = dict(OmegaConf.to_container(compose_cfg(tasks[0], "mamba2").backbone.kwargs))
             out["mamba2_scan_vs_step_ratio_L256"] = benchmark_scan_vs_step(
@@ -88,7 +87,6 @@ def bench_inference(
 
 def _one(task: str, name: str, reps: int, qp: str) -> dict:
     from safe_metarl.algos.common import make_env, make_models
-    from safe_metarl.algos.ppo import recurrent_state_keys
     from safe_metarl.safety.iccbf import iccbf_hierarchy
 
     cfg = compose_cfg(task, backbone=name, qp=qp)

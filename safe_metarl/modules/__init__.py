@@ -7,24 +7,35 @@ Examples:
 """
 
 from safe_metarl.modules.backbones import (
-    BACKBONES,
     BoundedNormalParams,
     make_actor_critic,
     make_backbone,
     make_qcritic,
 )
 from safe_metarl.modules.exploration import HeldNoise
-from safe_metarl.modules.mamba2 import Mamba2Block, Mamba2Module
+from safe_metarl.modules.mamba2 import Mamba2Module
 from safe_metarl.modules.onboard import OnboardPolicy
+from safe_metarl.modules.registry import (
+    BackboneSpec,
+    backbone_names,
+    get_backbone,
+    recurrent_state_keys,
+    register_backbone,
+)
+from safe_metarl.modules.ssd import Mamba2Block
 
 __all__ = [
-    "BACKBONES",
+    "BackboneSpec",
     "BoundedNormalParams",
     "HeldNoise",
     "Mamba2Block",
     "Mamba2Module",
     "OnboardPolicy",
+    "backbone_names",
+    "get_backbone",
     "make_actor_critic",
     "make_backbone",
     "make_qcritic",
+    "recurrent_state_keys",
+    "register_backbone",
 ]

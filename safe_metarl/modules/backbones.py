@@ -4,9 +4,9 @@ Every backbone is a `tensordict.nn.TensorDictModuleBase` that reads an embedding
 writes features; recurrent ones read their state from `<prefix>_*` keys, write the next
 state under `("next", <prefix>_*)`, zero it where `"is_init"` is set, provide
 `make_tensordict_primer()`, and run step by step by default or over the last (time)
-dimension inside `torchrl.modules.set_recurrent_mode`. GRU and LSTM wrap TorchRL's
-`GRUModule` and `LSTMModule`; Mamba2 is
-`safe_metarl.modules.mamba2`; the MLP baseline is memoryless.
+dimension inside `torchrl.modules.set_recurrent_mode`. The backbones are entries of
+`safe_metarl.modules.registry`: GRU and LSTM wrap TorchRL's `GRUModule` and
+`LSTMModule`, Mamba2 is `safe_metarl.modules.mamba2`, the MLP baseline is memoryless.
 
 The paper's network: actor and critic each have their own feature extractor (an MLP) and
 their own sequence module, followed by a linear head.
@@ -24,18 +24,10 @@ from tensordict.nn import (
     TensorDictSequential,
 )
 from torch import nn
-from torchrl.modules import (
-    MLP,
-    GRUModule,
-    LSTMModule,
-    ProbabilisticActor,
-    TanhNormal,
-    ValueOperator,
-)
+from torchrl.modules import MLP, ProbabilisticActor, TanhNormal, ValueOperator
 
 from safe_metarl import keys
-
-BACKBONES = ("gru", "lstm", "mamba2", "mlp")
+from safe_metarl.modules.registry import get_backbone
 
 
 class BoundedNormalParams(nn.Module):
@@ -74,10 +66,10 @@ def make_backbone(
     num_layers: int = 1,
     **kwargs,
 ) -> TensorDictModuleBase:
-    """Build a backbone by name.
+    """Build a registered backbone by name ([`get_backbone`][safe_metarl.modules.registry.get_backbone]).
 
     Args:
-        name: `"gru" | "lstm" | "mamba2" | "mlp"`.
+        name: a registered backbone (`backbone_names()`: `"gru" | "lstm" | "mamba2" | "mlp"`).
         input_size: features in.
         hidden_size: hidden / model size (`d_model` for Mamba2); the features out.
         in_key: input key (features, shape `(..., input_size)`).
@@ -95,39 +87,9 @@ def make_backbone(
         >>> sorted(str(k) for k in m.out_keys)
         ["('next', 'rs_h')", 'feat']
     """
-    if name == "gru":
-        return GRUModule(
-            input_size=input_size,
-            hidden_size=hidden_size,
-            num_layers=num_layers,
-            in_keys=[in_key, f"{state_prefix}_h", keys.IS_INIT],
-            out_keys=[out_key, ("next", f"{state_prefix}_h")],
-            recurrent_backend=kwargs.pop("recurrent_backend", "pad"),
-        )
-    if name == "lstm":
-        return LSTMModule(
-            input_size=input_size,
-            hidden_size=hidden_size,
-            num_layers=num_layers,
-            in_keys=[in_key, f"{state_prefix}_h", f"{state_prefix}_c", keys.IS_INIT],
-            out_keys=[out_key, ("next", f"{state_prefix}_h"), ("next", f"{state_prefix}_c")],
-            recurrent_backend=kwargs.pop("recurrent_backend", "pad"),
-        )
-    if name == "mamba2":
-        from safe_metarl.modules.mamba2 import Mamba2Module
-
-        return Mamba2Module(
-            input_size=input_size,
-            hidden_size=hidden_size,
-            num_layers=num_layers,
-            in_keys=[in_key, f"{state_prefix}_conv", f"{state_prefix}_ssm"],
-            out_keys=[out_key, ("next", f"{state_prefix}_conv"), ("next", f"{state_prefix}_ssm")],
-            **kwargs,
-        )
-    if name == "mlp":
-        net = nn.Sequential(nn.Linear(input_size, hidden_size), nn.Tanh())
-        return TensorDictModule(net, in_keys=[in_key], out_keys=[out_key])
-    raise ValueError(f"unknown backbone {name!r}; valid choices: {list(BACKBONES)}")
+    return get_backbone(name).build(
+        input_size, hidden_size, in_key, out_key, state_prefix, num_layers, **kwargs
+    )
 
 
 def _trunk(
@@ -194,7 +156,7 @@ def make_actor_critic(
     Args:
         obs_dim: observation size.
         action_dim: action size (the filter's `GainCodec.action_dim`).
-        backbone: backbone name (see `BACKBONES`).
+        backbone: a registered backbone (`backbone_names()`).
         hidden_size: sequence-model size, matched across backbones.
         mlp_cells: feature-extractor layer sizes.
         backbone_kwargs: backbone-specific options.
@@ -306,7 +268,7 @@ def make_qcritic(
     Args:
         obs_dim: observation size.
         action_dim: action size.
-        backbone: backbone name (see `BACKBONES`).
+        backbone: a registered backbone (`backbone_names()`).
         hidden_size: sequence-model size.
         mlp_cells: feature-extractor layer sizes; the head's hidden layer has
             `mlp_cells[-1]` units.

@@ -24,13 +24,15 @@ from __future__ import annotations
 
 import torch
 from torch import Tensor, nn
-from torchrl.modules import GRUModule, LSTMModule
 
-from safe_metarl.modules.mamba2 import Mamba2Module
+from safe_metarl.modules.registry import backbone_of
 
 
 class OnboardPolicy(nn.Module):
     """The deterministic actor of [`make_actor_critic`][safe_metarl.modules.backbones.make_actor_critic].
+
+    The backbone's plain step comes from its registry entry
+    ([`BackboneSpec.onboard`][safe_metarl.modules.registry.BackboneSpec]).
 
     Args:
         actor: the `ProbabilisticActor` (trained or not); its parameters are shared.
@@ -52,56 +54,21 @@ class OnboardPolicy(nn.Module):
                 "not an actor of make_actor_critic: expected extractor, backbone, head"
             )
         self.extractor = trunk[0].module
-        backbone = trunk[1]
+        spec = backbone_of(trunk[1])
+        self.kind = spec.name
+        self.backbone = spec.onboard(trunk[1])
         self.head = trunk[2].module
         self.action_dim = self.head.out_features // 2
-        if isinstance(backbone, GRUModule):
-            self.kind, self.rnn = "gru", backbone.gru
-        elif isinstance(backbone, LSTMModule):
-            self.kind, self.rnn = "lstm", backbone.lstm
-        elif isinstance(backbone, Mamba2Module):
-            self.kind, self.mamba = "mamba2", backbone
-        elif isinstance(getattr(backbone, "module", None), nn.Sequential):
-            self.kind, self.mlp = "mlp", backbone.module
-        else:
-            raise TypeError(f"unsupported backbone module {type(backbone).__name__}")
 
     def initial_state(self, batch: int = 1) -> tuple[Tensor, ...]:
         """Zero recurrent state for `batch` environments."""
         w = self.head.weight
-        if self.kind in ("gru", "lstm"):
-            shape = (self.rnn.num_layers, batch, self.rnn.hidden_size)
-            h = torch.zeros(shape, dtype=w.dtype, device=w.device)
-            return (h,) if self.kind == "gru" else (h, h.clone())
-        if self.kind == "mamba2":
-            m = self.mamba
-            conv = torch.zeros(batch, *m.conv_state_shape, dtype=w.dtype, device=w.device)
-            ssm = torch.zeros(batch, *m.ssm_state_shape, dtype=w.dtype, device=w.device)
-            return conv, ssm
-        return ()
+        return self.backbone.initial_state(batch, dtype=w.dtype, device=w.device)
 
     @torch.no_grad()
     def forward(
         self, obs: Tensor, state: tuple[Tensor, ...], is_init: Tensor | None = None
     ) -> tuple[Tensor, tuple[Tensor, ...]]:
         """One control step: `obs (b, n_obs)` -> `(action (b, n_a), next state)`."""
-        e = self.extractor(obs)
-        if self.kind in ("gru", "lstm"):
-            if is_init is not None:
-                keep = (~is_init.reshape(1, -1, 1).bool()).to(e.dtype)
-                state = tuple(s * keep for s in state)
-            hx = state[0] if self.kind == "gru" else state
-            out, hx = self.rnn(e.unsqueeze(1), hx)
-            feat = out.squeeze(1)
-            state = (hx,) if self.kind == "gru" else tuple(hx)
-        elif self.kind == "mamba2":
-            reset = (
-                torch.zeros(e.shape[0], dtype=torch.bool, device=e.device)
-                if is_init is None
-                else is_init.reshape(-1).bool()
-            )
-            feat, conv, ssm = self.mamba._forward_step(e, state[0], state[1], reset)
-            state = (conv, ssm)
-        else:
-            feat = self.mlp(e)
+        feat, state = self.backbone(self.extractor(obs), state, is_init)
         return torch.tanh(self.head(feat)[:, : self.action_dim]), state

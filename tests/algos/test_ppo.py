@@ -6,7 +6,8 @@ from omegaconf import OmegaConf
 from tensordict import TensorDict
 
 from safe_metarl.algos.common import make_env, make_models
-from safe_metarl.algos.ppo import PPOSettings, RecurrentPPO, recurrent_state_keys
+from safe_metarl.algos.ppo import PPOSettings, RecurrentPPO
+from safe_metarl.modules.registry import recurrent_state_keys
 
 
 def _cfg(**over):

@@ -18,8 +18,9 @@ from safe_metarl.algos.sac import (
     SACSettings,
     make_loss_batch,
 )
+from safe_metarl.modules.registry import backbone_names
 
-BACKBONES = ["gru", "lstm", "mamba2", "mlp"]
+BACKBONES = backbone_names()
 
 
 def _cfg(backbone="gru", total_frames=96, **algo):

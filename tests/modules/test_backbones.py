@@ -5,8 +5,8 @@ import torch
 from tensordict import TensorDict
 from torchrl.modules import set_recurrent_mode
 
-from safe_metarl.algos.ppo import recurrent_state_keys
-from safe_metarl.modules.backbones import BACKBONES, make_actor_critic, make_backbone
+from safe_metarl.modules.backbones import make_actor_critic, make_backbone
+from safe_metarl.modules.registry import backbone_names, recurrent_state_keys
 
 RNNS = ["gru", "lstm", "mamba2"]
 
@@ -91,7 +91,7 @@ class TestActorCritic:
     def test_unknown_backbone_lists_choices(self):
         with pytest.raises(ValueError, match="valid choices"):
             make_backbone("transformer", 4, 4, "x", "y", "rs")
-        assert set(BACKBONES) == {"gru", "lstm", "mamba2", "mlp"}
+        assert set(backbone_names()) == {"gru", "lstm", "mamba2", "mlp"}
 
     def test_tanh_normal_actions_in_range(self):
         actor, _ = make_actor_critic(2, 4, "gru", hidden_size=8, mlp_cells=(8,))

@@ -13,13 +13,12 @@ from torchrl.envs.utils import check_env_specs
 from torchrl.modules import set_recurrent_mode
 from torchrl.modules.utils import get_primers_from_module
 
+from safe_metarl.bench import mamba2 as bench_mamba2
+from safe_metarl.bench.mamba2 import benchmark_scan_vs_step
 from safe_metarl.modules import mamba2 as mamba2_mod
-from safe_metarl.modules.mamba2 import (
-    Mamba2Block,
-    Mamba2Module,
-    benchmark_scan_vs_step,
-    ssd_chunked_scan,
-)
+from safe_metarl.modules import ssd as ssd_mod
+from safe_metarl.modules.mamba2 import Mamba2Module
+from safe_metarl.modules.ssd import Mamba2Block, ssd_chunked_scan
 
 D_MODEL, D_STATE, HEADDIM, CHUNK = 16, 8, 8, 8  # nheads = 2 * 16 / 8 = 4
 
@@ -205,7 +204,7 @@ class TestMamba2Block:
 
     @pytest.mark.gpu
     @pytest.mark.skipif(
-        not (torch.cuda.is_available() and mamba2_mod._has_mamba_ssm),
+        not (torch.cuda.is_available() and ssd_mod._has_mamba_ssm),
         reason="needs CUDA and mamba_ssm",
     )
     def test_fast_path_matches_pure_path(self):
@@ -216,7 +215,7 @@ class TestMamba2Block:
         ssm0 = torch.randn(b, block.nheads, block.headdim, block.d_state, device="cuda")
         is_init = torch.zeros(b, L, dtype=torch.bool, device="cuda")
         is_init[0, 0] = True
-        assert mamba2_mod._load_mamba_kernel() is not None
+        assert ssd_mod._load_mamba_kernel() is not None
         y_fast, c_fast, s_fast = block.forward_sequence(x, conv0, ssm0, is_init)
         block.use_fast_path = False
         y_pure, c_pure, s_pure = block.forward_sequence(x, conv0, ssm0, is_init)
@@ -465,5 +464,6 @@ class TestMamba2Docs:
     def test_docstring_examples(self):
         import doctest
 
-        result = doctest.testmod(mamba2_mod, optionflags=doctest.NORMALIZE_WHITESPACE)
-        assert result.attempted > 0 and result.failed == 0
+        for mod in (ssd_mod, mamba2_mod, bench_mamba2):
+            result = doctest.testmod(mod, optionflags=doctest.NORMALIZE_WHITESPACE)
+            assert result.attempted > 0 and result.failed == 0, mod.__name__

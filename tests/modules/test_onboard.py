@@ -4,13 +4,13 @@ import pytest
 import torch
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
-from safe_metarl.algos.ppo import recurrent_state_keys
-from safe_metarl.modules.backbones import BACKBONES, make_actor_critic
+from safe_metarl.modules.backbones import make_actor_critic
 from safe_metarl.modules.onboard import OnboardPolicy
+from safe_metarl.modules.registry import backbone_names, recurrent_state_keys
 from tests.modules.test_backbones import _kw, _run_step_by_step, _sequence_td
 
 
-@pytest.mark.parametrize("backbone", BACKBONES)
+@pytest.mark.parametrize("backbone", backbone_names())
 def test_onboard_policy_equals_the_deterministic_actor(backbone):
     torch.manual_seed(0)
     actor, _ = make_actor_critic(
