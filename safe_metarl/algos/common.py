@@ -19,11 +19,19 @@ from tensordict.nn import TensorDictModuleBase
 from torchrl.envs import Compose, InitTracker, TransformedEnv
 from torchrl.modules.utils import get_primers_from_module
 
+from safe_metarl.algos.settings import (
+    BackboneConfig,
+    FilterConfig,
+    ModelOptions,
+    TaskConfig,
+    settings_from_cfg,
+)
 from safe_metarl.envs import EvalBank, get_task
 from safe_metarl.envs.base import SafeControlEnv
 from safe_metarl.envs.filtered import FilteredEnv
 from safe_metarl.modules.backbones import make_actor_critic
-from safe_metarl.transforms.safety_filter import SafetyFilter
+from safe_metarl.modules.registry import recurrent_state_keys
+from safe_metarl.transforms.safety_filter import GainCodec, SafetyFilter
 from safe_metarl.validate import ConfigError
 
 
@@ -35,26 +43,53 @@ def _as_dict(cfg) -> dict:
     return dict(cfg)
 
 
+# ----------------------------------------------------------------- typed settings, once
+def task_config(task_cfg) -> TaskConfig:
+    """`task.*` as a typed [`TaskConfig`][safe_metarl.algos.settings.TaskConfig] (defaults
+    from the dataclass; a `TaskConfig` passes through)."""
+    if isinstance(task_cfg, TaskConfig):
+        return task_cfg
+    return settings_from_cfg(TaskConfig, task_cfg, prefix="task")
+
+
+def filter_config(filter_cfg) -> FilterConfig:
+    """`filter.*` as a typed [`FilterConfig`][safe_metarl.algos.settings.FilterConfig]."""
+    if isinstance(filter_cfg, FilterConfig):
+        return filter_cfg
+    return settings_from_cfg(FilterConfig, filter_cfg, prefix="filter")
+
+
+def model_options(cfg) -> ModelOptions:
+    """The `algo.*` keys the model builders read, typed."""
+    return settings_from_cfg(ModelOptions, cfg.algo, prefix="algo")
+
+
+def backbone_config(cfg) -> BackboneConfig:
+    """`backbone.*`, typed."""
+    return settings_from_cfg(BackboneConfig, cfg.backbone, prefix="backbone")
+
+
 def make_settings(task_cfg):
     """The task's `EnvSettings` with the config's overrides applied."""
-    _, settings_factory = get_task(task_cfg.name)
+    t = task_config(task_cfg)
+    _, settings_factory = get_task(t.name)
     settings = settings_factory()
-    for k, v in _as_dict(task_cfg.get("settings")).items():
+    for k, v in t.settings.items():
         if v is None:
             continue
         if not hasattr(settings, k):
             fields = [f.name for f in dataclasses.fields(settings)]
             raise ValueError(f"task.settings.{k} is not a setting; valid: {fields}")
         setattr(settings, k, v)
-    for k, v in _as_dict(task_cfg.get("reward")).items():
+    for k, v in t.reward.items():
         if v is None:
             continue
         if not hasattr(settings.reward, k):
             fields = [f.name for f in dataclasses.fields(settings.reward)]
             raise ValueError(f"task.reward.{k} is not a reward weight; valid: {fields}")
         setattr(settings.reward, k, float(v))
-    settings.noise.enabled = bool(task_cfg.get("noise", True))
-    settings.randomize_params = bool(task_cfg.get("randomize_params", True))
+    settings.noise.enabled = t.noise
+    settings.randomize_params = t.randomize_params
     return settings
 
 
@@ -66,15 +101,16 @@ def make_base_env(
     bank: EvalBank | None = None,
     critic_observation: bool = False,
 ):
-    env_cls, _ = get_task(task_cfg.name)
-    settings = make_settings(task_cfg)
+    t = task_config(task_cfg)
+    env_cls, _ = get_task(t.name)
+    settings = make_settings(t)
     settings.critic_observation = bool(critic_observation)
     return env_cls(num_envs, settings, device=device, seed=seed, bank=bank)
 
 
 def privileged_critic(cfg) -> bool:
     """`algo.privileged_critic`: the critic reads [`CRITIC_OBS`][safe_metarl.keys.CRITIC_OBS]."""
-    return bool(cfg.algo.get("privileged_critic", False))
+    return model_options(cfg).privileged_critic
 
 
 def critic_obs_dim(cfg) -> int | None:
@@ -85,21 +121,38 @@ def critic_obs_dim(cfg) -> int | None:
     return env_cls.critic_observation_size()
 
 
+def _orders(t: TaskConfig) -> int | list[int]:
+    return t.iccbf_order if isinstance(t.iccbf_order, int) else [int(o) for o in t.iccbf_order]
+
+
+def make_codec(task_cfg) -> GainCodec:
+    """The task's action layout ([`GainCodec`][safe_metarl.transforms.safety_filter.GainCodec]):
+    what sizes the policy and encodes the fixed gains, without building a filter."""
+    t = task_config(task_cfg)
+    env_cls, _ = get_task(t.name)
+    return GainCodec(
+        env_cls.system,
+        _orders(t),
+        tuple(t.theta_range),
+        tuple(t.cv_range),
+        t.nominal_control,
+    )
+
+
 def make_filter(system, task_cfg, filter_cfg) -> SafetyFilter:
-    orders = task_cfg.iccbf_order
-    orders = orders if isinstance(orders, int) else [int(o) for o in orders]
+    t, f = task_config(task_cfg), filter_config(filter_cfg)
     return SafetyFilter(
         system,
-        orders=orders,
-        theta_range=tuple(task_cfg.theta_range),
-        cv_range=tuple(task_cfg.cv_range),
-        nominal_control=bool(task_cfg.get("nominal_control", False)),
-        qp=filter_cfg.qp,
-        margin=str(filter_cfg.margin),
-        slack_weight=float(filter_cfg.slack_weight),
-        param_source=str(filter_cfg.param_source),
-        smoothing=_smoothing(task_cfg.get("infimum_smoothing")),
-        substeps=int(filter_cfg.get("substeps", 1)),
+        orders=_orders(t),
+        theta_range=tuple(t.theta_range),
+        cv_range=tuple(t.cv_range),
+        nominal_control=t.nominal_control,
+        qp=f.qp,
+        margin=f.margin,
+        slack_weight=f.slack_weight,
+        param_source=f.param_source,
+        smoothing=_smoothing(t.infimum_smoothing),
+        substeps=f.substeps,
     )
 
 
@@ -123,7 +176,7 @@ def make_env(
         cfg.task,
         num_envs,
         seed,
-        device=cfg.get("device", "cpu"),
+        device=cfg.device,
         bank=bank,
         critic_observation=privileged_critic(cfg),
     )
@@ -131,7 +184,7 @@ def make_env(
     for m in modules:
         if m is None:
             continue
-        if not any(isinstance(k, tuple) and k[0] == "next" for k in m.out_keys):
+        if not recurrent_state_keys(m):
             continue  # memoryless (MLP): no recurrent state to prime
         primer = get_primers_from_module(m)
         if primer is not None:
@@ -140,8 +193,7 @@ def make_env(
 
 
 def action_dim(cfg) -> int:
-    env_cls, _ = get_task(cfg.task.name)
-    return make_filter(env_cls.system, cfg.task, cfg.filter).codec.action_dim
+    return make_codec(cfg.task).action_dim
 
 
 def obs_dim(cfg) -> int:
@@ -151,10 +203,9 @@ def obs_dim(cfg) -> int:
 
 def fixed_gain_action(cfg) -> torch.Tensor:
     """The action that decodes to the task's fixed gains (`task.fixed_gains`)."""
-    env_cls, _ = get_task(cfg.task.name)
-    codec = make_filter(env_cls.system, cfg.task, cfg.filter).codec
-    fg = cfg.task.fixed_gains
-    return codec.encode([[float(v) for v in t] for t in fg.theta], fg.get("cv"))
+    t = task_config(cfg.task)
+    fg = t.fixed_gains
+    return make_codec(t).encode([[float(v) for v in row] for row in fg.theta], fg.cv)
 
 
 def make_models(cfg):
@@ -164,19 +215,20 @@ def make_models(cfg):
     baseline, so learning starts from a known-feasible filter instead of from random gains
     that mostly make the QP infeasible at the first step.
     """
-    init = fixed_gain_action(cfg) if cfg.task.get("init_at_fixed_gains", True) else None
+    init = fixed_gain_action(cfg) if task_config(cfg.task).init_at_fixed_gains else None
+    opts = model_options(cfg)
     return make_actor_critic(
         **model_args(cfg),
         init_scale=init_scale(cfg),
         init_action=init,
         critic_obs_dim=critic_obs_dim(cfg),
-        max_scale=None if cfg.algo.get("max_scale") is None else float(cfg.algo.max_scale),
+        max_scale=None if opts.max_scale is None else float(opts.max_scale),
     )
 
 
 def init_scale(cfg) -> float | list[float]:
     """`algo.init_scale`: one std, or a list of one per action dimension."""
-    v = cfg.algo.get("init_scale", 0.1)
+    v = model_options(cfg).init_scale
     if isinstance(v, int | float):
         return float(v)
     return [float(x) for x in v]
@@ -193,14 +245,14 @@ def make_exploration(cfg, period: int):
 
 def model_args(cfg) -> dict:
     """Sizes and backbone options shared by every network factory of `modules.backbones`."""
-    b = cfg.backbone
+    b = backbone_config(cfg)
     return {
         "obs_dim": obs_dim(cfg),
         "action_dim": action_dim(cfg),
         "backbone": b.name,
-        "hidden_size": int(b.hidden_size),
+        "hidden_size": b.hidden_size,
         "mlp_cells": tuple(b.mlp_cells),
-        "backbone_kwargs": {**_as_dict(b.get("kwargs")), "num_layers": int(b.get("num_layers", 1))},
+        "backbone_kwargs": {**b.kwargs, "num_layers": b.num_layers},
     }
 
 

@@ -248,14 +248,21 @@ def check_value(key: str, value: Any, annotation: Any) -> None:
 
 
 def settings_from_cfg(cls, cfg: Mapping, prefix: str = "algo"):
-    """`cls(**fields of cfg)` with every field's type checked, then `validate()`d."""
+    """`cls(**fields of cfg)` with every field's type checked (a dataclass-typed field
+    built the same way), then `validate()`d if `cls` has that method; keys `cfg` lacks
+    keep the dataclass default, keys that are no field are left to the schema check."""
     kw = {}
     for name, tp in hints(cls).items():
         if name not in cfg:
             continue
         value = _plain(cfg[name])
-        check_value(f"{prefix}.{name}", value, tp)
+        key = f"{prefix}.{name}"
+        if dataclasses.is_dataclass(tp) and isinstance(value, Mapping):
+            kw[name] = settings_from_cfg(tp, value, prefix=key)
+            continue
+        check_value(key, value, tp)
         kw[name] = float(value) if tp is float else value
     s = cls(**kw)
-    s.validate()
+    if callable(getattr(s, "validate", None)):
+        s.validate()
     return s
