@@ -3,8 +3,8 @@
 `make_env` builds the environment that training and evaluation build (the scenario, the
 `SafetyFilter` with the task's ICCBF orders, gain ranges, nominal control and filter
 settings, `InitTracker`, the primers of any recurrent modules) from the packaged YAML
-defaults (`safe_metarl/conf/task/<task>.yaml` and `conf/filter/default.yaml`, read
-with OmegaConf: no Hydra run, so it works in notebooks, tests and inside your own Hydra
+defaults (`safe_metarl/conf/task/<task>.yaml` and `conf/filter/default.yaml` over their
+schema defaults, [`load_option`][safe_metarl.algos.settings.load_option]: no Hydra run, so it works in notebooks, tests and inside your own Hydra
 app), with keyword overrides applied and checked against the config schema:
 
     >>> from safe_metarl import make_env, fixed_gain_policy
@@ -36,12 +36,6 @@ from safe_metarl.algos import settings as schema
 
 #: keyword arguments of `make_env` that are no override
 _NESTED = ("settings", "reward", "filter")
-
-
-def _conf_file(*parts: str) -> DictConfig:
-    path = resources.files("safe_metarl.conf").joinpath(*parts)
-    with resources.as_file(path) as p:
-        return OmegaConf.load(p)
 
 
 def _task_preset(task: str) -> DictConfig:
@@ -110,9 +104,9 @@ def _config(task: str, overrides: Mapping[str, Any], fixed_gains: bool = False) 
     preset = _task_preset(task)
     cfg = OmegaConf.create(
         {
-            "task": OmegaConf.merge(_conf_file("task", f"{task}.yaml"), preset.get("task", {})),
+            "task": OmegaConf.merge(schema.load_option("task", task), preset.get("task", {})),
             "filter": OmegaConf.merge(
-                _conf_file("filter", "default.yaml"), preset.get("filter", {})
+                schema.load_option("filter", "default"), preset.get("filter", {})
             ),
             "device": "cpu",
             "algo": {"privileged_critic": False},

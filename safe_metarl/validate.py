@@ -194,13 +194,7 @@ class _Nested:
 
 
 def _settings_class(algo: str):
-    if algo == "ppo":
-        from safe_metarl.algos.ppo import PPOSettings
-
-        return PPOSettings
-    from safe_metarl.algos.sac import SACSettings
-
-    return SACSettings
+    return schema.ALGO_SETTINGS[algo]
 
 
 def schema_errors(
@@ -293,8 +287,13 @@ def _backbone_errors(cfg) -> list[str]:
     if any(int(c) < 1 for c in bb.mlp_cells):
         errs.append(f"backbone.mlp_cells must be positive widths, got {list(bb.mlp_cells)}")
     if bb.name == "mamba2":
-        kw = bb.get("kwargs", {}) or {}
-        expand, headdim = int(kw.get("expand", 2)), int(kw.get("headdim", 32))
+        import inspect
+
+        from safe_metarl.modules.mamba2 import Mamba2Module
+
+        params = inspect.signature(Mamba2Module).parameters  # the constructor's defaults
+        kw = {k: p.default for k, p in params.items()} | dict(bb.kwargs or {})
+        expand, headdim = int(kw["expand"]), int(kw["headdim"])
         inner = expand * int(bb.hidden_size)
         if headdim < 1 or inner % headdim:
             errs.append(
@@ -408,12 +407,13 @@ def _fixed_gains_used(cfg, training: bool) -> list[str]:
 
 def _task_filter_errors(cfg, training: bool = True) -> list[str]:
     errs = []
-    if float(cfg.filter.slack_weight) <= 0:
-        errs.append(f"filter.slack_weight must be > 0, got {cfg.filter.slack_weight}")
-    if int(cfg.filter.get("substeps", 1)) < 1:
-        errs.append(f"filter.substeps must be an int >= 1, got {cfg.filter.substeps}")
-    t = cfg.task
-    smoothing = t.get("infimum_smoothing")
+    f = schema.settings_from_cfg(schema.FilterConfig, cfg.filter, prefix="filter")
+    if f.slack_weight <= 0:
+        errs.append(f"filter.slack_weight must be > 0, got {f.slack_weight:g}")
+    if f.substeps < 1:
+        errs.append(f"filter.substeps must be an int >= 1, got {f.substeps}")
+    t = schema.settings_from_cfg(schema.TaskConfig, cfg.task, prefix="task")
+    smoothing = t.infimum_smoothing
     if smoothing is not None:
         vals = [smoothing] if isinstance(smoothing, int | float) else list(smoothing)
         if any(v is not None and not float(v) >= 0 for v in vals):
@@ -422,9 +422,9 @@ def _task_filter_errors(cfg, training: bool = True) -> list[str]:
     if err:
         errs.append(err)
     for name in ("theta_range", "cv_range"):
-        rng = [float(v) for v in t[name]]
+        rng = [float(v) for v in getattr(t, name)]
         if len(rng) != 2 or not 0 < rng[0] < rng[1]:
-            errs.append(f"task.{name} must be [lo, hi] with 0 < lo < hi, got {list(t[name])}")
+            errs.append(f"task.{name} must be [lo, hi] with 0 < lo < hi, got {getattr(t, name)}")
     used = _fixed_gains_used(cfg, training)
     if orders is None or not used:
         return errs

@@ -39,7 +39,6 @@ Implementation details (each one is a choice a reader should know about):
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 
 import torch
 from tensordict import TensorDict, TensorDictBase
@@ -53,53 +52,8 @@ from torchrl.objectives.value.functional import vec_generalized_advantage_estima
 from safe_metarl import keys
 from safe_metarl.algos.loop import run_collector
 from safe_metarl.algos.sequences import SequenceWindows, split_burn_in, zero_first_states
-from safe_metarl.algos.settings import settings_from_cfg
+from safe_metarl.algos.settings import PPOSettings
 from safe_metarl.modules.registry import recurrent_state_keys
-
-
-@dataclass
-class PPOSettings:
-    lr: float = 3e-4
-    lr_schedule: str = "constant"
-    gamma: float = 0.995
-    lmbda: float = 0.95
-    clip_epsilon: float = 0.2
-    entropy_coef: float = 0.01
-    critic_coef: float = 0.5
-    rollout_len: int = 200
-    chunk_len: int = 50
-    burn_in: int = 20
-    minibatch_chunks: int = 32
-    epochs: int = 10
-    max_grad_norm: float = 0.5
-    target_kl: float = 0.03
-    reward_scale: float = 0.1
-    bootstrap_truncation: bool = True
-    noise_period: int = 1
-
-    @classmethod
-    def from_cfg(cls, cfg) -> PPOSettings:
-        """From `cfg.algo`: every field's type checked ([`safe_metarl.algos.settings`][safe_metarl.algos.settings])."""
-        return settings_from_cfg(cls, cfg)
-
-    def validate(self) -> None:
-        T, L, K = self.rollout_len, self.chunk_len, self.burn_in
-        if L < 1 or T % L:
-            raise ValueError(
-                f"algo=ppo cuts each rollout of algo.rollout_len={T} steps into training "
-                f"sequences of algo.chunk_len={L}: make rollout_len a multiple of chunk_len"
-            )
-        if not 0 <= K <= T:
-            raise ValueError(
-                f"algo.burn_in={K} must be in [0, rollout_len={T}]: the burn-in context is "
-                f"the tail of the previous rollout"
-            )
-        if int(self.noise_period) < 1:
-            raise ValueError(
-                f"algo.noise_period={self.noise_period} must be >= 1 (1: white exploration noise)"
-            )
-        if self.lr_schedule not in ("constant", "linear"):
-            raise ValueError(f"algo.lr_schedule must be constant|linear, got {self.lr_schedule!r}")
 
 
 class RecurrentPPO:

@@ -91,7 +91,6 @@ burn-in does); the replay buffer is not part of `RecurrentSAC.state_dict`.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 
 import torch
 from tensordict import TensorDict, TensorDictBase
@@ -110,7 +109,7 @@ from torchrl.objectives import SACLoss, SoftUpdate, ValueEstimators
 from safe_metarl import keys
 from safe_metarl.algos.loop import run_collector
 from safe_metarl.algos.sequences import SequenceWindows, split_burn_in
-from safe_metarl.algos.settings import settings_from_cfg
+from safe_metarl.algos.settings import SACSettings
 from safe_metarl.modules.registry import recurrent_state_keys
 
 PREV_ACTION = "prev_action"  # the action taken at t - 1 (zero at an episode start)
@@ -127,67 +126,6 @@ CHUNK_FIELDS = (
     ("next", keys.DONE),
     ("next", keys.TERMINATED),
 )
-
-
-@dataclass
-class SACSettings:
-    lr: float = 1e-3
-    actor_lr: float | None = 1e-4
-    alpha_lr: float = 3e-4
-    gamma: float = 0.995
-    tau: float = 0.005
-    alpha_init: float = 0.05
-    min_alpha: float = 0.05
-    target_entropy: float | None = None
-    chunk_len: int = 50
-    burn_in: int = 20
-    batch_size: int = 32
-    buffer_size: int = 100_000
-    init_random_frames: int = 2048
-    train_freq: int = 16
-    gradient_steps: int = 4
-    max_grad_norm: float = 1.0
-    reward_scale: float = 1.0
-    checkpoint_buffer: bool = True
-    checkpoint_buffer_max_mb: float = 1024.0
-    noise_period: int = 1
-    lmbda: float = 0.0
-    anchor_coef: float | list[float] = 0.0
-
-    @classmethod
-    def from_cfg(cls, cfg) -> SACSettings:
-        """From `cfg.algo`: every field's type checked ([`safe_metarl.algos.settings`][safe_metarl.algos.settings])."""
-        return settings_from_cfg(cls, cfg)
-
-    def validate(self) -> None:
-        for name in ("chunk_len", "batch_size", "train_freq", "gradient_steps", "noise_period"):
-            if int(getattr(self, name)) < 1:
-                raise ValueError(f"algo.{name} must be >= 1, got {getattr(self, name)}")
-        if self.burn_in < 0:
-            raise ValueError(f"algo.burn_in must be >= 0, got {self.burn_in}")
-        if self.buffer_size < self.chunk_len * self.batch_size:
-            raise ValueError(
-                f"algo.buffer_size={self.buffer_size} transitions cannot hold one batch of "
-                f"algo.batch_size={self.batch_size} chunks of algo.chunk_len={self.chunk_len}; "
-                f"raise buffer_size"
-            )
-        if any(c < 0 for c in self.anchor_coefs()):
-            raise ValueError(f"algo.anchor_coef must be >= 0 (0: off), got {self.anchor_coef}")
-        if not 0.0 <= self.lmbda <= 1.0:
-            raise ValueError(f"algo.lmbda must be in [0, 1] (0: TD(0) targets), got {self.lmbda}")
-        if not 0.0 < self.tau <= 1.0:
-            raise ValueError(f"algo.tau must be in (0, 1], got {self.tau}")
-        if self.min_alpha is not None and self.min_alpha < 0:
-            raise ValueError(f"algo.min_alpha must be >= 0 or null, got {self.min_alpha}")
-
-    def anchor_coefs(self) -> list[float]:
-        """`anchor_coef` as a list: one weight, or one per action dimension."""
-        c = self.anchor_coef
-        return [float(c)] if isinstance(c, int | float) else [float(x) for x in c]
-
-    @property
-    def anchored(self) -> bool:
-        return any(c > 0 for c in self.anchor_coefs())
 
 
 # ------------------------------------------------------------------------------- burn-in

@@ -40,15 +40,21 @@ POLICIES = ("learned", "fixed")
 class RunConfig:
     """The root keys of `config.yaml` (`python -m safe_metarl.train`)."""
 
+    # environment steps over all envs
     total_frames: int = 300_000
+    # batched environments
     num_envs: int = 32
     seed: int = 0
     device: str = "cpu"
+    # torch intra-op threads (1 is as fast for these sizes and never stalls; null: torch default)
     threads: int | None = 1
+    # progress bar in a terminal (not a TTY: a log line every progress_interval_s instead)
     progress: bool = True
+    # least seconds between two progress lines in logs (piped output, Slurm, train.log)
     progress_interval_s: float = 30.0
     run_dir: str = "outputs"
     checkpoint_every_frames: int | None = 100_000
+    # a re-run of the same job continues from its last checkpoint
     resume: bool = True
 
 
@@ -56,8 +62,11 @@ class RunConfig:
 class EvaluateConfig(RunConfig):
     """The root keys of `evaluate.yaml` (`python -m safe_metarl.evaluate`)."""
 
+    # learned (needs run_dir=DIR) | fixed (task.fixed_gains, no network)
     policy: Literal[POLICIES] = "learned"
+    # set by `run_dir=DIR` on the command line
     run_dir_in: str | None = None
+    # also write trajectories.npz beside eval.json (for the report's figures)
     save_trajectories: bool = False
     output_dir: str = "outputs/eval"
 
@@ -66,22 +75,177 @@ class EvaluateConfig(RunConfig):
 class EvalConfig:
     """`eval.*`: the evaluation bank and what runs on it."""
 
+    # size of the fixed evaluation bank
     episodes: int = 500
+    # the bank is the same for every policy
     bank_seed: int = 2026
+    # evaluate the trained policy on the bank when training ends
     at_end: bool = True
+    # a saved bank (.npz) to evaluate on instead of generating one
     bank_file: str | None = None
+    # evaluate: also write the bank used to bank.npz beside eval.json
     save_bank: bool = False
+    # also run the fixed gains on the same cases: paired fuel difference (vs_fixed_*)
     compare_fixed: bool = True
+    # also evaluate every this many frames during training, logged as eval/* (0: off)
     every_frames: int = 0
+    # cases in the periodic evaluation's bank (drawn from bank_seed)
     periodic_episodes: int = 32
+
+
+# ---------------------------------------------------------------- the algorithms' settings
+@dataclass
+class SequenceSettings:
+    """The options both algorithms share: discount, training sequences, exploration noise."""
+
+    gamma: float = 0.995
+    # L: loss steps per training sequence (PPO: rollout_len must be a multiple)
+    chunk_len: int = 50
+    # K: steps that warm the recurrent states, masked from the loss
+    burn_in: int = 20
+    # steps each exploration draw is held (1: white noise; see modules/exploration.py)
+    noise_period: int = 1
+
+
+@dataclass
+class PPOSettings(SequenceSettings):
+    """`algo=ppo`: the settings of `safe_metarl.algos.ppo.RecurrentPPO`."""
+
+    lr: float = 3e-4
+    # constant | linear (decay to 0 over total_frames)
+    lr_schedule: str = "constant"
+    lmbda: float = 0.95
+    clip_epsilon: float = 0.2
+    entropy_coef: float = 0.01
+    critic_coef: float = 0.5
+    # T: steps per env per rollout
+    rollout_len: int = 200
+    # sequences per minibatch
+    minibatch_chunks: int = 32
+    epochs: int = 10
+    max_grad_norm: float = 0.5
+    # stop the epoch loop when the approximate KL exceeds this
+    target_kl: float = 0.03
+    # rewards are multiplied by this inside the loss
+    reward_scale: float = 0.1
+    # bootstrap V(s_T) where the horizon cuts an episode (false: the horizon ends the task)
+    bootstrap_truncation: bool = True
+
+    @classmethod
+    def from_cfg(cls, cfg) -> PPOSettings:
+        """From `cfg.algo`: every field's type checked ([`safe_metarl.algos.settings`][safe_metarl.algos.settings])."""
+        return settings_from_cfg(cls, cfg)
+
+    def validate(self) -> None:
+        T, L, K = self.rollout_len, self.chunk_len, self.burn_in
+        if L < 1 or T % L:
+            raise ValueError(
+                f"algo=ppo cuts each rollout of algo.rollout_len={T} steps into training "
+                f"sequences of algo.chunk_len={L}: make rollout_len a multiple of chunk_len"
+            )
+        if not 0 <= K <= T:
+            raise ValueError(
+                f"algo.burn_in={K} must be in [0, rollout_len={T}]: the burn-in context is "
+                f"the tail of the previous rollout"
+            )
+        if int(self.noise_period) < 1:
+            raise ValueError(
+                f"algo.noise_period={self.noise_period} must be >= 1 (1: white exploration noise)"
+            )
+        if self.lr_schedule not in ("constant", "linear"):
+            raise ValueError(f"algo.lr_schedule must be constant|linear, got {self.lr_schedule!r}")
+
+
+@dataclass
+class SACSettings(SequenceSettings):
+    """`algo=sac`: the settings of `safe_metarl.algos.sac.RecurrentSAC`."""
+
+    # twin critics, and the actor unless actor_lr is set (Adam)
+    lr: float = 1e-3
+    # null: lr. A slow actor lets the critic lead (see sac.py, item 10)
+    actor_lr: float | None = 1e-4
+    # log-alpha (Adam)
+    alpha_lr: float = 3e-4
+    # Polyak factor of the target critics
+    tau: float = 0.005
+    # start at the floor (see sac.py, item 10)
+    alpha_init: float = 0.05
+    # floor of the automatically tuned entropy coefficient
+    min_alpha: float = 0.05
+    # null: -action_dim
+    target_entropy: float | None = None
+    # sequences per gradient step
+    batch_size: int = 32
+    # transitions (stored as buffer_size / chunk_len chunks of K+L+1 steps)
+    buffer_size: int = 100_000
+    # uniform actions in [-1, 1] before the policy acts
+    init_random_frames: int = 2048
+    # batched env steps per collector batch (frames = num_envs * train_freq)
+    train_freq: int = 16
+    # updates after every batch (replay ratio 4 * 32 * 50 / 512 = 12.5)
+    gradient_steps: int = 4
+    # actor and critics clipped separately
+    max_grad_norm: float = 1.0
+    # rewards are multiplied by this inside the loss
+    reward_scale: float = 1.0
+    # save the replay buffer in checkpoints (resume keeps its experience)
+    checkpoint_buffer: bool = True
+    # ... unless it holds more than this many MB (then a resumed run refills it)
+    checkpoint_buffer_max_mb: float = 1024.0
+    # 0: TD(0) targets (Algorithm 2); > 0: TD(lambda) along the replayed sequence
+    lmbda: float = 0.0
+    # > 0: penalise the policy mean's squared distance from the fixed gains (pre-tanh)
+    anchor_coef: float | list[float] = 0.0
+
+    @classmethod
+    def from_cfg(cls, cfg) -> SACSettings:
+        """From `cfg.algo`: every field's type checked ([`safe_metarl.algos.settings`][safe_metarl.algos.settings])."""
+        return settings_from_cfg(cls, cfg)
+
+    def validate(self) -> None:
+        for name in ("chunk_len", "batch_size", "train_freq", "gradient_steps", "noise_period"):
+            if int(getattr(self, name)) < 1:
+                raise ValueError(f"algo.{name} must be >= 1, got {getattr(self, name)}")
+        if self.burn_in < 0:
+            raise ValueError(f"algo.burn_in must be >= 0, got {self.burn_in}")
+        if self.buffer_size < self.chunk_len * self.batch_size:
+            raise ValueError(
+                f"algo.buffer_size={self.buffer_size} transitions cannot hold one batch of "
+                f"algo.batch_size={self.batch_size} chunks of algo.chunk_len={self.chunk_len}; "
+                f"raise buffer_size"
+            )
+        if any(c < 0 for c in self.anchor_coefs()):
+            raise ValueError(f"algo.anchor_coef must be >= 0 (0: off), got {self.anchor_coef}")
+        if not 0.0 <= self.lmbda <= 1.0:
+            raise ValueError(f"algo.lmbda must be in [0, 1] (0: TD(0) targets), got {self.lmbda}")
+        if not 0.0 < self.tau <= 1.0:
+            raise ValueError(f"algo.tau must be in (0, 1], got {self.tau}")
+        if self.min_alpha is not None and self.min_alpha < 0:
+            raise ValueError(f"algo.min_alpha must be >= 0 or null, got {self.min_alpha}")
+
+    def anchor_coefs(self) -> list[float]:
+        """`anchor_coef` as a list: one weight, or one per action dimension."""
+        c = self.anchor_coef
+        return [float(c)] if isinstance(c, int | float) else [float(x) for x in c]
+
+    @property
+    def anchored(self) -> bool:
+        return any(c > 0 for c in self.anchor_coefs())
+
+
+#: `algo.name` -> its settings dataclass
+ALGO_SETTINGS = {"ppo": PPOSettings, "sac": SACSettings}
 
 
 @dataclass
 class ModelOptions:
     """`algo.*` keys read by the model builders (`safe_metarl.algos.common`)."""
 
+    # the critic(s) read the true state, hidden params and time left (asymmetric actor-critic)
     privileged_critic: bool = False
+    # initial policy std (pre-tanh): wider exploration makes most QPs infeasible (SAC: 0.3)
     init_scale: float | list[float] = 0.1
+    # upper bound of the policy std (pre-tanh); null: unbounded
     max_scale: float | None = None
 
 
@@ -90,8 +254,10 @@ class BackboneConfig:
     """`backbone.*`; `kwargs` are the backbone's own options (`BACKBONE_KWARGS`)."""
 
     name: str = "gru"
+    # matched across backbones for a fair comparison
     hidden_size: int = 64
     num_layers: int = 1
+    # feature extractor before the sequence module
     mlp_cells: list[int] = field(default_factory=lambda: [64, 64])
     kwargs: dict = field(default_factory=dict)
 
@@ -111,14 +277,19 @@ class TaskConfig:
 
     name: str = "cruise"
     iccbf_order: int | list[int] = 1
+    # log-uniform range of every class-K gain
     theta_range: list[float] = field(default_factory=lambda: [0.01, 10.0])
+    # log-uniform range of the CLF gain c_V
     cv_range: list[float] = field(default_factory=lambda: [0.01, 10.0])
     nominal_control: bool = False
+    # state and thrust noise of Table 2
     noise: bool = True
+    # hidden parameters of Table 1
     randomize_params: bool = True
     settings: dict = field(default_factory=dict)
     reward: dict = field(default_factory=dict)
     fixed_gains: FixedGains = field(default_factory=FixedGains)
+    # the untrained policy's mean starts at the fixed gains
     init_at_fixed_gains: bool = True
     infimum_smoothing: float | list[float | None] | None = None
     tune_rule: Literal["fuel", "completion"] = "fuel"
@@ -128,10 +299,17 @@ class TaskConfig:
 class FilterConfig:
     """`filter.*`: the options of the `SafetyFilter` that are not the task's."""
 
+    # batched (torch dual active-set, exact; enumeration fallback) | enumerate (the active-set
+    # enumeration) | clarabel (the reference)
     qp: Literal[QP_BACKENDS] = "batched"
+    # da: DA time-sampled margin (safe between samples, the default) | none: plain sampled condition
+    # (no inter-sample guarantee)
     margin: Literal[MARGINS] = "da"
+    # p in p * eps^2 of the CLF slack
     slack_weight: float = 100.0
+    # true: the episode's parameters (as the reference); nominal
     param_source: Literal[PARAM_SOURCES] = "true"
+    # k: the filter re-solves every dt / k (margin for dt / k), the policy's gains held for dt
     substeps: int = 1
 
 
@@ -266,3 +444,81 @@ def settings_from_cfg(cls, cfg: Mapping, prefix: str = "algo"):
     if callable(getattr(s, "validate", None)):
         s.validate()
     return s
+
+
+# ------------------------------------------------------------------- Hydra's ConfigStore
+def defaults(*classes) -> dict[str, Any]:
+    """The default values of the fields of `classes` as one plain mapping (nested
+    dataclasses as mappings): what a config node holds before its YAML deltas."""
+    out: dict[str, Any] = {}
+    for cls in classes:
+        inst = cls()
+        for f in dataclasses.fields(cls):
+            v = getattr(inst, f.name)
+            out[f.name] = dataclasses.asdict(v) if dataclasses.is_dataclass(v) else v
+    return out
+
+
+def schema_nodes() -> dict[str, dict[str, Any]]:
+    """ConfigStore path (`schema/<group>/<name>`) -> the defaults it holds.
+
+    The packaged YAML files start from these nodes (`defaults: [/schema/...@_here_]`) and
+    hold only what differs. The nodes are plain (untyped): OmegaConf 2.3 has no `Union`
+    or `Literal`, which the schema uses (`float | list[float]`, choice lists), so types
+    are checked by [`check_config`][safe_metarl.validate.check_config] against the same
+    dataclasses.
+    """
+    root = {k: v for k, v in defaults(EvaluateConfig).items() if k not in defaults(RunConfig)}
+    nodes = {
+        "schema/run": {**defaults(RunConfig), "eval": defaults(EvalConfig)},
+        "schema/evaluate": root,
+        "schema/backbone": defaults(BackboneConfig),
+        "schema/task": defaults(TaskConfig),
+        "schema/filter": defaults(FilterConfig),
+        "schema/logger": defaults(LoggerConfig),
+    }
+    for name, cls in ALGO_SETTINGS.items():
+        nodes[f"schema/algo/{name}"] = {"name": name, **defaults(cls, ModelOptions)}
+    return nodes
+
+
+def register_configs() -> None:
+    """Store [`schema_nodes`][safe_metarl.algos.settings.schema_nodes] in Hydra's
+    ConfigStore (idempotent); importing this module does it."""
+    from hydra.core.config_store import ConfigStore
+
+    cs = ConfigStore.instance()
+    for path, node in schema_nodes().items():
+        group, name = path.rsplit("/", 1)
+        cs.store(group=group, name=name, node=node)
+
+
+def load_option(group: str, option: str) -> DictConfig:
+    """`conf/<group>/<option>.yaml` composed without a Hydra run: its schema node with
+    the file's deltas merged on top (for code that reads one group's file, e.g. `api`).
+
+    Examples:
+        >>> load_option("algo", "ppo").rollout_len
+        200
+    """
+    from importlib import resources
+
+    from hydra.core.config_store import ConfigStore
+
+    path = resources.files("safe_metarl.conf").joinpath(group, f"{option}.yaml")
+    if not path.is_file():
+        raise ValueError(f"no config {group}={option} (safe_metarl/conf/{group}/{option}.yaml)")
+    with resources.as_file(path) as p:
+        node = OmegaConf.load(p)
+    out = OmegaConf.create({})
+    for entry in node.pop("defaults", []) or []:
+        if entry == "_self_":
+            continue
+        if not (isinstance(entry, str) and entry.startswith("/schema/")):
+            raise ValueError(f"load_option({group!r}, {option!r}) cannot compose {entry!r}")
+        stored = ConfigStore.instance().load(entry.split("@")[0].lstrip("/") + ".yaml")
+        out = OmegaConf.merge(out, stored.node)
+    return OmegaConf.merge(out, node)
+
+
+register_configs()

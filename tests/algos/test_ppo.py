@@ -6,24 +6,24 @@ from omegaconf import OmegaConf
 from tensordict import TensorDict
 
 from safe_metarl.algos.common import make_env, make_models
-from safe_metarl.algos.ppo import PPOSettings, RecurrentPPO
+from safe_metarl.algos.ppo import RecurrentPPO
+from safe_metarl.algos.settings import EvalConfig, PPOSettings, defaults, load_option
 from safe_metarl.modules.registry import recurrent_state_keys
 
 
 def _cfg(**over):
-    base = OmegaConf.load("safe_metarl/conf/config.yaml")
     cfg = OmegaConf.create(
         {
-            "algo": OmegaConf.load("safe_metarl/conf/algo/ppo.yaml"),
-            "backbone": OmegaConf.load("safe_metarl/conf/backbone/gru.yaml"),
-            "task": OmegaConf.load("safe_metarl/conf/task/cruise.yaml"),
-            "filter": OmegaConf.load("safe_metarl/conf/filter/default.yaml"),
+            "algo": load_option("algo", "ppo"),
+            "backbone": load_option("backbone", "gru"),
+            "task": load_option("task", "cruise"),
+            "filter": load_option("filter", "default"),
             "logger": {"backend": "none", "project": "x"},
             "seed": 0,
             "device": "cpu",
             "num_envs": 3,
             "total_frames": 60,
-            "eval": dict(base.eval),
+            "eval": defaults(EvalConfig),
         }
     )
     cfg.backbone.hidden_size = 8
@@ -141,7 +141,7 @@ class TestRecurrentPPO:
     def test_update_smoke_every_backbone(self, backbone):
         torch.manual_seed(0)
         cfg = _cfg()
-        cfg.backbone = OmegaConf.load(f"safe_metarl/conf/backbone/{backbone}.yaml")
+        cfg.backbone = load_option("backbone", backbone)
         cfg.backbone.hidden_size = 16
         cfg.backbone.mlp_cells = [8]
         if backbone == "mamba2":

@@ -15,28 +15,27 @@ from safe_metarl.algos.sac import (
     LOSS_MASK,
     PREV_ACTION,
     RecurrentSAC,
-    SACSettings,
     make_loss_batch,
 )
+from safe_metarl.algos.settings import EvalConfig, SACSettings, defaults, load_option
 from safe_metarl.modules.registry import backbone_names
 
 BACKBONES = backbone_names()
 
 
 def _cfg(backbone="gru", total_frames=96, **algo):
-    base = OmegaConf.load("safe_metarl/conf/config.yaml")
     cfg = OmegaConf.create(
         {
-            "algo": OmegaConf.load("safe_metarl/conf/algo/sac.yaml"),
-            "backbone": OmegaConf.load(f"safe_metarl/conf/backbone/{backbone}.yaml"),
-            "task": OmegaConf.load("safe_metarl/conf/task/cruise.yaml"),
-            "filter": OmegaConf.load("safe_metarl/conf/filter/default.yaml"),
+            "algo": load_option("algo", "sac"),
+            "backbone": load_option("backbone", backbone),
+            "task": load_option("task", "cruise"),
+            "filter": load_option("filter", "default"),
             "logger": {"backend": "none", "project": "x"},
             "seed": 0,
             "device": "cpu",
             "num_envs": 3,
             "total_frames": total_frames,
-            "eval": dict(base.eval),
+            "eval": defaults(EvalConfig),
         }
     )
     cfg.backbone.hidden_size = 8

@@ -1,5 +1,5 @@
+defaults:
+  - /schema/backbone@_here_
+  - _self_
+
 name: lstm
-hidden_size: 64
-num_layers: 1
-mlp_cells: [64, 64]
-kwargs: {}

@@ -1,8 +1,9 @@
 # Pure-PyTorch Mamba2 (SSD); d_model = hidden_size, matched to the RNNs.
+defaults:
+  - /schema/backbone@_here_
+  - _self_
+
 name: mamba2
-hidden_size: 64
-num_layers: 1
-mlp_cells: [64, 64]
 kwargs:
   d_state: 16
   headdim: 32

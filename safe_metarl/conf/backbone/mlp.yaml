@@ -1,6 +1,6 @@
 # Memoryless baseline: same interface, no recurrent state.
+defaults:
+  - /schema/backbone@_here_
+  - _self_
+
 name: mlp
-hidden_size: 64
-num_layers: 1
-mlp_cells: [64, 64]
-kwargs: {}

@@ -1,2 +1,5 @@
+defaults:
+  - /schema/logger@_here_
+  - _self_
+
 backend: csv
-project: safe_metarl

@@ -1,5 +1,6 @@
 # wandb runs offline by default (no internet here); `logger.mode=online` to sync.
+defaults:
+  - /schema/logger@_here_
+  - _self_
+
 backend: wandb
-project: safe_metarl
-mode: offline
-group: null

@@ -1,11 +1,10 @@
 # Adaptive cruise control (1-D), the paper's Table 1/2 values; see safe_metarl.systems.cruise.
+defaults:
+  - /schema/task@_here_
+  - _self_
+
 name: cruise
 iccbf_order: 2             # N: b_0..b_N, gains theta_0..theta_N per barrier
-theta_range: [0.01, 10.0]  # log-uniform range of every class-K gain
-cv_range: [0.01, 10.0]     # log-uniform range of the CLF gain c_V
-nominal_control: false
-noise: true                # state and thrust noise of Table 2
-randomize_params: true     # hidden parameters of Table 1
 settings:                  # null keeps the scenario default (safe_metarl.envs.cruise)
   dt: null                 # control period, s (0.1)
   horizon: null            # steps per episode (200 = 20 s)
@@ -20,4 +19,3 @@ reward:                    # null keeps the default RewardWeights of the scenari
 fixed_gains:               # the fixed-gain ICCBF baseline (policy=fixed); chosen by a grid
   theta: [[1.0, 1.0, 0.1]] #   search for the least fuel with no QP failure on a tuning bank
   cv: 0.03                 #   (bank_seed 777, 200 cases) separate from the evaluation bank
-init_at_fixed_gains: true  # the untrained policy's mean starts at the fixed gains

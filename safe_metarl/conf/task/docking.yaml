@@ -1,14 +1,13 @@
 # Planar docking with a spinning chief (2-D CW, rotating line-of-sight cone), the paper's
 # Table 1/2 values in SI units; see safe_metarl.systems.docking and docs/scenarios/docking.md.
+defaults:
+  - /schema/task@_here_
+  - _self_
+
 name: docking
 iccbf_order: 2             # N = 2 (the cone's relative degree): the thrust bound enters at b_2; gains theta_0..theta_2
 infimum_smoothing: 1.0e-9  # floor of eps in the smooth infimum -u_max sqrt(|L_g b_1|^2 + eps^2), (1/s)/N; the margin sizes eps per step from the box
 tune_rule: completion      # python -m safe_metarl.tune: the most docked among fully safe, failure-free gains, then the least fuel
-theta_range: [0.01, 10.0]  # log-uniform range of every class-K gain (1/s)
-cv_range: [0.01, 10.0]     # log-uniform range of the CLF gain c_V (1/s)
-nominal_control: false
-noise: true                # state and thrust noise of Table 2
-randomize_params: true     # hidden parameters of Table 1
 settings:                  # null keeps the scenario default (safe_metarl.envs.docking)
   dt: null                 # control period, s (0.1)
   horizon: null            # steps per episode (500 = 50 s)
@@ -26,4 +25,3 @@ reward:                    # null keeps the default RewardWeights of the scenari
 fixed_gains:               # python -m safe_metarl.tune task=docking (results/tune/docking/tune.json):
   theta: [[1.0, 0.3, 0.3]] #   tuning bank seed 777, 30 cases, margin on, noise on; rule "completion":
   cv: 0.1                  #   fully safe, no QP failure, then least fuel (no safe constant gains dock)
-init_at_fixed_gains: true  # the untrained policy's mean starts at the fixed gains

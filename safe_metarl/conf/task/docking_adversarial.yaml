@@ -1,15 +1,14 @@
 # Docking against a chief that steers its spin rate to reduce the chaser's safety (the
 # paper's adversary); the filter is told the rate one step late. Horizon 100 s.
 # See safe_metarl.envs.docking.DockingAdversarialEnv and docs/scenarios/adversarial.md.
+defaults:
+  - /schema/task@_here_
+  - _self_
+
 name: docking_adversarial
 iccbf_order: 2             # N = 2, as the cooperative task (see docking.yaml)
 infimum_smoothing: 1.0e-9
 tune_rule: completion
-theta_range: [0.01, 10.0]
-cv_range: [0.01, 10.0]
-nominal_control: false
-noise: true
-randomize_params: true
 settings:                  # null keeps the scenario default (safe_metarl.envs.docking)
   dt: null                 # control period, s (0.1)
   horizon: null            # steps per episode (1000 = 100 s)
@@ -29,4 +28,3 @@ reward:
 fixed_gains:               # the cooperative task's tuned gains (results/tune/docking); not re-tuned
   theta: [[1.0, 0.3, 0.3]] #   against the adversary yet
   cv: 0.1
-init_at_fixed_gains: true

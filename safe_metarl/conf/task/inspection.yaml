@@ -2,14 +2,15 @@
 # points); the paper's Table 1/2 values. The action adds a nominal thrust u_nom = a u_max
 # that the QP minimally modifies (no CLF). See safe_metarl.systems.inspection and
 # docs/scenarios/inspection.md.
+defaults:
+  - /schema/task@_here_
+  - _self_
+
 name: inspection
 iccbf_order: 2             # N = 2 per barrier (all relative degree 2): the thrust bound enters at b_2; three gains each
 infimum_smoothing: 1.0e-9  # floor of eps in the smooth infimum -sum_j u_max sqrt((L_g b_1)_j^2 + eps^2); the margin sizes eps per step from the box
 theta_range: [1.0e-4, 1.0] # log-uniform range of every class-K gain (1/s; dt = 10 s)
-cv_range: [0.01, 10.0]     # unused (no CLF)
 nominal_control: true      # 3 more action entries: the nominal thrust fraction
-noise: true                # state and thrust noise of Table 2
-randomize_params: true     # hidden parameters of Table 1
 settings:                  # null keeps the scenario default (safe_metarl.envs.inspection)
   dt: null                 # control period, s (10)
   horizon: null            # steps per episode (1224, as the reference)
@@ -24,4 +25,3 @@ reward:                    # null keeps the default RewardWeights of the scenari
 fixed_gains:               # python -m safe_metarl.tune task=inspection filter.margin=none (zero nominal
   theta: [[0.003, 1.0, 0.3], [0.003, 1.0, 0.3], [0.003, 1.0, 0.3]]  # thrust; results/tune/
   cv: null                 #   inspection_nomargin): 100 % safe, 0 QP failures, 100 % coverage, 20 cases
-init_at_fixed_gains: true

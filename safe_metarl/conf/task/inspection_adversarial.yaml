@@ -1,14 +1,15 @@
 # Inspection of a chief that pushes the deputy outward with a per-episode budget
 # dv_total ~ U(0.5, 5) m/s spread evenly over the horizon (the paper's adversary).
 # See safe_metarl.envs.inspection.InspectionAdversarialEnv and docs/scenarios/adversarial.md.
+defaults:
+  - /schema/task@_here_
+  - _self_
+
 name: inspection_adversarial
 iccbf_order: 2             # N = 2, as the cooperative task (see inspection.yaml)
 infimum_smoothing: 1.0e-9
 theta_range: [1.0e-4, 1.0]
-cv_range: [0.01, 10.0]     # unused (no CLF)
 nominal_control: true
-noise: true
-randomize_params: true     # Table 1 and the push budget
 settings:                  # null keeps the scenario default (safe_metarl.envs.inspection)
   dt: null                 # control period, s (10)
   horizon: null            # steps per episode (1224); the push is spread over it
@@ -23,4 +24,3 @@ reward:
 fixed_gains:               # the cooperative task's tuned gains (results/tune/inspection_nomargin)
   theta: [[0.003, 1.0, 0.3], [0.003, 1.0, 0.3], [0.003, 1.0, 0.3]]
   cv: null
-init_at_fixed_gains: true
