@@ -119,3 +119,12 @@ class TestSplitBurnIn:
     def test_too_short_sequences_are_refused(self):
         with pytest.raises(ValueError, match="burn_in=7 needs sequences longer than 7"):
             split_burn_in(_gru_td(S=7), 7, [self._gru()], ["rs_h"])
+
+
+def test_docstring_examples():
+    import doctest
+
+    from safe_metarl.algos import sequences
+
+    result = doctest.testmod(sequences, optionflags=doctest.NORMALIZE_WHITESPACE)
+    assert result.attempted > 0 and result.failed == 0
