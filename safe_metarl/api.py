@@ -188,7 +188,7 @@ def fixed_gain_policy(task: str = "cruise", **overrides: Any):
     `env.rollout(n, policy)` and a `Collector`; move it with `.to(device)`.
     """
     from safe_metarl.algos.common import fixed_gain_action
-    from safe_metarl.evaluate import FixedGainPolicy
+    from safe_metarl.evaluation.rollout import FixedGainPolicy
 
     cfg = _config(task, overrides, fixed_gains=True)
     return FixedGainPolicy(fixed_gain_action(cfg))

@@ -31,11 +31,13 @@ from safe_metarl.algos.common import (
     log_config,
     log_metrics,
     make_logger,
-    periodic_eval,
     set_threads,
     write_json,
 )
 from safe_metarl.algos.loop import collector_state
+from safe_metarl.envs.registry import load_task_module
+from safe_metarl.evaluation.paired import format_paired, paired_vs_fixed
+from safe_metarl.evaluation.rollout import format_row, periodic_eval, run_bank
 from safe_metarl.progress import TrainingProgress, format_duration
 from safe_metarl.validate import budget_note, check_config, exits_on_config_error
 
@@ -171,9 +173,8 @@ def _ensure_log_output() -> None:
 
 def train(cfg: DictConfig) -> dict:
     """Train one grid cell as configured; returns the evaluation summary (or `{}`)."""
-    from safe_metarl.evaluate import format_paired, format_row, paired_vs_fixed, run_bank
-
     _ensure_log_output()
+    load_task_module(cfg.task.get("module"))  # a task registered outside the package
     for note in check_config(cfg):
         print(note, file=sys.stderr)
     check_logger_available(cfg)  # before anything is written: a missing package says so now

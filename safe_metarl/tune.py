@@ -34,10 +34,10 @@ import torch
 from omegaconf import DictConfig
 
 from safe_metarl.algos.common import make_base_env, make_filter, set_threads
-from safe_metarl.envs import get_task
 from safe_metarl.envs.base import EvalBank
+from safe_metarl.envs.registry import get_task, load_task_module
 from safe_metarl.errors import ConfigError, exits_on_config_error
-from safe_metarl.evaluate import FixedGainPolicy, run_bank
+from safe_metarl.evaluation.rollout import FixedGainPolicy, run_bank
 
 RULES = ("fuel", "completion")
 DEFAULT_CANDIDATES = (0.1, 0.3, 1.0)
@@ -45,7 +45,7 @@ DEFAULT_CANDIDATES = (0.1, 0.3, 1.0)
 
 def grid_points(cfg) -> list[tuple[list[list[float]], float | None]]:
     """The grid: a list of `(theta per barrier, c_V or None)`."""
-    env_cls, _ = get_task(cfg.task.name)
+    env_cls = get_task(cfg.task.name).env_class
     codec = make_filter(env_cls.system, cfg.task, cfg.filter).codec
     levels = max(codec.orders) + 1
     theta = cfg.tune.get("theta")
@@ -91,12 +91,13 @@ def _choose(rows: list[dict], rule: str) -> tuple[int, bool]:
 
 def tune(cfg: DictConfig) -> dict:
     """The `tune` entry point's body (Hydra-free: pass any composed config)."""
+    load_task_module(cfg.task.get("module"))  # a task registered outside the package
     set_threads(cfg)
     rule = cfg.tune.get("rule") or cfg.task.get("tune_rule", "fuel")
     if rule not in RULES:
         raise ConfigError(f"tune.rule must be one of {list(RULES)}, got {rule!r}")
     points = grid_points(cfg)
-    env_cls, _ = get_task(cfg.task.name)
+    env_cls = get_task(cfg.task.name).env_class
     codec = make_filter(env_cls.system, cfg.task, cfg.filter).codec
     C, seed = int(cfg.tune.episodes), int(cfg.tune.bank_seed)
     cases = make_base_env(cfg.task, 1, seed).make_bank(C, seed)
@@ -129,7 +130,6 @@ def tune(cfg: DictConfig) -> dict:
                 }
             )
     best, qualified = _choose(rows, rule)
-    base = make_base_env(cfg.task, 1, 0)
     out = {
         "task": str(cfg.task.name),
         "rule": rule,
@@ -138,7 +138,7 @@ def tune(cfg: DictConfig) -> dict:
         "margin": str(cfg.filter.margin),
         "substeps": int(cfg.filter.get("substeps", 1)),
         "orders": codec.orders,
-        "fuel_unit": base.fuel_unit,
+        "fuel_unit": get_task(str(cfg.task.name)).fuel_unit,
         "points": rows,
         "choice": rows[best],
         "qualified": qualified,

@@ -149,13 +149,14 @@ def task_schema(task: str) -> tuple[dict, str, list[str]]:
     `task.settings` follows the scenario's settings dataclass and `task.reward`
     `RewardWeights`, every value nullable (`null` keeps the scenario's default).
     """
-    from safe_metarl.envs import TASKS, task_names
     from safe_metarl.envs.base import RewardWeights
+    from safe_metarl.envs.registry import find_task, task_names
 
     fields = schema.hints(schema.TaskConfig)
     errs = []
-    if task in TASKS:
-        settings = TASKS[task][1]()
+    spec = find_task(task)
+    if spec is not None:
+        settings = spec.settings_factory()
         fields["settings"] = _Nested(
             {
                 k: typing.Optional[tp]  # noqa: UP045 (null keeps the scenario's default)
@@ -381,7 +382,7 @@ def iccbf_orders(task_cfg) -> tuple[list[int] | None, str | None]:
     """
     from safe_metarl.envs import get_task
 
-    system = get_task(str(task_cfg.name))[0].system
+    system = get_task(str(task_cfg.name)).env_class.system
     names, nb = list(system.barrier_names), system.n_barriers
     raw = task_cfg.iccbf_order
     orders = [int(raw)] * nb if isinstance(raw, int) else [int(o) for o in raw]

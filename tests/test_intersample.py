@@ -11,7 +11,7 @@ import torch
 from hydra import compose, initialize_config_module
 
 from safe_metarl.algos.common import base_env_of, make_env
-from safe_metarl.evaluate import fixed_policy, run_bank
+from safe_metarl.evaluation.rollout import fixed_policy, run_bank
 
 DENSE = 200
 

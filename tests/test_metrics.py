@@ -4,7 +4,7 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-from safe_metarl.metrics import episode_metrics, first_episode_mask, summarize
+from safe_metarl.evaluation.metrics import episode_metrics, first_episode_mask, summarize
 
 
 def _traj(thrust, h, done, status=None, mass=None):

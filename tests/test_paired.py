@@ -7,7 +7,8 @@ import torch
 from hydra import compose, initialize_config_module
 
 from safe_metarl.algos.common import make_base_env, make_filter
-from safe_metarl.evaluate import FixedGainPolicy, format_paired, paired_vs_fixed, run_bank
+from safe_metarl.evaluation.paired import format_paired, paired_vs_fixed
+from safe_metarl.evaluation.rollout import FixedGainPolicy, run_bank
 
 
 def _cfg():

@@ -9,7 +9,9 @@ import pytest
 from hydra import compose, initialize_config_module
 
 from safe_metarl.evaluate import evaluate
-from safe_metarl.report import collect, fmt, group, main, report
+from safe_metarl.report import main, report
+from safe_metarl.report.collect import collect, group
+from safe_metarl.report.tables import fmt
 
 
 def _summary(task, algo, backbone, fuel, std, q, safe, cont, qp, comp=None, unit="m/s"):
@@ -503,7 +505,7 @@ class TestFigureOptions:
         import matplotlib
 
         matplotlib.use("Agg")
-        from safe_metarl import report as rep
+        from safe_metarl.report import plots as rep
 
         saved = []
         real = rep._save

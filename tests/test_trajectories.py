@@ -7,7 +7,9 @@ from hydra import compose, initialize_config_module
 
 from safe_metarl.algos.common import make_base_env
 from safe_metarl.envs.cruise import CruiseEnv, default_settings
-from safe_metarl.evaluate import evaluate, trajectory_arrays
+from safe_metarl.envs.registry import get_task
+from safe_metarl.evaluate import evaluate
+from safe_metarl.evaluation.npz import trajectory_arrays
 
 
 def _evaluate(tmp_path, task, episodes, horizon, *extra):
@@ -151,7 +153,7 @@ def test_values_after_the_first_done_are_nan():
     done[0, 2] = True  # env 0 ends at step 2 (anything after it is another episode)
     done[:, -1] = True
     ro["next", "done"] = done
-    z = trajectory_arrays(ro, env, task="cruise")
+    z = trajectory_arrays(ro, env, get_task("cruise"))
     assert np.isfinite(z["state"][0, :4]).all() and np.isnan(z["state"][0, 4:]).all()
     assert np.isfinite(z["control"][0, :3]).all() and np.isnan(z["control"][0, 3:]).all()
     assert np.isfinite(z["h"][0, :4]).all() and np.isnan(z["h"][0, 4:]).all()

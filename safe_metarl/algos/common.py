@@ -37,7 +37,7 @@ def _as_dict(cfg) -> dict:
 
 def make_settings(task_cfg):
     """The task's `EnvSettings` with the config's overrides applied."""
-    _, settings_factory = get_task(task_cfg.name)
+    settings_factory = get_task(task_cfg.name).settings_factory
     settings = settings_factory()
     for k, v in _as_dict(task_cfg.get("settings")).items():
         if v is None:
@@ -66,7 +66,7 @@ def make_base_env(
     bank: EvalBank | None = None,
     critic_observation: bool = False,
 ):
-    env_cls, _ = get_task(task_cfg.name)
+    env_cls = get_task(task_cfg.name).env_class
     settings = make_settings(task_cfg)
     settings.critic_observation = bool(critic_observation)
     return env_cls(num_envs, settings, device=device, seed=seed, bank=bank)
@@ -81,7 +81,7 @@ def critic_obs_dim(cfg) -> int | None:
     """Size of the privileged critic's input, or `None` when the critic reads the obs."""
     if not privileged_critic(cfg):
         return None
-    env_cls, _ = get_task(cfg.task.name)
+    env_cls = get_task(cfg.task.name).env_class
     return env_cls.critic_observation_size()
 
 
@@ -140,18 +140,18 @@ def make_env(
 
 
 def action_dim(cfg) -> int:
-    env_cls, _ = get_task(cfg.task.name)
+    env_cls = get_task(cfg.task.name).env_class
     return make_filter(env_cls.system, cfg.task, cfg.filter).codec.action_dim
 
 
 def obs_dim(cfg) -> int:
-    env_cls, _ = get_task(cfg.task.name)
+    env_cls = get_task(cfg.task.name).env_class
     return env_cls.observation_size()
 
 
 def fixed_gain_action(cfg) -> torch.Tensor:
     """The action that decodes to the task's fixed gains (`task.fixed_gains`)."""
-    env_cls, _ = get_task(cfg.task.name)
+    env_cls = get_task(cfg.task.name).env_class
     codec = make_filter(env_cls.system, cfg.task, cfg.filter).codec
     fg = cfg.task.fixed_gains
     return codec.encode([[float(v) for v in t] for t in fg.theta], fg.get("cv"))
@@ -384,30 +384,6 @@ def log_metrics(logger, metrics: Mapping[str, float], step: int) -> None:
     values = {k: float(v) for k, v in metrics.items() if v is not None}
     if values:
         logger.log_metrics(values, step=step)
-
-
-def periodic_eval(cfg, actor, episodes: int) -> dict:
-    """The deterministic policy on a small bank of `episodes` cases (`eval.bank_seed`)
-    during training; training's random streams are left untouched, so a run with periodic
-    evaluation trains exactly as one without.
-
-    Returns:
-        The bank's summary (as in `eval.json`, without the paired comparison).
-    """
-    from safe_metarl.evaluate import run_bank
-
-    small = cfg.copy()
-    with open_dict(small):
-        small.eval.episodes = int(episodes)
-        small.eval.bank_file = None
-    rng = torch.get_rng_state()
-    was_training = actor.training
-    try:
-        summary, _, _ = run_bank(small, actor.eval(), progress=False)
-    finally:
-        actor.train(was_training)
-        torch.set_rng_state(rng)
-    return summary
 
 
 def write_json(path: Path, obj) -> None:

@@ -110,6 +110,8 @@ class TaskConfig:
     (`EnvSettings` subclass and `RewardWeights`), `null` keeping the default."""
 
     name: str = "cruise"
+    #: the module that registers a task defined outside the package (imported first)
+    module: str | None = None
     iccbf_order: int | list[int] = 1
     theta_range: list[float] = field(default_factory=lambda: [0.01, 10.0])
     cv_range: list[float] = field(default_factory=lambda: [0.01, 10.0])

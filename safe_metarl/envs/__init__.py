@@ -1,4 +1,4 @@
-"""Batched TorchRL environments, one per scenario, and the task registry.
+"""Batched TorchRL environments, one per scenario, and the task registry (`envs.registry`).
 
 Examples:
     >>> from torchrl.envs.utils import check_env_specs
@@ -10,7 +10,6 @@ Examples:
 
 from __future__ import annotations
 
-from safe_metarl.envs import cruise, docking, inspection
 from safe_metarl.envs.base import EnvSettings, EvalBank, NoiseModel, RewardWeights, SafeControlEnv
 from safe_metarl.envs.cruise import CruiseEnv
 from safe_metarl.envs.docking import DockingAdversarialEnv, DockingEnv, DockingSettings
@@ -20,33 +19,9 @@ from safe_metarl.envs.inspection import (
     InspectionEnv,
     InspectionSettings,
 )
-
-#: task name -> (env class, settings factory)
-TASKS = {
-    "cruise": (cruise.CruiseEnv, cruise.default_settings),
-    "docking": (docking.DockingEnv, docking.default_settings),
-    "docking_adversarial": (docking.DockingAdversarialEnv, docking.adversarial_settings),
-    "inspection": (inspection.InspectionEnv, inspection.default_settings),
-    "inspection_adversarial": (
-        inspection.InspectionAdversarialEnv,
-        inspection.adversarial_settings,
-    ),
-}
-
-
-def task_names() -> list[str]:
-    return sorted(TASKS)
-
-
-def get_task(name: str):
-    """`(env_class, settings_factory)` of a task, with a clear error for unknown names."""
-    if name not in TASKS:
-        raise ValueError(f"unknown task {name!r}; valid choices: {task_names()}")
-    return TASKS[name]
-
+from safe_metarl.envs.registry import TaskSpec, get_task, register_task, task_names
 
 __all__ = [
-    "TASKS",
     "CruiseEnv",
     "DockingAdversarialEnv",
     "DockingEnv",
@@ -61,6 +36,8 @@ __all__ = [
     "QPFailureWarning",
     "RewardWeights",
     "SafeControlEnv",
+    "TaskSpec",
     "get_task",
+    "register_task",
     "task_names",
 ]

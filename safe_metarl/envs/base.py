@@ -119,10 +119,12 @@ class SafeControlEnv(EnvBase):
 
     Subclasses set `system` and the default `EnvSettings`; they may override
     [`sample_initial_state`][safe_metarl.envs.base.SafeControlEnv.sample_initial_state], [`observe`][safe_metarl.envs.base.SafeControlEnv.observe] (with [`observation_size`][safe_metarl.envs.base.SafeControlEnv.observation_size]),
-    [`extra_reward`][safe_metarl.envs.base.SafeControlEnv.extra_reward], [`completion`][safe_metarl.envs.base.SafeControlEnv.completion] and the scenario hooks [`goal_reached`][safe_metarl.envs.base.SafeControlEnv.goal_reached]
+    [`extra_reward`][safe_metarl.envs.base.SafeControlEnv.extra_reward] and the scenario hooks [`goal_reached`][safe_metarl.envs.base.SafeControlEnv.goal_reached]
     (terminal success), [`external_force`][safe_metarl.envs.base.SafeControlEnv.external_force] (disturbances), [`observed_params`][safe_metarl.envs.base.SafeControlEnv.observed_params]
-    (what the filter is told), [`episode_extras`][safe_metarl.envs.base.SafeControlEnv.episode_extras] (extra metrics), `_on_reset`
-    and `_on_step` (scenario state such as coverage or an adversary).
+    (what the filter is told), `_on_reset` and `_on_step` (scenario state such as
+    coverage or an adversary). How a task is evaluated and reported (completion, extra
+    metrics, fuel unit, trajectory arrays) is its registry entry's
+    ([`TaskSpec`][safe_metarl.envs.registry.TaskSpec]).
 
     Args:
         num_envs: batch size.
@@ -135,9 +137,6 @@ class SafeControlEnv(EnvBase):
 
     system: ControlAffineSystem
     _batch_locked = True
-    #: fuel is reported as Δv (thrust / mass integrated, m/s) rather than ∫||u|| dt
-    fuel_as_delta_v: bool = True
-    fuel_unit: str = "m/s"
 
     def __init__(
         self,
@@ -401,10 +400,6 @@ class SafeControlEnv(EnvBase):
         s = 2.0 * (x_meas - self._obs_low) / (self._obs_high - self._obs_low) - 1.0
         return s.to(torch.float32)
 
-    def completion(self, rollout: TensorDictBase) -> torch.Tensor | None:
-        """Per-episode task completion of a `(B, T)` rollout (`None`: the task has none)."""
-        return None
-
     def extra_reward(self, x_prev, x_next) -> torch.Tensor | None:
         """Scenario-specific reward term (e.g. inspection coverage); `(B,)` or `None`."""
         return None
@@ -423,28 +418,6 @@ class SafeControlEnv(EnvBase):
         """The parameters written to the tensordict, which the safety filter reads (default:
         the episode's true parameters; an adversarial task may report stale values)."""
         return self._params
-
-    def episode_extras(self, rollout: TensorDictBase) -> dict[str, torch.Tensor]:
-        """Scenario-specific per-episode metrics of a `(B, T)` rollout (`{name: (B,)}`)."""
-        return {}
-
-    #: state components that are not the vehicle's own state, saved in ``trajectories.npz``
-    #: as arrays of their own instead of in ``state`` (inspection: the Sun angle)
-    trajectory_separate_states: dict[str, str] = {}
-    #: state components also saved as arrays of their own, for plots (docking: port angle)
-    trajectory_named_states: dict[str, str] = {}
-
-    def trajectory_extras(self, over_time) -> dict:
-        """Scenario arrays for `trajectories.npz`.
-
-        Args:
-            over_time: `over_time(key) -> (E, T+1, ...)` array of a rollout key (the reset
-                sample, then every step's), NaN after each episode's end.
-
-        Returns:
-            `{name: array}` (inspection: `coverage`, the fraction of points inspected).
-        """
-        return {}
 
     def _clf(self, x: torch.Tensor) -> torch.Tensor:
         if not self.system.has_clf:

@@ -9,6 +9,7 @@ scaled from `[0, 150] m x [0, 35] m/s` to `[-1, 1]`.
 from __future__ import annotations
 
 from safe_metarl.envs.base import EnvSettings, NoiseModel, RewardWeights, SafeControlEnv
+from safe_metarl.envs.registry import TaskSpec, register_task
 from safe_metarl.systems.cruise import CruiseControl
 
 
@@ -42,9 +43,54 @@ class CruiseEnv(SafeControlEnv):
     """
 
     system = CruiseControl()
-    fuel_as_delta_v = False
-    #: ∫|u| dt with u the paper's dimensionless thrust (units of g0); the paper labels it N·s
-    fuel_unit = "g0*s"
 
     def __init__(self, num_envs: int = 1, settings: EnvSettings | None = None, **kwargs):
         super().__init__(num_envs, settings or default_settings(), **kwargs)
+
+
+def plot_phase(ax, z, episodes, colour) -> None:
+    """The `(d, v)` phase plane coloured by the thrust `|u|` (the report's first panel)."""
+    import numpy as np
+    from matplotlib.collections import LineCollection
+
+    segs, mags = [], []
+    for e in episodes:
+        d, v = z["state"][e, :, 0], z["state"][e, :, 1]
+        u = np.abs(z["control"][e, :, 0])
+        pts = np.stack((d, v), -1)
+        seg = np.stack((pts[:-1], pts[1:]), 1)  # segment k runs under the control of step k
+        ok = np.isfinite(seg).all((1, 2)) & np.isfinite(u)
+        segs.append(seg[ok])
+        mags.append(u[ok])
+    seg, mag = np.concatenate(segs), np.concatenate(mags)
+    lc = LineCollection(seg, cmap="viridis", linewidths=1.2)
+    lc.set_array(mag)
+    # one scale for every column of the figure: the bank's input bound, else the data's
+    top = float(np.nanmax(z["u_max"][episodes])) if "u_max" in z else float(mag.max(initial=0.0))
+    lc.set_clim(0.0, top if top > 0 else 1.0)
+    ax.add_collection(lc)
+    for e in episodes:
+        ax.plot(
+            *z["state"][e, 0, :2], "o", color="k", mfc="w", ms=4, zorder=3, label="initial state"
+        )
+    ax.autoscale()
+    ax.figure.colorbar(lc, ax=ax, label="thrust $|u|$ ($g_0$)")
+    ax.set_xlabel("distance to the lead car $d$ (m)")
+    ax.set_ylabel("speed $v$ (m/s)")
+
+
+register_task(
+    TaskSpec(
+        name="cruise",
+        env_class=CruiseEnv,
+        settings_factory=default_settings,
+        label="Cruise Control",
+        # ∫|u| dt with u the paper's dimensionless thrust (units of g0); the paper: N·s
+        fuel_unit="g0*s",
+        fuel_per_mass=False,
+        clf_unit="m²/s²",
+        plot=plot_phase,
+        plot_needs=("control",),
+        marker="^",
+    )
+)

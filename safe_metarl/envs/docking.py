@@ -18,7 +18,7 @@ Defaults (the paper's Tables 1 and 2; SI units):
   faster than its guidance law `v = -r_cp / 10 s`, and the CLF-only QP (no cone, no
   noise, a slack weight suited to newtons) reaches 3 m after 39 s in the median case but
   is still 0.8 m away at 50 s (see `docs/scenarios/docking.md`);
-* fuel as total `Δv` (m/s); extra metrics (`DockingEnv.episode_extras`): time of
+* fuel as total `Δv` (m/s); extra metrics (`episode_extras`): time of
   flight to the dock (s) and the approach-angle error at the dock (deg).
 
 The adversarial variant ([`DockingAdversarialEnv`][safe_metarl.envs.docking.DockingAdversarialEnv]) lets the chief steer its spin rate
@@ -36,7 +36,7 @@ from tensordict import TensorDictBase
 
 from safe_metarl import keys
 from safe_metarl.envs.base import EnvSettings, NoiseModel, RewardWeights, SafeControlEnv
-from safe_metarl.metrics import first_episode_mask
+from safe_metarl.envs.registry import TaskSpec, register_task
 from safe_metarl.systems.docking import Docking
 
 
@@ -102,11 +102,7 @@ class DockingEnv(SafeControlEnv):
         torch.Size([4, 3, 5])
     """
 
-    trajectory_named_states = {"phi": "port_angle"}
-
     system = Docking()
-    fuel_as_delta_v = True
-    fuel_unit = "m/s"
     settings: DockingSettings
 
     def __init__(self, num_envs: int = 1, settings: DockingSettings | None = None, **kwargs):
@@ -135,8 +131,8 @@ class DockingEnv(SafeControlEnv):
         # the reported parameters, as the rollout records them (see completion)
         return self.docked(x, self.observed_params())
 
-    def _docking_steps(self, rollout: TensorDictBase):
-        """Per step of a `(B, T)` rollout: valid mask, docked flag, errors (flattened)."""
+    def _docking_steps(self, rollout: TensorDictBase, valid: torch.Tensor):
+        """Per step of a `(B, T)` rollout: docked flag (within `valid`), errors."""
         nxt = rollout.get("next")
         B, T = rollout.batch_size[:2]
         x = nxt.get(keys.STATE).reshape(B * T, -1)
@@ -146,30 +142,33 @@ class DockingEnv(SafeControlEnv):
         status = nxt.get(keys.QP_STATUS, None)
         if status is not None:
             docked = docked & (status.reshape(B, T) == 0)
-        valid = first_episode_mask(nxt.get(keys.DONE))
-        return valid, docked & valid, dist.reshape(B, T), ang.reshape(B, T)
+        return docked & valid, dist.reshape(B, T), ang.reshape(B, T)
 
-    def completion(self, rollout: TensorDictBase) -> torch.Tensor:
-        """Docking success per episode (float `(B,)`, 1 = docked before any violation)."""
-        _, docked, _, _ = self._docking_steps(rollout)
-        return docked.any(-1).to(torch.float64)
 
-    def episode_extras(self, rollout: TensorDictBase) -> dict[str, torch.Tensor]:
-        """`tof` (s) and `dock_angle_error` (deg) of docked episodes (NaN otherwise), and
-        `final_distance` (m) to the port at the episode's last step."""
-        valid, docked, dist, ang = self._docking_steps(rollout)
-        T = valid.shape[1]
-        steps = torch.arange(1, T + 1, device=valid.device).expand_as(valid)
-        k = torch.where(docked, steps, torch.full_like(steps, T + 1)).min(-1).values  # first dock
-        hit = k <= T
-        idx = (k.clamp(max=T) - 1).unsqueeze(-1)
-        nan = torch.full(k.shape, float("nan"), dtype=torch.float64, device=valid.device)
-        last = (valid.sum(-1) - 1).clamp(min=0).unsqueeze(-1)
-        return {
-            "tof": torch.where(hit, k.to(torch.float64) * self.settings.dt, nan),
-            "dock_angle_error": torch.where(hit, torch.rad2deg(ang.gather(1, idx)[:, 0]), nan),
-            "final_distance": dist.gather(1, last)[:, 0],
-        }
+def completion(env: DockingEnv, rollout: TensorDictBase, valid: torch.Tensor) -> torch.Tensor:
+    """Docking success per episode (float `(B,)`, 1 = docked before any violation)."""
+    docked, _, _ = env._docking_steps(rollout, valid)
+    return docked.any(-1).to(torch.float64)
+
+
+def episode_extras(
+    env: DockingEnv, rollout: TensorDictBase, valid: torch.Tensor
+) -> dict[str, torch.Tensor]:
+    """`tof` (s) and `dock_angle_error` (deg) of docked episodes (NaN otherwise), and
+    `final_distance` (m) to the port at the episode's last step."""
+    docked, dist, ang = env._docking_steps(rollout, valid)
+    T = valid.shape[1]
+    steps = torch.arange(1, T + 1, device=valid.device).expand_as(valid)
+    k = torch.where(docked, steps, torch.full_like(steps, T + 1)).min(-1).values  # first dock
+    hit = k <= T
+    idx = (k.clamp(max=T) - 1).unsqueeze(-1)
+    nan = torch.full(k.shape, float("nan"), dtype=torch.float64, device=valid.device)
+    last = (valid.sum(-1) - 1).clamp(min=0).unsqueeze(-1)
+    return {
+        "tof": torch.where(hit, k.to(torch.float64) * env.settings.dt, nan),
+        "dock_angle_error": torch.where(hit, torch.rad2deg(ang.gather(1, idx)[:, 0]), nan),
+        "final_distance": dist.gather(1, last)[:, 0],
+    }
 
 
 class DockingAdversarialEnv(DockingEnv):
@@ -228,3 +227,69 @@ class DockingAdversarialEnv(DockingEnv):
         omega = self._params["omega"]
         self._omega_seen = omega
         self._params = {**self._params, "omega": self.adversary_rate(x_next, omega)}
+
+
+def plot_xy(ax, z, episodes, colour) -> None:
+    """The `XY` path with the line-of-sight cone at the start and at the end."""
+    import numpy as np
+
+    reach = 1.0
+    for e in episodes:
+        px, py = z["state"][e, :, 0], z["state"][e, :, 1]
+        ax.plot(px, py, color=colour(e), lw=0.8, alpha=0.7)
+        ax.plot(px[0], py[0], "o", color=colour(e), ms=3, label="initial position")
+        reach = max(reach, float(np.nanmax(np.hypot(px, py))))
+    e = episodes[0]
+    rho, gamma = float(z["rho"][e]), float(z["gamma"][e])
+    phi = z["port_angle"][e]
+    ok = np.flatnonzero(np.isfinite(phi))
+    last = int(ok[-1]) if ok.size else 0
+    for k, ls, name in ((0, "-", "cone at start"), (last, ":", "cone at end")):
+        apex = rho * np.array([np.cos(phi[k]), np.sin(phi[k])])
+        for s in (-1.0, 1.0):
+            edge = apex + 1.1 * reach * np.array(
+                [np.cos(phi[k] + s * gamma), np.sin(phi[k] + s * gamma)]
+            )
+            ax.plot(
+                [apex[0], edge[0]],
+                [apex[1], edge[1]],
+                color="0.4",
+                ls=ls,
+                lw=1.0,
+                label=name if s > 0 else None,
+            )
+    ax.plot(0.0, 0.0, "k+", ms=8, label="target centre")
+    ax.set_xlabel("$p_x$ (m)")
+    ax.set_ylabel("$p_y$ (m)")
+
+
+_REPORTING = dict(
+    fuel_unit="m/s",
+    fuel_per_mass=True,
+    clf_unit="m²/s²",
+    plot=plot_xy,
+    plot_needs=("rho", "gamma", "port_angle"),
+    marker="o",
+    completion=completion,
+    episode_extras=episode_extras,
+    named_states={"phi": "port_angle"},
+)
+register_task(
+    TaskSpec(
+        name="docking",
+        env_class=DockingEnv,
+        settings_factory=default_settings,
+        label="Cooperative Docking",
+        **_REPORTING,
+    )
+)
+register_task(
+    TaskSpec(
+        name="docking_adversarial",
+        env_class=DockingAdversarialEnv,
+        settings_factory=adversarial_settings,
+        label="Adversarial Docking",
+        group="adversarial",
+        **_REPORTING,
+    )
+)

@@ -37,9 +37,8 @@ import torch
 from tensordict import TensorDictBase
 from torchrl.data import Unbounded
 
-from safe_metarl import keys
 from safe_metarl.envs.base import EnvSettings, NoiseModel, RewardWeights, SafeControlEnv
-from safe_metarl.metrics import first_episode_mask
+from safe_metarl.envs.registry import TaskSpec, TimeSeries, register_task
 from safe_metarl.systems.inspection import (
     Inspection,
     InspectionAdversarial,
@@ -107,14 +106,7 @@ class InspectionEnv(SafeControlEnv):
         (torch.Size([4, 3, 11]), torch.Size([4, 3, 1]))
     """
 
-    trajectory_separate_states = {"theta_s": "sun_angle"}
-
-    def trajectory_extras(self, over_time) -> dict:
-        return {"coverage": over_time(POINTS_INSPECTED)[..., 0] / self.settings.n_points}
-
     system: Inspection = Inspection()
-    fuel_as_delta_v = True
-    fuel_unit = "m/s"
     settings: InspectionSettings
 
     def __init__(self, num_envs: int = 1, settings: InspectionSettings | None = None, **kwargs):
@@ -215,13 +207,50 @@ class InspectionEnv(SafeControlEnv):
         out[POINTS_INSPECTED] = self._inspected.sum(-1, keepdim=True)
         return out
 
-    def completion(self, rollout: TensorDictBase) -> torch.Tensor:
-        """Fraction of the surface points inspected by the end of each episode: `(B,)`."""
-        nxt = rollout.get("next")
-        valid = first_episode_mask(nxt.get(keys.DONE))
-        last = (valid.sum(-1) - 1).clamp(min=0).unsqueeze(-1)
-        count = nxt.get(POINTS_INSPECTED)[..., 0].gather(1, last)[:, 0]
-        return count.to(torch.float64) / self.settings.n_points
+
+def completion(env: InspectionEnv, rollout: TensorDictBase, valid: torch.Tensor) -> torch.Tensor:
+    """Fraction of the surface points inspected by the end of each episode: `(B,)`."""
+    last = (valid.sum(-1) - 1).clamp(min=0).unsqueeze(-1)
+    count = rollout.get(("next", POINTS_INSPECTED))[..., 0].gather(1, last)[:, 0]
+    return count.to(torch.float64) / env.settings.n_points
+
+
+def trajectory_extras(env: InspectionEnv, over_time) -> dict:
+    """`coverage` `(E, T+1)`: the fraction of points inspected."""
+    return {"coverage": over_time(POINTS_INSPECTED)[..., 0] / env.settings.n_points}
+
+
+def plot_xy(ax, z, episodes, colour) -> None:
+    """The `XY` path over the keep-in annulus and the keep-out zone."""
+    import numpy as np
+
+    e = episodes[0]
+    r_in = float(z["chief_radius"][e] + z["deputy_radius"][e])
+    r_out = float(z["keep_in_radius"][e])
+    reach = r_in
+    for e in episodes:
+        x, y = z["state"][e, :, 0], z["state"][e, :, 1]
+        ax.plot(x, y, color=colour(e), lw=0.8, alpha=0.8, zorder=2)
+        ax.plot(x[0], y[0], "o", color=colour(e), ms=3, zorder=2, label="initial position")
+        reach = max(reach, float(np.nanmax(np.hypot(x, y))))
+    # zoom on the paths (the keep-in radius is ~10x the usual range), the annulus behind
+    lim = min(1.15 * r_out, max(1.2 * reach, 3.0 * r_in))
+    a = np.linspace(0.0, 2.0 * np.pi, 361)
+    ax.fill(
+        np.concatenate((r_out * np.cos(a), r_in * np.cos(a[::-1]))),
+        np.concatenate((r_out * np.sin(a), r_in * np.sin(a[::-1]))),
+        color="C2",
+        alpha=0.12,
+        lw=0,
+        label=f"keep-in annulus ($R_{{max}}$ = {r_out:.0f} m)",
+    )
+    ax.plot(r_out * np.cos(a), r_out * np.sin(a), color="C2", lw=0.8)
+    ax.fill(r_in * np.cos(a), r_in * np.sin(a), color="0.5", alpha=0.6, lw=0, label="keep-out zone")
+    ax.set_xlim(-lim, lim)
+    ax.set_ylim(-lim, lim)
+    ax.set_aspect("equal")
+    ax.set_xlabel("$x$ (m)")
+    ax.set_ylabel("$y$ (m)")
 
 
 def adversarial_settings(**overrides) -> InspectionSettings:
@@ -266,3 +295,35 @@ class InspectionAdversarialEnv(InspectionEnv):
         rhat = r / r.norm(dim=-1, keepdim=True).clamp_min(1e-300)
         accel = self.push_per_step() / self.settings.dt
         return (self._params["mass"] * accel)[:, None] * rhat
+
+
+_REPORTING = dict(
+    fuel_unit="m/s",
+    fuel_per_mass=True,
+    plot=plot_xy,
+    plot_needs=("chief_radius", "deputy_radius", "keep_in_radius"),
+    series=(TimeSeries("coverage", "coverage (%)", 100.0),),
+    marker="s",
+    completion=completion,
+    trajectory_extras=trajectory_extras,
+    separate_states={"theta_s": "sun_angle"},
+)
+register_task(
+    TaskSpec(
+        name="inspection",
+        env_class=InspectionEnv,
+        settings_factory=default_settings,
+        label="Cooperative Inspection",
+        **_REPORTING,
+    )
+)
+register_task(
+    TaskSpec(
+        name="inspection_adversarial",
+        env_class=InspectionAdversarialEnv,
+        settings_factory=adversarial_settings,
+        label="Adversarial Inspection",
+        group="adversarial",
+        **_REPORTING,
+    )
+)

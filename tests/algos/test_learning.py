@@ -10,7 +10,7 @@ import torch
 from hydra import compose, initialize_config_module
 
 from safe_metarl.algos.common import make_models
-from safe_metarl.evaluate import run_bank
+from safe_metarl.evaluation.rollout import run_bank
 from safe_metarl.train import train
 
 

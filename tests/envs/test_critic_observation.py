@@ -5,12 +5,13 @@ import torch
 from torchrl.envs.utils import check_env_specs
 
 from safe_metarl import keys
-from safe_metarl.envs import TASKS
+from safe_metarl.envs import get_task, task_names
 
 
-@pytest.mark.parametrize("task", sorted(TASKS))
+@pytest.mark.parametrize("task", task_names())
 def test_critic_observation_layout(task):
-    env_cls, factory = TASKS[task]
+    spec = get_task(task)
+    env_cls, factory = spec.env_class, spec.settings_factory
     s = factory()
     s.critic_observation = True
     s.horizon = 5
@@ -51,6 +52,7 @@ def test_critic_observation_layout(task):
 
 
 def test_off_by_default():
-    env_cls, factory = TASKS["cruise"]
+    spec = get_task("cruise")
+    env_cls, factory = spec.env_class, spec.settings_factory
     td = env_cls(2, factory(), seed=0).reset()
     assert keys.CRITIC_OBS not in td.keys()

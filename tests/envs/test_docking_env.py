@@ -9,6 +9,7 @@ from torchrl.envs import TransformedEnv
 from torchrl.envs.utils import check_env_specs
 
 from safe_metarl.envs import get_task
+from safe_metarl.evaluation.metrics import first_episode_mask
 from safe_metarl.envs.docking import (
     DockingAdversarialEnv,
     DockingEnv,
@@ -35,12 +36,14 @@ def _control(B, u=None):
 class TestDockingEnv:
     @pytest.mark.parametrize("task", TASKS)
     def test_specs(self, task):
-        env_cls, settings = get_task(task)
+        spec = get_task(task)
+        env_cls, settings = spec.env_class, spec.settings_factory
         check_env_specs(env_cls(4, settings(), seed=0))
 
     @pytest.mark.parametrize("task", TASKS)
     def test_specs_with_filter(self, task):
-        env_cls, settings = get_task(task)
+        spec = get_task(task)
+        env_cls, settings = spec.env_class, spec.settings_factory
         base = env_cls(4, settings(), seed=0)
         env = TransformedEnv(base, SafetyFilter(base.system, orders=1))
         check_env_specs(env)
@@ -52,7 +55,8 @@ class TestDockingEnv:
     def test_defaults_and_horizons(self):
         s, a = default_settings(), adversarial_settings()
         assert (s.dt, s.horizon, a.horizon) == (0.1, 500, 1000)
-        assert DockingEnv.fuel_as_delta_v and DockingEnv.fuel_unit == "m/s"
+        spec = get_task("docking")
+        assert spec.fuel_per_mass and spec.fuel_unit == "m/s" and spec.env_class is DockingEnv
 
     def test_initial_states_inside_the_cone(self):
         env = DockingEnv(2000, seed=1)
@@ -106,8 +110,9 @@ class TestDockingEnv:
         assert nxt["terminated"][:, 0].tolist() == [True, False, False]
         assert nxt["done"][:, 0].tolist() == [True, False, False]
         ro = torch.stack(steps, 1)
-        assert env.completion(ro).tolist() == [1.0, 0.0, 0.0]
-        ex = env.episode_extras(ro)
+        spec, valid = get_task("docking"), first_episode_mask(ro["next", "done"])
+        assert spec.completion(env, ro, valid).tolist() == [1.0, 0.0, 0.0]
+        ex = spec.episode_extras(env, ro, valid)
         assert ex["tof"][0].item() == pytest.approx(0.1)
         assert math.isnan(ex["tof"][1].item())
         assert 0.0 < ex["dock_angle_error"][0].item() < 0.2  # the port turned 0.06 deg

@@ -9,6 +9,7 @@ from torchrl.envs import TransformedEnv
 from torchrl.envs.utils import check_env_specs
 
 from safe_metarl.envs import get_task
+from safe_metarl.evaluation.metrics import first_episode_mask
 from safe_metarl.envs.inspection import (
     InspectionAdversarialEnv,
     InspectionEnv,
@@ -34,12 +35,14 @@ def _control(B):
 class TestInspectionEnv:
     @pytest.mark.parametrize("task", TASKS)
     def test_specs(self, task):
-        env_cls, settings = get_task(task)
+        spec = get_task(task)
+        env_cls, settings = spec.env_class, spec.settings_factory
         check_env_specs(env_cls(3, settings(), seed=0))
 
     @pytest.mark.parametrize("task", TASKS)
     def test_specs_with_filter(self, task):
-        env_cls, settings = get_task(task)
+        spec = get_task(task)
+        env_cls, settings = spec.env_class, spec.settings_factory
         base = env_cls(3, settings(), seed=0)
         filt = SafetyFilter(base.system, orders=1, nominal_control=True)
         assert filt.codec.action_dim == 6 + 3  # two gains per barrier, a nominal thrust
@@ -96,7 +99,9 @@ class TestInspectionEnv:
             u_pen = 0.0  # zero thrust
             assert nxt["reward"][:, 0].double() == pytest.approx(w * new.double() - u_pen)
         ro = torch.stack(steps, 1)
-        assert env.completion(ro).tolist() == pytest.approx((n0.double() / 100).tolist())
+        valid = first_episode_mask(ro["next", "done"])
+        got = get_task("inspection").completion(env, ro, valid)
+        assert got.tolist() == pytest.approx((n0.double() / 100).tolist())
 
     def test_partial_reset_keeps_coverage_of_running_envs(self):
         env = InspectionEnv(3, seed=0)

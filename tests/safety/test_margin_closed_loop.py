@@ -19,7 +19,7 @@ from torchrl.envs import TransformedEnv
 
 from safe_metarl.envs.base import EvalBank, NoiseModel
 from safe_metarl.envs.cruise import CruiseEnv, default_settings
-from safe_metarl.metrics import episode_metrics, first_episode_mask
+from safe_metarl.evaluation.metrics import episode_metrics, first_episode_mask
 from safe_metarl.safety.iccbf import iccbf_hierarchy
 from safe_metarl.transforms.safety_filter import SafetyFilter
 

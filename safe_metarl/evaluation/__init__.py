@@ -1,0 +1,11 @@
+"""Evaluation on a fixed bank of cases, shared by `train`, `evaluate` and `tune`.
+
+* `metrics`: per-episode metrics of a rollout and the `eval.json` statistics;
+* `rollout`: the fixed-gain policy, the task's bank and one deterministic run over it
+  (`run_bank`), with the task's own metrics from its registry entry;
+* `paired`: the paired comparison with the fixed gains on the same cases;
+* `npz`: the arrays of `trajectories.npz` (the file `report` plots).
+
+This layer sits above `algos/` (it builds the filtered env from the config with
+`algos.common`) and below the entry points.
+"""

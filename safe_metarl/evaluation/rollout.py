@@ -1,0 +1,174 @@
+"""One deterministic run of a policy over a task's bank of cases.
+
+The bank (initial states and hidden parameters of `eval.episodes` cases) is generated
+from `eval.bank_seed` and is the same for every policy, or read from `eval.bank_file`.
+The environment's noise stream follows the bank (seed `bank_seed + 1`), so a loaded bank
+reproduces its evaluation exactly.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from torchrl.envs.utils import ExplorationType, set_exploration_type, step_mdp
+
+from safe_metarl import keys
+from safe_metarl.algos.common import base_env_of, fixed_gain_action, make_base_env, make_env
+from safe_metarl.envs.base import EvalBank, SafeControlEnv
+from safe_metarl.envs.registry import TaskSpec, get_task
+from safe_metarl.evaluation.metrics import episode_metrics, first_episode_mask, summarize
+from safe_metarl.progress import progress_bar
+
+
+class FixedGainPolicy(TensorDictModuleBase):
+    """Writes the same action (a fixed set of ICCBF gains) for every env at every step."""
+
+    def __init__(self, action: torch.Tensor):
+        super().__init__()
+        self.in_keys = [keys.OBS]
+        self.out_keys = [keys.ACTION]
+        self.register_buffer("action", action)
+
+    def forward(self, td):
+        # an (n_a,) action for every env, or a (B, n_a) one per env (the tuning grid)
+        td.set(keys.ACTION, self.action.expand(*td.batch_size, -1).clone())
+        return td
+
+
+def fixed_policy(cfg) -> FixedGainPolicy:
+    """The fixed-gain baseline of `task.fixed_gains`."""
+    return FixedGainPolicy(fixed_gain_action(cfg))
+
+
+def load_bank(cfg) -> EvalBank:
+    """The task's evaluation bank: from `eval.bank_file` if set, else from `bank_seed`.
+
+    A bank file (written by `EvalBank.save`, e.g. with `eval.save_bank=true`) must
+    belong to the task and hold `eval.episodes` cases.
+    """
+    n, seed = int(cfg.eval.episodes), int(cfg.eval.bank_seed)
+    path = cfg.eval.get("bank_file")
+    if not path:
+        return make_base_env(cfg.task, 1, seed).make_bank(n, seed)
+    if not Path(str(path)).exists():
+        raise FileNotFoundError(f"eval.bank_file={path} does not exist")
+    bank = EvalBank.load(str(path), task=str(cfg.task.name))
+    if len(bank) != n:
+        raise ValueError(
+            f"eval.bank_file={path} holds {len(bank)} cases but eval.episodes={n}; "
+            f"set eval.episodes={len(bank)}"
+        )
+    return bank
+
+
+def task_metrics(
+    spec: TaskSpec, base: SafeControlEnv, rollout: TensorDictBase
+) -> tuple[dict, dict[str, torch.Tensor]]:
+    """`(summary, per_episode)` of a `(B, T)` bank rollout: the common metrics, the
+    task's completion and its extra metrics (registry entry `spec`)."""
+    per = episode_metrics(rollout, base.settings.dt, mass_normalised=spec.fuel_per_mass)
+    valid = first_episode_mask(rollout.get(("next", keys.DONE)))
+    if spec.completion is not None:
+        per["completion"] = spec.completion(base, rollout, valid)
+    summary = summarize(per)
+    extras = {} if spec.episode_extras is None else spec.episode_extras(base, rollout, valid)
+    for name, values in extras.items():
+        # scenario metrics (docking: time of flight, angle error) over episodes where defined
+        v = values.double()
+        ok = torch.isfinite(v)
+        summary[f"{name}_mean"] = float(v[ok].mean()) if ok.any() else None
+        summary[f"{name}_defined"] = int(ok.sum())
+    return summary, per
+
+
+@torch.no_grad()
+def run_bank(
+    cfg,
+    policy: TensorDictModuleBase,
+    progress: bool = True,
+    deterministic: bool = True,
+    bank: EvalBank | None = None,
+):
+    """Run `policy` on the task's bank; returns `(summary, per_episode, rollout)`.
+
+    `deterministic=False` samples from the policy (as during training) instead of using
+    its deterministic action. `bank` replaces the task's bank (`load_bank`); the
+    tuning command runs a grid of gains as one bank of cases x grid points.
+    """
+    bank = load_bank(cfg) if bank is None else bank
+    n = len(bank)
+    modules = () if isinstance(policy, FixedGainPolicy) else (policy,)  # primers for its state
+    # the noise stream follows the bank (a loaded bank reproduces its evaluation exactly)
+    env = make_env(cfg, n, bank.seed + 1, bank=bank, modules=modules)
+    base = base_env_of(env)
+    horizon = base.settings.horizon
+    steps = []
+    mode = ExplorationType.DETERMINISTIC if deterministic else ExplorationType.RANDOM
+    with set_exploration_type(mode):
+        td = env.reset()
+        done = torch.zeros(n, dtype=torch.bool)
+        for _ in progress_bar(range(horizon), desc=f"eval {cfg.task.name}", enabled=progress):
+            td = policy(td)
+            td = env.step(td)
+            steps.append(
+                td.exclude(*[k for k in td.keys() if str(k).startswith(("actor_", "critic_", "_"))])
+            )
+            done |= td.get(("next", keys.DONE)).reshape(n)
+            if bool(done.all()):
+                break
+            td = step_mdp(td)
+    rollout = torch.stack(steps, dim=1)
+    spec = get_task(str(cfg.task.name))
+    summary, per = task_metrics(spec, base, rollout)
+    summary.update(
+        {
+            "task": cfg.task.name,
+            "bank_seed": bank.seed,
+            "fuel_unit": spec.fuel_unit,
+            "margin": str(cfg.filter.margin),
+            "qp": str(cfg.filter.qp),
+        }
+    )
+    if spec.external:  # `report` imports it to find the task's entry
+        summary["task_module"] = spec.module
+    return summary, per, rollout
+
+
+def periodic_eval(cfg, actor, episodes: int) -> dict:
+    """The deterministic policy on a small bank of `episodes` cases (`eval.bank_seed`)
+    during training; training's random streams are left untouched, so a run with periodic
+    evaluation trains exactly as one without.
+
+    Returns:
+        The bank's summary (as in `eval.json`, without the paired comparison).
+    """
+    from omegaconf import open_dict
+
+    small = cfg.copy()
+    with open_dict(small):
+        small.eval.episodes = int(episodes)
+        small.eval.bank_file = None
+    rng = torch.get_rng_state()
+    was_training = actor.training
+    try:
+        summary, _, _ = run_bank(small, actor.eval(), progress=False)
+    finally:
+        actor.train(was_training)
+        torch.set_rng_state(rng)
+    return summary
+
+
+def format_row(summary: dict) -> str:
+    """One human-readable line: fuel mean ± std [Q1, Q2, Q3], safe %, completion %."""
+    comp = summary.get("completion_rate")
+    comp_s = "--" if comp is None else f"{100 * comp:.1f}%"
+    return (
+        f"{summary.get('task')} {summary.get('algo', '')}+{summary.get('backbone', '')}: "
+        f"fuel {summary['fuel_mean']:.3f} ± {summary['fuel_std']:.3f} {summary['fuel_unit']} "
+        f"[{summary['fuel_q1']:.3f}, {summary['fuel_q2']:.3f}, {summary['fuel_q3']:.3f}]  "
+        f"safe {100 * summary['safe_rate']:.1f}%  completion {comp_s}  "
+        f"QP failures {100 * summary['qp_failure_rate']:.1f}%  ({summary['episodes']} cases)"
+    )
