@@ -9,13 +9,13 @@ from torchrl.envs import TransformedEnv
 from torchrl.envs.utils import check_env_specs
 
 from safe_metarl.envs import get_task
-from safe_metarl.evaluation.metrics import first_episode_mask
 from safe_metarl.envs.inspection import (
     InspectionAdversarialEnv,
     InspectionEnv,
     adversarial_settings,
     default_settings,
 )
+from safe_metarl.evaluation.metrics import first_episode_mask
 from safe_metarl.transforms.safety_filter import SafetyFilter
 
 F64 = torch.float64

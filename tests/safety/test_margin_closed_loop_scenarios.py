@@ -27,8 +27,8 @@ import torch
 from hydra import compose, initialize_config_module
 
 from safe_metarl.algos.common import fixed_gain_action
-from safe_metarl.evaluation.rollout import FixedGainPolicy, run_bank
 from safe_metarl.evaluation.metrics import first_episode_mask
+from safe_metarl.evaluation.rollout import FixedGainPolicy, run_bank
 from safe_metarl.safety.qp import QPStatus
 
 
