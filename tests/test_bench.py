@@ -10,7 +10,8 @@ import math
 import pytest
 
 from safe_metarl.bench import main
-from safe_metarl.bench.common import TASKS, PeakMemory, time_adaptive
+from safe_metarl.bench.common import PeakMemory, time_adaptive
+from safe_metarl.envs.registry import task_names
 
 
 def _positive_finite(x) -> bool:
@@ -74,14 +75,15 @@ class TestBench:
         res = main(["env", "--quick", "--json", str(out)])
         _check_common(res)
         assert json.loads(out.read_text())["settings"] == res["settings"]
-        assert [t["task"] for t in res["tasks"]] == list(TASKS)
+        tasks = task_names()  # every registered task by default
+        assert [t["task"] for t in res["tasks"]] == tasks
         assert all(_positive_finite(r["per_env_loop_steps_per_s"]) for r in res["loop"])
         cells = {(r["task"], r["backend"], r["batch"]) for r in res["results"]}
-        assert cells == {(t, b, n) for t in TASKS for b in ("batched", "clarabel") for n in (1, 8)}
+        assert cells == {(t, b, n) for t in tasks for b in ("batched", "clarabel") for n in (1, 8)}
         for r in res["results"]:
             assert not r.get("skipped"), r
             assert _positive_finite(r["ratio"]) and _positive_finite(r["env_steps_per_s"])
-        assert set(res["goal"]["per_task"]) == set(TASKS)
+        assert set(res["goal"]["per_task"]) == set(tasks)
 
     def test_env_skips_past_the_wall_budget(self):
         res = main(

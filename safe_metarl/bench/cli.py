@@ -11,7 +11,8 @@ from pathlib import Path
 import torch
 
 from safe_metarl.bench import common
-from safe_metarl.bench.common import TASKS, parse_list, print_table
+from safe_metarl.bench.common import parse_list, print_table
+from safe_metarl.envs.registry import load_task_module, task_names
 from safe_metarl.errors import ConfigError, exits_on_config_error
 from safe_metarl.safety.qp import BACKENDS as QP_BACKENDS
 
@@ -32,6 +33,13 @@ def _parser() -> tuple[argparse.ArgumentParser, dict[str, argparse.ArgumentParse
     )
     shared.add_argument("--json", type=Path, default=None, help="also write the JSON here")
     shared.add_argument("--quick", action="store_true", help="tiny sizes, for the test suite")
+    shared.add_argument(
+        "--task-module",
+        action="append",
+        default=[],
+        metavar="MODULE",
+        help="import MODULE first: it registers a task defined outside the package",
+    )
 
     ap = argparse.ArgumentParser(
         prog="python -m safe_metarl.bench",
@@ -43,7 +51,7 @@ def _parser() -> tuple[argparse.ArgumentParser, dict[str, argparse.ArgumentParse
     sub = ap.add_subparsers(dest="cmd", required=True)
 
     e = sub.add_parser("env", parents=[shared], help="filtered env steps/s vs the per-env loop")
-    e.add_argument("--tasks", type=_strs, default=list(TASKS))
+    e.add_argument("--tasks", type=_strs, default=None, help="default: every task")
     e.add_argument("--batches", type=_ints, default=[1, 32, 256, 1024, 4096])
     e.add_argument("--backends", type=_strs, default=["batched", "clarabel"])
     e.add_argument("--budget", type=float, default=2.0, help="timing budget per cell (s)")
@@ -56,7 +64,7 @@ def _parser() -> tuple[argparse.ArgumentParser, dict[str, argparse.ArgumentParse
     mg = sub.add_parser(
         "margin", parents=[shared], help="filtered env step time, margin on vs off (one run)"
     )
-    mg.add_argument("--tasks", type=_strs, default=list(TASKS))
+    mg.add_argument("--tasks", type=_strs, default=None, help="default: every task")
     mg.add_argument("--batches", type=_ints, default=[32, 1024])
     mg.add_argument("--budget", type=float, default=2.0, help="timing budget per cell (s)")
     mg.add_argument("--min-reps", type=int, default=3, help="fewest timed steps per cell")
@@ -214,7 +222,6 @@ def _tables(res: dict, cmd: str) -> None:
 
 def _check_choices(args) -> None:
     """Names given to list flags (`--tasks`, `--backbones`, `--backends`) must be known."""
-    from safe_metarl.envs import task_names
     from safe_metarl.modules.backbones import BACKBONES
     from safe_metarl.safety.qp import BACKENDS
 
@@ -247,6 +254,10 @@ def main(argv=None) -> dict:
         for cmd, defaults in QUICK.items():
             subparsers[cmd].set_defaults(**defaults)
     args = ap.parse_args(argv)
+    for module in args.task_module:
+        load_task_module(module)
+    if hasattr(args, "tasks") and args.tasks is None:
+        args.tasks = task_names()  # every registered task, the paper's order
     _check_choices(args)
     threads = torch.get_num_threads()
     torch.set_num_threads(args.threads)
@@ -312,7 +323,7 @@ def _dispatch(args) -> dict:
     if args.cmd == "inference":
         from safe_metarl.bench import inference
 
-        tasks = common.check_tasks(args.tasks or list(TASKS))
+        tasks = common.check_tasks(args.tasks)
         res = inference.bench_inference(tasks, args.backbones, args.reps, qp=args.qp)
         res["goal"] = inference.summarise(res)
         return res

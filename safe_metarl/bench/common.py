@@ -23,9 +23,6 @@ from dataclasses import dataclass
 
 import torch
 
-#: every scenario the benchmarks step, in the order they are reported
-TASKS = ("cruise", "docking", "inspection", "docking_adversarial", "inspection_adversarial")
-
 
 def compose_cfg(
     task: str = "cruise",
@@ -37,7 +34,8 @@ def compose_cfg(
     """The project's Hydra config for one cell (`logger=none`), as `train` composes it.
 
     Args:
-        task: task name (see `TASKS`).
+        task: a registered task name (`safe_metarl.envs.registry.task_names()`); a task
+            registered outside the package brings its config directory (`config_dir`).
         backbone: backbone name (`gru | lstm | mamba2 | mlp`).
         qp: `filter.qp` (`batched | clarabel`).
         margin: `filter.margin` (`none | da`).
@@ -45,7 +43,12 @@ def compose_cfg(
     """
     from hydra import compose, initialize_config_module
 
+    from safe_metarl.envs.registry import get_task
+
+    spec = get_task(task)
+    search = [f"hydra.searchpath=[file://{spec.config_dir}]"] if spec.config_dir else []
     base = [
+        *search,
         f"task={task}",
         f"backbone={backbone}",
         f"filter.qp={qp}",
@@ -64,7 +67,7 @@ def parse_list(text: str, cast=str) -> list:
 
 def check_tasks(tasks: Sequence[str]) -> list[str]:
     """Validate task names against the registry; the error lists the valid choices."""
-    from safe_metarl.envs import task_names
+    from safe_metarl.envs.registry import task_names
 
     valid = task_names()
     bad = [t for t in tasks if t not in valid]

@@ -85,6 +85,9 @@ class TaskSpec:
             `state` (inspection's Sun angle: `{"theta_s": "sun_angle"}`).
         named_states: state components also saved as arrays of their own.
         module: the module that registered the task (imported to find it again).
+        config_dir: for a task outside the package, the Hydra config directory that holds
+            its `task/<name>.yaml` (added to `hydra.searchpath` where the package
+            composes a config itself, e.g. the benchmarks); empty for the package's own.
     """
 
     name: str
@@ -105,6 +108,7 @@ class TaskSpec:
     separate_states: Mapping[str, str] = field(default_factory=dict)
     named_states: Mapping[str, str] = field(default_factory=dict)
     module: str = ""
+    config_dir: str = ""
 
     def __post_init__(self):
         if self.group not in GROUPS:
