@@ -31,9 +31,12 @@ from pathlib import Path
 
 from omegaconf import OmegaConf
 
+from safe_metarl.envs.registry import task_list
 from safe_metarl.errors import ConfigError, exits_on_config_error
 
 CONF = Path(__file__).parent / "conf" / "study.yaml"
+# `${tasks:}` / `${tasks:cooperative}` in the grid: the registered tasks, not a list by hand
+OmegaConf.register_new_resolver("tasks", task_list, replace=True)
 
 
 @dataclass(frozen=True)
@@ -70,7 +73,8 @@ def load_grid(path: Path = CONF, frames: int | None = None) -> tuple[list[Cell],
     for g in spec["groups"]:
         for algo in g["algos"]:
             for backbone in g["backbones"]:
-                for task in g["tasks"]:
+                tasks = g["tasks"]
+                for task in tasks.split(",") if isinstance(tasks, str) else tasks:
                     if task not in spec["budgets"]:
                         raise ConfigError(
                             f"{path}: no budget for task {task!r}; "

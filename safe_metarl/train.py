@@ -35,12 +35,14 @@ from safe_metarl.algos.common import (
     write_json,
 )
 from safe_metarl.algos.loop import collector_state
-from safe_metarl.envs.registry import load_task_module
+from safe_metarl.envs.registry import load_task_module, task_list
 from safe_metarl.evaluation.paired import format_paired, paired_vs_fixed
 from safe_metarl.evaluation.rollout import format_row, periodic_eval, run_bank
 from safe_metarl.progress import TrainingProgress, format_duration
 from safe_metarl.validate import budget_note, check_config, exits_on_config_error
 
+# `${tasks:}` in sweep files (conf/experiment/): the registered tasks, not a list by hand
+OmegaConf.register_new_resolver("tasks", task_list, replace=True)
 log = logging.getLogger("safe_metarl.train")
 
 

@@ -255,8 +255,10 @@ def test_report_usage_errors_exit_2(capsys, tmp_path):
 def test_every_cell_of_the_paper_experiment_is_valid():
     import itertools
 
+    from safe_metarl.envs.registry import task_names
+
     for task, algo, backbone in itertools.product(
-        ("cruise", "docking", "inspection", "docking_adversarial", "inspection_adversarial"),
+        task_names(),  # the tasks `experiment=paper` sweeps (`${tasks:}`)
         ("ppo", "sac"),
         ("lstm", "gru", "mamba2"),
     ):

@@ -10,11 +10,11 @@ budgets:
 groups:
   - algos: [ppo]
     backbones: [lstm, gru, mamba2, mlp]
-    tasks: [cruise, docking, inspection, docking_adversarial, inspection_adversarial]
+    tasks: ${tasks:}                   # every registered task
     seeds: [0]
   - algos: [sac]
     backbones: [lstm, gru, mamba2]
-    tasks: [cruise, docking, inspection]
+    tasks: ${tasks:cooperative}
     seeds: [0]
   - algos: [ppo]                       # the seed study (mean and spread across seeds)
     backbones: [lstm, gru, mamba2, mlp]

@@ -197,6 +197,13 @@ def task_names(group: str | None = None) -> list[str]:
     return [n for n in names if group is None or _TASKS[n].group == group]
 
 
+def task_list(group: str = "") -> str:
+    """`task_names(group)` as one comma-separated string: the `${tasks:}` resolver
+    (`${tasks:cooperative}`, `${tasks:adversarial}`) of the sweep files
+    (`conf/experiment/`, `conf/study.yaml`), registered by `train` and `study`."""
+    return ",".join(task_names(group or None))
+
+
 def unregister_task(name: str) -> None:
     """Remove a task (tests that register a scenario of their own clean up with it)."""
     _TASKS.pop(name, None)

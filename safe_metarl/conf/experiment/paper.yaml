@@ -19,7 +19,7 @@ hydra:
     params:
       algo: ppo,sac
       backbone: lstm,gru,mamba2
-      task: cruise,docking,inspection,docking_adversarial,inspection_adversarial
+      task: ${tasks:}        # every registered task (safe_metarl.envs.registry)
       seed: "0"
   sweep:
     dir: multirun/paper
