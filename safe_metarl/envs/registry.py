@@ -68,7 +68,7 @@ class TaskSpec:
         fuel_unit: unit of the fuel metric (`"m/s"` for `Δv`, `"g0*s"` for cruise).
         fuel_per_mass: fuel is `Δv` (thrust over the episode's `mass`), else `∫||u|| dt`.
         clf_unit: unit of the CLF `V` in figures (`"-"` when unknown or none).
-        plot: the trajectory panel ([`TrajectoryPlot`][safe_metarl.envs.registry.TrajectoryPlot]),
+        plot: the trajectory panel (`TrajectoryPlot`: `draw(ax, z, episodes, colour)`),
             drawn when `trajectories.npz` holds `plot_needs`; `None`: barriers and CLF only.
         plot_needs: the arrays `plot` reads besides `state`.
         series: extra panels over time after the barriers and the CLF.
