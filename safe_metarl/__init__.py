@@ -51,7 +51,7 @@ _EXPORTS = {
     "InspectionSettings": "safe_metarl.envs",
     "NoiseModel": "safe_metarl.envs",
     "RewardWeights": "safe_metarl.envs",
-    "EvalBank": "safe_metarl.envs",
+    "EvalBank": "safe_metarl.evaluation.bank",
     "SafetyFilter": "safe_metarl.transforms",
     "GainCodec": "safe_metarl.transforms",
     "make_actor_critic": "safe_metarl.modules",

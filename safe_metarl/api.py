@@ -148,7 +148,6 @@ def make_env(
     seed: int = 0,
     *,
     device: str = "cpu",
-    bank=None,
     modules: Sequence = (),
     critic_observation: bool = False,
     **overrides: Any,
@@ -160,7 +159,6 @@ def make_env(
         num_envs: batch size (`batch_size=(num_envs,)`).
         seed: seed of the env's generator (initial states, hidden parameters, noise).
         device: torch device of the env.
-        bank: an `EvalBank` to reset to (`num_envs` must equal its size).
         modules: policy/critic modules whose recurrent-state primers to append (e.g.
             the actor of `safe_metarl.modules.make_actor_critic`).
         critic_observation: also emit `"critic_observation"` (the privileged
@@ -176,7 +174,7 @@ def make_env(
     cfg = env_config(task, **overrides)
     cfg.device = str(device)
     cfg.algo.privileged_critic = bool(critic_observation)
-    return build(cfg, int(num_envs), int(seed), bank=bank, modules=tuple(modules))
+    return build(cfg, int(num_envs), int(seed), modules=tuple(modules))
 
 
 def fixed_gain_policy(task: str = "cruise", **overrides: Any):

@@ -33,6 +33,13 @@ CRITIC_OBS = "critic_observation"
 observation map of the *true* state, the normalised hidden parameters, the time left.
 """
 
+# --- reset inputs -----------------------------------------------------------------------
+INIT_STATE = "init_state"
+"""float64 (n,), given to `env.reset(td)`: the initial state of the episodes that reset
+(an evaluation bank's cases); not an output, so a partial reset never re-reads a state."""
+INIT_PARAMS = "init_params"
+"""nested, given to `env.reset(td)`: the hidden parameters of the episodes that reset."""
+
 # --- agent / filter ----------------------------------------------------------------------
 ACTION = "action"
 """float32, the policy's raw output in [-1, 1] (PPO ratios need it)."""

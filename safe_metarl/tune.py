@@ -34,9 +34,9 @@ import torch
 from omegaconf import DictConfig
 
 from safe_metarl.algos.common import make_base_env, make_filter, set_threads
-from safe_metarl.envs.base import EvalBank
 from safe_metarl.envs.registry import get_task, load_task_module
 from safe_metarl.errors import ConfigError, exits_on_config_error
+from safe_metarl.evaluation.bank import EvalBank
 from safe_metarl.evaluation.rollout import FixedGainPolicy, run_bank
 
 RULES = ("fuel", "completion")
@@ -100,7 +100,7 @@ def tune(cfg: DictConfig) -> dict:
     env_cls = get_task(cfg.task.name).env_class
     codec = make_filter(env_cls.system, cfg.task, cfg.filter).codec
     C, seed = int(cfg.tune.episodes), int(cfg.tune.bank_seed)
-    cases = make_base_env(cfg.task, 1, seed).make_bank(C, seed)
+    cases = EvalBank.draw(make_base_env(cfg.task, 1, seed), C, seed)
     per_chunk = max(1, int(cfg.tune.max_envs) // C)
     rows = []
     for start in range(0, len(points), per_chunk):

@@ -178,7 +178,7 @@ def test_tensorboard_logger_without_the_package_says_what_to_install(tmp_path, m
 
 
 def test_bank_saved_to_a_file_and_loaded_back_gives_the_same_evaluation(tmp_path):
-    from safe_metarl.envs.base import EvalBank
+    from safe_metarl.evaluation.bank import EvalBank
     from safe_metarl.evaluation.rollout import load_bank
 
     first = evaluate(

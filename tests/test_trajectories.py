@@ -9,6 +9,7 @@ from safe_metarl.algos.common import make_base_env
 from safe_metarl.envs.cruise import CruiseEnv, default_settings
 from safe_metarl.envs.registry import get_task
 from safe_metarl.evaluate import evaluate
+from safe_metarl.evaluation.bank import EvalBank
 from safe_metarl.evaluation.npz import trajectory_arrays
 
 
@@ -30,7 +31,9 @@ def _evaluate(tmp_path, task, episodes, horizon, *extra):
     summary = evaluate(cfg)
     with np.load(tmp_path / "trajectories.npz", allow_pickle=False) as z:
         arrays = dict(z)
-    bank = make_base_env(cfg.task, 1, cfg.eval.bank_seed).make_bank(episodes, cfg.eval.bank_seed)
+    bank = EvalBank.draw(
+        make_base_env(cfg.task, 1, cfg.eval.bank_seed), episodes, cfg.eval.bank_seed
+    )
     return summary, arrays, bank
 
 

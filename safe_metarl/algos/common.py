@@ -19,7 +19,7 @@ from tensordict.nn import TensorDictModuleBase
 from torchrl.envs import Compose, InitTracker, TransformedEnv
 from torchrl.modules.utils import get_primers_from_module
 
-from safe_metarl.envs import EvalBank, get_task
+from safe_metarl.envs import get_task
 from safe_metarl.envs.base import SafeControlEnv
 from safe_metarl.envs.filtered import FilteredEnv
 from safe_metarl.modules.backbones import make_actor_critic
@@ -63,13 +63,12 @@ def make_base_env(
     num_envs: int,
     seed: int,
     device="cpu",
-    bank: EvalBank | None = None,
     critic_observation: bool = False,
 ):
     env_cls = get_task(task_cfg.name).env_class
     settings = make_settings(task_cfg)
     settings.critic_observation = bool(critic_observation)
-    return env_cls(num_envs, settings, device=device, seed=seed, bank=bank)
+    return env_cls(num_envs, settings, device=device, seed=seed)
 
 
 def privileged_critic(cfg) -> bool:
@@ -114,7 +113,6 @@ def make_env(
     cfg,
     num_envs: int,
     seed: int,
-    bank: EvalBank | None = None,
     modules: tuple[TensorDictModuleBase, ...] = (),
 ) -> TransformedEnv:
     """Base env + [`SafetyFilter`][safe_metarl.transforms.safety_filter.SafetyFilter] + `InitTracker` + primers of `modules`
@@ -124,7 +122,6 @@ def make_env(
         num_envs,
         seed,
         device=cfg.get("device", "cpu"),
-        bank=bank,
         critic_observation=privileged_critic(cfg),
     )
     env = FilteredEnv(base, Compose(make_filter(base.system, cfg.task, cfg.filter), InitTracker()))

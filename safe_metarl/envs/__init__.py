@@ -10,7 +10,7 @@ Examples:
 
 from __future__ import annotations
 
-from safe_metarl.envs.base import EnvSettings, EvalBank, NoiseModel, RewardWeights, SafeControlEnv
+from safe_metarl.envs.base import EnvSettings, NoiseModel, RewardWeights, SafeControlEnv
 from safe_metarl.envs.cruise import CruiseEnv
 from safe_metarl.envs.docking import DockingAdversarialEnv, DockingEnv, DockingSettings
 from safe_metarl.envs.filtered import FilteredEnv, QPFailureWarning
@@ -27,7 +27,6 @@ __all__ = [
     "DockingEnv",
     "DockingSettings",
     "EnvSettings",
-    "EvalBank",
     "FilteredEnv",
     "InspectionAdversarialEnv",
     "InspectionEnv",

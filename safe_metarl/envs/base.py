@@ -5,6 +5,10 @@ Everything a scenario shares lives here: hidden-parameter sampling (the paper's 
 (additive Gaussian) and thrust noise (magnitude and direction errors, then saturation),
 float64 RK4 integration with substeps under a zero-order hold, min-max scaled observations,
 the paper's reward and termination, and partial resets through the `"_reset"` mask.
+Initial states and hidden parameters may be supplied to `env.reset(td)` (keys
+[`INIT_STATE`][safe_metarl.keys.INIT_STATE], [`INIT_PARAMS`][safe_metarl.keys.INIT_PARAMS]),
+TorchRL's convention for stateful envs: an evaluation bank is data handed to the reset, not
+a constructor argument.
 
 The env's action is the *control* `u` (key [`safe_metarl.keys.CONTROL`][safe_metarl.keys.CONTROL]); the
 [`SafetyFilter`][safe_metarl.transforms.safety_filter.SafetyFilter] transform maps the policy's
@@ -41,43 +45,6 @@ class RewardWeights:
     w_V: float = 1.0
     rho_V: float = 1.0
     w_cov: float = 0.0
-
-
-@dataclass
-class EvalBank:
-    """A fixed bank of evaluation cases: initial states `(K, n)` and parameters `(K,)` each."""
-
-    x0: torch.Tensor
-    params: dict[str, torch.Tensor]
-    seed: int
-
-    def __len__(self) -> int:
-        return self.x0.shape[0]
-
-    def save(self, path, task: str) -> None:
-        """Write the bank to `path` (`.npz`: `x0`, `param_<name>`, `seed`, `task`)."""
-        import numpy as np
-
-        arrays = {"x0": self.x0.cpu().numpy(), "seed": np.int64(self.seed), "task": np.str_(task)}
-        arrays.update({f"param_{k}": v.cpu().numpy() for k, v in self.params.items()})
-        with open(path, "wb") as f:  # an open file: numpy adds no ``.npz`` to the name
-            np.savez(f, **arrays)
-
-    @classmethod
-    def load(cls, path, task: str | None = None) -> EvalBank:
-        """Read a bank written by `save`; `task` checks it belongs to that task."""
-        import numpy as np
-
-        with np.load(path, allow_pickle=False) as z:
-            saved_task = str(z["task"])
-            if task is not None and saved_task != task:
-                raise ValueError(f"{path} holds a bank for task {saved_task!r}, not {task!r}")
-            params = {
-                k[len("param_") :]: torch.from_numpy(z[k].copy())
-                for k in z.files
-                if k.startswith("param_")
-            }
-            return cls(x0=torch.from_numpy(z["x0"].copy()), params=params, seed=int(z["seed"]))
 
 
 @dataclass
@@ -131,8 +98,6 @@ class SafeControlEnv(EnvBase):
         settings: scenario settings (see the subclass for defaults).
         device: torch device.
         seed: seed of the env's generator.
-        bank: optional `EvalBank`; environment `i` then always resets to case
-            `i` of the bank (`num_envs` must equal the bank size).
     """
 
     system: ControlAffineSystem
@@ -144,15 +109,11 @@ class SafeControlEnv(EnvBase):
         settings: EnvSettings,
         device: str | torch.device = "cpu",
         seed: int | None = None,
-        bank: EvalBank | None = None,
     ):
         if num_envs < 1:
             raise ValueError(f"num_envs must be >= 1, got {num_envs}")
         super().__init__(device=device, batch_size=torch.Size([num_envs]))
         self.settings = settings
-        self.bank = bank
-        if bank is not None and len(bank) != num_envs:
-            raise ValueError(f"bank has {len(bank)} cases but num_envs={num_envs}; make them equal")
         n, m = self.system.state_dim, self.system.control_dim
         for name, val, want in (
             ("obs_low", settings.obs_low, self.obs_dim),
@@ -281,15 +242,6 @@ class SafeControlEnv(EnvBase):
     def sample_initial_state(self, n: int, params: dict[str, torch.Tensor]) -> torch.Tensor:
         """Draw `(n, state_dim)` initial states, uniform over the `init_low/high` box."""
         return self._uniform((n, self.system.state_dim), self._init_low, self._init_high)
-
-    def make_bank(self, size: int, seed: int) -> EvalBank:
-        """A reproducible bank of `size` cases from `seed` (independent of this env's RNG)."""
-        saved = self.rng.get_state()
-        self.rng.manual_seed(seed)
-        params = self.sample_params(size)
-        x0 = self.sample_initial_state(size, params)
-        self.rng.set_state(saved)
-        return EvalBank(x0=x0, params=params, seed=seed)
 
     # ----------------------------------------------------------------------------- noise
     def measure(self, x: torch.Tensor) -> torch.Tensor:
@@ -425,8 +377,15 @@ class SafeControlEnv(EnvBase):
         return self.system.clf(x, self._params)
 
     def _observation_td(
-        self, x_meas: torch.Tensor, thrust: torch.Tensor, thrust_norm: torch.Tensor | None = None
+        self,
+        x_meas: torch.Tensor,
+        thrust: torch.Tensor,
+        h: torch.Tensor,
+        V: torch.Tensor,
+        thrust_norm: torch.Tensor | None = None,
     ) -> dict:
+        """The outputs of a reset or a step; `h` `(B, n_barriers)` and `V` `(B,)` are the
+        barriers and the CLF of the true state, computed once by the caller."""
         x = self._x
         if thrust_norm is None:
             thrust_norm = thrust.norm(dim=-1)
@@ -438,8 +397,8 @@ class SafeControlEnv(EnvBase):
                 {k: v.clone() for k, v in self.observed_params().items()},
                 batch_size=self.batch_size,
             ),
-            keys.BARRIER_TRUE: self.system.barriers(x, self._params),
-            keys.CLF_TRUE: self._clf(x).unsqueeze(-1),
+            keys.BARRIER_TRUE: h,
+            keys.CLF_TRUE: V.unsqueeze(-1),
             keys.THRUST: thrust,
             keys.THRUST_NORM: thrust_norm.unsqueeze(-1),
             keys.STEP_COUNT: self._steps.unsqueeze(-1).clone(),
@@ -449,16 +408,29 @@ class SafeControlEnv(EnvBase):
         return out
 
     # ----------------------------------------------------------------- EnvBase protocol
-    def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
+    def _reset(
+        self,
+        tensordict: TensorDictBase | None = None,
+        initial: TensorDictBase | None = None,
+        **kwargs,
+    ) -> TensorDictBase:
+        """A (partial) reset; the episodes that reset start from the `INIT_STATE` and
+        `INIT_PARAMS` given in `tensordict` (or in `initial`, where a `FilteredEnv`
+        passes them), else from fresh draws."""
         B = self.batch_size[0]
         mask = None
         if tensordict is not None and "_reset" in tensordict.keys():
             mask = tensordict.get("_reset").reshape(B)
-        if self.bank is not None:
-            new_p = {k: v.to(self.device) for k, v in self.bank.params.items()}
-            new_x = self.bank.x0.to(self.device)
+        given = initial if initial is not None else tensordict
+        given = {} if given is None else given
+        if keys.INIT_PARAMS in given.keys():  # supplied (an evaluation bank): no draw
+            p = given.get(keys.INIT_PARAMS)
+            new_p = {k: p.get(k).to(self.device, torch.float64) for k in self.system.params}
         else:
             new_p = self.sample_params(B)
+        if keys.INIT_STATE in given.keys():
+            new_x = given.get(keys.INIT_STATE).to(self.device, torch.float64)
+        else:
             new_x = self.sample_initial_state(B, new_p)
         if mask is None:
             self._params = new_p
@@ -473,7 +445,8 @@ class SafeControlEnv(EnvBase):
         self._on_reset(mask)
         x_meas = self.measure(self._x)
         thrust = torch.zeros(B, self.system.control_dim, dtype=torch.float64, device=self.device)
-        out = self._observation_td(x_meas, thrust)
+        h = self.system.barriers(self._x, self._params)
+        out = self._observation_td(x_meas, thrust, h, self._clf(self._x))
         out[keys.BARRIER_INTERSAMPLE] = out[keys.BARRIER_TRUE].clone()
         done = torch.zeros(B, 1, dtype=torch.bool, device=self.device)
         out.update({keys.DONE: done, keys.TERMINATED: done.clone(), keys.TRUNCATED: done.clone()})
@@ -560,7 +533,7 @@ class SafeControlEnv(EnvBase):
         if extra is not None:
             reward = reward + extra
         x_meas = self.measure(self._x)
-        out = self._observation_td(x_meas, thrust, thrust_norm)
+        out = self._observation_td(x_meas, thrust, h, V, thrust_norm)
         out[keys.BARRIER_INTERSAMPLE] = h_between
         out.update(recorded)
         out.update(

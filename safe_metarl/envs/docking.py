@@ -274,22 +274,14 @@ _REPORTING = dict(
     episode_extras=episode_extras,
     named_states={"phi": "port_angle"},
 )
-register_task(
-    TaskSpec(
-        name="docking",
-        env_class=DockingEnv,
-        settings_factory=default_settings,
-        label="Cooperative Docking",
-        **_REPORTING,
-    )
-)
-register_task(
-    TaskSpec(
-        name="docking_adversarial",
-        env_class=DockingAdversarialEnv,
-        settings_factory=adversarial_settings,
-        label="Adversarial Docking",
-        group="adversarial",
-        **_REPORTING,
-    )
-)
+for name, env_class, factory, label, group in (
+    ("docking", DockingEnv, default_settings, "Cooperative Docking", "cooperative"),
+    (
+        "docking_adversarial",
+        DockingAdversarialEnv,
+        adversarial_settings,
+        "Adversarial Docking",
+        "adversarial",
+    ),
+):
+    register_task(TaskSpec(name, env_class, factory, label, group, **_REPORTING))

@@ -1,7 +1,11 @@
 """`FilteredEnv`: the `TransformedEnv` that training, evaluation and `safe_metarl.make_env`
 build (a scenario, the `SafetyFilter`, `InitTracker`, any primers).
 
-It differs from `TransformedEnv` in one thing a TorchRL user meets first: a rollout that
+It differs from `TransformedEnv` in two things. `env.reset(td)` hands the base env the
+initial states and hidden parameters given in `td` (keys `INIT_STATE`, `INIT_PARAMS`:
+an evaluation bank's cases), which `TransformedEnv` would drop: it passes a reset only the
+keys of its state spec, and these are inputs of a reset, not state carried between steps
+(a state would be read again at every partial reset). And a rollout that
 a failed QP cut short says so. A random policy draws random class-K gains, the QP is
 often infeasible for them at the first steps, and a QP failure terminates the episode
 (the paper's $P_{fail}$), so `env.rollout(50)` returns after a few steps. When that
@@ -35,6 +39,13 @@ class FilteredEnv(TransformedEnv):
         >>> with warnings.catch_warnings(record=True):
         ...     td = env.rollout(50)  # random gains: often stops early, with a hint
     """
+
+    def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
+        if tensordict is not None:
+            given = tensordict.select(keys.INIT_STATE, keys.INIT_PARAMS, strict=False)
+            if not given.is_empty():
+                kwargs["initial"] = given  # to SafeControlEnv._reset
+        return super()._reset(tensordict, **kwargs)
 
     def rollout(self, max_steps: int, *args, **kwargs) -> TensorDictBase:
         out = super().rollout(max_steps, *args, **kwargs)

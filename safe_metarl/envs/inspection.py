@@ -202,8 +202,8 @@ class InspectionEnv(SafeControlEnv):
         )
         return super().observe(raw)
 
-    def _observation_td(self, x_meas, thrust, thrust_norm=None) -> dict:
-        out = super()._observation_td(x_meas, thrust, thrust_norm)
+    def _observation_td(self, x_meas, thrust, h, V, thrust_norm=None) -> dict:
+        out = super()._observation_td(x_meas, thrust, h, V, thrust_norm)
         out[POINTS_INSPECTED] = self._inspected.sum(-1, keepdim=True)
         return out
 
@@ -308,22 +308,14 @@ _REPORTING = dict(
     trajectory_extras=trajectory_extras,
     separate_states={"theta_s": "sun_angle"},
 )
-register_task(
-    TaskSpec(
-        name="inspection",
-        env_class=InspectionEnv,
-        settings_factory=default_settings,
-        label="Cooperative Inspection",
-        **_REPORTING,
-    )
-)
-register_task(
-    TaskSpec(
-        name="inspection_adversarial",
-        env_class=InspectionAdversarialEnv,
-        settings_factory=adversarial_settings,
-        label="Adversarial Inspection",
-        group="adversarial",
-        **_REPORTING,
-    )
-)
+for name, env_class, factory, label, group in (
+    ("inspection", InspectionEnv, default_settings, "Cooperative Inspection", "cooperative"),
+    (
+        "inspection_adversarial",
+        InspectionAdversarialEnv,
+        adversarial_settings,
+        "Adversarial Inspection",
+        "adversarial",
+    ),
+):
+    register_task(TaskSpec(name, env_class, factory, label, group, **_REPORTING))

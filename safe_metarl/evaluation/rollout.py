@@ -17,8 +17,9 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type, step_mdp
 
 from safe_metarl import keys
 from safe_metarl.algos.common import base_env_of, fixed_gain_action, make_base_env, make_env
-from safe_metarl.envs.base import EvalBank, SafeControlEnv
+from safe_metarl.envs.base import SafeControlEnv
 from safe_metarl.envs.registry import TaskSpec, get_task
+from safe_metarl.evaluation.bank import EvalBank
 from safe_metarl.evaluation.metrics import episode_metrics, first_episode_mask, summarize
 from safe_metarl.progress import progress_bar
 
@@ -52,7 +53,7 @@ def load_bank(cfg) -> EvalBank:
     n, seed = int(cfg.eval.episodes), int(cfg.eval.bank_seed)
     path = cfg.eval.get("bank_file")
     if not path:
-        return make_base_env(cfg.task, 1, seed).make_bank(n, seed)
+        return EvalBank.draw(make_base_env(cfg.task, 1, seed), n, seed)
     if not Path(str(path)).exists():
         raise FileNotFoundError(f"eval.bank_file={path} does not exist")
     bank = EvalBank.load(str(path), task=str(cfg.task.name))
@@ -102,13 +103,13 @@ def run_bank(
     n = len(bank)
     modules = () if isinstance(policy, FixedGainPolicy) else (policy,)  # primers for its state
     # the noise stream follows the bank (a loaded bank reproduces its evaluation exactly)
-    env = make_env(cfg, n, bank.seed + 1, bank=bank, modules=modules)
+    env = make_env(cfg, n, bank.seed + 1, modules=modules)
     base = base_env_of(env)
     horizon = base.settings.horizon
     steps = []
     mode = ExplorationType.DETERMINISTIC if deterministic else ExplorationType.RANDOM
     with set_exploration_type(mode):
-        td = env.reset()
+        td = env.reset(bank.reset_td()).exclude(keys.INIT_STATE, keys.INIT_PARAMS)
         done = torch.zeros(n, dtype=torch.bool)
         for _ in progress_bar(range(horizon), desc=f"eval {cfg.task.name}", enabled=progress):
             td = policy(td)

@@ -8,6 +8,7 @@ from torchrl.envs.utils import check_env_specs
 
 from safe_metarl.envs.base import NoiseModel
 from safe_metarl.envs.cruise import CruiseEnv, default_settings
+from safe_metarl.evaluation.bank import EvalBank
 from safe_metarl.transforms.safety_filter import SafetyFilter
 
 
@@ -61,15 +62,23 @@ class TestCruiseEnv:
 
     def test_bank_is_reproducible_and_used(self):
         env = CruiseEnv(5, seed=0)
-        b1, b2 = env.make_bank(5, 7), env.make_bank(5, 7)
+        rng = env.rng.get_state()
+        b1, b2 = EvalBank.draw(env, 5, 7), EvalBank.draw(env, 5, 7)
+        assert torch.equal(env.rng.get_state(), rng)  # the env's own stream is untouched
         assert torch.equal(b1.x0, b2.x0)
         assert all(torch.equal(b1.params[k], b2.params[k]) for k in b1.params)
-        benv = CruiseEnv(5, seed=9, bank=b1)
-        td = benv.reset()
+        benv = CruiseEnv(5, seed=9)
+        td = benv.reset(b1.reset_td())  # the bank is data handed to the reset
         assert torch.equal(td["state"], b1.x0)
         assert torch.equal(td["params", "mass"], b1.params["mass"])
-        with pytest.raises(ValueError, match="num_envs"):
-            CruiseEnv(4, bank=b1)
+        # a partial reset supplies only the envs that reset; the others keep their episode
+        td = benv.step(td.set("control", torch.zeros(5, 1, dtype=torch.float64)))["next"]
+        mask = torch.tensor([True, False, False, False, True]).unsqueeze(-1)
+        b3 = EvalBank.draw(env, 5, 8)
+        out = benv.reset(td.clone().update(b3.reset_td()).set("_reset", mask))
+        assert torch.equal(out["state"][[0, 4]], b3.x0[[0, 4]])
+        assert torch.equal(out["state"][1:4], td["state"][1:4])
+        assert out["step_count"][:, 0].tolist() == [0, 1, 1, 1, 0]
 
     def test_termination_and_reward(self):
         s = default_settings(noise=NoiseModel(sigma_state=(0.0, 0.0), enabled=False))

@@ -17,8 +17,9 @@ import pytest
 import torch
 from torchrl.envs import TransformedEnv
 
-from safe_metarl.envs.base import EvalBank, NoiseModel
+from safe_metarl.envs.base import NoiseModel
 from safe_metarl.envs.cruise import CruiseEnv, default_settings
+from safe_metarl.evaluation.bank import EvalBank
 from safe_metarl.evaluation.metrics import episode_metrics, first_episode_mask
 from safe_metarl.safety.iccbf import iccbf_hierarchy
 from safe_metarl.transforms.safety_filter import SafetyFilter
@@ -49,7 +50,7 @@ def start_bank(gains, cv, dt, near, size, seed=1):
     [-1, 3] m/s; else the env's default initial box.
     """
     env = CruiseEnv(4 * size, settings(dt), seed=seed)
-    cand = env.make_bank(4 * size, seed)
+    cand = EvalBank.draw(env, 4 * size, seed)
     x0 = cand.x0
     if near:
         g = torch.Generator().manual_seed(seed)
@@ -71,12 +72,16 @@ def closed_loop(margin, gains, cv, dt, bank, seconds=20.0):
     """Per-episode: any h < 0 (at or between samples), QP failures, safe_continuous."""
     B = len(bank)
     s = settings(dt, seconds)
-    base = CruiseEnv(B, s, seed=0, bank=bank)
+    base = CruiseEnv(B, s, seed=0)
     filt = SafetyFilter(base.system, orders=len(gains) - 1, theta_range=THETA_RANGE, margin=margin)
     env = TransformedEnv(base, filt)
     a = filt.codec.encode([gains], cv).expand(B, -1).clone()
     ro = env.rollout(
-        s.horizon, policy=lambda td: td.set("action", a.clone()), break_when_any_done=False
+        s.horizon,
+        policy=lambda td: td.set("action", a.clone()),
+        break_when_any_done=False,
+        auto_reset=False,
+        tensordict=env.reset(bank.reset_td()),  # the bank's cases (later resets: fresh draws)
     )
     valid = first_episode_mask(ro["next", "done"])
     below = (ro["next", "h_intersample"] < 0).any(-1) | (ro["next", "h"] < 0).any(-1)
