@@ -91,6 +91,5 @@ register_task(
         clf_unit="m²/s²",
         plot=plot_phase,
         plot_needs=("control",),
-        marker="^",
     )
 )

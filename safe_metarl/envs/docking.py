@@ -269,7 +269,6 @@ _REPORTING = dict(
     clf_unit="m²/s²",
     plot=plot_xy,
     plot_needs=("rho", "gamma", "port_angle"),
-    marker="o",
     completion=completion,
     episode_extras=episode_extras,
     named_states={"phi": "port_angle"},

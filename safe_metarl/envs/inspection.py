@@ -303,7 +303,6 @@ _REPORTING = dict(
     plot=plot_xy,
     plot_needs=("chief_radius", "deputy_radius", "keep_in_radius"),
     series=(TimeSeries("coverage", "coverage (%)", 100.0),),
-    marker="s",
     completion=completion,
     trajectory_extras=trajectory_extras,
     separate_states={"theta_s": "sun_angle"},

@@ -3,7 +3,7 @@
 A [`TaskSpec`][safe_metarl.envs.registry.TaskSpec] carries what the rest of the package needs
 about a task: the env class and its settings factory (training, evaluation, tuning,
 benchmarks), how it is reported (display name, cooperative or adversarial group, the
-units of fuel and of the CLF, the trajectory plot, the scatter marker) and its evaluation
+units of fuel and of the CLF, the trajectory plot) and its evaluation
 schema (the completion metric, per-episode extras, the arrays `trajectories.npz` adds).
 Each scenario registers its tasks next to its env with
 [`register_task`][safe_metarl.envs.registry.register_task]; lists of task names are read
@@ -72,7 +72,6 @@ class TaskSpec:
             drawn when `trajectories.npz` holds `plot_needs`; `None`: barriers and CLF only.
         plot_needs: the arrays `plot` reads besides `state`.
         series: extra panels over time after the barriers and the CLF.
-        marker: matplotlib marker of the task where tasks share a figure.
         completion: `completion(env, rollout, valid) -> (B,)` float: the task's completion
             of each episode of a `(B, T)` rollout (`valid`: the `(B, T)` steps of each
             first episode); `None`: the task has none.
@@ -101,7 +100,6 @@ class TaskSpec:
     plot: TrajectoryPlot | None = None
     plot_needs: tuple[str, ...] = ()
     series: tuple[TimeSeries, ...] = ()
-    marker: str = "o"
     completion: Callable | None = None
     episode_extras: Callable | None = None
     trajectory_extras: Callable | None = None
