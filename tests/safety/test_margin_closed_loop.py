@@ -1,6 +1,6 @@
 """Closed loop, noise off: the DA margin keeps h(x(t)) >= 0 between samples, margin=none not.
 
-Each case runs a fixed-gain policy through ``TransformedEnv(CruiseEnv, SafetyFilter)`` with
+Each case runs a fixed-gain policy through ``FilteredEnv(CruiseEnv, SafetyFilter)`` with
 50 RK4 substeps per step, from start states in the inner safe set whose first QP (with the
 margin) is feasible; ``h(x(t))`` between samples is the env's ``("next", "h_intersample")``.
 The aggressive cases (large gains, long steps, starts near the boundary) are chosen so that
@@ -15,10 +15,10 @@ failures.
 
 import pytest
 import torch
-from torchrl.envs import TransformedEnv
 
 from safe_metarl.envs.base import NoiseModel
 from safe_metarl.envs.cruise import CruiseEnv, default_settings
+from safe_metarl.envs.filtered import FilteredEnv
 from safe_metarl.evaluation.bank import EvalBank
 from safe_metarl.evaluation.metrics import episode_metrics, first_episode_mask
 from safe_metarl.safety.iccbf import iccbf_hierarchy
@@ -74,7 +74,7 @@ def closed_loop(margin, gains, cv, dt, bank, seconds=20.0):
     s = settings(dt, seconds)
     base = CruiseEnv(B, s, seed=0)
     filt = SafetyFilter(base.system, orders=len(gains) - 1, theta_range=THETA_RANGE, margin=margin)
-    env = TransformedEnv(base, filt)
+    env = FilteredEnv(base, filt)  # passes the bank (INIT_STATE, INIT_PARAMS) to the reset
     a = filt.codec.encode([gains], cv).expand(B, -1).clone()
     ro = env.rollout(
         s.horizon,
