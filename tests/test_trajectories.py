@@ -7,7 +7,10 @@ from hydra import compose, initialize_config_module
 
 from safe_metarl.algos.common import make_base_env
 from safe_metarl.envs.cruise import CruiseEnv, default_settings
-from safe_metarl.evaluate import evaluate, trajectory_arrays
+from safe_metarl.envs.registry import get_task
+from safe_metarl.evaluate import evaluate
+from safe_metarl.evaluation.bank import EvalBank
+from safe_metarl.evaluation.npz import trajectory_arrays
 
 
 def _evaluate(tmp_path, task, episodes, horizon, *extra):
@@ -28,7 +31,9 @@ def _evaluate(tmp_path, task, episodes, horizon, *extra):
     summary = evaluate(cfg)
     with np.load(tmp_path / "trajectories.npz", allow_pickle=False) as z:
         arrays = dict(z)
-    bank = make_base_env(cfg.task, 1, cfg.eval.bank_seed).make_bank(episodes, cfg.eval.bank_seed)
+    bank = EvalBank.draw(
+        make_base_env(cfg.task, 1, cfg.eval.bank_seed), episodes, cfg.eval.bank_seed
+    )
     return summary, arrays, bank
 
 
@@ -151,7 +156,7 @@ def test_values_after_the_first_done_are_nan():
     done[0, 2] = True  # env 0 ends at step 2 (anything after it is another episode)
     done[:, -1] = True
     ro["next", "done"] = done
-    z = trajectory_arrays(ro, env, task="cruise")
+    z = trajectory_arrays(ro, env, get_task("cruise"))
     assert np.isfinite(z["state"][0, :4]).all() and np.isnan(z["state"][0, 4:]).all()
     assert np.isfinite(z["control"][0, :3]).all() and np.isnan(z["control"][0, 3:]).all()
     assert np.isfinite(z["h"][0, :4]).all() and np.isnan(z["h"][0, 4:]).all()

@@ -28,7 +28,7 @@ from tensordict.nn import TensorDictModuleBase
 from safe_metarl import keys
 from safe_metarl.algos.common import make_base_env
 from safe_metarl.api import env_config
-from safe_metarl.evaluate import run_bank
+from safe_metarl.evaluation.rollout import run_bank
 from safe_metarl.transforms.safety_filter import GainCodec
 
 

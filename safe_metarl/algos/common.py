@@ -14,7 +14,7 @@ from collections.abc import Mapping
 from pathlib import Path
 
 import torch
-from omegaconf import DictConfig, OmegaConf, open_dict
+from omegaconf import DictConfig, OmegaConf
 from tensordict.nn import TensorDictModuleBase
 from torchrl.envs import Compose, InitTracker, TransformedEnv
 from torchrl.modules.utils import get_primers_from_module
@@ -26,13 +26,13 @@ from safe_metarl.algos.settings import (
     TaskConfig,
     settings_from_cfg,
 )
-from safe_metarl.envs import EvalBank, get_task
+from safe_metarl.envs import get_task
 from safe_metarl.envs.base import SafeControlEnv
 from safe_metarl.envs.filtered import FilteredEnv
 from safe_metarl.modules.backbones import make_actor_critic
 from safe_metarl.modules.registry import recurrent_state_keys
 from safe_metarl.transforms.safety_filter import GainCodec, SafetyFilter
-from safe_metarl.validate import ConfigError
+from safe_metarl.errors import ConfigError
 
 
 def _as_dict(cfg) -> dict:
@@ -72,7 +72,7 @@ def backbone_config(cfg) -> BackboneConfig:
 def make_settings(task_cfg):
     """The task's `EnvSettings` with the config's overrides applied."""
     t = task_config(task_cfg)
-    _, settings_factory = get_task(t.name)
+    settings_factory = get_task(t.name).settings_factory
     settings = settings_factory()
     for k, v in t.settings.items():
         if v is None:
@@ -98,14 +98,13 @@ def make_base_env(
     num_envs: int,
     seed: int,
     device="cpu",
-    bank: EvalBank | None = None,
     critic_observation: bool = False,
 ):
     t = task_config(task_cfg)
-    env_cls, _ = get_task(t.name)
+    env_cls = get_task(t.name).env_class
     settings = make_settings(t)
     settings.critic_observation = bool(critic_observation)
-    return env_cls(num_envs, settings, device=device, seed=seed, bank=bank)
+    return env_cls(num_envs, settings, device=device, seed=seed)
 
 
 def privileged_critic(cfg) -> bool:
@@ -117,7 +116,7 @@ def critic_obs_dim(cfg) -> int | None:
     """Size of the privileged critic's input, or `None` when the critic reads the obs."""
     if not privileged_critic(cfg):
         return None
-    env_cls, _ = get_task(cfg.task.name)
+    env_cls = get_task(cfg.task.name).env_class
     return env_cls.critic_observation_size()
 
 
@@ -129,7 +128,7 @@ def make_codec(task_cfg) -> GainCodec:
     """The task's action layout ([`GainCodec`][safe_metarl.transforms.safety_filter.GainCodec]):
     what sizes the policy and encodes the fixed gains, without building a filter."""
     t = task_config(task_cfg)
-    env_cls, _ = get_task(t.name)
+    env_cls = get_task(t.name).env_class
     return GainCodec(
         env_cls.system,
         _orders(t),
@@ -167,7 +166,6 @@ def make_env(
     cfg,
     num_envs: int,
     seed: int,
-    bank: EvalBank | None = None,
     modules: tuple[TensorDictModuleBase, ...] = (),
 ) -> TransformedEnv:
     """Base env + [`SafetyFilter`][safe_metarl.transforms.safety_filter.SafetyFilter] + `InitTracker` + primers of `modules`
@@ -177,7 +175,6 @@ def make_env(
         num_envs,
         seed,
         device=cfg.device,
-        bank=bank,
         critic_observation=privileged_critic(cfg),
     )
     env = FilteredEnv(base, Compose(make_filter(base.system, cfg.task, cfg.filter), InitTracker()))
@@ -197,7 +194,7 @@ def action_dim(cfg) -> int:
 
 
 def obs_dim(cfg) -> int:
-    env_cls, _ = get_task(cfg.task.name)
+    env_cls = get_task(cfg.task.name).env_class
     return env_cls.observation_size()
 
 
@@ -436,30 +433,6 @@ def log_metrics(logger, metrics: Mapping[str, float], step: int) -> None:
     values = {k: float(v) for k, v in metrics.items() if v is not None}
     if values:
         logger.log_metrics(values, step=step)
-
-
-def periodic_eval(cfg, actor, episodes: int) -> dict:
-    """The deterministic policy on a small bank of `episodes` cases (`eval.bank_seed`)
-    during training; training's random streams are left untouched, so a run with periodic
-    evaluation trains exactly as one without.
-
-    Returns:
-        The bank's summary (as in `eval.json`, without the paired comparison).
-    """
-    from safe_metarl.evaluate import run_bank
-
-    small = cfg.copy()
-    with open_dict(small):
-        small.eval.episodes = int(episodes)
-        small.eval.bank_file = None
-    rng = torch.get_rng_state()
-    was_training = actor.training
-    try:
-        summary, _, _ = run_bank(small, actor.eval(), progress=False)
-    finally:
-        actor.train(was_training)
-        torch.set_rng_state(rng)
-    return summary
 
 
 def write_json(path: Path, obj) -> None:

@@ -276,6 +276,8 @@ class TaskConfig:
     (`EnvSettings` subclass and `RewardWeights`), `null` keeping the default."""
 
     name: str = "cruise"
+    #: the module that registers a task defined outside the package (imported first)
+    module: str | None = None
     iccbf_order: int | list[int] = 1
     # log-uniform range of every class-K gain
     theta_range: list[float] = field(default_factory=lambda: [0.01, 10.0])
