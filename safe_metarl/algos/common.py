@@ -29,10 +29,10 @@ from safe_metarl.algos.settings import (
 from safe_metarl.envs import get_task
 from safe_metarl.envs.base import SafeControlEnv
 from safe_metarl.envs.filtered import FilteredEnv
+from safe_metarl.errors import ConfigError
 from safe_metarl.modules.backbones import make_actor_critic
 from safe_metarl.modules.registry import recurrent_state_keys
 from safe_metarl.transforms.safety_filter import GainCodec, SafetyFilter
-from safe_metarl.errors import ConfigError
 
 
 def _as_dict(cfg) -> dict:

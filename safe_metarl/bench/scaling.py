@@ -174,6 +174,10 @@ def plot(res: dict, path) -> None:
     from matplotlib.ticker import NullFormatter, ScalarFormatter
 
     fig, axes = plt.subplots(2, 3, figsize=(15, 8.5))
+    US_STEP, MEM = "µs per env step", "peak memory above start (MiB)"
+
+    def series(ax, rows, x, y, label, fmt="o-"):
+        ax.plot([r[x] for r in rows], [r[y] for r in rows], fmt, label=label)
 
     def style(ax, xlabel, ylabel, title, logx=True, logy=False, ticks=None):
         if logx:
@@ -192,40 +196,30 @@ def plot(res: dict, path) -> None:
     tasks = list(dict.fromkeys(r["task"] for r in env))
     for task in tasks:
         rows = [r for r in env if r["task"] == task]
-        xs = [r["batch"] for r in rows]
-        axes[0, 0].plot(xs, [r["us_per_env_step"] for r in rows], "o-", label=task)
-        axes[0, 1].plot(xs, [r["peak_mem_mb"] for r in rows], "o-", label=task)
+        series(axes[0, 0], rows, "batch", "us_per_env_step", task)
+        series(axes[0, 1], rows, "batch", "peak_mem_mb", task)
     batches = [r["batch"] for r in env]
     style(
-        axes[0, 0],
-        "batch (envs)",
-        "µs per env step",
-        "Filtered env: cost vs batch",
-        logy=True,
-        ticks=batches,
+        axes[0, 0], "batch (envs)", US_STEP, "Filtered env: cost vs batch", logy=True, ticks=batches
     )
-    style(
-        axes[0, 1],
-        "batch (envs)",
-        "peak memory above start (MiB)",
-        "Filtered env: memory vs batch",
-        logx=False,
-    )
+    style(axes[0, 1], "batch (envs)", MEM, "Filtered env: memory vs batch", logx=False)
 
     ep = res["env_vs_episode_len"]
     if ep:
-        axes[0, 2].plot(
-            [r["episode_len"] for r in ep],
-            [r["us_per_env_step"] for r in ep],
-            "o-",
-            label=f"{ep[0]['task']}, batch {ep[0]['batch']}",
+        series(
+            axes[0, 2],
+            ep,
+            "episode_len",
+            "us_per_env_step",
+            f"{ep[0]['task']}, batch {ep[0]['batch']}",
         )
+    ticks = [r["episode_len"] for r in ep]
     style(
         axes[0, 2],
         "episode length (steps)",
-        "µs per env step",
+        US_STEP,
         "Filtered env: cost vs episode length",
-        ticks=[r["episode_len"] for r in ep],
+        ticks=ticks,
     )
     axes[0, 2].set_ylim(bottom=0)
 
@@ -236,28 +230,21 @@ def plot(res: dict, path) -> None:
         rows = res[key]
         if not rows:
             continue
-        xs = [r[x] for r in rows]
-        ax.plot(xs, [r["collect_us_per_frame"] for r in rows], "o-", label="collect")
-        ax.plot(xs, [r["update_us_per_frame"] for r in rows], "s-", label="update")
-        ax.plot(xs, [r["us_per_frame"] for r in rows], "k^-", label="total")
+        for y, fmt, label in (
+            ("collect_us_per_frame", "o-", "collect"),
+            ("update_us_per_frame", "s-", "update"),
+            ("us_per_frame", "k^-", "total"),
+        ):
+            series(ax, rows, x, y, label, fmt)
         fixed = (
             f"{rows[0]['num_envs']} envs" if x == "rollout_len" else f"T = {rows[0]['rollout_len']}"
         )
         title = f"PPO + {rows[0]['backbone'].upper()} on {rows[0]['task']} ({fixed})"
-        style(ax, xlabel, "µs per training frame", title, ticks=xs)
+        style(ax, xlabel, "µs per training frame", title, ticks=[r[x] for r in rows])
         ax.set_ylim(bottom=0)
-        axes[1, 2].plot(
-            [r["frames_per_batch"] for r in rows],
-            [r["peak_mem_mb"] for r in rows],
-            "o-",
-            label=f"vs {xlabel.split(' (')[0]}",
-        )
+        series(axes[1, 2], rows, "frames_per_batch", "peak_mem_mb", f"vs {xlabel.split(' (')[0]}")
     style(
-        axes[1, 2],
-        "frames per rollout (envs x T)",
-        "peak memory above start (MiB)",
-        "PPO: memory vs rollout size",
-        logx=False,
+        axes[1, 2], "frames per rollout (envs x T)", MEM, "PPO: memory vs rollout size", logx=False
     )
     fig.tight_layout()
     fig.savefig(path, dpi=100)

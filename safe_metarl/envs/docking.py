@@ -36,7 +36,7 @@ from tensordict import TensorDictBase
 
 from safe_metarl import keys
 from safe_metarl.envs.base import EnvSettings, NoiseModel, RewardWeights, SafeControlEnv
-from safe_metarl.envs.registry import TaskSpec, register_task
+from safe_metarl.envs.registry import register_scenario
 from safe_metarl.systems.docking import Docking
 
 
@@ -267,7 +267,11 @@ def plot_xy(ax, z, episodes, colour) -> None:
     ax.set_ylabel("$p_y$ (m)")
 
 
-_REPORTING = dict(
+register_scenario(
+    "docking",
+    "Docking",
+    (DockingEnv, default_settings),
+    (DockingAdversarialEnv, adversarial_settings),
     fuel_unit="m/s",
     fuel_per_mass=True,
     clf_unit="m²/s²",
@@ -277,14 +281,3 @@ _REPORTING = dict(
     episode_extras=episode_extras,
     named_states={"phi": "port_angle"},
 )
-for name, env_class, factory, label, group in (
-    ("docking", DockingEnv, default_settings, "Cooperative Docking", "cooperative"),
-    (
-        "docking_adversarial",
-        DockingAdversarialEnv,
-        adversarial_settings,
-        "Adversarial Docking",
-        "adversarial",
-    ),
-):
-    register_task(TaskSpec(name, env_class, factory, label, group, **_REPORTING))

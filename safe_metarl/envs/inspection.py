@@ -38,7 +38,7 @@ from tensordict import TensorDictBase
 from torchrl.data import Unbounded
 
 from safe_metarl.envs.base import EnvSettings, NoiseModel, RewardWeights, SafeControlEnv
-from safe_metarl.envs.registry import TaskSpec, TimeSeries, register_task
+from safe_metarl.envs.registry import TimeSeries, register_scenario
 from safe_metarl.systems.inspection import (
     Inspection,
     InspectionAdversarial,
@@ -297,7 +297,11 @@ class InspectionAdversarialEnv(InspectionEnv):
         return (self._params["mass"] * accel)[:, None] * rhat
 
 
-_REPORTING = dict(
+register_scenario(
+    "inspection",
+    "Inspection",
+    (InspectionEnv, default_settings),
+    (InspectionAdversarialEnv, adversarial_settings),
     fuel_unit="m/s",
     fuel_per_mass=True,
     plot=plot_xy,
@@ -307,14 +311,3 @@ _REPORTING = dict(
     trajectory_extras=trajectory_extras,
     separate_states={"theta_s": "sun_angle"},
 )
-for name, env_class, factory, label, group in (
-    ("inspection", InspectionEnv, default_settings, "Cooperative Inspection", "cooperative"),
-    (
-        "inspection_adversarial",
-        InspectionAdversarialEnv,
-        adversarial_settings,
-        "Adversarial Inspection",
-        "adversarial",
-    ),
-):
-    register_task(TaskSpec(name, env_class, factory, label, group, **_REPORTING))

@@ -205,3 +205,20 @@ def task_list(group: str = "") -> str:
 def unregister_task(name: str) -> None:
     """Remove a task (tests that register a scenario of their own clean up with it)."""
     _TASKS.pop(name, None)
+
+
+def register_scenario(
+    name: str,
+    label: str,
+    cooperative: tuple[type, Callable],
+    adversarial: tuple[type, Callable] | None = None,
+    **reporting: Any,
+) -> None:
+    """Register a scenario's cooperative task `name` ("Cooperative <label>") and, if given,
+    its adversarial variant `name_adversarial` ("Adversarial <label>"), sharing `reporting`
+    (the [`TaskSpec`][safe_metarl.envs.registry.TaskSpec] fields after the group)."""
+    variants = [(name, "Cooperative", "cooperative", cooperative)]
+    if adversarial is not None:
+        variants.append((f"{name}_adversarial", "Adversarial", "adversarial", adversarial))
+    for task, word, group, (env_class, factory) in variants:
+        register_task(TaskSpec(task, env_class, factory, f"{word} {label}", group, **reporting))

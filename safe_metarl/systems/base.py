@@ -113,7 +113,6 @@ class ControlAffineSystem:
             for `i < r_j - 1`. The ICCBF hierarchy skips the (identically zero) infimum
             of those levels, and `r_j` is the default order `N_j`: the lowest at which
             the input bound enters the hierarchy. Empty: 1 for every barrier.
-        has_clf: whether [`clf`][safe_metarl.systems.base.ControlAffineSystem.clf] is defined.
         params: the hidden parameters and their nominal values and spreads.
     """
 
@@ -123,8 +122,13 @@ class ControlAffineSystem:
     input_set: InputSet = Box()
     barrier_names: tuple[str, ...] = ()
     relative_degrees: tuple[int, ...] = ()
-    has_clf: bool = False
     params: Mapping[str, HiddenParam] = {}
+
+    @property
+    def has_clf(self) -> bool:
+        """Whether the system defines [`clf`][safe_metarl.systems.base.ControlAffineSystem.clf]
+        (a subclass that overrides it has a CLF)."""
+        return type(self).clf is not ControlAffineSystem.clf
 
     @property
     def state_dim(self) -> int:

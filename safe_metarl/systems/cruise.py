@@ -50,7 +50,6 @@ class CruiseControl(ControlAffineSystem):
     input_set = Box()
     barrier_names = ("headway",)
     relative_degrees = (1,)
-    has_clf = True
     params = {
         "mass": HiddenParam(1650.0, 0.2),
         "u_max": HiddenParam(0.25, 0.2),

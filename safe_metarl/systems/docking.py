@@ -83,7 +83,6 @@ class Docking(ControlAffineSystem):
     input_set = Ball()
     barrier_names = ("los_cone",)
     relative_degrees = (2,)
-    has_clf = True
     params = {
         "mass": HiddenParam(1000.0, 0.1),
         "u_max": HiddenParam(250.0, 0.1),

@@ -82,7 +82,6 @@ class Inspection(ControlAffineSystem):
     input_set = Box()
     barrier_names = ("keep_out", "keep_in", "sun")
     relative_degrees = (2, 2, 2)
-    has_clf = False
     params = {
         "mass": HiddenParam(12.0, 0.1),
         "u_max": HiddenParam(1.0, 0.1),

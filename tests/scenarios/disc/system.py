@@ -36,7 +36,6 @@ class DiscAvoidance(ControlAffineSystem):
     input_set = Ball()
     barrier_names = ("disc",)
     relative_degrees = (2,)
-    has_clf = True
     params = {"u_max": HiddenParam(1.0, 0.1), "radius": HiddenParam(3.0, 0.1)}
 
     def f(self, x: Num, p: Mapping[str, Tensor]) -> Num:
