@@ -40,6 +40,7 @@ nav:
   - Home: index.md
   - Getting started: getting-started.md
   - Concepts: concepts.md
+  - Architecture: architecture.md
   - The paper's filter: filter.md
   - Using it from TorchRL: using-torchrl.md
   - Scenarios:

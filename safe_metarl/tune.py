@@ -33,7 +33,7 @@ import hydra
 import torch
 from omegaconf import DictConfig
 
-from safe_metarl.algos.common import make_base_env, make_filter, set_threads
+from safe_metarl.algos.common import make_base_env, make_codec, set_threads
 from safe_metarl.envs.registry import get_task, load_task_module
 from safe_metarl.errors import ConfigError, exits_on_config_error
 from safe_metarl.evaluation.bank import EvalBank
@@ -45,8 +45,7 @@ DEFAULT_CANDIDATES = (0.1, 0.3, 1.0)
 
 def grid_points(cfg) -> list[tuple[list[list[float]], float | None]]:
     """The grid: a list of `(theta per barrier, c_V or None)`."""
-    env_cls = get_task(cfg.task.name).env_class
-    codec = make_filter(env_cls.system, cfg.task, cfg.filter).codec
+    codec = make_codec(cfg.task)
     levels = max(codec.orders) + 1
     theta = cfg.tune.get("theta")
     theta = [list(DEFAULT_CANDIDATES)] * levels if theta is None else [list(t) for t in theta]
@@ -97,8 +96,7 @@ def tune(cfg: DictConfig) -> dict:
     if rule not in RULES:
         raise ConfigError(f"tune.rule must be one of {list(RULES)}, got {rule!r}")
     points = grid_points(cfg)
-    env_cls = get_task(cfg.task.name).env_class
-    codec = make_filter(env_cls.system, cfg.task, cfg.filter).codec
+    codec = make_codec(cfg.task)
     C, seed = int(cfg.tune.episodes), int(cfg.tune.bank_seed)
     cases = EvalBank.draw(make_base_env(cfg.task, 1, seed), C, seed)
     per_chunk = max(1, int(cfg.tune.max_envs) // C)

@@ -55,6 +55,8 @@ class BackboneSpec:
             with `initial_state(batch, dtype, device) -> state` and
             `forward(e (b, input_size), state, is_init (b,) | None) -> (features, state)`.
         options: `() -> {option: type}`, the keys `backbone.kwargs` may set.
+        label: the display name in tables and figures (`name` if empty).
+        rank: its place in the report's tables (the paper's order: LSTM, GRU, Mamba2).
     """
 
     name: str
@@ -63,6 +65,8 @@ class BackboneSpec:
     module_type: type
     onboard: Callable[[TensorDictModuleBase], nn.Module]
     options: Callable[[], dict[str, Any]]
+    label: str = ""
+    rank: int = 100
 
     def state_keys(self, prefix: str) -> list[str]:
         """The recurrent-state keys under `prefix` (e.g. `"actor_rs"` -> `["actor_rs_h"]`)."""
@@ -111,6 +115,15 @@ def register_backbone(spec: BackboneSpec) -> BackboneSpec:
 def backbone_names() -> list[str]:
     """The registered backbone names, sorted."""
     return sorted(_REGISTRY)
+
+
+def backbone_display(name: str) -> tuple[int, str]:
+    """`(rank, label)` of backbone `name` for tables and figures; an unregistered name
+    (e.g. from an older `eval.json`) sorts last under its own name."""
+    spec = _REGISTRY.get(name)
+    if spec is None:
+        return (10_000, name)
+    return (spec.rank, spec.label or spec.name)
 
 
 def get_backbone(name: str) -> BackboneSpec:
@@ -187,6 +200,8 @@ register_backbone(
         module_type=GRUModule,
         onboard=RNNStep,
         options=lambda: dict(_RNN_OPTIONS),
+        label="GRU",
+        rank=1,
     )
 )
 register_backbone(
@@ -197,6 +212,8 @@ register_backbone(
         module_type=LSTMModule,
         onboard=RNNStep,
         options=lambda: dict(_RNN_OPTIONS),
+        label="LSTM",
+        rank=0,
     )
 )
 
@@ -265,6 +282,8 @@ register_backbone(
         module_type=Mamba2Module,
         onboard=Mamba2Step,
         options=_mamba2_options,
+        label="Mamba2",
+        rank=2,
     )
 )
 
@@ -297,5 +316,7 @@ register_backbone(
         module_type=TensorDictModule,
         onboard=MLPStep,
         options=dict,
+        label="MLP",
+        rank=3,
     )
 )

@@ -19,8 +19,8 @@ from pathlib import Path
 import numpy as np
 
 from safe_metarl.envs.registry import TaskSpec, find_task, task_names
+from safe_metarl.modules.registry import backbone_display
 
-BACKBONE_LABELS = {"lstm": "LSTM", "gru": "GRU", "mamba2": "Mamba2", "mlp": "MLP"}
 ALGO_LABELS = {"ppo": "PPO", "sac": "SAC"}
 FIXED = "fixed"
 FIXED_LABEL = "Fixed ICCBF"
@@ -159,7 +159,7 @@ class Case:
         """`"Mamba2+PPO"`, or `"Fixed ICCBF"` for the baseline."""
         if self.algo == FIXED:
             return FIXED_LABEL
-        b = BACKBONE_LABELS.get(self.backbone, self.backbone)
+        b = backbone_display(self.backbone)[1]
         return f"{b}+{ALGO_LABELS.get(self.algo, self.algo.upper())}"
 
     @property
@@ -209,7 +209,7 @@ def group(records: Iterable[EvalRecord]) -> dict[str, list[Case]]:
         rows.sort(
             key=lambda c: (
                 c.algo != FIXED,
-                _order(c.backbone, list(BACKBONE_LABELS)),
+                backbone_display(c.backbone)[0],
                 _order(c.algo, list(ALGO_LABELS)),
             )
         )

@@ -15,9 +15,9 @@ from pathlib import Path
 import numpy as np
 
 from safe_metarl.envs.registry import TaskSpec, TimeSeries
+from safe_metarl.modules.registry import backbone_display
 from safe_metarl.report.collect import (
     ALGO_LABELS,
-    BACKBONE_LABELS,
     FIXED,
     FIXED_LABEL,
     Case,
@@ -317,7 +317,7 @@ def plot_meta_scatter(
             marker="o",
             color=colours[b],
             markeredgecolor="k",
-            label=BACKBONE_LABELS.get(b, b),
+            label=backbone_display(b)[1],
         )
         for b in backbones
     ] + _algo_handles(c for t in present for c in groups[t])
