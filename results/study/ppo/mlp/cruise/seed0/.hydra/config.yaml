@@ -1,0 +1,92 @@
+algo:
+  name: ppo
+  lr: 0.0001
+  lr_schedule: linear
+  gamma: 0.995
+  lmbda: 0.99
+  clip_epsilon: 0.2
+  entropy_coef: 0.0
+  critic_coef: 0.5
+  rollout_len: 200
+  chunk_len: 50
+  burn_in: 20
+  minibatch_chunks: 32
+  epochs: 10
+  max_grad_norm: 0.5
+  target_kl: 0.03
+  reward_scale: 0.1
+  init_scale:
+  - 0.05
+  - 0.05
+  - 0.05
+  - 0.3
+  privileged_critic: false
+  bootstrap_truncation: true
+  max_scale: null
+  noise_period: 1
+backbone:
+  name: mlp
+  hidden_size: 64
+  num_layers: 1
+  mlp_cells:
+  - 64
+  - 64
+  kwargs: {}
+task:
+  name: cruise
+  iccbf_order: 2
+  theta_range:
+  - 0.01
+  - 10.0
+  cv_range:
+  - 0.01
+  - 10.0
+  nominal_control: false
+  noise: true
+  randomize_params: true
+  settings:
+    dt: null
+    horizon: null
+    substeps: null
+    saturation: null
+  reward:
+    w_u: null
+    w_fail: null
+    w_h: null
+    w_V: null
+    rho_V: null
+  fixed_gains:
+    theta:
+    - - 1.0
+      - 1.0
+      - 0.1
+    cv: 0.03
+  init_at_fixed_gains: true
+filter:
+  qp: batched
+  margin: da
+  slack_weight: 100.0
+  param_source: 'true'
+  substeps: 1
+logger:
+  backend: csv
+  project: safe_metarl
+total_frames: 600000
+num_envs: 32
+seed: 0
+device: cpu
+threads: 1
+progress: false
+progress_interval_s: 30
+run_dir: ${hydra:runtime.output_dir}
+checkpoint_every_frames: 100000
+resume: true
+eval:
+  episodes: 500
+  bank_seed: 2026
+  at_end: true
+  bank_file: null
+  save_bank: false
+  compare_fixed: true
+  every_frames: 0
+  periodic_episodes: 32
