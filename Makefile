@@ -30,7 +30,7 @@ train: install ## train the embedded default (cruise control, PPO + GRU) and pri
 	$(PY) -m safe_metarl.train $(ARGS)
 
 test: install ## run the default (fast, CPU) test suite and lint
-	$(VENV)/bin/ruff check .
+	$(VENV)/bin/ruff check --no-cache .
 	$(PY) -m pytest $(ARGS)
 
 test-slow: install ## run the slow tests too (short training runs)
@@ -40,8 +40,8 @@ test-slurm: install ## the Slurm test: starts a single-node Slurm here (root; to
 	$(PY) -m pytest -m slurm -rs $(ARGS)
 
 lint: install ## ruff check and format check
-	$(VENV)/bin/ruff check .
-	$(VENV)/bin/ruff format --check .
+	$(VENV)/bin/ruff check --no-cache .
+	$(VENV)/bin/ruff format --check --no-cache .
 
 format: install ## apply ruff's formatter and autofixes
 	$(VENV)/bin/ruff format .

@@ -7,11 +7,11 @@ import re
 import numpy as np
 import pytest
 from hydra import compose, initialize_config_module
+
+from safe_metarl.evaluate import evaluate
 from safe_metarl.report import main, report
 from safe_metarl.report.collect import collect, group
 from safe_metarl.report.tables import fmt
-
-from safe_metarl.evaluate import evaluate
 
 
 def _summary(task, algo, backbone, fuel, std, q, safe, cont, qp, comp=None, unit="m/s"):
