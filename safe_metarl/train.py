@@ -22,6 +22,7 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 
 from safe_metarl.algos import get_algo
+from safe_metarl.algos.clone import clone_teacher
 from safe_metarl.algos.common import (
     base_env_of,
     check_logger_available,
@@ -31,6 +32,7 @@ from safe_metarl.algos.common import (
     log_config,
     log_metrics,
     make_logger,
+    model_options,
     set_threads,
     write_json,
 )
@@ -173,6 +175,25 @@ def _ensure_log_output() -> None:
         log.setLevel(logging.INFO)
 
 
+def start_from_teacher(cfg: DictConfig, algo, logger, run_dir: Path) -> dict:
+    """Behaviour-clone `algo.clone.teacher` into the fresh policy (`safe_metarl.algos.clone`);
+    its metrics go to the logger (step 0) and `clone.json`."""
+    c = model_options(cfg).clone
+    log.info(f"cloning the teacher {c.teacher} ({c.frames:,} frames, {c.epochs} epochs)")
+    metrics = clone_teacher(algo, cfg, log=log.info)
+    log_metrics(logger, metrics, 0)
+    write_json(run_dir / "clone.json", {"teacher": str(c.teacher), **metrics})
+    m = metrics
+    log.info(
+        f"cloned {c.teacher} in {format_duration(m['clone/seconds'])}: action error "
+        f"{m['clone/action_mae']:.3f} (mean |tanh(loc) - teacher|), teacher on its rollouts: "
+        f"goal {m.get('clone/teacher_goal_rate', float('nan')):.0%}, QP failures "
+        f"{m.get('clone/teacher_qp_failure_rate', float('nan')):.0%} of "
+        f"{m['clone/teacher_episodes']:.0f} episodes"
+    )
+    return metrics
+
+
 def train(cfg: DictConfig) -> dict:
     """Train one grid cell as configured; returns the evaluation summary (or `{}`)."""
     _ensure_log_output()
@@ -194,7 +215,8 @@ def train(cfg: DictConfig) -> dict:
     base = base_env_of(algo.env)
     dt = base.settings.dt
     ckpt_path = run_dir / "checkpoint.pt"
-    if cfg.get("resume", True) and ckpt_path.exists():
+    resumed = bool(cfg.get("resume", True) and ckpt_path.exists())
+    if resumed:
         sd = torch.load(ckpt_path, map_location="cpu", weights_only=False)
         algo.load_state_dict(sd["algo"])
         torch.set_rng_state(sd["rng"]["torch"])
@@ -206,6 +228,8 @@ def train(cfg: DictConfig) -> dict:
         log.info(f"resumed from {ckpt_path} at {algo.frames} frames")
     logger = make_logger(cfg, run_dir)
     log_config(logger, cfg)
+    if not resumed and model_options(cfg).clone.teacher:  # a resumed run has it in its weights
+        start_from_teacher(cfg, algo, logger, run_dir)
     progress = TrainingProgress(
         total=algo.total_frames,
         initial=algo.frames,

@@ -325,7 +325,26 @@ def _algo_errors(cfg) -> list[str]:
         _settings_class(str(cfg.algo.name)).from_cfg(cfg.algo)
     except (ValueError, TypeError) as e:
         errs.append(str(e))
+    errs += _clone_errors(cfg)
     return errs
+
+
+def _clone_errors(cfg) -> list[str]:
+    """`algo.clone`: its numbers, and a teacher that exists, fits the task and its options."""
+    from safe_metarl.algos.common import make_codec
+    from safe_metarl.algos.teachers import make_teacher
+
+    try:
+        c = schema.settings_from_cfg(schema.ModelOptions, cfg.algo, prefix="algo").clone
+    except (ValueError, TypeError) as e:
+        return [] if "algo.clone" not in str(e) else [str(e)]
+    if c.teacher is None:
+        return []
+    try:
+        make_teacher(str(c.teacher), str(cfg.task.name), make_codec(cfg.task), c.options)
+    except (ValueError, TypeError) as e:
+        return [str(e)]
+    return []
 
 
 def _evaluate_errors(cfg) -> list[str]:

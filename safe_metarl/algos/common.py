@@ -20,6 +20,7 @@ from torchrl.envs import Compose, InitTracker, TransformedEnv
 from torchrl.modules.utils import get_primers_from_module
 
 from safe_metarl.algos.settings import (
+    LOGGER_PACKAGES,
     BackboneConfig,
     FilterConfig,
     ModelOptions,
@@ -260,8 +261,6 @@ def base_env_of(env) -> SafeControlEnv:
 
 
 # ------------------------------------------------------------------------------ logging
-#: the package each logger backend needs, and the extra of `safe-metarl` that installs it
-LOGGER_PACKAGES = {"csv": None, "none": None, "tensorboard": "tensorboard", "wandb": "wandb"}
 
 
 class MissingLoggerError(ConfigError, ImportError):

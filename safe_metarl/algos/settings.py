@@ -31,7 +31,9 @@ from safe_metarl.safety.qp_backends import BACKENDS
 from safe_metarl.transforms.safety_filter import MARGINS, PARAM_SOURCES
 
 QP_BACKENDS = tuple(sorted(BACKENDS))
-LOGGER_BACKENDS = ("csv", "tensorboard", "wandb", "none")
+#: the package each logger backend needs, and the extra of `safe-metarl` that installs it
+LOGGER_PACKAGES = {"csv": None, "tensorboard": "tensorboard", "wandb": "wandb", "none": None}
+LOGGER_BACKENDS = tuple(LOGGER_PACKAGES)
 POLICIES = ("learned", "fixed")
 
 
@@ -238,6 +240,33 @@ ALGO_SETTINGS = {"ppo": PPOSettings, "sac": SACSettings}
 
 
 @dataclass
+class CloneSettings:
+    """`algo.clone`: start the policy by behaviour cloning a teacher
+    ([`safe_metarl.algos.clone`][safe_metarl.algos.clone]); off while `teacher` is null."""
+
+    # a name of safe_metarl.algos.teachers.TEACHERS (e.g. docking_schedule); null: no cloning
+    teacher: str | None = None
+    # the teacher's options (its options dataclass; unknown keys are refused)
+    options: dict = field(default_factory=dict)
+    # teacher rollout frames on the training envs (not counted in total_frames)
+    frames: int = 100_000
+    # passes over the teacher's sequences
+    epochs: int = 30
+    lr: float = 1e-3
+    # sequences per minibatch
+    minibatch_chunks: int = 64
+    # PPO: fit the critic to the teacher's discounted returns as well
+    critic: bool = True
+
+    def validate(self) -> None:
+        for name in ("frames", "epochs", "minibatch_chunks"):
+            if int(getattr(self, name)) < 1:
+                raise ValueError(f"algo.clone.{name} must be >= 1, got {getattr(self, name)}")
+        if not self.lr > 0:
+            raise ValueError(f"algo.clone.lr must be > 0, got {self.lr}")
+
+
+@dataclass
 class ModelOptions:
     """`algo.*` keys read by the model builders (`safe_metarl.algos.common`)."""
 
@@ -247,6 +276,8 @@ class ModelOptions:
     init_scale: float | list[float] = 0.1
     # upper bound of the policy std (pre-tanh); null: unbounded
     max_scale: float | None = None
+    # start from a teacher by behaviour cloning (off by default)
+    clone: CloneSettings = field(default_factory=CloneSettings)
 
 
 @dataclass

@@ -1,0 +1,149 @@
+"""Teachers: hand-written gain schedules a policy can start from (`algo.clone`).
+
+A teacher is a module of what the deployed policy also has (the measured state,
+[`STATE_MEASURED`][safe_metarl.keys.STATE_MEASURED]) that writes the filter's action
+([`ACTION`][safe_metarl.keys.ACTION], in `[-1, 1]`, through the task's
+[`GainCodec`][safe_metarl.transforms.safety_filter.GainCodec]). It never reads the true
+state or the hidden parameters, so a policy cloned from it can reproduce it exactly.
+
+[`clone_teacher`][safe_metarl.algos.clone.clone_teacher] rolls the teacher out on the
+training envs and fits the policy (and the critic) to it before reinforcement learning
+starts (`algo.clone.teacher=<name>`). Add a teacher with
+[`register_teacher`][safe_metarl.algos.teachers.register_teacher].
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+
+import torch
+from tensordict.nn import TensorDictModuleBase
+
+from safe_metarl import keys
+from safe_metarl.errors import ConfigError
+from safe_metarl.transforms.safety_filter import GainCodec
+
+#: name -> (options dataclass, factory(codec, options) -> module, tasks it applies to)
+TEACHERS: dict[str, tuple[type, Callable, tuple[str, ...]]] = {}
+
+
+def register_teacher(name: str, options: type, factory: Callable, tasks: tuple[str, ...]):
+    """Make `algo.clone.teacher=name` build `factory(codec, options(**algo.clone.options))`
+    on the tasks `tasks` (the teacher reads their state layout)."""
+    TEACHERS[name] = (options, factory, tuple(tasks))
+
+
+def teacher_names() -> list[str]:
+    return sorted(TEACHERS)
+
+
+def make_teacher(name: str, task: str, codec: GainCodec, options: Mapping | None = None):
+    """The teacher `name` for `task`; unknown names and options are `ConfigError`s."""
+    if name not in TEACHERS:
+        raise ConfigError(
+            f"algo.clone.teacher={name!r} is not a teacher; choose one of {teacher_names()}"
+        )
+    opt_cls, factory, tasks = TEACHERS[name]
+    if task not in tasks:
+        raise ConfigError(
+            f"algo.clone.teacher={name} is written for the tasks {list(tasks)}, not {task!r}"
+        )
+    options = dict(options or {})
+    valid = [f.name for f in dataclasses.fields(opt_cls)]
+    unknown = sorted(set(options) - set(valid))
+    if unknown:
+        raise ConfigError(
+            f"algo.clone.options has no key {unknown} for the teacher {name}; valid: {valid}"
+        )
+    return factory(codec, opt_cls(**options))
+
+
+# ---------------------------------------------------------------------------- docking
+@dataclass
+class DockingScheduleOptions:
+    """The docking schedule's options (distances from the chief in m, speeds in m/s).
+
+    The defaults are the session-6 search's best under the study's filter (noise on,
+    margin on; `docs/algorithms/ppo.md`, "Starting from a teacher").
+    """
+
+    # class-K gains (theta_0, theta_1, theta_2) beyond d_far and inside d_near,
+    # log-interpolated in between
+    far: list[float] = field(default_factory=lambda: [1.0, 0.3, 0.3])
+    near: list[float] = field(default_factory=lambda: [3.0, 3.0, 0.3])
+    d_far: float = 60.0
+    d_near: float = 20.0
+    # CLF gain: cv_hi while slower than v_cap, faster than the guidance law (r / 10 s)
+    # or moving across the line of sight faster than vt_max; cv_lo otherwise (coast)
+    cv_hi: float = 3.0
+    cv_lo: float = 0.01
+    v_cap: float = 3.5
+    vt_max: float = 1.0e9
+    # inside d_final the CLF gain is cv_final (the last metres to the port)
+    d_final: float = 0.0
+    cv_final: float = 3.0
+
+    def __post_init__(self):
+        if len(self.far) != 3 or len(self.near) != 3:
+            raise ConfigError(
+                f"the docking schedule's far and near hold 3 gains (theta_0..theta_2), got "
+                f"{self.far} and {self.near}"
+            )
+        if not self.d_near < self.d_far:
+            raise ConfigError(f"the docking schedule needs d_near < d_far, got {self}")
+
+
+class DockingSchedule(TensorDictModuleBase):
+    """Gains from the measured distance to the chief, speed and cross-line-of-sight speed.
+
+    Each step, with `r` the chaser's position and `v` its velocity (measured):
+
+    - `theta = exp(log far + w (log near - log far))`, `w = clip((d_far - |r|) /
+      (d_far - d_near), 0, 1)`;
+    - `c_V = cv_hi` if `|v| < v_cap`, `|v| > |r| / 10 s` or `|r x v| / |r| > vt_max`,
+      else `cv_lo`; `c_V = cv_final` inside `d_final`.
+    """
+
+    def __init__(self, codec: GainCodec, o: DockingScheduleOptions):
+        super().__init__()
+        if codec.gain_dim != 4 or not codec.has_clf or codec.nominal_control:
+            raise ConfigError(
+                "the docking schedule writes 3 class-K gains and a CLF gain: it needs "
+                f"task.iccbf_order=2 with the CLF, got a codec of {codec.gain_dim} gains"
+            )
+        self.in_keys, self.out_keys = [keys.STATE_MEASURED], [keys.ACTION]
+        self.codec, self.o = codec, o
+        self.register_buffer("log_far", torch.tensor(o.far, dtype=torch.float64).log())
+        self.register_buffer("log_near", torch.tensor(o.near, dtype=torch.float64).log())
+
+    def gains(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """`(theta (B, 3), c_V (B,))` for measured states `x` `(B, 5)`."""
+        o = self.o
+        r, v = x[:, :2].double(), x[:, 2:4].double()
+        dist, speed = r.norm(dim=-1), v.norm(dim=-1)
+        w = ((o.d_far - dist) / (o.d_far - o.d_near)).clamp(0, 1).unsqueeze(-1)
+        theta = torch.exp(self.log_far + (self.log_near - self.log_far) * w)
+        v_t = (r[:, 0] * v[:, 1] - r[:, 1] * v[:, 0]).abs() / dist.clamp_min(1e-9)
+        hi = (speed < o.v_cap) | (speed > dist / 10.0) | (v_t > o.vt_max)
+        cv = torch.where(hi, o.cv_hi, o.cv_lo).to(torch.float64)
+        cv = torch.where(dist < o.d_final, torch.full_like(cv, o.cv_final), cv)
+        return theta, cv
+
+    def forward(self, td):
+        x = td.get(keys.STATE_MEASURED)
+        theta, cv = self.gains(x.reshape(-1, x.shape[-1]))
+        c = self.codec
+        a_theta, a_cv = c._from_log(theta, c.theta_log), c._from_log(cv, c.cv_log)
+        a = torch.cat([a_theta, a_cv.unsqueeze(-1)], -1).clamp(-1, 1)
+        td.set(keys.ACTION, a.reshape(*x.shape[:-1], -1).to(torch.float32))
+        return td
+
+
+register_teacher(
+    "docking_schedule",
+    DockingScheduleOptions,
+    DockingSchedule,
+    tasks=("docking", "docking_adversarial"),
+)
