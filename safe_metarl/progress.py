@@ -124,6 +124,8 @@ class TrainingProgress:
             parts.append(f"return {latest['train/return']:.2f}")
         if "train/safe_rate" in latest:
             parts.append(f"safe {100 * latest['train/safe_rate']:.0f}%")
+        if "train/goal_rate" in latest:
+            parts.append(f"goal {100 * latest['train/goal_rate']:.0f}%")
         if fps > 0:
             parts.append(f"ETA {format_duration((self.total - frames) / fps)}")
         return " | ".join(parts)
@@ -132,7 +134,7 @@ class TrainingProgress:
         """After a batch: `frames` in total now, `metrics` of the batch."""
         self.bar.update(int(frames) - self.frames)
         self.frames = int(frames)
-        for k in ("train/return", "train/safe_rate"):
+        for k in ("train/return", "train/safe_rate", "train/goal_rate"):
             if k in metrics:
                 self.latest[k] = float(metrics[k])
         post = {"fps": f"{metrics.get('time/fps', 0.0):.0f}"}
@@ -140,6 +142,8 @@ class TrainingProgress:
             post["return"] = f"{self.latest['train/return']:.1f}"
         if "train/safe_rate" in self.latest:
             post["safe"] = f"{100 * self.latest['train/safe_rate']:.0f}%"
+        if "train/goal_rate" in self.latest:
+            post["goal"] = f"{100 * self.latest['train/goal_rate']:.0f}%"
         self.bar.set_postfix(post)
         now = self.clock()
         if self.last_line is None or now - self.last_line >= self.interval_s:

@@ -37,6 +37,7 @@ from safe_metarl.algos.common import (
     write_json,
 )
 from safe_metarl.algos.loop import collector_state
+from safe_metarl.envs.base import SafeControlEnv
 from safe_metarl.envs.registry import load_task_module, task_list
 from safe_metarl.evaluation.paired import format_paired, paired_vs_fixed
 from safe_metarl.evaluation.rollout import format_row, periodic_eval, run_bank
@@ -48,9 +49,16 @@ OmegaConf.register_new_resolver("tasks", task_list, replace=True)
 log = logging.getLogger("safe_metarl.train")
 
 
-def _rollout_stats(data, dt: float, with_margin: bool = True) -> dict[str, float]:
+def _rollout_stats(
+    data, dt: float, with_margin: bool = True, has_goal: bool = False
+) -> dict[str, float]:
     """Training statistics of a `(B, T)` rollout (over the episodes that ended in it);
-    `with_margin=False` (`filter.margin=none`: zero at every step) leaves the margin out."""
+    `with_margin=False` (`filter.margin=none`: zero at every step) leaves the margin out.
+
+    An episode that ended is unsafe if its last step failed the QP or left the safe set
+    (`h < 0`); on a goal task (`has_goal`, e.g. docking) the other terminated episodes
+    reached the goal (`train/goal_rate`), so termination alone is not a failure.
+    """
     nxt = data.get("next")
     done = nxt.get("done").squeeze(-1)
     ep_return = nxt.get("episode_reward", None)
@@ -71,7 +79,10 @@ def _rollout_stats(data, dt: float, with_margin: bool = True) -> dict[str, float
     if ep_return is not None and done.any():
         stats["train/return"] = float(ep_return.squeeze(-1)[done].mean())
         term = nxt.get("terminated").squeeze(-1)
-        stats["train/safe_rate"] = 1.0 - float(term[done].double().mean())
+        failed = (nxt.get("qp_status") != 0).reshape(done.shape) | (nxt.get("h") < 0).any(-1)
+        stats["train/safe_rate"] = 1.0 - float(failed[done].double().mean())
+        if has_goal:
+            stats["train/goal_rate"] = float((term & ~failed)[done].double().mean())
     stats["train/fuel_per_step"] = float(nxt.get("thrust").norm(dim=-1).mean() * dt)
     return stats
 
@@ -242,6 +253,7 @@ def train(cfg: DictConfig) -> dict:
     eval_cases = int(cfg.eval.get("periodic_episodes", 32))
     constants = constant_metrics(cfg)
     margin_on = "safety/margin_mean" not in constants
+    has_goal = type(base).goal_reached is not SafeControlEnv.goal_reached
     last_ckpt = [0]
     last_eval = [0]
     t0 = time.perf_counter()
@@ -261,7 +273,7 @@ def train(cfg: DictConfig) -> dict:
     signals = PreemptionSignals()
 
     def on_batch(algo, data, metrics):
-        metrics.update(_rollout_stats(data, dt, with_margin=margin_on))
+        metrics.update(_rollout_stats(data, dt, with_margin=margin_on, has_goal=has_goal))
         metrics["time/elapsed_s"] = time.perf_counter() - t0
         for k in constants:
             metrics.pop(k, None)

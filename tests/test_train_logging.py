@@ -177,3 +177,37 @@ def test_train_log_holds_the_progress_lines(tmp_path):
     assert "run directory:" in log and "fuel" in log  # the evaluation row
     assert "frames 120/240 (50%)" in r.stdout  # and on the (piped) console
     assert json.loads((run_dir / "eval.json").read_text())["frames"] == 240
+
+
+def test_rollout_stats_count_a_goal_as_safe():
+    """A docked episode terminates as well: it is neither unsafe nor a QP failure."""
+    import torch
+    from tensordict import TensorDict
+
+    from safe_metarl.train import _rollout_stats
+
+    B, T = 3, 2
+    done = torch.tensor([[False, True], [True, False], [False, True]]).unsqueeze(-1)
+    status = torch.zeros(B, T, 1, dtype=torch.int64)
+    status[1, 0] = 1  # env 1 ends in a QP failure
+    h = torch.full((B, T, 1), 0.1, dtype=torch.float64)
+    h[2, 1] = -0.1  # env 2 leaves the safe set
+    nxt = TensorDict(
+        {
+            "done": done,
+            "terminated": done.clone(),  # env 0 docked
+            "reward": torch.zeros(B, T, 1),
+            "episode_reward": torch.ones(B, T, 1),
+            "qp_status": status,
+            "h": h,
+            "iccbf": torch.zeros(B, T, 3),
+            "gains": torch.ones(B, T, 4),
+            "thrust": torch.zeros(B, T, 2),
+        },
+        [B, T],
+    )
+    data = TensorDict({"next": nxt}, [B, T])
+    s = _rollout_stats(data, 0.1, with_margin=False, has_goal=True)
+    assert s["train/safe_rate"] == pytest.approx(1 / 3)
+    assert s["train/goal_rate"] == pytest.approx(1 / 3)
+    assert "train/goal_rate" not in _rollout_stats(data, 0.1, with_margin=False)

@@ -208,7 +208,11 @@ def _teacher_outcomes(data, ends) -> dict[str, float]:
     n = float(ends.sum())
     if not n:
         return {}
-    failed = (data.get(keys.QP_STATUS)[..., 0] != 0) & ends
+    # the filter writes the step's status with the step's outcome, under "next"
+    key = (
+        ("next", keys.QP_STATUS) if ("next", keys.QP_STATUS) in data.keys(True) else keys.QP_STATUS
+    )
+    failed = (data.get(key)[..., 0] != 0) & ends
     unsafe = (data.get(("next", keys.BARRIER_TRUE)) < 0).any(-1) & ends
     term = data.get(("next", keys.TERMINATED))[..., 0] & ends
     goal = term & ~failed & ~unsafe

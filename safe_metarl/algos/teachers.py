@@ -106,14 +106,16 @@ class DockingSchedule(TensorDictModuleBase):
       else `cv_lo`; `c_V = cv_final` inside `d_final`.
     """
 
-    def __init__(self, codec: GainCodec, o: DockingScheduleOptions):
+    def __init__(self, codec: GainCodec, o: DockingScheduleOptions, state_key=keys.STATE_MEASURED):
         super().__init__()
         if codec.gain_dim != 4 or not codec.has_clf or codec.nominal_control:
             raise ConfigError(
                 "the docking schedule writes 3 class-K gains and a CLF gain: it needs "
                 f"task.iccbf_order=2 with the CLF, got a codec of {codec.gain_dim} gains"
             )
-        self.in_keys, self.out_keys = [keys.STATE_MEASURED], [keys.ACTION]
+        # the measured state (what the policy has); the true state only for probes of the filter
+        self.state_key = state_key
+        self.in_keys, self.out_keys = [state_key], [keys.ACTION]
         self.codec, self.o = codec, o
         self.register_buffer("log_far", torch.tensor(o.far, dtype=torch.float64).log())
         self.register_buffer("log_near", torch.tensor(o.near, dtype=torch.float64).log())
@@ -132,7 +134,7 @@ class DockingSchedule(TensorDictModuleBase):
         return theta, cv
 
     def forward(self, td):
-        x = td.get(keys.STATE_MEASURED)
+        x = td.get(self.state_key)
         theta, cv = self.gains(x.reshape(-1, x.shape[-1]))
         c = self.codec
         a_theta, a_cv = c._from_log(theta, c.theta_log), c._from_log(cv, c.cv_log)

@@ -176,3 +176,21 @@ def test_clone_settings_are_checked():
     cfg = _cfg(algo={"clone": {"epochs": 0}})
     with pytest.raises(ValueError, match=r"algo.clone.epochs must be >= 1"):
         check_config(cfg)
+
+
+def test_teacher_outcomes_count_failures_violations_and_goals():
+    from tensordict import TensorDict
+
+    from safe_metarl.algos.clone import _teacher_outcomes
+
+    ends = torch.tensor([[False, True, False, True], [False, False, True, False]])
+    status = torch.zeros(2, 4, 1, dtype=torch.int64)
+    status[0, 1] = 2  # a QP failure ends episode 1 of env 0
+    h = torch.full((2, 4, 1), 0.1, dtype=torch.float64)
+    h[1, 2] = -0.01  # a violation ends env 1's
+    term = ends.clone().unsqueeze(-1)
+    nxt = TensorDict({keys.QP_STATUS: status, keys.BARRIER_TRUE: h, keys.TERMINATED: term}, [2, 4])
+    out = _teacher_outcomes(TensorDict({"next": nxt}, [2, 4]), ends)
+    assert out["clone/teacher_qp_failure_rate"] == pytest.approx(1 / 3)
+    assert out["clone/teacher_violation_rate"] == pytest.approx(1 / 3)
+    assert out["clone/teacher_goal_rate"] == pytest.approx(1 / 3)  # env 0's second episode
