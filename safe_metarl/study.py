@@ -46,6 +46,8 @@ class Cell:
     task: str
     seed: int
     frames: int
+    # the group's Hydra overrides (a recipe of the grid YAML), before the command line's
+    overrides: tuple[str, ...] = ()
 
     @property
     def name(self) -> str:
@@ -71,6 +73,13 @@ def load_grid(path: Path = CONF, frames: int | None = None) -> tuple[list[Cell],
             raise ConfigError(f"{path}: missing '{key}'")
     cells, seen = [], set()
     for g in spec["groups"]:
+        overrides = g.get("overrides") or []
+        if not isinstance(overrides, list) or not all(isinstance(o, str) for o in overrides):
+            raise ConfigError(
+                f"{path}: a group's overrides must be a list of Hydra overrides "
+                f"(key=value strings), got {overrides!r}"
+            )
+        overrides = tuple(overrides)
         for algo in g["algos"]:
             for backbone in g["backbones"]:
                 tasks = g["tasks"]
@@ -82,7 +91,12 @@ def load_grid(path: Path = CONF, frames: int | None = None) -> tuple[list[Cell],
                         )
                     for seed in g.get("seeds", [0]):
                         c = Cell(
-                            algo, backbone, task, int(seed), int(frames or spec["budgets"][task])
+                            algo,
+                            backbone,
+                            task,
+                            int(seed),
+                            int(frames or spec["budgets"][task]),
+                            overrides,
                         )
                         if c.name not in seen:
                             seen.add(c.name)
@@ -96,7 +110,7 @@ def command(cell: Cell, root: Path, extra: list[str]) -> list[str]:
         sys.executable, "-m", "safe_metarl.train",
         f"algo={cell.algo}", f"backbone={cell.backbone}", f"task={cell.task}",
         f"seed={cell.seed}", f"total_frames={cell.frames}", "threads=1", "progress=false",
-        "resume=true", f"hydra.run.dir={cell.run_dir(root)}", *extra,
+        "resume=true", f"hydra.run.dir={cell.run_dir(root)}", *cell.overrides, *extra,
     ]  # fmt: skip
 
 

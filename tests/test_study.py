@@ -26,6 +26,26 @@ class TestStudy:
         assert "sac/gru/docking_adversarial/seed0" not in names  # SAC: cooperative only
         assert "ppo/mlp/inspection/seed2" in names  # the seed study
 
+    def test_group_overrides_reach_the_cell_command(self, tmp_path):
+        grid = tmp_path / "g.yaml"
+        grid.write_text(
+            "recipes: {slow: [algo.lr=1e-5, 'task.reward.w_goal=10']}\n"
+            + GRID
+            + "  - algos: [ppo]\n    backbones: [lstm]\n    tasks: [cruise]\n"
+            + "    overrides: ${recipes.slow}\n"
+        )
+        cells, _ = study.load_grid(grid)
+        by_name = {c.name: c for c in cells}
+        assert by_name["ppo/mlp/cruise/seed0"].overrides == ()
+        lstm = by_name["ppo/lstm/cruise/seed0"]
+        assert lstm.overrides == ("algo.lr=1e-5", "task.reward.w_goal=10")
+        cmd = study.command(lstm, tmp_path, ["eval.episodes=4"])
+        # the recipe before the command line's overrides (the last value wins in Hydra)
+        assert cmd[-3:] == ["algo.lr=1e-5", "task.reward.w_goal=10", "eval.episodes=4"]
+        grid.write_text(GRID + "    overrides: algo.lr=1e-5\n")
+        with pytest.raises(study.ConfigError, match="must be a list of Hydra overrides"):
+            study.load_grid(grid)
+
     def test_unknown_task_budget_is_a_config_error(self, tmp_path):
         bad = tmp_path / "g.yaml"
         bad.write_text(GRID.replace("tasks: [cruise]", "tasks: [cruise, docking]"))

@@ -29,6 +29,11 @@ Implementation details (each one is a choice a reader should know about):
    burns its context in from a zero state without gradient, the state zeroed where the
    chunk starts an episode ([`split_burn_in`][safe_metarl.algos.sequences.split_burn_in], shared with
    SAC), then computes the loss over the chunk in recurrent mode.
+   `burn_in_state=stored` starts the burn-in from the recurrent state the collector
+   recorded at the context's first step instead: the sequence then reproduces the
+   rollout's own states, so the first epoch's probability ratio is 1 also for a policy
+   whose output depends on more than K steps of history (a zero-state burn-in gave
+   approximate KLs of 2-37 per update on docking after cloning a teacher).
 4. **Loss.** `ClipPPOLoss` (clip 0.2, entropy bonus 0.01 with a one-sample estimate for
    the TanhNormal, value loss weight 0.5, advantage normalised per minibatch).
 5. **Updates.** `epochs` passes over shuffled minibatches of `minibatch_chunks` chunks;
@@ -169,6 +174,8 @@ class RecurrentPPO:
             *self.critic_rs,
         ]
         chunks = self.windows(data.select(*fields))
+        if self.s.burn_in_state == "stored":  # burn in from the states the rollout recorded
+            return chunks
         return zero_first_states(chunks, (*self.actor_rs, *self.critic_rs))
 
     def burn_in(self, batch: TensorDictBase) -> TensorDictBase:

@@ -132,6 +132,10 @@ class PPOSettings(SequenceSettings):
     reward_scale: float = 0.1
     # bootstrap V(s_T) where the horizon cuts an episode (false: the horizon ends the task)
     bootstrap_truncation: bool = True
+    # where each sequence's burn-in starts: a zero state (Algorithm 1), or the recurrent
+    # state the collector recorded at that step (the rollout's own policy: the first
+    # epoch's ratio is exactly 1 even for a policy with a long memory)
+    burn_in_state: Literal["zero", "stored"] = "zero"
 
     @classmethod
     def from_cfg(cls, cfg) -> PPOSettings:

@@ -171,3 +171,39 @@ def test_burn_in_state_zeroed_at_episode_start():
         first = out[k][:, 0].reshape(4, -1)
         assert torch.all(first[0] == 0) and torch.all(first[2] == 0)
         assert first[1].abs().sum() > 0 and first[3].abs().sum() > 0
+
+
+@pytest.mark.parametrize("backbone", ["lstm", "gru", "mamba2"])
+def test_stored_state_burn_in_reproduces_the_rollouts_log_probs(backbone):
+    """`burn_in_state=stored`: before any update, the loss's log-probabilities equal the
+    collected ones (the sequences start from the rollout's own recurrent states); a zero-
+    state burn-in of 2 steps does not reproduce them mid-episode."""
+    from torchrl.modules import set_recurrent_mode
+
+    diffs = {}
+    for mode in ("stored", "zero"):
+        torch.manual_seed(0)
+        cfg = _cfg(
+            backbone=load_option("backbone", backbone),
+            algo={"burn_in_state": mode, "burn_in": 2, "rollout_len": 40, "chunk_len": 10},
+            task={"settings": {"horizon": 200}},
+            total_frames=240,
+        )
+        cfg.backbone.hidden_size = 8
+        cfg.backbone.mlp_cells = [8]
+        if backbone == "mamba2":
+            cfg.backbone.kwargs.headdim = 8
+        algo = _algo(cfg)
+        collector = algo.make_collector()
+        it = iter(collector)
+        algo.make_chunks(algo.compute_advantage(next(it)))  # leaves the context C
+        data = next(it)  # the second rollout: its sequences start mid-episode
+        collector.shutdown()
+        chunks = algo.make_chunks(algo.compute_advantage(data))
+        with set_recurrent_mode(True), torch.no_grad():
+            batch = algo.burn_in(chunks.clone())
+            dist = algo.actor.get_dist(batch.clone())
+            lp = dist.log_prob(batch.get("action"))
+        diffs[mode] = float((lp - batch.get("action_log_prob")).abs().max())
+    assert diffs["stored"] < 1e-3, diffs
+    assert diffs["zero"] > 10 * diffs["stored"], diffs
