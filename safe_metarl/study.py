@@ -46,7 +46,7 @@ class Cell:
     task: str
     seed: int
     frames: int
-    # the group's Hydra overrides (a recipe of the grid YAML), before the command line's
+    # the overrides of the grid's rules that match the cell, before the command line's
     overrides: tuple[str, ...] = ()
 
     @property
@@ -71,15 +71,9 @@ def load_grid(path: Path = CONF, frames: int | None = None) -> tuple[list[Cell],
     for key in ("budgets", "groups"):
         if key not in spec:
             raise ConfigError(f"{path}: missing '{key}'")
+    rules = _rules(spec.get("rules") or [], path)
     cells, seen = [], set()
     for g in spec["groups"]:
-        overrides = g.get("overrides") or []
-        if not isinstance(overrides, list) or not all(isinstance(o, str) for o in overrides):
-            raise ConfigError(
-                f"{path}: a group's overrides must be a list of Hydra overrides "
-                f"(key=value strings), got {overrides!r}"
-            )
-        overrides = tuple(overrides)
         for algo in g["algos"]:
             for backbone in g["backbones"]:
                 tasks = g["tasks"]
@@ -96,12 +90,45 @@ def load_grid(path: Path = CONF, frames: int | None = None) -> tuple[list[Cell],
                             task,
                             int(seed),
                             int(frames or spec["budgets"][task]),
-                            overrides,
+                            _matching(rules, algo, backbone, task),
                         )
                         if c.name not in seen:
                             seen.add(c.name)
                             cells.append(c)
     return cells, spec
+
+
+RULE_KEYS = ("algos", "backbones", "tasks")
+
+
+def _rules(rules, path: Path) -> list[dict]:
+    """The grid's `rules`: each `{algos?, backbones?, tasks?, overrides}`, checked."""
+    if not isinstance(rules, list):
+        raise ConfigError(f"{path}: rules must be a list, got {rules!r}")
+    out = []
+    for r in rules:
+        if not isinstance(r, dict) or "overrides" not in r:
+            raise ConfigError(f"{path}: a rule needs 'overrides' (and optionally {RULE_KEYS})")
+        extra = sorted(set(r) - {"overrides", *RULE_KEYS})
+        if extra:
+            raise ConfigError(f"{path}: a rule has no key {extra}; valid: overrides, {RULE_KEYS}")
+        ov = r["overrides"]
+        if not isinstance(ov, list) or not all(isinstance(o, str) and "=" in o for o in ov):
+            raise ConfigError(
+                f"{path}: a rule's overrides must be a list of Hydra overrides "
+                f"(key=value strings), got {ov!r}"
+            )
+        out.append(r)
+    return out
+
+
+def _matching(rules: list[dict], algo: str, backbone: str, task: str) -> tuple[str, ...]:
+    """The overrides of every rule that matches the cell (a missing key matches all)."""
+    ov: list[str] = []
+    for r in rules:
+        if all(v in r.get(k, [v]) for k, v in zip(RULE_KEYS, (algo, backbone, task))):
+            ov += r["overrides"]
+    return tuple(ov)
 
 
 def command(cell: Cell, root: Path, extra: list[str]) -> list[str]:

@@ -26,25 +26,45 @@ class TestStudy:
         assert "sac/gru/docking_adversarial/seed0" not in names  # SAC: cooperative only
         assert "ppo/mlp/inspection/seed2" in names  # the seed study
 
-    def test_group_overrides_reach_the_cell_command(self, tmp_path):
+    def test_rules_add_overrides_to_the_cells_they_match(self, tmp_path):
         grid = tmp_path / "g.yaml"
-        grid.write_text(
-            "recipes: {slow: [algo.lr=1e-5, 'task.reward.w_goal=10']}\n"
-            + GRID
-            + "  - algos: [ppo]\n    backbones: [lstm]\n    tasks: [cruise]\n"
-            + "    overrides: ${recipes.slow}\n"
+        rules = (
+            "rules:\n"
+            "  - tasks: [cruise]\n    overrides: [task.reward.w_goal=10]\n"
+            "  - backbones: [gru]\n    overrides: [algo.lr=1e-5]\n"
         )
-        cells, _ = study.load_grid(grid)
-        by_name = {c.name: c for c in cells}
-        assert by_name["ppo/mlp/cruise/seed0"].overrides == ()
-        lstm = by_name["ppo/lstm/cruise/seed0"]
-        assert lstm.overrides == ("algo.lr=1e-5", "task.reward.w_goal=10")
-        cmd = study.command(lstm, tmp_path, ["eval.episodes=4"])
-        # the recipe before the command line's overrides (the last value wins in Hydra)
-        assert cmd[-3:] == ["algo.lr=1e-5", "task.reward.w_goal=10", "eval.episodes=4"]
-        grid.write_text(GRID + "    overrides: algo.lr=1e-5\n")
+        grid.write_text(GRID + rules)
+        by_name = {c.name: c for c in study.load_grid(grid)[0]}
+        assert by_name["ppo/mlp/cruise/seed0"].overrides == ("task.reward.w_goal=10",)
+        gru = by_name["ppo/gru/cruise/seed0"]
+        assert gru.overrides == ("task.reward.w_goal=10", "algo.lr=1e-5")
+        cmd = study.command(gru, tmp_path, ["eval.episodes=4"])
+        # the rules before the command line's overrides (the last value wins in Hydra)
+        assert cmd[-3:] == ["task.reward.w_goal=10", "algo.lr=1e-5", "eval.episodes=4"]
+        grid.write_text(GRID + "rules:\n  - tasks: [cruise]\n    overrides: algo.lr=1\n")
         with pytest.raises(study.ConfigError, match="must be a list of Hydra overrides"):
             study.load_grid(grid)
+        grid.write_text(GRID + "rules:\n  - task: [cruise]\n    overrides: [algo.lr=1]\n")
+        with pytest.raises(study.ConfigError, match=r"has no key \['task'\]"):
+            study.load_grid(grid)
+
+    def test_packaged_rules_reach_docking_only(self):
+        by_name = {c.name: c for c in study.load_grid()[0]}
+        assert by_name["ppo/gru/cruise/seed0"].overrides == ()
+        ppo = by_name["ppo/mamba2/docking/seed1"].overrides
+        assert "algo.clone.teacher=docking_schedule" in ppo and "filter.slack_weight=1e6" in ppo
+        sac = by_name["sac/lstm/docking/seed0"].overrides
+        assert "filter.slack_weight=1e6" in sac and not any(o.startswith("algo.") for o in sac)
+        # every cell a rule touches composes and passes the config checks
+        from hydra import compose, initialize_config_module
+
+        from safe_metarl.validate import check_config
+
+        with initialize_config_module(config_module="safe_metarl.conf", version_base=None):
+            for c in by_name.values():
+                if c.overrides and c.seed == 0:
+                    ov = [f"algo={c.algo}", f"backbone={c.backbone}", f"task={c.task}"]
+                    check_config(compose(config_name="config", overrides=[*ov, *c.overrides]))
 
     def test_unknown_task_budget_is_a_config_error(self, tmp_path):
         bad = tmp_path / "g.yaml"

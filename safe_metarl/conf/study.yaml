@@ -20,3 +20,28 @@ groups:
     backbones: [lstm, gru, mamba2, mlp]
     tasks: [docking, inspection]
     seeds: [1, 2]
+# Overrides for the cells a rule matches (algos / backbones / tasks; a missing key matches
+# every cell), in order, before the command line's. Each is a stated departure or a
+# training aid; see docs/results.md ("Docking from a teacher").
+rules:
+  # docking, both variants, every algorithm: the CLF enforced (a slack weight for SI
+  # thrusts), the fixed gains tuned with it (results/tune/docking_s1e6), the goal aids
+  - tasks: [docking, docking_adversarial]
+    overrides:
+      - filter.slack_weight=1e6
+      - task.fixed_gains.cv=0.03
+      - task.reward.w_goal=10
+      - task.reward.w_progress=0.05
+  # ... and PPO's start from the hand-written teacher, with the update that keeps it
+  - algos: [ppo]
+    tasks: [docking, docking_adversarial]
+    overrides:
+      - algo.entropy_coef=0
+      - algo.privileged_critic=true
+      - algo.init_scale=0.05
+      - algo.lr=3e-5
+      - algo.burn_in_state=stored
+      - algo.clone.teacher=docking_schedule
+      - algo.clone.frames=64000
+      - algo.clone.epochs=20
+
