@@ -194,3 +194,20 @@ def test_teacher_outcomes_count_failures_violations_and_goals():
     assert out["clone/teacher_qp_failure_rate"] == pytest.approx(1 / 3)
     assert out["clone/teacher_violation_rate"] == pytest.approx(1 / 3)
     assert out["clone/teacher_goal_rate"] == pytest.approx(1 / 3)  # env 0's second episode
+
+
+def test_sac_clones_its_actor_only(tmp_path):
+    """SAC's critics are Q functions: the actor is cloned, no value is fitted."""
+    args = [
+        sys.executable, "-m", "safe_metarl.train", "algo=sac", "task=docking", "backbone=lstm",
+        "total_frames=40", "num_envs=2", "algo.chunk_len=10", "algo.burn_in=5",
+        "backbone.hidden_size=8", "backbone.mlp_cells=[8]", "eval.episodes=2",
+        "task.settings.horizon=20", "progress=false", "filter.margin=none",
+        "algo.clone.teacher=docking_schedule", "algo.clone.frames=160", "algo.clone.epochs=60", "algo.clone.lr=0.01",
+        "eval.compare_fixed=false", f"hydra.run.dir={tmp_path}",
+    ]  # fmt: skip
+    run = subprocess.run(args, capture_output=True, text=True)
+    assert run.returncode == 0, run.stderr[-3000:]
+    clone = json.loads((tmp_path / "clone.json").read_text())
+    assert "clone/value_mae" not in clone
+    assert clone["clone/actor_loss_last"] < 0.5 * clone["clone/actor_loss_first"]
