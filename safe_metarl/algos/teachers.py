@@ -65,8 +65,9 @@ def make_teacher(name: str, task: str, codec: GainCodec, options: Mapping | None
 class DockingScheduleOptions:
     """The docking schedule's options (distances from the chief in m, speeds in m/s).
 
-    The defaults are the session-6 search's best under the study's filter (noise on,
-    margin on; `docs/algorithms/ppo.md`, "Starting from a teacher").
+    The defaults are the hand schedule of docs/results.md; a search over these options
+    under the study's filter (noise on, margin on) found nothing better (Results page,
+    "Docking from a teacher").
     """
 
     # class-K gains (theta_0, theta_1, theta_2) beyond d_far and inside d_near,
