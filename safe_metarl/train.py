@@ -34,6 +34,7 @@ from safe_metarl.algos.common import (
     make_logger,
     model_options,
     set_threads,
+    step_outcomes,
     write_json,
 )
 from safe_metarl.algos.loop import collector_state
@@ -78,11 +79,10 @@ def _rollout_stats(
             stats["safety/margin_max"] = float(m.max())
     if ep_return is not None and done.any():
         stats["train/return"] = float(ep_return.squeeze(-1)[done].mean())
-        term = nxt.get("terminated").squeeze(-1)
-        failed = (nxt.get("qp_status") != 0).reshape(done.shape) | (nxt.get("h") < 0).any(-1)
-        stats["train/safe_rate"] = 1.0 - float(failed[done].double().mean())
+        failed, unsafe, goal = step_outcomes(nxt)
+        stats["train/safe_rate"] = 1.0 - float((failed | unsafe)[done].double().mean())
         if has_goal:
-            stats["train/goal_rate"] = float((term & ~failed)[done].double().mean())
+            stats["train/goal_rate"] = float(goal[done].double().mean())
     stats["train/fuel_per_step"] = float(nxt.get("thrust").norm(dim=-1).mean() * dt)
     return stats
 

@@ -35,7 +35,7 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.modules import set_recurrent_mode
 
 from safe_metarl import keys
-from safe_metarl.algos.common import make_codec, model_options
+from safe_metarl.algos.common import make_codec, model_options, step_outcomes
 from safe_metarl.algos.sequences import SequenceWindows, split_burn_in, zero_first_states
 from safe_metarl.algos.teachers import make_teacher
 from safe_metarl.modules.registry import recurrent_state_keys
@@ -199,25 +199,14 @@ def _agreement(actor, seqs, K, actor_rs, critic, critic_rs) -> dict[str, float]:
 
 
 def _teacher_outcomes(data, ends) -> dict[str, float]:
-    """The teacher's record over the episodes that finished in its rollouts.
-
-    An episode terminates on a QP failure, on `h < 0` at a sample, or at the task's goal
-    (`SafeControlEnv.goal_reached`); a terminated episode with neither of the first two
-    reached the goal.
-    """
+    """The teacher's record over the episodes that finished in its rollouts
+    ([`step_outcomes`][safe_metarl.algos.common.step_outcomes] at their last steps)."""
     n = float(ends.sum())
     if not n:
         return {}
-    # the filter writes the step's status with the step's outcome, under "next"
-    key = (
-        ("next", keys.QP_STATUS) if ("next", keys.QP_STATUS) in data.keys(True) else keys.QP_STATUS
-    )
-    failed = (data.get(key)[..., 0] != 0) & ends
-    unsafe = (data.get(("next", keys.BARRIER_TRUE)) < 0).any(-1) & ends
-    term = data.get(("next", keys.TERMINATED))[..., 0] & ends
-    goal = term & ~failed & ~unsafe
+    failed, unsafe, goal = (o & ends for o in step_outcomes(data.get("next")))
     return {
         "clone/teacher_qp_failure_rate": float(failed.sum()) / n,
-        "clone/teacher_violation_rate": float((unsafe & ~failed).sum()) / n,
+        "clone/teacher_violation_rate": float(unsafe.sum()) / n,
         "clone/teacher_goal_rate": float(goal.sum()) / n,
     }

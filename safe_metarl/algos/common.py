@@ -19,6 +19,7 @@ from tensordict.nn import TensorDictModuleBase
 from torchrl.envs import Compose, InitTracker, TransformedEnv
 from torchrl.modules.utils import get_primers_from_module
 
+from safe_metarl import keys
 from safe_metarl.algos.settings import (
     LOGGER_PACKAGES,
     BackboneConfig,
@@ -252,6 +253,19 @@ def model_args(cfg) -> dict:
         "mlp_cells": tuple(b.mlp_cells),
         "backbone_kwargs": {**b.kwargs, "num_layers": b.num_layers},
     }
+
+
+def step_outcomes(nxt) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Per step of a rollout's `"next"` tensordict `(B, T)`: `(qp_failed, unsafe, goal)`.
+
+    An episode terminates on a QP failure, on `h < 0` at a sample, or at the task's goal
+    (`SafeControlEnv.goal_reached`): a terminated step with neither of the first two is a
+    goal. Read at an episode's last step they say how it ended.
+    """
+    failed = (nxt.get(keys.QP_STATUS) != 0).reshape(nxt.shape)
+    unsafe = (nxt.get(keys.BARRIER_TRUE) < 0).any(-1) & ~failed
+    goal = nxt.get(keys.TERMINATED).reshape(nxt.shape) & ~failed & ~unsafe
+    return failed, unsafe, goal
 
 
 def base_env_of(env) -> SafeControlEnv:
