@@ -52,6 +52,9 @@ class TestMetrics:
         assert m["violation"].tolist() == [False, True, False]  # env 2's h<0 is after its end
         assert m["qp_failure"].tolist() == [False, False, True]
         assert m["safe"].tolist() == [True, False, False]
+        # the paper's "safe" (no negative barrier) does not count env 2's failed QP
+        assert m["h_safe"].tolist() == [True, False, True]
+        assert m["qp_failure_steps"].tolist() == [0.0, 0.0, 1.0]
         assert m["length"].tolist() == [4, 2, 2]
         s = summarize(m)
         assert s["safe_rate"] == pytest.approx(1 / 3)
@@ -148,8 +151,11 @@ class TestMetricsEdgeCases:
             "fuel": torch.tensor([1.0, 2.0, 3.0, 4.0, 5.0], dtype=torch.float64),
             "safe": torch.tensor([True, True, False, True, True]),
             "safe_continuous": torch.tensor([True, False, False, True, True]),
+            "h_safe": torch.tensor([True, True, False, True, True]),
+            "h_safe_continuous": torch.tensor([True, False, False, True, True]),
             "violation": torch.tensor([False, False, True, False, False]),
             "qp_failure": torch.zeros(5, dtype=torch.bool),
+            "qp_failure_steps": torch.zeros(5, dtype=torch.float64),
             "length": torch.tensor([10, 10, 4, 10, 10]),
             "return": torch.zeros(5, dtype=torch.float64),
             # docking success is 0/1 per episode, inspection coverage a fraction

@@ -28,7 +28,7 @@ from omegaconf import DictConfig, ListConfig, OmegaConf
 
 from safe_metarl.modules.registry import backbone_names, get_backbone
 from safe_metarl.safety.qp_backends import BACKENDS
-from safe_metarl.transforms.safety_filter import MARGINS, PARAM_SOURCES
+from safe_metarl.transforms.safety_filter import MARGINS, PARAM_SOURCES, STATE_SOURCES
 
 QP_BACKENDS = tuple(sorted(BACKENDS))
 #: the package each logger backend needs, and the extra of `safe-metarl` that installs it
@@ -346,6 +346,9 @@ class FilterConfig:
     slack_weight: float = 100.0
     # true: the episode's parameters (as the reference); nominal
     param_source: Literal[PARAM_SOURCES] = "true"
+    # measured: the filter works on the noisy state the policy observes; true: on the true state
+    # (the reference code's filter; the state noise then reaches the policy only)
+    state_source: Literal[STATE_SOURCES] = "measured"
     # k: the filter re-solves every dt / k (margin for dt / k), the policy's gains held for dt
     substeps: int = 1
 

@@ -21,6 +21,7 @@ All per-step work is batched over environments: no Python loop over envs.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Literal
 
 import torch
 from tensordict import TensorDict, TensorDictBase
@@ -68,6 +69,10 @@ class NoiseModel:
     enabled: bool = True
 
 
+#: `EnvSettings.qp_failure`: whether a QP failure ends the episode
+QP_FAILURE_RULES = ("terminate", "continue")
+
+
 @dataclass
 class EnvSettings:
     """Settings shared by every scenario; scenario classes provide the defaults."""
@@ -85,6 +90,11 @@ class EnvSettings:
     #: ball of radius ``u_max`` (the paper's ``u <- u_max / max(u_max, ||u||_2) u``, every
     #: task); ``"input_set"`` projects onto the filter's own input set (a box clips per axis)
     saturation: str = "ball"
+    #: what a QP failure does to the episode: ``"terminate"`` (the default: nothing
+    #: certifies the rest of it, the paper's failure flag) or ``"continue"`` (the
+    #: reference code's protocol: the filter's best-effort control is applied, the failure
+    #: is recorded and penalised, and only a violated barrier or the goal ends the episode)
+    qp_failure: Literal["terminate", "continue"] = "terminate"
     #: also emit `safe_metarl.keys.CRITIC_OBS` for an asymmetric (privileged) critic
     critic_observation: bool = False
     noise: NoiseModel = field(default_factory=NoiseModel)
@@ -137,6 +147,11 @@ class SafeControlEnv(EnvBase):
             raise ValueError(
                 f"saturation must be 'ball' or 'input_set', got {settings.saturation!r}"
             )
+        if settings.qp_failure not in QP_FAILURE_RULES:
+            raise ValueError(
+                f"task.settings.qp_failure must be one of {QP_FAILURE_RULES}, got "
+                f"{settings.qp_failure!r}"
+            )
         if settings.noise.enabled and len(settings.noise.sigma_state) != n:
             raise ValueError(f"{self.system.name}: sigma_state needs {n} entries")
         f64 = dict(dtype=torch.float64, device=self.device)
@@ -156,6 +171,7 @@ class SafeControlEnv(EnvBase):
         self._min_V = torch.zeros(B, **f64)
         self._controller = None
         self._controller_substeps = 1
+        self._controller_state = "measured"
         self._make_specs(n, m)
 
     # ---------------------------------------------------------------------------- specs
@@ -309,20 +325,24 @@ class SafeControlEnv(EnvBase):
         return Ball().project(u, umax)
 
     # ---------------------------------------------------------------- filter substeps
-    def set_controller(self, controller, substeps: int) -> None:
+    def set_controller(self, controller, substeps: int, state: str = "measured") -> None:
         """Let a safety filter re-solve between samples (`SafetyFilter(substeps=k)`).
 
         Args:
-            controller: `controller(action, x_meas, params, sample_time) -> dict` with
+            controller: `controller(action, x, params, sample_time) -> dict` with
                 the filter's outputs (`SafetyFilter.filter`).
             substeps: `k`: each step integrates `k` sub-intervals of `dt / k`; the
                 first uses the control in the step's input, each later one the controller's
                 answer at a fresh measurement (gains and nominal control held).
+            state: what `x` is: `"measured"` (a fresh noisy measurement) or `"true"`.
         """
         if int(substeps) < 1:
             raise ValueError(f"substeps must be >= 1, got {substeps}")
+        if state not in ("measured", "true"):
+            raise ValueError(f"state must be 'measured' or 'true', got {state!r}")
         self._controller = controller
         self._controller_substeps = int(substeps)
+        self._controller_state = state
 
     # -------------------------------------------------------------------------- physics
     def integrate(
@@ -492,7 +512,7 @@ class SafeControlEnv(EnvBase):
             if sub > 0:  # the filter re-solves at a fresh measurement, gains held
                 out = self._controller(
                     tensordict.get(keys.ACTION),
-                    self.measure(x),
+                    x if self._controller_state == "true" else self.measure(x),
                     self.observed_params(),
                     self.settings.dt / k,
                 )
@@ -531,7 +551,7 @@ class SafeControlEnv(EnvBase):
         self._min_V = torch.minimum(self._min_V, V)
         nonfinite = ~torch.isfinite(self._x).all(-1)
         unsafe = (h < 0).any(-1) | nonfinite
-        terminated = fail | unsafe
+        terminated = unsafe if self.settings.qp_failure == "continue" else fail | unsafe
         goal = self.goal_reached(self._x)
         if goal is not None:
             terminated = terminated | goal

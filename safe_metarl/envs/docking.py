@@ -30,13 +30,14 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Literal
 
 import torch
 from tensordict import TensorDictBase
 
 from safe_metarl import keys
 from safe_metarl.envs.base import EnvSettings, NoiseModel, RewardWeights, SafeControlEnv
-from safe_metarl.envs.registry import register_scenario
+from safe_metarl.envs.registry import register_scenario, step_fuel
 from safe_metarl.systems.docking import Docking
 
 
@@ -50,6 +51,12 @@ class DockingSettings(EnvSettings):
             half-width at `p_x = init_range`.
         dock_radius: success tolerance on `||r_cp||` (m).
         dock_speed: success tolerance on the speed relative to the port (m/s).
+        success: the success rule. `"dock"` (default): within `dock_radius` of the port
+            at most `dock_speed` relative to it, inside the cone. `"clf"`: the reference
+            code's rule, the CLF of the true state at most `reward.rho_V` (0.03 (m/s)²,
+            the chaser tracks the guidance law `v = -r_cp / 10 s` within 0.17 m/s), inside
+            the cone; the law reaches it about 50 m from the port (see
+            `docs/scenarios/docking.md`, "Two success rules").
         omega_min, omega_max: admissible spin rates of the adversary (rad/s).
         omega_step: the adversary's probe `Δω` and rate step `Δω_max` (rad/s).
     """
@@ -58,9 +65,14 @@ class DockingSettings(EnvSettings):
     init_cone_fraction: float = 0.7
     dock_radius: float = 3.0
     dock_speed: float = 0.5
+    success: Literal["dock", "clf"] = "dock"
     omega_min: float = 0.0
     omega_max: float = math.radians(0.7)
     omega_step: float = math.radians(0.02)
+
+
+#: `DockingSettings.success`: the physical capture (ours) and the reference code's CLF rule
+SUCCESS_RULES = ("dock", "clf")
 
 
 def default_settings(**overrides) -> DockingSettings:
@@ -106,7 +118,12 @@ class DockingEnv(SafeControlEnv):
     settings: DockingSettings
 
     def __init__(self, num_envs: int = 1, settings: DockingSettings | None = None, **kwargs):
-        super().__init__(num_envs, settings or default_settings(), **kwargs)
+        settings = settings or default_settings()
+        if settings.success not in SUCCESS_RULES:
+            raise ValueError(
+                f"task.settings.success must be one of {SUCCESS_RULES}, got {settings.success!r}"
+            )
+        super().__init__(num_envs, settings, **kwargs)
 
     # ------------------------------------------------------------------------ sampling
     def sample_initial_state(self, n: int, params: dict[str, torch.Tensor]) -> torch.Tensor:
@@ -121,10 +138,11 @@ class DockingEnv(SafeControlEnv):
 
     # --------------------------------------------------------------------------- success
     def docked(self, x: torch.Tensor, params: dict[str, torch.Tensor]) -> torch.Tensor:
-        """`(B,)` bool: within `dock_radius` of the port, slower than `dock_speed`
-        relative to it, and inside the cone."""
-        dist, speed, _ = self.system.docking_errors(x, params)
+        """`(B,)` bool: success by `settings.success`; inside the cone in both rules."""
         inside = (self.system.barriers(x, params) >= 0).all(-1)
+        if self.settings.success == "clf":
+            return (self.system.clf(x, params) <= self.settings.reward.rho_V) & inside
+        dist, speed, _ = self.system.docking_errors(x, params)
         return (dist <= self.settings.dock_radius) & (speed <= self.settings.dock_speed) & inside
 
     def goal_reached(self, x: torch.Tensor) -> torch.Tensor:
@@ -172,6 +190,48 @@ def episode_extras(
         "tof": torch.where(hit, k.to(torch.float64) * env.settings.dt, nan),
         "dock_angle_error": torch.where(hit, torch.rad2deg(ang.gather(1, idx)[:, 0]), nan),
         "final_distance": dist.gather(1, last)[:, 0],
+        **reference_rule(env, rollout, valid),
+    }
+
+
+def reference_rule(
+    env: DockingEnv, rollout: TensorDictBase, valid: torch.Tensor
+) -> dict[str, torch.Tensor]:
+    r"""The episode as the reference code would have scored it, read off the same rollout.
+
+    The reference ended an episode with success at the first sample where the true
+    state's CLF $V \le \rho_V$ (`reward.rho_V`, 0.03 (m/s)²) while no barrier had been
+    negative, whatever came after (`settings.success="clf"` trains and evaluates with
+    that rule); it applied its control whether its QP solved or not. With
+    `settings.qp_failure="terminate"` a QP failure ends the rollout, so it counts as a
+    failure here too; with `"continue"` only a negative barrier does. Per episode: `ref_success` (1/0), `ref_safe` (1 if successful under that
+    rule or safe over the whole episode), `ref_fuel` (fuel up to the first such sample,
+    or over the episode) and `ref_tof` (its time, s; NaN without one). With
+    `settings.success="clf"` the rollout already ends there and these equal the
+    episode's own metrics.
+    """
+    nxt = rollout.get("next")
+    B, T = valid.shape
+    V = nxt.get(keys.CLF_TRUE).reshape(B, T)
+    ok = (nxt.get(keys.BARRIER_TRUE).reshape(B, T, -1) >= 0).all(-1)
+    status = nxt.get(keys.QP_STATUS, None)
+    if status is not None and env.settings.qp_failure == "terminate":
+        # the reference went on after a failed QP; a run that stopped there cannot tell
+        ok = ok & (status.reshape(B, T) == 0)
+    # an episode ends at its first violation, so a hit inside `valid` precedes any
+    hit = (V <= env.settings.reward.rho_V) & ok & valid
+    steps = torch.arange(1, T + 1, device=valid.device).expand_as(valid)
+    k = torch.where(hit, steps, torch.full_like(steps, T + 1)).min(-1).values
+    success = k <= T
+    failed = (~ok & valid).any(-1)
+    upto = valid & (steps <= k.unsqueeze(-1))
+    fuel = (step_fuel(rollout, env.settings.dt, mass_normalised=True) * upto).sum(-1)
+    nan = torch.full(k.shape, float("nan"), dtype=torch.float64, device=valid.device)
+    return {
+        "ref_success": success.to(torch.float64),
+        "ref_safe": (success | ~failed).to(torch.float64),
+        "ref_fuel": fuel.to(torch.float64),
+        "ref_tof": torch.where(success, k.to(torch.float64) * env.settings.dt, nan),
     }
 
 

@@ -29,7 +29,13 @@ from __future__ import annotations
 import importlib
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
+
+from safe_metarl import keys
+
+if TYPE_CHECKING:
+    import torch
+    from tensordict import TensorDictBase
 
 #: the groups a task belongs to, in the order `report` shows them
 GROUPS = ("cooperative", "adversarial")
@@ -222,3 +228,16 @@ def register_scenario(
         variants.append((f"{name}_adversarial", "Adversarial", "adversarial", adversarial))
     for task, word, group, (env_class, factory) in variants:
         register_task(TaskSpec(task, env_class, factory, f"{word} {label}", group, **reporting))
+
+
+# ------------------------------------------------------------- shared by evaluation hooks
+def step_fuel(rollout: TensorDictBase, dt: float, mass_normalised: bool = False) -> torch.Tensor:
+    """`(B, T)` fuel of each step: the executed thrust's norm times `dt` (over the mass:
+    `Δv`, where `mass_normalised`)."""
+    nxt = rollout.get("next")
+    thrust_norm = nxt.get(keys.THRUST_NORM, None)
+    mag = nxt.get(keys.THRUST).norm(dim=-1) if thrust_norm is None else thrust_norm.squeeze(-1)
+    if mass_normalised:  # the episode's mass (a rollout of bare env steps has it under next)
+        mass = rollout.get((keys.PARAMS, "mass"), None)
+        mag = mag / (nxt.get((keys.PARAMS, "mass")) if mass is None else mass)
+    return mag * dt

@@ -15,7 +15,13 @@ ignored). Per episode:
 * `safe_continuous`: like `safe` but checked between samples too, on the RK4 substep
   states of the integration (`("next", "h_intersample")`): what `margin=none` cannot
   promise and the time-sampled margin should.
-* `qp_failure`: the safety QP failed (infeasible or numerical) at least once.
+* `h_safe`, `h_safe_continuous`: no barrier negative, at the samples (the reference
+  code's and the paper's "safe": a failed QP alone does not count) and between them.
+  With `settings.qp_failure="terminate"` an episode ends at its first QP failure, so
+  these hold for a failed episode only up to that step.
+* `qp_failure`: the safety QP failed (infeasible or numerical) at least once;
+  `qp_failure_steps`: at how many steps (more than one only with
+  `settings.qp_failure="continue"`).
 * `length`: number of steps; `return`: the undiscounted sum of rewards.
 """
 
@@ -25,6 +31,7 @@ import torch
 from tensordict import TensorDictBase
 
 from safe_metarl import keys
+from safe_metarl.envs.registry import step_fuel
 
 
 def first_episode_mask(done: torch.Tensor) -> torch.Tensor:
@@ -46,15 +53,12 @@ def episode_metrics(
         mass_normalised: report fuel as `Δv` (thrust divided by the episode's mass).
 
     Returns:
-        `{"fuel", "safe", "qp_failure", "length"}`, each `(B,)`.
+        `{"fuel", "safe", "safe_continuous", "h_safe", "h_safe_continuous", "violation",
+        "qp_failure", "qp_failure_steps", "length", "return"}`, each `(B,)`.
     """
     nxt = rollout.get("next")
     valid = first_episode_mask(nxt.get(keys.DONE))  # (B, T)
-    thrust_norm = nxt.get(keys.THRUST_NORM, None)
-    mag = nxt.get(keys.THRUST).norm(dim=-1) if thrust_norm is None else thrust_norm.squeeze(-1)
-    if mass_normalised:
-        mag = mag / rollout.get((keys.PARAMS, "mass"))
-    fuel = (mag * valid).sum(-1) * dt
+    fuel = (step_fuel(rollout, dt, mass_normalised) * valid).sum(-1)
     reward = nxt.get(keys.REWARD, None)
     ret = (
         torch.zeros_like(fuel) if reward is None else (reward.squeeze(-1).double() * valid).sum(-1)
@@ -70,15 +74,19 @@ def episode_metrics(
         violation_c = violation
     status = nxt.get(keys.QP_STATUS, None)
     if status is None:
-        qp_fail = torch.zeros_like(violation)
+        fail_steps = torch.zeros_like(fuel)
     else:
-        qp_fail = ((status.squeeze(-1) != 0) & valid).any(-1)
+        fail_steps = ((status.squeeze(-1) != 0) & valid).sum(-1).to(torch.float64)
+    qp_fail = fail_steps > 0
     return {
         "fuel": fuel,
         "safe": ~violation & ~qp_fail,
         "safe_continuous": ~violation_c & ~qp_fail,
+        "h_safe": ~violation,
+        "h_safe_continuous": ~violation_c,
         "violation": violation,
         "qp_failure": qp_fail,
+        "qp_failure_steps": fail_steps,
         "length": valid.sum(-1),
         "return": ret,
     }
@@ -99,6 +107,9 @@ def summarize(per_episode: dict[str, torch.Tensor]) -> dict[str, float | None]:
         "safe_rate_continuous": float(per_episode["safe_continuous"].double().mean()),
         "qp_failure_rate": float(per_episode["qp_failure"].double().mean()),
         "violation_rate": float(per_episode["violation"].double().mean()),
+        "h_safe_rate": float(per_episode["h_safe"].double().mean()),
+        "h_safe_rate_continuous": float(per_episode["h_safe_continuous"].double().mean()),
+        "qp_failure_steps_mean": float(per_episode["qp_failure_steps"].double().mean()),
         "mean_length": float(per_episode["length"].double().mean()),
         "return_mean": float(per_episode["return"].double().mean()),
         "completion_rate": None,

@@ -8,6 +8,12 @@ Examples:
     >>> env = TransformedEnv(base, SafetyFilter(base.system, orders=2, qp="batched"))
 """
 
-from safe_metarl.transforms.safety_filter import MARGINS, PARAM_SOURCES, GainCodec, SafetyFilter
+from safe_metarl.transforms.safety_filter import (
+    MARGINS,
+    PARAM_SOURCES,
+    STATE_SOURCES,
+    GainCodec,
+    SafetyFilter,
+)
 
-__all__ = ["MARGINS", "PARAM_SOURCES", "GainCodec", "SafetyFilter"]
+__all__ = ["MARGINS", "PARAM_SOURCES", "STATE_SOURCES", "GainCodec", "SafetyFilter"]

@@ -48,6 +48,8 @@ from safe_metarl.systems.base import ControlAffineSystem
 
 MARGINS = ("none", "da")
 PARAM_SOURCES = ("true", "nominal")
+#: `SafetyFilter(state_source=...)`: the state the filter is computed at
+STATE_SOURCES = ("measured", "true")
 
 
 class GainCodec:
@@ -162,6 +164,10 @@ class SafetyFilter(Transform):
         slack_weight: `p` of the CLF slack.
         param_source: `"true"` (the episode's parameters, as the reference) or
             `"nominal"` (the nominal parameters, for robustness studies).
+        state_source: `"measured"` (the default: the noisy state the policy observes;
+            the margin's guarantee is for it, not for the true state) or `"true"` (the
+            reference code's filter, which read the simulator's state: the state noise
+            reaches the policy only).
         sample_time: control period `T` (s) for `margin="da"`; `None` reads
             `settings.dt` of the base env this transform is attached to. The margin is
             computed for `T / substeps`.
@@ -200,6 +206,7 @@ class SafetyFilter(Transform):
         margin: str = "none",
         slack_weight: float = 100.0,
         param_source: str = "true",
+        state_source: str = "measured",
         sample_time: float | None = None,
         margin_gradient_degree: int = 1,
         margin_max_iter: int = 10,
@@ -213,6 +220,8 @@ class SafetyFilter(Transform):
             raise ValueError(f"sample_time must be > 0 (s), got {sample_time}")
         if param_source not in PARAM_SOURCES:
             raise ValueError(f"param_source must be one of {PARAM_SOURCES}, got {param_source!r}")
+        if state_source not in STATE_SOURCES:
+            raise ValueError(f"state_source must be one of {STATE_SOURCES}, got {state_source!r}")
         if int(substeps) != substeps or int(substeps) < 1:
             raise ValueError(f"substeps must be an int >= 1, got {substeps}")
         super().__init__(
@@ -242,6 +251,7 @@ class SafetyFilter(Transform):
         self.substeps = int(substeps)
         self.slack_weight = float(slack_weight)
         self.param_source = param_source
+        self.state_source = state_source
         self._recorded = [keys.CONTROL, keys.QP_STATUS, keys.GAINS, keys.ICCBF, keys.MARGIN]
 
     # ----------------------------------------------------------------------- the filter
@@ -343,10 +353,10 @@ class SafetyFilter(Transform):
                     f"substeps={self.substeps} needs the filter attached to a SafeControlEnv "
                     f"(which calls it back between samples), got {type(base).__name__}"
                 )
-            base.set_controller(self.filter, self.substeps)
+            base.set_controller(self.filter, self.substeps, state=self.state_source)
         out = self.filter(
             tensordict.get(keys.ACTION),
-            tensordict.get(keys.STATE_MEASURED),
+            tensordict.get(keys.STATE if self.state_source == "true" else keys.STATE_MEASURED),
             tensordict.get(keys.PARAMS),
         )
         tensordict.update(out)

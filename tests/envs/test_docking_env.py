@@ -118,6 +118,64 @@ class TestDockingEnv:
         assert 0.0 < ex["dock_angle_error"][0].item() < 0.2  # the port turned 0.06 deg
         assert ex["final_distance"][2].item() == pytest.approx(20.0, abs=0.01)
 
+    @staticmethod
+    def _law_states(env, rho):
+        """env 0 tracks the guidance law 50 m out (V = 0), env 1 rests there (V = 25),
+        env 2 is 2 m from the port at 1 m/s (V = 0.64): on the cone's axis (phi = 0)."""
+        x = torch.zeros(3, 5, dtype=F64)
+        x[:, 0] = rho + torch.tensor([50.0, 50.0, 2.0], dtype=F64)
+        x[0, 2], x[2, 2] = -5.0, -1.0
+        env._x = x
+
+    @pytest.mark.parametrize("rule, done", [("clf", [True, False, False]), ("dock", [False] * 3)])
+    def test_success_rules(self, rule, done):
+        """`success="clf"` is the reference's V <= rho_V; `"dock"` the 3 m capture."""
+        env = DockingEnv(3, _quiet(success=rule), seed=0)
+        env.reset()
+        self._law_states(env, env._params["rho"])
+        nxt = env.step(_control(3))["next"]
+        assert nxt["clf"][0, 0].item() <= 0.03 < nxt["clf"][2, 0].item()
+        assert nxt["terminated"][:, 0].tolist() == done
+
+    def test_unknown_success_rule(self):
+        with pytest.raises(ValueError, match=r"task\.settings\.success must be one of"):
+            DockingEnv(1, _quiet(success="capture"))
+
+    def test_reference_rule_read_off_a_dock_rollout(self):
+        """Under the 3 m rule, `ref_*` score the same steps as the reference would: env 0
+        succeeds at its first sample, env 1 never, env 2's failed QP ends it unsafe."""
+        env = DockingEnv(3, _quiet(), seed=0)
+        env.reset()
+        self._law_states(env, env._params["rho"])
+        td = _control(3)
+        td["qp_status"] = torch.tensor([[0], [0], [1]])
+        ro = torch.stack([env.step(td)], 1)
+        ro["next", "qp_status"] = td["qp_status"].unsqueeze(1)  # as the filter records it
+        valid = first_episode_mask(ro["next", "done"])
+        ex = get_task("docking").episode_extras(env, ro, valid)
+        assert ex["ref_success"].tolist() == [1.0, 0.0, 0.0]
+        assert ex["ref_safe"].tolist() == [1.0, 1.0, 0.0]
+        assert ex["ref_tof"][0].item() == pytest.approx(0.1)
+        assert math.isnan(ex["ref_tof"][1].item())
+        assert ex["ref_fuel"].tolist() == [0.0, 0.0, 0.0]  # no thrust
+
+    @pytest.mark.parametrize("rule", ["terminate", "continue"])
+    def test_qp_failure_rule(self, rule):
+        """A failed QP ends the episode only under `"terminate"`; it is penalised both ways."""
+        env = DockingEnv(2, _quiet(qp_failure=rule), seed=0)
+        env.reset()
+        td = _control(2)
+        td["qp_status"] = torch.tensor([[0], [1]])
+        nxt = env.step(td)["next"]
+        assert nxt["terminated"][:, 0].tolist() == [False, rule == "terminate"]
+        w_fail = env.settings.reward.w_fail
+        r = nxt["reward"][:, 0]
+        assert (r[0] - r[1]).item() == pytest.approx(w_fail, rel=1e-6)
+
+    def test_unknown_qp_failure_rule(self):
+        with pytest.raises(ValueError, match=r"task\.settings\.qp_failure must be one of"):
+            DockingEnv(1, _quiet(qp_failure="ignore"))
+
     def test_goal_bonus_and_progress_shaping(self):
         """`w_goal` is paid once, on the docking step; `w_progress` pays the decrease of
         the distance to the port; with both 0 the reward is the paper's."""

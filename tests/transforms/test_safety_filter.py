@@ -105,3 +105,46 @@ class TestSubsteps:
         td["action"] = torch.zeros(1, filt.codec.action_dim)
         with pytest.raises(ValueError, match="SafeControlEnv"):
             filt._inv_call(td)
+
+
+class TestStateSource:
+    """`state_source="true"` is the reference's filter (the simulator's state), the default
+    `"measured"` the noisy state the policy observes, at the sample and between samples."""
+
+    @staticmethod
+    def _docking(source, substeps=1):
+        s = docking_settings()
+        s.noise.sigma_u = s.noise.sigma_gamma = 0.0  # state noise only: thrusts reproducible
+        base = DockingEnv(3, s, seed=0)
+        filt = SafetyFilter(
+            base.system, margin="none", smoothing=1e-9, state_source=source, substeps=substeps
+        )
+        return TransformedEnv(base, filt), base, filt
+
+    @pytest.mark.parametrize("source", ["measured", "true"])
+    def test_filter_reads_the_chosen_state(self, source):
+        env, _base, filt = self._docking(source)
+        td = env.reset()
+        td["action"] = torch.zeros(3, filt.codec.action_dim)
+        true, meas = td[keys.STATE], td[keys.STATE_MEASURED]
+        assert (true - meas).abs().max() > 1e-3  # the noise is on
+        u = filt._inv_call(td.clone())[keys.CONTROL]
+        want = filt.filter(td["action"], true if source == "true" else meas, td[keys.PARAMS])
+        other = filt.filter(td["action"], meas if source == "true" else true, td[keys.PARAMS])
+        assert torch.allclose(u, want[keys.CONTROL], rtol=0, atol=1e-12)
+        assert not torch.allclose(u, other[keys.CONTROL], rtol=0, atol=1e-6)
+
+    def test_true_state_between_samples(self):
+        env, base, filt = self._docking("true", substeps=2)
+        td = env.reset()
+        td["action"] = torch.zeros(3, filt.codec.action_dim)
+        x = base._x.clone()
+        out = env.step(td)["next"]
+        for _ in range(2):  # the step by hand: every solve at the true state
+            u = filt.filter(td["action"], x, base.observed_params(), 0.05)[keys.CONTROL]
+            x = base.integrate(x, base.saturate(u, base._params), base._params, dt=0.05, n_sub=2)
+        assert torch.allclose(out["state"], x, rtol=1e-12, atol=1e-12)
+
+    def test_unknown_state_source(self):
+        with pytest.raises(ValueError, match="state_source must be one of"):
+            SafetyFilter(DockingEnv(1).system, state_source="estimated")

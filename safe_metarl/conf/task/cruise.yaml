@@ -10,6 +10,7 @@ settings:                  # null keeps the scenario default (safe_metarl.envs.c
   horizon: null            # steps per episode (200 = 20 s)
   substeps: null           # RK4 substeps per control step (10)
   saturation: null         # executed command after thrust noise: ball (the paper's, default) | input_set
+  qp_failure: null         # a QP failure: terminate (default) | continue (the reference code: fallback control, recorded, penalised)
 reward:                    # null keeps the default RewardWeights of the scenario
   w_u: null                # fuel weight on ||u*|| (1.0)
   w_fail: null             # QP-failure penalty (100)

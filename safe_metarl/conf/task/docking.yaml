@@ -15,7 +15,9 @@ settings:                  # null keeps the scenario default (safe_metarl.envs.d
   init_cone_fraction: null # initial p_y within this fraction of the cone half-width (0.7)
   dock_radius: null        # success: ||r_cp|| <= dock_radius, m (3.0)
   dock_speed: null         #   and speed relative to the port <= dock_speed, m/s (0.5)
+  success: null            # success rule: dock (3 m, 0.5 m/s; default) | clf (the reference code's V <= rho_V)
   saturation: null         # executed command after thrust noise: ball (the paper's, default) | input_set
+  qp_failure: null         # a QP failure: terminate (default) | continue (the reference code: fallback control, recorded, penalised)
 reward:                    # null keeps the default RewardWeights of the scenario
   w_u: null                # fuel weight on ||u*|| in N (1e-4)
   w_fail: null             # QP-failure penalty (10)

@@ -16,9 +16,11 @@ settings:                  # null keeps the scenario default (safe_metarl.envs.d
   init_cone_fraction: null # (0.7)
   dock_radius: null        # m (3.0)
   dock_speed: null         # m/s (0.5)
+  success: null            # success rule: dock (3 m, 0.5 m/s; default) | clf (the reference code's V <= rho_V)
   omega_step: null         # the adversary's probe and rate step, rad/s (0.02 deg/s)
   omega_max: null          # its largest spin rate, rad/s (0.7 deg/s; the smallest is 0)
   saturation: null         # executed command after thrust noise: ball (the paper's, default) | input_set
+  qp_failure: null         # a QP failure: terminate (default) | continue (the reference code: fallback control, recorded, penalised)
 reward:
   w_u: null
   w_fail: null

@@ -17,6 +17,7 @@ settings:                  # null keeps the scenario default (safe_metarl.envs.i
   substeps: null           # RK4 substeps per control step (5)
   n_points: null           # surface points (100)
   saturation: null         # executed command after thrust noise: ball (the paper's, default) | input_set
+  qp_failure: null         # a QP failure: terminate (default) | continue (the reference code: fallback control, recorded, penalised)
 reward:                    # null keeps the default RewardWeights of the scenario
   w_u: null                # fuel weight on ||u*|| in N (0.02)
   w_fail: null             # QP-failure penalty (10)

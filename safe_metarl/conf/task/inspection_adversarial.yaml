@@ -16,6 +16,7 @@ settings:                  # null keeps the scenario default (safe_metarl.envs.i
   substeps: null           # RK4 substeps per control step (5)
   n_points: null           # surface points (100)
   saturation: null         # executed command after thrust noise: ball (the paper's, default) | input_set
+  qp_failure: null         # a QP failure: terminate (default) | continue (the reference code: fallback control, recorded, penalised)
 reward:
   w_u: null
   w_fail: null
