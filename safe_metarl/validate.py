@@ -432,6 +432,10 @@ def _task_filter_errors(cfg, training: bool = True) -> list[str]:
         errs.append(f"filter.slack_weight must be > 0, got {f.slack_weight:g}")
     if f.substeps < 1:
         errs.append(f"filter.substeps must be an int >= 1, got {f.substeps}")
+    if f.robust is not None and not f.robust >= 0:
+        errs.append(f"filter.robust must be >= 0 (null: off), got {f.robust:g}")
+    if f.robust is not None and f.margin != "da":
+        errs.append(f"filter.robust={f.robust:g} widens the DA margin: set filter.margin=da")
     t = schema.settings_from_cfg(schema.TaskConfig, cfg.task, prefix="task")
     smoothing = t.infimum_smoothing
     if smoothing is not None:

@@ -103,6 +103,8 @@ class TestMetricsEdgeCases:
         assert m["safe"].tolist() == [True, True, False]  # env 2's QP failed
         assert m["safe_continuous"].tolist() == [True, False, False]
         assert m["violation"].tolist() == [False, False, False]  # no sample was negative
+        assert m["violation_steps"].tolist() == [0.0, 1.0, 0.0]  # env 1's dip; env 0's is late
+        assert m["h_safe_continuous"].tolist() == [True, False, True]  # a failed QP is not a dip
         s = summarize(m)
         assert s["safe_rate"] == pytest.approx(2 / 3)
         assert s["safe_rate_continuous"] == pytest.approx(1 / 3)
@@ -156,6 +158,7 @@ class TestMetricsEdgeCases:
             "violation": torch.tensor([False, False, True, False, False]),
             "qp_failure": torch.zeros(5, dtype=torch.bool),
             "qp_failure_steps": torch.zeros(5, dtype=torch.float64),
+            "violation_steps": torch.tensor([0.0, 2.0, 1.0, 0.0, 0.0], dtype=torch.float64),
             "length": torch.tensor([10, 10, 4, 10, 10]),
             "return": torch.zeros(5, dtype=torch.float64),
             # docking success is 0/1 per episode, inspection coverage a fraction
@@ -168,4 +171,5 @@ class TestMetricsEdgeCases:
         assert (s["fuel_q1"], s["fuel_q2"], s["fuel_q3"]) == pytest.approx((2.0, 3.0, 4.0))
         assert s["fuel_std"] == pytest.approx(2.0**0.5)  # population std over the episodes
         assert s["mean_length"] == pytest.approx(8.8)
+        assert s["violation_steps_total"] == 3
         assert s["episodes"] == 5

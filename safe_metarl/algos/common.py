@@ -153,6 +153,7 @@ def make_filter(system, task_cfg, filter_cfg) -> SafetyFilter:
         slack_weight=f.slack_weight,
         param_source=f.param_source,
         state_source=f.state_source,
+        robust=f.robust,
         smoothing=_smoothing(t.infimum_smoothing),
         substeps=f.substeps,
     )

@@ -349,6 +349,9 @@ class FilterConfig:
     # measured: the filter works on the noisy state the policy observes; true: on the true state
     # (the reference code's filter; the state noise then reaches the policy only)
     state_source: Literal[STATE_SOURCES] = "measured"
+    # k >= 0: the noise-robust margin (the true state within k sigma of the measurement, thrust
+    # errors within k sigma, the task's known disturbances; needs margin=da); null: off
+    robust: float | None = None
     # k: the filter re-solves every dt / k (margin for dt / k), the policy's gains held for dt
     substeps: int = 1
 

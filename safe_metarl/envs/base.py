@@ -324,6 +324,11 @@ class SafeControlEnv(EnvBase):
         umax = self.system.u_max(params).to(u.dtype).amax(-1, keepdim=True)  # (B, 1)
         return Ball().project(u, umax)
 
+    def disturbance_bound(self) -> torch.Tensor | None:
+        """`(B,)` bound of the 2-norm of `external_force` over a step (N), or `None`
+        without one: what `filter.robust` adds for the task's known disturbance."""
+        return None
+
     # ---------------------------------------------------------------- filter substeps
     def set_controller(self, controller, substeps: int, state: str = "measured") -> None:
         """Let a safety filter re-solve between samples (`SafetyFilter(substeps=k)`).

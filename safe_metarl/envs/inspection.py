@@ -296,6 +296,9 @@ class InspectionAdversarialEnv(InspectionEnv):
         accel = self.push_per_step() / self.settings.dt
         return (self._params["mass"] * accel)[:, None] * rhat
 
+    def disturbance_bound(self) -> torch.Tensor:
+        return self._params["mass"] * self.push_per_step() / self.settings.dt
+
 
 register_scenario(
     "inspection",

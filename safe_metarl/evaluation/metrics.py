@@ -19,6 +19,8 @@ ignored). Per episode:
   code's and the paper's "safe": a failed QP alone does not count) and between them.
   With `settings.qp_failure="terminate"` an episode ends at its first QP failure, so
   these hold for a failed episode only up to that step.
+* `violation_steps`: steps whose true state was unsafe at the sample or between samples
+  (at most one at a sample: a negative barrier ends the episode).
 * `qp_failure`: the safety QP failed (infeasible or numerical) at least once;
   `qp_failure_steps`: at how many steps (more than one only with
   `settings.qp_failure="continue"`).
@@ -54,7 +56,8 @@ def episode_metrics(
 
     Returns:
         `{"fuel", "safe", "safe_continuous", "h_safe", "h_safe_continuous", "violation",
-        "qp_failure", "qp_failure_steps", "length", "return"}`, each `(B,)`.
+        "qp_failure", "qp_failure_steps", "violation_steps", "length", "return"}`, each
+        `(B,)`.
     """
     nxt = rollout.get("next")
     valid = first_episode_mask(nxt.get(keys.DONE))  # (B, T)
@@ -68,10 +71,8 @@ def episode_metrics(
     ).all(-1)
     violation = (unsafe_step & valid).any(-1)
     between = nxt.get(keys.BARRIER_INTERSAMPLE, None)
-    if between is not None:
-        violation_c = violation | ((between < 0).any(-1) & valid).any(-1)
-    else:
-        violation_c = violation
+    bad_step = unsafe_step if between is None else unsafe_step | (between < 0).any(-1)
+    violation_c = (bad_step & valid).any(-1)
     status = nxt.get(keys.QP_STATUS, None)
     if status is None:
         fail_steps = torch.zeros_like(fuel)
@@ -87,6 +88,7 @@ def episode_metrics(
         "violation": violation,
         "qp_failure": qp_fail,
         "qp_failure_steps": fail_steps,
+        "violation_steps": (bad_step & valid).sum(-1).to(torch.float64),
         "length": valid.sum(-1),
         "return": ret,
     }
@@ -110,6 +112,7 @@ def summarize(per_episode: dict[str, torch.Tensor]) -> dict[str, float | None]:
         "h_safe_rate": float(per_episode["h_safe"].double().mean()),
         "h_safe_rate_continuous": float(per_episode["h_safe_continuous"].double().mean()),
         "qp_failure_steps_mean": float(per_episode["qp_failure_steps"].double().mean()),
+        "violation_steps_total": int(per_episode["violation_steps"].sum()),
         "mean_length": float(per_episode["length"].double().mean()),
         "return_mean": float(per_episode["return"].double().mean()),
         "completion_rate": None,

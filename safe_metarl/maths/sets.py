@@ -20,6 +20,7 @@ What a set provides:
 | `dual_norm(a, u_max)` | $\sup_{u \in U} \sum_j a_j \lvert u_j \rvert$ for $a \ge 0$ (the margin's Hölder bound) |
 | `support_point(a, u_max)` | a maximiser of $a^\top u$ over $U$ ($-a$: a minimiser) |
 | `project(u, u_max)` | the Euclidean projection onto $U$ (saturation) |
+| `max_norm(u_max, m)` | the largest 2-norm in $U$ (the robust margin's command bound) |
 | `contains(u, u_max, slack)` | $u \in U$, up to an absolute slack |
 | `clarabel_rows(u_max, m, nz)` | $U$ as Clarabel cone constraints $A z + s = b$ |
 | `smooth_groups(sq)`, `infimum_is_smooth(lo, hi, zero)` | what the time-sampled margin needs to size and check the infimum over a box of states |
@@ -110,6 +111,10 @@ class InputSet(abc.ABC):
             )
         return self.support(a, u_max)
 
+    def max_norm(self, u_max: Tensor, m: int) -> Tensor:
+        r"""$\sup_{u \in U} \|u\|_2$: `(B,)` (the robust margin's bound of the command)."""
+        raise NotImplementedError(f"{self!r} must define max_norm for filter.robust")
+
     def infimum(self, a: Any, u_max: Tensor, eps: Any = None) -> Any:
         r"""$\inf_{u \in U} a^\top u = -\sigma_U(a)$, or its smooth lower bound: `(B, ..., m) -> (B, ...)`.
 
@@ -195,6 +200,9 @@ class Box(InputSet):
     def support_point(self, a: Tensor, u_max: Tensor) -> Tensor:
         return _over(u_max, a) * torch.sign(a)
 
+    def max_norm(self, u_max: Tensor, m: int) -> Tensor:
+        return u_max.expand(*u_max.shape[:-1], m).norm(dim=-1)
+
     def project(self, u: Tensor, u_max: Tensor) -> Tensor:
         um = _over(u_max, u)
         return torch.maximum(torch.minimum(u, um), -um)
@@ -251,6 +259,9 @@ class Ball(InputSet):
 
     def support_point(self, a: Tensor, u_max: Tensor) -> Tensor:
         return _over(u_max, a) * a / a.norm(dim=-1, keepdim=True).clamp_min(1e-300)
+
+    def max_norm(self, u_max: Tensor, m: int) -> Tensor:
+        return u_max[..., 0]
 
     def project(self, u: Tensor, u_max: Tensor) -> Tensor:
         um = _over(u_max, u)

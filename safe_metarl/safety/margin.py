@@ -143,6 +143,51 @@ class MarginResult:
         return self.status == MarginStatus.OK
 
 
+@dataclass
+class Uncertainty:
+    r"""The bounded errors the noise-robust margin covers (`filter.robust=k`).
+
+    With it, the margin certifies the *true* state: if at the sample the true state lies
+    in `x_meas +- state`, the executed thrust is the command $u \in U$ with a relative
+    magnitude error of at most `thrust_rel` and a direction error of at most
+    `thrust_angle` (rad, summed over the angles), then saturated, and an external force
+    of 2-norm at most `force` acts, then $\dot b_N \ge -\theta_N b_N$ along the true
+    trajectory for the whole step (see `docs/robust.md`).
+
+    Attributes:
+        state: `(B, n)` or `(n,)` half-widths $w$ of the measurement error.
+        thrust_rel: $\bar\epsilon$, bound of the relative magnitude error.
+        thrust_angle: $\bar\alpha$, bound of the direction error (rad).
+        saturation_radius: `(B,)` radius $\rho$ of the 2-norm ball the executed command
+            is rescaled into (`EnvSettings.saturation="ball"`), or `None` where it is
+            projected onto $U$ (no gap between the command and its saturation).
+        force: `(B,)` bound $\bar d$ of an external force (N), or `None`.
+    """
+
+    state: Tensor
+    thrust_rel: float = 0.0
+    thrust_angle: float = 0.0
+    saturation_radius: Tensor | None = None
+    force: Tensor | None = None
+
+    def input_error(self, input_set: InputSet, u_max: Tensor, m: int) -> Tensor:
+        r"""`(B,)` bound of $\|u_{exec} + d - u\|_2$ over $u \in U$.
+
+        It is $M(\bar\epsilon + (1 + \bar\epsilon)\bar\alpha) + (M - \rho)^+ + \bar d$
+        with $M = \sup_U \|u\|_2$: the magnitude and direction errors move $u$ by at most
+        the first term, the ball's projection is 1-Lipschitz and moves $u$ itself by at
+        most $(M - \rho)^+$.
+        """
+        M = input_set.max_norm(u_max, m)
+        angle = self.thrust_angle if m > 1 else 0.0
+        err = M * (self.thrust_rel + (1.0 + self.thrust_rel) * angle)
+        if self.saturation_radius is not None:
+            err = err + (M - self.saturation_radius.to(M)).clamp(min=0.0)
+        if self.force is not None:
+            err = err + self.force.to(M)
+        return err
+
+
 # ---------------------------------------------------------------------------- DA helpers
 def monomial_weights(r: Tensor, basis: DABasis) -> Tensor:
     """`r^alpha` for every monomial: `(B, n) -> (B, M)` (`0^0 = 1`)."""
@@ -292,6 +337,7 @@ class TimeSampledMargin:
         thetas: Sequence[Tensor],
         theta_N: Tensor,
         sample_time: float | Tensor,
+        uncertainty: Uncertainty | None = None,
     ) -> MarginResult:
         """Margins for a batch.
 
@@ -301,6 +347,8 @@ class TimeSampledMargin:
             thetas: per barrier the `(B, N_j)` recursion gains.
             theta_N: `(B, n_barriers)` gains of the final condition.
             sample_time: `T` (s), a number or a `(B,)` tensor.
+            uncertainty: the bounded errors to cover (`filter.robust`); `None`: the
+                margin of the measured state and the command (the paper's).
 
         Returns:
             A `MarginResult`; its `hierarchy` holds the values and Lie derivatives at
@@ -338,11 +386,23 @@ class TimeSampledMargin:
         f_abs = None if f_da else f_dyn.abs().expand(B, n)
         g_abs = None if g_da else g_dyn.abs().expand(B, n, m)
 
+        # the robust margin: the true state starts anywhere in x_k +- w0, and the box of
+        # every bound below is x_k +- (w0 + r)
+        rob = uncertainty
+        w0 = torch.zeros_like(xs) if rob is None else rob.state.to(xs).expand(B, n)
+        sat = None if rob is None else rob.saturation_radius
+        push = None if rob is None else rob.force
+
         def speed(r: Tensor) -> Tensor:
-            a = fg.abs(monomial_weights(r, basis)) if fg is not None else None
+            a = fg.abs(monomial_weights(w0 + r, basis)) if fg is not None else None
             fa = a[:, :n] if f_da else f_abs
             ga = a[:, -n * m :].reshape(B, n, m) if g_da else g_abs
-            return fa + sys.input_set.dual_norm(ga, u_max)
+            out = sys.input_set.dual_norm(ga, u_max)
+            if sat is not None:  # the executed command lies in the ball of radius rho
+                out = torch.maximum(out, ga.norm(dim=-1) * sat.to(out)[:, None])
+            if push is not None:
+                out = out + ga.norm(dim=-1) * push.to(out)[:, None]
+            return fa + out
 
         # ---- 1. the reachable box, closed self-consistently
         r = (1.0 + self.growth) * T * speed(torch.zeros_like(xs))  # point bound at x_k
@@ -361,7 +421,8 @@ class TimeSampledMargin:
             if dev.type == "cpu" and bool(closed.all()):
                 break
         s = torch.where(closed[:, None], s, speed(r))  # where not closed: at the last iterate
-        w = monomial_weights(torch.where(torch.isfinite(r), r, torch.zeros_like(r)), basis)
+        half = w0 + torch.where(torch.isfinite(r), r, torch.zeros_like(r))
+        w = monomial_weights(half, basis)
 
         # ---- the hierarchy over the box, each smoothed infimum sized from the box
         def eps_rule(j: int):
@@ -391,6 +452,10 @@ class TimeSampledMargin:
                 if e is None:
                     parts.append(pad_da(Lg, basis))
                     exact += [K - i - 1] * m
+        if rob is not None:  # |L_g b_N| over the box, for the input error's term
+            for j, N in enumerate(tay.orders):
+                parts.append(pad_da(tay.Lg_bN[j], basis))
+                exact += [K - N - 1] * m
         polys = BoxBounds(torch.cat([c.reshape(B, -1, basis.size) for c in parts], 1), basis, exact)
         lo, hi = polys(w)
         mag = torch.maximum(lo.abs(), hi.abs())
@@ -417,7 +482,12 @@ class TimeSampledMargin:
         # ---- 3. the margin
         theta_N = theta_N.to(_F64).reshape(B, nb)
         rate = lip_f + lip_g + theta_N.unsqueeze(-1) * lip_b  # (B, nb, n)
-        nu = (rate * r.unsqueeze(1)).sum(-1)
+        if rob is None:
+            nu = (rate * r.unsqueeze(1)).sum(-1)
+        else:
+            nu = (rate * (w0 + r).unsqueeze(1)).sum(-1)
+            Lg_sup = mag[:, k : k + nb * m].reshape(B, nb, m).norm(dim=-1)  # sup ||L_g b_N||_2
+            nu = nu + Lg_sup * rob.input_error(sys.input_set, u_max, m).unsqueeze(-1)
 
         status = torch.full((B,), int(MarginStatus.OK), dtype=torch.int64, device=dev)
         # the most telling cause wins: a non-smooth infimum shows as NaN coefficients too

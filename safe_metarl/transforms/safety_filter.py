@@ -41,7 +41,7 @@ from torchrl.envs import Transform
 
 from safe_metarl import keys
 from safe_metarl.safety.iccbf import clf_lie_derivatives, iccbf_hierarchy
-from safe_metarl.safety.margin import TimeSampledMargin, smoothing_floors
+from safe_metarl.safety.margin import TimeSampledMargin, Uncertainty, smoothing_floors
 from safe_metarl.safety.qp import QPProblem, QPStatus
 from safe_metarl.safety.qp_backends import make_qp_backend
 from safe_metarl.systems.base import ControlAffineSystem
@@ -168,6 +168,12 @@ class SafetyFilter(Transform):
             the margin's guarantee is for it, not for the true state) or `"true"` (the
             reference code's filter, which read the simulator's state: the state noise
             reaches the policy only).
+        robust: `k >= 0`: the noise-robust margin (`safe_metarl.safety.margin.Uncertainty`,
+            `docs/robust.md`): the box covers the true state within `k` standard deviations
+            of the state noise (none with `state_source="true"`), the thrust errors within
+            `k` standard deviations, the executed command's saturation and the task's
+            known disturbance (`SafeControlEnv.disturbance_bound`), all read from the base
+            env; needs `margin="da"`. `None` (default): the paper's margin.
         sample_time: control period `T` (s) for `margin="da"`; `None` reads
             `settings.dt` of the base env this transform is attached to. The margin is
             computed for `T / substeps`.
@@ -207,6 +213,7 @@ class SafetyFilter(Transform):
         slack_weight: float = 100.0,
         param_source: str = "true",
         state_source: str = "measured",
+        robust: float | None = None,
         sample_time: float | None = None,
         margin_gradient_degree: int = 1,
         margin_max_iter: int = 10,
@@ -222,6 +229,8 @@ class SafetyFilter(Transform):
             raise ValueError(f"param_source must be one of {PARAM_SOURCES}, got {param_source!r}")
         if state_source not in STATE_SOURCES:
             raise ValueError(f"state_source must be one of {STATE_SOURCES}, got {state_source!r}")
+        if robust is not None and not (float(robust) >= 0 and margin == "da"):
+            raise ValueError(f"robust needs k >= 0 and margin='da', got {robust!r}, {margin!r}")
         if int(substeps) != substeps or int(substeps) < 1:
             raise ValueError(f"substeps must be an int >= 1, got {substeps}")
         super().__init__(
@@ -252,6 +261,7 @@ class SafetyFilter(Transform):
         self.slack_weight = float(slack_weight)
         self.param_source = param_source
         self.state_source = state_source
+        self.robust = None if robust is None else float(robust)
         self._recorded = [keys.CONTROL, keys.QP_STATUS, keys.GAINS, keys.ICCBF, keys.MARGIN]
 
     # ----------------------------------------------------------------------- the filter
@@ -266,6 +276,29 @@ class SafetyFilter(Transform):
                 "or attach the filter to an env whose settings have a dt"
             )
         return float(dt) / self.substeps
+
+    def _uncertainty(self, params) -> Uncertainty:
+        """`filter.robust`'s bounds from the base env's noise model and disturbance."""
+        base = self._base_env()
+        settings = getattr(base, "settings", None)
+        if settings is None or not hasattr(base, "disturbance_bound"):
+            raise ValueError(
+                "robust=k reads the noise model of the env: attach the filter to a SafeControlEnv"
+            )
+        k, nz = self.robust, settings.noise
+        on = nz.enabled
+        sigma = torch.as_tensor(nz.sigma_state if on else (), dtype=torch.float64)
+        n = self.system.state_dim
+        if sigma.numel() == 0 or self.state_source == "true":
+            sigma = torch.zeros(n, dtype=torch.float64)
+        u_max = self.system.u_max(params)
+        return Uncertainty(
+            state=k * sigma.to(u_max.device),
+            thrust_rel=k * nz.sigma_u if on else 0.0,
+            thrust_angle=k * (nz.sigma_gamma + nz.sigma_beta) if on else 0.0,
+            saturation_radius=u_max.amax(-1) if settings.saturation == "ball" else None,
+            force=base.disturbance_bound(),
+        )
 
     def _base_env(self):
         try:
@@ -304,7 +337,8 @@ class SafetyFilter(Transform):
             # one DA pass gives the margin and, in its constant parts, the QP row's values
             # with this step's smoothing: no separate autograd pass
             T = self._sample_time() if sample_time is None else float(sample_time)
-            mres = self.margin_fn(x_meas, params, inner, theta_N, T)
+            unc = None if self.robust is None else self._uncertainty(params)
+            mres = self.margin_fn(x_meas, params, inner, theta_N, T, uncertainty=unc)
             res = mres.hierarchy
             margin_ok = mres.ok
             margin_out = mres.nu  # +inf where nothing is certified

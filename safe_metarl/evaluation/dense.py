@@ -1,0 +1,49 @@
+"""Dense re-integration of a recorded bank rollout: did the true state leave the safe set
+between samples?
+
+The env tracks the barriers on its own RK4 substeps (`("next", "h_intersample")`); this
+re-integrates every recorded step from the recorded true state with the recorded executed
+thrust (a zero-order hold) on a much finer grid, independently of the step's own
+integration, and reports per episode how many steps dipped below zero. It is the check
+behind `filter.robust` (`docs/robust.md`): a margin that certifies the true state leaves
+no such step.
+"""
+
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDictBase
+
+from safe_metarl import keys
+from safe_metarl.envs.base import SafeControlEnv
+from safe_metarl.evaluation.metrics import first_episode_mask
+
+
+def dense_violations(
+    base: SafeControlEnv, rollout: TensorDictBase, n_sub: int = 64
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per episode of a `(B, T)` rollout: `(violating_steps (B,), min_h (B, n_barriers))`.
+
+    Args:
+        base: the base env the rollout came from (its system, `dt` and integrator).
+        rollout: a rollout with the true `state`, `params` and `("next", "thrust")`.
+        n_sub: RK4 stages per step of the re-integration.
+
+    Raises:
+        ValueError: for a task with an external force (its push is not recorded) or one
+            whose filter was told other parameters than the true ones (the adversary's
+            rate): the recorded parameters would not be the integrated ones.
+    """
+    B, T = rollout.batch_size[:2]
+    x = rollout.get(keys.STATE).reshape(B * T, -1).to(torch.float64)
+    if base.external_force(x[:B]) is not None:
+        raise ValueError(f"{type(base).__name__}: an external force is not recorded")
+    if base.observed_params() is not base._params:
+        raise ValueError(f"{type(base).__name__}: the recorded parameters are not the true ones")
+    p = {k: v.reshape(B * T).to(torch.float64) for k, v in rollout.get(keys.PARAMS).items()}
+    u = rollout.get(("next", keys.THRUST)).reshape(B * T, -1).to(torch.float64)
+    _, h = base.integrate(x, u, p, dt=base.settings.dt, track=True, n_sub=n_sub)
+    h = h.reshape(B, T, -1)
+    valid = first_episode_mask(rollout.get(("next", keys.DONE)))
+    h = torch.where(valid.unsqueeze(-1), h, torch.full_like(h, float("inf")))
+    return ((h < 0).any(-1) & valid).sum(-1), h.amin(1)
