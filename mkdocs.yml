@@ -42,6 +42,7 @@ nav:
   - Concepts: concepts.md
   - Architecture: architecture.md
   - The paper's filter: filter.md
+  - The robust margin: robust.md
   - Using it from TorchRL: using-torchrl.md
   - Scenarios:
       - Cruise control: scenarios/cruise.md

@@ -4,7 +4,8 @@
 before the "one home per idea" refactor (commit ae61a7c, recorded by
 `tools/regression_values.py`): the fixed gains of every task (8 cases and 30 steps in the
 default suite; a 50-case bank with full episodes, slow) and `make train`'s run (slow). Each
-test re-runs the same command and compares every field.
+test re-runs the same command and compares every recorded field (fields added since, listed
+in `ADDED`, are new metrics and not compared).
 """
 
 from __future__ import annotations
@@ -29,8 +30,20 @@ _spec.loader.exec_module(rv)
 RTOL = 1e-9
 
 
+#: `eval.json` fields added after the recording (session 7: the reference protocol's and the
+#: true state's metrics); the recorded fields must not move, these are new
+ADDED = {
+    "h_safe_rate",
+    "h_safe_rate_continuous",
+    "qp_failure_steps_mean",
+    "violation_steps_total",
+    *(f"ref_{m}_{s}" for m in ("success", "safe", "fuel", "tof") for s in ("mean", "defined")),
+}
+
+
 def assert_same(got: dict, want: dict, where: str) -> None:
-    assert sorted(got) == sorted(want), f"{where}: fields differ: {set(got) ^ set(want)}"
+    fields = set(got) - (ADDED - set(want))
+    assert sorted(fields) == sorted(want), f"{where}: fields differ: {fields ^ set(want)}"
     for k, w in want.items():
         g = got[k]
         if isinstance(w, float) and isinstance(g, (int, float)):
@@ -71,3 +84,6 @@ def test_assert_same_catches_a_change():
         assert_same({**want, "safe_rate": 0.96 + 1e-6}, want, "moved")
     with pytest.raises(AssertionError, match="fields differ"):
         assert_same({**want, "extra": 1}, want, "extra")
+    assert_same({**want, "h_safe_rate": 1.0}, want, "a declared new field")
+    with pytest.raises(AssertionError, match="fields differ"):
+        assert_same({"task": "docking", "episodes": 8}, want, "a recorded field lost")

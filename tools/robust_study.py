@@ -1,0 +1,143 @@
+"""What the noise-robust margin costs and buys: a task's fixed gains (or a trained policy)
+on one bank with noise on, for `filter.margin=none`, `da` and `filter.robust=k`.
+
+```
+python tools/robust_study.py --task docking --episodes 500      # -> results/robust/docking.json
+python tools/robust_study.py --plot                              # -> docs/img/robust_tradeoff.png
+```
+
+Each row holds the bank's safe rates (ours: no failed QP and no negative barrier; the
+true state's, at the samples and between them), the QP failure rate, fuel, completion,
+the count of steps whose true state left the safe set (the env's RK4 substeps,
+`violation_steps_total`) and, for tasks whose recorded parameters are the integrated ones
+and which have no push, the same count from a dense re-integration of every recorded step
+at 64 stages (`safe_metarl.evaluation.dense`).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import torch
+from omegaconf import OmegaConf, open_dict
+
+from safe_metarl.algos.common import make_base_env
+from safe_metarl.api import env_config
+from safe_metarl.evaluate import load_run
+from safe_metarl.evaluation.dense import dense_violations
+from safe_metarl.evaluation.rollout import fixed_policy, run_bank
+
+SETTINGS = (("none", None), ("da", None), ("da", 1.0), ("da", 2.0), ("da", 3.0))
+KEEP = (
+    "safe_rate",
+    "safe_rate_continuous",
+    "h_safe_rate",
+    "h_safe_rate_continuous",
+    "qp_failure_rate",
+    "violation_steps_total",
+    "fuel_mean",
+    "completion_rate",
+)
+OUT = Path("results/robust")
+
+
+def label(margin: str, robust: float | None) -> str:
+    return margin if robust is None else f"robust {robust:g}"
+
+
+def run(task: str, episodes: int, bank_seed: int, run_dir: str | None) -> dict:
+    rows = {}
+    for margin, robust in SETTINGS:
+        if run_dir:
+            cfg, policy = load_run(Path(run_dir))
+            cfg = OmegaConf.create(OmegaConf.to_container(cfg, resolve=True))
+            with open_dict(cfg):
+                cfg.filter.margin, cfg.filter.robust = margin, robust
+        else:
+            cfg = env_config(task, noise=True, margin=margin, robust=robust)
+        with open_dict(cfg):
+            cfg.eval = OmegaConf.create(
+                {"episodes": episodes, "bank_seed": bank_seed, "bank_file": None}
+            )
+        policy = policy if run_dir else fixed_policy(cfg)
+        t0 = time.perf_counter()
+        summary, _, rollout = run_bank(cfg, policy, progress=False)
+        row = {k: summary.get(k) for k in KEEP}
+        try:
+            steps, _ = dense_violations(make_base_env(cfg.task, episodes, 0), rollout)
+            row["dense_violation_steps"] = int(steps.sum())
+        except ValueError as e:  # a push, or parameters the filter is told late
+            row["dense_violation_steps"] = None
+            row["dense_note"] = str(e)
+        row["seconds"] = round(time.perf_counter() - t0, 1)
+        rows[label(margin, robust)] = row
+        print(task, label(margin, robust), json.dumps(row), flush=True)
+    return {
+        "task": task,
+        "policy": run_dir or "fixed gains",
+        "episodes": episodes,
+        "bank_seed": bank_seed,
+        "rows": rows,
+    }
+
+
+def plot(out_png: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    files = sorted(OUT.glob("*.json"))
+    if not files:
+        raise SystemExit(f"no {OUT}/*.json: run the study first")
+    fig, axes = plt.subplots(1, 3, figsize=(13, 3.6))
+    for f in files:
+        d = json.loads(f.read_text())
+        names = list(d["rows"])
+        xs = range(len(names))
+        fuel0 = d["rows"]["da"]["fuel_mean"]
+        name = f"{d['task']} ({d['episodes']} cases)"
+        axes[0].plot(xs, [100 * d["rows"][n]["safe_rate"] for n in names], "o-", label=name)
+        axes[1].plot(xs, [100 * d["rows"][n]["qp_failure_rate"] for n in names], "o-")
+        axes[2].plot(xs, [d["rows"][n]["fuel_mean"] / fuel0 for n in names], "o-")
+    titles = ("safe episodes (%)", "QP failures (%)", "fuel / fuel with margin da")
+    for ax, t in zip(axes, titles, strict=True):
+        ax.set_xticks(list(xs), names, rotation=20)
+        ax.set_title(t)
+        ax.grid(alpha=0.3)
+    axes[0].legend(fontsize=8)
+    fig.suptitle("Fixed gains, noise on: the margin against the noise-robust margin")
+    fig.tight_layout()
+    out_png.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out_png, dpi=120)
+    print(f"wrote {out_png}")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--task")
+    ap.add_argument("--episodes", type=int, default=500)
+    ap.add_argument("--bank-seed", type=int, default=2026)
+    ap.add_argument("--run", default=None, help="a training run directory (default: fixed gains)")
+    ap.add_argument("--out", default=None, help=f"default: {OUT}/TASK.json")
+    ap.add_argument("--plot", action="store_true", help=f"plot {OUT}/*.json")
+    ap.add_argument("--figure", default="docs/img/robust_tradeoff.png")
+    a = ap.parse_args()
+    torch.set_num_threads(1)
+    if a.plot:
+        plot(Path(a.figure))
+        return
+    if not a.task:
+        ap.error("give --task (or --plot)")
+    res = run(a.task, a.episodes, a.bank_seed, a.run)
+    out = Path(a.out) if a.out else OUT / f"{a.task}.json"
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(res, indent=1) + "\n")
+    print(f"wrote {out}")
+
+
+if __name__ == "__main__":
+    main()
