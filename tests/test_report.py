@@ -211,6 +211,20 @@ class TestReport:
         assert insp[1:5] == ["6.59 ± 1.38", "[5.71, 6.55, 7.58]", "99.4", "99.6"]
         assert not any("**" in c for c in insp)
 
+    def test_table_beside_the_papers(self, runs, tmp_path):
+        """Every cell of ours and of the paper's Table 3, each side where it exists."""
+        report([runs], tmp_path / "rep", figures=False, log=lambda s: None)
+        rows = _md_rows((tmp_path / "rep" / "table3_vs_paper.md").read_text())
+        dock = "Cooperative Docking (m/s)"
+        # cells: seeds, frames, minutes, fuel ours/paper, safe ours/paper, compl. ours/paper
+        assert rows[(dock, "Mamba2+PPO")][3:] == ["6.26", "6.26", "97.9", "97.9", "95.0", "95.0"]
+        assert rows[(dock, "Fixed ICCBF")][4] == "--"  # not in the paper
+        assert rows[(dock, "GRU+SAC")][:1] == ["not run"]
+        assert rows[(dock, "GRU+SAC")][-5:] == ["7.39", "", "4.80", "", "2.20"]
+        gru = rows[("Cruise Control (g0·s)", "GRU+PPO")]
+        assert gru[0] == "2" and gru[3:5] == ["3.50", "3.29"]  # mean of the two seeds
+        assert ("Adversarial Inspection", "Mamba2+PPO") in rows  # no task of ours: all listed
+
     def test_latex_table(self, runs, tmp_path):
         report([runs], tmp_path / "rep", figures=False, log=lambda s: None)
         tex = (tmp_path / "rep" / "table3.tex").read_text()
@@ -341,6 +355,7 @@ def test_report_on_a_real_evaluation(tmp_path):
     assert {p.name for p in written} == {
         "table3.md",
         "table3.tex",
+        "table3_vs_paper.md",
         "traj_cruise_fixed.png",
         "scatter_cruise.png",
         "scatter_cooperative.png",
@@ -400,6 +415,7 @@ def test_report_on_two_small_trained_runs_and_the_fixed_baseline(tmp_path):
     assert {
         "table3.md",
         "table3.tex",
+        "table3_vs_paper.md",
         "traj_cruise_ppo.png",
         "traj_cruise_fixed.png",
         "scatter_cruise.png",
@@ -415,7 +431,7 @@ def test_report_on_two_small_trained_runs_and_the_fixed_baseline(tmp_path):
         assert cells[3].strip("*") == fmt(100 * s["safe_rate"])
     best = min(fuels, key=fuels.get)  # lowest fuel in bold
     assert rows[("Cruise Control (g0·s)", best)][1].startswith("**")
-    for png in written - {"table3.md", "table3.tex"}:
+    for png in written - {"table3.md", "table3.tex", "table3_vs_paper.md"}:
         assert (out / png).stat().st_size > 5_000
 
 

@@ -64,7 +64,7 @@ from safe_metarl.report.plots import (
     plot_scatter,
     plot_trajectories,
 )
-from safe_metarl.report.tables import table_latex, table_markdown
+from safe_metarl.report.tables import table_latex, table_markdown, table_vs_paper
 
 
 def report(
@@ -108,7 +108,12 @@ def report(
     for note in bank_notes(groups):
         log(note)
     written = []
-    for name, text in (("table3.md", table_markdown(groups)), ("table3.tex", table_latex(groups))):
+    tables = (
+        ("table3.md", table_markdown(groups)),
+        ("table3.tex", table_latex(groups)),
+        ("table3_vs_paper.md", table_vs_paper(groups)),
+    )
+    for name, text in tables:
         (out / name).write_text(text)
         written.append(out / name)
     if figures:

@@ -3,8 +3,12 @@
 
 from __future__ import annotations
 
+import csv
 import math
 from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
 
 from safe_metarl.report.collect import Case, task_label
 
@@ -222,4 +226,69 @@ def table_latex(groups: dict[str, list[Case]]) -> str:
             lines.append("& " + " & ".join(cells) + r" \\")
         lines.append(r"\hline")
     lines += [r"\end{tabular}", r"\end{table*}"]
+    return "\n".join(lines) + "\n"
+
+
+# ------------------------------------------------------------------ beside the paper's
+#: the paper's Table 3 as data (`report/paper_table3.csv`, shipped with the package)
+PAPER_TABLE = Path(__file__).with_name("paper_table3.csv")
+
+
+def paper_rows(path: Path = PAPER_TABLE) -> dict[tuple[str, str], dict]:
+    """`{(task label, "Mamba2+PPO"): row}` of the paper's Table 3 (percentages as given)."""
+    out = {}
+    with open(path, newline="") as fh:
+        for row in csv.DictReader(fh):
+            vals = {k: (float(v) if v not in ("", None) else None) for k, v in row.items()
+                    if k not in ("task", "backbone", "algo")}  # fmt: skip
+            out[(row["task"], f"{row['backbone']}+{row['algo']}")] = vals
+    return out
+
+
+def _per_seed(case: Case, key: str, scale: float = 1.0) -> str:
+    v = case.values(key)
+    v = v[np.isfinite(v)]
+    return "--" if v.size == 0 else fmt(float(v.mean()) * scale)
+
+
+def table_vs_paper(groups: dict[str, list[Case]], paper: dict | None = None) -> str:
+    """Our Table 3 beside the paper's, cell by cell, with each cell's frames and wall time.
+
+    Ours: the mean across seeds (fuel in our unit, shown with the task; the paper's is
+    N·s for cruise control and m/s otherwise). A paper cell we did not
+    run shows "not run"; a cell of ours the paper does not have (the MLP, the fixed gains)
+    shows "--" on the paper's side.
+    """
+    paper = paper_rows() if paper is None else paper
+    lines = [
+        "| Task | Case | Seeds | Frames / seed | Train min / seed | Fuel ours | Fuel paper "
+        "| Safe % ours | Safe % paper | Compl. % ours | Compl. % paper |",
+        "|---|---|--:|--:|--:|--:|--:|--:|--:|--:|--:|",
+    ]
+    seen = set()
+    tasks = list(groups)
+    tasks += [t for t in dict.fromkeys(k[0] for k in paper) if t not in
+              {task_label(x) for x in groups}]  # fmt: skip
+    for task in tasks:
+        label = task_label(task) if task in groups else task
+        cases = groups.get(task, [])
+        units = {r.summary.get("fuel_unit") for c in cases for r in c.records} - {None}
+        shown = f"{label} ({_unit(units.pop(), False)})" if len(units) == 1 else label
+        for c in cases:
+            p = paper.get((label, c.label), {})
+            seen.add((label, c.label))
+            lines.append(
+                f"| {shown} | {c.label} | {c.n_seeds} | {_per_seed(c, 'frames')} "
+                f"| {_per_seed(c, 'train_seconds', 1 / 60)} | {_per_seed(c, 'fuel_mean')} "
+                f"| {fmt(p.get('fuel_mean'))} | {_per_seed(c, 'safe_rate', 100)} "
+                f"| {fmt(p.get('safe_pct'))} | {_per_seed(c, 'completion_rate', 100)} "
+                f"| {fmt(p.get('completion_pct'))} |"
+            )
+        for (t, case), p in paper.items():
+            if t == label and (t, case) not in seen:
+                seen.add((t, case))
+                lines.append(
+                    f"| {shown} | {case} | not run | | | | {fmt(p.get('fuel_mean'))} | "
+                    f"| {fmt(p.get('safe_pct'))} | | {fmt(p.get('completion_pct'))} |"
+                )
     return "\n".join(lines) + "\n"
