@@ -227,8 +227,10 @@ def train(cfg: DictConfig) -> dict:
     dt = base.settings.dt
     ckpt_path = run_dir / "checkpoint.pt"
     resumed = bool(cfg.get("resume", True) and ckpt_path.exists())
+    elapsed_before = 0.0  # training seconds of the earlier processes of a resumed run
     if resumed:
         sd = torch.load(ckpt_path, map_location="cpu", weights_only=False)
+        elapsed_before = float(sd.get("elapsed_s", 0.0))
         algo.load_state_dict(sd["algo"])
         torch.set_rng_state(sd["rng"]["torch"])
         base.rng.set_state(sd["rng"]["env"])
@@ -266,6 +268,7 @@ def train(cfg: DictConfig) -> dict:
             "cfg": OmegaConf.to_container(cfg, resolve=True),
             # between batches only: the collector's carried state and the envs' episodes
             "runtime": None if collector is None else collector_state(collector, algo),
+            "elapsed_s": elapsed_before + time.perf_counter() - t0,
         }
         torch.save(state, run_dir / "checkpoint.pt.tmp")
         (run_dir / "checkpoint.pt.tmp").replace(ckpt_path)  # atomic: never a torn checkpoint
@@ -274,7 +277,7 @@ def train(cfg: DictConfig) -> dict:
 
     def on_batch(algo, data, metrics):
         metrics.update(_rollout_stats(data, dt, with_margin=margin_on, has_goal=has_goal))
-        metrics["time/elapsed_s"] = time.perf_counter() - t0
+        metrics["time/elapsed_s"] = elapsed_before + time.perf_counter() - t0
         for k in constants:
             metrics.pop(k, None)
         if eval_every and algo.frames - last_eval[0] >= eval_every:
@@ -311,7 +314,7 @@ def train(cfg: DictConfig) -> dict:
     finally:
         signals.restore()
     progress.close()
-    train_seconds = time.perf_counter() - t0
+    train_seconds = elapsed_before + time.perf_counter() - t0  # all processes of the run
     log.info(
         f"trained {algo.frames:,} frames in {format_duration(train_seconds)}"
         f" ({progress.fps():,.0f} fps)"

@@ -60,6 +60,10 @@ def test_kill_and_resume(tmp_path, sig):
     assert "resumed from" in out2
     ev = json.loads((run_dir / "eval.json").read_text())
     assert ev["frames"] == 600
+    # the training time counts every process of the run, the killed one up to its checkpoint
+    elapsed = [float(r.split(",")[1]) for r in (run_dir / "logs/scalars/time/elapsed_s.csv")
+               .read_text().split()]  # fmt: skip
+    assert elapsed == sorted(elapsed) and ev["train_seconds"] >= elapsed[-1] > 0
     steps = [
         int(r.split(",")[0]) for r in (run_dir / "logs/scalars/train/lr.csv").read_text().split()
     ]
