@@ -3,7 +3,7 @@ on one bank with noise on, for `filter.margin=none`, `da` and `filter.robust=k`.
 
 ```
 python tools/robust_study.py --task docking --episodes 500      # -> results/robust/docking.json
-python tools/robust_study.py --plot                              # -> docs/img/robust_tradeoff.png
+python tools/robust_study.py --plot --table                      # -> docs/img/robust_tradeoff.png
 ```
 
 Each row holds the bank's safe rates (ours: no failed QP and no negative barrier; the
@@ -90,10 +90,10 @@ def plot(out_png: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    files = sorted(OUT.glob("*.json"))
+    files = [f for f in sorted(OUT.glob("*.json")) if "rows" in json.loads(f.read_text())]
     if not files:
         raise SystemExit(f"no {OUT}/*.json: run the study first")
-    fig, axes = plt.subplots(1, 3, figsize=(13, 3.6))
+    fig, axes = plt.subplots(1, 4, figsize=(16, 3.6))
     for f in files:
         d = json.loads(f.read_text())
         names = list(d["rows"])
@@ -103,7 +103,14 @@ def plot(out_png: Path) -> None:
         axes[0].plot(xs, [100 * d["rows"][n]["safe_rate"] for n in names], "o-", label=name)
         axes[1].plot(xs, [100 * d["rows"][n]["qp_failure_rate"] for n in names], "o-")
         axes[2].plot(xs, [d["rows"][n]["fuel_mean"] / fuel0 for n in names], "o-")
-    titles = ("safe episodes (%)", "QP failures (%)", "fuel / fuel with margin da")
+        compl = [d["rows"][n]["completion_rate"] for n in names]
+        axes[3].plot(xs, [float("nan") if c is None else 100 * c for c in compl], "o-")
+    titles = (
+        "safe episodes (%)",
+        "QP failures (%)",
+        "fuel / fuel with margin da",
+        "completion (%; docked, coverage)",
+    )
     for ax, t in zip(axes, titles, strict=True):
         ax.set_xticks(list(xs), names, rotation=20)
         ax.set_title(t)
@@ -116,6 +123,29 @@ def plot(out_png: Path) -> None:
     print(f"wrote {out_png}")
 
 
+def table() -> str:
+    """The docs table of every `results/robust/*.json`."""
+    lines = [
+        "| task (cases) | margin | safe | true state safe (continuous) | QP failures | fuel "
+        "| true-state dips: substeps / dense |",
+        "|---|---|--:|--:|--:|--:|--:|",
+    ]
+    order = {"cruise": 0, "docking": 1, "docking_adversarial": 2, "inspection": 3}
+    for f in sorted(OUT.glob("*.json"), key=lambda f: order.get(f.stem, 9)):
+        d = json.loads(f.read_text())
+        if "rows" not in d:
+            continue
+        for name, r in d["rows"].items():
+            dense = r["dense_violation_steps"]
+            lines.append(
+                f"| {d['task']} ({d['episodes']}) | {name} | {100 * r['safe_rate']:.1f} % "
+                f"| {100 * r['h_safe_rate_continuous']:.1f} % | {100 * r['qp_failure_rate']:.1f} % "
+                f"| {r['fuel_mean']:.3g} | {r['violation_steps_total']} / "
+                f"{'--' if dense is None else dense} |"
+            )
+    return "\n".join(lines)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--task")
@@ -124,11 +154,15 @@ def main() -> None:
     ap.add_argument("--run", default=None, help="a training run directory (default: fixed gains)")
     ap.add_argument("--out", default=None, help=f"default: {OUT}/TASK.json")
     ap.add_argument("--plot", action="store_true", help=f"plot {OUT}/*.json")
+    ap.add_argument("--table", action="store_true", help=f"print the docs table of {OUT}/*.json")
     ap.add_argument("--figure", default="docs/img/robust_tradeoff.png")
     a = ap.parse_args()
     torch.set_num_threads(1)
-    if a.plot:
-        plot(Path(a.figure))
+    if a.plot or a.table:
+        if a.table:
+            print(table())
+        if a.plot:
+            plot(Path(a.figure))
         return
     if not a.task:
         ap.error("give --task (or --plot)")
