@@ -117,6 +117,13 @@ def test_train_entry_point_reports_the_config_error_before_building(tmp_path):
         (["progress=maybe"], ["progress must be true or false, got 'maybe'"]),
         (["task.settings.horizon=abc"], ["task.settings.horizon must be an integer or null"]),
         (["filter.margin=DA"], ["filter.margin='DA'; valid choices: da, none"]),
+        (
+            ["filter.state_source=true"],
+            ["valid choices: measured, true", "filter.state_source='true'"],
+        ),
+        (["filter.robust=-1"], ["filter.robust must be >= 0"]),
+        (["task=docking", "task.settings.success=capture"], ["task.settings.success", "dock"]),
+        (["task.settings.qp_failure=ignore"], ["task.settings.qp_failure", "continue"]),
         (["logger=wandb", "logger.mode=onlin"], ["logger.mode='onlin'; valid choices: offline"]),
         (
             ["task=inspection", "task.iccbf_order=[2,2]"],

@@ -461,7 +461,10 @@ def check_value(key: str, value: Any, annotation: Any) -> None:
         return
     if typing.get_origin(annotation) is Literal:
         choices = ", ".join(str(c) for c in sorted(typing.get_args(annotation), key=str))
-        raise ValueError(f"{key}={value!r}; valid choices: {choices}")
+        hint = ""
+        if isinstance(value, bool) and str(value).lower() in typing.get_args(annotation):
+            hint = f" (quote it, {key}='{str(value).lower()}': Hydra reads {value} as a boolean)"
+        raise ValueError(f"{key}={value!r}; valid choices: {choices}{hint}")
     hint = ""
     if isinstance(value, str) and _SUFFIXED.match(value):
         hint = " (write the number out, e.g. 8000: Hydra reads 8k as text)"
