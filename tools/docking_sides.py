@@ -2,8 +2,8 @@
 
 The port spins at +0.6 deg/s, so a chaser that starts at `p_y < 0` must chase an axis that
 moves away from it. This runs the teacher and trained policies on the first cases of the
-evaluation bank (the first run's config: the study's docking rules) and prints the safe
-(= docked) rate per band of the initial `p_y`:
+evaluation bank (the first run's config: the study's docking rules) and prints the docked
+rate per band of the initial `p_y`:
 
 ```
 python tools/docking_sides.py results/study/ppo/mlp/docking/seed0 --episodes 200
@@ -46,13 +46,16 @@ def main() -> None:
             cfg.eval.bank_file = None
         summary, per, rollout = run_bank(cfg, policy, progress=False)
         py0 = rollout.get(keys.STATE)[:, 0, 1]
-        safe = per["safe"].double()
+        docked = per["completion"].double()
         cells = []
         for lo, hi in BANDS:
             m = (py0 >= lo) & (py0 < hi)
-            rate = f"{100 * float(safe[m].mean()):.1f} %" if bool(m.any()) else "--"
+            rate = f"{100 * float(docked[m].mean()):.1f} %" if bool(m.any()) else "--"
             cells.append(f"p_y in [{lo:g}, {hi:g}) m: {int(m.sum())} cases, {rate}")
-        print(f"{name}: {100 * summary['safe_rate']:.1f} % safe = docked; " + "; ".join(cells))
+        print(
+            f"{name}: {100 * summary['completion_rate']:.1f} % docked, "
+            f"{100 * summary['safe_rate']:.1f} % safe; docked by start: " + "; ".join(cells)
+        )
 
 
 if __name__ == "__main__":

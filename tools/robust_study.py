@@ -67,7 +67,8 @@ def run(task: str, episodes: int, bank_seed: int, run_dir: str | None) -> dict:
         summary, _, rollout = run_bank(cfg, policy, progress=False)
         row = {k: summary.get(k) for k in KEEP}
         try:
-            steps, _ = dense_violations(make_base_env(cfg.task, episodes, 0), rollout)
+            base = make_base_env(cfg.task, episodes, 0)
+            steps, _ = dense_violations(base, rollout, filter_substeps=int(cfg.filter.substeps))
             row["dense_violation_steps"] = int(steps.sum())
         except ValueError as e:  # a push, or parameters the filter is told late
             row["dense_violation_steps"] = None

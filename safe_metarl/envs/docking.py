@@ -162,7 +162,8 @@ class DockingEnv(SafeControlEnv):
         dist, _, ang = self.system.docking_errors(x, p)
         docked = self.docked(x, p).reshape(B, T)
         status = nxt.get(keys.QP_STATUS, None)
-        if status is not None:
+        if status is not None and self.settings.qp_failure == "terminate":
+            # a failed QP ends the episode there; under "continue" the goal ends it anyway
             docked = docked & (status.reshape(B, T) == 0)
         return docked & valid, dist.reshape(B, T), ang.reshape(B, T)
 

@@ -20,7 +20,7 @@ from safe_metarl.evaluation.metrics import first_episode_mask
 
 
 def dense_violations(
-    base: SafeControlEnv, rollout: TensorDictBase, n_sub: int = 64
+    base: SafeControlEnv, rollout: TensorDictBase, n_sub: int = 64, filter_substeps: int = 1
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Per episode of a `(B, T)` rollout: `(violating_steps (B,), min_h (B, n_barriers))`.
 
@@ -28,12 +28,19 @@ def dense_violations(
         base: the base env the rollout came from (its system, `dt` and integrator).
         rollout: a rollout with the true `state`, `params` and `("next", "thrust")`.
         n_sub: RK4 stages per step of the re-integration.
+        filter_substeps: the run's `filter.substeps`; more than 1 is refused (the step's
+            recorded thrust is then the mean of `k` holds, not the one that was held).
 
     Raises:
         ValueError: for a task with an external force (its push is not recorded) or one
             whose filter was told other parameters than the true ones (the adversary's
             rate): the recorded parameters would not be the integrated ones.
     """
+    if filter_substeps != 1:
+        raise ValueError(
+            f"filter.substeps={filter_substeps}: a step holds several thrusts and the rollout "
+            f"records their mean; dense re-integration needs filter.substeps=1"
+        )
     B, T = rollout.batch_size[:2]
     x = rollout.get(keys.STATE).reshape(B * T, -1).to(torch.float64)
     if base.external_force(x[:B]) is not None:

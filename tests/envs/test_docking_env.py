@@ -172,6 +172,23 @@ class TestDockingEnv:
         r = nxt["reward"][:, 0]
         assert (r[0] - r[1]).item() == pytest.approx(w_fail, rel=1e-6)
 
+    @pytest.mark.parametrize("rule, docked", [("terminate", 0.0), ("continue", 1.0)])
+    def test_goal_on_a_failed_qp_step(self, rule, docked):
+        """Under "continue" a goal reached on a step whose QP failed counts (the episode
+        ends at the goal either way); under "terminate" the failure comes first."""
+        env = DockingEnv(3, _quiet(success="clf", qp_failure=rule), seed=0)
+        env.reset()
+        self._law_states(env, env._params["rho"])
+        td = _control(3)
+        td["qp_status"] = torch.tensor([[1], [0], [0]])
+        ro = torch.stack([env.step(td)], 1)
+        ro["next", "qp_status"] = td["qp_status"].unsqueeze(1)
+        assert ro["next", "terminated"][0, 0, 0].item()
+        valid = first_episode_mask(ro["next", "done"])
+        spec = get_task("docking")
+        assert spec.completion(env, ro, valid)[0].item() == docked
+        assert spec.episode_extras(env, ro, valid)["ref_success"][0].item() == docked
+
     def test_unknown_qp_failure_rule(self):
         with pytest.raises(ValueError, match=r"task\.settings\.qp_failure must be one of"):
             DockingEnv(1, _quiet(qp_failure="ignore"))
