@@ -51,14 +51,17 @@ log = logging.getLogger("safe_metarl.train")
 
 
 def _rollout_stats(
-    data, dt: float, with_margin: bool = True, has_goal: bool = False
+    data, dt: float, with_margin: bool = True, has_goal: bool = False, qp_failure="terminate"
 ) -> dict[str, float]:
     """Training statistics of a `(B, T)` rollout (over the episodes that ended in it);
     `with_margin=False` (`filter.margin=none`: zero at every step) leaves the margin out.
 
     An episode that ended is unsafe if its last step failed the QP or left the safe set
     (`h < 0`); on a goal task (`has_goal`, e.g. docking) the other terminated episodes
-    reached the goal (`train/goal_rate`), so termination alone is not a failure.
+    reached the goal (`train/goal_rate`), so termination alone is not a failure. With
+    `task.settings.qp_failure="continue"` an episode's failed QPs do not end it:
+    `train/safe_rate` then counts `h < 0` only (the reference's "safe"), and
+    `safety/qp_failure_step_rate` the failures.
     """
     nxt = data.get("next")
     done = nxt.get("done").squeeze(-1)
@@ -79,8 +82,9 @@ def _rollout_stats(
             stats["safety/margin_max"] = float(m.max())
     if ep_return is not None and done.any():
         stats["train/return"] = float(ep_return.squeeze(-1)[done].mean())
-        failed, unsafe, goal = step_outcomes(nxt)
-        stats["train/safe_rate"] = 1.0 - float((failed | unsafe)[done].double().mean())
+        failed, unsafe, goal = step_outcomes(nxt, qp_failure)
+        bad = unsafe if qp_failure == "continue" else failed | unsafe
+        stats["train/safe_rate"] = 1.0 - float(bad[done].double().mean())
         if has_goal:
             stats["train/goal_rate"] = float(goal[done].double().mean())
     stats["train/fuel_per_step"] = float(nxt.get("thrust").norm(dim=-1).mean() * dt)
@@ -256,6 +260,7 @@ def train(cfg: DictConfig) -> dict:
     constants = constant_metrics(cfg)
     margin_on = "safety/margin_mean" not in constants
     has_goal = type(base).goal_reached is not SafeControlEnv.goal_reached
+    qp_failure = base.settings.qp_failure
     last_ckpt = [0]
     last_eval = [0]
     t0 = time.perf_counter()
@@ -276,7 +281,11 @@ def train(cfg: DictConfig) -> dict:
     signals = PreemptionSignals()
 
     def on_batch(algo, data, metrics):
-        metrics.update(_rollout_stats(data, dt, with_margin=margin_on, has_goal=has_goal))
+        metrics.update(
+            _rollout_stats(
+                data, dt, with_margin=margin_on, has_goal=has_goal, qp_failure=qp_failure
+            )
+        )
         metrics["time/elapsed_s"] = elapsed_before + time.perf_counter() - t0
         for k in constants:
             metrics.pop(k, None)

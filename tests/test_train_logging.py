@@ -211,3 +211,8 @@ def test_rollout_stats_count_a_goal_as_safe():
     assert s["train/safe_rate"] == pytest.approx(1 / 3)
     assert s["train/goal_rate"] == pytest.approx(1 / 3)
     assert "train/goal_rate" not in _rollout_stats(data, 0.1, with_margin=False)
+    # under qp_failure="continue" a failed QP ends nothing: env 1's terminated last step
+    # with a failed QP and h >= 0 is a goal (the goal ends the episode either way)
+    c = _rollout_stats(data, 0.1, with_margin=False, has_goal=True, qp_failure="continue")
+    assert c["train/safe_rate"] == pytest.approx(2 / 3)  # h < 0 only
+    assert c["train/goal_rate"] == pytest.approx(2 / 3)

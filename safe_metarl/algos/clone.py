@@ -35,7 +35,7 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.modules import set_recurrent_mode
 
 from safe_metarl import keys
-from safe_metarl.algos.common import make_codec, model_options, step_outcomes
+from safe_metarl.algos.common import base_env_of, make_codec, model_options, step_outcomes
 from safe_metarl.algos.sequences import SequenceWindows, split_burn_in, zero_first_states
 from safe_metarl.algos.teachers import make_teacher
 from safe_metarl.modules.registry import recurrent_state_keys
@@ -169,7 +169,7 @@ def clone_teacher(algo, cfg, log=None) -> dict[str, float]:
             "clone/teacher_episodes": float(ends.sum()),
         }
     )
-    metrics.update(_teacher_outcomes(data, ends))
+    metrics.update(_teacher_outcomes(data, ends, base_env_of(algo.env).settings.qp_failure))
     return metrics
 
 
@@ -198,13 +198,13 @@ def _agreement(actor, seqs, K, actor_rs, critic, critic_rs) -> dict[str, float]:
     return out
 
 
-def _teacher_outcomes(data, ends) -> dict[str, float]:
+def _teacher_outcomes(data, ends, qp_failure: str = "terminate") -> dict[str, float]:
     """The teacher's record over the episodes that finished in its rollouts
     ([`step_outcomes`][safe_metarl.algos.common.step_outcomes] at their last steps)."""
     n = float(ends.sum())
     if not n:
         return {}
-    failed, unsafe, goal = (o & ends for o in step_outcomes(data.get("next")))
+    failed, unsafe, goal = (o & ends for o in step_outcomes(data.get("next"), qp_failure))
     return {
         "clone/teacher_qp_failure_rate": float(failed.sum()) / n,
         "clone/teacher_violation_rate": float(unsafe.sum()) / n,

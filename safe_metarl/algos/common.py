@@ -257,17 +257,25 @@ def model_args(cfg) -> dict:
     }
 
 
-def step_outcomes(nxt) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+def step_outcomes(
+    nxt, qp_failure: str = "terminate"
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Per step of a rollout's `"next"` tensordict `(B, T)`: `(qp_failed, unsafe, goal)`.
 
-    An episode terminates on a QP failure, on `h < 0` at a sample, or at the task's goal
+    An episode terminates on a QP failure (with `task.settings.qp_failure="terminate"`,
+    the default), on `h < 0` at a sample, or at the task's goal
     (`SafeControlEnv.goal_reached`): a terminated step with neither of the first two is a
-    goal. Read at an episode's last step they say how it ended.
+    goal. Read at an episode's last step they say how it ended. With `qp_failure=
+    "continue"` a failed QP ends nothing: a terminated step is unsafe or a goal, and a
+    failure reported at the last step is only that step's (earlier ones are not seen).
     """
     failed = (nxt.get(keys.QP_STATUS) != 0).reshape(nxt.shape)
-    unsafe = (nxt.get(keys.BARRIER_TRUE) < 0).any(-1) & ~failed
-    goal = nxt.get(keys.TERMINATED).reshape(nxt.shape) & ~failed & ~unsafe
-    return failed, unsafe, goal
+    unsafe = (nxt.get(keys.BARRIER_TRUE) < 0).any(-1)
+    terminated = nxt.get(keys.TERMINATED).reshape(nxt.shape)
+    if qp_failure == "continue":
+        return failed & ~unsafe, unsafe, terminated & ~unsafe
+    unsafe = unsafe & ~failed
+    return failed, unsafe, terminated & ~failed & ~unsafe
 
 
 def base_env_of(env) -> SafeControlEnv:
