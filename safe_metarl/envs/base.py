@@ -94,7 +94,7 @@ class EnvSettings:
     #: certifies the rest of it, the paper's failure flag) or ``"continue"`` (the
     #: reference code's protocol: the filter's best-effort control is applied, the failure
     #: is recorded and penalised, and only a violated barrier or the goal ends the episode)
-    qp_failure: Literal["terminate", "continue"] = "terminate"
+    qp_failure: Literal[QP_FAILURE_RULES] = "terminate"
     #: also emit `safe_metarl.keys.CRITIC_OBS` for an asymmetric (privileged) critic
     critic_observation: bool = False
     noise: NoiseModel = field(default_factory=NoiseModel)

@@ -40,6 +40,9 @@ from safe_metarl.envs.base import EnvSettings, NoiseModel, RewardWeights, SafeCo
 from safe_metarl.envs.registry import register_scenario, step_fuel
 from safe_metarl.systems.docking import Docking
 
+#: `DockingSettings.success`: the physical capture (ours) and the reference code's CLF rule
+SUCCESS_RULES = ("dock", "clf")
+
 
 @dataclass
 class DockingSettings(EnvSettings):
@@ -56,7 +59,7 @@ class DockingSettings(EnvSettings):
             code's rule, the CLF of the true state at most `reward.rho_V` (0.03 (m/s)²,
             the chaser tracks the guidance law `v = -r_cp / 10 s` within 0.17 m/s), inside
             the cone; the law reaches it about 50 m from the port (see
-            `docs/scenarios/docking.md`, "Two success rules").
+            `docs/scenarios/docking.md`, "Our protocol and the reference code's").
         omega_min, omega_max: admissible spin rates of the adversary (rad/s).
         omega_step: the adversary's probe `Δω` and rate step `Δω_max` (rad/s).
     """
@@ -65,14 +68,10 @@ class DockingSettings(EnvSettings):
     init_cone_fraction: float = 0.7
     dock_radius: float = 3.0
     dock_speed: float = 0.5
-    success: Literal["dock", "clf"] = "dock"
+    success: Literal[SUCCESS_RULES] = "dock"
     omega_min: float = 0.0
     omega_max: float = math.radians(0.7)
     omega_step: float = math.radians(0.02)
-
-
-#: `DockingSettings.success`: the physical capture (ours) and the reference code's CLF rule
-SUCCESS_RULES = ("dock", "clf")
 
 
 def default_settings(**overrides) -> DockingSettings:
@@ -205,8 +204,10 @@ def reference_rule(
     negative, whatever came after (`settings.success="clf"` trains and evaluates with
     that rule); it applied its control whether its QP solved or not. With
     `settings.qp_failure="terminate"` a QP failure ends the rollout, so it counts as a
-    failure here too; with `"continue"` only a negative barrier does. Per episode: `ref_success` (1/0), `ref_safe` (1 if successful under that
-    rule or safe over the whole episode), `ref_fuel` (fuel up to the first such sample,
+    failure here too; with `"continue"` only a negative barrier does.
+
+    Per episode: `ref_success` (1/0), `ref_safe` (1 if successful under that rule or safe
+    over the whole episode), `ref_fuel` (fuel up to the first such sample,
     or over the episode) and `ref_tof` (its time, s; NaN without one). With
     `settings.success="clf"` the rollout already ends there and these equal the
     episode's own metrics.
