@@ -49,10 +49,14 @@ def main() -> None:
     ap.add_argument("--noise", type=int, default=1, choices=[0, 1])
     ap.add_argument("--margin", default="da", choices=["da", "none"])
     ap.add_argument("--true-state", action="store_true")
+    ap.add_argument("--barrier", default="cosine", choices=["cosine", "scaled"])
+    ap.add_argument("--json", default=None, help="also write the summary here")
     a = ap.parse_args()
     torch.set_num_threads(1)
     extra = {"horizon": a.horizon} if a.horizon else {}
-    cfg = env_config(a.task, slack_weight=1e6, noise=bool(a.noise), margin=a.margin, **extra)
+    cfg = env_config(
+        a.task, slack_weight=1e6, noise=bool(a.noise), margin=a.margin, barrier=a.barrier, **extra
+    )
     cfg.eval = OmegaConf.create(
         {"episodes": a.episodes, "bank_seed": a.bank_seed, "bank_file": None}
     )
@@ -63,7 +67,12 @@ def main() -> None:
     policy = DockingSchedule(make_codec(cfg.task), opts, state_key=key)
     summary, _, _ = run_bank(cfg, policy, progress=False)
     keep = ("safe_rate", "qp_failure_rate", "completion_rate", "fuel_mean", "tof_mean")
-    print(json.dumps({k: summary.get(k) for k in keep}, indent=1))
+    out = {k: summary.get(k) for k in keep}
+    print(json.dumps(out, indent=1))
+    if a.json:
+        record = {"args": vars(a), "summary": summary}
+        with open(a.json, "w") as fh:
+            json.dump(record, fh, indent=1, default=float)
 
 
 if __name__ == "__main__":

@@ -18,7 +18,7 @@ groups:
     seeds: [0]
   - algos: [ppo]                       # the seed study (mean and spread across seeds)
     backbones: [lstm, gru, mamba2, mlp]
-    tasks: [docking, inspection]
+    tasks: [docking, docking_adversarial, inspection]
     seeds: [1, 2]
 # Overrides for the cells a rule matches (algos / backbones / tasks; a missing key matches
 # every cell), in order, before the command line's. Each is a stated departure or a

@@ -38,7 +38,7 @@ from tensordict import TensorDictBase
 from safe_metarl import keys
 from safe_metarl.envs.base import EnvSettings, NoiseModel, RewardWeights, SafeControlEnv
 from safe_metarl.envs.registry import register_scenario, step_fuel
-from safe_metarl.systems.docking import Docking
+from safe_metarl.systems.docking import BARRIER_FORMS, Docking
 
 #: `DockingSettings.success`: the physical capture (ours) and the reference code's CLF rule
 SUCCESS_RULES = ("dock", "clf")
@@ -60,6 +60,9 @@ class DockingSettings(EnvSettings):
             the chaser tracks the guidance law `v = -r_cp / 10 s` within 0.17 m/s), inside
             the cone; the law reaches it about 50 m from the port (see
             `docs/scenarios/docking.md`, "Our protocol and the reference code's").
+        barrier: the cone's barrier function: `"cosine"` (the paper's, default) or
+            `"scaled"` (the same cone times `||r_cp||`, whose gradient does not vanish on
+            the axis; a departure: see `docs/scenarios/docking.md`, "The scaled barrier").
         omega_min, omega_max: admissible spin rates of the adversary (rad/s).
         omega_step: the adversary's probe `Δω` and rate step `Δω_max` (rad/s).
     """
@@ -69,6 +72,7 @@ class DockingSettings(EnvSettings):
     dock_radius: float = 3.0
     dock_speed: float = 0.5
     success: Literal[SUCCESS_RULES] = "dock"
+    barrier: Literal[BARRIER_FORMS] = "cosine"
     omega_min: float = 0.0
     omega_max: float = math.radians(0.7)
     omega_step: float = math.radians(0.02)
@@ -122,6 +126,12 @@ class DockingEnv(SafeControlEnv):
             raise ValueError(
                 f"task.settings.success must be one of {SUCCESS_RULES}, got {settings.success!r}"
             )
+        if settings.barrier not in BARRIER_FORMS:
+            raise ValueError(
+                f"task.settings.barrier must be one of {BARRIER_FORMS}, got {settings.barrier!r}"
+            )
+        if settings.barrier != self.system.barrier:  # an instance system, same dimensions
+            self.system = Docking(barrier=settings.barrier)
         super().__init__(num_envs, settings, **kwargs)
 
     # ------------------------------------------------------------------------ sampling

@@ -22,7 +22,14 @@ h(x) = \frac{\bar r_{cp} \cdot \hat e}{\|\bar r_{cp}\|} - \cos\gamma \ge 0, \qqu
 \bar r_{cp} = [p_x - \rho\cos\phi,\ p_y - \rho\sin\phi],
 $$
 
-(relative degree 2: the thrust enters through the velocities), and the CLF of the paper
+(relative degree 2: the thrust enters through the velocities). `barrier="scaled"` uses
+$\|\bar r_{cp}\|\, h = \bar r_{cp} \cdot \hat e - \|\bar r_{cp}\| \cos\gamma$ (m) instead: the
+same safe set wherever $\bar r_{cp} \ne 0$, but a gradient
+$\hat e - \hat r \cos\gamma$ of norm between $1 - \cos\gamma$ and $\sin\gamma$ inside the
+cone, where the paper's $h$ has a gradient $(\hat e - \hat r (\hat r \cdot \hat e)) /
+\|\bar r_{cp}\|$ that vanishes on the axis (so the input term of $b_1$ vanishes there
+and the smoothed infimum kinks; see `docs/scenarios/docking.md`, "The scaled barrier").
+The CLF of the paper
 asks the velocity to follow the guidance law $v = -\bar r_{cp} / \tau$ (`tau`
 $= 10$ s), which brings the chaser to the port exponentially:
 
@@ -51,6 +58,8 @@ from safe_metarl.systems.base import ControlAffineSystem, HiddenParam, Num
 
 #: Earth's gravitational parameter, m^3/s^2 (398600 km^3/s^2)
 MU_EARTH = 3.986e14
+#: `Docking(barrier=...)`: the paper's cosine form, or the same cone times `||r_cp||`
+BARRIER_FORMS = ("cosine", "scaled")
 
 
 def mean_motion(orbit_radius: Tensor, mu: float = MU_EARTH) -> Tensor:
@@ -65,6 +74,8 @@ class Docking(ControlAffineSystem):
     Args:
         approach_time: `tau` (s) of the CLF's guidance law `v = -r_cp / tau`.
         mu: gravitational parameter (m^3/s^2).
+        barrier: `"cosine"` (the paper's `h`, dimensionless) or `"scaled"`
+            (`||r_cp|| h`, in m: the same cone, a gradient that does not vanish inside it).
 
     Examples:
         >>> import torch
@@ -92,11 +103,14 @@ class Docking(ControlAffineSystem):
         "gamma": HiddenParam(math.radians(10.0), 0.1),
     }
 
-    def __init__(self, approach_time: float = 10.0, mu: float = MU_EARTH):
+    def __init__(self, approach_time: float = 10.0, mu: float = MU_EARTH, barrier: str = "cosine"):
         if not approach_time > 0:
             raise ValueError(f"approach_time must be > 0 (s), got {approach_time}")
+        if barrier not in BARRIER_FORMS:
+            raise ValueError(f"docking barrier must be one of {BARRIER_FORMS}, got {barrier!r}")
         self.approach_time = float(approach_time)
         self.mu = float(mu)
+        self.barrier = barrier
 
     def mean_motion(self, p: Mapping[str, Tensor]) -> Tensor:
         """`n` (rad/s) of each environment: `(B,)`."""
@@ -126,7 +140,11 @@ class Docking(ControlAffineSystem):
 
     def barriers(self, x: Num, p: Mapping[str, Tensor]) -> Num:
         r_cp, e = self.port_vector(x, p)
-        return ops.stack((ops.dot(r_cp, e) / ops.norm(r_cp) - torch.cos(p["gamma"]),), dim=-1)
+        if self.barrier == "scaled":
+            h = ops.dot(r_cp, e) - ops.norm(r_cp) * torch.cos(p["gamma"])
+        else:
+            h = ops.dot(r_cp, e) / ops.norm(r_cp) - torch.cos(p["gamma"])
+        return ops.stack((h,), dim=-1)
 
     def clf(self, x: Num, p: Mapping[str, Tensor]) -> Num:
         r_cp, _ = self.port_vector(x, p)

@@ -153,6 +153,45 @@ class TestDocking:
         (grad,) = torch.autograd.grad(sys.barriers(xg, p).sum(), xg)
         assert torch.allclose(sys.barriers(xd, p)[..., 0].linear(), grad, rtol=1e-10)
 
+    def test_scaled_barrier_is_the_same_cone_with_a_gradient_that_never_vanishes(self):
+        cos_sys, sc_sys = Docking(), Docking(barrier="scaled")
+        _, x, _, p = _random_case(400, seed=5)
+        h, hs = cos_sys.barriers(x, p)[:, 0], sc_sys.barriers(x, p)[:, 0]
+        r = (x[:, :2] - p["rho"][:, None] * torch.stack((x[:, 4].cos(), x[:, 4].sin()), -1)).norm(dim=-1)
+        assert torch.allclose(hs, r * h, rtol=1e-12, atol=1e-12)  # same sign: same safe set
+        assert (h >= 0).any() and (h < 0).any()
+        # inside the cone, |grad_p h_s| lies in [1 - cos(gamma), sin(gamma)]; the paper's
+        # |grad_p h| is 0 on the axis
+        xg = x.clone().requires_grad_(True)
+        (g_s,) = torch.autograd.grad(sc_sys.barriers(xg, p).sum(), xg)
+        inside = h >= 0
+        gn = g_s[inside, :2].norm(dim=-1)
+        gam = p["gamma"][inside]
+        assert (gn >= 1 - torch.cos(gam) - 1e-12).all() and (gn <= torch.sin(gam) + 1e-12).all()
+        axis = torch.tensor([[52.4, 0.0, 0.1, 0.0, 0.0]], dtype=F64, requires_grad=True)
+        p1 = cos_sys.nominal_params(1)
+        (g_c,) = torch.autograd.grad(cos_sys.barriers(axis, p1).sum(), axis)
+        (g_a,) = torch.autograd.grad(sc_sys.barriers(axis, p1).sum(), axis)
+        assert g_c[0, :2].norm().item() < 1e-15
+        assert g_a[0, :2].norm().item() == pytest.approx(1 - math.cos(math.radians(10.0)))
+        # the DA path agrees with the tensor path and autograd
+        xd = ops.expand_state(x, order=3)
+        d = sc_sys.barriers(xd, p)[..., 0]
+        assert torch.allclose(d.const, hs, rtol=1e-13, atol=1e-13)
+        assert torch.allclose(d.linear(), g_s, rtol=1e-10, atol=1e-13)
+        with pytest.raises(ValueError, match="cosine"):
+            Docking(barrier="cone")
+
+    def test_env_uses_the_configured_barrier(self):
+        env = DockingEnv(3, settings=default_settings(barrier="scaled"), seed=0)
+        assert env.system.barrier == "scaled" and DockingEnv.system.barrier == "cosine"
+        td = env.rollout(2)
+        x, p = td["next", "state"][:, -1], env.observed_params()
+        want = Docking(barrier="scaled").barriers(x, p)
+        assert torch.allclose(td["next", "h"][:, -1], want.to(td["next", "h"].dtype))
+        with pytest.raises(ValueError, match="task.settings.barrier"):
+            DockingEnv(1, settings=default_settings(barrier="cone"))
+
 
 class TestDockingSettings:
     def test_defaults(self):
