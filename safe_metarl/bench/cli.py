@@ -129,6 +129,18 @@ def _parser() -> tuple[argparse.ArgumentParser, dict[str, argparse.ArgumentParse
     t.add_argument("--seed", type=int, default=0)
     t.add_argument("--hidden-size", type=int, default=None, help="default: the config's")
     t.add_argument("--mlp-cells", type=_ints, default=None, help="default: the config's")
+    t.add_argument("--no-floor", action="store_true", help="skip the update's GEMM floor")
+    t.add_argument("--floor-only", action="store_true", help="only the floor (no frames/s runs)")
+    t.add_argument("--floor-task", default=None, help="default: the first of --tasks")
+    t.add_argument("--floor-backbones", type=_strs, default=["lstm", "gru", "mamba2", "mlp"])
+    t.add_argument("--floor-envs", type=int, default=32, help="envs of the floor's rollout")
+    t.add_argument("--floor-reps", type=int, default=3, help="timed updates per backbone")
+    t.add_argument(
+        "--variants",
+        type=_strs,
+        default=["threads2", "compile"],
+        help="update variants timed against the default (threads2, compile; '' for none)",
+    )
 
     s = sub.add_parser("scaling", parents=[shared], help="cost and memory vs batch and horizon")
     s.add_argument("--tasks", type=_strs, default=["cruise", "docking", "inspection"])
@@ -180,6 +192,10 @@ QUICK = {
         "epochs": 1,
         "warmup": 1,
         "measure": 1,
+        "floor_backbones": ["gru", "lstm"],
+        "floor_envs": 4,
+        "floor_reps": 1,
+        "variants": [],
     },
     "scaling": {
         "tasks": ["cruise"],
@@ -211,8 +227,26 @@ def _tables(res: dict, cmd: str) -> None:
         print_table(res["results"], "QP alone (ms per solve of the batch) and env steps/s")
         print_table(res["ratios"], "ratios (baseline time / backend time), agreement")
     elif cmd == "train":
-        print_table(res["results"], "training frames/s")
-        print_table(res["ratios"], "ratios")
+        if res["results"]:
+            print_table(res["results"], "training frames/s")
+            print_table(res["ratios"], "ratios")
+        if res.get("floor"):
+            fl = res["floor"]
+            cols = (
+                "backbone",
+                "update_s",
+                "flops_per_frame_epoch",
+                "gemm_gflops",
+                "floor_s",
+                "ratio",
+            )
+            extra = [k for k in fl["results"][0] if k.endswith("_speedup")] if fl["results"] else []
+            rows = [{k: r[k] for k in (*cols, *extra)} for r in fl["results"]]
+            print_table(
+                rows,
+                f"the update against its GEMM floor ({fl['settings']['task']}; "
+                f"peak {fl['peak_gflops']:.0f} GFLOP/s)",
+            )
     elif cmd == "scaling":
         for key in ("env_vs_batch", "env_vs_episode_len", "train_vs_rollout_len", "train_vs_envs"):
             print_table(res[key], key)

@@ -386,24 +386,55 @@ def _goal(ratios: list[dict], target: float = 10.0) -> dict:
 
 
 def run(args) -> dict:
-    """`bench train` from parsed arguments."""
-    return bench_train(
-        tasks=args.tasks,
-        backbones=args.backbones,
-        matched_envs=args.matched_envs,
-        minibatch_chunks=args.minibatch_chunks,
-        best_envs=args.best_envs,
-        best_minibatch_chunks=args.best_minibatch_chunks,
-        rollout_len=args.rollout_len,
-        chunk_len=args.chunk_len,
-        burn_in=args.burn_in,
-        epochs=args.epochs,
-        warmup=args.warmup,
-        measure=args.measure,
-        sb3_env=args.sb3_env,
-        sb3_batches=args.sb3_batches,
-        use_sb3=not args.no_sb3,
-        seed=args.seed,
-        hidden_size=args.hidden_size,
-        mlp_cells=args.mlp_cells,
-    )
+    """`bench train` from parsed arguments (with the update's GEMM floor unless `--no-floor`)."""
+    from safe_metarl.bench.floor import VARIANTS
+
+    bad = sorted(set(v for v in args.variants if v) - set(VARIANTS))
+    if bad:  # before any timing: a typo must not cost the SB3 runs
+        raise SystemExit(f"bench train: unknown --variants {bad}; valid choices: {list(VARIANTS)}")
+    if args.floor_only and args.no_floor:
+        raise SystemExit("bench train: --floor-only and --no-floor exclude each other")
+    res = {"settings": {}, "sb3": {}, "results": [], "ratios": [], "goal": {}}
+    if not args.floor_only:
+        res = bench_train(
+            tasks=args.tasks,
+            backbones=args.backbones,
+            matched_envs=args.matched_envs,
+            minibatch_chunks=args.minibatch_chunks,
+            best_envs=args.best_envs,
+            best_minibatch_chunks=args.best_minibatch_chunks,
+            rollout_len=args.rollout_len,
+            chunk_len=args.chunk_len,
+            burn_in=args.burn_in,
+            epochs=args.epochs,
+            warmup=args.warmup,
+            measure=args.measure,
+            sb3_env=args.sb3_env,
+            sb3_batches=args.sb3_batches,
+            use_sb3=not args.no_sb3,
+            seed=args.seed,
+            hidden_size=args.hidden_size,
+            mlp_cells=args.mlp_cells,
+        )
+    if not args.no_floor:
+        from safe_metarl.bench.floor import bench_floor
+
+        algo = [
+            f"algo.{k}={v}"
+            for k, v in (
+                ("rollout_len", args.rollout_len),
+                ("chunk_len", args.chunk_len),
+                ("burn_in", args.burn_in),
+                ("epochs", args.epochs),
+            )
+            if v is not None
+        ]
+        res["floor"] = bench_floor(
+            task=args.floor_task or args.tasks[0],
+            backbones=args.floor_backbones,
+            num_envs=args.floor_envs,
+            reps=args.floor_reps,
+            overrides=algo,
+            variants=[v for v in args.variants if v],
+        )
+    return res
