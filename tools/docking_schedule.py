@@ -50,12 +50,19 @@ def main() -> None:
     ap.add_argument("--margin", default="da", choices=["da", "none"])
     ap.add_argument("--true-state", action="store_true")
     ap.add_argument("--barrier", default="cosine", choices=["cosine", "scaled"])
+    ap.add_argument(
+        "--filter-substeps", type=int, default=1, help="filter.substeps: QPs per policy step"
+    )
     ap.add_argument("--json", default=None, help="also write the summary here")
     a = ap.parse_args()
     torch.set_num_threads(1)
     extra = {"horizon": a.horizon} if a.horizon else {}
     cfg = env_config(
-        a.task, slack_weight=1e6, noise=bool(a.noise), margin=a.margin, barrier=a.barrier, **extra
+        a.task,
+        noise=bool(a.noise),
+        barrier=a.barrier,
+        filter={"slack_weight": 1e6, "margin": a.margin, "substeps": a.filter_substeps},
+        **extra,
     )
     cfg.eval = OmegaConf.create(
         {"episodes": a.episodes, "bank_seed": a.bank_seed, "bank_file": None}
