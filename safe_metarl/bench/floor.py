@@ -25,8 +25,8 @@ update and its floor alike.
 
 `--variants` also times the update under other settings, as ratios to the default in
 the same run (`speedup`): `threads2` (two intra-op threads) and `compile`
-(`torch.compile` of the actor and critic networks; a failure is recorded with its
-message, never raised).
+(`torch.compile` of the PPO loss module, which holds the actor and critic it trains; the
+burn-in stays eager; a failure is recorded with its message, never raised).
 """
 
 from __future__ import annotations
@@ -235,9 +235,10 @@ def _variant(task, backbone, num_envs, ov, reps, name, base_s) -> tuple[float, s
             algo, data = _algo_and_rollout(task, backbone, num_envs, ov)
             return base_s / _time_update(algo, data, reps), "2 intra-op threads"
         algo, data = _algo_and_rollout(task, backbone, num_envs, ov)
-        algo.actor = torch.compile(algo.actor)
-        algo.critic = torch.compile(algo.critic)
-        return base_s / _time_update(algo, data, reps), "torch.compile(actor, critic)"
+        algo.loss = torch.compile(algo.loss)  # the loss holds the networks it trains
+        t0 = time.perf_counter()
+        speedup = base_s / _time_update(algo, data, reps)
+        return speedup, f"torch.compile(loss); {time.perf_counter() - t0:.0f} s with compiling"
     except Exception as e:  # a variant that does not run is a finding, not a crash
         return float("nan"), f"failed: {type(e).__name__}: {str(e).splitlines()[0][:160]}"
     finally:

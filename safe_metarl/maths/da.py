@@ -250,11 +250,12 @@ def _mul_coeffs(
     shape = a.shape
     m = basis.size
     left, right, out_index = basis._mul_table(min_left, min_right)
-    if a.device.type == "cpu" and a.numel() > 0:
+    if a.device.type == "cpu" and a.numel() > 0 and not torch.compiler.is_exporting():
         # Only the pairs of monomials present in both factors somewhere in the batch: most
         # products in a system's formulas involve few variables (cos of one angle, a drift
         # that is affine in the state), so this cuts the work several-fold at high orders.
-        # (Skipped on accelerators, where the data-dependent shape would force a sync.)
+        # (Skipped on accelerators, where the data-dependent shape would force a sync, and
+        # in an exported graph, whose shapes are static.)
         used_a = (a.reshape(-1, m) != 0).any(0)
         used_b = (b.reshape(-1, m) != 0).any(0)
         keep = used_a[left] & used_b[right]

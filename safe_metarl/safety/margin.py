@@ -75,6 +75,7 @@ coefficients $c_\alpha r^\alpha$. Everything is batched over environments.
 from __future__ import annotations
 
 import enum
+import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
@@ -232,11 +233,11 @@ class BoxBounds:
         # the graded basis up to degree d is a prefix: keep only the monomials up to the
         # highest degree any polynomial is exact to (gradients of b_N: degree 1 or 2 of a
         # DA of order 5) and, on CPU, that any coefficient actually reaches
-        top = int(e.max()) if P > 0 else 0
-        if coeffs.device.type == "cpu" and coeffs.numel() > 0:
+        top = (max(exact) if isinstance(exact, Sequence) else int(exact)) if P > 0 else 0
+        if coeffs.device.type == "cpu" and coeffs.numel() > 0 and not torch.compiler.is_exporting():
             used = (coeffs.reshape(-1, coeffs.shape[-1]) != 0).any(0)
             top = min(top, int(deg[used].max()) if bool(used.any()) else 0)
-        self.size = int((deg <= top).sum())
+        self.size = min(basis.size, math.comb(top + basis.nvars, basis.nvars))  # the prefix
         deg = deg[: self.size]
         coeffs = coeffs[..., : self.size]
         e = e[:, None]
@@ -418,7 +419,7 @@ class TimeSampledMargin:
             closed = closed | now
             r = torch.where(closed[:, None], r, torch.maximum(r, (1.0 + self.growth) * reach))
             # on CPU the check is free; on accelerators run all iterations without a sync
-            if dev.type == "cpu" and bool(closed.all()):
+            if dev.type == "cpu" and not torch.compiler.is_exporting() and bool(closed.all()):
                 break
         s = torch.where(closed[:, None], s, speed(r))  # where not closed: at the last iterate
         half = w0 + torch.where(torch.isfinite(r), r, torch.zeros_like(r))

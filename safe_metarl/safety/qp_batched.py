@@ -224,7 +224,10 @@ def _secular_root(A: Tensor, Bc: Tensor, d: Tensor, rho2: Tensor, iters: int) ->
         step = (2.0 * f * (_sqrt(f / rho2) - 1.0) / (-df)).clamp_min(0.0)
         step = torch.where(torch.isfinite(step), step, torch.zeros_like(step))
         s = s + step
-        if not bool((step > 4.0 * torch.finfo(s.dtype).eps * s).any()):
+        # (an exported graph runs every iteration: no data-dependent exit)
+        if not torch.compiler.is_exporting() and not bool(
+            (step > 4.0 * torch.finfo(s.dtype).eps * s).any()
+        ):
             break
     return s
 
@@ -324,6 +327,12 @@ class EnumerationBackend:
             # exact early exit: where (u_nom, eps = 0) is feasible it is the optimum (the
             # objective is 0 there and strictly positive elsewhere); only the rest enumerate
             trivial = nominal_is_optimal(clean) & (status == QPStatus.SOLVED)
+            if torch.compiler.is_exporting():  # one static graph: every env enumerates
+                u, eps, found = self._solve_clean(clean)
+                u = torch.where(trivial[:, None], clean.u_nom, u)
+                eps = torch.where(trivial, torch.zeros_like(eps), eps)
+                found = found | trivial
+                return self._finish(problem, status, u, eps, found)
             u[trivial] = clean.u_nom[trivial]
             found |= trivial
             rest = torch.nonzero(~trivial).squeeze(-1)
@@ -332,6 +341,12 @@ class EnumerationBackend:
                 sl = slice(start, min(rest.numel(), start + chunk))
                 ids = rest[sl]
                 u[ids], eps[ids], found[ids] = self._solve_clean(todo.subset(sl))
+        return self._finish(problem, status, u, eps, found)
+
+    @staticmethod
+    def _finish(problem: QPProblem, status, u, eps, found) -> QPSolution:
+        """Status from the screen and the enumeration; the best effort where it failed."""
+        with torch.no_grad():
             solved = status == QPStatus.SOLVED
             status = torch.where(
                 solved & ~found, torch.full_like(status, QPStatus.INFEASIBLE), status

@@ -157,7 +157,9 @@ class TestDocking:
         cos_sys, sc_sys = Docking(), Docking(barrier="scaled")
         _, x, _, p = _random_case(400, seed=5)
         h, hs = cos_sys.barriers(x, p)[:, 0], sc_sys.barriers(x, p)[:, 0]
-        r = (x[:, :2] - p["rho"][:, None] * torch.stack((x[:, 4].cos(), x[:, 4].sin()), -1)).norm(dim=-1)
+        r = (x[:, :2] - p["rho"][:, None] * torch.stack((x[:, 4].cos(), x[:, 4].sin()), -1)).norm(
+            dim=-1
+        )
         assert torch.allclose(hs, r * h, rtol=1e-12, atol=1e-12)  # same sign: same safe set
         assert (h >= 0).any() and (h < 0).any()
         # inside the cone, |grad_p h_s| lies in [1 - cos(gamma), sin(gamma)]; the paper's
@@ -189,7 +191,7 @@ class TestDocking:
         x, p = td["next", "state"][:, -1], env.observed_params()
         want = Docking(barrier="scaled").barriers(x, p)
         assert torch.allclose(td["next", "h"][:, -1], want.to(td["next", "h"].dtype))
-        with pytest.raises(ValueError, match="task.settings.barrier"):
+        with pytest.raises(ValueError, match=r"task\.settings\.barrier"):
             DockingEnv(1, settings=default_settings(barrier="cone"))
 
 
