@@ -105,6 +105,15 @@ class TestBench:
         assert res["mamba2_scan_vs_step_ratio_L256"] > 0
         assert set(res["goal"]["met"]) == {f"cruise/{b}" for b in ("gru", "mlp", "mamba2")}
 
+    @pytest.mark.slow
+    def test_inference_exported(self):
+        """The AOTInductor controller timed beside today's paths (a compile per row)."""
+        res = main(["inference", "--quick", "--backbones", "mlp", "--exported", "--margin", "da"])
+        (row,) = res["results"]
+        assert res["margin"] == "da" and row["exported_note"] == "AOTInductor package"
+        assert _positive_finite(row["exported_ms"]) and _positive_finite(row["ratio_exported"])
+        assert set(res["goal"]["met_exported"]) == {"cruise/mlp"}
+
     def test_train_quick(self):
         pytest.importorskip("sb3_contrib")
         res = main(["train", "--quick"])

@@ -102,6 +102,12 @@ def _parser() -> tuple[argparse.ArgumentParser, dict[str, argparse.ArgumentParse
     i.add_argument("--backbones", type=_strs, default=["lstm", "gru", "mamba2", "mlp"])
     i.add_argument("--reps", type=int, default=200)
     i.add_argument("--qp", default="batched", choices=sorted(QP_BACKENDS), help="filter.qp")
+    i.add_argument(
+        "--exported",
+        action="store_true",
+        help="also compile and time the exported controller (minutes per row)",
+    )
+    i.add_argument("--margin", default="none", choices=["none", "da"], help="filter.margin")
 
     t = sub.add_parser("train", parents=[shared], help="training frames/s vs SB3 RecurrentPPO")
     t.add_argument("--tasks", type=_strs, default=["cruise", "docking"])
@@ -135,6 +141,7 @@ def _parser() -> tuple[argparse.ArgumentParser, dict[str, argparse.ArgumentParse
     t.add_argument("--floor-backbones", type=_strs, default=["lstm", "gru", "mamba2", "mlp"])
     t.add_argument("--floor-envs", type=int, default=32, help="envs of the floor's rollout")
     t.add_argument("--floor-reps", type=int, default=3, help="timed updates per backbone")
+    t.add_argument("--floor-epochs", type=int, default=None, help="default: algo.epochs")
     t.add_argument(
         "--variants",
         type=_strs,
@@ -195,6 +202,7 @@ QUICK = {
         "floor_backbones": ["gru", "lstm"],
         "floor_envs": 4,
         "floor_reps": 1,
+        "floor_epochs": 1,
         "variants": [],
     },
     "scaling": {
@@ -358,7 +366,9 @@ def _dispatch(args) -> dict:
         from safe_metarl.bench import inference
 
         tasks = common.check_tasks(args.tasks)
-        res = inference.bench_inference(tasks, args.backbones, args.reps, qp=args.qp)
+        res = inference.bench_inference(
+            tasks, args.backbones, args.reps, qp=args.qp, exported=args.exported, margin=args.margin
+        )
         res["goal"] = inference.summarise(res)
         return res
     if args.cmd == "train":

@@ -45,7 +45,12 @@ def _seconds(fn, reps: int) -> float:
 
 
 def bench_inference(
-    tasks: Sequence[str], backbones: Sequence[str], reps: int, qp: str = "batched"
+    tasks: Sequence[str],
+    backbones: Sequence[str],
+    reps: int,
+    qp: str = "batched",
+    exported: bool = False,
+    margin: str = "none",
 ) -> dict:
     """Latency of policy, filter and both at batch 1 on one thread.
 
@@ -54,6 +59,11 @@ def bench_inference(
         backbones: backbone names.
         reps: timed steps per figure (after 5 warm-up steps).
         qp: the filter's QP backend.
+        margin: `filter.margin` of every path (`none`, the default; `da`: the DA
+            time-sampled margin, which the exported controller carries too).
+        exported: also compile the controller with `safe_metarl.export` (AOTInductor,
+            minutes per row) and time it (`exported_ms`, `ratio_exported`: today's
+            TorchRL actor + filter over it).
 
     Returns:
         `{"threads": 1, "qp", "results": [row per (task, backbone)]}` and, if Mamba2 is
@@ -61,11 +71,11 @@ def bench_inference(
     """
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
-    out = {"threads": 1, "qp": qp, "results": []}
+    out = {"threads": 1, "qp": qp, "margin": margin, "results": []}
     try:
         for task in tasks:
             for name in backbones:
-                out["results"].append(_one(task, name, reps, qp))
+                out["results"].append(_one(task, name, reps, qp, exported, margin))
         if "mamba2" in backbones:
             from safe_metarl.bench.mamba2 import benchmark_scan_vs_step
 
@@ -85,11 +95,39 @@ def bench_inference(
     return out
 
 
-def _one(task: str, name: str, reps: int, qp: str) -> dict:
+def _exported_ms(cfg, actor, reps: int) -> tuple[float | None, str]:
+    """Per-step ms of the AOTInductor controller (`safe_metarl.export`), or why not."""
+    import tempfile
+
+    from safe_metarl.errors import ConfigError
+    from safe_metarl.export import build_controller, export_program
+
+    try:
+        ctl, example, _ = build_controller(cfg, actor)
+    except ConfigError as e:
+        return None, str(e)
+    ep = export_program(ctl, example)
+    with tempfile.TemporaryDirectory() as tmp:
+        path = torch._inductor.aoti_compile_and_package(ep, package_path=f"{tmp}/c.pt2")
+        runner = torch._inductor.aoti_load_package(path)
+    obs, x, p, *state = example
+    box = {"state": list(state)}
+
+    def step():
+        _, _, *box["state"] = runner(obs, x, p, *box["state"])
+
+    for _ in range(5):
+        step()
+    return 1e3 * _seconds(step, reps), "AOTInductor package"
+
+
+def _one(
+    task: str, name: str, reps: int, qp: str, exported: bool = False, margin: str = "none"
+) -> dict:
     from safe_metarl.algos.common import make_env, make_models
     from safe_metarl.safety.iccbf import iccbf_hierarchy
 
-    cfg = compose_cfg(task, backbone=name, qp=qp)
+    cfg = compose_cfg(task, backbone=name, qp=qp, margin=margin)
     actor, _ = make_models(cfg)
     actor.eval()
     env = make_env(cfg, 1, 0, modules=(actor,))
@@ -138,6 +176,14 @@ def _one(task: str, name: str, reps: int, qp: str) -> dict:
         t_iccbf = _seconds(iccbf_step, reps)
         t_both = _seconds(both, reps)
         t_onboard_both = _seconds(onboard_both, reps)
+    row_exp = {}
+    if exported:
+        ms, note = _exported_ms(cfg, actor, reps)
+        row_exp = {
+            "exported_ms": ms,
+            "ratio_exported": None if ms is None else 1e3 * t_both / ms,
+            "exported_note": note,
+        }
     return {
         "task": task,
         "backbone": name,
@@ -150,13 +196,20 @@ def _one(task: str, name: str, reps: int, qp: str) -> dict:
         "filter_iccbf_ms": 1e3 * t_iccbf,
         "policy_plus_filter_ms": 1e3 * t_both,
         "onboard_policy_plus_filter_ms": 1e3 * t_onboard_both,
+        **row_exp,
     }
 
 
-def summarise(res: dict, target_ms: float = 1.0) -> dict:
-    """The onboard goal per row: policy + filter under `target_ms` (reported, not asserted),
-    with the TorchRL actor (`met`) and with the exported policy (`met_onboard`)."""
+def summarise(res: dict, target_ms: float = 1.0, exported_target_ms: float = 0.25) -> dict:
+    """The onboard goals per row (reported, not asserted): policy + filter under `target_ms`
+    with the TorchRL actor (`met`) and with the plain-torch policy (`met_onboard`), and the
+    exported controller under `exported_target_ms` (`met_exported`, rows that have one)."""
+    exp = [r for r in res["results"] if r.get("exported_ms") is not None]
     return {
+        "exported_target_ms": exported_target_ms,
+        "met_exported": {
+            f"{r['task']}/{r['backbone']}": r["exported_ms"] <= exported_target_ms for r in exp
+        },
         "target_ms": target_ms,
         "met": {
             f"{r['task']}/{r['backbone']}": r["policy_plus_filter_ms"] < target_ms

@@ -425,7 +425,7 @@ def run(args) -> dict:
                 ("rollout_len", args.rollout_len),
                 ("chunk_len", args.chunk_len),
                 ("burn_in", args.burn_in),
-                ("epochs", args.epochs),
+                ("epochs", args.floor_epochs),
             )
             if v is not None
         ]
