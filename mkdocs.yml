@@ -44,6 +44,7 @@ nav:
   - The paper's filter: filter.md
   - The robust margin: robust.md
   - Using it from TorchRL: using-torchrl.md
+  - Onboard (the exported controller): onboard.md
   - Scenarios:
       - Cruise control: scenarios/cruise.md
       - Docking: scenarios/docking.md
