@@ -30,6 +30,6 @@ reward:
   rho_V: null
   w_goal: null
   w_progress: null
-fixed_gains:               # the cooperative task's tuned gains (results/tune/docking); not re-tuned
-  theta: [[1.0, 0.3, 0.3]] #   against the adversary yet
-  cv: 0.1
+fixed_gains:               # python -m safe_metarl.tune task=docking_adversarial tune.episodes=30
+  theta: [[1.0, 0.3, 0.3]] #   (results/tune/docking_adversarial, 81 points, margin and noise on): no point
+  cv: 0.1                  #   is fully safe; the best (96.7 % safe, 3.3 % QP failures) is the cooperative one

@@ -1,0 +1,3 @@
+- task=docking_adversarial
+- tune.episodes=30
+- progress=false
