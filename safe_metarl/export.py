@@ -30,10 +30,10 @@ runner = torch._inductor.aoti_load_package("controller.pt2")
 control, qp_status, *state = runner(obs, x_meas, params, *state)
 ```
 
-Why AOTInductor: it is the format whose latency meets the onboard goal (`python -m
-safe_metarl.bench inference --exported`: about 0.1 ms for cruise control and 0.6 ms for
-docking with the margin, against 5-12 ms for the same module in eager PyTorch on this
-machine), and it needs only the torch runtime. TorchScript is deprecated and keeps the
+Why AOTInductor: it removes the per-op overhead that is almost all of a batch-1 step
+(`python -m safe_metarl.bench inference --exported --margin da`, a loaded machine:
+0.10-0.18 ms for cruise control and 0.55-0.89 ms for docking with the margin, against
+5.5-37 ms for the TorchRL actor + filter), and it needs only the torch runtime. TorchScript is deprecated and keeps the
 per-op interpreter overhead that dominates a batch-1 step. `controller.json` beside the
 package records the input and output layout, the parameter order and the task.
 
@@ -42,9 +42,9 @@ the paths that have no data-dependent control flow: the enumeration QP runs ever
 set for every env (no early exit at the nominal control), the secular Newton iteration
 runs all its steps, the reachable-box iteration of the margin runs all `max_iter` steps,
 and the DA products use the full pair tables (the eager path drops the monomials a batch
-does not use). The numbers are the same: the tests compare the exported controller with
-the training-time path (the TorchRL actor and `SafetyFilter` in the env) on recorded
-episodes. AOTInductor's compiled float32 policy rounds differently from eager PyTorch (the
+does not use). The numbers are the same: the tests compare the exported graph with the
+training-time path (the TorchRL actor and `SafetyFilter` with `filter.qp=enumerate` in the
+env) on recorded episodes, and the compiled float64 package with the float64 module. AOTInductor's compiled float32 policy rounds differently from eager PyTorch (the
 controls differ by about 2e-8 N on cruise control, float32 rounding of the gains);
 `precision=float64` runs the policy in float64, and then the package matches the float64
 module to 1e-9.
@@ -52,7 +52,8 @@ module to 1e-9.
 The graph's QP is the enumeration backend (`filter.qp=enumerate`): a run trained with
 `batched` (the dual active set, whose iterations are data-dependent) gets the enumeration,
 which solves the same strictly convex QP exactly (both match Clarabel to 1e-7).
-Not covered: `filter.substeps > 1` (the filter runs several times per policy step; export
+Not covered: `filter.robust` (its bounds are read from the env at run time),
+`filter.substeps > 1` (the filter runs several times per policy step; export
 the filter alone for that, not done yet) and `filter.qp=clarabel` (a C library call).
 """
 
@@ -117,11 +118,16 @@ class OnboardController(nn.Module):
 
 
 def build_controller(cfg, actor, seed: int = 0, dtype: torch.dtype = torch.float32):
-    """`(controller, example_inputs)` for a run's config and actor (a 1-env env of the task
-    provides the filter and the example observation)."""
+    """`(controller, example_inputs, env)` for a run's config and actor: a 1-env env of the
+    task provides the filter and the example inputs."""
     from safe_metarl.algos.common import make_env
 
     qp = str(cfg.filter.qp)
+    if cfg.filter.get("robust") is not None:
+        raise ConfigError(
+            "export: filter.robust reads the env's noise model and disturbance at run time, "
+            "which one exported step does not carry yet; export a run without filter.robust"
+        )
     if qp not in EXPORTABLE_QP:
         raise ConfigError(
             f"export: filter.qp={qp} is not a torch backend; export with one of {EXPORTABLE_QP} "
@@ -162,15 +168,26 @@ def layout(ctl: OnboardController, example: tuple, cfg) -> dict:
             {"name": n, "shape": list(t.shape), "dtype": str(t.dtype).replace("torch.", "")}
             for n, t in zip(names, example)
         ],
-        "outputs": ["control", "qp_status", *names[3:]],
+        "outputs": [
+            {"name": "control", "shape": [1, ctl.filt.system.control_dim], "dtype": "float64"},
+            {"name": "qp_status", "shape": [1, 1], "dtype": "int64"},
+            *[
+                {"name": n, "shape": list(t.shape), "dtype": str(t.dtype).replace("torch.", "")}
+                for n, t in zip(names[3:], example[3:])
+            ],
+        ],
         "param_names": list(ctl.param_names),
         "state_names": list(ctl.filt.system.state_names),
         "qp_status": "0 solved; otherwise the QP or the margin failed and control is the "
         "best-effort fallback",
         "filter": {
             "margin": str(cfg.filter.margin),
-            "qp": str(cfg.filter.qp),
+            "qp": "enumerate",  # what the graph holds (see EXPORTABLE_QP)
+            "trained_qp": str(cfg.filter.qp),
             "orders": list(ctl.filt.codec.orders),
+            "state_source": str(ctl.filt.state_source),  # "true": x_meas is the true state
+            "param_source": str(ctl.filt.param_source),  # "nominal": params is ignored
+            "substeps": int(ctl.filt.substeps),
         },
         "call": "runner = torch._inductor.aoti_load_package(path); "
         "control, qp_status, *state = runner(obs, x_meas, params, *state)",
@@ -206,7 +223,7 @@ def export_run(
         out = out.with_suffix(".ep.pt2")
         torch.export.save(ep, str(out))
     meta["package"] = out.name
-    side = out.with_name(out.name.split(".")[0] + ".json")
+    side = out.with_name(out.name.removesuffix(".pt2").removesuffix(".ep") + ".json")
     side.write_text(json.dumps(meta, indent=1))
     return {**meta, "path": str(out), "layout": str(side)}
 

@@ -62,8 +62,10 @@ def test_exported_controller_matches_the_training_path(task, backbone):
         for (_, _, _, control, status), (c, st) in zip(rec, got):
             assert torch.equal(st, status)
             assert torch.allclose(c, control, rtol=0, atol=1e-9), (c, control)
-    # the margin was on and certified (otherwise the check would be vacuous)
+    # the margin was on and certified, and the QP's answer was used (a non-zero thrust
+    # where the nominal control is zero), otherwise the check would be vacuous
     assert any(int(r[4].item()) == 0 for r in rec)
+    assert any(float(r[3].abs().max()) > 0 and int(r[4].item()) == 0 for r in rec)
 
 
 def test_export_refuses_what_one_step_does_not_cover(capsys):
@@ -106,10 +108,13 @@ def test_aoti_package_runs_without_the_package(tmp_path):
     )  # fmt: skip
     res = main([f"run_dir={run}", "precision=float64"])
     meta = json.loads((run / "controller.json").read_text())
-    assert meta["param_names"] and meta["outputs"][:2] == ["control", "qp_status"]
+    assert meta["param_names"]
+    assert [o["name"] for o in meta["outputs"][:2]] == ["control", "qp_status"]
+    assert meta["filter"]["qp"] == "enumerate" and meta["precision"] == "float64"
     cfg, actor = load_run(run)
     OmegaConf.resolve(cfg)
     rec = _record(cfg, actor, steps=20)
+    assert len(rec) >= 5
     inputs = tmp_path / "inputs.pt"
     outputs = tmp_path / "outputs.pt"
     ctl, _, _ = build_controller(cfg, actor, dtype=torch.float64)

@@ -1,4 +1,4 @@
-r"""`bench floor`: the PPO update against what this core's GEMMs allow.
+r"""The PPO update against what this core's GEMMs allow (`bench train`, `--floor-only`).
 
 For each backbone, on one collected rollout of the task, this measures:
 
@@ -15,15 +15,19 @@ For each backbone, on one collected rollout of the task, this measures:
   its shape by a dispatch mode, then timed alone at that shape on this core (same dtype,
   same thread count), summed, times the minibatches. An LSTM layer is its input
   projection `(T B, I) x (I, 4H)` plus `T` recurrent products `(B, H) x (H, 4H)`, once
-  forward and twice backward. `gemm_gflops` is the FLOP rate those isolated products
-  reach; `peak_gflops` a large square product's, for scale.
+  forward and twice backward (so the LSTM's floor is generous: oneDNN runs the sequence in
+  one op). Each product is timed as one `torch.mm` call, its dispatch included: the floor
+  is what the update's products cost as calls, not a bound on the arithmetic.
+  `gemm_gflops` is the FLOP rate those isolated products reach; `peak_gflops` a large
+  square product's, for scale. `update_s` also holds `compute_advantage`'s critic pass
+  (about 2 % of it), which the floor does not count.
 
 `ratio = update_s / floor_s` is how many times slower the update runs than its own
 matrix products would back to back: the part a fused or compiled update could win
 back. Every figure comes from the same process, so load on the machine affects the
 update and its floor alike.
 
-`--variants` also times the update under other settings, as ratios to the default in
+`bench train --variants` also times the update under other settings, as ratios to the default in
 the same run (`speedup`): `threads2` (two intra-op threads) and `compile`
 (`torch.compile` of the PPO loss module, which holds the actor and critic it trains; the
 burn-in stays eager; a failure is recorded with its message, never raised).
@@ -234,6 +238,7 @@ def _variant(task, backbone, num_envs, ov, reps, name, base_s) -> tuple[float, s
             torch.set_num_threads(2)
             algo, data = _algo_and_rollout(task, backbone, num_envs, ov)
             return base_s / _time_update(algo, data, reps), "2 intra-op threads"
+        torch._dynamo.reset()  # a fresh recompile budget per backbone
         algo, data = _algo_and_rollout(task, backbone, num_envs, ov)
         algo.loss = torch.compile(algo.loss)  # the loss holds the networks it trains
         t0 = time.perf_counter()
@@ -253,7 +258,7 @@ def bench_floor(
     overrides: Sequence[str] = (),
     variants: Sequence[str] = (),
 ) -> dict:
-    """`bench floor`: one row per backbone, and the core's peak GEMM rate for scale."""
+    """The floor of `bench train`: one row per backbone, and the core's peak GEMM rate."""
     rows = [floor_row(task, bb, num_envs, reps, overrides, variants) for bb in backbones]
     return {
         "settings": {

@@ -106,10 +106,13 @@ def _exported_ms(cfg, actor, reps: int) -> tuple[float | None, str]:
         ctl, example, _ = build_controller(cfg, actor)
     except ConfigError as e:
         return None, str(e)
-    ep = export_program(ctl, example)
-    with tempfile.TemporaryDirectory() as tmp:
-        path = torch._inductor.aoti_compile_and_package(ep, package_path=f"{tmp}/c.pt2")
-        runner = torch._inductor.aoti_load_package(path)
+    try:
+        ep = export_program(ctl, example)
+        with tempfile.TemporaryDirectory() as tmp:
+            path = torch._inductor.aoti_compile_and_package(ep, package_path=f"{tmp}/c.pt2")
+            runner = torch._inductor.aoti_load_package(path)
+    except Exception as e:  # one row that does not compile is a finding, not a crash
+        return None, f"failed: {type(e).__name__}: {str(e).splitlines()[0][:160]}"
     obs, x, p, *state = example
     box = {"state": list(state)}
 

@@ -63,6 +63,8 @@ class DockingSettings(EnvSettings):
         barrier: the cone's barrier function: `"cosine"` (the paper's, default) or
             `"scaled"` (the same cone times `||r_cp||`, whose gradient does not vanish on
             the axis; a departure: see `docs/scenarios/docking.md`, "The scaled barrier").
+            It changes everything that reads `h`: the recorded `h` (then in m), the
+            reward's `w_h` term, and the adversary's comparison of its two probes.
         omega_min, omega_max: admissible spin rates of the adversary (rad/s).
         omega_step: the adversary's probe `Δω` and rate step `Δω_max` (rad/s).
     """
@@ -131,7 +133,8 @@ class DockingEnv(SafeControlEnv):
                 f"task.settings.barrier must be one of {BARRIER_FORMS}, got {settings.barrier!r}"
             )
         if settings.barrier != self.system.barrier:  # an instance system, same dimensions
-            self.system = Docking(barrier=settings.barrier)
+            sys0 = self.system
+            self.system = type(sys0)(sys0.approach_time, sys0.mu, barrier=settings.barrier)
         super().__init__(num_envs, settings, **kwargs)
 
     # ------------------------------------------------------------------------ sampling
