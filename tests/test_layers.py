@@ -39,6 +39,7 @@ LAYERS = {
     "bench": 8,
     "tune": 8,
     "study": 8,
+    "export": 8,
     "__init__": 9,
     "__main__": 9,
     "conf": 8,  # the packaged YAML; importing it registers the schema (algos.settings)

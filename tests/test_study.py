@@ -21,7 +21,7 @@ class TestStudy:
     def test_packaged_grid(self):
         cells, _ = study.load_grid()
         names = {c.name for c in cells}
-        assert len(names) == len(cells) == 5 * 4 + 3 * 3 + 2 * 4 * 2
+        assert len(names) == len(cells) == 5 * 4 + 3 * 3 + 3 * 4 * 2
         assert "sac/mamba2/inspection/seed0" in names
         assert "sac/gru/docking_adversarial/seed0" not in names  # SAC: cooperative only
         assert "ppo/mlp/inspection/seed2" in names  # the seed study
