@@ -197,19 +197,7 @@ class RecurrentPPO:
         for _ in range(self.s.epochs):
             perm = torch.randperm(n)
             for i in range(0, n - mb + 1, mb):
-                batch = chunks[perm[i : i + mb]]
-                with set_recurrent_mode(True):
-                    if self.s.burn_in:
-                        batch = self.burn_in(batch.clone())
-                    out = self.loss(batch)
-                loss = out["loss_objective"] + out["loss_critic"]
-                if "loss_entropy" in out.keys():
-                    loss = loss + out["loss_entropy"]
-                self.optim.zero_grad(set_to_none=True)
-                loss.backward()
-                gn = torch.nn.utils.clip_grad_norm_(self.params, self.s.max_grad_norm)
-                if torch.isfinite(gn):
-                    self.optim.step()
+                out = self.minibatch_step(chunks[perm[i : i + mb]])
                 kl = float(out.get("kl_approx", torch.tensor(0.0)).detach())
                 stats["loss/objective"] += float(out["loss_objective"].detach())
                 stats["loss/critic"] += float(out["loss_critic"].detach())
@@ -226,6 +214,23 @@ class RecurrentPPO:
         out = {k: v / max(count, 1) for k, v in stats.items()}
         out["loss/minibatches"] = count
         out["loss/early_stop"] = float(stopped)
+        return out
+
+    def minibatch_step(self, batch: TensorDictBase):
+        """One gradient step on `(n, K + L)` sequences: burn-in, loss, backward, clipping,
+        Adam (skipped on a non-finite gradient norm); returns the loss's outputs."""
+        with set_recurrent_mode(True):
+            if self.s.burn_in:
+                batch = self.burn_in(batch.clone())
+            out = self.loss(batch)
+        loss = out["loss_objective"] + out["loss_critic"]
+        if "loss_entropy" in out.keys():
+            loss = loss + out["loss_entropy"]
+        self.optim.zero_grad(set_to_none=True)
+        loss.backward()
+        gn = torch.nn.utils.clip_grad_norm_(self.params, self.s.max_grad_norm)
+        if torch.isfinite(gn):
+            self.optim.step()
         return out
 
     def set_lr(self) -> float:

@@ -145,23 +145,12 @@ def _algo_and_rollout(task: str, backbone: str, num_envs: int, overrides: Sequen
 
 def _minibatch_step(algo, data):
     """A callable that runs one minibatch step of `algo.update` (the first minibatch)."""
-    from torchrl.modules import set_recurrent_mode
-
     prepared = algo.make_chunks(algo.compute_advantage(data.clone()))
     mb = min(algo.s.minibatch_chunks, prepared.shape[0])
     batch0 = prepared[:mb]
 
     def step():
-        with set_recurrent_mode(True):
-            batch = algo.burn_in(batch0.clone()) if algo.s.burn_in else batch0.clone()
-            out = algo.loss(batch)
-        loss = out["loss_objective"] + out["loss_critic"]
-        if "loss_entropy" in out.keys():
-            loss = loss + out["loss_entropy"]
-        algo.optim.zero_grad(set_to_none=True)
-        loss.backward()
-        torch.nn.utils.clip_grad_norm_(algo.params, algo.s.max_grad_norm)
-        algo.optim.step()
+        algo.minibatch_step(batch0)
 
     minibatches = prepared.shape[0] // mb * algo.s.epochs
     return step, minibatches
