@@ -56,6 +56,8 @@ from typing import Any
 
 import torch
 
+from safe_metarl.maths import da_native
+
 __all__ = [
     "DA",
     "DABasis",
@@ -154,6 +156,15 @@ class DABasis:
             deriv_dst.append(dst.reshape(-1))
             deriv_fac.append(exponents[src, i].to(_DTYPE))
 
+        # Gradient table: d/dx_i of monomial src = dst + e_i lands on dst with factor
+        # alpha_i(src) = alpha_i(dst) + 1; dst monomials of top degree have no source
+        # (index `size`, a zero column appended by `gradient_coeffs`).
+        grad_src = torch.full((self.nvars, self.size), self.size, dtype=torch.long)
+        grad_fac = torch.zeros(self.nvars, self.size, dtype=_DTYPE)
+        for i in range(self.nvars):
+            grad_src[i, deriv_dst[i]] = deriv_src[i]
+            grad_fac[i, deriv_dst[i]] = deriv_fac[i]
+
         odd = (exponents % 2 == 1).any(-1)
         even = (~odd) & (degrees > 0)
         e0 = torch.zeros(self.size, dtype=_DTYPE)
@@ -173,6 +184,8 @@ class DABasis:
         self._deriv_dst = [t.to(dev) for t in deriv_dst]
         self._deriv_fac = [t.to(dev) for t in deriv_fac]
         self._var_index = torch.arange(self.nvars, device=dev)
+        self._grad_src = grad_src.reshape(-1).to(dev)
+        self._grad_fac = grad_fac.to(dev)
         self._mul_tables = {(0, 0): (self.mul_left, self.mul_right, self.mul_out)}
 
     def _mul_table(
@@ -250,6 +263,8 @@ def _mul_coeffs(
     shape = a.shape
     m = basis.size
     left, right, out_index = basis._mul_table(min_left, min_right)
+    if da_native.usable(a, b):  # one pass of compiled code, same sums (da_native)
+        return da_native.mul(a, b, left, right, out_index)
     if a.device.type == "cpu" and a.numel() > 0 and not torch.compiler.is_exporting():
         # Only the pairs of monomials present in both factors somewhere in the batch: most
         # products in a system's formulas involve few variables (cos of one angle, a drift
@@ -685,6 +700,16 @@ class DA:
         vals = self.coeffs.index_select(-1, b._deriv_src[i]) * b._deriv_fac[i]
         out = torch.zeros_like(self.coeffs).index_copy(-1, b._deriv_dst[i], vals)
         return DA(out, b)
+
+    def gradient_coeffs(self) -> torch.Tensor:
+        """Coefficients of every partial derivative at once: `(*batch, nvars, M)`.
+
+        Row `i` equals `self.deriv(i).coeffs`; one gather serves all `nvars` of them.
+        """
+        b = self.basis
+        c = torch.nn.functional.pad(self.coeffs, (0, 1))  # the zero column at index M
+        g = c.index_select(-1, b._grad_src).unflatten(-1, (b.nvars, b.size))
+        return g * b._grad_fac
 
     def evaluate(self, point: torch.Tensor | Sequence[float]) -> torch.Tensor:
         """Value of the polynomial at `dx = point`.

@@ -289,7 +289,7 @@ def gradient_da(b: DA, inv_scale: Tensor | None = None) -> DA:
         inv_scale: `1 / r` broadcastable to `(*S, n)` for `x = x_k + r dx`;
             `None` when `dx` is in physical units (`r = 1`).
     """
-    coeffs = torch.stack([b.deriv(i).coeffs for i in range(b.nvars)], -2)
+    coeffs = b.gradient_coeffs()
     if inv_scale is not None:
         coeffs = coeffs * inv_scale.unsqueeze(-1)
     return DA(coeffs, b.basis)

@@ -89,7 +89,6 @@ from safe_metarl.safety.iccbf import (
     da_order,
     gradient_da,
     iccbf_hierarchy_da,
-    pad_da,
 )
 from safe_metarl.systems import ops
 from safe_metarl.systems.base import ControlAffineSystem
@@ -190,16 +189,35 @@ class Uncertainty:
 
 
 # ---------------------------------------------------------------------------- DA helpers
-def monomial_weights(r: Tensor, basis: DABasis) -> Tensor:
-    """`r^alpha` for every monomial: `(B, n) -> (B, M)` (`0^0 = 1`)."""
+def monomial_weights(r: Tensor, basis: DABasis, size: int | None = None) -> Tensor:
+    """`r^alpha` for every monomial: `(B, n) -> (B, M)` (`0^0 = 1`).
+
+    `size`: only the first `size` monomials (a prefix of the graded basis: the monomials
+    up to some degree), which is all a bound over low-degree polynomials reads.
+    """
+    size = basis.size if size is None else min(int(size), basis.size)
+    exps = basis.exponents[:size]
+    top = int(basis.degrees[size - 1]) if size > 0 else 0
     powers = [torch.ones_like(r)]
-    for _ in range(basis.order):
+    for _ in range(top):
         powers.append(powers[-1] * r)
-    pw = torch.stack(powers, -1)  # (B, n, order + 1)
-    w = pw[:, 0, basis.exponents[:, 0]]
+    pw = torch.stack(powers, -1)  # (B, n, top + 1)
+    w = pw[:, 0, exps[:, 0]]
     for i in range(1, basis.nvars):
-        w = w * pw[:, i, basis.exponents[:, i]]
+        w = w * pw[:, i, exps[:, i]]
     return w
+
+
+def prefix_size(basis: DABasis, degree: int) -> int:
+    """Number of monomials of degree `<= degree` in `basis` (a prefix of it)."""
+    return min(basis.size, math.comb(max(int(degree), 0) + basis.nvars, basis.nvars))
+
+
+def _fit(c: Tensor, size: int) -> Tensor:
+    """Coefficients `(..., M')` cut or zero-padded to the basis prefix of `size`."""
+    if c.shape[-1] >= size:
+        return c[..., :size]
+    return torch.nn.functional.pad(c, (0, size - c.shape[-1]))
 
 
 def _coeffs(v: DA | Tensor, basis: DABasis) -> Tensor:
@@ -227,7 +245,7 @@ class BoxBounds:
     """
 
     def __init__(self, coeffs: Tensor, basis: DABasis, exact: int | Sequence[int]):
-        deg = basis.degrees
+        deg = basis.degrees[: coeffs.shape[-1]]
         P = coeffs.shape[1]
         e = torch.as_tensor(exact, dtype=deg.dtype, device=deg.device).expand(P)
         # the graded basis up to degree d is a prefix: keep only the monomials up to the
@@ -235,9 +253,10 @@ class BoxBounds:
         # DA of order 5) and, on CPU, that any coefficient actually reaches
         top = (max(exact) if isinstance(exact, Sequence) else int(exact)) if P > 0 else 0
         if coeffs.device.type == "cpu" and coeffs.numel() > 0 and not torch.compiler.is_exporting():
-            used = (coeffs.reshape(-1, coeffs.shape[-1]) != 0).any(0)
+            used = coeffs.reshape(-1, coeffs.shape[-1]).abs().amax(0) != 0  # NaN counts as used
             top = min(top, int(deg[used].max()) if bool(used.any()) else 0)
-        self.size = min(basis.size, math.comb(top + basis.nvars, basis.nvars))  # the prefix
+        # the prefix (a shorter coefficient tensor holds zeros beyond its end)
+        self.size = min(basis.size, coeffs.shape[-1], math.comb(top + basis.nvars, basis.nvars))
         deg = deg[: self.size]
         coeffs = coeffs[..., : self.size]
         e = e[:, None]
@@ -395,7 +414,7 @@ class TimeSampledMargin:
         push = None if rob is None else rob.force
 
         def speed(r: Tensor) -> Tensor:
-            a = fg.abs(monomial_weights(w0 + r, basis)) if fg is not None else None
+            a = fg.abs(monomial_weights(w0 + r, basis, fg.size)) if fg is not None else None
             fa = a[:, :n] if f_da else f_abs
             ga = a[:, -n * m :].reshape(B, n, m) if g_da else g_abs
             out = sys.input_set.dual_norm(ga, u_max)
@@ -423,7 +442,9 @@ class TimeSampledMargin:
                 break
         s = torch.where(closed[:, None], s, speed(r))  # where not closed: at the last iterate
         half = w0 + torch.where(torch.isfinite(r), r, torch.zeros_like(r))
-        w = monomial_weights(half, basis)
+        # every bound below reads monomials up to degree K - 1 at most (an infimum's
+        # argument at the lowest level): the weights of that prefix serve them all
+        w = monomial_weights(half, basis, prefix_size(basis, K - 1))
 
         # ---- the hierarchy over the box, each smoothed infimum sized from the box
         def eps_rule(j: int):
@@ -432,7 +453,7 @@ class TimeSampledMargin:
                 return lambda i, Lg: None
 
             def rule(i: int, Lg: DA) -> Tensor:
-                lo, hi = BoxBounds(pad_da(Lg, basis), basis, K - i - 1)(w)  # (B, m)
+                lo, hi = BoxBounds(Lg.coeffs, basis, K - i - 1)(w)  # (B, m)
                 return _smoothing_for_box(Lg.const, lo, hi, floor, self.convergence, sys.input_set)
 
             return rule
@@ -445,19 +466,23 @@ class TimeSampledMargin:
         nb = sys.n_barriers
         parts, exact = [], []
         for j, N in enumerate(tay.orders):
-            parts += [pad_da(gradient_da(tay.Lf_bN[j]), basis)]
-            parts += [pad_da(gradient_da(tay.Lg_bN[j]), basis)]
-            parts.append(pad_da(gradient_da(tay.values[j][-1]), basis))
+            parts += [gradient_da(tay.Lf_bN[j]).coeffs, gradient_da(tay.Lg_bN[j]).coeffs]
+            parts.append(gradient_da(tay.values[j][-1]).coeffs)
             exact += [K - N - 2] * ((1 + m) * n) + [K - N - 1] * n
             for i, Lg, e in tay.Lg_levels[j]:
                 if e is None:
-                    parts.append(pad_da(Lg, basis))
+                    parts.append(Lg.coeffs)
                     exact += [K - i - 1] * m
         if rob is not None:  # |L_g b_N| over the box, for the input error's term
             for j, N in enumerate(tay.orders):
-                parts.append(pad_da(tay.Lg_bN[j], basis))
+                parts.append(tay.Lg_bN[j].coeffs)
                 exact += [K - N - 1] * m
-        polys = BoxBounds(torch.cat([c.reshape(B, -1, basis.size) for c in parts], 1), basis, exact)
+        # each polynomial is used up to the degree it is exact to: one common prefix of
+        # the basis holds them all (a few dozen monomials, not the DA's hundreds)
+        size = prefix_size(basis, max(exact))
+        polys = BoxBounds(
+            torch.cat([_fit(c, size).reshape(B, -1, size) for c in parts], 1), basis, exact
+        )
         lo, hi = polys(w)
         mag = torch.maximum(lo.abs(), hi.abs())
         zero = (polys.coeffs == 0).all(-1)

@@ -284,3 +284,18 @@ class TestSafetyFilterMargin:
         assert torch.isinf(nxt["margin"]).all()
         assert nxt["terminated"].all()
         assert torch.isfinite(nxt["control"]).all()
+
+
+def test_monomial_weights_prefix_and_prefix_size():
+    from safe_metarl.maths.da import DABasis
+    from safe_metarl.safety.margin import monomial_weights, prefix_size
+
+    basis = DABasis.get(5, 4)
+    r = torch.rand(3, 4, dtype=torch.float64) + 0.1
+    full = monomial_weights(r, basis)
+    for d in range(6):
+        size = prefix_size(basis, d)
+        assert int(basis.degrees[:size].max()) == d and (
+            size == basis.size or basis.degrees[size] == d + 1
+        )
+        assert torch.equal(monomial_weights(r, basis, size), full[:, :size])

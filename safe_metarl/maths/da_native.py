@@ -1,0 +1,228 @@
+r"""A compiled kernel for the DA's truncated product on CPU (optional, exact).
+
+The truncated product of two batches of DA numbers is, per environment, a sum over the
+pairs of monomials $(i, j)$ with $\deg i + \deg j \le K$ of $a_i b_j$ into monomial
+$i + j$. In PyTorch ([`safe_metarl.maths.da`][safe_metarl.maths.da]) that is a transpose
+of both factors to a batch-last layout, one gather per factor, a multiply and a row-wise
+`index_add` per chunk of environments, after a scan of the whole batch for the monomials
+present: five to six passes over memory per pair. This module does the same sum in one
+pass of C over blocks of 8 environments: each block's coefficients are transposed into
+a cache-resident buffer, the monomials present *in that block* are flagged, and every
+kept pair is one fused multiply-add over the block's 8 lanes (vectorised by the compiler).
+The arithmetic is the same as the PyTorch path's; the order of the additions into each
+output monomial is the same too (pairs in table order), so the two agree to the last bit
+on the tested cases and to rounding in general.
+
+The kernel is plain C with no Python or PyTorch headers: it is compiled once per machine
+with the system's `cc` (about 0.3 s) into a cache directory (`$SAFE_METARL_CACHE`, else
+`~/.cache/safe_metarl`) and loaded with `ctypes`. Without a compiler, with
+`SAFE_METARL_NATIVE=0`, on accelerators, under `torch.export` / `torch.compile`, for
+tensors that require grad, or for non-float64 data, the PyTorch path runs instead:
+[`available`][safe_metarl.maths.da_native.available] says which.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import hashlib
+import os
+import platform
+import shutil
+import subprocess
+import tempfile
+import threading
+from pathlib import Path
+
+import torch
+
+__all__ = ["available", "mul", "reason"]
+
+#: environments per block (one vector register pair of float64 per pair of monomials)
+_BLOCK = 8
+
+_SOURCE = r"""
+#include <stdint.h>
+#include <string.h>
+#include <stdlib.h>
+
+#define NB @BLOCK@
+
+/* out[e, outi[p]] += a[e, left[p]] * b[e, right[p]] for every pair p and row e.
+   a, b, out: (n, M) row-major float64; out is overwritten. Returns 0, or 1 when the
+   scratch buffers cannot be allocated. */
+int da_mul(const double *a, const double *b, double *out, int64_t n, int64_t M,
+           const int64_t *left, const int64_t *right, const int64_t *outi, int64_t P)
+{
+    double *A = (double *)aligned_alloc(64, sizeof(double) * NB * M);
+    double *B = (double *)aligned_alloc(64, sizeof(double) * NB * M);
+    double *C = (double *)aligned_alloc(64, sizeof(double) * NB * M);
+    unsigned char *ua = (unsigned char *)malloc(M);
+    unsigned char *ub = (unsigned char *)malloc(M);
+    if (!A || !B || !C || !ua || !ub) {
+        free(A); free(B); free(C); free(ua); free(ub);
+        return 1;
+    }
+    for (int64_t e0 = 0; e0 < n; e0 += NB) {
+        int64_t nb = n - e0 < NB ? n - e0 : NB;
+        memset(ua, 0, M);
+        memset(ub, 0, M);
+        for (int64_t i = 0; i < M; ++i) {
+            for (int64_t k = 0; k < NB; ++k) {
+                double va = k < nb ? a[(e0 + k) * M + i] : 0.0;
+                double vb = k < nb ? b[(e0 + k) * M + i] : 0.0;
+                A[i * NB + k] = va;
+                B[i * NB + k] = vb;
+                ua[i] |= (va != 0.0);
+                ub[i] |= (vb != 0.0);
+            }
+        }
+        memset(C, 0, sizeof(double) * NB * M);
+        for (int64_t p = 0; p < P; ++p) {
+            int64_t l = left[p], r = right[p];
+            if (!(ua[l] & ub[r])) continue;
+            const double *x = A + l * NB;
+            const double *y = B + r * NB;
+            double *z = C + outi[p] * NB;
+            for (int64_t k = 0; k < NB; ++k) z[k] += x[k] * y[k];
+        }
+        for (int64_t k = 0; k < nb; ++k)
+            for (int64_t i = 0; i < M; ++i)
+                out[(e0 + k) * M + i] = C[i * NB + k];
+    }
+    free(A); free(B); free(C); free(ua); free(ub);
+    return 0;
+}
+""".replace("@BLOCK@", str(_BLOCK))
+
+_lock = threading.Lock()
+_lib = None  # the loaded library, or False after a failed attempt
+_reason = "not loaded yet"
+
+
+def _cache_dir() -> Path:
+    root = os.environ.get("SAFE_METARL_CACHE")
+    return Path(root) if root else Path.home() / ".cache" / "safe_metarl"
+
+
+def _flags() -> list[str]:
+    # -march=native: the library is cached per machine (the key names the host and CPU)
+    return ["-O3", "-march=native", "-fPIC", "-shared", "-std=c11", "-fno-math-errno"]
+
+
+def _key() -> str:
+    cpu = ""
+    try:
+        with open("/proc/cpuinfo") as fh:
+            cpu = next((line for line in fh if line.startswith("flags")), "")
+    except OSError:
+        pass
+    text = "\n".join([_SOURCE, " ".join(_flags()), platform.machine(), platform.node(), cpu])
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+def _build() -> ctypes.CDLL:
+    cc = os.environ.get("CC") or shutil.which("cc") or shutil.which("gcc")
+    if cc is None:
+        raise OSError("no C compiler (cc / gcc) on PATH")
+    out_dir = _cache_dir()
+    out_dir.mkdir(parents=True, exist_ok=True)
+    so = out_dir / f"da_mul_{_key()}.so"
+    if not so.exists():
+        with tempfile.TemporaryDirectory(dir=out_dir) as tmp:
+            src = Path(tmp) / "da_mul.c"
+            src.write_text(_SOURCE)
+            tmp_so = Path(tmp) / "da_mul.so"
+            proc = subprocess.run(
+                [cc, *_flags(), str(src), "-o", str(tmp_so)],
+                capture_output=True,
+                text=True,
+                timeout=120,
+            )
+            if proc.returncode != 0:
+                raise OSError(f"{cc} failed: {proc.stderr.strip()[:500]}")
+            os.replace(tmp_so, so)  # atomic: concurrent builders leave one good file
+    lib = ctypes.CDLL(str(so))
+    i64, ptr = ctypes.c_int64, ctypes.c_void_p
+    lib.da_mul.argtypes = [ptr, ptr, ptr, i64, i64, ptr, ptr, ptr, i64]
+    lib.da_mul.restype = ctypes.c_int
+    return lib
+
+
+def _load():
+    global _lib, _reason
+    if _lib is None:
+        with _lock:
+            if _lib is None:
+                if os.environ.get("SAFE_METARL_NATIVE", "1") == "0":
+                    _lib, _reason = False, "disabled by SAFE_METARL_NATIVE=0"
+                else:
+                    try:
+                        _lib, _reason = _build(), "compiled kernel loaded"
+                    except (OSError, subprocess.SubprocessError) as exc:
+                        _lib, _reason = False, f"PyTorch path: {exc}"
+    return _lib
+
+
+def available() -> bool:
+    """Whether the compiled product kernel is loaded (building it on first call)."""
+    return bool(_load())
+
+
+def reason() -> str:
+    """Why the kernel is or is not in use (for logs and `bench`)."""
+    _load()
+    return _reason
+
+
+def usable(a: torch.Tensor, b: torch.Tensor) -> bool:
+    """Whether `mul` may take these factors (CPU float64, no grad, eager mode)."""
+    return (
+        type(a) is torch.Tensor  # no FakeTensor / functional wrapper of a traced graph
+        and type(b) is torch.Tensor
+        and a.device.type == "cpu"
+        and b.device.type == "cpu"
+        and a.dtype == torch.float64
+        and b.dtype == torch.float64
+        and not (a.requires_grad or b.requires_grad)
+        and not torch.compiler.is_compiling()
+        and not torch.compiler.is_exporting()
+        and available()
+    )
+
+
+def mul(
+    a: torch.Tensor,
+    b: torch.Tensor,
+    left: torch.Tensor,
+    right: torch.Tensor,
+    out_index: torch.Tensor,
+) -> torch.Tensor:
+    """Truncated product of coefficient tensors `a`, `b` of one shape `(*batch, M)`.
+
+    `left`, `right`, `out_index` are the basis's pair table (int64); the result has the
+    shape of `a`. Call only where [`usable`][safe_metarl.maths.da_native.usable] holds.
+    """
+    lib = _load()
+    shape = a.shape
+    m = shape[-1]
+    a2 = a.reshape(-1, m).contiguous()
+    b2 = b.reshape(-1, m).contiguous()
+    n = a2.shape[0]
+    out = torch.empty_like(a2)
+    if n == 0 or m == 0:
+        return out.zero_().reshape(shape)
+    left, right, out_index = (t.contiguous() for t in (left, right, out_index))
+    rc = lib.da_mul(
+        a2.data_ptr(),
+        b2.data_ptr(),
+        out.data_ptr(),
+        n,
+        m,
+        left.data_ptr(),
+        right.data_ptr(),
+        out_index.data_ptr(),
+        left.numel(),
+    )
+    if rc != 0:
+        raise MemoryError("da_native: could not allocate the kernel's scratch buffers")
+    return out.reshape(shape)

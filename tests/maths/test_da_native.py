@@ -1,0 +1,100 @@
+"""The compiled DA product (`safe_metarl.maths.da_native`) against the PyTorch path."""
+
+import os
+import subprocess
+import sys
+
+import pytest
+import torch
+
+from safe_metarl.maths import da_native
+from safe_metarl.maths.da import DA, DABasis, _mul_coeffs
+
+pytestmark = pytest.mark.skipif(
+    not da_native.available(), reason=f"no compiled DA kernel: {da_native.reason()}"
+)
+
+
+def _torch_path(a, b, basis, monkeypatch, **kw):
+    with monkeypatch.context() as m:
+        m.setattr(da_native, "usable", lambda *_: False)
+        return _mul_coeffs(a, b, basis, **kw)
+
+
+@pytest.mark.parametrize(
+    "order,nvars,shape",
+    [(5, 7, (13,)), (5, 5, (3, 7)), (4, 2, (33,)), (1, 1, (2,)), (3, 3, (1,))],
+)
+def test_native_product_equals_torch(order, nvars, shape, monkeypatch):
+    basis = DABasis.get(order, nvars)
+    g = torch.Generator().manual_seed(order * 10 + nvars)
+    a = torch.randn(*shape, basis.size, generator=g, dtype=torch.float64)
+    b = torch.randn(*shape, basis.size, generator=g, dtype=torch.float64)
+    b[..., nvars + 1 :] = 0.0  # an affine factor: the block sparsity path
+    a[0, ..., 3:] = 0.0  # one environment sparser than the others
+    for x, y in ((a, b), (b, a), (a, a)):
+        native = _mul_coeffs(x, y, basis)
+        ref = _torch_path(x, y, basis, monkeypatch)
+        assert native.shape == ref.shape
+        torch.testing.assert_close(native, ref, rtol=1e-15, atol=1e-15)
+
+
+def test_native_product_broadcasts_and_restricted_tables(monkeypatch):
+    basis = DABasis.get(4, 3)
+    g = torch.Generator().manual_seed(1)
+    a = torch.randn(5, 3, basis.size, generator=g, dtype=torch.float64)
+    b = torch.randn(5, 1, basis.size, generator=g, dtype=torch.float64)
+    torch.testing.assert_close(
+        _mul_coeffs(a, b, basis), _torch_path(a, b, basis, monkeypatch), rtol=1e-15, atol=0
+    )
+    # the nilpotent powers' restricted pair tables (min_left / min_right)
+    a[..., 0] = 0.0
+    b[..., 0] = 0.0
+    kw = {"min_left": 1, "min_right": 1}
+    torch.testing.assert_close(
+        _mul_coeffs(a, b, basis, **kw),
+        _torch_path(a, b, basis, monkeypatch, **kw),
+        rtol=1e-15,
+        atol=0,
+    )
+
+
+def test_native_product_values_through_da_functions(monkeypatch):
+    """A composite (sqrt, atan2, division) agrees with the PyTorch path to rounding."""
+    basis = DABasis.get(5, 4)
+    x = DA.variables(torch.tensor([[1.3, -0.4, 2.0, 0.7]] * 6, dtype=torch.float64), basis)
+
+    def fn(v):
+        return (v[0] * v[1] + v[2] ** 2).sqrt() / v[3].exp() + v[1].atan2(v[0])
+
+    native = fn(x).coeffs
+    with monkeypatch.context() as m:
+        m.setattr(da_native, "usable", lambda *_: False)
+        ref = fn(x).coeffs
+    torch.testing.assert_close(native, ref, rtol=1e-13, atol=1e-13)
+
+
+def test_not_used_for_grad_or_float32():
+    a = torch.randn(2, 10, dtype=torch.float64, requires_grad=True)
+    assert not da_native.usable(a, a.detach())
+    assert not da_native.usable(a.detach().float(), a.detach().float())
+    assert da_native.usable(a.detach(), a.detach())
+
+
+def test_disabled_by_environment_variable():
+    code = (
+        "from safe_metarl.maths import da_native; print(da_native.available(), da_native.reason())"
+    )
+    env = dict(os.environ, SAFE_METARL_NATIVE="0")
+    out = subprocess.run(
+        [sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True
+    )
+    assert out.stdout.strip() == "False disabled by SAFE_METARL_NATIVE=0"
+
+
+def test_gradient_coeffs_equals_deriv():
+    for order, nvars in [(5, 7), (3, 2), (1, 1)]:
+        basis = DABasis.get(order, nvars)
+        x = DA(torch.randn(4, 2, basis.size, dtype=torch.float64), basis)
+        ref = torch.stack([x.deriv(i).coeffs for i in range(nvars)], -2)
+        assert torch.equal(x.gradient_coeffs(), ref)
