@@ -62,6 +62,8 @@ def evaluate(cfg: DictConfig) -> dict:
         run_cfg, actor = load_run(run_dir)
         for k in ("episodes", "bank_seed", "bank_file"):  # the caller's bank settings win
             run_cfg.eval[k] = cfg.eval.get(k)
+        if cfg.eval.get("fixed_cache"):  # and a cache the caller names
+            run_cfg.eval.fixed_cache = cfg.eval.fixed_cache
         summary, per, rollout = run_bank(run_cfg, actor, progress=cfg.get("progress", True))
         summary.update({"algo": run_cfg.algo.name, "backbone": run_cfg.backbone.name})
         if cfg.eval.get("compare_fixed", True):

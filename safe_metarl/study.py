@@ -202,6 +202,12 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--list", action="store_true", help="print the cells and their state")
     p.add_argument("--commit", action="store_true", help="git commit each finished cell")
     p.add_argument("--max-ckpt-mb", type=float, default=5.0, help="largest checkpoint committed")
+    p.add_argument(
+        "--fixed-cache",
+        default="outputs/cache/fixed",
+        help="eval.fixed_cache of every cell: the fixed gains' bank results, run once per "
+        "task and filter ('' to rerun them in every cell)",
+    )
     p.add_argument("overrides", nargs="*", help="extra Hydra overrides for every cell")
     return p
 
@@ -220,7 +226,10 @@ def main(argv: list[str] | None = None) -> int:
         for c in cells:
             print(f"{c.state(args.root):<10} {c.frames:>10} {c.name}")
         return 0
-    codes = run(cells, args.root, args.jobs, args.overrides, args.commit, args.max_ckpt_mb)
+    extra = ([f"eval.fixed_cache={args.fixed_cache}"] if args.fixed_cache else []) + list(
+        args.overrides
+    )
+    codes = run(cells, args.root, args.jobs, extra, args.commit, args.max_ckpt_mb)
     return 0 if all(rc == 0 for rc in codes.values()) else 1
 
 

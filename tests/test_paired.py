@@ -41,3 +41,44 @@ def test_paired_difference_uses_the_same_cases_and_noise():
     line = format_paired({**out, "fuel_unit": "g0*s"})
     assert "paired s.e." in line and "g0*s" in line
     assert torch.isfinite(per["fuel"]).all()
+
+
+def test_fixed_cache_reuses_the_baseline_and_keys_on_what_it_reads(tmp_path, monkeypatch):
+    from omegaconf import open_dict
+
+    import safe_metarl.evaluation.paired as paired
+
+    cfg = _cfg()
+    with open_dict(cfg):
+        cfg.eval.fixed_cache = str(tmp_path)
+    codec = make_filter(make_base_env(cfg.task, 1, 0).system, cfg.task, cfg.filter).codec
+    _, per, _ = run_bank(
+        cfg, FixedGainPolicy(codec.encode([[1.0, 1.0, 0.1]], 0.01)), progress=False
+    )
+    first = paired_vs_fixed(cfg, per)
+    assert first["vs_fixed_cache"]["hit"] is False
+    assert len(list(tmp_path.glob("cruise-*.pt"))) == 1
+    calls = []
+    monkeypatch.setattr(paired, "run_bank", lambda *a, **k: calls.append(1) or run_bank(*a, **k))
+    again = paired_vs_fixed(cfg, per)
+    assert again["vs_fixed_cache"]["hit"] is True and calls == []
+    assert {k: v for k, v in again.items() if k != "vs_fixed_cache"} == {
+        k: v for k, v in first.items() if k != "vs_fixed_cache"
+    }
+    # anything the baseline reads changes the key: the gains, the filter, the bank
+    key = paired.fixed_cache_key(cfg)
+    for node, name, value in [
+        ("task", "fixed_gains", {"theta": [[1.0, 1.0, 0.5]], "cv": 0.03}),
+        ("filter", "margin", "none"),
+        ("eval", "bank_seed", 7),
+    ]:
+        other = cfg.copy()
+        with open_dict(other):
+            other[node][name] = value
+        assert paired.fixed_cache_key(other) != key, (node, name)
+    # a cache of another bank's size is not used (recomputed, then overwritten)
+    bad = tmp_path / next(tmp_path.glob("cruise-*.pt")).name
+    torch.save({"fuel": torch.zeros(3), "safe": torch.zeros(3)}, bad)
+    third = paired_vs_fixed(cfg, per)
+    assert third["vs_fixed_cache"]["hit"] is False and calls == [1]
+    assert third["vs_fixed_fuel_mean"] == first["vs_fixed_fuel_mean"]

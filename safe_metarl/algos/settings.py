@@ -89,6 +89,9 @@ class EvalConfig:
     save_bank: bool = False
     # also run the fixed gains on the same cases: paired fuel difference (vs_fixed_*)
     compare_fixed: bool = True
+    # keep the fixed gains' per-episode results in this folder, keyed by task, filter,
+    # bank and code, and reuse them (a study's cells on one task run the baseline once)
+    fixed_cache: str | None = None
     # also evaluate every this many frames during training, logged as eval/* (0: off)
     every_frames: int = 0
     # cases in the periodic evaluation's bank (drawn from bank_seed)
