@@ -197,7 +197,9 @@ def monomial_weights(r: Tensor, basis: DABasis, size: int | None = None) -> Tens
     """
     size = basis.size if size is None else min(int(size), basis.size)
     exps = basis.exponents[:size]
-    top = int(basis.degrees[size - 1]) if size > 0 else 0
+    top = 0  # the degree of the prefix's last monomial, from the counts (no tensor read)
+    while math.comb(top + basis.nvars, basis.nvars) < size:
+        top += 1
     powers = [torch.ones_like(r)]
     for _ in range(top):
         powers.append(powers[-1] * r)
