@@ -35,7 +35,7 @@ from pathlib import Path
 
 import torch
 
-__all__ = ["available", "mul", "reason"]
+__all__ = ["available", "mul", "reason", "usable"]
 
 #: environments per block (one vector register pair of float64 per pair of monomials)
 _BLOCK = 8
