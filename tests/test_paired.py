@@ -82,3 +82,10 @@ def test_fixed_cache_reuses_the_baseline_and_keys_on_what_it_reads(tmp_path, mon
     third = paired_vs_fixed(cfg, per)
     assert third["vs_fixed_cache"]["hit"] is False and calls == [1]
     assert third["vs_fixed_fuel_mean"] == first["vs_fixed_fuel_mean"]
+    # a truncated file, and one holding another key, are recomputed too
+    bad.write_bytes(bad.read_bytes()[:40])
+    assert paired_vs_fixed(cfg, per)["vs_fixed_cache"]["hit"] is False and calls == [1, 1]
+    blob = torch.load(bad, weights_only=True)
+    torch.save({**blob, "key": "0" * 20}, bad)
+    assert paired_vs_fixed(cfg, per)["vs_fixed_cache"]["hit"] is False and len(calls) == 3
+    assert paired_vs_fixed(cfg, per)["vs_fixed_cache"]["hit"] is True and len(calls) == 3

@@ -8,17 +8,23 @@ of both factors to a batch-last layout, one gather per factor, a multiply and a 
 present: five to six passes over memory per pair. This module does the same sum in one
 pass of C over blocks of 8 environments: each block's coefficients are transposed into
 a cache-resident buffer, the monomials present *in that block* are flagged, and every
-kept pair is one fused multiply-add over the block's 8 lanes (vectorised by the compiler).
-The arithmetic is the same as the PyTorch path's; the order of the additions into each
-output monomial is the same too (pairs in table order), so the two agree to the last bit
-on the tested cases and to rounding in general.
+kept pair is one multiply and one add over the block's 8 lanes (vectorised by the
+compiler; `-ffp-contract=off` keeps them two roundings, as in PyTorch). Every sum starts
+at zero and takes its pairs in table order, as the PyTorch path's `index_add` does, and a
+skipped pair adds an exact zero: for finite coefficients the two paths agree to the last
+bit (tested with `torch.equal`). With a NaN or infinite coefficient they can differ in
+which other coefficients become NaN (PyTorch keeps a pair whose partner is zero in this
+block if it is non-zero elsewhere in the batch, and `inf * 0` is NaN); the margin never
+feeds them non-finite states.
 
 The kernel is plain C with no Python or PyTorch headers: it is compiled once per machine
 with the system's `cc` (about 0.3 s) into a cache directory (`$SAFE_METARL_CACHE`, else
 `~/.cache/safe_metarl`) and loaded with `ctypes`. Without a compiler, with
 `SAFE_METARL_NATIVE=0`, on accelerators, under `torch.export` / `torch.compile`, for
-tensors that require grad, or for non-float64 data, the PyTorch path runs instead:
-[`available`][safe_metarl.maths.da_native.available] says which.
+tensors that take part in any autodiff (reverse or forward mode, `torch.func`,
+`torch.jit.trace`), or for non-float64 data, the PyTorch path runs instead:
+[`available`][safe_metarl.maths.da_native.available] says whether the kernel is loaded.
+`SAFE_METARL_NATIVE` is read once per process.
 """
 
 from __future__ import annotations
@@ -27,6 +33,7 @@ import ctypes
 import hashlib
 import os
 import platform
+import shlex
 import shutil
 import subprocess
 import tempfile
@@ -106,40 +113,55 @@ def _cache_dir() -> Path:
 
 def _flags() -> list[str]:
     # -march=native: the library is cached per machine (the key names the host and CPU)
-    return ["-O3", "-march=native", "-fPIC", "-shared", "-std=c11", "-fno-math-errno"]
+    return ["-O3", "-march=native", "-ffp-contract=off", "-fPIC", "-shared", "-std=c11"]
 
 
-def _key() -> str:
+def _compiler() -> list[str]:
+    cc = os.environ.get("CC")
+    if cc:
+        return shlex.split(cc)  # e.g. "ccache gcc"
+    found = shutil.which("cc") or shutil.which("gcc")
+    if found is None:
+        raise OSError("no C compiler (cc / gcc) on PATH")
+    return [found]
+
+
+def _key(cc: list[str]) -> str:
     cpu = ""
     try:
         with open("/proc/cpuinfo") as fh:
             cpu = next((line for line in fh if line.startswith("flags")), "")
     except OSError:
         pass
-    text = "\n".join([_SOURCE, " ".join(_flags()), platform.machine(), platform.node(), cpu])
+    try:
+        version = subprocess.run(
+            [*cc, "--version"], capture_output=True, text=True, timeout=30
+        ).stdout
+    except (OSError, subprocess.SubprocessError):
+        version = ""
+    parts = [_SOURCE, " ".join(_flags()), " ".join(cc), version, platform.machine()]
+    text = "\n".join([*parts, platform.node(), cpu])
     return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
 def _build() -> ctypes.CDLL:
-    cc = os.environ.get("CC") or shutil.which("cc") or shutil.which("gcc")
-    if cc is None:
-        raise OSError("no C compiler (cc / gcc) on PATH")
+    cc = _compiler()
     out_dir = _cache_dir()
     out_dir.mkdir(parents=True, exist_ok=True)
-    so = out_dir / f"da_mul_{_key()}.so"
+    so = out_dir / f"da_mul_{_key(cc)}.so"
     if not so.exists():
         with tempfile.TemporaryDirectory(dir=out_dir) as tmp:
             src = Path(tmp) / "da_mul.c"
             src.write_text(_SOURCE)
             tmp_so = Path(tmp) / "da_mul.so"
             proc = subprocess.run(
-                [cc, *_flags(), str(src), "-o", str(tmp_so)],
+                [*cc, *_flags(), str(src), "-o", str(tmp_so)],
                 capture_output=True,
                 text=True,
                 timeout=120,
             )
             if proc.returncode != 0:
-                raise OSError(f"{cc} failed: {proc.stderr.strip()[:500]}")
+                raise OSError(f"{' '.join(cc)} failed: {proc.stderr.strip()[:500]}")
             os.replace(tmp_so, so)  # atomic: concurrent builders leave one good file
     lib = ctypes.CDLL(str(so))
     i64, ptr = ctypes.c_int64, ctypes.c_void_p
@@ -158,8 +180,8 @@ def _load():
                 else:
                     try:
                         _lib, _reason = _build(), "compiled kernel loaded"
-                    except (OSError, subprocess.SubprocessError) as exc:
-                        _lib, _reason = False, f"PyTorch path: {exc}"
+                    except Exception as exc:  # any failure to build or load: PyTorch path
+                        _lib, _reason = False, f"PyTorch path: {type(exc).__name__}: {exc}"
     return _lib
 
 
@@ -174,18 +196,27 @@ def reason() -> str:
     return _reason
 
 
-def usable(a: torch.Tensor, b: torch.Tensor) -> bool:
-    """Whether `mul` may take these factors (CPU float64, no grad, eager mode)."""
+def _plain(t: torch.Tensor) -> bool:
+    """A plain CPU float64 tensor outside every autodiff and tracing mechanism."""
     return (
-        type(a) is torch.Tensor  # no FakeTensor / functional wrapper of a traced graph
-        and type(b) is torch.Tensor
-        and a.device.type == "cpu"
-        and b.device.type == "cpu"
-        and a.dtype == torch.float64
-        and b.dtype == torch.float64
-        and not (a.requires_grad or b.requires_grad)
+        type(t) is torch.Tensor  # no FakeTensor / functional wrapper of a traced graph
+        and t.device.type == "cpu"
+        and t.dtype == torch.float64
+        and not t.requires_grad
+        and not torch._C._functorch.is_functorch_wrapped_tensor(t)  # vmap, jacfwd, grad
+    )
+
+
+def usable(a: torch.Tensor, b: torch.Tensor) -> bool:
+    """Whether `mul` may take these factors: plain CPU float64 tensors, eager mode, no
+    autodiff of any kind (reverse, forward-mode dual numbers, `torch.func`, JIT tracing)."""
+    return (
+        _plain(a)
+        and _plain(b)
         and not torch.compiler.is_compiling()
         and not torch.compiler.is_exporting()
+        and not torch.jit.is_tracing()
+        and getattr(torch.autograd.forward_ad, "_current_level", -1) < 0
         and available()
     )
 
@@ -203,15 +234,20 @@ def mul(
     shape of `a`. Call only where [`usable`][safe_metarl.maths.da_native.usable] holds.
     """
     lib = _load()
+    if a.shape != b.shape:
+        raise ValueError(f"da_native.mul: factors of one shape needed, got {a.shape}, {b.shape}")
     shape = a.shape
     m = shape[-1]
-    a2 = a.reshape(-1, m).contiguous()
-    b2 = b.reshape(-1, m).contiguous()
+    # resolve_neg: a negated view's bits are read as stored (the sign is lazy)
+    a2 = a.reshape(-1, m).resolve_neg().contiguous()
+    b2 = b.reshape(-1, m).resolve_neg().contiguous()
     n = a2.shape[0]
     out = torch.empty_like(a2)
     if n == 0 or m == 0:
         return out.zero_().reshape(shape)
-    left, right, out_index = (t.contiguous() for t in (left, right, out_index))
+    left, right, out_index = (
+        t.to("cpu", torch.int64).contiguous() for t in (left, right, out_index)
+    )
     rc = lib.da_mul(
         a2.data_ptr(),
         b2.data_ptr(),

@@ -36,7 +36,7 @@ def test_native_product_equals_torch(order, nvars, shape, monkeypatch):
         native = _mul_coeffs(x, y, basis)
         ref = _torch_path(x, y, basis, monkeypatch)
         assert native.shape == ref.shape
-        torch.testing.assert_close(native, ref, rtol=1e-15, atol=1e-15)
+        assert torch.equal(native, ref)  # the same sums in the same order: to the last bit
 
 
 def test_native_product_broadcasts_and_restricted_tables(monkeypatch):
@@ -44,19 +44,18 @@ def test_native_product_broadcasts_and_restricted_tables(monkeypatch):
     g = torch.Generator().manual_seed(1)
     a = torch.randn(5, 3, basis.size, generator=g, dtype=torch.float64)
     b = torch.randn(5, 1, basis.size, generator=g, dtype=torch.float64)
-    torch.testing.assert_close(
-        _mul_coeffs(a, b, basis), _torch_path(a, b, basis, monkeypatch), rtol=1e-15, atol=0
+    assert torch.equal(_mul_coeffs(a, b, basis), _torch_path(a, b, basis, monkeypatch))
+    # a transposed (non-contiguous) factor and a negated view
+    at = a.transpose(0, 1).contiguous().transpose(0, 1)
+    assert torch.equal(_mul_coeffs(at, b, basis), _torch_path(a, b, basis, monkeypatch))
+    assert torch.equal(
+        _mul_coeffs(torch._neg_view(a), b, basis), _torch_path(-a, b, basis, monkeypatch)
     )
     # the nilpotent powers' restricted pair tables (min_left / min_right)
     a[..., 0] = 0.0
     b[..., 0] = 0.0
     kw = {"min_left": 1, "min_right": 1}
-    torch.testing.assert_close(
-        _mul_coeffs(a, b, basis, **kw),
-        _torch_path(a, b, basis, monkeypatch, **kw),
-        rtol=1e-15,
-        atol=0,
-    )
+    assert torch.equal(_mul_coeffs(a, b, basis, **kw), _torch_path(a, b, basis, monkeypatch, **kw))
 
 
 def test_native_product_values_through_da_functions(monkeypatch):
@@ -74,11 +73,25 @@ def test_native_product_values_through_da_functions(monkeypatch):
     torch.testing.assert_close(native, ref, rtol=1e-13, atol=1e-13)
 
 
-def test_not_used_for_grad_or_float32():
+def test_not_used_under_autodiff_tracing_or_float32():
     a = torch.randn(2, 10, dtype=torch.float64, requires_grad=True)
-    assert not da_native.usable(a, a.detach())
-    assert not da_native.usable(a.detach().float(), a.detach().float())
-    assert da_native.usable(a.detach(), a.detach())
+    x = a.detach()
+    assert not da_native.usable(a, x)
+    assert not da_native.usable(x.float(), x.float())
+    assert da_native.usable(x, x)
+    with torch.autograd.forward_ad.dual_level():
+        dual = torch.autograd.forward_ad.make_dual(x, torch.ones_like(x))
+        assert not da_native.usable(dual, x)
+        assert not da_native.usable(x, x)  # any forward-mode level: the PyTorch path
+    seen = []
+    torch.func.vmap(lambda t: seen.append(da_native.usable(t, t)) or t)(x)
+    assert seen == [False]
+    # a traced function must not bake the kernel's result in as a constant
+    basis = DABasis.get(2, 2)
+    y = torch.randn(3, basis.size, dtype=torch.float64)
+    traced = torch.jit.trace(lambda t: _mul_coeffs(t, t, basis), y)
+    z = torch.randn(3, basis.size, dtype=torch.float64)
+    torch.testing.assert_close(traced(z), _mul_coeffs(z, z, basis), rtol=1e-14, atol=1e-14)
 
 
 def test_disabled_by_environment_variable():
