@@ -1,0 +1,7 @@
+- task=docking
+- task.iccbf_order=1
+- tune.episodes=30
+- tune.theta=[[0.1,0.3,1.0],[0.1,0.3,1.0]]
+- tune.cv=[0.1,0.3]
+- progress=false
+- threads=1
