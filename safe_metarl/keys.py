@@ -28,6 +28,9 @@ THRUST = "thrust"
 THRUST_NORM = "thrust_norm"
 """float64 (1,), mean of `||thrust||` over the step: with filter substeps the thrust
 changes within a step, so fuel integrates this rather than the norm of the mean thrust."""
+THRUST_SUBSTEPS = "thrust_substeps"
+"""float64 (k, m), the executed thrust of each of the `k` filter substeps of the step
+(`filter.substeps = k > 1` only; `THRUST` is then their mean), for dense re-integration."""
 CRITIC_OBS = "critic_observation"
 """float32, the privileged critic's input (`EnvSettings.critic_observation`): the policy's
 observation map of the *true* state, the normalised hidden parameters, the time left.

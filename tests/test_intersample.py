@@ -10,13 +10,16 @@ import pytest
 import torch
 from hydra import compose, initialize_config_module
 
+from safe_metarl import keys
 from safe_metarl.algos.common import base_env_of, make_env
+from safe_metarl.evaluation.dense import dense_violations
+from safe_metarl.evaluation.metrics import first_episode_mask
 from safe_metarl.evaluation.rollout import fixed_policy, run_bank
 
 DENSE = 200
 
 
-def dense_violations(task: str, margin: str, episodes: int, horizon: int | None = None):
+def dense_count(task: str, margin: str, episodes: int, horizon: int | None = None):
     """``(violating steps, steps, episodes with a QP failure)`` of the fixed gains."""
     over = [f"task={task}", "task.noise=false", f"filter.margin={margin}", "progress=false"]
     over += [f"eval.episodes={episodes}", "eval.bank_seed=99"]
@@ -26,32 +29,60 @@ def dense_violations(task: str, margin: str, episodes: int, horizon: int | None 
         cfg = compose("config", overrides=over)
     _, per, ro = run_bank(cfg, fixed_policy(cfg), progress=False)
     base = base_env_of(make_env(cfg, 1, 0))
-    valid = ~torch.cumsum(ro["next", "done"].squeeze(-1).int(), 1).roll(1, 1).clamp(max=1).bool()
-    valid[:, 0] = True
-    E, T = valid.shape
-    x = ro["state"].reshape(E * T, -1)
-    u = ro["next", "thrust"].reshape(E * T, -1)
-    params = {k: v.reshape(E * T) for k, v in ro["params"].items()}
-    _, h_min = base.integrate(x, u, params, track=True, n_sub=DENSE)
-    bad = (h_min < 0).any(-1).reshape(E, T) & valid
-    return int(bad.sum()), int(valid.sum()), int(per["qp_failure"].sum())
+    bad, _ = dense_violations(
+        base, ro, n_sub=DENSE, filter_substeps=int(cfg.filter.get("substeps", 1))
+    )
+    steps = int(first_episode_mask(ro.get(("next", keys.DONE))).sum())
+    return int(bad.sum()), steps, int(per["qp_failure"].sum())
 
 
 class TestDenseReintegration:
-    @pytest.mark.parametrize("task,horizon", [("cruise", None), ("docking", 150)])
-    def test_margin_leaves_no_violation_between_samples(self, task, horizon):
-        bad, steps, _ = dense_violations(task, "da", episodes=8, horizon=horizon)
-        assert steps > 500
+    @pytest.mark.parametrize(
+        "task,horizon,episodes", [("cruise", None, 8), ("docking", 150, 8), ("inspection", 8, 4)]
+    )
+    def test_margin_leaves_no_violation_between_samples(self, task, horizon, episodes):
+        bad, steps, _ = dense_count(task, "da", episodes=episodes, horizon=horizon)
+        assert steps > (500 if task != "inspection" else 31)
         assert bad == 0, f"{task}: {bad} of {steps} sample intervals leave the safe set"
 
     @pytest.mark.slow
-    @pytest.mark.parametrize("task", ["cruise", "docking"])
+    @pytest.mark.parametrize("task", ["cruise", "docking", "inspection"])
     def test_200_episodes(self, task, capsys):
-        bad, steps, fails = dense_violations(task, "da", episodes=200)
-        off = dense_violations(task, "none", episodes=200)
+        # inspection: about an hour on one core (the margin at ten filter substeps)
+        bad, steps, fails = dense_count(task, "da", episodes=200)
+        off = dense_count(task, "none", episodes=200)
         with capsys.disabled():
             print(
                 f"\n{task}: margin da {bad}/{steps} violating intervals ({fails} QP failures);"
                 f" margin none {off[0]}/{off[1]} ({off[2]} QP failures)"
             )
         assert bad == 0
+
+
+def test_substep_thrusts_are_recorded_and_reproduce_the_step():
+    """With `filter.substeps = k` the env records each substep's held thrust; integrating
+    them one after the other at the env's own stages gives the recorded next state."""
+    over = ["task=inspection", "task.noise=true", "progress=false", "eval.episodes=3"]
+    over += ["eval.bank_seed=5", "task.settings.horizon=3"]
+    with initialize_config_module("safe_metarl.conf", version_base=None):
+        cfg = compose("config", overrides=over)
+    k = int(cfg.filter.substeps)
+    assert k > 1
+    _, _, ro = run_bank(cfg, fixed_policy(cfg), progress=False)
+    per = ro.get(("next", keys.THRUST_SUBSTEPS))
+    E, T = ro.batch_size
+    assert per.shape == (E, T, k, 3)
+    torch.testing.assert_close(per.mean(2), ro.get(("next", keys.THRUST)), rtol=0, atol=1e-15)
+    assert (per.std(2) > 0).any()  # the filter re-solved: the holds differ
+    base = base_env_of(make_env(cfg, 1, 0))
+    x = ro.get(keys.STATE).reshape(E * T, -1)
+    p = {n: v.reshape(E * T) for n, v in ro.get(keys.PARAMS).items()}
+    stages = -(-base.settings.substeps // k)  # what the env integrates per substep
+    for j in range(k):
+        x = base.integrate(x, per[:, :, j].reshape(E * T, -1), p, dt=base.settings.dt / k,
+                           n_sub=stages)  # fmt: skip
+    torch.testing.assert_close(
+        x.reshape(E, T, -1), ro.get(("next", keys.STATE)), rtol=1e-12, atol=1e-12
+    )
+    with pytest.raises(ValueError, match="thrust_substeps"):
+        dense_violations(base, ro.exclude(("next", keys.THRUST_SUBSTEPS)), filter_substeps=k)

@@ -513,6 +513,7 @@ class SafeControlEnv(EnvBase):
         x, h_between = x_prev, None
         recorded = {}
         u_norm = thrust_norm = thrust_sum = u_sum = 0.0
+        held = []  # each substep's executed thrust (k > 1)
         for sub in range(k):  # k = 1 without filter substeps: one zero-order-hold step
             if sub > 0:  # the filter re-solves at a fresh measurement, gains held
                 out = self._controller(
@@ -544,11 +545,13 @@ class SafeControlEnv(EnvBase):
             u_norm = u_norm + self.system.input_norm(u_cmd) / k
             thrust_norm = thrust_norm + thrust.norm(dim=-1) / k
             thrust_sum = thrust_sum + thrust / k
+            held.append(thrust)
             u_sum = u_sum + u_cmd / k
         thrust = thrust_sum
         self._x = x
         if k > 1:
             recorded[keys.CONTROL] = u_sum
+            recorded[keys.THRUST_SUBSTEPS] = torch.stack(held, 1)
         self._steps = self._steps + 1
         self._on_step(x_prev, self._x)
         h = self.system.barriers(self._x, self._params)

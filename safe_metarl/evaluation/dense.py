@@ -26,30 +26,47 @@ def dense_violations(
 
     Args:
         base: the base env the rollout came from (its system, `dt` and integrator).
-        rollout: a rollout with the true `state`, `params` and `("next", "thrust")`.
-        n_sub: RK4 stages per step of the re-integration.
-        filter_substeps: the run's `filter.substeps`; more than 1 is refused (the step's
-            recorded thrust is then the mean of `k` holds, not the one that was held).
+        rollout: a rollout with the true `state`, `params` and `("next", "thrust")`; with
+            filter substeps, `("next", "thrust_substeps")` (each substep's held thrust).
+        n_sub: RK4 stages per step of the re-integration (split evenly over the substeps,
+            at least one each).
+        filter_substeps: the run's `filter.substeps` `k`: each step is re-integrated as
+            `k` zero-order holds of `dt / k`, from the recorded thrust of each.
 
     Raises:
-        ValueError: for a task with an external force (its push is not recorded) or one
+        ValueError: for a task with an external force (its push is not recorded), one
             whose filter was told other parameters than the true ones (the adversary's
-            rate): the recorded parameters would not be the integrated ones.
+            rate): the recorded parameters would not be the integrated ones; or
+            `filter_substeps > 1` without the per-substep thrusts in the rollout.
     """
-    if filter_substeps != 1:
-        raise ValueError(
-            f"filter.substeps={filter_substeps}: a step holds several thrusts and the rollout "
-            f"records their mean; dense re-integration needs filter.substeps=1"
-        )
+    k = int(filter_substeps)
+    if k < 1:
+        raise ValueError(f"filter_substeps must be >= 1, got {filter_substeps}")
     B, T = rollout.batch_size[:2]
     x = rollout.get(keys.STATE).reshape(B * T, -1).to(torch.float64)
     if base.external_force(x[:B]) is not None:
         raise ValueError(f"{type(base).__name__}: an external force is not recorded")
     if base.observed_params() is not base._params:
         raise ValueError(f"{type(base).__name__}: the recorded parameters are not the true ones")
-    p = {k: v.reshape(B * T).to(torch.float64) for k, v in rollout.get(keys.PARAMS).items()}
-    u = rollout.get(("next", keys.THRUST)).reshape(B * T, -1).to(torch.float64)
-    _, h = base.integrate(x, u, p, dt=base.settings.dt, track=True, n_sub=n_sub)
+    p = {k_: v.reshape(B * T).to(torch.float64) for k_, v in rollout.get(keys.PARAMS).items()}
+    if k == 1:
+        holds = [rollout.get(("next", keys.THRUST)).reshape(B * T, -1).to(torch.float64)]
+    else:
+        key = ("next", keys.THRUST_SUBSTEPS)
+        if key not in rollout.keys(include_nested=True):
+            raise ValueError(
+                f"filter.substeps={k}: the rollout has no {key!r} (each substep's thrust); "
+                f"record it with a SafetyFilter(substeps={k}) attached to the env"
+            )
+        per = rollout.get(key).to(torch.float64)
+        if per.shape[2] != k:
+            raise ValueError(f"{key!r} holds {per.shape[2]} substeps, expected {k}")
+        holds = [per[:, :, j].reshape(B * T, -1) for j in range(k)]
+    stages = max(1, -(-int(n_sub) // k))
+    h = None
+    for u in holds:
+        x, hj = base.integrate(x, u, p, dt=base.settings.dt / k, track=True, n_sub=stages)
+        h = hj if h is None else torch.minimum(h, hj)
     h = h.reshape(B, T, -1)
     valid = first_episode_mask(rollout.get(("next", keys.DONE)))
     h = torch.where(valid.unsqueeze(-1), h, torch.full_like(h, float("inf")))

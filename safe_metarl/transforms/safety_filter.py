@@ -420,6 +420,15 @@ class SafetyFilter(Transform):
             ),
             keys.ICCBF: Unbounded(shape=(*batch, n_b), **f64),
             keys.MARGIN: Unbounded(shape=(*batch, self.system.n_barriers), **f64),
+            **(
+                {}
+                if self.substeps == 1
+                else {  # the env records each substep's thrust (dense re-integration)
+                    keys.THRUST_SUBSTEPS: Unbounded(
+                        shape=(*batch, self.substeps, self.system.control_dim), **f64
+                    )
+                }
+            ),
         }
 
     def transform_input_spec(self, input_spec: Composite) -> Composite:
