@@ -1,0 +1,8 @@
+- algo=sac
+- backbone=mamba2
+- task=cruise
+- seed=0
+- total_frames=600000
+- threads=1
+- progress=false
+- resume=true
