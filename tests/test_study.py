@@ -48,9 +48,13 @@ class TestStudy:
         with pytest.raises(study.ConfigError, match=r"has no key \['task'\]"):
             study.load_grid(grid)
 
-    def test_packaged_rules_reach_docking_only(self):
+    def test_packaged_rules_reach_docking_and_inspection_only(self):
         by_name = {c.name: c for c in study.load_grid()[0]}
         assert by_name["ppo/gru/cruise/seed0"].overrides == ()
+        assert by_name["sac/gru/cruise/seed0"].overrides == ()
+        assert by_name["sac/gru/inspection/seed0"].overrides == ()
+        for name in ("ppo/mamba2/inspection/seed1", "ppo/mlp/inspection_adversarial/seed0"):
+            assert by_name[name].overrides == ("algo.init_scale=0.05", "algo.entropy_coef=0")
         ppo = by_name["ppo/mamba2/docking/seed1"].overrides
         assert "algo.clone.teacher=docking_schedule" in ppo and "filter.slack_weight=1e6" in ppo
         sac = by_name["sac/lstm/docking/seed0"].overrides

@@ -44,4 +44,13 @@ rules:
       - algo.clone.teacher=docking_schedule
       - algo.clone.frames=64000
       - algo.clone.epochs=20
+  # PPO on inspection, both variants: a narrower exploration from the fixed gains and no
+  # entropy bonus (session 9, 16 stochastic episodes of 150 steps at the start of
+  # training: std 0.1 ends 9 in a failed QP, std 0.05 and 0.02 end 1, as the deterministic
+  # policy does; with std 0.1 every training episode of the first 117 k frames failed)
+  - algos: [ppo]
+    tasks: [inspection, inspection_adversarial]
+    overrides:
+      - algo.init_scale=0.05
+      - algo.entropy_coef=0
 
