@@ -86,3 +86,13 @@ def test_substep_thrusts_are_recorded_and_reproduce_the_step():
     )
     with pytest.raises(ValueError, match="thrust_substeps"):
         dense_violations(base, ro.exclude(("next", keys.THRUST_SUBSTEPS)), filter_substeps=k)
+    with pytest.raises(ValueError, match="records 10 substep thrusts"):
+        dense_violations(base, ro, filter_substeps=1)  # the mean as one hold: refused
+    # k read from the rollout; at the env's own stage count the dense minimum is the env's
+    _, h_min = dense_violations(base, ro, n_sub=k * stages)
+    env_min = torch.where(
+        first_episode_mask(ro.get(("next", keys.DONE))).unsqueeze(-1),
+        ro.get(("next", keys.BARRIER_INTERSAMPLE)),
+        torch.full_like(ro.get(("next", keys.BARRIER_INTERSAMPLE)), float("inf")),
+    ).amin(1)
+    torch.testing.assert_close(h_min, env_min, rtol=1e-12, atol=1e-12)

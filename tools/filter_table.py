@@ -80,7 +80,7 @@ def run(task: str, episodes: int, bank_seed: int, n1_theta=None, n1_source=None)
                     base, rollout, filter_substeps=int(cfg.filter.get("substeps", 1))
                 )
                 row["dense_violation_steps"] = int(steps.sum())
-            except ValueError as e:  # filter substeps, a push, parameters told late
+            except ValueError as e:  # a push, parameters told late
                 row["dense_violation_steps"] = None
                 row["dense_note"] = str(e)
             row["seconds"] = round(time.perf_counter() - t0, 1)

@@ -20,7 +20,10 @@ from safe_metarl.evaluation.metrics import first_episode_mask
 
 
 def dense_violations(
-    base: SafeControlEnv, rollout: TensorDictBase, n_sub: int = 64, filter_substeps: int = 1
+    base: SafeControlEnv,
+    rollout: TensorDictBase,
+    n_sub: int = 64,
+    filter_substeps: int | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Per episode of a `(B, T)` rollout: `(violating_steps (B,), min_h (B, n_barriers))`.
 
@@ -28,10 +31,12 @@ def dense_violations(
         base: the base env the rollout came from (its system, `dt` and integrator).
         rollout: a rollout with the true `state`, `params` and `("next", "thrust")`; with
             filter substeps, `("next", "thrust_substeps")` (each substep's held thrust).
-        n_sub: RK4 stages per step of the re-integration (split evenly over the substeps,
-            at least one each).
+        n_sub: RK4 stages per step of the re-integration (`ceil(n_sub / k)` per filter
+            substep).
         filter_substeps: the run's `filter.substeps` `k`: each step is re-integrated as
-            `k` zero-order holds of `dt / k`, from the recorded thrust of each.
+            `k` zero-order holds of `dt / k`, from the recorded thrust of each. `None`:
+            read from the rollout (`thrust_substeps` present: its `k`; else 1); a value
+            that contradicts the rollout is an error.
 
     Raises:
         ValueError: for a task with an external force (its push is not recorded), one
@@ -39,12 +44,20 @@ def dense_violations(
             rate): the recorded parameters would not be the integrated ones; or
             `filter_substeps > 1` without the per-substep thrusts in the rollout.
     """
-    k = int(filter_substeps)
+    key = ("next", keys.THRUST_SUBSTEPS)
+    recorded = rollout.get(key) if key in rollout.keys(include_nested=True) else None
+    k_rec = 1 if recorded is None else int(recorded.shape[2])
+    k = k_rec if filter_substeps is None else int(filter_substeps)
     if k < 1:
         raise ValueError(f"filter_substeps must be >= 1, got {filter_substeps}")
+    if recorded is not None and k != k_rec:
+        raise ValueError(
+            f"filter_substeps={k}, but the rollout records {k_rec} substep thrusts per step"
+        )
     B, T = rollout.batch_size[:2]
     x = rollout.get(keys.STATE).reshape(B * T, -1).to(torch.float64)
-    if base.external_force(x[:B]) is not None:
+    # the env's own state: the check must not depend on the rollout's batch size
+    if base.disturbance_bound() is not None or base.external_force(base._x) is not None:
         raise ValueError(f"{type(base).__name__}: an external force is not recorded")
     if base.observed_params() is not base._params:
         raise ValueError(f"{type(base).__name__}: the recorded parameters are not the true ones")
@@ -52,15 +65,12 @@ def dense_violations(
     if k == 1:
         holds = [rollout.get(("next", keys.THRUST)).reshape(B * T, -1).to(torch.float64)]
     else:
-        key = ("next", keys.THRUST_SUBSTEPS)
-        if key not in rollout.keys(include_nested=True):
+        if recorded is None:
             raise ValueError(
                 f"filter.substeps={k}: the rollout has no {key!r} (each substep's thrust); "
                 f"record it with a SafetyFilter(substeps={k}) attached to the env"
             )
-        per = rollout.get(key).to(torch.float64)
-        if per.shape[2] != k:
-            raise ValueError(f"{key!r} holds {per.shape[2]} substeps, expected {k}")
+        per = recorded.to(torch.float64)
         holds = [per[:, :, j].reshape(B * T, -1) for j in range(k)]
     stages = max(1, -(-int(n_sub) // k))
     h = None
