@@ -21,16 +21,14 @@ from __future__ import annotations
 
 import argparse
 import json
-import time
 from pathlib import Path
 
 import torch
 from omegaconf import OmegaConf
+from robust_study import bank_row  # tools/ is on the path when this script runs
 
-from safe_metarl.algos.common import make_base_env
 from safe_metarl.api import env_config
-from safe_metarl.evaluation.dense import dense_violations
-from safe_metarl.evaluation.rollout import fixed_policy, run_bank
+from safe_metarl.evaluation.rollout import fixed_policy
 
 KEEP = (
     "safe_rate",
@@ -69,21 +67,9 @@ def run(task: str, episodes: int, bank_seed: int, n1_theta=None, n1_source=None)
             cfg.eval = OmegaConf.create(
                 {"episodes": episodes, "bank_seed": bank_seed, "bank_file": None}
             )
-            t0 = time.perf_counter()
-            summary, _, rollout = run_bank(cfg, fixed_policy(cfg), progress=False)
-            row = {k: summary.get(k) for k in KEEP}
+            row = bank_row(cfg, fixed_policy(cfg), KEEP)
             row["order"] = order
             row["theta"] = fg["theta"]
-            try:
-                base = make_base_env(cfg.task, episodes, 0)
-                steps, _ = dense_violations(
-                    base, rollout, filter_substeps=int(cfg.filter.get("substeps", 1))
-                )
-                row["dense_violation_steps"] = int(steps.sum())
-            except ValueError as e:  # a push, parameters told late
-                row["dense_violation_steps"] = None
-                row["dense_note"] = str(e)
-            row["seconds"] = round(time.perf_counter() - t0, 1)
             name = f"N={order_name}, margin {margin}"
             rows[name] = row
             print(task, name, json.dumps(row), flush=True)

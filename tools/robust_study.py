@@ -48,6 +48,24 @@ def label(margin: str, robust: float | None) -> str:
     return margin if robust is None else f"robust {robust:g}"
 
 
+def bank_row(cfg, policy, keep: tuple[str, ...]) -> dict:
+    """One bank rollout of `policy` under `cfg`: the `keep` entries of its summary, the
+    dense re-integration's violating steps (`None`, with the reason, where it does not
+    apply) and the wall time. `tools/filter_table.py` uses it too."""
+    t0 = time.perf_counter()
+    summary, _, rollout = run_bank(cfg, policy, progress=False)
+    row = {k: summary.get(k) for k in keep}
+    try:
+        base = make_base_env(cfg.task, int(cfg.eval.episodes), 0)
+        steps, _ = dense_violations(base, rollout, filter_substeps=int(cfg.filter.substeps))
+        row["dense_violation_steps"] = int(steps.sum())
+    except ValueError as e:  # a push, or parameters the filter is told late
+        row["dense_violation_steps"] = None
+        row["dense_note"] = str(e)
+    row["seconds"] = round(time.perf_counter() - t0, 1)
+    return row
+
+
 def run(task: str, episodes: int, bank_seed: int, run_dir: str | None) -> dict:
     rows = {}
     for margin, robust in SETTINGS:
@@ -63,17 +81,7 @@ def run(task: str, episodes: int, bank_seed: int, run_dir: str | None) -> dict:
                 {"episodes": episodes, "bank_seed": bank_seed, "bank_file": None}
             )
         policy = policy if run_dir else fixed_policy(cfg)
-        t0 = time.perf_counter()
-        summary, _, rollout = run_bank(cfg, policy, progress=False)
-        row = {k: summary.get(k) for k in KEEP}
-        try:
-            base = make_base_env(cfg.task, episodes, 0)
-            steps, _ = dense_violations(base, rollout, filter_substeps=int(cfg.filter.substeps))
-            row["dense_violation_steps"] = int(steps.sum())
-        except ValueError as e:  # a push, or parameters the filter is told late
-            row["dense_violation_steps"] = None
-            row["dense_note"] = str(e)
-        row["seconds"] = round(time.perf_counter() - t0, 1)
+        row = bank_row(cfg, policy, KEEP)
         rows[label(margin, robust)] = row
         print(task, label(margin, robust), json.dumps(row), flush=True)
     return {

@@ -24,7 +24,7 @@ with the system's `cc` (about 0.3 s) into a cache directory (`$SAFE_METARL_CACHE
 tensors that take part in any autodiff (reverse or forward mode, `torch.func`,
 `torch.jit.trace`), or for non-float64 data, the PyTorch path runs instead:
 [`available`][safe_metarl.maths.da_native.available] says whether the kernel is loaded.
-`SAFE_METARL_NATIVE` is read once per process.
+`SAFE_METARL_NATIVE` (`0`, `false`, `no` or `off` disables the kernel) is read once per process.
 """
 
 from __future__ import annotations
@@ -175,8 +175,9 @@ def _load():
     if _lib is None:
         with _lock:
             if _lib is None:
-                if os.environ.get("SAFE_METARL_NATIVE", "1") == "0":
-                    _lib, _reason = False, "disabled by SAFE_METARL_NATIVE=0"
+                raw = os.environ.get("SAFE_METARL_NATIVE", "1")
+                if raw.strip().lower() in ("0", "false", "no", "off"):
+                    _lib, _reason = False, f"disabled by SAFE_METARL_NATIVE={raw}"
                 else:
                     try:
                         _lib, _reason = _build(), "compiled kernel loaded"
