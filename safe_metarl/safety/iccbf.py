@@ -306,14 +306,6 @@ def truncate_da(v, order: int):
     return DA(v.coeffs[..., : basis.size], basis)
 
 
-def pad_da(v, basis: DABasis) -> Tensor:
-    """Coefficients of `v` (a DA of order `<= basis.order`) in `basis`: `(..., M)`."""
-    c = v.coeffs
-    if c.shape[-1] == basis.size:
-        return c
-    return torch.nn.functional.pad(c, (0, basis.size - c.shape[-1]))
-
-
 def iccbf_hierarchy_da(
     system: ControlAffineSystem,
     x: DA,
