@@ -14,7 +14,11 @@ STATE = "state"
 STATE_MEASURED = "state_measured"
 """float64, noisy state the filter acts on."""
 PARAMS = "params"
-"""nested: hidden physical parameters of the episode, float64."""
+"""nested: hidden physical parameters of the episode, float64 (as told to the filter)."""
+TRUE_PARAMS = "true_params"
+"""nested, float64: the parameters the dynamics use over the next step, recorded only by
+envs that tell the filter others (`SafeControlEnv.tells_stale_params`: the adversarial
+chief's spin rate); the dense re-integration reads them."""
 BARRIER_TRUE = "h"
 """float64 (n_barriers,), barrier values of the true state."""
 BARRIER_INTERSAMPLE = "h_intersample"

@@ -96,3 +96,35 @@ def test_substep_thrusts_are_recorded_and_reproduce_the_step():
         torch.full_like(ro.get(("next", keys.BARRIER_INTERSAMPLE)), float("inf")),
     ).amin(1)
     torch.testing.assert_close(h_min, env_min, rtol=1e-12, atol=1e-12)
+
+
+def test_adversarial_docking_records_the_true_rate():
+    """The chief's rate is told one step late; the env records the rate the dynamics use
+    (`true_params`), integrating with it reproduces the recorded next state at the env's
+    own stages, and the dense minimum there is the env's own."""
+    over = ["task=docking_adversarial", "task.noise=true", "progress=false", "eval.episodes=3"]
+    over += ["eval.bank_seed=5", "task.settings.horizon=40"]
+    with initialize_config_module("safe_metarl.conf", version_base=None):
+        cfg = compose("config", overrides=over)
+    _, _, ro = run_bank(cfg, fixed_policy(cfg), progress=False)
+    told, true = ro.get((keys.PARAMS, "omega")), ro.get((keys.TRUE_PARAMS, "omega"))
+    assert (told[:, 1:] == true[:, :-1]).all()  # told one step late
+    assert (told != true).any()  # the adversary moved it
+    base = base_env_of(make_env(cfg, 1, 0))
+    E, T = ro.batch_size
+    x = ro.get(keys.STATE).reshape(E * T, -1)
+    for name, wrong in ((keys.TRUE_PARAMS, False), (keys.PARAMS, True)):
+        p = {n: v.reshape(E * T) for n, v in ro.get(name).items()}
+        nxt = base.integrate(x, ro.get(("next", keys.THRUST)).reshape(E * T, -1), p,
+                             n_sub=base.settings.substeps).reshape(E, T, -1)  # fmt: skip
+        same = torch.allclose(nxt, ro.get(("next", keys.STATE)), rtol=1e-12, atol=1e-12)
+        assert same != wrong
+    _, h_min = dense_violations(base, ro, n_sub=base.settings.substeps)
+    env_h = ro.get(("next", keys.BARRIER_INTERSAMPLE))
+    env_min = torch.where(
+        first_episode_mask(ro.get(("next", keys.DONE))).unsqueeze(-1), env_h,
+        torch.full_like(env_h, float("inf")),
+    ).amin(1)  # fmt: skip
+    torch.testing.assert_close(h_min, env_min, rtol=1e-12, atol=1e-12)
+    with pytest.raises(ValueError, match="true_params"):
+        dense_violations(base, ro.exclude(keys.TRUE_PARAMS))

@@ -122,6 +122,9 @@ class SafeControlEnv(EnvBase):
 
     system: ControlAffineSystem
     _batch_locked = True
+    #: `observed_params` differs from the true parameters: the env then also records
+    #: the true ones ([`TRUE_PARAMS`][safe_metarl.keys.TRUE_PARAMS])
+    tells_stale_params: bool = False
 
     def __init__(
         self,
@@ -226,6 +229,7 @@ class SafeControlEnv(EnvBase):
                 keys.STATE: Unbounded(shape=(*B, n), **f64),
                 keys.STATE_MEASURED: Unbounded(shape=(*B, n), **f64),
                 keys.PARAMS: params,
+                **({keys.TRUE_PARAMS: params.clone()} if self.tells_stale_params else {}),
                 keys.BARRIER_TRUE: Unbounded(shape=(*B, nb), **f64),
                 keys.BARRIER_INTERSAMPLE: Unbounded(shape=(*B, nb), **f64),
                 keys.CLF_TRUE: Unbounded(shape=(*B, 1), **f64),
@@ -327,6 +331,13 @@ class SafeControlEnv(EnvBase):
     def disturbance_bound(self) -> torch.Tensor | None:
         """`(B,)` bound of the 2-norm of `external_force` over a step (N), or `None`
         without one: what `filter.robust` adds for the task's known disturbance."""
+        return None
+
+    def model_error_bound(self) -> torch.Tensor | None:
+        """`(n,)` or `(B, n)` componentwise bound of the error of the filter's model of the
+        state's derivative over a step, from parameters it is told other than the true
+        ones (`observed_params`), or `None` where it is told the true ones: what
+        `filter.robust` adds for it (`Uncertainty.drift`)."""
         return None
 
     # ---------------------------------------------------------------- filter substeps
@@ -437,6 +448,12 @@ class SafeControlEnv(EnvBase):
                 {k: v.clone() for k, v in self.observed_params().items()},
                 batch_size=self.batch_size,
             ),
+            **(
+                {keys.TRUE_PARAMS: TensorDict(
+                    {k: v.clone() for k, v in self._params.items()}, batch_size=self.batch_size
+                )}
+                if self.tells_stale_params else {}
+            ),  # fmt: skip
             keys.BARRIER_TRUE: h,
             keys.CLF_TRUE: V.unsqueeze(-1),
             keys.THRUST: thrust,

@@ -275,12 +275,22 @@ class DockingAdversarialEnv(DockingEnv):
         torch.Size([2, 2])
     """
 
+    tells_stale_params = True
+
     def __init__(self, num_envs: int = 1, settings: DockingSettings | None = None, **kwargs):
         super().__init__(num_envs, settings or adversarial_settings(), **kwargs)
         self._omega_seen = self._params["omega"].clone()
 
     def observed_params(self) -> dict[str, torch.Tensor]:
         return {**self._params, "omega": self._omega_seen}
+
+    def model_error_bound(self) -> torch.Tensor:
+        r"""`(5,)`: the port angle's rate is told one step late, and the chief changes it by
+        at most `Δω_max` a step, so $|\dot\phi - \omega_{seen}| \le \Delta\omega_{max}$
+        (the rest of the model is exact)."""
+        bound = torch.zeros(self.system.state_dim, dtype=torch.float64, device=self.device)
+        bound[4] = self.settings.omega_step
+        return bound
 
     def _on_reset(self, mask: torch.Tensor | None) -> None:
         s = self.settings

@@ -29,7 +29,8 @@ def dense_violations(
 
     Args:
         base: the base env the rollout came from (its system, `dt` and integrator).
-        rollout: a rollout with the true `state`, `params` and `("next", "thrust")`; with
+        rollout: a rollout with the true `state`, `params` (`true_params` where the env
+            tells the filter stale ones) and `("next", "thrust")`; with
             filter substeps, `("next", "thrust_substeps")` (each substep's held thrust).
         n_sub: RK4 stages per step of the re-integration (`ceil(n_sub / k)` per filter
             substep).
@@ -40,8 +41,8 @@ def dense_violations(
 
     Raises:
         ValueError: for a task with an external force (its push is not recorded), one
-            whose filter was told other parameters than the true ones (the adversary's
-            rate): the recorded parameters would not be the integrated ones; or
+            whose filter was told other parameters than the true ones without recording
+            the true ones (`keys.TRUE_PARAMS`; the adversarial chief's rate is recorded); or
             `filter_substeps > 1` without the per-substep thrusts in the rollout.
     """
     key = ("next", keys.THRUST_SUBSTEPS)
@@ -59,9 +60,15 @@ def dense_violations(
     # the env's own state: the check must not depend on the rollout's batch size
     if base.disturbance_bound() is not None or base.external_force(base._x) is not None:
         raise ValueError(f"{type(base).__name__}: an external force is not recorded")
-    if base.observed_params() is not base._params:
-        raise ValueError(f"{type(base).__name__}: the recorded parameters are not the true ones")
-    p = {k_: v.reshape(B * T).to(torch.float64) for k_, v in rollout.get(keys.PARAMS).items()}
+    # an env that tells the filter stale parameters records the true ones beside them
+    stale = base.observed_params() is not base._params or base.tells_stale_params
+    if stale and keys.TRUE_PARAMS not in rollout.keys():
+        raise ValueError(
+            f"{type(base).__name__}: the recorded parameters are not the true ones and the "
+            f"rollout has no {keys.TRUE_PARAMS!r} (set tells_stale_params on the env)"
+        )
+    told = rollout.get(keys.TRUE_PARAMS if stale else keys.PARAMS)
+    p = {k_: v.reshape(B * T).to(torch.float64) for k_, v in told.items()}
     if k == 1:
         holds = [rollout.get(("next", keys.THRUST)).reshape(B * T, -1).to(torch.float64)]
     else:

@@ -50,7 +50,7 @@ import torch
 from torch import Tensor
 
 from safe_metarl.maths.da import DA, DABasis
-from safe_metarl.maths.sets import InputSet
+from safe_metarl.maths.sets import Box, InputSet
 from safe_metarl.systems import ops
 from safe_metarl.systems.base import ControlAffineSystem
 
@@ -143,6 +143,7 @@ def _recursion(
     input_set: InputSet,
     first_input: int,
     eps_fn: EpsFn,
+    disturbance: Callable[[int, object], object] | None = None,
 ):
     """One barrier's hierarchy with either backend.
 
@@ -155,6 +156,9 @@ def _recursion(
             (relative degree - 1); the infima of the levels below are exactly zero and
             skipped.
         eps_fn: the smoothing of each level's infimum (`None`: exact).
+        disturbance: `disturbance(i, b_i)`, a lower bound of the worst case of a bounded
+            model error of the state's derivative on `b_i` (added to `b_{i+1}` at every
+            level, see `iccbf_hierarchy_da`'s `drift`); `None`: no model error.
 
     Returns:
         `([b_0 .. b_N], L_f b_N, L_g b_N, [(i, L_g b_i, eps_i) for the levels with an
@@ -167,6 +171,7 @@ def _recursion(
         Lf, Lg = lie(b, last)
         if last:
             break
+        worst = None if disturbance is None else disturbance(i, b)
         if isinstance(Lf, DA):  # the DA backend lowers the order by one per level
             b = truncate_da(b, Lf.order)
         b_next = Lf + theta[:, i] * b
@@ -174,6 +179,8 @@ def _recursion(
             eps = eps_fn(i, Lg)
             lg_levels.append((i, Lg, eps))
             b_next = b_next + input_set.infimum(Lg, u_max, eps)
+        if worst is not None:
+            b_next = b_next + worst
         b = b_next
         level.append(b)
     return level, Lf, Lg, lg_levels
@@ -314,6 +321,8 @@ def iccbf_hierarchy_da(
     scale: Tensor | None = None,
     eps: Sequence[float | Tensor | None] | Callable[[int], EpsFn] | None = None,
     fg: tuple | None = None,
+    drift: Tensor | None = None,
+    drift_eps: Callable[[int], EpsFn] | None = None,
 ) -> ICCBFTaylor:
     """The ICCBF hierarchy as Taylor polynomials over a box (see the module doc).
 
@@ -330,6 +339,16 @@ def iccbf_hierarchy_da(
             `eps_fn(level, L_g b_level) -> eps` that may look at the DA of `L_g b_i`
             (the time-sampled margin sizes $\\varepsilon$ from the reachable box this way).
         fg: `(f, g)` already evaluated on `x` (saves recomputing them).
+        drift: `(B, n)` bounds $\\bar\\delta_i \\ge 0$ of a model error of the state's
+            derivative, $|\\dot x_i - (f_i + g_i u)| \\le \\bar\\delta_i$ (the robust
+            margin's `Uncertainty.drift`: a parameter the filter is told late). Every level
+            then subtracts its worst case, smoothed,
+            $b_{i+1} \\mathrel{-}= \\sum_{i': \\bar\\delta_{i'} > 0} \\bar\\delta_{i'}
+            \\sqrt{(\\partial_{i'} b_i)^2 + \\varepsilon_{i'}^2}$, so that
+            $b_{i+1} \\ge 0$ gives $\\dot b_i \\ge -\\theta_i b_i$ under the error too.
+            `None`: no model error (the hierarchy is unchanged).
+        drift_eps: per barrier a rule `rule(level, d b_level / dx_J) -> eps` for those
+            roots (the margin sizes them from the box); required with `drift`.
 
     Returns:
         An [`ICCBFTaylor`][safe_metarl.safety.iccbf.ICCBFTaylor]; its constant parts equal [`iccbf_hierarchy`][safe_metarl.safety.iccbf.iccbf_hierarchy] at `x_k`
@@ -373,6 +392,18 @@ def iccbf_hierarchy_da(
             grad[..., None] * truncate_da(g, d), -2
         )
 
+    disturbances = [None] * len(thetas)
+    if drift is not None:
+        if drift_eps is None:
+            raise ValueError("drift needs drift_eps: the smoothing rule of its roots")
+        drift = torch.as_tensor(drift, dtype=torch.float64).expand(*x.shape)
+        # the components with an error somewhere in the batch (a data-dependent set)
+        comps = [i for i in range(x.shape[-1]) if bool((drift[..., i] > 0).any())]
+        if comps:
+            bound = drift[..., comps]
+            disturbances = [_drift_term(comps, bound, inv_scale, drift_eps(j)) for j in
+                            range(len(thetas))]  # fmt: skip
+
     values, Lf_N, Lg_N, lg_levels = [], [], [], []
     for j, theta in enumerate(thetas):
         level, Lf, Lg, lgs = _recursion(
@@ -383,6 +414,7 @@ def iccbf_hierarchy_da(
             system.input_set,
             rd[j] - 1,
             eps_rule(j),
+            disturbances[j],
         )
         values.append(level)
         Lf_N.append(Lf)
@@ -397,6 +429,19 @@ def iccbf_hierarchy_da(
         g=g,
         orders=[int(t.shape[-1]) for t in thetas],
     )
+
+
+def _drift_term(comps: list[int], bound: Tensor, inv_scale: Tensor | None, rule: EpsFn):
+    """`term(i, b_i)`: the smoothed worst case $-\\sum_{i'} \\bar\\delta_{i'}
+    \\sqrt{(\\partial_{i'} b_i)^2 + \\varepsilon_{i'}^2}$ over the components `comps`."""
+    box = Box()
+
+    def term(i: int, b):
+        d = max(1, b.order - 1)  # the gradient is exact to one degree less, like L_f b_i
+        a = truncate_da(gradient_da(b, inv_scale), d)[..., comps]  # (B, |J|)
+        return box.infimum(a, bound, rule(i, a))
+
+    return term
 
 
 def clf_lie_derivatives(

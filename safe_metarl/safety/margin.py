@@ -83,7 +83,7 @@ import torch
 from torch import Tensor
 
 from safe_metarl.maths.da import DA, DABasis
-from safe_metarl.maths.sets import InputSet
+from safe_metarl.maths.sets import Box, InputSet
 from safe_metarl.safety.iccbf import (
     ICCBFResult,
     da_order,
@@ -124,6 +124,8 @@ class MarginResult:
             `L_g b_N`) of the same hierarchy, from the DA's constant parts.
         smoothing: per barrier, per level with an infimum, the $\\varepsilon_k$ used
             (`None`: exact).
+        drift_smoothing: with `Uncertainty.drift`, per barrier, per level, the
+            $\\varepsilon$ `(B, |J|)` of the roots of its worst case (`None`: no drift).
     """
 
     nu: Tensor
@@ -136,6 +138,7 @@ class MarginResult:
     lip_b: Tensor
     hierarchy: ICCBFResult | None = None
     smoothing: list | None = None
+    drift_smoothing: list | None = None
 
     @property
     def ok(self) -> Tensor:
@@ -162,6 +165,10 @@ class Uncertainty:
             is rescaled into (`EnvSettings.saturation="ball"`), or `None` where it is
             projected onto $U$ (no gap between the command and its saturation).
         force: `(B,)` bound $\bar d$ of an external force (N), or `None`.
+        drift: `(B, n)` or `(n,)` bounds $\bar\delta$ of the model's error on the state's
+            derivative, $|\dot x_i - (f_i(x) + g_i(x) u)| \le \bar\delta_i$ over the step
+            (a parameter the filter is told late: the adversarial chief's spin rate), or
+            `None`. The reachable box, every level of the hierarchy and the margin cover it.
     """
 
     state: Tensor
@@ -169,6 +176,7 @@ class Uncertainty:
     thrust_angle: float = 0.0
     saturation_radius: Tensor | None = None
     force: Tensor | None = None
+    drift: Tensor | None = None
 
     def input_error(self, input_set: InputSet, u_max: Tensor, m: int) -> Tensor:
         r"""`(B,)` bound of $\|u_{exec} + d - u\|_2$ over $u \in U$.
@@ -414,6 +422,16 @@ class TimeSampledMargin:
         w0 = torch.zeros_like(xs) if rob is None else rob.state.to(xs).expand(B, n)
         sat = None if rob is None else rob.saturation_radius
         push = None if rob is None else rob.force
+        drift = None if rob is None or rob.drift is None else rob.drift.to(xs).expand(B, n)
+        if drift is not None and not bool((drift > 0).any()):
+            drift = None  # no model error anywhere: the paper's hierarchy and margin
+        if drift is not None and bool((drift < 0).any() | ~torch.isfinite(drift).all()):
+            raise ValueError("Uncertainty.drift must be finite and >= 0")
+        if drift is not None and None in self.smoothing:
+            raise ValueError(
+                "Uncertainty.drift needs a smoothing floor for every barrier (its worst case "
+                "is a smoothed |d b_i / dx|): set smoothing, e.g. task.infimum_smoothing=1e-9"
+            )
 
         def speed(r: Tensor) -> Tensor:
             a = fg.abs(monomial_weights(w0 + r, basis, fg.size)) if fg is not None else None
@@ -424,7 +442,7 @@ class TimeSampledMargin:
                 out = torch.maximum(out, ga.norm(dim=-1) * sat.to(out)[:, None])
             if push is not None:
                 out = out + ga.norm(dim=-1) * push.to(out)[:, None]
-            return fa + out
+            return fa + out if drift is None else fa + out + drift
 
         # ---- 1. the reachable box, closed self-consistently
         r = (1.0 + self.growth) * T * speed(torch.zeros_like(xs))  # point bound at x_k
@@ -460,7 +478,23 @@ class TimeSampledMargin:
 
             return rule
 
-        tay = iccbf_hierarchy_da(sys, X, params, thetas, eps=eps_rule, fg=(f_dyn, g_dyn))
+        drift_eps: list[list[Tensor]] = [[] for _ in range(sys.n_barriers)]
+
+        def drift_rule(j: int):
+            floor = self.smoothing[j]
+
+            def rule(i: int, grad: DA) -> Tensor:  # the roots of |d b_i / dx_J|, per component
+                lo, hi = BoxBounds(grad.coeffs, basis, K - i - 1)(w)
+                eps = _smoothing_for_box(grad.const, lo, hi, floor, self.convergence, Box())
+                drift_eps[j].append(eps)
+                return eps
+
+            return rule
+
+        tay = iccbf_hierarchy_da(
+            sys, X, params, thetas, eps=eps_rule, fg=(f_dyn, g_dyn), drift=drift,
+            drift_eps=None if drift is None else drift_rule,
+        )  # fmt: skip
 
         # ---- 2. gradient bounds over the box and the smoothness of the exact infima, all
         # polynomials of all barriers in one bound: [grad L_f b_N, grad L_g b_N, grad b_N,
@@ -516,6 +550,8 @@ class TimeSampledMargin:
             nu = (rate * (w0 + r).unsqueeze(1)).sum(-1)
             Lg_sup = mag[:, k : k + nb * m].reshape(B, nb, m).norm(dim=-1)  # sup ||L_g b_N||_2
             nu = nu + Lg_sup * rob.input_error(sys.input_set, u_max, m).unsqueeze(-1)
+            if drift is not None:  # the model error's push on b_N: sup |d b_N / dx_i| drift_i
+                nu = nu + (lip_b * drift.unsqueeze(1)).sum(-1)
 
         status = torch.full((B,), int(MarginStatus.OK), dtype=torch.int64, device=dev)
         # the most telling cause wins: a non-smooth infimum shows as NaN coefficients too
@@ -536,6 +572,7 @@ class TimeSampledMargin:
             lip_b=lip_b,
             hierarchy=_hierarchy_at_centre(tay, finite_in),
             smoothing=[[e for _, _, e in lv] for lv in tay.Lg_levels],
+            drift_smoothing=None if drift is None else drift_eps,
         )
 
 

@@ -172,8 +172,9 @@ class SafetyFilter(Transform):
             `docs/robust.md`): the box covers the true state within `k` standard deviations
             of the state noise (none with `state_source="true"`), the thrust errors within
             `k` standard deviations, the executed command's saturation and the task's
-            known disturbance (`SafeControlEnv.disturbance_bound`), all read from the base
-            env; needs `margin="da"`. `None` (default): the paper's margin.
+            known disturbance (`SafeControlEnv.disturbance_bound`) and the error of the
+            parameters it is told (`SafeControlEnv.model_error_bound`: the adversarial
+            chief's spin), all read from the base env; needs `margin="da"`. `None` (default): the paper's margin.
         sample_time: control period `T` (s) for `margin="da"`; `None` reads
             `settings.dt` of the base env this transform is attached to. The margin is
             computed for `T / substeps`.
@@ -298,6 +299,7 @@ class SafetyFilter(Transform):
             thrust_angle=k * (nz.sigma_gamma + nz.sigma_beta) if on else 0.0,
             saturation_radius=u_max.amax(-1) if settings.saturation == "ball" else None,
             force=base.disturbance_bound(),
+            drift=base.model_error_bound() if hasattr(base, "model_error_bound") else None,
         )
 
     def _base_env(self):

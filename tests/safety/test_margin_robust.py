@@ -3,6 +3,7 @@ box holds every true trajectory from the inflated start set under the executed t
 its bound holds along those trajectories, and on the bank it leaves no true-state dip."""
 
 import itertools
+import math
 
 import pytest
 import torch
@@ -12,12 +13,13 @@ from torchrl.envs import TransformedEnv
 from safe_metarl.algos.common import make_base_env
 from safe_metarl.api import env_config
 from safe_metarl.envs.cruise import CruiseEnv
-from safe_metarl.envs.docking import DockingEnv
+from safe_metarl.envs.docking import DockingAdversarialEnv, DockingEnv
 from safe_metarl.envs.inspection import InspectionAdversarialEnv, InspectionEnv
 from safe_metarl.evaluation.dense import dense_violations
-from safe_metarl.evaluation.rollout import fixed_policy, run_bank
-from safe_metarl.safety.iccbf import iccbf_hierarchy
+from safe_metarl.evaluation.rollout import FixedGainPolicy, fixed_policy, run_bank
+from safe_metarl.safety.iccbf import iccbf_hierarchy, iccbf_hierarchy_da
 from safe_metarl.safety.margin import TimeSampledMargin, Uncertainty
+from safe_metarl.systems import ops
 from safe_metarl.systems.docking import Docking
 from safe_metarl.transforms.safety_filter import SafetyFilter
 from safe_metarl.validate import ConfigError, check_env_config
@@ -151,6 +153,132 @@ class TestRobustMargin:
             SafetyFilter(Docking(), margin="da", robust=-1.0)
         with pytest.raises(ConfigError, match=r"filter\.margin=da"):
             check_env_config(env_config("cruise", margin="none", robust=1.0))
+
+
+SPIN = math.radians(0.02)  # the adversarial chief's largest rate change per step
+
+
+def _drift_margin(B, seed, T=0.1, big=1.0):
+    """Docking states, the margin with the spin told late (drift `big * SPIN` on phi)."""
+    sys, x, p, gains = _docking_states(B, seed)
+    drift = torch.zeros(5, dtype=F64)
+    drift[4] = big * SPIN
+    unc = Uncertainty(torch.zeros(5, dtype=F64), saturation_radius=sys.u_max(p)[:, 0],
+                      drift=drift)  # fmt: skip
+    m = TimeSampledMargin(sys, 2, smoothing=1e-9)
+    res = m(x, p, [gains[:, :-1]], gains[:, -1:], T, uncertainty=unc)
+    return sys, x, p, gains, drift, m, res
+
+
+def _hierarchy_like(res, sys, x, p, gains, drift):
+    """The margin's hierarchy (its smoothing of this step) expanded at other states `x`."""
+    eps = [[e for e in lv] for lv in res.smoothing]
+    rules = lambda j: lambda i, a: res.drift_smoothing[j][i]  # noqa: E731
+    return iccbf_hierarchy_da(sys, ops.expand_state(x, 3), p, [gains[:, :-1]], eps=eps,
+                              drift=drift, drift_eps=rules)  # fmt: skip
+
+
+class TestModelError:
+    """`Uncertainty.drift`: a parameter told late (the adversarial chief's spin rate)."""
+
+    def test_zero_drift_changes_nothing(self):
+        sys, x, p, gains = _docking_states(16, seed=2)
+        m = TimeSampledMargin(sys, 2, smoothing=1e-9)
+        sat = sys.u_max(p)[:, 0]
+        a = m(
+            x,
+            p,
+            [gains[:, :-1]],
+            gains[:, -1:],
+            0.1,
+            Uncertainty(torch.zeros(5), saturation_radius=sat),
+        )
+        b = m(x, p, [gains[:, :-1]], gains[:, -1:], 0.1,
+              Uncertainty(torch.zeros(5), saturation_radius=sat, drift=torch.zeros(5)))  # fmt: skip
+        assert torch.equal(a.nu, b.nu) and b.drift_smoothing is None
+        assert torch.equal(a.hierarchy.b_N, b.hierarchy.b_N)
+
+    def test_every_level_holds_under_the_error(self):
+        """b_{i+1} >= 0 must give db_i/dt >= -theta_i b_i for every u in U and every
+        rate error within the bound: db_i/dt - (b_{i+1} - theta_i b_i) >= 0, sampled; the
+        first level is below the error-free one (higher levels differentiate the lower
+        ones' error terms and need not be)."""
+        sys, x, p, gains, drift, m, res = _drift_margin(64, seed=3)
+        assert res.ok.all()
+        free = m(x, p, [gains[:, :-1]], gains[:, -1:], 0.1,
+                 Uncertainty(torch.zeros(5), saturation_radius=sys.u_max(p)[:, 0]))  # fmt: skip
+        assert (res.hierarchy.values[0][:, 1] < free.hierarchy.values[0][:, 1]).all()
+        tay = _hierarchy_like(res, sys, x, p, gains, drift)
+        f, gm = sys.f(x, p), sys.g(x, p)
+        u_max = sys.u_max(p)[:, 0]
+        for i in range(2):
+            b_i, b_next = tay.values[0][i], tay.values[0][i + 1]
+            grad = b_i.linear()  # d b_i / dx at x_k
+            # the worst input of the ball and the worst rate error: the least d b_i / dt
+            least = (grad * f).sum(-1) - u_max * (grad.unsqueeze(1) @ gm).squeeze(1).norm(dim=-1)
+            least = least - drift[4] * grad[:, 4].abs()
+            assert (least - (b_next.const - gains[:, i] * b_i.const) >= -1e-12).all()
+        # not vacuous: the error-free hierarchy fails the same check under the worst error
+        tay0 = iccbf_hierarchy_da(sys, ops.expand_state(x, 3), p, [gains[:, :-1]],
+                                  eps=[[e for e in lv] for lv in free.smoothing])  # fmt: skip
+        b0, b1 = tay0.values[0][0], tay0.values[0][1]
+        grad = b0.linear()
+        least = (grad * f).sum(-1) - drift[4] * grad[:, 4].abs()
+        assert (least - (b1.const - gains[:, 0] * b0.const) < 0).any()
+
+    def test_condition_holds_along_paths_with_the_true_spin(self):
+        """The filter is told omega, the chief spins at omega +- delta: the box holds the
+        paths and c_{u}(x(t)) (with the true rate) >= c_u(x_k) - nu along them. The error
+        is 100 times the adversary's over 1 s, so that its own term of the margin
+        (sup |d b_N / d phi| times the bound) is needed: without it this test fails."""
+        B = 32
+        sys, x, p, gains, drift, _, res = _drift_margin(B, seed=4, T=1.0, big=100.0)
+        assert res.ok.all()
+        nu, theta = res.nu[:, 0], gains[:, -1]
+        g = torch.Generator().manual_seed(1)
+        ck = res.hierarchy
+        worst, used = float("inf"), 0.0
+        for _ in range(4):
+            u = torch.randn(B, 2, generator=g, dtype=F64)
+            u = u / u.norm(dim=-1, keepdim=True) * sys.u_max(p)
+            delta = torch.where(torch.rand(B, generator=g, dtype=F64) < 0.5, -1.0, 1.0) * drift[4]
+            p_true = {**p, "omega": p["omega"] + delta}
+            path = rk4_paths(sys, x, p_true, lambda i, u=u: u, 1.0, substeps=10)
+            assert ((path - x[:, None]).abs() <= res.radius[:, None] * (1 + 1e-9)).all()
+            c0 = ck.Lf_bN[:, 0] + (ck.Lg_bN[:, 0] * u).sum(-1) + theta * ck.b_N[:, 0]
+            for t in range(1, path.shape[1]):
+                r = _hierarchy_like(res, sys, path[:, t], p, gains, drift)
+                bN, Lf, Lg = r.values[0][-1], r.Lf_bN[0], r.Lg_bN[0]
+                c = Lf.const + (Lg.const * u).sum(-1) + theta * bN.const
+                c = c + bN.linear()[:, 4] * delta  # the true rate's share of db_N/dt
+                slack = c - (c0 - nu)
+                worst = min(worst, float(slack.min()))
+                used = max(used, float(((c0 - c) / nu).max()))
+        assert worst >= -1e-12
+        assert used > 0.05  # not vacuous
+
+    def test_the_adversarial_env_states_its_error(self):
+        adv = DockingAdversarialEnv(2, seed=0)
+        bound = adv.model_error_bound()
+        assert bound.shape == (5,) and bound[4] == adv.settings.omega_step
+        assert (bound[:4] == 0).all() and DockingEnv(2, seed=0).model_error_bound() is None
+        filt = SafetyFilter(Docking(), margin="da", smoothing=1e-9, robust=1.0)
+        env = TransformedEnv(adv, filt)
+        assert torch.equal(env.transform._uncertainty(adv.observed_params()).drift, bound)
+        # and the told rate is at most one step away from the true one, over a rollout
+        zero = torch.zeros(2, filt.codec.action_dim)
+        td = env.rollout(30, policy=FixedGainPolicy(zero), break_when_any_done=False)
+        seen = td["next", "params", "omega"]
+        assert seen.shape == (2, 30)
+        assert (seen[:, 1:] - seen[:, :-1]).abs().max() <= bound[4] * (1 + 1e-12)
+        # the last step's true rate is the one told at the next step
+        assert ((adv._params["omega"] - seen[:, -1]).abs() <= bound[4] * (1 + 1e-12)).all()
+
+    def test_needs_smoothing(self):
+        sys, x, p, gains = _docking_states(4, seed=0)
+        unc = Uncertainty(torch.zeros(5), drift=torch.tensor([0.0, 0, 0, 0, 1e-4]))
+        with pytest.raises(ValueError, match="smoothing floor"):
+            TimeSampledMargin(sys, 2)(x, p, [gains[:, :-1]], gains[:, -1:], 0.1, unc)
 
 
 @pytest.mark.parametrize("task", ["cruise", "docking"])
