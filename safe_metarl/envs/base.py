@@ -448,18 +448,16 @@ class SafeControlEnv(EnvBase):
                 {k: v.clone() for k, v in self.observed_params().items()},
                 batch_size=self.batch_size,
             ),
-            **(
-                {keys.TRUE_PARAMS: TensorDict(
-                    {k: v.clone() for k, v in self._params.items()}, batch_size=self.batch_size
-                )}
-                if self.tells_stale_params else {}
-            ),  # fmt: skip
             keys.BARRIER_TRUE: h,
             keys.CLF_TRUE: V.unsqueeze(-1),
             keys.THRUST: thrust,
             keys.THRUST_NORM: thrust_norm.unsqueeze(-1),
             keys.STEP_COUNT: self._steps.unsqueeze(-1).clone(),
         }
+        if self.tells_stale_params:  # the parameters the dynamics use over the next step
+            out[keys.TRUE_PARAMS] = TensorDict(
+                {k: v.clone() for k, v in self._params.items()}, batch_size=self.batch_size
+            )
         if self.settings.critic_observation:
             out[keys.CRITIC_OBS] = self.critic_observe()
         return out
