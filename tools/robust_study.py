@@ -4,7 +4,13 @@ on one bank with noise on, for `filter.margin=none`, `da` and `filter.robust=k`.
 ```
 python tools/robust_study.py --task docking --episodes 500      # -> results/robust/docking.json
 python tools/robust_study.py --plot --table                      # -> docs/img/robust_tradeoff.png
+python tools/robust_study.py --task docking_adversarial --uncover-model-error \
+    --out results/robust/ablation/docking_adversarial_spin_uncovered.json
 ```
+
+`--uncover-model-error` is an ablation: the robust rows without the cover of the parameters
+the filter is told late (`filter.robust_model_error=false`: the adversarial chief's spin),
+to measure what covering it costs.
 
 Each row holds the bank's safe rates (ours: no failed QP and no negative barrier; the
 true state's, at the samples and between them), the QP failure rate, fuel, completion,
@@ -66,9 +72,12 @@ def bank_row(cfg, policy, keep: tuple[str, ...]) -> dict:
     return row
 
 
-def run(task: str, episodes: int, bank_seed: int, run_dir: str | None) -> dict:
+def run(task: str, episodes: int, bank_seed: int, run_dir: str | None,
+        uncover_model_error: bool = False) -> dict:  # fmt: skip
     rows = {}
-    for margin, robust in SETTINGS:
+    # the ablation: the robust rows only, without the cover of parameters told late
+    settings = [s for s in SETTINGS if s[1] is not None] if uncover_model_error else SETTINGS
+    for margin, robust in settings:
         if run_dir:
             cfg, policy = load_run(Path(run_dir))
             cfg = OmegaConf.create(OmegaConf.to_container(cfg, resolve=True))
@@ -77,6 +86,7 @@ def run(task: str, episodes: int, bank_seed: int, run_dir: str | None) -> dict:
         else:
             cfg = env_config(task, noise=True, margin=margin, robust=robust)
         with open_dict(cfg):
+            cfg.filter.robust_model_error = not uncover_model_error
             cfg.eval = OmegaConf.create(
                 {"episodes": episodes, "bank_seed": bank_seed, "bank_file": None}
             )
@@ -86,6 +96,7 @@ def run(task: str, episodes: int, bank_seed: int, run_dir: str | None) -> dict:
         print(task, label(margin, robust), json.dumps(row), flush=True)
     return {
         "task": task,
+        "model_error": "not covered (ablation)" if uncover_model_error else "covered",
         "policy": run_dir or "fixed gains",
         "episodes": episodes,
         "bank_seed": bank_seed,
@@ -165,6 +176,11 @@ def main() -> None:
     ap.add_argument("--plot", action="store_true", help=f"plot {OUT}/*.json")
     ap.add_argument("--table", action="store_true", help=f"print the docs table of {OUT}/*.json")
     ap.add_argument("--figure", default="docs/img/robust_tradeoff.png")
+    ap.add_argument(
+        "--uncover-model-error",
+        action="store_true",
+        help="ablation: robust rows without the cover of parameters told late",
+    )
     a = ap.parse_args()
     torch.set_num_threads(1)
     if a.plot or a.table:
@@ -175,7 +191,7 @@ def main() -> None:
         return
     if not a.task:
         ap.error("give --task (or --plot)")
-    res = run(a.task, a.episodes, a.bank_seed, a.run)
+    res = run(a.task, a.episodes, a.bank_seed, a.run, a.uncover_model_error)
     out = Path(a.out) if a.out else OUT / f"{a.task}.json"
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(res, indent=1) + "\n")

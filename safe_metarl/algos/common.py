@@ -154,6 +154,7 @@ def make_filter(system, task_cfg, filter_cfg) -> SafetyFilter:
         param_source=f.param_source,
         state_source=f.state_source,
         robust=f.robust,
+        robust_model_error=f.robust_model_error,
         smoothing=_smoothing(t.infimum_smoothing),
         substeps=f.substeps,
     )

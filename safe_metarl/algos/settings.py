@@ -355,6 +355,9 @@ class FilterConfig:
     # k >= 0: the noise-robust margin (the true state within k sigma of the measurement, thrust
     # errors within k sigma, the task's known disturbances; needs margin=da); null: off
     robust: float | None = None
+    # with robust: also cover the parameters the filter is told late (the adversarial chief's
+    # spin rate, SafeControlEnv.model_error_bound); false leaves them out (an ablation)
+    robust_model_error: bool = True
     # k: the filter re-solves every dt / k (margin for dt / k), the policy's gains held for dt
     substeps: int = 1
 

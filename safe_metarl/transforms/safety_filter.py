@@ -174,7 +174,8 @@ class SafetyFilter(Transform):
             `k` standard deviations, the executed command's saturation and the task's
             known disturbance (`SafeControlEnv.disturbance_bound`) and the error of the
             parameters it is told (`SafeControlEnv.model_error_bound`: the adversarial
-            chief's spin), all read from the base env; needs `margin="da"`. `None` (default): the paper's margin.
+            chief's spin; `robust_model_error=False` leaves it out, an ablation), all read
+            from the base env; needs `margin="da"`. `None` (default): the paper's margin.
         sample_time: control period `T` (s) for `margin="da"`; `None` reads
             `settings.dt` of the base env this transform is attached to. The margin is
             computed for `T / substeps`.
@@ -215,6 +216,7 @@ class SafetyFilter(Transform):
         param_source: str = "true",
         state_source: str = "measured",
         robust: float | None = None,
+        robust_model_error: bool = True,
         sample_time: float | None = None,
         margin_gradient_degree: int = 1,
         margin_max_iter: int = 10,
@@ -263,6 +265,7 @@ class SafetyFilter(Transform):
         self.param_source = param_source
         self.state_source = state_source
         self.robust = None if robust is None else float(robust)
+        self.robust_model_error = bool(robust_model_error)
         self._recorded = [keys.CONTROL, keys.QP_STATUS, keys.GAINS, keys.ICCBF, keys.MARGIN]
 
     # ----------------------------------------------------------------------- the filter
@@ -299,7 +302,9 @@ class SafetyFilter(Transform):
             thrust_angle=k * (nz.sigma_gamma + nz.sigma_beta) if on else 0.0,
             saturation_radius=u_max.amax(-1) if settings.saturation == "ball" else None,
             force=base.disturbance_bound(),
-            drift=base.model_error_bound() if hasattr(base, "model_error_bound") else None,
+            drift=base.model_error_bound()
+            if self.robust_model_error and hasattr(base, "model_error_bound")
+            else None,
         )
 
     def _base_env(self):

@@ -274,6 +274,20 @@ class TestModelError:
         # the last step's true rate is the one told at the next step
         assert ((adv._params["omega"] - seen[:, -1]).abs() <= bound[4] * (1 + 1e-12)).all()
 
+    def test_the_ablation_leaves_the_error_out(self):
+        """`filter.robust_model_error=false` (the config's key reaches the filter): no drift."""
+        from safe_metarl.algos.common import base_env_of, make_filter
+
+        cfg = env_config("docking_adversarial", noise=True, margin="da", robust=1.0)
+        adv = DockingAdversarialEnv(2, seed=0)
+        drifts = []
+        for cover in (True, False):
+            cfg.filter.robust_model_error = cover
+            env = TransformedEnv(adv, make_filter(adv.system, cfg.task, cfg.filter))
+            base = base_env_of(env)
+            drifts.append(env.transform._uncertainty(base.observed_params()).drift)
+        assert torch.equal(drifts[0], adv.model_error_bound()) and drifts[1] is None
+
     def test_needs_smoothing(self):
         sys, x, p, gains = _docking_states(4, seed=0)
         unc = Uncertainty(torch.zeros(5), drift=torch.tensor([0.0, 0, 0, 0, 1e-4]))
