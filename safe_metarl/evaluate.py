@@ -64,14 +64,20 @@ def evaluate(cfg: DictConfig) -> dict:
             run_cfg.eval[k] = cfg.eval.get(k)
         if cfg.eval.get("fixed_cache"):  # and a cache the caller names
             run_cfg.eval.fixed_cache = cfg.eval.fixed_cache
-        summary, per, rollout = run_bank(run_cfg, actor, progress=cfg.get("progress", True))
+        summary, per, rollout = run_bank(run_cfg, actor, progress=cfg.get("progress", True),
+                                         partial=run_dir / "eval.partial.pt")  # fmt: skip
         summary.update({"algo": run_cfg.algo.name, "backbone": run_cfg.backbone.name})
         if cfg.eval.get("compare_fixed", True):
-            summary.update(paired_vs_fixed(run_cfg, per))
+            summary.update(paired_vs_fixed(run_cfg, per, partial=run_dir / "fixed.partial.pt"))
         out = run_dir / "eval.json"
         task_cfg = run_cfg.task
     elif policy_kind == "fixed":
-        summary, per, rollout = run_bank(cfg, fixed_policy(cfg), progress=cfg.get("progress", True))
+        summary, per, rollout = run_bank(
+            cfg,
+            fixed_policy(cfg),
+            progress=cfg.get("progress", True),
+            partial=Path(str(cfg.output_dir)) / "eval.partial.pt",
+        )
         summary.update(
             {
                 "algo": "fixed",

@@ -331,9 +331,11 @@ def train(cfg: DictConfig) -> dict:
     save_checkpoint()
     summary = {}
     if cfg.eval.get("at_end", True):
-        summary, per, _ = run_bank(cfg, algo.actor.eval(), progress=bool(cfg.progress))
+        # resumable: a run stopped during its evaluation continues it when re-run
+        summary, per, _ = run_bank(cfg, algo.actor.eval(), progress=bool(cfg.progress),
+                                   partial=run_dir / "eval.partial.pt")  # fmt: skip
         if cfg.eval.get("compare_fixed", True):
-            summary.update(paired_vs_fixed(cfg, per))
+            summary.update(paired_vs_fixed(cfg, per, partial=run_dir / "fixed.partial.pt"))
         summary.update(
             {
                 "algo": cfg.algo.name,

@@ -53,6 +53,17 @@ def env_tensors(base) -> dict:
     return out
 
 
+def load_env_tensors(base, tensors: dict) -> None:
+    """Restore `env_tensors(base)` into a freshly built env of the same task."""
+    for name, value in tensors.items():
+        if not hasattr(base, name):
+            raise KeyError(
+                f"checkpoint holds env state {name!r} that {type(base).__name__} does not "
+                "have: the checkpoint belongs to another task or version"
+            )
+        setattr(base, name, value)
+
+
 def collector_state(collector, algo=None) -> dict:
     """What the collector's next batch depends on besides the policy's weights.
 
@@ -80,13 +91,7 @@ def load_collector_state(collector, state: dict, algo=None) -> None:
     base = _base_env(collector.env)
     if state.get("algo") is not None:
         algo.load_runtime_state(state["algo"])
-    for name, value in state["env"].items():
-        if not hasattr(base, name):
-            raise KeyError(
-                f"checkpoint holds env state {name!r} that {type(base).__name__} does not "
-                "have: the checkpoint belongs to another task or version"
-            )
-        setattr(base, name, value)
+    load_env_tensors(base, state["env"])
     carrier = state["carrier"]
     if not isinstance(carrier, TensorDictBase):
         raise TypeError(f"checkpoint carrier is a {type(carrier).__name__}, not a TensorDict")

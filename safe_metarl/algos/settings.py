@@ -92,6 +92,9 @@ class EvalConfig:
     # keep the fixed gains' per-episode results in this folder, keyed by task, filter,
     # bank and code, and reuse them (a study's cells on one task run the baseline once)
     fixed_cache: str | None = None
+    # a long bank rollout (train's final evaluation and its fixed baseline, evaluate) saves
+    # its progress this often (s) beside its results and resumes from it (0: never)
+    partial_every_s: float = 600.0
     # also evaluate every this many frames during training, logged as eval/* (0: off)
     every_frames: int = 0
     # cases in the periodic evaluation's bank (drawn from bank_seed)

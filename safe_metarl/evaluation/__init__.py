@@ -4,6 +4,7 @@
 * `rollout`: the fixed-gain policy, the task's bank and one deterministic run over it
   (`run_bank`), with the task's own metrics from its registry entry;
 * `paired`: the paired comparison with the fixed gains on the same cases;
+* `digest`: the keys of stored results (the fixed gains' cache, a rollout's progress);
 * `npz`: the arrays of `trajectories.npz` (the file `report` plots).
 
 This layer sits above `algos/` (it builds the filtered env from the config with

@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import hashlib
-import json
 import math
 import os
 import tempfile
@@ -11,8 +9,8 @@ import warnings
 from pathlib import Path
 
 import torch
-from omegaconf import OmegaConf
 
+from safe_metarl.evaluation.digest import bank_key
 from safe_metarl.evaluation.rollout import fixed_policy, run_bank
 
 
@@ -30,7 +28,9 @@ def paired_difference(per: dict[str, torch.Tensor], fixed: dict[str, torch.Tenso
     }
 
 
-def paired_vs_fixed(cfg, per: dict[str, torch.Tensor], progress: bool = False) -> dict:
+def paired_vs_fixed(
+    cfg, per: dict[str, torch.Tensor], progress: bool = False, partial: Path | None = None
+) -> dict:
     """Compare per-episode results with the fixed-gain baseline on the same cases.
 
     The baseline runs on the same bank with the same noise stream (common random numbers),
@@ -43,13 +43,18 @@ def paired_vs_fixed(cfg, per: dict[str, torch.Tensor], progress: bool = False) -
     under a key of everything they depend on ([`fixed_cache_key`][safe_metarl.evaluation.paired.fixed_cache_key]), so the cells of a
     study that share a task, filter and bank run it once (`vs_fixed_cache` in
     `eval.json` says whether this one was read from the cache).
+
+    `partial`: the baseline rollout's progress file (`run_bank(partial=...)`); with a
+    cache it sits beside the cache file instead, so cells share it too.
     """
     cache = cfg.eval.get("fixed_cache")
     path = None if not cache else Path(str(cache)) / f"{cfg.task.name}-{fixed_cache_key(cfg)}.pt"
     fixed = _load_cached(path, per) if path is not None else None
     hit = fixed is not None
     if fixed is None:
-        _, fixed, _ = run_bank(cfg, fixed_policy(cfg), progress=progress)
+        if path is not None:
+            partial = path.with_name(path.stem + ".partial.pt")
+        _, fixed, _ = run_bank(cfg, fixed_policy(cfg), progress=progress, partial=partial)
         if path is not None:
             _save_atomic(path, fixed)
     out = paired_difference(per, fixed)
@@ -70,66 +75,12 @@ def format_paired(summary: dict) -> str:
     )
 
 
-def _package_digest() -> str:
-    """SHA-256 of the package's code and packaged configs, and of the library versions."""
-    import tensordict
-    import torchrl
-
-    root = Path(__file__).resolve().parents[1]
-    h = hashlib.sha256(
-        f"{torch.__version__} {torchrl.__version__} {tensordict.__version__}".encode()
-    )
-    for f in sorted(p for p in root.rglob("*") if p.suffix in (".py", ".yaml") and p.is_file()):
-        h.update(str(f.relative_to(root)).encode())
-        h.update(f.read_bytes())
-    return h.hexdigest()
-
-
-#: taken when the package is imported (a run's start), so a baseline computed with the
-#: code this process runs is never stored under the key of files edited since
-_CODE_DIGEST = _package_digest()
-
-
-def _file_digest(path: str) -> str:
-    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
-
-
 def fixed_cache_key(cfg) -> str:
-    """The key of the fixed-gain baseline's cached per-episode results.
-
-    It covers everything the baseline's rollout reads: the task and filter configs, the
-    device, the thread count, whether the compiled DA product is in use, the bank (cases,
-    seed, a bank file's bytes), the package's code and library versions as imported by
-    this process, and the code of a task registered outside the package (`task.module`).
-    A cache never outlives a change that could move its numbers.
-    """
-    from safe_metarl.envs import get_task
-    from safe_metarl.maths import da_native
-
-    bank_file = cfg.eval.get("bank_file")
-    spec = get_task(str(cfg.task.name))
-    external = None
-    if spec.external:
-        import importlib
-
-        mod = importlib.import_module(spec.module)
-        external = (
-            _file_digest(str(mod.__file__)) if getattr(mod, "__file__", None) else spec.module
-        )
-    blob = {
-        "task": OmegaConf.to_container(cfg.task, resolve=True),
-        "filter": OmegaConf.to_container(cfg.filter, resolve=True),
-        "device": str(cfg.get("device", "cpu")),
-        "threads": torch.get_num_threads(),
-        "native_da": da_native.available(),
-        "episodes": int(cfg.eval.episodes),
-        "bank_seed": int(cfg.eval.bank_seed),
-        "bank_file": None if not bank_file else _file_digest(str(bank_file)),
-        "code": _CODE_DIGEST,
-        "external_task": external,
-    }
-    text = json.dumps(blob, sort_keys=True, default=str)
-    return hashlib.sha256(text.encode()).hexdigest()[:20]
+    """The key of the fixed-gain baseline's cached per-episode results
+    ([`bank_key`][safe_metarl.evaluation.digest.bank_key]: the task and filter configs,
+    the device and threads, the compiled DA product, the bank, the code as imported by
+    this process). A cache never outlives a change that could move its numbers."""
+    return bank_key(cfg)
 
 
 def _load_cached(path: Path, per: dict[str, torch.Tensor]) -> dict[str, torch.Tensor] | None:

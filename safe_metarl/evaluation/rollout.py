@@ -8,6 +8,10 @@ reproduces its evaluation exactly.
 
 from __future__ import annotations
 
+import os
+import tempfile
+import time
+import warnings
 from pathlib import Path
 
 import torch
@@ -17,9 +21,11 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type, step_mdp
 
 from safe_metarl import keys
 from safe_metarl.algos.common import base_env_of, fixed_gain_action, make_base_env, make_env
+from safe_metarl.algos.loop import env_tensors, load_env_tensors
 from safe_metarl.envs.base import SafeControlEnv
 from safe_metarl.envs.registry import TaskSpec, get_task
 from safe_metarl.evaluation.bank import EvalBank
+from safe_metarl.evaluation.digest import bank_key, module_digest
 from safe_metarl.evaluation.metrics import episode_metrics, first_episode_mask, summarize
 from safe_metarl.progress import progress_bar
 
@@ -85,6 +91,64 @@ def task_metrics(
     return summary, per
 
 
+class PartialRollout:
+    """The saved progress of one bank rollout (`run_bank(partial=...)`), under its key.
+
+    The file holds the next step's index and input tensordict (the policy's recurrent
+    state included), the done mask, the steps so far, the base env's tensors and both
+    random streams: a resumed rollout continues exactly where the saved one stood. A file
+    of another key (another policy, config, bank or code) is ignored and overwritten.
+    """
+
+    def __init__(self, path: Path, key: str, every_s: float):
+        self.path, self.key, self.every_s = Path(path), key, float(every_s)
+        self._last = time.monotonic()
+
+    def load(self) -> dict | None:
+        if not self.path.is_file():
+            return None
+        try:
+            state = torch.load(self.path, map_location="cpu", weights_only=False)
+        except Exception:  # a torn or foreign file: start over
+            return None
+        return state if isinstance(state, dict) and state.get("key") == self.key else None
+
+    def due(self) -> bool:
+        return self.every_s > 0 and time.monotonic() - self._last >= self.every_s
+
+    def save(self, state: dict) -> None:
+        """Write atomically (a failure warns and the rollout goes on)."""
+        tmp = None
+        try:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            # a file of its own: two runs sharing a cache's partial never write one file
+            fd, tmp = tempfile.mkstemp(dir=self.path.parent, suffix=".tmp")
+            os.close(fd)
+            torch.save({"key": self.key, **state}, tmp)
+            os.replace(tmp, self.path)
+            tmp = None
+        except OSError as exc:
+            warnings.warn(f"could not save the rollout's progress to {self.path}: {exc}",
+                          stacklevel=2)  # fmt: skip
+        finally:
+            if tmp is not None and os.path.exists(tmp):
+                os.unlink(tmp)
+        self._last = time.monotonic()
+
+    def remove(self) -> None:
+        self.path.unlink(missing_ok=True)
+
+
+def _bank_digest(bank: EvalBank) -> str:
+    import hashlib
+
+    h = hashlib.sha256(str(bank.seed).encode())
+    for name, t in [("x0", bank.x0), *sorted(bank.params.items())]:
+        h.update(name.encode())
+        h.update(t.detach().cpu().contiguous().view(torch.uint8).numpy().tobytes())
+    return h.hexdigest()
+
+
 @torch.no_grad()
 def run_bank(
     cfg,
@@ -92,12 +156,19 @@ def run_bank(
     progress: bool = True,
     deterministic: bool = True,
     bank: EvalBank | None = None,
+    partial: str | Path | None = None,
 ):
     """Run `policy` on the task's bank; returns `(summary, per_episode, rollout)`.
 
     `deterministic=False` samples from the policy (as during training) instead of using
     its deterministic action. `bank` replaces the task's bank (`load_bank`); the
     tuning command runs a grid of gains as one bank of cases x grid points.
+
+    `partial`: a file the rollout saves its progress to every `eval.partial_every_s`
+    seconds (default 600; 0: never) and resumes from when it belongs to the same policy,
+    config, bank and code ([`bank_key`][safe_metarl.evaluation.digest.bank_key]); it is
+    removed when the rollout ends. A resumed rollout gives the same numbers as one that
+    ran through (tested). `train` and `evaluate` keep theirs in the run directory.
     """
     bank = load_bank(cfg) if bank is None else bank
     n = len(bank)
@@ -107,11 +178,28 @@ def run_bank(
     base = base_env_of(env)
     horizon = base.settings.horizon
     steps = []
+    saver = None
+    if partial is not None:
+        key = bank_key(cfg, policy=module_digest(policy), deterministic=bool(deterministic),
+                       cases=_bank_digest(bank))  # fmt: skip
+        saver = PartialRollout(Path(partial), key, float(cfg.eval.get("partial_every_s", 600)))
     mode = ExplorationType.DETERMINISTIC if deterministic else ExplorationType.RANDOM
     with set_exploration_type(mode):
         td = env.reset(bank.reset_td()).exclude(keys.INIT_STATE, keys.INIT_PARAMS)
         done = torch.zeros(n, dtype=torch.bool)
-        for _ in progress_bar(range(horizon), desc=f"eval {cfg.task.name}", enabled=progress):
+        start = 0
+        saved = None if saver is None else saver.load()
+        if saved is not None:  # the random streams and the episodes in flight as saved
+            td, done, start = saved["td"], saved["done"], int(saved["t"])
+            steps = list(saved["steps"].unbind(1))
+            load_env_tensors(base, saved["env"])
+            torch.set_rng_state(saved["rng"]["torch"])
+            base.rng.set_state(saved["rng"]["env"])
+            if progress:
+                print(f"eval {cfg.task.name}: resuming at step {start} of {horizon} "
+                      f"({saver.path})", flush=True)  # fmt: skip
+        desc = f"eval {cfg.task.name}"
+        for t in progress_bar(range(start, horizon), desc=desc, enabled=progress):
             td = policy(td)
             td = env.step(td)
             steps.append(
@@ -121,6 +209,19 @@ def run_bank(
             if bool(done.all()):
                 break
             td = step_mdp(td)
+            if saver is not None and saver.due():
+                saver.save(
+                    {
+                        "t": t + 1,
+                        "td": td,
+                        "done": done,
+                        "steps": torch.stack(steps, dim=1),
+                        "env": env_tensors(base),
+                        "rng": {"torch": torch.get_rng_state(), "env": base.rng.get_state()},
+                    }
+                )
+    if saver is not None:
+        saver.remove()
     rollout = torch.stack(steps, dim=1)
     spec = get_task(str(cfg.task.name))
     summary, per = task_metrics(spec, base, rollout)

@@ -1,0 +1,88 @@
+"""Keys of evaluation results kept on disk: what a bank rollout's numbers depend on.
+
+One home for the digests behind `eval.fixed_cache` (the fixed gains' per-episode results,
+reused across a study's cells) and the resumable bank rollout's partial file (`run_bank`
+with `partial=`): a stored result is reused only under the key it was computed with.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from pathlib import Path
+
+import torch
+from omegaconf import OmegaConf
+
+
+def _package_digest() -> str:
+    """SHA-256 of the package's code and packaged configs, and of the library versions."""
+    import tensordict
+    import torchrl
+
+    root = Path(__file__).resolve().parents[1]
+    h = hashlib.sha256(
+        f"{torch.__version__} {torchrl.__version__} {tensordict.__version__}".encode()
+    )
+    for f in sorted(p for p in root.rglob("*") if p.suffix in (".py", ".yaml") and p.is_file()):
+        h.update(str(f.relative_to(root)).encode())
+        h.update(f.read_bytes())
+    return h.hexdigest()
+
+
+#: taken when the package is imported (a run's start), so a result computed with the code
+#: this process runs is never stored under the key of files edited since
+CODE_DIGEST = _package_digest()
+
+
+def file_digest(path: str) -> str:
+    """SHA-256 of a file's bytes."""
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+
+
+def module_digest(module) -> str:
+    """SHA-256 of a module's tensors (parameters and buffers, with their names, dtypes and
+    shapes): a policy's identity for a stored rollout."""
+    h = hashlib.sha256()
+    for name, t in sorted(module.state_dict().items()):
+        t = t.detach().cpu().contiguous()
+        h.update(f"{name} {t.dtype} {tuple(t.shape)}".encode())
+        h.update(t.view(torch.uint8).numpy().tobytes() if t.numel() else b"")
+    return h.hexdigest()
+
+
+def bank_key(cfg, **extra) -> str:
+    """The key of a bank rollout's results under `cfg` (20 hex digits).
+
+    It covers everything the rollout reads besides the policy: the task and filter
+    configs, the device, the thread count, whether the compiled DA product is in use, the
+    bank (cases, seed, a bank file's bytes), the package's code and library versions as
+    imported by this process, the code of a task registered outside the package
+    (`task.module`), and the `extra` entries (e.g. the policy's digest).
+    """
+    from safe_metarl.envs import get_task
+    from safe_metarl.maths import da_native
+
+    bank_file = cfg.eval.get("bank_file")
+    spec = get_task(str(cfg.task.name))
+    external = None
+    if spec.external:
+        import importlib
+
+        mod = importlib.import_module(spec.module)
+        external = file_digest(str(mod.__file__)) if getattr(mod, "__file__", None) else spec.module
+    blob = {
+        "task": OmegaConf.to_container(cfg.task, resolve=True),
+        "filter": OmegaConf.to_container(cfg.filter, resolve=True),
+        "device": str(cfg.get("device", "cpu")),
+        "threads": torch.get_num_threads(),
+        "native_da": da_native.available(),
+        "episodes": int(cfg.eval.episodes),
+        "bank_seed": int(cfg.eval.bank_seed),
+        "bank_file": None if not bank_file else file_digest(str(bank_file)),
+        "code": CODE_DIGEST,
+        "external_task": external,
+        **extra,
+    }
+    text = json.dumps(blob, sort_keys=True, default=str)
+    return hashlib.sha256(text.encode()).hexdigest()[:20]
