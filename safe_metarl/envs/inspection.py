@@ -40,6 +40,7 @@ from torchrl.data import Unbounded
 from safe_metarl.envs.base import EnvSettings, NoiseModel, RewardWeights, SafeControlEnv
 from safe_metarl.envs.registry import TimeSeries, register_scenario
 from safe_metarl.systems.inspection import (
+    SUN_BARRIER_FORMS,
     Inspection,
     InspectionAdversarial,
     cluster_direction,
@@ -62,6 +63,9 @@ class InspectionSettings(EnvSettings):
         init_range: `(min, max)` initial range (m).
         init_sun_angle: smallest initial boresight-Sun angle `θ_b` (rad); closer
             positions are mirrored through the chief.
+        sun_barrier: `"angle"` (the paper's `θ_b - α_FOV/2`, default) or `"cosine"`
+            (`cos(α_FOV/2) - cos θ_b`: the same set, smooth where the angle has its kink,
+            at `θ_b = π`; see `safe_metarl.systems.inspection.Inspection`).
     """
 
     n_points: int = 100
@@ -69,6 +73,7 @@ class InspectionSettings(EnvSettings):
     kmeans_iters: int = 10
     init_range: tuple[float, float] = (50.0, 100.0)
     init_sun_angle: float = math.radians(40.0)
+    sun_barrier: str = "angle"
 
 
 def default_settings(**overrides) -> InspectionSettings:
@@ -111,6 +116,14 @@ class InspectionEnv(SafeControlEnv):
 
     def __init__(self, num_envs: int = 1, settings: InspectionSettings | None = None, **kwargs):
         settings = settings or default_settings()
+        if settings.sun_barrier not in SUN_BARRIER_FORMS:
+            raise ValueError(
+                f"task.settings.sun_barrier must be one of {SUN_BARRIER_FORMS}, "
+                f"got {settings.sun_barrier!r}"
+            )
+        if settings.sun_barrier != self.system.sun_barrier:  # an instance system
+            sys0 = self.system
+            self.system = type(sys0)(sys0.fov, sys0.mu, sun_barrier=settings.sun_barrier)
         if settings.obs_high[7] != settings.n_points:
             # keep the count's scaling consistent with the number of points
             hi = (*settings.obs_high[:7], float(settings.n_points), *settings.obs_high[8:])

@@ -56,6 +56,9 @@ from safe_metarl.systems import ops
 from safe_metarl.systems.base import ControlAffineSystem, HiddenParam, Num
 from safe_metarl.systems.docking import MU_EARTH, mean_motion
 
+#: the Sun exclusion's barrier functions (`Inspection(sun_barrier=...)`)
+SUN_BARRIER_FORMS = ("angle", "cosine")
+
 
 class Inspection(ControlAffineSystem):
     """3-D CW inspection: state `[x, y, z, vx, vy, vz, theta_s]`, per-axis thrust box,
@@ -64,6 +67,12 @@ class Inspection(ControlAffineSystem):
     Args:
         fov: the sensor's full field of view `alpha_FOV` (rad).
         mu: gravitational parameter (m^3/s^2).
+        sun_barrier: the Sun exclusion's barrier function: `"angle"` (the paper's,
+            $h_3 = \theta_b - \alpha_{FOV}/2$, rad) or `"cosine"` ($h_3 = \\cos(\alpha_{FOV}/2)
+            - \\cos\theta_b$, the same safe set; a departure: the angle is not differentiable
+            where the boresight points straight away from the Sun, $\theta_b = \\pi$, and
+            its derivatives, hence the margin's bounds, blow up near there; see
+            `docs/scenarios/inspection.md`, "The Sun barrier's kink").
 
     Examples:
         >>> import math, torch
@@ -91,11 +100,16 @@ class Inspection(ControlAffineSystem):
         "keep_in_radius": HiddenParam(800.0, 0.1),
     }
 
-    def __init__(self, fov: float = math.radians(60.0), mu: float = MU_EARTH):
+    def __init__(
+        self, fov: float = math.radians(60.0), mu: float = MU_EARTH, sun_barrier: str = "angle"
+    ):
         if not 0 < fov < math.pi:
             raise ValueError(f"fov must be in (0, pi) rad, got {fov}")
+        if sun_barrier not in SUN_BARRIER_FORMS:
+            raise ValueError(f"sun_barrier must be one of {SUN_BARRIER_FORMS}, got {sun_barrier!r}")
         self.fov = float(fov)
         self.mu = float(mu)
+        self.sun_barrier = sun_barrier
 
     def mean_motion(self, p: Mapping[str, Tensor]) -> Tensor:
         """`n` (rad/s) of each environment: `(B,)`."""
@@ -135,12 +149,15 @@ class Inspection(ControlAffineSystem):
 
     def barriers(self, x: Num, p: Mapping[str, Tensor]) -> Num:
         r = ops.norm(ops.stack((x[..., 0], x[..., 1], x[..., 2]), dim=-1))
+        if self.sun_barrier == "cosine":
+            # cos(fov/2) - cos(theta_b), cos(theta_b) = b.s / |b| = -(x c + y s) / |r|:
+            # smooth wherever r != 0 (the keep-out zone keeps r away from 0)
+            c, s = ops.cos(x[..., 6]), ops.sin(x[..., 6])
+            sun = math.cos(0.5 * self.fov) + (x[..., 0] * c + x[..., 1] * s) / r
+        else:
+            sun = self.boresight_sun_angle(x) - 0.5 * self.fov
         return ops.stack(
-            (
-                r - (p["chief_radius"] + p["deputy_radius"]),
-                p["keep_in_radius"] - r,
-                self.boresight_sun_angle(x) - 0.5 * self.fov,
-            ),
+            (r - (p["chief_radius"] + p["deputy_radius"]), p["keep_in_radius"] - r, sun),
             dim=-1,
         )
 

@@ -147,8 +147,43 @@ class TestInspection:
             fd.append(((hp - hm) / (2 * eps)).item())
         assert g[0].tolist() == pytest.approx(fd, rel=1e-6, abs=1e-9)
 
+    def test_cosine_sun_barrier_is_the_same_set_without_the_kink(self):
+        """`sun_barrier="cosine"`: cos(fov/2) - cos(theta_b) has the angle's sign everywhere
+        and its zero set; at theta_b = pi (boresight straight away from the Sun) the angle
+        has a kink and the margin's bounds over a box around it blow up, the cosine's not."""
+        from safe_metarl.safety.margin import TimeSampledMargin
+
+        ang, cos = Inspection(), Inspection(sun_barrier="cosine")
+        _, x, _, p = _random_case(256, seed=3)
+        ha, hc = ang.barriers(x, p), cos.barriers(x, p)
+        assert torch.equal(ha[:, :2], hc[:, :2])
+        assert (torch.sign(ha[:, 2]) == torch.sign(hc[:, 2])).all()
+        assert torch.allclose(hc[:, 2], math.cos(math.pi / 6) - torch.cos(ha[:, 2] + math.pi / 6))
+        # on the cone's boundary both vanish
+        a = math.pi - math.pi / 6  # deputy 150 deg from the Sun: boresight 30 deg off it
+        edge = torch.tensor([[80 * math.cos(a), 80 * math.sin(a), 0, 0, 0, 0, 0.0]], dtype=F64)
+        q = ang.nominal_params(1)
+        assert abs(float(ang.barriers(edge, q)[0, 2])) < 1e-12
+        assert abs(float(cos.barriers(edge, q)[0, 2])) < 1e-12
+        # the Sun straight behind the deputy, moving across the Sun line: theta_b = pi
+        B = 4
+        q = ang.nominal_params(B)
+        x = torch.tensor([[100.0, 0.0, 0.05, 0.0, 0.05, 0.0, 0.0]] * B, dtype=F64)
+        x[:, 1] = torch.tensor([-0.05, -0.01, 0.01, 0.05], dtype=F64)
+        th = [torch.tensor([[0.003, 1.0]] * B, dtype=F64)] * 3
+        thN = torch.full((B, 3), 0.3, dtype=F64)
+        nu = {}
+        for name, sys in (("angle", ang), ("cosine", cos)):
+            res = TimeSampledMargin(sys, 2, smoothing=1e-9)(x, q, th, thN, 1.0)
+            nu[name] = torch.where(res.ok, res.nu[:, 2], torch.full_like(res.nu[:, 2], math.inf))
+        # the kink: the angle's margin at least 100x the cosine's (or not certified at all)
+        assert (nu["cosine"] < 1e-2).all()
+        assert (nu["angle"] > 100 * nu["cosine"]).all()
+        with pytest.raises(ValueError, match="sun_barrier"):
+            Inspection(sun_barrier="degrees")
+
     def test_da_path_constant_parts_equal_tensor_results(self):
-        for sys in (Inspection(), InspectionAdversarial()):
+        for sys in (Inspection(), InspectionAdversarial(), Inspection(sun_barrier="cosine")):
             _, x, _, p = _random_case(4, seed=12)
             if "push_dv_total" in sys.params:
                 p["push_dv_total"] = torch.full((4,), 2.0, dtype=F64)
