@@ -139,6 +139,17 @@ class PartialRollout:
         self.path.unlink(missing_ok=True)
 
 
+def _internal_keys(td) -> list:
+    """The keys of a step that no metric reads: the modules' own entries (`actor_*`,
+    `critic_*`, `_*`, recurrent states), at the top level and under `"next"`."""
+    prefixes = ("actor_", "critic_", "_")
+    return [
+        k
+        for k in td.keys(include_nested=True)
+        if (k if isinstance(k, str) else k[-1]).startswith(prefixes)
+    ]
+
+
 def _bank_digest(bank: EvalBank) -> str:
     import hashlib
 
@@ -202,9 +213,9 @@ def run_bank(
         for t in progress_bar(range(start, horizon), desc=desc, enabled=progress):
             td = policy(td)
             td = env.step(td)
-            steps.append(
-                td.exclude(*[k for k in td.keys() if str(k).startswith(("actor_", "critic_", "_"))])
-            )
+            # the modules' recurrent states (also under "next": Mamba2's are ~20 kB an
+            # env-step, 13 GB over inspection's 500 x 1224) are not part of the record
+            steps.append(td.exclude(*_internal_keys(td)))
             done |= td.get(("next", keys.DONE)).reshape(n)
             if bool(done.all()):
                 break
