@@ -1,6 +1,8 @@
 """A bank rollout stopped part-way resumes from its saved progress to the same numbers."""
 
 import contextlib
+import os
+import time
 
 import pytest
 import torch
@@ -66,13 +68,14 @@ def test_a_stopped_rollout_resumes_to_the_same_numbers(tmp_path, task, learned):
     stop = 4 if task == "inspection" else 17
     with _counted(policy, stop_at=stop), pytest.raises(_Stop):
         run_bank(cfg, policy, progress=False, partial=path)
-    saved = torch.load(path, weights_only=False)
+    (file,) = tmp_path.glob("eval.partial-*.pt")  # the key in the name
+    saved = torch.load(file, weights_only=False)
     assert saved["t"] == stop - 1 and len(saved["steps"].unbind(1)) == stop - 1
     with _counted(policy) as calls:
         out = run_bank(cfg, policy, progress=False, partial=path)
     assert calls[0] == horizon - (stop - 1)  # it resumed: the first steps were not rerun
     _same(ref, out)
-    assert not path.exists()  # removed once the rollout ends
+    assert not list(tmp_path.glob("*.pt"))  # removed once the rollout ends
 
 
 def test_a_partial_of_another_policy_is_not_used(tmp_path):
@@ -82,9 +85,14 @@ def test_a_partial_of_another_policy_is_not_used(tmp_path):
     b = FixedGainPolicy(a.action * 0.5)
     with _counted(a, stop_at=9), pytest.raises(_Stop):
         run_bank(cfg, a, progress=False, partial=path)
-    assert path.is_file()
+    (kept,) = tmp_path.glob("eval.partial-*.pt")
     ref = run_bank(cfg, b, progress=False)
     with _counted(b) as calls:
         out = run_bank(cfg, b, progress=False, partial=path)
     assert calls[0] == ref[2].batch_size[1]  # from the start
     _same(ref, out)
+    assert kept.is_file()  # another policy's progress: neither read nor removed
+    old = time.time() - 2 * 3600  # ... until abandoned for two hours: then swept
+    os.utime(kept, (old, old))
+    run_bank(cfg, b, progress=False, partial=path)
+    assert not kept.exists()

@@ -50,7 +50,7 @@ class TestEntryPoints:
         for f in ("config.yaml", "checkpoint.pt", "eval.json"):
             assert (tmp_path / f).exists(), f
         assert (tmp_path / "logs").is_dir()
-        assert not list(tmp_path.glob("*.partial.pt"))  # the rollouts' progress, removed
+        assert not list(tmp_path.glob("*partial*"))  # the rollouts' progress, removed
         ev = json.loads((tmp_path / "eval.json").read_text())
         for k in (
             "task",

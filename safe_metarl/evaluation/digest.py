@@ -14,25 +14,51 @@ from pathlib import Path
 import torch
 from omegaconf import OmegaConf
 
+#: the parts of the package a bank rollout's numbers depend on: the maths, systems,
+#: filter, envs, models and the rollout itself. Entry points, reports, tools, docs, the
+#: study runner and the packaged configs (which reach a rollout only through the config
+#: it runs, itself in the key) are not: editing them keeps stored results valid.
+NUMERICS = (
+    "keys.py",
+    "maths",
+    "systems",
+    "safety",
+    "envs",
+    "transforms",
+    "modules",
+    "algos",
+    "evaluation/rollout.py",
+    "evaluation/metrics.py",
+    "evaluation/bank.py",
+)
 
-def _package_digest() -> str:
-    """SHA-256 of the package's code and packaged configs, and of the library versions."""
+
+def _package_digest(parts: tuple[str, ...] | None = None) -> str:
+    """SHA-256 of the package's code and packaged configs (or of the `parts`, paths
+    relative to the package), and of the library versions."""
+    import clarabel
+    import numpy
     import tensordict
     import torchrl
 
     root = Path(__file__).resolve().parents[1]
-    h = hashlib.sha256(
-        f"{torch.__version__} {torchrl.__version__} {tensordict.__version__}".encode()
-    )
-    for f in sorted(p for p in root.rglob("*") if p.suffix in (".py", ".yaml") and p.is_file()):
-        h.update(str(f.relative_to(root)).encode())
+    versions = (torch, torchrl, tensordict, numpy, clarabel)
+    h = hashlib.sha256(" ".join(getattr(m, "__version__", "?") for m in versions).encode())
+    files = sorted(p for p in root.rglob("*") if p.suffix in (".py", ".yaml") and p.is_file())
+    for f in files:
+        rel = f.relative_to(root).as_posix()
+        if parts is not None and not any(rel == q or rel.startswith(q + "/") for q in parts):
+            continue
+        h.update(rel.encode())
         h.update(f.read_bytes())
     return h.hexdigest()
 
 
 #: taken when the package is imported (a run's start), so a result computed with the code
-#: this process runs is never stored under the key of files edited since
+#: this process runs is never stored under the key of files edited since: the whole
+#: package, and the part a rollout's numbers depend on (`NUMERICS`, used in the keys)
 CODE_DIGEST = _package_digest()
+NUMERICS_DIGEST = _package_digest(NUMERICS)
 
 
 def file_digest(path: str) -> str:
@@ -56,8 +82,8 @@ def bank_key(cfg, **extra) -> str:
 
     It covers everything the rollout reads besides the policy: the task and filter
     configs, the device, the thread count, whether the compiled DA product is in use, the
-    bank (cases, seed, a bank file's bytes), the package's code and library versions as
-    imported by this process, the code of a task registered outside the package
+    bank (cases, seed, a bank file's bytes), the package's numerical code (`NUMERICS`) and
+    library versions as imported by this process, the code of a task registered outside the package
     (`task.module`), and the `extra` entries (e.g. the policy's digest).
     """
     from safe_metarl.envs import get_task
@@ -80,7 +106,7 @@ def bank_key(cfg, **extra) -> str:
         "episodes": int(cfg.eval.episodes),
         "bank_seed": int(cfg.eval.bank_seed),
         "bank_file": None if not bank_file else file_digest(str(bank_file)),
-        "code": CODE_DIGEST,
+        "code": NUMERICS_DIGEST,
         "external_task": external,
         **extra,
     }

@@ -15,6 +15,7 @@ import warnings
 from pathlib import Path
 
 import torch
+from omegaconf import OmegaConf
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torchrl.envs.utils import ExplorationType, set_exploration_type, step_mdp
@@ -96,13 +97,30 @@ class PartialRollout:
 
     The file holds the next step's index and input tensordict (the policy's recurrent
     state included), the done mask, the steps so far, the base env's tensors and both
-    random streams: a resumed rollout continues exactly where the saved one stood. A file
-    of another key (another policy, config, bank or code) is ignored and overwritten.
+    random streams: a resumed rollout continues exactly where the saved one stood. Its
+    name carries the key (`eval.partial.pt` -> `eval.partial-<key>.pt`), so runs of other
+    policies, configs, banks or code never read, overwrite or remove it; files of other
+    keys untouched for an hour (or three save intervals) are swept as abandoned.
     """
 
     def __init__(self, path: Path, key: str, every_s: float):
-        self.path, self.key, self.every_s = Path(path), key, float(every_s)
+        base = Path(path)
+        stem = base.name[: -len(".pt")] if base.name.endswith(".pt") else base.name
+        self.path = base.with_name(f"{stem}-{key[:16]}.pt")
+        self.key, self.every_s = key, float(every_s)
+        self._sweep(base.parent, stem, max(3600.0, 3.0 * self.every_s))
         self._last = time.monotonic()
+
+    def _sweep(self, folder: Path, stem: str, age_s: float) -> None:
+        if not folder.is_dir():
+            return
+        now = time.time()
+        for f in [*folder.glob(f"{stem}-*.pt"), *folder.glob("tmp*.tmp")]:
+            try:
+                if f != self.path and now - f.stat().st_mtime > age_s:
+                    f.unlink()
+            except OSError:  # gone already, or not ours to remove
+                pass
 
     def load(self) -> dict | None:
         if not self.path.is_file():
@@ -191,8 +209,10 @@ def run_bank(
     steps = []
     saver = None
     if partial is not None:
+        policy_cfg = {k: OmegaConf.to_container(cfg[k], resolve=True) if k in cfg else None
+                      for k in ("backbone", "algo")}  # fmt: skip
         key = bank_key(cfg, policy=module_digest(policy), deterministic=bool(deterministic),
-                       cases=_bank_digest(bank))  # fmt: skip
+                       cases=_bank_digest(bank), policy_cfg=policy_cfg)  # fmt: skip
         saver = PartialRollout(Path(partial), key, float(cfg.eval.get("partial_every_s", 600)))
     mode = ExplorationType.DETERMINISTIC if deterministic else ExplorationType.RANDOM
     with set_exploration_type(mode):

@@ -35,6 +35,7 @@ BARRIER_LABELS = {
     "keep_out": ("keep-out distance", "m"),
     "keep_in": ("keep-in distance", "m"),
     "sun": ("Sun-exclusion angle", "rad"),
+    "sun_cos": ("Sun-exclusion margin, cos(FOV/2) - cos(θ_b)", "-"),
 }
 
 

@@ -423,10 +423,10 @@ class TimeSampledMargin:
         sat = None if rob is None else rob.saturation_radius
         push = None if rob is None else rob.force
         drift = None if rob is None or rob.drift is None else rob.drift.to(xs).expand(B, n)
-        if drift is not None and not bool((drift > 0).any()):
-            drift = None  # no model error anywhere: the paper's hierarchy and margin
         if drift is not None and bool((drift < 0).any() | ~torch.isfinite(drift).all()):
             raise ValueError("Uncertainty.drift must be finite and >= 0")
+        if drift is not None and not bool((drift > 0).any()):
+            drift = None  # no model error anywhere: the paper's hierarchy and margin
         if drift is not None and None in self.smoothing:
             raise ValueError(
                 "Uncertainty.drift needs a smoothing floor for every barrier (its worst case "

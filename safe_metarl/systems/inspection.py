@@ -110,6 +110,8 @@ class Inspection(ControlAffineSystem):
         self.fov = float(fov)
         self.mu = float(mu)
         self.sun_barrier = sun_barrier
+        if sun_barrier == "cosine":  # another quantity (dimensionless): another name
+            self.barrier_names = ("keep_out", "keep_in", "sun_cos")
 
     def mean_motion(self, p: Mapping[str, Tensor]) -> Tensor:
         """`n` (rad/s) of each environment: `(B,)`."""

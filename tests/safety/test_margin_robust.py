@@ -293,6 +293,11 @@ class TestModelError:
         unc = Uncertainty(torch.zeros(5), drift=torch.tensor([0.0, 0, 0, 0, 1e-4]))
         with pytest.raises(ValueError, match="smoothing floor"):
             TimeSampledMargin(sys, 2)(x, p, [gains[:, :-1]], gains[:, -1:], 0.1, unc)
+        m = TimeSampledMargin(sys, 2, smoothing=1e-9)
+        for bad in (-1e-4, float("nan")):
+            unc = Uncertainty(torch.zeros(5), drift=torch.tensor([0.0, 0, 0, 0, bad]))
+            with pytest.raises(ValueError, match="drift must be finite"):
+                m(x, p, [gains[:, :-1]], gains[:, -1:], 0.1, unc)
 
 
 @pytest.mark.parametrize("task", ["cruise", "docking"])

@@ -181,6 +181,7 @@ class TestInspection:
         assert (nu["angle"] > 100 * nu["cosine"]).all()
         with pytest.raises(ValueError, match="sun_barrier"):
             Inspection(sun_barrier="degrees")
+        assert cos.barrier_names[2] == "sun_cos" and Inspection.barrier_names[2] == "sun"
 
     def test_da_path_constant_parts_equal_tensor_results(self):
         for sys in (Inspection(), InspectionAdversarial(), Inspection(sun_barrier="cosine")):
