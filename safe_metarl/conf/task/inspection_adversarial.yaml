@@ -15,7 +15,7 @@ settings:                  # null keeps the scenario default (safe_metarl.envs.i
   horizon: null            # steps per episode (1224); the push is spread over it
   substeps: null           # RK4 substeps per control step (5)
   n_points: null           # surface points (100)
-  sun_barrier: null        # angle (the paper's, default) | cosine (same set, no kink at theta_b = pi)
+  sun_barrier: cosine      # cos(fov/2) - cos theta_b: the paper's set without the angle's kink at theta_b = pi, where the angle's b_2 goes negative and the margin blows up (QP failures 11 -> 2 of 200; docs/scenarios/inspection.md); angle: the paper's theta_b - fov/2
   saturation: null         # executed command after thrust noise: ball (the paper's, default) | input_set
   qp_failure: null         # a QP failure: terminate (default) | continue (the reference code: fallback control, recorded, penalised)
 reward:
