@@ -133,10 +133,14 @@ def test_inspection_one_second_step_pushed_at_the_chief():
 
 @pytest.mark.parametrize("dt,feasible", [(1.0, True), (10.0, False)])
 def test_inspection_margin_outgrows_the_thrust_at_ten_seconds(dt, feasible):
-    pinned = [  # the single-rate, N = 1 filter this case measures (no filter substeps)
+    pinned = [  # the single-rate, N = 1 filter this case measures (no filter substeps),
+        # with the paper's angle Sun barrier it was measured with (with session 10's cosine
+        # default and these N = 1 gains one of the 8 first QPs at 1 s is infeasible; the
+        # packaged N = 2 filter is checked elsewhere)
         "filter.substeps=1",
         "task.iccbf_order=1",
         "task.fixed_gains.theta=[[1.0e-3,0.4],[1.0e-3,0.4],[1.0e-3,0.4]]",
+        "task.settings.sun_barrier=angle",
     ]
     res = _run(
         "inspection", "da", 8, [*pinned, "task.settings.horizon=2", f"task.settings.dt={dt}"]
