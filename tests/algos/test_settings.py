@@ -48,7 +48,8 @@ def test_every_packaged_file_holds_only_deltas_over_its_schema_node(group, optio
 
 def test_composition_starts_from_the_dataclass_defaults():
     with initialize_config_module(config_module="safe_metarl.conf", version_base=None):
-        cfg = compose("config", overrides=["algo=sac", "task=docking", "logger=none"])
+        # a pair without an algo x task preset (conf/preset/algo_task/)
+        cfg = compose("config", overrides=["algo=sac", "task=docking_adversarial", "logger=none"])
     sac = schema.SACSettings()
     assert cfg.algo.batch_size == sac.batch_size and cfg.algo.lmbda == sac.lmbda
     assert cfg.algo.init_scale == 0.3 != schema.ModelOptions().init_scale  # a SAC delta
