@@ -9,6 +9,9 @@ from __future__ import annotations
 
 import hashlib
 import json
+import os
+import tempfile
+import warnings
 from pathlib import Path
 
 import torch
@@ -112,3 +115,35 @@ def bank_key(cfg, **extra) -> str:
     }
     text = json.dumps(blob, sort_keys=True, default=str)
     return hashlib.sha256(text.encode()).hexdigest()[:20]
+
+
+def bank_digest(bank) -> str:
+    """SHA-256 of an `EvalBank`'s cases (initial states, parameters, seed)."""
+    h = hashlib.sha256(str(bank.seed).encode())
+    for name, t in [("x0", bank.x0), *sorted(bank.params.items())]:
+        h.update(name.encode())
+        h.update(t.detach().cpu().contiguous().view(torch.uint8).numpy().tobytes())
+    return h.hexdigest()
+
+
+def save_atomic(obj, path: Path, what: str) -> bool:
+    """`torch.save(obj)` to `path` through a temporary file of its own in the same folder,
+    renamed over it (a kill never leaves a torn file, two writers never share one). A
+    failure warns (`what` names the file's role) and returns `False`: a stored result is an
+    aid, never a reason to fail the run that computed it."""
+    tmp = None
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tmp")
+        os.close(fd)
+        torch.save(obj, tmp)
+        os.chmod(tmp, 0o644)
+        os.replace(tmp, path)
+        tmp = None
+        return True
+    except OSError as exc:
+        warnings.warn(f"{what}: could not write {path}: {exc}", stacklevel=3)
+        return False
+    finally:
+        if tmp is not None and os.path.exists(tmp):
+            os.unlink(tmp)

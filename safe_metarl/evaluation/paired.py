@@ -3,14 +3,11 @@
 from __future__ import annotations
 
 import math
-import os
-import tempfile
-import warnings
 from pathlib import Path
 
 import torch
 
-from safe_metarl.evaluation.digest import bank_key
+from safe_metarl.evaluation.digest import bank_key, save_atomic
 from safe_metarl.evaluation.rollout import fixed_policy, run_bank
 
 
@@ -104,21 +101,8 @@ def _load_cached(path: Path, per: dict[str, torch.Tensor]) -> dict[str, torch.Te
 
 def _save_atomic(path: Path, fixed: dict[str, torch.Tensor]) -> None:
     """Write the cache file (a failure is logged, never fails the finished evaluation)."""
-    tmp = None
-    try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tmp")
-        os.close(fd)
-        blob = {
-            "key": path.stem.split("-", 1)[1],
-            "per_episode": {k: v.detach().cpu() for k, v in fixed.items()},
-        }
-        torch.save(blob, tmp)
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, path)  # two cells finishing at once leave one whole file
-        tmp = None
-    except OSError as exc:
-        warnings.warn(f"eval.fixed_cache: could not write {path}: {exc}", stacklevel=2)
-    finally:
-        if tmp is not None and os.path.exists(tmp):
-            os.unlink(tmp)
+    blob = {
+        "key": path.stem.split("-", 1)[1],
+        "per_episode": {k: v.detach().cpu() for k, v in fixed.items()},
+    }
+    save_atomic(blob, path, "eval.fixed_cache")

@@ -8,10 +8,7 @@ reproduces its evaluation exactly.
 
 from __future__ import annotations
 
-import os
-import tempfile
 import time
-import warnings
 from pathlib import Path
 
 import torch
@@ -26,7 +23,7 @@ from safe_metarl.algos.loop import env_tensors, load_env_tensors
 from safe_metarl.envs.base import SafeControlEnv
 from safe_metarl.envs.registry import TaskSpec, get_task
 from safe_metarl.evaluation.bank import EvalBank
-from safe_metarl.evaluation.digest import bank_key, module_digest
+from safe_metarl.evaluation.digest import bank_digest, bank_key, module_digest, save_atomic
 from safe_metarl.evaluation.metrics import episode_metrics, first_episode_mask, summarize
 from safe_metarl.progress import progress_bar
 
@@ -136,21 +133,7 @@ class PartialRollout:
 
     def save(self, state: dict) -> None:
         """Write atomically (a failure warns and the rollout goes on)."""
-        tmp = None
-        try:
-            self.path.parent.mkdir(parents=True, exist_ok=True)
-            # a file of its own: two runs sharing a cache's partial never write one file
-            fd, tmp = tempfile.mkstemp(dir=self.path.parent, suffix=".tmp")
-            os.close(fd)
-            torch.save({"key": self.key, **state}, tmp)
-            os.replace(tmp, self.path)
-            tmp = None
-        except OSError as exc:
-            warnings.warn(f"could not save the rollout's progress to {self.path}: {exc}",
-                          stacklevel=2)  # fmt: skip
-        finally:
-            if tmp is not None and os.path.exists(tmp):
-                os.unlink(tmp)
+        save_atomic({"key": self.key, **state}, self.path, "the rollout's progress")
         self._last = time.monotonic()
 
     def remove(self) -> None:
@@ -166,16 +149,6 @@ def _internal_keys(td) -> list:
         for k in td.keys(include_nested=True)
         if (k if isinstance(k, str) else k[-1]).startswith(prefixes)
     ]
-
-
-def _bank_digest(bank: EvalBank) -> str:
-    import hashlib
-
-    h = hashlib.sha256(str(bank.seed).encode())
-    for name, t in [("x0", bank.x0), *sorted(bank.params.items())]:
-        h.update(name.encode())
-        h.update(t.detach().cpu().contiguous().view(torch.uint8).numpy().tobytes())
-    return h.hexdigest()
 
 
 @torch.no_grad()
@@ -212,7 +185,7 @@ def run_bank(
         policy_cfg = {k: OmegaConf.to_container(cfg[k], resolve=True) if k in cfg else None
                       for k in ("backbone", "algo")}  # fmt: skip
         key = bank_key(cfg, policy=module_digest(policy), deterministic=bool(deterministic),
-                       cases=_bank_digest(bank), policy_cfg=policy_cfg)  # fmt: skip
+                       cases=bank_digest(bank), policy_cfg=policy_cfg)  # fmt: skip
         saver = PartialRollout(Path(partial), key, float(cfg.eval.get("partial_every_s", 600)))
     mode = ExplorationType.DETERMINISTIC if deterministic else ExplorationType.RANDOM
     with set_exploration_type(mode):
