@@ -399,7 +399,13 @@ def iccbf_orders(task_cfg) -> tuple[list[int] | None, str | None]:
     """
     from safe_metarl.envs import get_task
 
-    system = get_task(str(task_cfg.name)).env_class.system
+    from safe_metarl.algos.common import make_settings
+
+    env_cls = get_task(str(task_cfg.name)).env_class
+    try:
+        system = env_cls.system_for(make_settings(task_cfg))
+    except ValueError:  # a bad setting: reported by its own check
+        system = env_cls.system
     names, nb = list(system.barrier_names), system.n_barriers
     raw = task_cfg.iccbf_order
     orders = [int(raw)] * nb if isinstance(raw, int) else [int(o) for o in raw]

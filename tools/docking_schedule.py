@@ -26,6 +26,7 @@ from safe_metarl.algos.common import make_codec
 from safe_metarl.algos.teachers import DockingSchedule, DockingScheduleOptions
 from safe_metarl.api import env_config
 from safe_metarl.evaluation.rollout import run_bank
+from safe_metarl.systems.docking import BARRIER_FORMS
 
 
 def _value(text: str):
@@ -49,7 +50,7 @@ def main() -> None:
     ap.add_argument("--noise", type=int, default=1, choices=[0, 1])
     ap.add_argument("--margin", default="da", choices=["da", "none"])
     ap.add_argument("--true-state", action="store_true")
-    ap.add_argument("--barrier", default="cosine", choices=["cosine", "scaled"])
+    ap.add_argument("--barrier", default="cosine", choices=list(BARRIER_FORMS))
     ap.add_argument(
         "--filter-substeps", type=int, default=1, help="filter.substeps: QPs per policy step"
     )

@@ -132,7 +132,7 @@ def make_codec(task_cfg) -> GainCodec:
     t = task_config(task_cfg)
     env_cls = get_task(t.name).env_class
     return GainCodec(
-        env_cls.system,
+        env_cls.system_for(make_settings(t)),
         _orders(t),
         tuple(t.theta_range),
         tuple(t.cv_range),

@@ -109,7 +109,7 @@ class DockingSchedule(TensorDictModuleBase):
 
     def __init__(self, codec: GainCodec, o: DockingScheduleOptions, state_key=keys.STATE_MEASURED):
         super().__init__()
-        if codec.gain_dim != 4 or not codec.has_clf or codec.nominal_control:
+        if set(codec.orders) != {2} or not codec.has_clf or codec.nominal_control:
             raise ConfigError(
                 "the docking schedule writes 3 class-K gains and a CLF gain: it needs "
                 f"task.iccbf_order=2 with the CLF, got a codec of {codec.gain_dim} gains"
@@ -138,6 +138,7 @@ class DockingSchedule(TensorDictModuleBase):
         x = td.get(self.state_key)
         theta, cv = self.gains(x.reshape(-1, x.shape[-1]))
         c = self.codec
+        theta = theta.repeat(1, len(c.orders))  # the same schedule on every barrier
         a_theta, a_cv = c._from_log(theta, c.theta_log), c._from_log(cv, c.cv_log)
         a = torch.cat([a_theta, a_cv.unsqueeze(-1)], -1).clamp(-1, 1)
         td.set(keys.ACTION, a.reshape(*x.shape[:-1], -1).to(torch.float32))

@@ -136,6 +136,9 @@ class SafeControlEnv(EnvBase):
         if num_envs < 1:
             raise ValueError(f"num_envs must be >= 1, got {num_envs}")
         super().__init__(device=device, batch_size=torch.Size([num_envs]))
+        system = self.system_for(settings)
+        if system is not type(self).system:  # a setting picked another barrier form
+            self.system = system
         self.settings = settings
         n, m = self.system.state_dim, self.system.control_dim
         for name, val, want in (
@@ -178,6 +181,17 @@ class SafeControlEnv(EnvBase):
         self._make_specs(n, m)
 
     # ---------------------------------------------------------------------------- specs
+    @classmethod
+    def system_for(cls, settings: EnvSettings) -> ControlAffineSystem:
+        """The system an env of this class runs under `settings`.
+
+        The class's `system`, unless a setting selects another form of a barrier
+        (docking's `barrier`, inspection's `sun_barrier`); the number of barriers, and so
+        the action's size, may then differ. The env, the gain codec and `validate` all read
+        it from here. Bad settings raise a `ValueError` naming the choices.
+        """
+        return cls.system
+
     @classmethod
     def observation_size(cls) -> int:
         """Size of the policy's observation (the noisy state unless a scenario adds to it)."""

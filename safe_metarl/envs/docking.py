@@ -128,14 +128,18 @@ class DockingEnv(SafeControlEnv):
             raise ValueError(
                 f"task.settings.success must be one of {SUCCESS_RULES}, got {settings.success!r}"
             )
+        super().__init__(num_envs, settings, **kwargs)
+
+    @classmethod
+    def system_for(cls, settings: DockingSettings) -> Docking:
         if settings.barrier not in BARRIER_FORMS:
             raise ValueError(
                 f"task.settings.barrier must be one of {BARRIER_FORMS}, got {settings.barrier!r}"
             )
-        if settings.barrier != self.system.barrier:  # an instance system, same dimensions
-            sys0 = self.system
-            self.system = type(sys0)(sys0.approach_time, sys0.mu, barrier=settings.barrier)
-        super().__init__(num_envs, settings, **kwargs)
+        sys0 = cls.system
+        if settings.barrier == sys0.barrier:
+            return sys0
+        return type(sys0)(sys0.approach_time, sys0.mu, barrier=settings.barrier)
 
     # ------------------------------------------------------------------------ sampling
     def sample_initial_state(self, n: int, params: dict[str, torch.Tensor]) -> torch.Tensor:
@@ -306,7 +310,7 @@ class DockingAdversarialEnv(DockingEnv):
         for sign in (1.0, -1.0):
             probe = x_next.clone()
             probe[:, 4] = phi + (omega + sign * s.omega_step) * s.dt
-            h.append(self.system.barriers(probe, self._params)[:, 0])
+            h.append(self.system.barriers(probe, self._params).amin(-1))
         h_plus, h_minus = h
         step = torch.full_like(omega, s.omega_step)
         step = torch.where(h_minus < h_plus, -step, step)

@@ -116,14 +116,6 @@ class InspectionEnv(SafeControlEnv):
 
     def __init__(self, num_envs: int = 1, settings: InspectionSettings | None = None, **kwargs):
         settings = settings or default_settings()
-        if settings.sun_barrier not in SUN_BARRIER_FORMS:
-            raise ValueError(
-                f"task.settings.sun_barrier must be one of {SUN_BARRIER_FORMS}, "
-                f"got {settings.sun_barrier!r}"
-            )
-        if settings.sun_barrier != self.system.sun_barrier:  # an instance system
-            sys0 = self.system
-            self.system = type(sys0)(sys0.fov, sys0.mu, sun_barrier=settings.sun_barrier)
         if settings.obs_high[7] != settings.n_points:
             # keep the count's scaling consistent with the number of points
             hi = (*settings.obs_high[:7], float(settings.n_points), *settings.obs_high[8:])
@@ -136,6 +128,18 @@ class InspectionEnv(SafeControlEnv):
         # K-means of the uninspected points, redone only where the inspected set changed
         self._centroid = torch.zeros(B, 3, dtype=torch.float64, device=self.device)
         self._stale = torch.ones(B, dtype=torch.bool, device=self.device)
+
+    @classmethod
+    def system_for(cls, settings: InspectionSettings) -> Inspection:
+        if settings.sun_barrier not in SUN_BARRIER_FORMS:
+            raise ValueError(
+                f"task.settings.sun_barrier must be one of {SUN_BARRIER_FORMS}, "
+                f"got {settings.sun_barrier!r}"
+            )
+        sys0 = cls.system
+        if settings.sun_barrier == sys0.sun_barrier:
+            return sys0
+        return type(sys0)(sys0.fov, sys0.mu, sun_barrier=settings.sun_barrier)
 
     @classmethod
     def observation_size(cls) -> int:

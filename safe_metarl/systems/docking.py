@@ -29,6 +29,18 @@ $\hat e - \hat r \cos\gamma$ of norm between $1 - \cos\gamma$ and $\sin\gamma$ i
 cone, where the paper's $h$ has a gradient $(\hat e - \hat r (\hat r \cdot \hat e)) /
 \|\bar r_{cp}\|$ that vanishes on the axis (so the input term of $b_1$ vanishes there
 and the smoothed infimum kinks; see `docs/scenarios/docking.md`, "The scaled barrier").
+`barrier="wedge"` writes the same cone (a planar cone of half-angle $\gamma < 90°$ is the
+intersection of two half-planes through its apex) as two barriers, one per edge (m):
+
+$$
+h_{lead} = \bar r_{cp} \cdot [\sin(\phi + \gamma), -\cos(\phi + \gamma)], \qquad
+h_{trail} = \bar r_{cp} \cdot [-\sin(\phi - \gamma), \cos(\phi - \gamma)],
+$$
+
+the distances to the edge that turns ahead ($\phi + \gamma$) and the one that trails. Each is
+linear in the position, with a unit gradient $\hat n$: $L_g L_f h = \hat n / m$ never
+vanishes, and the infimum $-u_{max}\|L_g b_1\|_2 = -u_{max}/m$ has no kink anywhere (see "The wedge
+barrier" in `docs/scenarios/docking.md`).
 The CLF of the paper
 asks the velocity to follow the guidance law $v = -\bar r_{cp} / \tau$ (`tau`
 $= 10$ s), which brings the chaser to the port exponentially:
@@ -58,8 +70,9 @@ from safe_metarl.systems.base import ControlAffineSystem, HiddenParam, Num
 
 #: Earth's gravitational parameter, m^3/s^2 (398600 km^3/s^2)
 MU_EARTH = 3.986e14
-#: `Docking(barrier=...)`: the paper's cosine form, or the same cone times `||r_cp||`
-BARRIER_FORMS = ("cosine", "scaled")
+#: `Docking(barrier=...)`: the paper's cosine form, the same cone times `||r_cp||`, or the
+#: cone as two half-planes (two barriers, one per edge)
+BARRIER_FORMS = ("cosine", "scaled", "wedge")
 
 
 def mean_motion(orbit_radius: Tensor, mu: float = MU_EARTH) -> Tensor:
@@ -74,8 +87,10 @@ class Docking(ControlAffineSystem):
     Args:
         approach_time: `tau` (s) of the CLF's guidance law `v = -r_cp / tau`.
         mu: gravitational parameter (m^3/s^2).
-        barrier: `"cosine"` (the paper's `h`, dimensionless) or `"scaled"`
-            (`||r_cp|| h`, in m: the same cone, a gradient that does not vanish inside it).
+        barrier: `"cosine"` (the paper's `h`, dimensionless), `"scaled"`
+            (`||r_cp|| h`, in m: the same cone, a gradient that does not vanish inside it)
+            or `"wedge"` (the same cone as two half-planes, barriers `los_lead` and
+            `los_trail`, in m, each with a unit gradient).
 
     Examples:
         >>> import torch
@@ -111,6 +126,9 @@ class Docking(ControlAffineSystem):
         self.approach_time = float(approach_time)
         self.mu = float(mu)
         self.barrier = barrier
+        if barrier == "wedge":  # the cone as two half-planes: two barriers (m), per instance
+            self.barrier_names = ("los_lead", "los_trail")
+            self.relative_degrees = (2, 2)
 
     def mean_motion(self, p: Mapping[str, Tensor]) -> Tensor:
         """`n` (rad/s) of each environment: `(B,)`."""
@@ -140,6 +158,12 @@ class Docking(ControlAffineSystem):
 
     def barriers(self, x: Num, p: Mapping[str, Tensor]) -> Num:
         r_cp, e = self.port_vector(x, p)
+        if self.barrier == "wedge":
+            # inward normals of the edges at phi + gamma (leading) and phi - gamma (trailing)
+            phi, g = x[..., 4], p["gamma"]
+            lead = r_cp[..., 0] * ops.sin(phi + g) - r_cp[..., 1] * ops.cos(phi + g)
+            trail = -r_cp[..., 0] * ops.sin(phi - g) + r_cp[..., 1] * ops.cos(phi - g)
+            return ops.stack((lead, trail), dim=-1)
         if self.barrier == "scaled":
             h = ops.dot(r_cp, e) - ops.norm(r_cp) * torch.cos(p["gamma"])
         else:

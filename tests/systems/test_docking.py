@@ -184,6 +184,51 @@ class TestDocking:
         with pytest.raises(ValueError, match="cosine"):
             Docking(barrier="cone")
 
+    def test_wedge_is_the_same_cone_as_two_half_planes_with_unit_gradients(self):
+        cos_sys, w_sys = Docking(), Docking(barrier="wedge")
+        assert w_sys.barrier_names == ("los_lead", "los_trail") and w_sys.n_barriers == 2
+        assert Docking.barrier_names == ("los_cone",)  # the class keeps the paper's cone
+        _, x, _, p = _random_case(400, seed=5)
+        h, hw = cos_sys.barriers(x, p)[:, 0], w_sys.barriers(x, p)
+        inside = h >= 0
+        assert inside.any() and (~inside).any()
+        assert torch.equal(inside, (hw >= 0).all(-1))  # the same safe set
+        # geometry: h_lead = |r| sin(gamma - beta), h_trail = |r| sin(gamma + beta), with beta
+        # the signed angle from the axis to r_cp (positive towards the leading edge)
+        r_cp, e = Docking.port_vector(x, p)
+        beta = torch.atan2(e[:, 0] * r_cp[:, 1] - e[:, 1] * r_cp[:, 0], (e * r_cp).sum(-1))
+        rn, gam = r_cp.norm(dim=-1), p["gamma"]
+        assert torch.allclose(hw[:, 0], rn * torch.sin(gam - beta), rtol=1e-12, atol=1e-10)
+        assert torch.allclose(hw[:, 1], rn * torch.sin(gam + beta), rtol=1e-12, atol=1e-10)
+        # a unit gradient in the position everywhere (the axis included): L_g L_f h = n / m
+        xg = x.clone().requires_grad_(True)
+        for j in range(2):
+            (g,) = torch.autograd.grad(w_sys.barriers(xg, p)[:, j].sum(), xg)
+            assert torch.allclose(g[:, :2].norm(dim=-1), torch.ones(400, dtype=F64), atol=1e-12)
+        # the DA path agrees with the tensor path and autograd
+        xd = ops.expand_state(x, order=3)
+        d = w_sys.barriers(xd, p)
+        for j in range(2):
+            (g,) = torch.autograd.grad(w_sys.barriers(xg, p)[:, j].sum(), xg)
+            assert torch.allclose(d[..., j].const, hw[:, j], rtol=1e-13, atol=1e-12)
+            assert torch.allclose(d[..., j].linear(), g, rtol=1e-10, atol=1e-12)
+
+    def test_wedge_env_and_action_have_two_barriers(self):
+        from safe_metarl.algos.common import make_codec
+        from safe_metarl.api import env_config
+
+        env = DockingEnv(3, settings=default_settings(barrier="wedge"), seed=0)
+        assert env.system.n_barriers == 2 and DockingEnv.system.n_barriers == 1
+        assert env.observation_spec["h"].shape[-1] == 2
+        # the codec reads the settings' system: 3 gains per edge and the CLF gain
+        cfg = env_config("docking", barrier="wedge")
+        assert make_codec(cfg.task).action_dim == 7
+        assert make_codec(env_config("docking").task).action_dim == 4
+        td = env.rollout(2)
+        x, p = td["next", "state"][:, -1], env.observed_params()
+        want = Docking(barrier="wedge").barriers(x, p)
+        assert torch.allclose(td["next", "h"][:, -1], want.to(td["next", "h"].dtype))
+
     def test_env_uses_the_configured_barrier(self):
         env = DockingEnv(3, settings=default_settings(barrier="scaled"), seed=0)
         assert env.system.barrier == "scaled" and DockingEnv.system.barrier == "cosine"
