@@ -11,7 +11,9 @@ when training and the 500-case evaluation paired with the fixed gains are done,
 Stopping at any moment is safe: a cell with an `eval.json` is finished and skipped; a
 cell with a checkpoint resumes from it (`resume=true`, exact: the checkpoint holds the
 collector's and the environments' state); a cell with neither starts. `--jobs` cells run
-at once (one thread each). `--commit` commits each finished cell's small files (JSON,
+at once (one thread each); each running cell holds a lock (`study.lock`, the runner's
+pid), so two runners on one grid split its cells instead of training one twice, and a
+lock whose runner is gone is taken over. `--commit` commits each finished cell's small files (JSON,
 config, logs, the checkpoint when under `--max-ckpt-mb`) as soon as it finishes.
 
     python -m safe_metarl.study --list                 # the cells and their state
@@ -23,6 +25,7 @@ from __future__ import annotations
 
 import argparse
 import fnmatch
+import os
 import subprocess
 import sys
 import time
@@ -60,9 +63,58 @@ class Cell:
         d = self.run_dir(root)
         if (d / "eval.json").exists():
             return "done"
+        if lock_holder(d) is not None:
+            return "running"
         if (d / "checkpoint.pt").exists():
             return "resumable"
         return "todo"
+
+
+#: a cell's lock: the pid of the runner that trains it (`O_EXCL`: one runner per cell, so
+#: two `study` commands on the same grid, here or on a shared disk, split its cells)
+LOCK = "study.lock"
+
+
+def lock_holder(run_dir: Path) -> int | None:
+    """The pid of the live process holding `run_dir`'s lock, or `None` (no lock, or a
+    stale one whose process is gone: a runner killed without cleaning up)."""
+    try:
+        pid = int((run_dir / LOCK).read_text().strip() or 0)
+    except (FileNotFoundError, ValueError):
+        return None
+    if pid <= 0:
+        return None
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return None
+    except PermissionError:  # alive, another user's
+        return pid
+    return pid
+
+
+def take_lock(run_dir: Path) -> bool:
+    """Lock `run_dir` for this process; `False` if a live process holds it. A stale lock
+    is replaced."""
+    run_dir.mkdir(parents=True, exist_ok=True)
+    path = run_dir / LOCK
+    for _ in range(2):
+        try:
+            fd = os.open(path, os.O_CREAT | os.O_EXCL | os.O_WRONLY)
+        except FileExistsError:
+            if lock_holder(run_dir) is not None:
+                return False
+            path.unlink(missing_ok=True)  # stale: its runner is gone
+            continue
+        with os.fdopen(fd, "w") as fh:
+            fh.write(str(os.getpid()))
+        return True
+    return False
+
+
+def release_lock(run_dir: Path) -> None:
+    if lock_holder(run_dir) == os.getpid():
+        (run_dir / LOCK).unlink(missing_ok=True)
 
 
 def load_grid(path: Path = CONF, frames: int | None = None) -> tuple[list[Cell], dict]:
@@ -169,8 +221,12 @@ def run(cells: list[Cell], root: Path, jobs: int, extra: list[str], commit: bool
         while queue and len(running) < jobs:
             cell = queue.pop(0)
             d = cell.run_dir(root)
-            d.mkdir(parents=True, exist_ok=True)
-            print(f"start {cell.name} ({cell.state(root)}, {cell.frames} frames)", flush=True)
+            # checked again now: another runner may have finished or taken it meanwhile
+            if cell.state(root) == "done" or not take_lock(d):
+                print(f"skip {cell.name} ({cell.state(root)} elsewhere)", flush=True)
+                continue
+            state = "resumable" if (d / "checkpoint.pt").exists() else "todo"
+            print(f"start {cell.name} ({state}, {cell.frames} frames)", flush=True)
             log = open(d / "study.log", "a")  # closed when the process ends
             proc = subprocess.Popen(command(cell, root, extra), stdout=log, stderr=log)
             running[cell.name] = (cell, proc, time.time(), log)
@@ -180,6 +236,7 @@ def run(cells: list[Cell], root: Path, jobs: int, extra: list[str], commit: bool
             if rc is None:
                 continue
             log.close()
+            release_lock(cell.run_dir(root))
             del running[name]
             codes[name] = rc
             ok = rc == 0 and cell.state(root) == "done"
@@ -196,7 +253,12 @@ def _parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--root", type=Path, default=Path("results/study"), help="cells' run dirs")
     p.add_argument("--jobs", type=int, default=2, help="cells at once (one thread each)")
-    p.add_argument("--only", default=None, help="glob on algo/backbone/task/seedS")
+    p.add_argument(
+        "--only",
+        action="append",
+        default=None,
+        help="glob on algo/backbone/task/seedS (repeat it for several)",
+    )
     p.add_argument("--frames", type=int, default=None, help="override every cell's budget")
     p.add_argument("--config", type=Path, default=CONF, help="the study grid (YAML)")
     p.add_argument("--list", action="store_true", help="print the cells and their state")
@@ -219,7 +281,7 @@ def main(argv: list[str] | None = None) -> int:
         raise ConfigError(f"--jobs must be >= 1, got {args.jobs}")
     cells, _ = load_grid(args.config, args.frames)
     if args.only:
-        cells = [c for c in cells if fnmatch.fnmatch(c.name, args.only)]
+        cells = [c for c in cells if any(fnmatch.fnmatch(c.name, g) for g in args.only)]
         if not cells:
             raise ConfigError(f"--only {args.only!r} matches no cell of {args.config}")
     if args.list:

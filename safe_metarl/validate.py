@@ -397,9 +397,8 @@ def iccbf_orders(task_cfg) -> tuple[list[int] | None, str | None]:
     One int applies to every barrier; a list gives one order per barrier, in the order of
     the system's `barrier_names`.
     """
-    from safe_metarl.envs import get_task
-
     from safe_metarl.algos.common import make_settings
+    from safe_metarl.envs import get_task
 
     env_cls = get_task(str(task_cfg.name)).env_class
     try:

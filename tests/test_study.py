@@ -95,3 +95,39 @@ class TestStudy:
         ev = json.loads((half.run_dir(root) / "eval.json").read_text())
         assert ev["task"] == "cruise" and ev["episodes"] == 8
         assert study.run(cells, root, 2, SMALL, False, 5.0, 0.5) == {}  # nothing left to run
+
+    def test_a_cell_another_runner_holds_is_skipped_and_a_stale_lock_is_taken(self, tmp_path):
+        import os
+        import subprocess
+        import sys
+
+        cell = study.Cell("ppo", "mlp", "cruise", 0, 240)
+        d = cell.run_dir(tmp_path)
+        d.mkdir(parents=True)
+        other = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
+        try:
+            (d / study.LOCK).write_text(str(other.pid))
+            assert cell.state(tmp_path) == "running"
+            assert not study.take_lock(d)
+            # run() skips it (no process started, nothing to report) and leaves the lock
+            assert study.run([cell], tmp_path, 1, SMALL, False, 5.0, 0.1) == {}
+            assert (d / study.LOCK).read_text() == str(other.pid)
+        finally:
+            other.kill()
+            other.wait()
+        # its runner is gone: the lock is stale, the cell is todo again and can be taken
+        assert study.lock_holder(d) is None and cell.state(tmp_path) == "todo"
+        assert study.take_lock(d) and study.lock_holder(d) == os.getpid()
+        assert not study.take_lock(d)  # held (by this process): one holder at a time
+        study.release_lock(d)
+        assert not (d / study.LOCK).exists()
+
+    def test_only_takes_several_globs(self, tmp_path, capsys):
+        grid = tmp_path / "g.yaml"
+        grid.write_text(GRID)
+        argv = ["--config", str(grid), "--root", str(tmp_path), "--list"]
+        assert study.main([*argv, "--only", "*/mlp/*", "--only", "*/gru/*"]) == 0
+        out = capsys.readouterr().out
+        assert "ppo/mlp/cruise/seed0" in out and "ppo/gru/cruise/seed0" in out
+        assert study.main([*argv, "--only", "*/mlp/*"]) == 0
+        assert "ppo/gru" not in capsys.readouterr().out

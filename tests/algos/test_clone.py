@@ -101,10 +101,14 @@ def test_docking_schedule_writes_its_gains_on_both_edges_of_the_wedge():
     codec = make_codec(_cfg(task={"settings": {"barrier": "wedge"}}).task)
     assert codec.orders == [2, 2] and codec.action_dim == 7
     t = make_teacher("docking_schedule", "docking", codec)
-    x = torch.tensor([[100.0, 0.0, 0.0, 0.0, 0.0], [10.0, 0.0, -2.0, 0.0, 0.0]], dtype=torch.float64)
+    x = torch.tensor(
+        [[100.0, 0.0, 0.0, 0.0, 0.0], [10.0, 0.0, -2.0, 0.0, 0.0]], dtype=torch.float64
+    )
     thetas, cv, _ = codec.decode(t(_td(x)).get(keys.ACTION))
     one = make_codec(_cfg().task)
-    want, want_cv, _ = one.decode(make_teacher("docking_schedule", "docking", one)(_td(x)).get(keys.ACTION))
+    want, want_cv, _ = one.decode(
+        make_teacher("docking_schedule", "docking", one)(_td(x)).get(keys.ACTION)
+    )
     assert len(thetas) == 2
     for th in thetas:
         assert torch.allclose(th, want[0], rtol=1e-6)
