@@ -1,21 +1,23 @@
-"""A hand-written gain schedule on docking: what scheduling can do, without learning.
+"""A hand-written docking teacher on a bank: what scheduling (or guidance) can do, without learning.
 
 Runs the library's teacher `docking_schedule` (`safe_metarl.algos.teachers.DockingSchedule`,
 the one `algo.clone.teacher=docking_schedule` clones) on a bank with the CLF enforced
-(`filter.slack_weight=1e6`); see its docstring for the rule. By default it reads the
+(`filter.slack_weight=1e6`); see its docstring for the rule. `--teacher docking_guidance`
+runs the nominal-thrust teacher instead (`DockingGuidance`, with `task.nominal_control=true`
+and the shared slack weight 100: the CLF is not what brings the chaser in). By default it reads the
 measured state, as a policy would; `--true-state` reads the true state (a probe of the
 filter, not a deployable policy). `--noise 0` and `--margin none` switch those off.
 
 ```
 python tools/docking_schedule.py                      # the teacher's defaults
 python tools/docking_schedule.py --set v_cap=2.5 --task docking_adversarial --horizon 1000
+python tools/docking_schedule.py --teacher docking_guidance --episodes 500 --bank-seed 2026
 ```
 """
 
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 
 import torch
@@ -23,7 +25,12 @@ from omegaconf import OmegaConf
 
 from safe_metarl import keys
 from safe_metarl.algos.common import make_codec
-from safe_metarl.algos.teachers import DockingSchedule, DockingScheduleOptions
+from safe_metarl.algos.teachers import (
+    DockingGuidance,
+    DockingGuidanceOptions,
+    DockingSchedule,
+    DockingScheduleOptions,
+)
 from safe_metarl.api import env_config
 from safe_metarl.evaluation.rollout import run_bank
 from safe_metarl.systems.docking import BARRIER_FORMS
@@ -42,7 +49,16 @@ def main() -> None:
         nargs="*",
         default=[],
         metavar="KEY=VALUE",
-        help=f"teacher options ({', '.join(f.name for f in dataclasses.fields(DockingScheduleOptions))})",
+        help="teacher options (the fields of DockingScheduleOptions or DockingGuidanceOptions)",
+    )
+    ap.add_argument(
+        "--teacher", default="docking_schedule", choices=["docking_schedule", "docking_guidance"]
+    )
+    ap.add_argument(
+        "--slack-weight",
+        type=float,
+        default=None,
+        help="filter.slack_weight (default: 1e6 for the schedule, 100 for the guidance)",
     )
     ap.add_argument("--horizon", type=int, default=None)
     ap.add_argument("--episodes", type=int, default=20)
@@ -58,21 +74,27 @@ def main() -> None:
     a = ap.parse_args()
     torch.set_num_threads(1)
     extra = {"horizon": a.horizon} if a.horizon else {}
+    guidance = a.teacher == "docking_guidance"
+    slack = a.slack_weight if a.slack_weight is not None else (100.0 if guidance else 1e6)
+    if guidance:
+        extra["nominal_control"] = True
     cfg = env_config(
         a.task,
         noise=bool(a.noise),
         barrier=a.barrier,
-        filter={"slack_weight": 1e6, "margin": a.margin, "substeps": a.filter_substeps},
+        filter={"slack_weight": slack, "margin": a.margin, "substeps": a.filter_substeps},
         **extra,
     )
     cfg.eval = OmegaConf.create(
         {"episodes": a.episodes, "bank_seed": a.bank_seed, "bank_file": None}
     )
-    opts = DockingScheduleOptions(
-        **{k: _value(v) for k, v in (item.split("=", 1) for item in a.set)}
-    )
+    opts = {k: _value(v) for k, v in (item.split("=", 1) for item in a.set)}
     key = keys.STATE if a.true_state else keys.STATE_MEASURED
-    policy = DockingSchedule(make_codec(cfg.task), opts, state_key=key)
+    codec = make_codec(cfg.task)
+    if guidance:
+        policy = DockingGuidance(codec, DockingGuidanceOptions(**opts), state_key=key)
+    else:
+        policy = DockingSchedule(codec, DockingScheduleOptions(**opts), state_key=key)
     summary, _, _ = run_bank(cfg, policy, progress=False)
     keep = ("safe_rate", "qp_failure_rate", "completion_rate", "fuel_mean", "tof_mean")
     out = {k: summary.get(k) for k in keep}

@@ -15,6 +15,7 @@ starts (`algo.clone.teacher=<name>`). Add a teacher with
 from __future__ import annotations
 
 import dataclasses
+import math
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 
@@ -23,6 +24,7 @@ from tensordict.nn import TensorDictModuleBase
 
 from safe_metarl import keys
 from safe_metarl.errors import ConfigError
+from safe_metarl.systems.docking import MU_EARTH
 from safe_metarl.transforms.safety_filter import GainCodec
 
 #: name -> (options dataclass, factory(codec, options) -> module, tasks it applies to)
@@ -149,5 +151,125 @@ register_teacher(
     "docking_schedule",
     DockingScheduleOptions,
     DockingSchedule,
+    tasks=("docking", "docking_adversarial"),
+)
+
+
+@dataclass
+class DockingGuidanceOptions:
+    """The guidance teacher's options (SI units; see `DockingGuidance`).
+
+    The defaults were chosen on 20 tuning cases (bank 777, noise and margin on) and docked
+    39 of the 40 tuning cases (Results page, "A nominal thrust that docks").
+    """
+
+    # constant class-K gains (theta_0, theta_1, theta_2) on every barrier, and the CLF gain
+    theta: list[float] = field(default_factory=lambda: [3.0, 3.0, 0.3])
+    cv: float = 0.01
+    # the closing-speed profile along the cone's axis: s = sqrt(2 a_brake (d - d_final)) +
+    # s_final, at most v_max (d: distance from the port along the axis)
+    a_brake: float = 0.1
+    d_final: float = 4.5
+    s_final: float = 0.25
+    v_max: float = 4.5
+    # velocity-tracking gain (1/s) and cross-axis position gain (1/s)
+    k_v: float = 1.0
+    k_lat: float = 0.2
+    # the nominal parameters (Table 1): the teacher never sees the episode's own
+    rho: float = 2.4
+    omega: float = math.radians(0.6)
+    mass: float = 1000.0
+    u_max: float = 250.0
+    orbit_radius: float = 6771e3
+
+    def __post_init__(self):
+        if len(self.theta) != 3:
+            raise ConfigError(
+                f"the docking guidance holds 3 gains (theta_0..theta_2), got {self.theta}"
+            )
+        bad = [
+            k
+            for k in ("a_brake", "k_v", "mass", "u_max", "orbit_radius", "v_max")
+            if not getattr(self, k) > 0
+        ]
+        if bad or self.s_final < 0 or self.d_final < 0:
+            raise ConfigError(f"the docking guidance needs positive {bad or 's_final, d_final'}")
+
+
+class DockingGuidance(TensorDictModuleBase):
+    r"""A nominal thrust that flies the rotating approach axis, for `task.nominal_control=true`.
+
+    With the port's axis $\hat e = [\cos\phi, \sin\phi]$, its normal $\hat t = [-\sin\phi,
+    \cos\phi]$, and the measured $\bar r_{cp} = p - \rho \hat e$ split into the distance
+    along the axis $d = \bar r_{cp} \cdot \hat e$ and across it $l = \bar r_{cp} \cdot \hat t$,
+    the desired velocity is the axis point's own motion (the port's $\rho\omega\hat t$ plus
+    $d\omega\hat t$), a closing speed $s(d) = \min(v_{max}, \sqrt{2 a_b \max(d - d_f, 0)} +
+    s_f)$ and a pull onto the axis,
+
+    $$
+    v_d = \rho\omega\hat t - s(d)\,\hat e + (\omega d - k_l l)\,\hat t,
+    \qquad
+    u_{nom} = m\,\big(k_v (v_d - v) - \omega^2 (\rho + d)\hat e - a_{CW}\big),
+    $$
+
+    with $a_{CW} = [3n^2 p_x + 2n v_y, -2n v_x]$ cancelled, all at the nominal parameters,
+    scaled into the thrust ball. The class-K gains are constant and the CLF gain small:
+    the filter keeps the cone, the nominal thrust does the approach. It reads only the
+    measured state, so a policy can reproduce it; the action is a departure from the
+    paper's docking action (gains only), stated on the Results page.
+    """
+
+    def __init__(self, codec: GainCodec, o: DockingGuidanceOptions, state_key=keys.STATE_MEASURED):
+        super().__init__()
+        if set(codec.orders) != {2} or not codec.has_clf or not codec.nominal_control:
+            raise ConfigError(
+                "the docking guidance writes 3 class-K gains per barrier, a CLF gain and a "
+                "nominal thrust: it needs task.iccbf_order=2 and task.nominal_control=true"
+            )
+        self.state_key = state_key
+        self.in_keys, self.out_keys = [state_key], [keys.ACTION]
+        self.codec, self.o = codec, o
+        self.n = math.sqrt(MU_EARTH / o.orbit_radius**3)
+
+    def thrust(self, x: torch.Tensor) -> torch.Tensor:
+        """The nominal thrust `(B, 2)` (N), inside the nominal thrust ball."""
+        o = self.o
+        x = x.double()
+        px, vx, vy, phi = x[:, 0], x[:, 2], x[:, 3], x[:, 4]
+        e = torch.stack((phi.cos(), phi.sin()), -1)
+        t = torch.stack((-phi.sin(), phi.cos()), -1)
+        r_cp = x[:, :2] - o.rho * e
+        d, lat = (r_cp * e).sum(-1), (r_cp * t).sum(-1)
+        s = (torch.sqrt(2 * o.a_brake * (d - o.d_final).clamp_min(0)) + o.s_final).clamp(
+            max=o.v_max
+        )
+        v_d = -s[:, None] * e + (o.omega * (o.rho + d) - o.k_lat * lat)[:, None] * t
+        a_cw = torch.stack((3 * self.n**2 * px + 2 * self.n * vy, -2 * self.n * vx), -1)
+        acc = o.k_v * (v_d - x[:, 2:4]) - (o.omega**2 * (o.rho + d))[:, None] * e - a_cw
+        u = o.mass * acc
+        return u / (u.norm(dim=-1, keepdim=True) / o.u_max).clamp_min(1.0)
+
+    def forward(self, td):
+        x = td.get(self.state_key)
+        flat = x.reshape(-1, x.shape[-1])
+        B, c, o = flat.shape[0], self.codec, self.o
+        theta = torch.tensor(o.theta, dtype=torch.float64).repeat(len(c.orders)).expand(B, -1)
+        cv = torch.full((B,), o.cv, dtype=torch.float64)
+        a = torch.cat(
+            [
+                c._from_log(theta, c.theta_log),
+                c._from_log(cv, c.cv_log).unsqueeze(-1),
+                self.thrust(flat) / o.u_max,  # the fraction of u_max the filter reads
+            ],
+            -1,
+        ).clamp(-1, 1)
+        td.set(keys.ACTION, a.reshape(*x.shape[:-1], -1).to(torch.float32))
+        return td
+
+
+register_teacher(
+    "docking_guidance",
+    DockingGuidanceOptions,
+    DockingGuidance,
     tasks=("docking", "docking_adversarial"),
 )

@@ -60,11 +60,14 @@ class DockingSettings(EnvSettings):
             the chaser tracks the guidance law `v = -r_cp / 10 s` within 0.17 m/s), inside
             the cone; the law reaches it about 50 m from the port (see
             `docs/scenarios/docking.md`, "Our protocol and the reference code's").
-        barrier: the cone's barrier function: `"cosine"` (the paper's, default) or
+        barrier: the cone's barrier function: `"cosine"` (the paper's, default),
             `"scaled"` (the same cone times `||r_cp||`, whose gradient does not vanish on
-            the axis; a departure: see `docs/scenarios/docking.md`, "The scaled barrier").
-            It changes everything that reads `h`: the recorded `h` (then in m), the
-            reward's `w_h` term, and the adversary's comparison of its two probes.
+            the axis; a departure: see `docs/scenarios/docking.md`, "The scaled barrier")
+            or `"wedge"` (the same cone as two half-planes, one barrier per edge, in m:
+            three gains per edge in the action; "The wedge barrier"). It changes
+            everything that reads `h`: the recorded `h` (then in m; with the wedge one
+            column per edge), the reward's `w_h` term, and the adversary's comparison of
+            its two probes (the tightest edge).
         omega_min, omega_max: admissible spin rates of the adversary (rad/s).
         omega_step: the adversary's probe `Δω` and rate step `Δω_max` (rad/s).
     """

@@ -115,6 +115,82 @@ def test_docking_schedule_writes_its_gains_on_both_edges_of_the_wedge():
     assert torch.allclose(cv, want_cv, rtol=1e-6)
 
 
+def _guidance(**task):
+    codec = make_codec(_cfg(task={"nominal_control": True, **task}).task)
+    return codec, make_teacher("docking_guidance", "docking", codec)
+
+
+def test_docking_guidance_flies_the_rotating_axis_with_constant_gains():
+    from safe_metarl.systems.docking import MU_EARTH
+
+    codec, t = _guidance()
+    assert codec.action_dim == 6  # 3 gains, c_V, 2 thrust fractions
+    o = t.o
+    w, n = o.omega, math.sqrt(MU_EARTH / o.orbit_radius**3)
+    rho = o.rho
+
+    def on_axis(d, phi, speed, lat=0.0):
+        """A state at distance d along the axis at angle phi (lat across it), moving with
+        the axis point's velocity and closing at `speed`."""
+        e = torch.tensor([math.cos(phi), math.sin(phi)], dtype=torch.float64)
+        tt = torch.tensor([-math.sin(phi), math.cos(phi)], dtype=torch.float64)
+        p = (rho + d) * e + lat * tt
+        v = -speed * e + w * (rho + d) * tt
+        return torch.cat([p, v, torch.tensor([phi], dtype=torch.float64)])
+
+    def speed_at(d):
+        return min(o.v_max, math.sqrt(2 * o.a_brake * max(d - o.d_final, 0.0)) + o.s_final)
+
+    x = torch.stack(
+        [
+            on_axis(97.6, 0.0, 0.0) * torch.tensor([1, 1, 0, 0, 1.0]),  # at rest, far out
+            on_axis(30.0, 0.4, speed_at(30.0)),  # on the profile: only the feedforward
+            on_axis(3.0, -0.2, o.s_final),  # inside d_final at s_final
+            on_axis(30.0, 0.4, speed_at(30.0), lat=0.5),  # 0.5 m off the axis
+        ]
+    )
+    td = t(_td(x))
+    thetas, cv, frac = codec.decode(td.get(keys.ACTION))
+    assert torch.allclose(thetas[0], torch.tensor([o.theta] * 4, dtype=torch.float64), rtol=1e-5)
+    assert torch.allclose(cv, torch.full((4,), o.cv, dtype=torch.float64), rtol=1e-5)
+    u = t.thrust(x)
+    assert torch.allclose(frac, (u / o.u_max).float().double(), atol=1e-6)
+    # far out at rest: full thrust towards the port (the ball's edge), and across with the
+    # axis point's co-rotation (omega > 0: towards +y)
+    assert math.isclose(float(u[0].norm()), o.u_max, rel_tol=1e-9)
+    assert float(u[0, 0]) < -0.95 * o.u_max and float(u[0, 1]) > 0.1 * o.u_max
+    # on the profile, with the axis point's velocity: the feedforward alone (the rotation's
+    # centripetal term, CW cancelled), plus the profile's own deceleration term = 0 here
+    for i, phi, d in ((1, 0.4, 30.0), (2, -0.2, 3.0)):
+        e = torch.tensor([math.cos(phi), math.sin(phi)], dtype=torch.float64)
+        xi = x[i]
+        a_cw = torch.stack((3 * n * n * xi[0] + 2 * n * xi[3], -2 * n * xi[2]))
+        want = o.mass * (-(w**2) * (rho + d) * e - a_cw)
+        assert torch.allclose(u[i], want, atol=1e-9)
+    # off the axis: pulled back across it (towards -t) with k_v k_lat lat, in N
+    tt = torch.tensor([-math.sin(0.4), math.cos(0.4)], dtype=torch.float64)
+    assert float(u[3].norm()) < o.u_max  # not saturated: the law itself
+    pull = float(((u[3] - u[1]) * tt).sum())  # (the CW term moves by < 0.01 N)
+    assert math.isclose(pull, -o.mass * o.k_v * o.k_lat * 0.5, abs_tol=0.01)
+
+
+def test_docking_guidance_needs_the_nominal_thrust_and_checks_its_options():
+    with pytest.raises(ConfigError, match="nominal_control=true"):
+        make_teacher("docking_guidance", "docking", make_codec(_cfg().task))
+    codec, _ = _guidance()
+    with pytest.raises(ConfigError, match="3 gains"):
+        make_teacher("docking_guidance", "docking", codec, {"theta": [1.0, 1.0]})
+    with pytest.raises(ConfigError, match="a_brake"):
+        make_teacher("docking_guidance", "docking", codec, {"a_brake": 0.0})
+    # on the wedge: the same gains on both edges, 3 + 3 + 1 + 2 entries
+    codec, t = _guidance(settings={"barrier": "wedge", "horizon": 60})
+    assert codec.action_dim == 9
+    x = torch.tensor([[60.0, 1.0, -2.0, 0.3, 0.1]], dtype=torch.float64)
+    thetas, _, frac = codec.decode(t(_td(x)).get(keys.ACTION))
+    assert len(thetas) == 2 and torch.allclose(thetas[0], thetas[1])
+    assert frac.shape == (1, 2)
+
+
 def _interp(o, d):
     w = (o["d_far"] - d) / (o["d_far"] - o["d_near"])
     return [

@@ -16,7 +16,7 @@ settings:                  # null keeps the scenario default (safe_metarl.envs.d
   dock_radius: null        # success: ||r_cp|| <= dock_radius, m (3.0)
   dock_speed: null         #   and speed relative to the port <= dock_speed, m/s (0.5)
   success: null            # success rule: dock (3 m, 0.5 m/s; default) | clf (the reference code's V <= rho_V)
-  barrier: null            # the cone's barrier: cosine (the paper's h, default) | scaled (||r_cp|| h, in m: same cone, no vanishing gradient on the axis)
+  barrier: null            # the cone's barrier: cosine (the paper's h, default) | scaled (||r_cp|| h, in m: same cone, no vanishing gradient on the axis) | wedge (two half-planes, one per edge: 3 gains each, fixed_gains.theta two rows)
   saturation: null         # executed command after thrust noise: ball (the paper's, default) | input_set
   qp_failure: null         # a QP failure: terminate (default) | continue (the reference code: fallback control, recorded, penalised)
 reward:                    # null keeps the default RewardWeights of the scenario

@@ -17,7 +17,7 @@ settings:                  # null keeps the scenario default (safe_metarl.envs.d
   dock_radius: null        # m (3.0)
   dock_speed: null         # m/s (0.5)
   success: null            # success rule: dock (3 m, 0.5 m/s; default) | clf (the reference code's V <= rho_V)
-  barrier: null            # the cone's barrier: cosine (the paper's h, default) | scaled (||r_cp|| h, in m: same cone, no vanishing gradient on the axis)
+  barrier: null            # the cone's barrier: cosine (the paper's h, default) | scaled (||r_cp|| h, in m: same cone, no vanishing gradient on the axis) | wedge (two half-planes, one per edge: 3 gains each, fixed_gains.theta two rows)
   omega_step: null         # the adversary's probe and rate step, rad/s (0.02 deg/s)
   omega_max: null          # its largest spin rate, rad/s (0.7 deg/s; the smallest is 0)
   saturation: null         # executed command after thrust noise: ball (the paper's, default) | input_set
