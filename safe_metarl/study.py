@@ -11,9 +11,10 @@ when training and the 500-case evaluation paired with the fixed gains are done,
 Stopping at any moment is safe: a cell with an `eval.json` is finished and skipped; a
 cell with a checkpoint resumes from it (`resume=true`, exact: the checkpoint holds the
 collector's and the environments' state); a cell with neither starts. `--jobs` cells run
-at once (one thread each); each running cell holds a lock (`study.lock`, the runner's
-pid), so two runners on one grid split its cells instead of training one twice, and a
-lock whose runner is gone is taken over. `--commit` commits each finished cell's small files (JSON,
+at once (one thread each); each running cell holds a lock (`study.lock`: the host, the
+runner's and the training process's pids), so two runners on one machine split a grid's
+cells instead of training one twice, and a lock whose processes are gone is taken over.
+`--commit` commits each finished cell's small files (JSON,
 config, logs, the checkpoint when under `--max-ckpt-mb`) as soon as it finishes.
 
     python -m safe_metarl.study --list                 # the cells and their state
@@ -24,8 +25,12 @@ config, logs, the checkpoint when under `--max-ckpt-mb`) as soon as it finishes.
 from __future__ import annotations
 
 import argparse
+import contextlib
+import fcntl
 import fnmatch
+import json
 import os
+import socket
 import subprocess
 import sys
 import time
@@ -70,51 +75,99 @@ class Cell:
         return "todo"
 
 
-#: a cell's lock: the pid of the runner that trains it (`O_EXCL`: one runner per cell, so
-#: two `study` commands on the same grid, here or on a shared disk, split its cells)
+#: a cell's lock (JSON): the host, and the pid and start time of the runner that trains the
+#: cell and of its training process. It is live while either process runs, so two `study`
+#: commands on one machine split a grid's cells instead of training one twice, and a
+#: training process that outlives its runner (a runner killed alone) still holds its cell.
+#: A lock from another host is taken as live (its processes cannot be checked from here):
+#: delete the file if that host is gone.
 LOCK = "study.lock"
 
 
-def lock_holder(run_dir: Path) -> int | None:
-    """The pid of the live process holding `run_dir`'s lock, or `None` (no lock, or a
-    stale one whose process is gone: a runner killed without cleaning up)."""
+def _start_time(pid: int) -> str | None:
+    """The process's start time (`/proc/<pid>/stat`, field 22), which tells a reused pid
+    from the process that wrote the lock; `None` where there is no `/proc`."""
     try:
-        pid = int((run_dir / LOCK).read_text().strip() or 0)
-    except (FileNotFoundError, ValueError):
+        stat = Path(f"/proc/{pid}/stat").read_text()
+    except OSError:
         return None
-    if pid <= 0:
-        return None
+    return stat.rsplit(")", 1)[-1].split()[19]
+
+
+def _alive(proc) -> bool:
+    if not proc:
+        return False
+    pid, start = int(proc[0]), proc[1]
     try:
         os.kill(pid, 0)
     except ProcessLookupError:
-        return None
+        return False
     except PermissionError:  # alive, another user's
-        return pid
-    return pid
+        return True
+    now = _start_time(pid)
+    return start is None or now is None or now == start
+
+
+def lock_holder(run_dir: Path) -> dict | None:
+    """The lock of `run_dir` if it is live (see `LOCK`), else `None` (no lock, or a
+    stale one: its runner and training process are gone)."""
+    try:
+        info = json.loads((run_dir / LOCK).read_text())
+    except FileNotFoundError:
+        return None
+    except (OSError, ValueError):  # unreadable: not ours to judge, keep off the cell
+        return {"unreadable": True}
+    if info.get("host") != socket.gethostname():
+        return info
+    return info if _alive(info.get("runner")) or _alive(info.get("child")) else None
+
+
+@contextlib.contextmanager
+def _guard(run_dir: Path):
+    """Serialises the check-and-take of a cell's lock between runners on this machine."""
+    run_dir.mkdir(parents=True, exist_ok=True)
+    with open(run_dir / f"{LOCK}.guard", "a") as fh:
+        fcntl.flock(fh, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(fh, fcntl.LOCK_UN)
+
+
+def _write_lock(run_dir: Path, child: int | None) -> None:
+    me = os.getpid()
+    info = {
+        "host": socket.gethostname(),
+        "runner": [me, _start_time(me)],
+        "child": None if child is None else [child, _start_time(child)],
+    }
+    tmp = run_dir / f"{LOCK}.{me}.tmp"
+    tmp.write_text(json.dumps(info))
+    tmp.replace(run_dir / LOCK)  # atomic: a reader sees the old lock or the new, whole
 
 
 def take_lock(run_dir: Path) -> bool:
-    """Lock `run_dir` for this process; `False` if a live process holds it. A stale lock
-    is replaced."""
-    run_dir.mkdir(parents=True, exist_ok=True)
-    path = run_dir / LOCK
-    for _ in range(2):
-        try:
-            fd = os.open(path, os.O_CREAT | os.O_EXCL | os.O_WRONLY)
-        except FileExistsError:
-            if lock_holder(run_dir) is not None:
-                return False
-            path.unlink(missing_ok=True)  # stale: its runner is gone
-            continue
-        with os.fdopen(fd, "w") as fh:
-            fh.write(str(os.getpid()))
+    """Lock `run_dir` for this runner; `False` if a live lock holds it (a stale lock is
+    replaced)."""
+    with _guard(run_dir):
+        if lock_holder(run_dir) is not None:
+            return False
+        _write_lock(run_dir, None)
         return True
-    return False
+
+
+def lock_child(run_dir: Path, pid: int) -> None:
+    """Record the training process `pid` in this runner's lock of `run_dir`."""
+    with _guard(run_dir):
+        _write_lock(run_dir, pid)
 
 
 def release_lock(run_dir: Path) -> None:
-    if lock_holder(run_dir) == os.getpid():
-        (run_dir / LOCK).unlink(missing_ok=True)
+    """Remove `run_dir`'s lock if this runner holds it."""
+    with _guard(run_dir):
+        info = lock_holder(run_dir)
+        if info and (info.get("runner") or [None])[0] == os.getpid():
+            (run_dir / LOCK).unlink(missing_ok=True)
 
 
 def load_grid(path: Path = CONF, frames: int | None = None) -> tuple[list[Cell], dict]:
@@ -217,33 +270,44 @@ def run(cells: list[Cell], root: Path, jobs: int, extra: list[str], commit: bool
     running: dict[str, tuple[Cell, subprocess.Popen, float, object]] = {}
     codes: dict[str, int] = {}
     print(f"study: {len(cells) - len(queue)} of {len(cells)} cells done, {len(queue)} to run")
-    while queue or running:
-        while queue and len(running) < jobs:
-            cell = queue.pop(0)
-            d = cell.run_dir(root)
-            # checked again now: another runner may have finished or taken it meanwhile
-            if cell.state(root) == "done" or not take_lock(d):
-                print(f"skip {cell.name} ({cell.state(root)} elsewhere)", flush=True)
-                continue
-            state = "resumable" if (d / "checkpoint.pt").exists() else "todo"
-            print(f"start {cell.name} ({state}, {cell.frames} frames)", flush=True)
-            log = open(d / "study.log", "a")  # closed when the process ends
-            proc = subprocess.Popen(command(cell, root, extra), stdout=log, stderr=log)
-            running[cell.name] = (cell, proc, time.time(), log)
-        time.sleep(poll_s)
-        for name, (cell, proc, t0, log) in list(running.items()):
-            rc = proc.poll()
-            if rc is None:
-                continue
-            log.close()
-            release_lock(cell.run_dir(root))
-            del running[name]
-            codes[name] = rc
-            ok = rc == 0 and cell.state(root) == "done"
-            print(f"{'done' if ok else 'FAILED'} {name} in {(time.time() - t0) / 60:.1f} min "
-                  f"(exit {rc}; log {cell.run_dir(root) / 'study.log'})", flush=True)  # fmt: skip
-            if ok and commit:
-                commit_cell(cell, root, max_ckpt_mb)
+    try:
+        while queue or running:
+            while queue and len(running) < jobs:
+                cell = queue.pop(0)
+                d = cell.run_dir(root)
+                # checked again now: another runner may have finished or taken it meanwhile
+                if cell.state(root) == "done" or not take_lock(d):
+                    print(f"skip {cell.name} ({cell.state(root)} elsewhere)", flush=True)
+                    continue
+                state = "resumable" if (d / "checkpoint.pt").exists() else "todo"
+                print(f"start {cell.name} ({state}, {cell.frames} frames)", flush=True)
+                try:
+                    log = open(d / "study.log", "a")  # closed when the process ends
+                    proc = subprocess.Popen(command(cell, root, extra), stdout=log, stderr=log)
+                except BaseException:
+                    release_lock(d)
+                    raise
+                lock_child(d, proc.pid)
+                running[cell.name] = (cell, proc, time.time(), log)
+            time.sleep(poll_s)
+            for name, (cell, proc, t0, log) in list(running.items()):
+                rc = proc.poll()
+                if rc is None:
+                    continue
+                log.close()
+                release_lock(cell.run_dir(root))
+                del running[name]
+                codes[name] = rc
+                ok = rc == 0 and cell.state(root) == "done"
+                print(f"{'done' if ok else 'FAILED'} {name} in {(time.time() - t0) / 60:.1f} min "
+                      f"(exit {rc}; log {cell.run_dir(root) / 'study.log'})", flush=True)  # fmt: skip
+                if ok and commit:
+                    commit_cell(cell, root, max_ckpt_mb)
+    finally:  # stopped early (an error, Ctrl-C): free the cells whose training has ended;
+        # a training process still running keeps its cell's lock live by itself
+        for cell, proc, _, _ in running.values():
+            if proc.poll() is not None:
+                release_lock(cell.run_dir(root))
     return codes
 
 

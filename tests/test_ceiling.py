@@ -24,7 +24,7 @@ from safe_metarl.evaluation.ceiling import (
     docking_plan,
     min_steps_to_dock,
 )
-from safe_metarl.systems.docking import Docking
+from safe_metarl.systems.docking import MU_EARTH, Docking
 
 pytest.importorskip("clarabel")
 
@@ -69,7 +69,7 @@ def test_zoh_matches_the_systems_dynamics_over_one_period(cases):
     p = cs[0][1]
     x = np.array([80.0, -3.0, -1.2, 0.4, 0.3])
     u = np.array([120.0, -60.0])
-    n = math.sqrt(3.986004418e14 / p["orbit_radius"] ** 3)
+    n = math.sqrt(MU_EARTH / p["orbit_radius"] ** 3)
     A, B = cw_zoh(n, p["mass"], S.dt)
     ref = _replay(x, p, u[None], S.dt)[-1]
     np.testing.assert_allclose(A @ x[:4] + B @ u, ref[:4], rtol=0, atol=1e-9)
@@ -114,6 +114,9 @@ def test_min_steps_is_the_first_that_docks_and_least_fuel_is_bounded(cases):
     assert n is not None and 200 < n <= S.horizon
     assert docking_plan(x0, p, n, **KW).docks
     assert docking_plan(x0, p, n - 1, **KW).status == INFEASIBLE
+    # the premise of the bisection: once it can dock, it can later too
+    for later in (n + 1, n + 25):
+        assert docking_plan(x0, p, later, **KW).docks
     any_plan = docking_plan(x0, p, S.horizon, **KW)
     least = docking_plan(x0, p, S.horizon, minimize_fuel=True, **KW)
     assert least.docks and least.fuel <= any_plan.fuel + 1e-6

@@ -98,29 +98,47 @@ class TestStudy:
 
     def test_a_cell_another_runner_holds_is_skipped_and_a_stale_lock_is_taken(self, tmp_path):
         import os
+        import socket
         import subprocess
         import sys
 
         cell = study.Cell("ppo", "mlp", "cruise", 0, 240)
         d = cell.run_dir(tmp_path)
         d.mkdir(parents=True)
+        lock = d / study.LOCK
+        host = socket.gethostname()
+        gone = subprocess.Popen([sys.executable, "-c", "pass"])
+        gone.wait()  # a runner that has exited
         other = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
         try:
-            (d / study.LOCK).write_text(str(other.pid))
+            alive = [other.pid, study._start_time(other.pid)]
+            # the runner is gone but its training process lives on: the cell is held
+            lock.write_text(json.dumps({"host": host, "runner": [gone.pid, None], "child": alive}))
             assert cell.state(tmp_path) == "running"
             assert not study.take_lock(d)
             # run() skips it (no process started, nothing to report) and leaves the lock
             assert study.run([cell], tmp_path, 1, SMALL, False, 5.0, 0.1) == {}
-            assert (d / study.LOCK).read_text() == str(other.pid)
+            assert json.loads(lock.read_text())["child"] == alive
+            # a pid reused by another process (its start time differs) does not hold it
+            lock.write_text(json.dumps({"host": host, "runner": [other.pid, "0"], "child": None}))
+            assert study.lock_holder(d) is None
+            # another host's lock cannot be checked from here: held; so is an unreadable one
+            lock.write_text(json.dumps({"host": host + "-x", "runner": [gone.pid, None]}))
+            assert cell.state(tmp_path) == "running"
+            lock.write_text("{not json")
+            assert cell.state(tmp_path) == "running"
         finally:
             other.kill()
             other.wait()
-        # its runner is gone: the lock is stale, the cell is todo again and can be taken
+        # both processes gone: stale, the cell is todo again and can be taken
+        lock.write_text(json.dumps({"host": host, "runner": [gone.pid, None], "child": alive}))
         assert study.lock_holder(d) is None and cell.state(tmp_path) == "todo"
-        assert study.take_lock(d) and study.lock_holder(d) == os.getpid()
-        assert not study.take_lock(d)  # held (by this process): one holder at a time
+        assert study.take_lock(d) and study.lock_holder(d)["runner"][0] == os.getpid()
+        assert not study.take_lock(d)  # held (by this runner): one holder at a time
+        study.lock_child(d, other.pid)  # a dead child: the live runner still holds it
+        assert cell.state(tmp_path) == "running"
         study.release_lock(d)
-        assert not (d / study.LOCK).exists()
+        assert not lock.exists()
 
     def test_only_takes_several_globs(self, tmp_path, capsys):
         grid = tmp_path / "g.yaml"

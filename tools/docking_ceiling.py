@@ -22,7 +22,7 @@ import numpy as np
 
 from safe_metarl.envs.docking import DockingEnv, default_settings
 from safe_metarl.evaluation.bank import EvalBank
-from safe_metarl.evaluation.ceiling import docking_plan, min_steps_to_dock
+from safe_metarl.evaluation.ceiling import Undecided, docking_plan, min_steps_to_dock
 
 #: where the cases start across the cone (m; the side the cone turns away from is p_y < 0),
 #: the bands of tools/docking_sides.py
@@ -44,22 +44,32 @@ def main() -> None:
     for i in range(len(bank)):
         x0 = bank.x0[i].numpy()
         p = {k: float(v[i]) for k, v in bank.params.items()}
-        n_min = min_steps_to_dock(x0, p, s.horizon, **kw)
-        fuel = docking_plan(x0, p, s.horizon, minimize_fuel=True, **kw).fuel if n_min else None
-        rows.append({"py0": float(x0[1]), "accel": p["u_max"] / p["mass"],
-                     "min_time": None if n_min is None else n_min * s.dt, "min_fuel": fuel})  # fmt: skip
+        try:
+            n_min, status = min_steps_to_dock(x0, p, s.horizon, **kw), "decided"
+        except Undecided as err:
+            n_min, status = None, str(err)
+        least = docking_plan(x0, p, s.horizon, minimize_fuel=True, **kw) if n_min else None
+        rows.append({"py0": float(x0[1]), "accel": p["u_max"] / p["mass"], "status": status,
+                     "min_time": None if n_min is None else n_min * s.dt,
+                     "min_fuel": None if least is None else least.fuel,
+                     "min_fuel_status": None if least is None else least.status})  # fmt: skip
         if (i + 1) % 50 == 0:
             print(f"{i + 1}/{len(bank)} cases, {time.time() - t0:.0f} s", flush=True)
     ok = [r for r in rows if r["min_time"] is not None]
     tmin = np.array([r["min_time"] for r in ok])
     fuel = np.array([r["min_fuel"] for r in ok if r["min_fuel"] is not None])
+
+    def stats(name, v):
+        if len(v) == 0:  # nothing to summarise: say so rather than fail
+            return {f"{name}_mean": None, f"{name}_min": None, f"{name}_max": None}
+        return {f"{name}_mean": float(v.mean()), f"{name}_min": float(v.min()),
+                f"{name}_max": float(v.max())}  # fmt: skip
+
     summary = {
         "episodes": len(rows), "bank_seed": a.bank_seed, "horizon_s": s.horizon * s.dt,
         "dockable_rate": len(ok) / len(rows),
-        "min_time_mean": float(tmin.mean()), "min_time_min": float(tmin.min()),
-        "min_time_max": float(tmin.max()),
-        "min_fuel_mean": float(fuel.mean()), "min_fuel_min": float(fuel.min()),
-        "min_fuel_max": float(fuel.max()), "min_fuel_defined": len(fuel),
+        "undecided": sum(r["status"] != "decided" for r in rows),
+        **stats("min_time", tmin), **stats("min_fuel", fuel), "min_fuel_defined": len(fuel),
         "seconds": time.time() - t0,
     }  # fmt: skip
     py0 = np.array([r["py0"] for r in rows])

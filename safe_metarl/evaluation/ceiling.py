@@ -21,11 +21,13 @@ spin is known in advance on cooperative docking) and $R, S$ the env's `dock_radi
 second-order cone for $\gamma < 90°$, and everything else is linear or a norm bound, so the
 problem is convex and its answer exact (to the solver's tolerance).
 
-Feasibility is monotone in $N$ here: a chaser docked at step $N$ can stay in the capture
-set (the port moves at $\rho\omega \approx 2.5$ cm/s, and holding there needs a small
-fraction of $u_{max}$), so a bisection gives the minimum time to dock (the tests check that
-$N$ docks and $N - 1$ does not); minimising $\sum_k \|u_k\| \Delta t / m$ at
-$N$ = the horizon gives the least fuel of any docking within it.
+Feasibility is taken to be monotone in $N$ (an assumption, not a theorem: a chaser docked
+at step $N$ can stay in the capture set, since the port moves at $\rho\omega \approx 2.5$
+cm/s and holding there needs a small fraction of $u_{max}$, unless it arrives at the
+apex too fast to stay in the cone), so a bisection gives the minimum time to dock (the
+tests check that $N$ docks, $N - 1$ does not, and $N + 1$ and later dock); minimising $\sum_k \|u_k\| \Delta t / m$ at
+$N$ = the horizon gives the least fuel of any docking within it (a docking earlier than
+the horizon is counted with the thrust that holds it there until the end).
 
 What this bounds: a controller that knows the true state and parameters, sees no noise,
 and needs no certificate. Every number our protocol scores (docked within the horizon,
@@ -214,16 +216,33 @@ def docking_plan(
     return DockingPlan(status)
 
 
+class Undecided(RuntimeError):
+    """A solve ended neither solved nor infeasible (Clarabel's reduced accuracy, its
+    iteration limit): the case is reported as not decided, never as "cannot dock"."""
+
+
 def min_steps_to_dock(x0, params, horizon: int, **kw) -> int | None:
-    """The fewest steps `N <= horizon` at which `docking_plan` docks (bisection; feasibility
-    is monotone in `N`), or `None` if it cannot dock within `horizon` (or a solve was not
-    decided)."""
-    if not docking_plan(x0, params, horizon, **kw).docks:
+    """The fewest steps `N <= horizon` at which `docking_plan` docks, or `None` if it
+    cannot dock within `horizon`.
+
+    A bisection, on the premise that feasibility is monotone in `N` (see the module doc;
+    the tests check it at `N + 1` and beyond on bank cases). `x0` must not be docked
+    already (0 steps counts as not docked). Raises `Undecided` when a solve on the way
+    is neither solved nor infeasible.
+    """
+
+    def docks(n: int) -> bool:
+        plan = docking_plan(x0, params, n, **kw)
+        if plan.status not in (SOLVED, INFEASIBLE):
+            raise Undecided(f"docking_plan at {n} steps ended {plan.status!r}")
+        return plan.docks
+
+    if not docks(int(horizon)):
         return None
     lo, hi = 0, int(horizon)  # lo: known not to dock (0 steps: not at the port)
     while hi - lo > 1:
         mid = (lo + hi) // 2
-        if docking_plan(x0, params, mid, **kw).docks:
+        if docks(mid):
             hi = mid
         else:
             lo = mid

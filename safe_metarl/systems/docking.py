@@ -81,8 +81,8 @@ def mean_motion(orbit_radius: Tensor, mu: float = MU_EARTH) -> Tensor:
 
 
 class Docking(ControlAffineSystem):
-    """Planar CW docking: state `[px, py, vx, vy, phi]`, 2-norm thrust ball, one cone
-    barrier, the paper's CLF.
+    """Planar CW docking: state `[px, py, vx, vy, phi]`, 2-norm thrust ball, the cone
+    barrier (two with `barrier="wedge"`), the paper's CLF.
 
     Args:
         approach_time: `tau` (s) of the CLF's guidance law `v = -r_cp / tau`.
