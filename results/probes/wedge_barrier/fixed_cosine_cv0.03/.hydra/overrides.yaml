@@ -1,0 +1,7 @@
+- task=docking
+- policy=fixed
+- eval.episodes=40
+- eval.bank_seed=777
+- filter.slack_weight=1e6
+- task.fixed_gains.cv=0.03
+- threads=1

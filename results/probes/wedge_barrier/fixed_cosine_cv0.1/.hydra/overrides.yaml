@@ -1,0 +1,8 @@
+- task=docking
+- policy=fixed
+- task.settings.barrier=cosine
+- eval.episodes=40
+- eval.bank_seed=777
+- filter.slack_weight=1e6
+- task.fixed_gains.cv=0.1
+- threads=1

@@ -1,0 +1,9 @@
+- task=docking
+- policy=fixed
+- task.settings.barrier=wedge
+- task.fixed_gains.theta=[[1.0,0.3,0.3],[1.0,0.3,0.3]]
+- eval.episodes=40
+- eval.bank_seed=777
+- filter.slack_weight=1e6
+- task.fixed_gains.cv=0.1
+- threads=1
