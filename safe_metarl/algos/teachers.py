@@ -24,7 +24,6 @@ from tensordict.nn import TensorDictModuleBase
 
 from safe_metarl import keys
 from safe_metarl.errors import ConfigError
-from safe_metarl.systems.docking import MU_EARTH
 from safe_metarl.transforms.safety_filter import GainCodec
 
 #: name -> (options dataclass, factory(codec, options) -> module, tasks it applies to)
@@ -139,11 +138,9 @@ class DockingSchedule(TensorDictModuleBase):
     def forward(self, td):
         x = td.get(self.state_key)
         theta, cv = self.gains(x.reshape(-1, x.shape[-1]))
-        c = self.codec
-        theta = theta.repeat(1, len(c.orders))  # the same schedule on every barrier
-        a_theta, a_cv = c._from_log(theta, c.theta_log), c._from_log(cv, c.cv_log)
-        a = torch.cat([a_theta, a_cv.unsqueeze(-1)], -1).clamp(-1, 1)
-        td.set(keys.ACTION, a.reshape(*x.shape[:-1], -1).to(torch.float32))
+        theta = theta.repeat(1, len(self.codec.orders))  # the same schedule on every barrier
+        a = self.codec.encode_batch(theta, cv)
+        td.set(keys.ACTION, a.reshape(*x.shape[:-1], -1))
         return td
 
 
@@ -160,7 +157,7 @@ class DockingGuidanceOptions:
     """The guidance teacher's options (SI units; see `DockingGuidance`).
 
     The defaults were chosen on 20 tuning cases (bank 777, noise and margin on) and docked
-    39 of the 40 tuning cases (Results page, "A nominal thrust that docks").
+    39 of the 40 tuning cases (Results page, session 12, "A nominal thrust that docks").
     """
 
     # constant class-K gains (theta_0, theta_1, theta_2) on every barrier, and the CLF gain
@@ -175,12 +172,13 @@ class DockingGuidanceOptions:
     # velocity-tracking gain (1/s) and cross-axis position gain (1/s)
     k_v: float = 1.0
     k_lat: float = 0.2
-    # the nominal parameters (Table 1): the teacher never sees the episode's own
-    rho: float = 2.4
-    omega: float = math.radians(0.6)
-    mass: float = 1000.0
-    u_max: float = 250.0
-    orbit_radius: float = 6771e3
+    # the parameters the law assumes (None: the system's nominal values, Table 1); the
+    # teacher never sees the episode's own
+    rho: float | None = None
+    omega: float | None = None
+    mass: float | None = None
+    u_max: float | None = None
+    orbit_radius: float | None = None
 
     def __post_init__(self):
         if len(self.theta) != 3:
@@ -190,7 +188,7 @@ class DockingGuidanceOptions:
         bad = [
             k
             for k in ("a_brake", "k_v", "mass", "u_max", "orbit_radius", "v_max")
-            if not getattr(self, k) > 0
+            if getattr(self, k) is not None and not getattr(self, k) > 0
         ]
         if bad or self.s_final < 0 or self.d_final < 0:
             raise ConfigError(f"the docking guidance needs positive {bad or 's_final, d_final'}")
@@ -229,25 +227,32 @@ class DockingGuidance(TensorDictModuleBase):
         self.state_key = state_key
         self.in_keys, self.out_keys = [state_key], [keys.ACTION]
         self.codec, self.o = codec, o
-        self.n = math.sqrt(MU_EARTH / o.orbit_radius**3)
+        nominal = codec.system.nominal_params(1)
+        #: the parameters the law uses: the options', else the system's nominal ones
+        self.p = {
+            k: float(nominal[k][0]) if getattr(o, k) is None else float(getattr(o, k))
+            for k in ("rho", "omega", "mass", "u_max", "orbit_radius")
+        }
+        self.n = math.sqrt(codec.system.mu / self.p["orbit_radius"] ** 3)
 
     def thrust(self, x: torch.Tensor) -> torch.Tensor:
         """The nominal thrust `(B, 2)` (N), inside the nominal thrust ball."""
-        o = self.o
+        o, p = self.o, self.p
+        rho, omega = p["rho"], p["omega"]
         x = x.double()
         px, vx, vy, phi = x[:, 0], x[:, 2], x[:, 3], x[:, 4]
         e = torch.stack((phi.cos(), phi.sin()), -1)
         t = torch.stack((-phi.sin(), phi.cos()), -1)
-        r_cp = x[:, :2] - o.rho * e
+        r_cp = x[:, :2] - rho * e
         d, lat = (r_cp * e).sum(-1), (r_cp * t).sum(-1)
         s = (torch.sqrt(2 * o.a_brake * (d - o.d_final).clamp_min(0)) + o.s_final).clamp(
             max=o.v_max
         )
-        v_d = -s[:, None] * e + (o.omega * (o.rho + d) - o.k_lat * lat)[:, None] * t
+        v_d = -s[:, None] * e + (omega * (rho + d) - o.k_lat * lat)[:, None] * t
         a_cw = torch.stack((3 * self.n**2 * px + 2 * self.n * vy, -2 * self.n * vx), -1)
-        acc = o.k_v * (v_d - x[:, 2:4]) - (o.omega**2 * (o.rho + d))[:, None] * e - a_cw
-        u = o.mass * acc
-        return u / (u.norm(dim=-1, keepdim=True) / o.u_max).clamp_min(1.0)
+        acc = o.k_v * (v_d - x[:, 2:4]) - (omega**2 * (rho + d))[:, None] * e - a_cw
+        u = p["mass"] * acc
+        return u / (u.norm(dim=-1, keepdim=True) / p["u_max"]).clamp_min(1.0)
 
     def forward(self, td):
         x = td.get(self.state_key)
@@ -255,15 +260,9 @@ class DockingGuidance(TensorDictModuleBase):
         B, c, o = flat.shape[0], self.codec, self.o
         theta = torch.tensor(o.theta, dtype=torch.float64).repeat(len(c.orders)).expand(B, -1)
         cv = torch.full((B,), o.cv, dtype=torch.float64)
-        a = torch.cat(
-            [
-                c._from_log(theta, c.theta_log),
-                c._from_log(cv, c.cv_log).unsqueeze(-1),
-                self.thrust(flat) / o.u_max,  # the fraction of u_max the filter reads
-            ],
-            -1,
-        ).clamp(-1, 1)
-        td.set(keys.ACTION, a.reshape(*x.shape[:-1], -1).to(torch.float32))
+        # the nominal thrust as the fraction of u_max the filter reads
+        a = c.encode_batch(theta, cv, self.thrust(flat) / self.p["u_max"])
+        td.set(keys.ACTION, a.reshape(*x.shape[:-1], -1))
         return td
 
 

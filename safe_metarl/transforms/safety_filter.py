@@ -87,6 +87,7 @@ class GainCodec:
                 raise ValueError(f"{name} must be (lo, hi) with 0 < lo < hi, got {rng}")
         self.theta_log = (math.log(theta_range[0]), math.log(theta_range[1]))
         self.cv_log = (math.log(cv_range[0]), math.log(cv_range[1]))
+        self.system = system
         self.has_clf = system.has_clf
         self.nominal_control = nominal_control
         self.m = system.control_dim
@@ -125,6 +126,19 @@ class GainCodec:
             i += 1
         u_frac = a[:, i : i + self.m].clamp(-1.0, 1.0) if self.nominal_control else None
         return thetas, cv, u_frac
+
+    def encode_batch(
+        self, theta: torch.Tensor, cv: torch.Tensor | None, u_frac: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        """Gains `theta (B, n_theta)` (every barrier's, in order), `c_V (B,)` and the nominal
+        control fraction `(B, m)` -> the action `(B, n_a)` float32 that decodes to them,
+        clipped to `[-1, 1]` (a gain outside its range decodes to the range's end)."""
+        parts = [self._from_log(theta.to(torch.float64), self.theta_log)]
+        if self.has_clf:
+            parts.append(self._from_log(cv.to(torch.float64), self.cv_log).unsqueeze(-1))
+        if self.nominal_control:
+            parts.append(u_frac.to(torch.float64))
+        return torch.cat(parts, -1).clamp(-1, 1).to(torch.float32)
 
     def encode(self, thetas: Sequence[Sequence[float]], cv: float | None = None) -> torch.Tensor:
         """Fixed gains -> the action that decodes to them: `(n_a,)` float32 (zero u_nom)."""

@@ -125,9 +125,14 @@ def test_docking_guidance_flies_the_rotating_axis_with_constant_gains():
 
     codec, t = _guidance()
     assert codec.action_dim == 6  # 3 gains, c_V, 2 thrust fractions
-    o = t.o
-    w, n = o.omega, math.sqrt(MU_EARTH / o.orbit_radius**3)
-    rho = o.rho
+    o, p = t.o, t.p
+    # the law's parameters default to the system's nominal ones (Table 1)
+    assert p == pytest.approx(
+        {"rho": 2.4, "omega": math.radians(0.6), "mass": 1000.0, "u_max": 250.0,
+         "orbit_radius": 6771e3}
+    )  # fmt: skip
+    w, n = p["omega"], math.sqrt(MU_EARTH / p["orbit_radius"] ** 3)
+    rho = p["rho"]
 
     def on_axis(d, phi, speed, lat=0.0):
         """A state at distance d along the axis at angle phi (lat across it), moving with
@@ -154,24 +159,24 @@ def test_docking_guidance_flies_the_rotating_axis_with_constant_gains():
     assert torch.allclose(thetas[0], torch.tensor([o.theta] * 4, dtype=torch.float64), rtol=1e-5)
     assert torch.allclose(cv, torch.full((4,), o.cv, dtype=torch.float64), rtol=1e-5)
     u = t.thrust(x)
-    assert torch.allclose(frac, (u / o.u_max).float().double(), atol=1e-6)
+    assert torch.allclose(frac, (u / p["u_max"]).float().double(), atol=1e-6)
     # far out at rest: full thrust towards the port (the ball's edge), and across with the
     # axis point's co-rotation (omega > 0: towards +y)
-    assert math.isclose(float(u[0].norm()), o.u_max, rel_tol=1e-9)
-    assert float(u[0, 0]) < -0.95 * o.u_max and float(u[0, 1]) > 0.1 * o.u_max
+    assert math.isclose(float(u[0].norm()), p["u_max"], rel_tol=1e-9)
+    assert float(u[0, 0]) < -0.95 * p["u_max"] and float(u[0, 1]) > 0.1 * p["u_max"]
     # on the profile, with the axis point's velocity: the feedforward alone (the rotation's
     # centripetal term, CW cancelled), plus the profile's own deceleration term = 0 here
     for i, phi, d in ((1, 0.4, 30.0), (2, -0.2, 3.0)):
         e = torch.tensor([math.cos(phi), math.sin(phi)], dtype=torch.float64)
         xi = x[i]
         a_cw = torch.stack((3 * n * n * xi[0] + 2 * n * xi[3], -2 * n * xi[2]))
-        want = o.mass * (-(w**2) * (rho + d) * e - a_cw)
+        want = p["mass"] * (-(w**2) * (rho + d) * e - a_cw)
         assert torch.allclose(u[i], want, atol=1e-9)
     # off the axis: pulled back across it (towards -t) with k_v k_lat lat, in N
     tt = torch.tensor([-math.sin(0.4), math.cos(0.4)], dtype=torch.float64)
-    assert float(u[3].norm()) < o.u_max  # not saturated: the law itself
+    assert float(u[3].norm()) < p["u_max"]  # not saturated: the law itself
     pull = float(((u[3] - u[1]) * tt).sum())  # (the CW term moves by < 0.01 N)
-    assert math.isclose(pull, -o.mass * o.k_v * o.k_lat * 0.5, abs_tol=0.01)
+    assert math.isclose(pull, -p["mass"] * o.k_v * o.k_lat * 0.5, abs_tol=0.01)
 
 
 def test_docking_guidance_needs_the_nominal_thrust_and_checks_its_options():
