@@ -117,6 +117,10 @@ def lock_holder(run_dir: Path) -> dict | None:
         return None
     except (OSError, ValueError):  # unreadable: not ours to judge, keep off the cell
         return {"unreadable": True}
+    if isinstance(info, int):  # an older runner's lock: its pid alone, on this machine
+        info = {"host": socket.gethostname(), "runner": [info, None], "child": None}
+    elif not isinstance(info, dict):
+        return {"unreadable": True}
     if info.get("host") != socket.gethostname():
         return info
     return info if _alive(info.get("runner")) or _alive(info.get("child")) else None

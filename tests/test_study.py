@@ -127,6 +127,13 @@ class TestStudy:
             assert cell.state(tmp_path) == "running"
             lock.write_text("{not json")
             assert cell.state(tmp_path) == "running"
+            # an older runner's lock, its bare pid: held while that pid lives, then stale
+            lock.write_text(str(other.pid))
+            assert cell.state(tmp_path) == "running"
+            lock.write_text(str(gone.pid))
+            assert study.lock_holder(d) is None
+            lock.write_text("[1, 2]")  # JSON, but no lock of any runner's: keep off it
+            assert cell.state(tmp_path) == "running"
         finally:
             other.kill()
             other.wait()
