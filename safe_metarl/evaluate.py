@@ -26,7 +26,13 @@ import hydra
 import torch
 from omegaconf import DictConfig, OmegaConf
 
-from safe_metarl.algos.common import make_base_env, make_models, set_threads, write_json
+from safe_metarl.algos.common import (
+    make_base_env,
+    make_models,
+    set_threads,
+    without_prior,
+    write_json,
+)
 from safe_metarl.envs.registry import get_task, load_task_module
 from safe_metarl.evaluation.npz import save_trajectories, trajectory_arrays
 from safe_metarl.evaluation.paired import format_paired, paired_vs_fixed
@@ -72,6 +78,7 @@ def evaluate(cfg: DictConfig) -> dict:
         out = run_dir / "eval.json"
         task_cfg = run_cfg.task
     elif policy_kind == "fixed":
+        cfg = without_prior(cfg)  # the fixed gains are the paper's filter, with no prior
         summary, per, rollout = run_bank(
             cfg,
             fixed_policy(cfg),

@@ -93,6 +93,7 @@ def check_config(cfg: DictConfig, training: bool = True) -> list[str]:
     else:
         errors += _evaluate_errors(cfg)
     errors += _task_filter_errors(cfg, training)
+    errors += _prior_errors(cfg)
     if errors:
         raise ConfigError(errors, header="invalid config")
     return notes
@@ -345,6 +346,39 @@ def _clone_errors(cfg) -> list[str]:
     except (ValueError, TypeError) as e:
         return [str(e)]
     return []
+
+
+def _prior_errors(cfg) -> list[str]:
+    """`task.prior`: a teacher that exists and fits the task, its options and scale, and
+    no cloning beside it (the policy's action is a residual: a clone of the teacher's
+    action would add the teacher twice)."""
+    from safe_metarl.algos.common import make_codec, make_prior
+
+    prior = cfg.task.get("prior")
+    if prior is None:
+        return []
+    errs = []
+    try:
+        codec = make_codec(cfg.task)
+        make_prior(cfg.task, codec)
+    except (ValueError, TypeError) as e:
+        return [str(e)]
+    scale = cfg.task.get("prior_scale", 0.1)
+    vals = [scale] if isinstance(scale, int | float) else list(scale)
+    if len(vals) not in (1, codec.action_dim) or not all(0 < float(v) <= 2 for v in vals):
+        errs.append(
+            f"task.prior_scale must be one number in (0, 2] or one per action dimension "
+            f"({codec.action_dim}), got {scale}"
+        )
+    clone = cfg.get("algo", {}).get("clone", {}) or {}
+    if clone.get("teacher") is not None:
+        errs.append(
+            f"task.prior={prior} makes the policy's action a residual on that teacher; "
+            f"algo.clone.teacher={clone.get('teacher')} would fit the residual to a teacher's "
+            "whole action: set algo.clone.teacher=null (the untrained residual policy already "
+            "starts at the prior)"
+        )
+    return errs
 
 
 def _evaluate_errors(cfg) -> list[str]:

@@ -7,6 +7,7 @@ filter + init tracker + recurrent primers, actor and critic, logger), so `train`
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import json
 import os
@@ -14,7 +15,7 @@ from collections.abc import Mapping
 from pathlib import Path
 
 import torch
-from omegaconf import DictConfig, OmegaConf
+from omegaconf import DictConfig, OmegaConf, open_dict
 from tensordict.nn import TensorDictModuleBase
 from torchrl.envs import Compose, InitTracker, TransformedEnv
 from torchrl.modules.utils import get_primers_from_module
@@ -140,8 +141,44 @@ def make_codec(task_cfg) -> GainCodec:
     )
 
 
+def make_prior(task_cfg, codec: GainCodec):
+    """The filter's prior of `task.prior` (a teacher built for `codec`), or `None`."""
+    t = task_config(task_cfg)
+    if t.prior is None:
+        return None
+    from safe_metarl.algos.teachers import make_teacher
+
+    try:
+        return make_teacher(str(t.prior), t.name, codec, t.prior_options)
+    except ConfigError as e:  # the teacher's messages name algo.clone: say task.prior
+        raise ConfigError(
+            str(e)
+            .replace("algo.clone.teacher", "task.prior")
+            .replace("algo.clone.options", "task.prior_options")
+        ) from None
+
+
+def prior_scale(task_cfg) -> float | list[float]:
+    v = task_config(task_cfg).prior_scale
+    return float(v) if isinstance(v, int | float) else [float(x) for x in v]
+
+
+def without_prior(cfg):
+    """`cfg` with `task.prior` off (a copy): the fixed-gain baseline is the paper's
+    filter, whatever residual the learned policy adds to a prior."""
+    if task_config(cfg.task).prior is None:
+        return cfg
+    out = copy.deepcopy(cfg)
+    with open_dict(out):
+        out.task.prior = None
+    return out
+
+
 def make_filter(system, task_cfg, filter_cfg) -> SafetyFilter:
     t, f = task_config(task_cfg), filter_config(filter_cfg)
+    codec = GainCodec(
+        system, _orders(t), tuple(t.theta_range), tuple(t.cv_range), t.nominal_control
+    )
     return SafetyFilter(
         system,
         orders=_orders(t),
@@ -157,6 +194,8 @@ def make_filter(system, task_cfg, filter_cfg) -> SafetyFilter:
         robust_model_error=f.robust_model_error,
         smoothing=_smoothing(t.infimum_smoothing),
         substeps=f.substeps,
+        prior=make_prior(task_cfg, codec),
+        prior_scale=prior_scale(task_cfg),
     )
 
 
@@ -217,7 +256,9 @@ def make_models(cfg):
     baseline, so learning starts from a known-feasible filter instead of from random gains
     that mostly make the QP infeasible at the first step.
     """
-    init = fixed_gain_action(cfg) if task_config(cfg.task).init_at_fixed_gains else None
+    t = task_config(cfg.task)
+    # with a prior the action is a residual: its centre (0) is the prior itself
+    init = fixed_gain_action(cfg) if t.init_at_fixed_gains and t.prior is None else None
     opts = model_options(cfg)
     return make_actor_critic(
         **model_args(cfg),

@@ -336,6 +336,13 @@ class TaskConfig:
     init_at_fixed_gains: bool = True
     infimum_smoothing: float | list[float | None] | None = None
     tune_rule: Literal["fuel", "completion"] = "fuel"
+    # residual learning: a teacher of safe_metarl.algos.teachers (e.g. docking_guidance) as
+    # the filter's prior; the policy's action is added to the teacher's, scaled by prior_scale
+    # (one number or one per action dimension), so a zero action is the teacher. null: off
+    prior: str | None = None
+    # the prior teacher's options (its options dataclass; unknown keys are refused)
+    prior_options: dict = field(default_factory=dict)
+    prior_scale: float | list[float] = 0.1
 
 
 @dataclass

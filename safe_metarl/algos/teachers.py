@@ -8,7 +8,11 @@ state or the hidden parameters, so a policy cloned from it can reproduce it exac
 
 [`clone_teacher`][safe_metarl.algos.clone.clone_teacher] rolls the teacher out on the
 training envs and fits the policy (and the critic) to it before reinforcement learning
-starts (`algo.clone.teacher=<name>`). Add a teacher with
+starts (`algo.clone.teacher=<name>`). A teacher can instead be the filter's prior
+(`task.prior=<name>`, [`SafetyFilter`][safe_metarl.transforms.safety_filter.SafetyFilter]):
+the policy's action is then a residual added to the teacher's, so the untrained policy
+(zero residual) is the teacher exactly. A teacher's `action(x)` maps measured states
+`(B, n)` to actions `(B, n_a)`; add one with
 [`register_teacher`][safe_metarl.algos.teachers.register_teacher].
 """
 
@@ -135,11 +139,15 @@ class DockingSchedule(TensorDictModuleBase):
         cv = torch.where(dist < o.d_final, torch.full_like(cv, o.cv_final), cv)
         return theta, cv
 
+    def action(self, x: torch.Tensor) -> torch.Tensor:
+        """The action `(B, n_a)` float32 at measured states `x` `(B, 5)`."""
+        theta, cv = self.gains(x)
+        theta = theta.repeat(1, len(self.codec.orders))  # the same schedule on every barrier
+        return self.codec.encode_batch(theta, cv)
+
     def forward(self, td):
         x = td.get(self.state_key)
-        theta, cv = self.gains(x.reshape(-1, x.shape[-1]))
-        theta = theta.repeat(1, len(self.codec.orders))  # the same schedule on every barrier
-        a = self.codec.encode_batch(theta, cv)
+        a = self.action(x.reshape(-1, x.shape[-1]))
         td.set(keys.ACTION, a.reshape(*x.shape[:-1], -1))
         return td
 
@@ -254,14 +262,18 @@ class DockingGuidance(TensorDictModuleBase):
         u = p["mass"] * acc
         return u / (u.norm(dim=-1, keepdim=True) / p["u_max"]).clamp_min(1.0)
 
+    def action(self, x: torch.Tensor) -> torch.Tensor:
+        """The action `(B, n_a)` float32 at measured states `x` `(B, 5)`."""
+        B, c, o = x.shape[0], self.codec, self.o
+        theta = torch.tensor(o.theta, dtype=torch.float64, device=x.device)
+        theta = theta.repeat(len(c.orders)).expand(B, -1)
+        cv = torch.full((B,), o.cv, dtype=torch.float64, device=x.device)
+        # the nominal thrust as the fraction of u_max the filter reads
+        return c.encode_batch(theta, cv, self.thrust(x) / self.p["u_max"])
+
     def forward(self, td):
         x = td.get(self.state_key)
-        flat = x.reshape(-1, x.shape[-1])
-        B, c, o = flat.shape[0], self.codec, self.o
-        theta = torch.tensor(o.theta, dtype=torch.float64).repeat(len(c.orders)).expand(B, -1)
-        cv = torch.full((B,), o.cv, dtype=torch.float64)
-        # the nominal thrust as the fraction of u_max the filter reads
-        a = c.encode_batch(theta, cv, self.thrust(flat) / self.p["u_max"])
+        a = self.action(x.reshape(-1, x.shape[-1]))
         td.set(keys.ACTION, a.reshape(*x.shape[:-1], -1))
         return td
 

@@ -7,6 +7,7 @@ from pathlib import Path
 
 import torch
 
+from safe_metarl.algos.common import without_prior
 from safe_metarl.evaluation.digest import bank_key, save_atomic
 from safe_metarl.evaluation.rollout import fixed_policy, run_bank
 
@@ -44,6 +45,7 @@ def paired_vs_fixed(
     `partial`: the baseline rollout's progress file (`run_bank(partial=...)`); with a
     cache it sits beside the cache file instead, so cells share it too.
     """
+    cfg = without_prior(cfg)  # the baseline is the paper's filter, with no prior
     cache = cfg.eval.get("fixed_cache")
     path = None if not cache else Path(str(cache)) / f"{cfg.task.name}-{fixed_cache_key(cfg)}.pt"
     fixed = _load_cached(path, per) if path is not None else None

@@ -13,6 +13,13 @@ Action layout, in order:
 3. a nominal control `u_nom = a * u_max` (`m` entries) if `nominal_control` is on
    (inspection, where a learned nominal thrust replaces the CLF).
 
+With a prior (`prior=`, `task.prior=<teacher>`: residual learning), the policy's action
+is a residual: the filter acts on `clip(a_prior(x) + s * a, -1, 1)`, where `a_prior(x)` is
+a teacher's action ([`safe_metarl.algos.teachers`][safe_metarl.algos.teachers]) at the
+state the filter acts on and `s` is `prior_scale` (per dimension or one for all). A zero
+residual is the teacher exactly; the residual moves the gains in their log coordinate and
+the nominal thrust in fractions of `u_max`.
+
 What is stored: the raw `"action"` stays as the policy produced it (PPO's ratios need it).
 Next to it, under `("next", ...)` of each step, the filter writes the commanded control
 `"control"`, `"qp_status"` ([`QPStatus`][safe_metarl.safety.qp.QPStatus]), the decoded
@@ -206,6 +213,12 @@ class SafetyFilter(Transform):
             `dt / k`) while the policy's gains and nominal control are held for the
             whole `dt`; the base env calls back into the filter (see
             `SafeControlEnv.set_controller`).
+        prior: a module with `action(x (B, n)) -> (B, n_a)` (a teacher of
+            `safe_metarl.algos.teachers`, built for this filter's action layout); the
+            policy's action is then a residual on it (see the module doc). It is evaluated
+            at every filter call, at the state the filter acts on.
+        prior_scale: `s`, the residual's scale: one number, or one per action dimension
+            (each in `(0, 2]`).
 
     Examples:
         >>> from torchrl.envs import TransformedEnv
@@ -237,6 +250,8 @@ class SafetyFilter(Transform):
         margin_growth: float = 0.1,
         smoothing: float | Sequence[float | None] | None = None,
         substeps: int = 1,
+        prior: torch.nn.Module | None = None,
+        prior_scale: float | Sequence[float] = 0.1,
     ):
         if margin not in MARGINS:
             raise ValueError(f"unknown margin {margin!r}; valid choices: {list(MARGINS)}")
@@ -281,6 +296,31 @@ class SafetyFilter(Transform):
         self.robust = None if robust is None else float(robust)
         self.robust_model_error = bool(robust_model_error)
         self._recorded = [keys.CONTROL, keys.QP_STATUS, keys.GAINS, keys.ICCBF, keys.MARGIN]
+        self.prior = prior
+        scale = torch.as_tensor(prior_scale, dtype=torch.float64).flatten()
+        if scale.numel() not in (1, self.codec.action_dim) or not bool(
+            ((scale > 0) & (scale <= 2)).all()
+        ):
+            raise ValueError(
+                f"prior_scale must be one number in (0, 2] or one per action dimension "
+                f"({self.codec.action_dim}), got {prior_scale}"
+            )
+        if prior is not None and not callable(getattr(prior, "action", None)):
+            raise ValueError(
+                f"prior must have action(x) -> (B, {self.codec.action_dim}) (a teacher of "
+                f"safe_metarl.algos.teachers), got {type(prior).__name__}"
+            )
+        self.register_buffer("prior_scale", scale)
+
+    def filter_action(self, action: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+        """The action the filter decodes, `(B, n_a)` float64: the policy's, or with a prior
+        `clip(a_prior(x) + s * a, -1, 1)` (a non-finite residual entry counts as 0)."""
+        a = action.to(torch.float64)
+        if self.prior is None:
+            return a
+        a = torch.where(torch.isfinite(a), a.clamp(-1.0, 1.0), torch.zeros_like(a))
+        base = self.prior.action(x).to(torch.float64)
+        return (base + self.prior_scale.to(a.device) * a).clamp(-1.0, 1.0)
 
     # ----------------------------------------------------------------------- the filter
     def _sample_time(self) -> float:
@@ -338,7 +378,7 @@ class SafetyFilter(Transform):
         """Compute the safe control for a batch: all tensors `(B, ...)`.
 
         Args:
-            action: `(B, n_a)` raw policy output in `[-1, 1]`.
+            action: `(B, n_a)` raw policy output in `[-1, 1]` (a residual with a prior).
             x_meas: `(B, n)` float64 measured state.
             params: mapping of `(B,)` float64 physical parameters.
             sample_time: `T` for `margin="da"` (default: see the constructor).
@@ -350,7 +390,7 @@ class SafetyFilter(Transform):
         B = x_meas.shape[0]
         if self.param_source == "nominal":
             params = self.system.nominal_params(B, device=x_meas.device)
-        thetas, cv, u_frac = self.codec.decode(action)
+        thetas, cv, u_frac = self.codec.decode(self.filter_action(action, x_meas))
         inner = [t[:, :-1] for t in thetas]
         theta_N = torch.stack([t[:, -1] for t in thetas], dim=-1)  # (B, n_barriers)
         margin_ok = None
