@@ -52,6 +52,10 @@ module to 1e-9.
 The graph's QP is the enumeration backend (`filter.qp=enumerate`): a run trained with
 `batched` (the dual active set, whose iterations are data-dependent) gets the enumeration,
 which solves the same strictly convex QP exactly (both match Clarabel to 1e-7).
+A run with a prior (`task.prior`, residual learning) exports it inside the filter: the
+teacher is part of `SafetyFilter.filter`, so the graph computes the prior's action from
+`x_meas` and adds the policy's residual.
+
 Not covered: `filter.robust` (its bounds are read from the env at run time),
 `filter.substeps > 1` (the filter runs several times per policy step; export
 the filter alone for that, not done yet) and `filter.qp=clarabel` (a C library call).
@@ -188,6 +192,9 @@ def layout(ctl: OnboardController, example: tuple, cfg) -> dict:
             "state_source": str(ctl.filt.state_source),  # "true": x_meas is the true state
             "param_source": str(ctl.filt.param_source),  # "nominal": params is ignored
             "substeps": int(ctl.filt.substeps),
+            # task.prior: the graph holds the teacher, the policy's action is its residual
+            "prior": cfg.task.get("prior"),
+            "prior_scale": ctl.filt.prior_scale.tolist() if ctl.filt.prior is not None else None,
         },
         "call": "runner = torch._inductor.aoti_load_package(path); "
         "control, qp_status, *state = runner(obs, x_meas, params, *state)",
