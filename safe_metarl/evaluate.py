@@ -4,6 +4,7 @@ Usage:
 
 ```
 python -m safe_metarl.evaluate run_dir=outputs/ppo/gru/cruise/seed0   # a trained run
+python -m safe_metarl.evaluate run_dir=DIR eval.bank_seed=S out_dir=DIR2  # another bank, eval.json in DIR2
 python -m safe_metarl.evaluate task=cruise policy=fixed               # the fixed-gain ICCBF
 python -m safe_metarl.evaluate task=docking policy=fixed save_trajectories=true
 ```
@@ -65,17 +66,19 @@ def evaluate(cfg: DictConfig) -> dict:
     policy_kind = str(cfg.get("policy", "learned"))
     if cfg.get("run_dir_in"):
         run_dir = Path(str(cfg.run_dir_in))
+        dest = Path(str(cfg.out_dir)) if cfg.get("out_dir") else run_dir
+        dest.mkdir(parents=True, exist_ok=True)
         run_cfg, actor = load_run(run_dir)
         for k in ("episodes", "bank_seed", "bank_file"):  # the caller's bank settings win
             run_cfg.eval[k] = cfg.eval.get(k)
         if cfg.eval.get("fixed_cache"):  # and a cache the caller names
             run_cfg.eval.fixed_cache = cfg.eval.fixed_cache
         summary, per, rollout = run_bank(run_cfg, actor, progress=cfg.get("progress", True),
-                                         partial=run_dir / "eval.partial.pt")  # fmt: skip
+                                         partial=dest / "eval.partial.pt")  # fmt: skip
         summary.update({"algo": run_cfg.algo.name, "backbone": run_cfg.backbone.name})
         if cfg.eval.get("compare_fixed", True):
-            summary.update(paired_vs_fixed(run_cfg, per, partial=run_dir / "fixed.partial.pt"))
-        out = run_dir / "eval.json"
+            summary.update(paired_vs_fixed(run_cfg, per, partial=dest / "fixed.partial.pt"))
+        out = dest / "eval.json"
         task_cfg = run_cfg.task
     elif policy_kind == "fixed":
         cfg = without_prior(cfg)  # the fixed gains are the paper's filter, with no prior

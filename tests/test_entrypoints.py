@@ -78,6 +78,23 @@ class TestEntryPoints:
         again = evaluate(ecfg)
         assert again["fuel_mean"] == pytest.approx(summary["fuel_mean"], rel=1e-9)
         assert again["safe_rate"] == summary["safe_rate"]
+        # another bank into out_dir: the run's own eval.json stays as training wrote it
+        before = (tmp_path / "eval.json").read_text()
+        other = tmp_path / "bank99"
+        ocfg = _compose(
+            [
+                "eval.episodes=6",
+                "eval.bank_seed=99",
+                "progress=false",
+                f"+run_dir_in={tmp_path}",
+                f"out_dir={other}",
+            ],
+            name="evaluate",
+        )
+        s99 = evaluate(ocfg)
+        assert (tmp_path / "eval.json").read_text() == before
+        assert json.loads((other / "eval.json").read_text())["bank_seed"] == 99 == s99["bank_seed"]
+        assert s99["fuel_mean"] != summary["fuel_mean"]  # other cases, other numbers
 
     def test_evaluate_fixed_policy(self, tmp_path):
         cfg = _compose(

@@ -70,6 +70,9 @@ class EvaluateConfig(RunConfig):
     run_dir_in: str | None = None
     # also write trajectories.npz beside eval.json (for the report's figures)
     save_trajectories: bool = False
+    # with run_dir: write eval.json (and trajectories.npz, bank.npz) here instead of in the
+    # run directory (e.g. an evaluation on another bank that keeps the training's eval.json)
+    out_dir: str | None = None
     output_dir: str = "outputs/eval"
 
 
