@@ -1,0 +1,5 @@
+- experiment=docking_residual
+- seed=1
+- threads=1
+- progress=false
+- resume=true
