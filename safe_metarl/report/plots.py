@@ -32,8 +32,8 @@ FORMATS = ("png", "pdf", "svg")
 BARRIER_LABELS = {
     "headway": ("headway margin", "m"),
     "los_cone": ("line-of-sight cone margin", "-"),
-    "los_lead": ("distance inside the cone's leading edge", "m"),
-    "los_trail": ("distance inside the cone's trailing edge", "m"),
+    "los_lead": ("inside the leading edge", "m"),
+    "los_trail": ("inside the trailing edge", "m"),
     "keep_out": ("keep-out distance", "m"),
     "keep_in": ("keep-in distance", "m"),
     "sun": ("Sun-exclusion angle", "rad"),
