@@ -1,0 +1,7 @@
+- experiment=docking_residual
+- backbone=gru
+- algo.lr=1e-4
+- seed=0
+- threads=1
+- progress=false
+- resume=true
