@@ -1,0 +1,7 @@
+- experiment=docking_residual
+- task=docking_adversarial
+- backbone=gru
+- seed=0
+- threads=1
+- progress=false
+- resume=true
