@@ -1,0 +1,7 @@
+- experiment=docking_residual
+- algo.lr=1e-4
+- algo.init_scale=[0.1,0.1,0.1,0.1,0.1,0.1,0.1,0.5,0.5]
+- seed=0
+- threads=1
+- progress=false
+- resume=true
