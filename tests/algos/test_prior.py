@@ -176,3 +176,21 @@ def test_prior_errors_name_the_keys():
     with pytest.raises(ConfigError, match=r"task.nominal_control=true"):
         check_config(_cfg(nominal_control=False))
     check_config(_cfg())  # and the configuration itself is valid
+
+
+def test_the_docking_residual_experiment_composes_and_is_valid():
+    from hydra import compose, initialize_config_module
+
+    with initialize_config_module(config_module="safe_metarl.conf", version_base=None):
+        cfg = compose(config_name="config", overrides=["experiment=docking_residual"])
+        adv = compose(
+            config_name="config",
+            overrides=["experiment=docking_residual", "task=docking_adversarial", "backbone=gru"],
+        )
+    for c in (cfg, adv):
+        check_config(c)
+        assert c.task.prior == "docking_guidance" and c.task.settings.barrier == "wedge"
+        assert make_codec(c.task).action_dim == 9  # 3 gains per edge, c_V, 2 thrust fractions
+        assert c.algo.clone.teacher is None and c.filter.margin == "da"
+    assert (cfg.algo.name, cfg.backbone.name, cfg.task.name) == ("ppo", "mlp", "docking")
+    assert (adv.task.name, adv.backbone.name) == ("docking_adversarial", "gru")
