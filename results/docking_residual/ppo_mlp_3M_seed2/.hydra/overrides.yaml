@@ -1,0 +1,6 @@
+- experiment=docking_residual
+- total_frames=3001600
+- seed=2
+- threads=1
+- progress=false
+- resume=true
