@@ -66,9 +66,9 @@ def evaluate(cfg: DictConfig) -> dict:
     policy_kind = str(cfg.get("policy", "learned"))
     if cfg.get("run_dir_in"):
         run_dir = Path(str(cfg.run_dir_in))
+        run_cfg, actor = load_run(run_dir)
         dest = Path(str(cfg.out_dir)) if cfg.get("out_dir") else run_dir
         dest.mkdir(parents=True, exist_ok=True)
-        run_cfg, actor = load_run(run_dir)
         for k in ("episodes", "bank_seed", "bank_file"):  # the caller's bank settings win
             run_cfg.eval[k] = cfg.eval.get(k)
         if cfg.eval.get("fixed_cache"):  # and a cache the caller names

@@ -352,7 +352,8 @@ def _prior_errors(cfg) -> list[str]:
     """`task.prior`: a teacher that exists and fits the task, its options and scale, and
     no cloning beside it (the policy's action is a residual: a clone of the teacher's
     action would add the teacher twice)."""
-    from safe_metarl.algos.common import make_codec, make_prior
+    from safe_metarl.algos.common import make_codec, make_prior, prior_scale
+    from safe_metarl.transforms.safety_filter import prior_scales
 
     prior = cfg.task.get("prior")
     if prior is None:
@@ -363,13 +364,10 @@ def _prior_errors(cfg) -> list[str]:
         make_prior(cfg.task, codec)
     except (ValueError, TypeError) as e:
         return [str(e)]
-    scale = cfg.task.get("prior_scale", 0.1)
-    vals = [scale] if isinstance(scale, int | float) else list(scale)
-    if len(vals) not in (1, codec.action_dim) or not all(0 < float(v) <= 2 for v in vals):
-        errs.append(
-            f"task.prior_scale must be one number in (0, 2] or one per action dimension "
-            f"({codec.action_dim}), got {scale}"
-        )
+    try:
+        prior_scales(prior_scale(cfg.task), codec.action_dim)
+    except (ValueError, TypeError) as e:
+        errs.append(f"task.{e}")
     clone = cfg.get("algo", {}).get("clone", {}) or {}
     if clone.get("teacher") is not None:
         errs.append(
@@ -384,6 +382,11 @@ def _prior_errors(cfg) -> list[str]:
 def _evaluate_errors(cfg) -> list[str]:
     """`evaluate`: something to evaluate, and a run directory that is one."""
     run_dir = cfg.get("run_dir_in")
+    if cfg.get("out_dir") and not run_dir:
+        return [
+            "out_dir=DIR places a trained run's evaluation (with run_dir=...); policy=fixed "
+            "writes to output_dir=DIR"
+        ]
     if not run_dir:
         if str(cfg.get("policy", "learned")) == "learned":
             return [

@@ -111,6 +111,11 @@ class TestEntryPoints:
         assert s["algo"] == "fixed" and s["episodes"] == 8
         assert Path(tmp_path, "eval.json").exists()
 
+    def test_out_dir_needs_a_run(self, tmp_path):
+        cfg = _compose(["policy=fixed", "progress=false", f"out_dir={tmp_path}"], name="evaluate")
+        with pytest.raises(ValueError, match="out_dir=DIR places a trained run's evaluation"):
+            evaluate(cfg)
+
     def test_evaluate_needs_something(self):
         cfg = _compose(["progress=false"], name="evaluate")
         with pytest.raises(ValueError, match="run_dir"):

@@ -148,14 +148,9 @@ def make_prior(task_cfg, codec: GainCodec):
         return None
     from safe_metarl.algos.teachers import make_teacher
 
-    try:
-        return make_teacher(str(t.prior), t.name, codec, t.prior_options)
-    except ConfigError as e:  # the teacher's messages name algo.clone: say task.prior
-        raise ConfigError(
-            str(e)
-            .replace("algo.clone.teacher", "task.prior")
-            .replace("algo.clone.options", "task.prior_options")
-        ) from None
+    return make_teacher(
+        str(t.prior), t.name, codec, t.prior_options, "task.prior", "task.prior_options"
+    )
 
 
 def prior_scale(task_cfg) -> float | list[float]:
@@ -176,9 +171,6 @@ def without_prior(cfg):
 
 def make_filter(system, task_cfg, filter_cfg) -> SafetyFilter:
     t, f = task_config(task_cfg), filter_config(filter_cfg)
-    codec = GainCodec(
-        system, _orders(t), tuple(t.theta_range), tuple(t.cv_range), t.nominal_control
-    )
     return SafetyFilter(
         system,
         orders=_orders(t),
@@ -194,7 +186,7 @@ def make_filter(system, task_cfg, filter_cfg) -> SafetyFilter:
         robust_model_error=f.robust_model_error,
         smoothing=_smoothing(t.infimum_smoothing),
         substeps=f.substeps,
-        prior=make_prior(task_cfg, codec),
+        prior=make_prior(task_cfg, make_codec(task_cfg)),
         prior_scale=prior_scale(task_cfg),
     )
 

@@ -44,23 +44,27 @@ def teacher_names() -> list[str]:
     return sorted(TEACHERS)
 
 
-def make_teacher(name: str, task: str, codec: GainCodec, options: Mapping | None = None):
-    """The teacher `name` for `task`; unknown names and options are `ConfigError`s."""
+def make_teacher(
+    name: str,
+    task: str,
+    codec: GainCodec,
+    options: Mapping | None = None,
+    key: str = "algo.clone.teacher",
+    options_key: str = "algo.clone.options",
+):
+    """The teacher `name` for `task`; unknown names and options are `ConfigError`s naming
+    the config keys that chose them (`key`, `options_key`: e.g. `task.prior`)."""
     if name not in TEACHERS:
-        raise ConfigError(
-            f"algo.clone.teacher={name!r} is not a teacher; choose one of {teacher_names()}"
-        )
+        raise ConfigError(f"{key}={name!r} is not a teacher; choose one of {teacher_names()}")
     opt_cls, factory, tasks = TEACHERS[name]
     if task not in tasks:
-        raise ConfigError(
-            f"algo.clone.teacher={name} is written for the tasks {list(tasks)}, not {task!r}"
-        )
+        raise ConfigError(f"{key}={name} is written for the tasks {list(tasks)}, not {task!r}")
     options = dict(options or {})
     valid = [f.name for f in dataclasses.fields(opt_cls)]
     unknown = sorted(set(options) - set(valid))
     if unknown:
         raise ConfigError(
-            f"algo.clone.options has no key {unknown} for the teacher {name}; valid: {valid}"
+            f"{options_key} has no key {unknown} for the teacher {name}; valid: {valid}"
         )
     return factory(codec, opt_cls(**options))
 
@@ -242,6 +246,10 @@ class DockingGuidance(TensorDictModuleBase):
             for k in ("rho", "omega", "mass", "u_max", "orbit_radius")
         }
         self.n = math.sqrt(codec.system.mu / self.p["orbit_radius"] ** 3)
+        # the constant gains of every barrier, and c_V: built once (the prior runs per step)
+        theta = torch.tensor(o.theta, dtype=torch.float64).repeat(len(codec.orders))
+        self.register_buffer("theta", theta)
+        self.register_buffer("cv", torch.tensor(o.cv, dtype=torch.float64))
 
     def thrust(self, x: torch.Tensor) -> torch.Tensor:
         """The nominal thrust `(B, 2)` (N), inside the nominal thrust ball."""
@@ -264,12 +272,11 @@ class DockingGuidance(TensorDictModuleBase):
 
     def action(self, x: torch.Tensor) -> torch.Tensor:
         """The action `(B, n_a)` float32 at measured states `x` `(B, 5)`."""
-        B, c, o = x.shape[0], self.codec, self.o
-        theta = torch.tensor(o.theta, dtype=torch.float64, device=x.device)
-        theta = theta.repeat(len(c.orders)).expand(B, -1)
-        cv = torch.full((B,), o.cv, dtype=torch.float64, device=x.device)
+        B = x.shape[0]
         # the nominal thrust as the fraction of u_max the filter reads
-        return c.encode_batch(theta, cv, self.thrust(x) / self.p["u_max"])
+        return self.codec.encode_batch(
+            self.theta.expand(B, -1), self.cv.expand(B), self.thrust(x) / self.p["u_max"]
+        )
 
     def forward(self, td):
         x = td.get(self.state_key)

@@ -170,6 +170,18 @@ class GainCodec:
         return a.to(torch.float32)
 
 
+def prior_scales(scale, action_dim: int) -> torch.Tensor:
+    """`prior_scale` as a float64 tensor (one entry, or one per action dimension); a
+    `ValueError` unless each lies in `(0, 2]` and there are 1 or `action_dim` of them."""
+    s = torch.as_tensor(scale, dtype=torch.float64).flatten()
+    if s.numel() not in (1, action_dim) or not bool(((s > 0) & (s <= 2)).all()):
+        raise ValueError(
+            f"prior_scale must be one number in (0, 2] or one per action dimension "
+            f"({action_dim}), got {scale}"
+        )
+    return s
+
+
 class SafetyFilter(Transform):
     """Class-K gains in, safe control out: the ICCBF-QP filter on the inverse path.
 
@@ -297,14 +309,7 @@ class SafetyFilter(Transform):
         self.robust_model_error = bool(robust_model_error)
         self._recorded = [keys.CONTROL, keys.QP_STATUS, keys.GAINS, keys.ICCBF, keys.MARGIN]
         self.prior = prior
-        scale = torch.as_tensor(prior_scale, dtype=torch.float64).flatten()
-        if scale.numel() not in (1, self.codec.action_dim) or not bool(
-            ((scale > 0) & (scale <= 2)).all()
-        ):
-            raise ValueError(
-                f"prior_scale must be one number in (0, 2] or one per action dimension "
-                f"({self.codec.action_dim}), got {prior_scale}"
-            )
+        scale = prior_scales(prior_scale, self.codec.action_dim)
         if prior is not None and not callable(getattr(prior, "action", None)):
             raise ValueError(
                 f"prior must have action(x) -> (B, {self.codec.action_dim}) (a teacher of "
@@ -320,7 +325,7 @@ class SafetyFilter(Transform):
             return a
         a = torch.where(torch.isfinite(a), a.clamp(-1.0, 1.0), torch.zeros_like(a))
         base = self.prior.action(x).to(torch.float64)
-        return (base + self.prior_scale.to(a.device) * a).clamp(-1.0, 1.0)
+        return (base + self.prior_scale * a).clamp(-1.0, 1.0)
 
     # ----------------------------------------------------------------------- the filter
     def _sample_time(self) -> float:

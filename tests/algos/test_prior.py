@@ -6,7 +6,6 @@ import math
 
 import pytest
 import torch
-from omegaconf import OmegaConf
 
 from safe_metarl import keys
 from safe_metarl.algos.common import (
@@ -16,37 +15,32 @@ from safe_metarl.algos.common import (
     make_prior,
     without_prior,
 )
-from safe_metarl.algos.settings import EvalConfig, defaults, load_option
+from safe_metarl.algos.settings import load_option
 from safe_metarl.algos.teachers import make_teacher
 from safe_metarl.errors import ConfigError
 from safe_metarl.evaluation.paired import fixed_cache_key
 from safe_metarl.transforms.safety_filter import SafetyFilter
 from safe_metarl.validate import check_config
+from tests.algos.test_clone import _cfg as clone_cfg
 
 
 def _cfg(prior="docking_guidance", **task):
-    cfg = OmegaConf.create(
-        {
-            "algo": load_option("algo", "ppo"),
-            "backbone": load_option("backbone", "mlp"),
-            "task": load_option("task", "docking"),
-            "filter": load_option("filter", "default"),
-            "logger": {"backend": "none", "project": "x"},
-            "seed": 0,
-            "device": "cpu",
-            "num_envs": 6,
-            "total_frames": 400,
-            "eval": defaults(EvalConfig),
-        }
-    )
-    cfg.filter.margin = "none"
-    cfg.backbone.hidden_size = 16
-    cfg.backbone.mlp_cells = [16]
-    cfg.task.nominal_control = True
-    cfg.task.settings = {"horizon": 60, "barrier": "wedge"}
-    cfg.task.fixed_gains.theta = [[1.0, 0.3, 0.3], [1.0, 0.3, 0.3]]
-    cfg.task.prior = prior
-    return OmegaConf.merge(cfg, OmegaConf.create({"task": task}))
+    """`test_clone`'s small docking config, as an MLP with the guidance prior on the wedge
+    (the guidance's slack weight, no cloning)."""
+    over = {
+        "backbone": {"name": "mlp"},
+        "num_envs": 6,
+        "filter": {"slack_weight": 100.0},
+        "algo": {"clone": {"teacher": None}},
+        "task": {
+            "nominal_control": True,
+            "settings": {"barrier": "wedge"},
+            "fixed_gains": {"theta": [[1.0, 0.3, 0.3], [1.0, 0.3, 0.3]]},
+            "prior": prior,
+            **task,
+        },
+    }
+    return clone_cfg(**over)
 
 
 def _roll(env, act, steps=25):
