@@ -250,8 +250,10 @@ def command(cell: Cell, root: Path, extra: list[str]) -> list[str]:
     ]  # fmt: skip
 
 
-def commit_cell(cell: Cell, root: Path, max_ckpt_mb: float) -> None:
-    """`git add` the cell's small files and commit them (nothing large, never a failure)."""
+def commit_cell(cell: Cell, root: Path, max_ckpt_mb: float, cache: Path | None = None) -> None:
+    """`git add` the cell's small files and commit them (nothing large, never a failure),
+    with the fixed-gain baselines in `cache` (`eval.fixed_cache`: a few kB per task, so a
+    later session's cells read them instead of rerunning them; progress files stay out)."""
     d = cell.run_dir(root)
     files = [p for p in d.rglob("*") if p.is_file()]
     keep = [
@@ -260,6 +262,12 @@ def commit_cell(cell: Cell, root: Path, max_ckpt_mb: float) -> None:
         if p.suffix in (".json", ".yaml", ".csv", ".txt", ".log")
         or (p.name == "checkpoint.pt" and p.stat().st_size <= max_ckpt_mb * 2**20)
     ]
+    if cache is not None and Path(cache).is_dir():
+        keep += [
+            str(p)
+            for p in sorted(Path(cache).glob("*.pt"))
+            if not p.name.endswith(".partial.pt") and p.stat().st_size <= max_ckpt_mb * 2**20
+        ]
     if not keep:
         return
     subprocess.run(["git", "add", "-f", *keep], check=False)
@@ -268,7 +276,8 @@ def commit_cell(cell: Cell, root: Path, max_ckpt_mb: float) -> None:
 
 
 def run(cells: list[Cell], root: Path, jobs: int, extra: list[str], commit: bool,
-        max_ckpt_mb: float, poll_s: float = 5.0) -> dict[str, int]:  # fmt: skip
+        max_ckpt_mb: float, poll_s: float = 5.0,
+        cache: Path | None = None) -> dict[str, int]:  # fmt: skip
     """Run the unfinished cells, `jobs` at a time; returns `{cell name: exit code}`."""
     queue = [c for c in cells if c.state(root) != "done"]
     running: dict[str, tuple[Cell, subprocess.Popen, float, object]] = {}
@@ -306,7 +315,7 @@ def run(cells: list[Cell], root: Path, jobs: int, extra: list[str], commit: bool
                 print(f"{'done' if ok else 'FAILED'} {name} in {(time.time() - t0) / 60:.1f} min "
                       f"(exit {rc}; log {cell.run_dir(root) / 'study.log'})", flush=True)  # fmt: skip
                 if ok and commit:
-                    commit_cell(cell, root, max_ckpt_mb)
+                    commit_cell(cell, root, max_ckpt_mb, cache)
     finally:  # stopped early (an error, Ctrl-C): free the cells whose training has ended;
         # a training process still running keeps its cell's lock live by itself
         for cell, proc, _, _ in running.values():
@@ -334,9 +343,10 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--max-ckpt-mb", type=float, default=5.0, help="largest checkpoint committed")
     p.add_argument(
         "--fixed-cache",
-        default="outputs/cache/fixed",
+        default="results/fixed_cache",
         help="eval.fixed_cache of every cell: the fixed gains' bank results, run once per "
-        "task and filter ('' to rerun them in every cell)",
+        "task, filter and code version and committed with the cells ('' to rerun them in "
+        "every cell)",
     )
     p.add_argument("overrides", nargs="*", help="extra Hydra overrides for every cell")
     return p
@@ -359,7 +369,8 @@ def main(argv: list[str] | None = None) -> int:
     extra = ([f"eval.fixed_cache={args.fixed_cache}"] if args.fixed_cache else []) + list(
         args.overrides
     )
-    codes = run(cells, args.root, args.jobs, extra, args.commit, args.max_ckpt_mb)
+    cache = Path(args.fixed_cache) if args.fixed_cache else None
+    codes = run(cells, args.root, args.jobs, extra, args.commit, args.max_ckpt_mb, cache=cache)
     return 0 if all(rc == 0 for rc in codes.values()) else 1
 
 

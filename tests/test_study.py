@@ -1,6 +1,7 @@
 """The study runner: the grid, skipping finished cells, resuming checkpoints (tiny budget)."""
 
 import json
+from pathlib import Path
 
 import pytest
 
@@ -156,3 +157,29 @@ class TestStudy:
         assert "ppo/mlp/cruise/seed0" in out and "ppo/gru/cruise/seed0" in out
         assert study.main([*argv, "--only", "*/mlp/*"]) == 0
         assert "ppo/gru" not in capsys.readouterr().out
+
+
+def test_commit_cell_commits_small_files_and_the_fixed_baselines(tmp_path, monkeypatch):
+    import subprocess
+
+    def git(*a):
+        return subprocess.run(["git", *a], cwd=tmp_path, check=True, capture_output=True,
+                              text=True).stdout  # fmt: skip
+
+    git("init", "-q")
+    git("config", "user.email", "t@t")
+    git("config", "user.name", "t")
+    monkeypatch.chdir(tmp_path)
+    cell = study.Cell("ppo", "mlp", "cruise", 0, 240)
+    d = cell.run_dir(Path("results/study"))
+    d.mkdir(parents=True)
+    (d / "eval.json").write_text("{}")
+    (d / "checkpoint.pt").write_bytes(b"0" * (2 * 2**20))  # over the 1 MB limit below
+    cache = Path("results/fixed_cache")
+    cache.mkdir(parents=True)
+    (cache / "cruise-abc.pt").write_bytes(b"1")
+    (cache / "cruise-abc.partial.pt").write_bytes(b"2")  # a rollout in progress: not kept
+    study.commit_cell(cell, Path("results/study"), max_ckpt_mb=1.0, cache=cache)
+    files = set(git("ls-files").split())
+    assert files == {str(d / "eval.json"), "results/fixed_cache/cruise-abc.pt"}
+    assert "Study: ppo/mlp/cruise/seed0 finished" in git("log", "-1", "--format=%s")

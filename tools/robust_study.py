@@ -6,7 +6,18 @@ python tools/robust_study.py --task docking --episodes 500      # -> results/rob
 python tools/robust_study.py --plot --table                      # -> docs/img/robust_tradeoff.png
 python tools/robust_study.py --task docking_adversarial --uncover-model-error \
     --out results/robust/ablation/docking_adversarial_spin_uncovered.json
+python tools/robust_study.py --task inspection --rows none,da    # some rows; the rest later
 ```
+
+Each row is written to the output file as soon as it ends, beside the rows already there
+(a row named by `--rows` is run again and replaced; without `--rows`, rows already in the
+file are kept and skipped), so a long study (inspection: about 1.5 h a row here) can be
+split across sessions or cores: two processes on one file write only their own rows. A
+row's rollout saves its progress to `outputs/robust_partial/` every 10 minutes and resumes
+from it. The fixed gains' `da` row is the study's fixed-gain baseline of the same bank:
+`--fixed-cache DIR` (default `results/fixed_cache`) stores its per-episode results there
+under `eval.fixed_cache`'s key, so the study's cells of that task read it instead of
+running it again.
 
 `--uncover-model-error` is an ablation: the robust rows without the cover of the parameters
 the filter is told late (`filter.robust_model_error=false`: the adversarial chief's spin),
@@ -23,7 +34,9 @@ at 64 stages (`safe_metarl.evaluation.dense`).
 from __future__ import annotations
 
 import argparse
+import fcntl
 import json
+import os
 import time
 from pathlib import Path
 
@@ -34,6 +47,7 @@ from safe_metarl.algos.common import make_base_env
 from safe_metarl.api import env_config
 from safe_metarl.evaluate import load_run
 from safe_metarl.evaluation.dense import dense_violations
+from safe_metarl.evaluation.paired import fixed_cache_key, store_fixed
 from safe_metarl.evaluation.rollout import fixed_policy, run_bank
 
 SETTINGS = (("none", None), ("da", None), ("da", 1.0), ("da", 2.0), ("da", 3.0))
@@ -48,18 +62,26 @@ KEEP = (
     "completion_rate",
 )
 OUT = Path("results/robust")
+PARTIAL = Path("outputs/robust_partial")
 
 
 def label(margin: str, robust: float | None) -> str:
     return margin if robust is None else f"robust {robust:g}"
 
 
-def bank_row(cfg, policy, keep: tuple[str, ...]) -> dict:
+def bank_row(cfg, policy, keep: tuple[str, ...], partial: Path | None = None,
+             fixed_cache: Path | None = None) -> dict:  # fmt: skip
     """One bank rollout of `policy` under `cfg`: the `keep` entries of its summary, the
     dense re-integration's violating steps (`None`, with the reason, where it does not
-    apply) and the wall time. `tools/filter_table.py` uses it too."""
+    apply) and the wall time. `tools/filter_table.py` uses it too.
+
+    `partial`: the rollout's progress file (`run_bank`). `fixed_cache`: a folder to store
+    the per-episode results in as the fixed-gain baseline of `cfg` (`eval.fixed_cache`);
+    only for the fixed gains."""
     t0 = time.perf_counter()
-    summary, _, rollout = run_bank(cfg, policy, progress=False)
+    summary, per, rollout = run_bank(cfg, policy, progress=True, partial=partial)
+    if fixed_cache is not None:
+        store_fixed(Path(fixed_cache), cfg, per)
     row = {k: summary.get(k) for k in keep}
     try:
         base = make_base_env(cfg.task, int(cfg.eval.episodes), 0)
@@ -73,11 +95,34 @@ def bank_row(cfg, policy, keep: tuple[str, ...]) -> dict:
 
 
 def run(task: str, episodes: int, bank_seed: int, run_dir: str | None,
-        uncover_model_error: bool = False) -> dict:  # fmt: skip
-    rows = {}
+        uncover_model_error: bool = False, rows: list[str] | None = None,
+        out: Path | None = None, fixed_cache: Path | None = None) -> dict:  # fmt: skip
+    """The rows of one task (all of `SETTINGS`, or the `rows` named), each merged into
+    `out` as it ends (rows of another run of the same study are kept)."""
     # the ablation: the robust rows only, without the cover of parameters told late
     settings = [s for s in SETTINGS if s[1] is not None] if uncover_model_error else SETTINGS
+    names = [label(*s) for s in settings]
+    if rows is not None:
+        unknown = sorted(set(rows) - set(names))
+        if unknown:
+            raise SystemExit(f"--rows: unknown {unknown}; choose from {names}")
+    head = {
+        "task": task,
+        "model_error": "not covered (ablation)" if uncover_model_error else "covered",
+        "policy": run_dir or "fixed gains",
+        "episodes": episodes,
+        "bank_seed": bank_seed,
+    }
+    res = {**head, "rows": {}}
     for margin, robust in settings:
+        name = label(margin, robust)
+        done = _read(out, head)["rows"] if out is not None else {}
+        if rows is None and name in done:
+            print(task, name, "already in", out, "(skipped)", flush=True)
+            res["rows"][name] = done[name]
+            continue
+        if rows is not None and name not in rows:
+            continue
         if run_dir:
             cfg, policy = load_run(Path(run_dir))
             cfg = OmegaConf.create(OmegaConf.to_container(cfg, resolve=True))
@@ -91,17 +136,45 @@ def run(task: str, episodes: int, bank_seed: int, run_dir: str | None,
                 {"episodes": episodes, "bank_seed": bank_seed, "bank_file": None}
             )
         policy = policy if run_dir else fixed_policy(cfg)
-        row = bank_row(cfg, policy, KEEP)
-        rows[label(margin, robust)] = row
-        print(task, label(margin, robust), json.dumps(row), flush=True)
-    return {
-        "task": task,
-        "model_error": "not covered (ablation)" if uncover_model_error else "covered",
-        "policy": run_dir or "fixed gains",
-        "episodes": episodes,
-        "bank_seed": bank_seed,
-        "rows": rows,
-    }
+        # the paper's filter with the fixed gains is the study's fixed-gain baseline
+        cache = fixed_cache if (not run_dir and robust is None and margin == "da") else None
+        partial = PARTIAL / f"{task}-{name.replace(' ', '')}-{fixed_cache_key(cfg)}.pt"
+        row = bank_row(cfg, policy, KEEP, partial=partial, fixed_cache=cache)
+        res["rows"][name] = row
+        print(task, name, json.dumps(row), flush=True)
+        if out is not None:
+            _merge(out, head, name, row)
+    return res
+
+
+def _read(out: Path, head: dict) -> dict:
+    """The study file at `out` (empty rows where there is none); one of another setup
+    (task, bank, policy) is refused rather than mixed with."""
+    if not out.is_file():
+        return {**head, "rows": {}}
+    d = json.loads(out.read_text())
+    clash = {k: (d.get(k), v) for k, v in head.items() if d.get(k) != v}
+    if clash:
+        raise SystemExit(f"{out} holds another study ({clash}): choose another --out")
+    return d
+
+
+def _merge(out: Path, head: dict, name: str, row: dict) -> None:
+    """Write `row` into `out` beside its other rows, in `SETTINGS` order, atomically."""
+    out.parent.mkdir(parents=True, exist_ok=True)
+    with open(out.with_name(f".{out.name}.lock"), "w") as lock:  # two processes, one file
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        _merge_locked(out, head, name, row)
+
+
+def _merge_locked(out: Path, head: dict, name: str, row: dict) -> None:
+    d = _read(out, head)
+    d["rows"][name] = row
+    order = [label(*s) for s in SETTINGS]
+    d["rows"] = dict(sorted(d["rows"].items(), key=lambda kv: order.index(kv[0])))
+    tmp = out.with_name(f".{out.name}.{os.getpid()}.tmp")
+    tmp.write_text(json.dumps(d, indent=1) + "\n")
+    tmp.replace(out)
 
 
 def plot(out_png: Path) -> None:
@@ -177,6 +250,14 @@ def main() -> None:
     ap.add_argument("--table", action="store_true", help=f"print the docs table of {OUT}/*.json")
     ap.add_argument("--figure", default="docs/img/robust_tradeoff.png")
     ap.add_argument(
+        "--rows",
+        default=None,
+        help="comma-separated rows to run (replacing them), e.g. 'none,robust 1'",
+    )
+    ap.add_argument("--fixed-cache", default="results/fixed_cache",
+                    help="where the fixed gains' da row is stored as the study's baseline "
+                    "('' not to)")  # fmt: skip
+    ap.add_argument(
         "--uncover-model-error",
         action="store_true",
         help="ablation: robust rows without the cover of parameters told late",
@@ -191,10 +272,10 @@ def main() -> None:
         return
     if not a.task:
         ap.error("give --task (or --plot)")
-    res = run(a.task, a.episodes, a.bank_seed, a.run, a.uncover_model_error)
     out = Path(a.out) if a.out else OUT / f"{a.task}.json"
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(res, indent=1) + "\n")
+    rows = None if a.rows is None else [r.strip() for r in a.rows.split(",") if r.strip()]
+    cache = Path(a.fixed_cache) if a.fixed_cache else None
+    run(a.task, a.episodes, a.bank_seed, a.run, a.uncover_model_error, rows, out, cache)
     print(f"wrote {out}")
 
 

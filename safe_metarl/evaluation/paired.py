@@ -47,7 +47,7 @@ def paired_vs_fixed(
     """
     cfg = without_prior(cfg)  # the baseline is the paper's filter, with no prior
     cache = cfg.eval.get("fixed_cache")
-    path = None if not cache else Path(str(cache)) / f"{cfg.task.name}-{fixed_cache_key(cfg)}.pt"
+    path = None if not cache else fixed_cache_path(Path(str(cache)), cfg)
     fixed = _load_cached(path, per) if path is not None else None
     hit = fixed is not None
     if fixed is None:
@@ -80,6 +80,20 @@ def fixed_cache_key(cfg) -> str:
     the device and threads, the compiled DA product, the bank, the code as imported by
     this process). A cache never outlives a change that could move its numbers."""
     return bank_key(cfg)
+
+
+def fixed_cache_path(cache: Path, cfg) -> Path:
+    """The file in the folder `cache` that holds the fixed-gain baseline of `cfg`."""
+    return Path(cache) / f"{cfg.task.name}-{fixed_cache_key(cfg)}.pt"
+
+
+def store_fixed(cache: Path, cfg, per: dict[str, torch.Tensor]) -> Path:
+    """Store `per`, the fixed gains' per-episode results of a bank rollout under `cfg`,
+    as the baseline `paired_vs_fixed` reads with `eval.fixed_cache=cache` (a rollout of
+    the same task, filter and bank, run elsewhere: `tools/robust_study.py`'s `da` row)."""
+    path = fixed_cache_path(cache, without_prior(cfg))
+    _save_atomic(path, per)
+    return path
 
 
 def _load_cached(path: Path, per: dict[str, torch.Tensor]) -> dict[str, torch.Tensor] | None:
