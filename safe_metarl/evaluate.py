@@ -30,7 +30,6 @@ from omegaconf import DictConfig, OmegaConf
 from safe_metarl.algos.common import (
     make_base_env,
     make_models,
-    set_threads,
     without_prior,
     write_json,
 )
@@ -38,6 +37,7 @@ from safe_metarl.envs.registry import get_task, load_task_module
 from safe_metarl.evaluation.npz import save_trajectories, trajectory_arrays
 from safe_metarl.evaluation.paired import format_paired, paired_vs_fixed
 from safe_metarl.evaluation.rollout import fixed_policy, format_row, load_bank, run_bank
+from safe_metarl.runtime import configure_process
 from safe_metarl.validate import ConfigError, check_config, exits_on_config_error
 
 
@@ -62,7 +62,7 @@ def evaluate(cfg: DictConfig) -> dict:
     """
     load_task_module(cfg.task.get("module"))
     check_config(cfg, training=False)
-    set_threads(cfg)
+    configure_process(cfg)
     policy_kind = str(cfg.get("policy", "learned"))
     if cfg.get("run_dir_in"):
         run_dir = Path(str(cfg.run_dir_in))

@@ -33,7 +33,6 @@ from safe_metarl.algos.common import (
     log_metrics,
     make_logger,
     model_options,
-    set_threads,
     step_outcomes,
     write_json,
 )
@@ -43,6 +42,7 @@ from safe_metarl.envs.registry import load_task_module, task_list
 from safe_metarl.evaluation.paired import format_paired, paired_vs_fixed
 from safe_metarl.evaluation.rollout import format_row, periodic_eval, run_bank
 from safe_metarl.progress import TrainingProgress, format_duration
+from safe_metarl.runtime import configure_process
 from safe_metarl.validate import budget_note, check_config, exits_on_config_error
 
 # `${tasks:}` in sweep files (conf/experiment/): the registered tasks, not a list by hand
@@ -217,7 +217,7 @@ def train(cfg: DictConfig) -> dict:
         print(note, file=sys.stderr)
     check_logger_available(cfg)  # before anything is written: a missing package says so now
     algo_cls = get_algo(cfg.algo.name)
-    set_threads(cfg)
+    log.info(configure_process(cfg))
     torch.manual_seed(int(cfg.seed))
     run_dir = Path(str(cfg.run_dir))
     run_dir.mkdir(parents=True, exist_ok=True)

@@ -33,11 +33,12 @@ import hydra
 import torch
 from omegaconf import DictConfig
 
-from safe_metarl.algos.common import make_base_env, make_codec, set_threads
+from safe_metarl.algos.common import make_base_env, make_codec
 from safe_metarl.envs.registry import get_task, load_task_module
 from safe_metarl.errors import ConfigError, exits_on_config_error
 from safe_metarl.evaluation.bank import EvalBank
 from safe_metarl.evaluation.rollout import FixedGainPolicy, run_bank
+from safe_metarl.runtime import configure_process
 
 RULES = ("fuel", "completion")
 DEFAULT_CANDIDATES = (0.1, 0.3, 1.0)
@@ -91,7 +92,7 @@ def _choose(rows: list[dict], rule: str) -> tuple[int, bool]:
 def tune(cfg: DictConfig) -> dict:
     """The `tune` entry point's body (Hydra-free: pass any composed config)."""
     load_task_module(cfg.task.get("module"))  # a task registered outside the package
-    set_threads(cfg)
+    configure_process(cfg)
     rule = cfg.tune.get("rule") or cfg.task.get("tune_rule", "fuel")
     if rule not in RULES:
         raise ConfigError(f"tune.rule must be one of {list(RULES)}, got {rule!r}")

@@ -63,6 +63,14 @@ class TestBench:
         assert all(r["ms_da"] > 0 and r["ms_none"] > 0 for r in rows)
         assert all(abs(r["ratio"] - r["ms_da"] / r["ms_none"]) < 1e-12 for r in rows)
 
+    def test_allocator_quick(self):
+        res = main(["allocator", "--quick"])
+        (row,) = res["results"]
+        assert (row["task"], row["batch"], row["margin"]) == ("cruise", 4, "da")
+        assert row["ms_system"] > 0 and row["ms_tuned"] > 0
+        assert abs(row["speedup"] - row["ms_system"] / row["ms_tuned"]) < 1e-12
+        assert res["machine"]["allocator"].startswith("allocator:")
+
     def test_filter_quick(self):
         res = main(["filter", "--quick", "--backends", "clarabel"])
         _check_common(res)

@@ -49,6 +49,7 @@ from safe_metarl.evaluate import load_run
 from safe_metarl.evaluation.dense import dense_violations
 from safe_metarl.evaluation.paired import fixed_cache_key, store_fixed
 from safe_metarl.evaluation.rollout import fixed_policy, run_bank
+from safe_metarl.runtime import tune_allocator
 
 SETTINGS = (("none", None), ("da", None), ("da", 1.0), ("da", 2.0), ("da", 3.0))
 KEEP = (
@@ -264,6 +265,7 @@ def main() -> None:
     )
     a = ap.parse_args()
     torch.set_num_threads(1)
+    print(tune_allocator("tuned"), flush=True)  # as the entry points (safe_metarl.runtime)
     if a.plot or a.table:
         if a.table:
             print(table())

@@ -496,8 +496,3 @@ def write_json(path: Path, obj) -> None:
     tmp = Path(str(path) + ".tmp")
     tmp.write_text(json.dumps(obj, indent=2, sort_keys=True))
     tmp.replace(path)
-
-
-def set_threads(cfg) -> None:
-    if cfg.get("threads"):
-        torch.set_num_threads(int(cfg.threads))

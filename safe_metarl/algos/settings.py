@@ -27,6 +27,7 @@ from typing import Any, Literal, Union
 from omegaconf import DictConfig, ListConfig, OmegaConf
 
 from safe_metarl.modules.registry import backbone_names, get_backbone
+from safe_metarl.runtime import ALLOCATORS
 from safe_metarl.safety.qp_backends import BACKENDS
 from safe_metarl.transforms.safety_filter import MARGINS, PARAM_SOURCES, STATE_SOURCES
 
@@ -50,6 +51,10 @@ class RunConfig:
     device: str = "cpu"
     # torch intra-op threads (1 is as fast for these sizes and never stalls; null: torch default)
     threads: int | None = 1
+    # the C allocator: tuned (large blocks from the heap, freed memory kept: about 2x on
+    # the margin's filtered steps, the same numbers) | system (glibc's defaults); see
+    # safe_metarl.runtime
+    allocator: Literal[ALLOCATORS] = "tuned"
     # progress bar in a terminal (not a TTY: a log line every progress_interval_s instead)
     progress: bool = True
     # least seconds between two progress lines in logs (piped output, Slurm, train.log)

@@ -14,6 +14,7 @@ from safe_metarl.bench import common
 from safe_metarl.bench.common import parse_list, print_table
 from safe_metarl.envs.registry import load_task_module, task_names
 from safe_metarl.errors import ConfigError, exits_on_config_error
+from safe_metarl.runtime import tune_allocator
 from safe_metarl.safety.qp_backends import BACKENDS as QP_BACKENDS
 
 
@@ -30,6 +31,12 @@ def _parser() -> tuple[argparse.ArgumentParser, dict[str, argparse.ArgumentParse
     shared = argparse.ArgumentParser(add_help=False)
     shared.add_argument(
         "--threads", type=int, default=1, help="torch intra-op threads (default 1, the config's)"
+    )
+    shared.add_argument(
+        "--allocator",
+        default="tuned",
+        choices=["tuned", "system"],
+        help="the C allocator's thresholds (default tuned, the config's; safe_metarl.runtime)",
     )
     shared.add_argument("--json", type=Path, default=None, help="also write the JSON here")
     shared.add_argument("--quick", action="store_true", help="tiny sizes, for the test suite")
@@ -68,6 +75,17 @@ def _parser() -> tuple[argparse.ArgumentParser, dict[str, argparse.ArgumentParse
     mg.add_argument("--batches", type=_ints, default=[32, 1024])
     mg.add_argument("--budget", type=float, default=2.0, help="timing budget per cell (s)")
     mg.add_argument("--min-reps", type=int, default=3, help="fewest timed steps per cell")
+
+    al = sub.add_parser(
+        "allocator",
+        parents=[shared],
+        help="filtered env step time, glibc's allocator thresholds vs allocator=tuned",
+    )
+    al.add_argument("--tasks", type=_strs, default=None, help="default: every task")
+    al.add_argument("--batches", type=_ints, default=[32, 256])
+    al.add_argument("--margin", default="da", choices=["none", "da"], help="filter.margin")
+    al.add_argument("--budget", type=float, default=2.0, help="timing budget per cell (s)")
+    al.add_argument("--min-reps", type=int, default=3, help="fewest timed steps per cell")
 
     f = sub.add_parser(
         "filter", parents=[shared], help="`env` for one task (the original subcommand)"
@@ -175,6 +193,7 @@ def _parser() -> tuple[argparse.ArgumentParser, dict[str, argparse.ArgumentParse
 #: given on the command line still win
 QUICK = {
     "margin": {"tasks": ["cruise", "docking"], "batches": [4], "budget": 0.0, "min_reps": 2},
+    "allocator": {"tasks": ["cruise"], "batches": [4], "budget": 0.0, "min_reps": 2},
     "env": {"batches": [1, 8], "budget": 0.0, "min_reps": 2, "loop_envs": 3},
     "filter": {"batches": [1, 8], "budget": 0.0, "steps": 3, "loop_envs": 4},
     "qp": {
@@ -231,6 +250,8 @@ def _tables(res: dict, cmd: str) -> None:
         print_table(rows, f"goal: ratio >= {res['goal']['target_ratio']:g} at batch 1024")
     elif cmd == "margin":
         print_table(res["results"], "margin cost: ms per filtered env step (goal ratio <= 2)")
+    elif cmd == "allocator":
+        print_table(res["results"], "ms per filtered env step: glibc's thresholds vs tuned")
     elif cmd == "qp":
         print_table(res["results"], "QP alone (ms per solve of the batch) and env steps/s")
         print_table(res["ratios"], "ratios (baseline time / backend time), agreement")
@@ -303,6 +324,7 @@ def main(argv=None) -> dict:
     _check_choices(args)
     threads = torch.get_num_threads()
     torch.set_num_threads(args.threads)
+    allocator = tune_allocator(args.allocator)
     t0 = time.perf_counter()
     try:
         res = _dispatch(args)
@@ -311,7 +333,7 @@ def main(argv=None) -> dict:
         torch.set_num_threads(threads)
     res["command"] = "python -m safe_metarl.bench " + " ".join(argv)
     res["wall_s"] = time.perf_counter() - t0
-    res["machine"] = machine
+    res["machine"] = {**machine, "allocator": allocator}
     _tables(res, args.cmd)
     text = json.dumps(res, indent=2)
     if args.json is not None:
@@ -332,6 +354,11 @@ def _dispatch(args) -> dict:
 
         common.check_tasks(args.tasks)
         return bench_margin(args.tasks, args.batches, args.budget, args.min_reps)
+    if args.cmd == "allocator":
+        from safe_metarl.bench.env import bench_allocator
+
+        common.check_tasks(args.tasks)
+        return bench_allocator(args.tasks, args.batches, args.budget, args.min_reps, args.margin)
     if args.cmd == "filter":
         from safe_metarl.bench.env import bench_env_task
 

@@ -220,6 +220,57 @@ def run(args) -> dict:
     }
 
 
+def bench_allocator(
+    tasks: Sequence[str],
+    batches: Sequence[int] = (32, 256),
+    budget_s: float = 2.0,
+    min_reps: int = 3,
+    margin: str = "da",
+) -> dict:
+    """The C allocator's share of a filtered env step: `runtime.SYSTEM` (glibc's starting
+    thresholds, held fixed) against `runtime.TUNED` (`allocator=tuned`, the default), on
+    the same env in one process, alternately timed (fixed gains, the packaged filter with
+    `filter.margin=margin`). Speed only: both give the same numbers.
+
+    Returns:
+        `{"results": [{"task", "batch", "ms_system", "ms_tuned", "speedup"}, ...]}`.
+    """
+    from safe_metarl.algos.common import fixed_gain_action, make_env
+    from safe_metarl.runtime import SYSTEM, TUNED, tune_allocator
+
+    rows = []
+    try:
+        for task in tasks:
+            cfg = compose_cfg(task, qp="batched", margin=margin)
+            action = fixed_gain_action(cfg)
+            for B in batches:
+                env = make_env(cfg, B, 0)
+                step = batched_stepper(env, action.expand(B, -1).clone())
+                ms = {}
+                for name, values in (("system", SYSTEM), ("tuned", TUNED), ("system", SYSTEM)):
+                    tune_allocator("tuned", values)
+                    t = time_adaptive(step, budget_s, min_reps=min_reps)
+                    ms[name] = min(ms.get(name, float("inf")), 1e3 * t.seconds)
+                rows.append(
+                    {
+                        "task": task,
+                        "batch": B,
+                        "margin": margin,
+                        "ms_system": ms["system"],
+                        "ms_tuned": ms["tuned"],
+                        "speedup": ms["system"] / ms["tuned"],
+                    }
+                )
+                del env, step
+    finally:
+        tune_allocator("tuned")  # back to the default: the entry points run tuned
+    return {
+        "results": rows,
+        "note": "system: glibc's starting thresholds held fixed (its own move with the "
+        "program); tuned: allocator=tuned. Best of the system timings before and after.",
+    }
+
+
 def bench_margin(
     tasks: Sequence[str],
     batches: Sequence[int] = (32, 1024),
