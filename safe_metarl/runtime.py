@@ -82,9 +82,9 @@ def _size(v: int) -> str:
 
 
 def configure_process(cfg) -> str:
-    """An entry point's process settings from its config: `threads` (torch's intra-op
-    threads; null: torch's default) and `allocator` (`tune_allocator`). Returns the
-    allocator's line (for the log)."""
+    """An entry point's process settings from its config (or a dict, as in `tools/`):
+    `threads` (torch's intra-op threads; null: torch's default) and `allocator`
+    (`tune_allocator`, default tuned). Returns the allocator's line (for the log)."""
     if cfg.get("threads"):
-        torch.set_num_threads(int(cfg.threads))
+        torch.set_num_threads(int(cfg.get("threads")))
     return tune_allocator(str(cfg.get("allocator", "tuned")))

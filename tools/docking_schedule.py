@@ -20,7 +20,6 @@ from __future__ import annotations
 import argparse
 import json
 
-import torch
 from omegaconf import OmegaConf
 
 from safe_metarl import keys
@@ -33,6 +32,7 @@ from safe_metarl.algos.teachers import (
 )
 from safe_metarl.api import env_config
 from safe_metarl.evaluation.rollout import run_bank
+from safe_metarl.runtime import configure_process
 from safe_metarl.systems.docking import BARRIER_FORMS
 
 
@@ -72,7 +72,7 @@ def main() -> None:
     )
     ap.add_argument("--json", default=None, help="also write the summary here")
     a = ap.parse_args()
-    torch.set_num_threads(1)
+    configure_process({"threads": 1})  # one thread, the tuned allocator
     extra = {"horizon": a.horizon} if a.horizon else {}
     guidance = a.teacher == "docking_guidance"
     slack = a.slack_weight if a.slack_weight is not None else (100.0 if guidance else 1e6)

@@ -15,7 +15,6 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-import torch
 from omegaconf import open_dict
 
 from safe_metarl import keys
@@ -23,6 +22,7 @@ from safe_metarl.algos.common import make_codec
 from safe_metarl.algos.teachers import DockingSchedule, DockingScheduleOptions
 from safe_metarl.evaluate import load_run
 from safe_metarl.evaluation.rollout import run_bank
+from safe_metarl.runtime import configure_process
 
 BANDS = ((-20.0, -5.0), (-5.0, 0.0), (0.0, 5.0), (5.0, 20.0))
 
@@ -33,7 +33,7 @@ def main() -> None:
     ap.add_argument("--episodes", type=int, default=200)
     ap.add_argument("--no-teacher", action="store_true")
     a = ap.parse_args()
-    torch.set_num_threads(1)
+    configure_process({"threads": 1})  # one thread, the tuned allocator
     loaded = [(run, *load_run(Path(run))) for run in a.runs]
     cfg0 = loaded[0][1]
     todo = [(run, cfg, actor) for run, cfg, actor in loaded]

@@ -23,12 +23,12 @@ import argparse
 import json
 from pathlib import Path
 
-import torch
 from omegaconf import OmegaConf
 from robust_study import bank_row  # tools/ is on the path when this script runs
 
 from safe_metarl.api import env_config
 from safe_metarl.evaluation.rollout import fixed_policy
+from safe_metarl.runtime import configure_process
 
 KEEP = (
     "safe_rate",
@@ -125,7 +125,7 @@ def main() -> None:
     )
     ap.add_argument("--table", action="store_true", help=f"print the docs table of {OUT}/*.json")
     a = ap.parse_args()
-    torch.set_num_threads(1)
+    configure_process({"threads": 1})  # one thread, the tuned allocator
     if a.table:
         print(table())
         return

@@ -28,13 +28,13 @@ import argparse
 import json
 from pathlib import Path
 
-import torch
 from omegaconf import OmegaConf, open_dict
 
 from safe_metarl.algos.common import make_codec
 from safe_metarl.algos.teachers import DockingSchedule, DockingScheduleOptions
 from safe_metarl.evaluate import load_run
 from safe_metarl.evaluation.rollout import fixed_policy, run_bank
+from safe_metarl.runtime import configure_process
 
 KEEP = (
     "safe_rate",
@@ -90,7 +90,7 @@ def main() -> None:
     a = ap.parse_args()
     if not a.runs:
         ap.error("give at least one run directory (its config is the baselines' too)")
-    torch.set_num_threads(1)
+    configure_process({"threads": 1})  # one thread, the tuned allocator
     out = Path(a.out)
     rows = json.loads(out.read_text()) if out.exists() else {}
     todo = []

@@ -17,11 +17,11 @@ import argparse
 import json
 import time
 
-import torch
 from hydra import compose, initialize_config_module
 
 from safe_metarl import keys
 from safe_metarl.evaluation.rollout import fixed_policy, run_bank
+from safe_metarl.runtime import configure_process
 
 RECORDED = (
     ("next", keys.MARGIN),
@@ -42,7 +42,7 @@ def main() -> None:
     ap.add_argument("--out", required=True)
     ap.add_argument("overrides", nargs="*")
     a = ap.parse_args()
-    torch.set_num_threads(1)
+    configure_process({"threads": 1})  # one thread, the tuned allocator
     over = [f"task={a.task}", f"task.noise={a.noise}", "filter.margin=da", "progress=false",
             f"eval.episodes={a.episodes}", f"eval.bank_seed={a.bank_seed}", *a.overrides]  # fmt: skip
     with initialize_config_module("safe_metarl.conf", version_base=None):

@@ -40,7 +40,6 @@ import os
 import time
 from pathlib import Path
 
-import torch
 from omegaconf import OmegaConf, open_dict
 
 from safe_metarl.algos.common import make_base_env
@@ -49,7 +48,7 @@ from safe_metarl.evaluate import load_run
 from safe_metarl.evaluation.dense import dense_violations
 from safe_metarl.evaluation.paired import fixed_cache_key, store_fixed
 from safe_metarl.evaluation.rollout import fixed_policy, run_bank
-from safe_metarl.runtime import tune_allocator
+from safe_metarl.runtime import configure_process
 
 SETTINGS = (("none", None), ("da", None), ("da", 1.0), ("da", 2.0), ("da", 3.0))
 KEEP = (
@@ -264,8 +263,7 @@ def main() -> None:
         help="ablation: robust rows without the cover of parameters told late",
     )
     a = ap.parse_args()
-    torch.set_num_threads(1)
-    print(tune_allocator("tuned"), flush=True)  # as the entry points (safe_metarl.runtime)
+    print(configure_process({"threads": 1}), flush=True)  # one thread, the tuned allocator
     if a.plot or a.table:
         if a.table:
             print(table())
