@@ -230,7 +230,9 @@ def bench_allocator(
     """The C allocator's share of a filtered env step: `runtime.SYSTEM` (glibc's starting
     thresholds, held fixed) against `runtime.TUNED` (`allocator=tuned`, the default), on
     the same env in one process, alternately timed (fixed gains, the packaged filter with
-    `filter.margin=margin`). Speed only: both give the same numbers.
+    `filter.margin=margin`), timed in the order system, tuned, tuned, system and the best
+    of each pair kept (a drift of the machine's load favours neither). Speed only: both
+    give the same numbers.
 
     Returns:
         `{"results": [{"task", "batch", "ms_system", "ms_tuned", "speedup"}, ...]}`.
@@ -247,7 +249,8 @@ def bench_allocator(
                 env = make_env(cfg, B, 0)
                 step = batched_stepper(env, action.expand(B, -1).clone())
                 ms = {}
-                for name, values in (("system", SYSTEM), ("tuned", TUNED), ("system", SYSTEM)):
+                order = (("system", SYSTEM), ("tuned", TUNED), ("tuned", TUNED), ("system", SYSTEM))
+                for name, values in order:  # ABBA: the best of two timings each
                     tune_allocator("tuned", values)
                     t = time_adaptive(step, budget_s, min_reps=min_reps)
                     ms[name] = min(ms.get(name, float("inf")), 1e3 * t.seconds)
@@ -267,7 +270,8 @@ def bench_allocator(
     return {
         "results": rows,
         "note": "system: glibc's starting thresholds held fixed (its own move with the "
-        "program); tuned: allocator=tuned. Best of the system timings before and after.",
+        "program); tuned: allocator=tuned. Timed system, tuned, tuned, system; the best "
+        "of each pair.",
     }
 
 
