@@ -187,17 +187,26 @@ def plot(out_png: Path) -> None:
     if not files:
         raise SystemExit(f"no {OUT}/*.json: run the study first")
     fig, axes = plt.subplots(1, 4, figsize=(16, 3.6))
+    names = [
+        label(*s) for s in SETTINGS
+    ]  # every file on the same axis, gaps where a row is missing
+    xs = range(len(names))
+
+    def col(d: dict, key: str, scale=1.0) -> list[float]:
+        rows = d["rows"]
+        return [
+            float("nan") if rows.get(n, {}).get(key) is None else scale * rows[n][key]
+            for n in names
+        ]
+
     for f in files:
         d = json.loads(f.read_text())
-        names = list(d["rows"])
-        xs = range(len(names))
-        fuel0 = d["rows"]["da"]["fuel_mean"]
+        fuel0 = d["rows"].get("da", {}).get("fuel_mean")  # no da row yet: no fuel ratio
         name = f"{d['task']} ({d['episodes']} cases)"
-        axes[0].plot(xs, [100 * d["rows"][n]["safe_rate"] for n in names], "o-", label=name)
-        axes[1].plot(xs, [100 * d["rows"][n]["qp_failure_rate"] for n in names], "o-")
-        axes[2].plot(xs, [d["rows"][n]["fuel_mean"] / fuel0 for n in names], "o-")
-        compl = [d["rows"][n]["completion_rate"] for n in names]
-        axes[3].plot(xs, [float("nan") if c is None else 100 * c for c in compl], "o-")
+        axes[0].plot(xs, col(d, "safe_rate", 100), "o-", label=name)
+        axes[1].plot(xs, col(d, "qp_failure_rate", 100), "o-")
+        axes[2].plot(xs, col(d, "fuel_mean", 1 / fuel0 if fuel0 else float("nan")), "o-")
+        axes[3].plot(xs, col(d, "completion_rate", 100), "o-")
     titles = (
         "safe episodes (%)",
         "QP failures (%)",
