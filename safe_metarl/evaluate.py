@@ -62,7 +62,7 @@ def evaluate(cfg: DictConfig) -> dict:
     """
     load_task_module(cfg.task.get("module"))
     check_config(cfg, training=False)
-    configure_process(cfg)
+    print(configure_process(cfg), file=sys.stderr)
     policy_kind = str(cfg.get("policy", "learned"))
     if cfg.get("run_dir_in"):
         run_dir = Path(str(cfg.run_dir_in))

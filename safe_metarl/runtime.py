@@ -34,6 +34,8 @@ TUNED = {"mmap_threshold": 1 << 30, "trim_threshold": (1 << 31) - 1, "top_pad": 
 #: glibc's starting values (its thresholds then move with the program; these stay fixed):
 #: what `bench allocator` compares `TUNED` with in one process
 SYSTEM = {"mmap_threshold": 128 << 10, "trim_threshold": 128 << 10, "top_pad": 128 << 10}
+#: the largest mmap threshold glibc before 2.35 accepts (HEAP_MAX_SIZE / 2 on 64-bit)
+_OLD_GLIBC_MAX = 32 << 20
 _PARAMS = {
     "mmap_threshold": _M_MMAP_THRESHOLD,
     "trim_threshold": _M_TRIM_THRESHOLD,
@@ -65,16 +67,25 @@ def tune_allocator(mode: str = "tuned", values: dict[str, int] | None = None) ->
     """
     if mode not in ALLOCATORS:
         raise ValueError(f"allocator must be one of {ALLOCATORS}, got {mode!r}")
-    if mode == "system" and values is None:
-        return "allocator: the C library's defaults"
+    if mode == "system" and values is None:  # nothing to undo at start-up (see above)
+        return "allocator: the C library's defaults (unless set earlier in this process)"
     libc = _glibc()
     if libc is None:
         return f"allocator: not glibc ({platform.system()}, {platform.libc_ver()}); unchanged"
-    values = TUNED if values is None else values
+    values = dict(TUNED if values is None else values)
+    # the mmap threshold first: glibc before 2.35 refuses one above 32 MB (half its heap
+    # size), and setting the others alone would freeze its own moving threshold at 128 kB
+    mmap = values.pop("mmap_threshold", None)
+    if mmap is not None and libc.mallopt(_M_MMAP_THRESHOLD, int(mmap)) != 1:
+        mmap = min(int(mmap), _OLD_GLIBC_MAX)
+        if libc.mallopt(_M_MMAP_THRESHOLD, mmap) != 1:
+            return "allocator: mallopt refused the mmap threshold; unchanged"
     failed = [k for k, v in values.items() if libc.mallopt(_PARAMS[k], int(v)) != 1]
-    if failed:
-        return f"allocator: mallopt refused {failed}; the rest set"
-    return "allocator: " + ", ".join(f"{k} {_size(v)}" for k, v in values.items())
+    done = ({} if mmap is None else {"mmap_threshold": mmap}) | {
+        k: v for k, v in values.items() if k not in failed
+    }
+    line = "allocator: " + ", ".join(f"{k} {_size(v)}" for k, v in done.items())
+    return line + (f" (mallopt refused {failed})" if failed else "")
 
 
 def _size(v: int) -> str:
@@ -82,9 +93,16 @@ def _size(v: int) -> str:
 
 
 def configure_process(cfg) -> str:
-    """An entry point's process settings from its config (or a dict, as in `tools/`):
-    `threads` (torch's intra-op threads; null: torch's default) and `allocator`
-    (`tune_allocator`, default tuned). Returns the allocator's line (for the log)."""
+    """An entry point's process settings, before it builds anything.
+
+    Args:
+        cfg: its config, or a dict (as in `tools/`): `threads` (torch's intra-op threads;
+            null or absent: torch's default) and `allocator` (`tune_allocator`; absent:
+            tuned).
+
+    Returns:
+        The allocator's line (`tune_allocator`), for the run's log.
+    """
     if cfg.get("threads"):
         torch.set_num_threads(int(cfg.get("threads")))
     return tune_allocator(str(cfg.get("allocator", "tuned")))

@@ -266,7 +266,8 @@ def commit_cell(cell: Cell, root: Path, max_ckpt_mb: float, cache: Path | None =
         keep += [
             str(p)
             for p in sorted(Path(cache).glob("*.pt"))
-            if not p.name.endswith(".partial.pt") and p.stat().st_size <= max_ckpt_mb * 2**20
+            # a rollout in progress (`X.partial-<key>.pt`) or a save in flight never
+            if ".partial" not in p.name and p.stat().st_size <= max_ckpt_mb * 2**20
         ]
     if not keep:
         return

@@ -92,7 +92,7 @@ def _choose(rows: list[dict], rule: str) -> tuple[int, bool]:
 def tune(cfg: DictConfig) -> dict:
     """The `tune` entry point's body (Hydra-free: pass any composed config)."""
     load_task_module(cfg.task.get("module"))  # a task registered outside the package
-    configure_process(cfg)
+    print(configure_process(cfg), file=sys.stderr)
     rule = cfg.tune.get("rule") or cfg.task.get("tune_rule", "fuel")
     if rule not in RULES:
         raise ConfigError(f"tune.rule must be one of {list(RULES)}, got {rule!r}")

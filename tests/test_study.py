@@ -178,7 +178,8 @@ def test_commit_cell_commits_small_files_and_the_fixed_baselines(tmp_path, monke
     cache = Path("results/fixed_cache")
     cache.mkdir(parents=True)
     (cache / "cruise-abc.pt").write_bytes(b"1")
-    (cache / "cruise-abc.partial.pt").write_bytes(b"2")  # a rollout in progress: not kept
+    # a rollout in progress, as PartialRollout names it: not kept
+    (cache / "cruise-abc.partial-0123456789abcdef.pt").write_bytes(b"2")
     study.commit_cell(cell, Path("results/study"), max_ckpt_mb=1.0, cache=cache)
     files = set(git("ls-files").split())
     assert files == {str(d / "eval.json"), "results/fixed_cache/cruise-abc.pt"}

@@ -46,6 +46,7 @@ from safe_metarl.algos.common import make_base_env
 from safe_metarl.api import env_config
 from safe_metarl.evaluate import load_run
 from safe_metarl.evaluation.dense import dense_violations
+from safe_metarl.evaluation.digest import NUMERICS_DIGEST
 from safe_metarl.evaluation.paired import fixed_cache_key, store_fixed
 from safe_metarl.evaluation.rollout import fixed_policy, run_bank
 from safe_metarl.runtime import configure_process
@@ -90,7 +91,8 @@ def bank_row(cfg, policy, keep: tuple[str, ...], partial: Path | None = None,
     except ValueError as e:  # a push, or parameters the filter is told late
         row["dense_violation_steps"] = None
         row["dense_note"] = str(e)
-    row["seconds"] = round(time.perf_counter() - t0, 1)
+    row["seconds"] = round(time.perf_counter() - t0, 1)  # this process's (a resumed row: since)
+    row["code"] = NUMERICS_DIGEST[:16]  # the numerical code that made it
     return row
 
 
@@ -118,7 +120,11 @@ def run(task: str, episodes: int, bank_seed: int, run_dir: str | None,
         name = label(margin, robust)
         done = _read(out, head)["rows"] if out is not None else {}
         if rows is None and name in done:
-            print(task, name, "already in", out, "(skipped)", flush=True)
+            code = done[name].get("code")
+            note = "" if code == NUMERICS_DIGEST[:16] else (
+                f"; made by other numerical code ({code or 'unrecorded'}): rerun it with --rows"
+            )  # fmt: skip
+            print(task, name, "already in", out, f"(skipped{note})", flush=True)
             res["rows"][name] = done[name]
             continue
         if rows is not None and name not in rows:
@@ -171,7 +177,8 @@ def _merge_locked(out: Path, head: dict, name: str, row: dict) -> None:
     d = _read(out, head)
     d["rows"][name] = row
     order = [label(*s) for s in SETTINGS]
-    d["rows"] = dict(sorted(d["rows"].items(), key=lambda kv: order.index(kv[0])))
+    rank = {n: i for i, n in enumerate(order)}  # a name of another version of this tool: last
+    d["rows"] = dict(sorted(d["rows"].items(), key=lambda kv: rank.get(kv[0], len(order))))
     tmp = out.with_name(f".{out.name}.{os.getpid()}.tmp")
     tmp.write_text(json.dumps(d, indent=1) + "\n")
     tmp.replace(out)

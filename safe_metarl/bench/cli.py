@@ -14,7 +14,7 @@ from safe_metarl.bench import common
 from safe_metarl.bench.common import parse_list, print_table
 from safe_metarl.envs.registry import load_task_module, task_names
 from safe_metarl.errors import ConfigError, exits_on_config_error
-from safe_metarl.runtime import tune_allocator
+from safe_metarl.runtime import ALLOCATORS, tune_allocator
 from safe_metarl.safety.qp_backends import BACKENDS as QP_BACKENDS
 
 
@@ -35,7 +35,7 @@ def _parser() -> tuple[argparse.ArgumentParser, dict[str, argparse.ArgumentParse
     shared.add_argument(
         "--allocator",
         default="tuned",
-        choices=["tuned", "system"],
+        choices=list(ALLOCATORS),
         help="the C allocator's thresholds (default tuned, the config's; safe_metarl.runtime)",
     )
     shared.add_argument("--json", type=Path, default=None, help="also write the JSON here")
@@ -358,7 +358,9 @@ def _dispatch(args) -> dict:
         from safe_metarl.bench.env import bench_allocator
 
         common.check_tasks(args.tasks)
-        return bench_allocator(args.tasks, args.batches, args.budget, args.min_reps, args.margin)
+        return bench_allocator(
+            args.tasks, args.batches, args.budget, args.min_reps, args.margin, args.threads
+        )
     if args.cmd == "filter":
         from safe_metarl.bench.env import bench_env_task
 

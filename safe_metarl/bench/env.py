@@ -16,6 +16,7 @@ fit in what is left of the subcommand's wall-clock allowance.
 
 from __future__ import annotations
 
+import json
 from collections.abc import Sequence
 
 import torch
@@ -226,53 +227,75 @@ def bench_allocator(
     budget_s: float = 2.0,
     min_reps: int = 3,
     margin: str = "da",
+    threads: int = 1,
 ) -> dict:
-    """The C allocator's share of a filtered env step: `runtime.SYSTEM` (glibc's starting
-    thresholds, held fixed) against `runtime.TUNED` (`allocator=tuned`, the default), on
-    the same env in one process, alternately timed (fixed gains, the packaged filter with
-    `filter.margin=margin`), timed in the order system, tuned, tuned, system and the best
-    of each pair kept (a drift of the machine's load favours neither). Speed only: both
-    give the same numbers.
+    """The C allocator's share of a filtered env step: glibc's own behaviour
+    (`allocator=system`: its thresholds start at 128 kB and move with the program)
+    against `allocator=tuned`, each in a fresh process (a process cannot go back to
+    glibc's moving thresholds once `mallopt` has set them), four processes per task in
+    the order system, tuned, tuned, system, keeping the best of each pair (a drift of the
+    machine's load favours neither). Fixed gains, the packaged filter with
+    `filter.margin=margin`. Speed only: both give the same numbers.
 
     Returns:
-        `{"results": [{"task", "batch", "ms_system", "ms_tuned", "speedup"}, ...]}`.
+        `{"results": [{"task", "batch", "margin", "ms_system", "ms_tuned", "speedup"}, ...]}`.
     """
-    from safe_metarl.algos.common import fixed_gain_action, make_env
-    from safe_metarl.runtime import SYSTEM, TUNED, tune_allocator
+    import subprocess
+    import sys
 
     rows = []
-    try:
-        for task in tasks:
-            cfg = compose_cfg(task, qp="batched", margin=margin)
-            action = fixed_gain_action(cfg)
-            for B in batches:
-                env = make_env(cfg, B, 0)
-                step = batched_stepper(env, action.expand(B, -1).clone())
-                ms = {}
-                order = (("system", SYSTEM), ("tuned", TUNED), ("tuned", TUNED), ("system", SYSTEM))
-                for name, values in order:  # ABBA: the best of two timings each
-                    tune_allocator("tuned", values)
-                    t = time_adaptive(step, budget_s, min_reps=min_reps)
-                    ms[name] = min(ms.get(name, float("inf")), 1e3 * t.seconds)
-                rows.append(
-                    {
-                        "task": task,
-                        "batch": B,
-                        "margin": margin,
-                        "ms_system": ms["system"],
-                        "ms_tuned": ms["tuned"],
-                        "speedup": ms["system"] / ms["tuned"],
-                    }
+    for task in tasks:
+        ms: dict[str, dict[int, float]] = {"system": {}, "tuned": {}}
+        for mode in ("system", "tuned", "tuned", "system"):
+            spec = json.dumps([task, list(batches), budget_s, min_reps, margin, mode, threads])
+            code = "import sys; from safe_metarl.bench.env import _allocator_child as c; c(sys.argv[1])"
+            out = subprocess.run(
+                [sys.executable, "-c", code, spec], capture_output=True, text=True, check=False
+            )
+            if out.returncode != 0:
+                raise RuntimeError(
+                    f"bench allocator: the {mode} process failed:\n{out.stderr[-2000:]}"
                 )
-                del env, step
-    finally:
-        tune_allocator("tuned")  # back to the default: the entry points run tuned
+            for B, t in json.loads(out.stdout.strip().splitlines()[-1]).items():
+                ms[mode][int(B)] = min(ms[mode].get(int(B), float("inf")), t)
+        for B in batches:
+            rows.append(
+                {
+                    "task": task,
+                    "batch": B,
+                    "margin": margin,
+                    "ms_system": ms["system"][B],
+                    "ms_tuned": ms["tuned"][B],
+                    "speedup": ms["system"][B] / ms["tuned"][B],
+                }
+            )
     return {
         "results": rows,
-        "note": "system: glibc's starting thresholds held fixed (its own move with the "
-        "program); tuned: allocator=tuned. Timed system, tuned, tuned, system; the best "
+        "note": "system: glibc's own thresholds (a fresh process, no mallopt); tuned: "
+        "allocator=tuned. Four processes per task (system, tuned, tuned, system); the best "
         "of each pair.",
     }
+
+
+def _allocator_child(spec: str) -> None:
+    """One process of `bench_allocator`: prints `{batch: ms per filtered env step}`."""
+    from safe_metarl.algos.common import fixed_gain_action, make_env
+    from safe_metarl.runtime import tune_allocator
+
+    task, batches, budget_s, min_reps, margin, mode, threads = json.loads(spec)
+    torch.set_num_threads(int(threads))
+    tune_allocator(mode)  # system: nothing set, glibc's own behaviour
+    cfg = compose_cfg(task, qp="batched", margin=margin)
+    action = fixed_gain_action(cfg)
+    out = {}
+    for B in batches:
+        env = make_env(cfg, B, 0)
+        t = time_adaptive(
+            batched_stepper(env, action.expand(B, -1).clone()), budget_s, min_reps=min_reps
+        )
+        out[B] = 1e3 * t.seconds
+        del env
+    print(json.dumps(out), flush=True)
 
 
 def bench_margin(
