@@ -2,7 +2,7 @@
 
 `systems` <- `safety` <- `envs` / `transforms` <- `modules` <- `algos` <- entry points, with
 the maths (`maths`: the DA and the input sets) below `systems` and a few leaf utilities
-(`keys`, `errors`, `progress`) usable from anywhere. Every `safe_metarl` import counts,
+(`keys`, `errors`, `progress`, `runtime`) usable from anywhere. Every `safe_metarl` import counts,
 including those inside functions: a lazy import is still a dependency.
 """
 
@@ -21,6 +21,7 @@ LAYERS = {
     "keys": 0,
     "errors": 0,
     "progress": 0,
+    "runtime": 0,  # the process's threads and allocator (imports torch only)
     "maths": 1,
     "systems": 2,
     "safety": 3,
