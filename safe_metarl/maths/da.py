@@ -186,6 +186,7 @@ class DABasis:
         self._var_index = torch.arange(self.nvars, device=dev)
         self._grad_src = grad_src.reshape(-1).to(dev)
         self._grad_fac = grad_fac.to(dev)
+        self._grad_tables = {self.size: (self._grad_src, self._grad_fac)}
         self._mul_tables = {(0, 0): (self.mul_left, self.mul_right, self.mul_out)}
 
     def _mul_table(
@@ -200,6 +201,16 @@ class DABasis:
             )
             table = (self.mul_left[keep], self.mul_right[keep], self.mul_out[keep])
             self._mul_tables[key] = table
+        return table
+
+    def grad_table(self, size: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """The gradient's gather indices `(nvars * size,)` and factors `(nvars, size)`
+        for the first `size` output monomials of every partial derivative (cached)."""
+        table = self._grad_tables.get(size)
+        if table is None:
+            src = self._grad_src.reshape(self.nvars, self.size)[:, :size].reshape(-1)
+            table = (src.contiguous(), self._grad_fac[:, :size].contiguous())
+            self._grad_tables[size] = table
         return table
 
     @classmethod
@@ -701,15 +712,20 @@ class DA:
         out = torch.zeros_like(self.coeffs).index_copy(-1, b._deriv_dst[i], vals)
         return DA(out, b)
 
-    def gradient_coeffs(self) -> torch.Tensor:
-        """Coefficients of every partial derivative at once: `(*batch, nvars, M)`.
+    def gradient_coeffs(self, size: int | None = None) -> torch.Tensor:
+        """Coefficients of every partial derivative at once: `(*batch, nvars, size)`.
 
-        Row `i` equals `self.deriv(i).coeffs`; one gather serves all `nvars` of them.
+        Row `i` equals `self.deriv(i).coeffs` (its first `size` entries: the monomials of
+        a prefix of the graded basis, e.g. those up to some degree; default all `M`); one
+        gather serves all `nvars` of them. A prefix computes exactly the entries of the
+        whole gradient it keeps, so it is the whole one cut, bit for bit.
         """
         b = self.basis
+        size = b.size if size is None else min(int(size), b.size)
+        src, fac = b.grad_table(size)
         c = torch.nn.functional.pad(self.coeffs, (0, 1))  # the zero column at index M
-        g = c.index_select(-1, b._grad_src).unflatten(-1, (b.nvars, b.size))
-        return g * b._grad_fac
+        g = c.index_select(-1, src).unflatten(-1, (b.nvars, size))
+        return g * fac
 
     def evaluate(self, point: torch.Tensor | Sequence[float]) -> torch.Tensor:
         """Value of the polynomial at `dx = point`.

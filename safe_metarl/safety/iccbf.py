@@ -288,18 +288,24 @@ def iccbf_hierarchy(
     )
 
 
-def gradient_da(b: DA, inv_scale: Tensor | None = None) -> DA:
+def gradient_da(b: DA, inv_scale: Tensor | None = None, order: int | None = None) -> DA:
     """`∇_x b` of a DA `b` (batch `S`) as a DA of batch `(*S, n)`.
 
     Args:
         b: a DA in the box variables `dx`.
         inv_scale: `1 / r` broadcastable to `(*S, n)` for `x = x_k + r dx`;
             `None` when `dx` is in physical units (`r = 1`).
+        order: the gradient in the basis of this truncation order (`< b.order`: the
+            graded basis of a lower order is a prefix, and only that prefix is computed;
+            equal to `truncate_da(gradient_da(b), order)` bit for bit). Default: `b`'s.
     """
-    coeffs = b.gradient_coeffs()
+    basis = b.basis
+    if order is not None and order < basis.order:
+        basis = DABasis.get(order, b.nvars, b.basis.device)
+    coeffs = b.gradient_coeffs(basis.size)
     if inv_scale is not None:
         coeffs = coeffs * inv_scale.unsqueeze(-1)
-    return DA(coeffs, b.basis)
+    return DA(coeffs, basis)
 
 
 def truncate_da(v, order: int):
@@ -387,7 +393,7 @@ def iccbf_hierarchy_da(
         # b is exact to its own order; its derivatives to one less: compute them in the
         # smaller basis (a prefix of the larger one), which is most of the DA's saving
         d = max(1, b.order - 1)
-        grad = truncate_da(gradient_da(b, inv_scale), d)  # (B, n)
+        grad = gradient_da(b, inv_scale, d)  # (B, n), computed in the smaller basis only
         return ops.sum(grad * truncate_da(f, d), -1), ops.sum(
             grad[..., None] * truncate_da(g, d), -2
         )

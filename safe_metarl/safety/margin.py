@@ -87,7 +87,6 @@ from safe_metarl.maths.sets import Box, InputSet
 from safe_metarl.safety.iccbf import (
     ICCBFResult,
     da_order,
-    gradient_da,
     iccbf_hierarchy_da,
 )
 from safe_metarl.systems import ops
@@ -496,32 +495,43 @@ class TimeSampledMargin:
             drift_eps=None if drift is None else drift_rule,
         )  # fmt: skip
 
-        # ---- 2. gradient bounds over the box and the smoothness of the exact infima, all
-        # polynomials of all barriers in one bound: [grad L_f b_N, grad L_g b_N, grad b_N,
-        # L_g b_i of each exact infimum] per barrier, each with the degree it is exact to
+        # ---- 2. gradient bounds over the box and the smoothness of the exact infima:
+        # [grad L_f b_N, grad L_g b_N, grad b_N, L_g b_i of each exact infimum] per barrier
+        # (then sup |L_g b_N| for the robust margin), each to the degree it is exact to
         nb = sys.n_barriers
-        parts, exact = [], []
+        parts = []  # (polynomial count, the degree it is exact to, "grad" or "da", its DAs)
         for j, N in enumerate(tay.orders):
-            parts += [gradient_da(tay.Lf_bN[j]).coeffs, gradient_da(tay.Lg_bN[j]).coeffs]
-            parts.append(gradient_da(tay.values[j][-1]).coeffs)
-            exact += [K - N - 2] * ((1 + m) * n) + [K - N - 1] * n
-            for i, Lg, e in tay.Lg_levels[j]:
-                if e is None:
-                    parts.append(Lg.coeffs)
-                    exact += [K - i - 1] * m
+            parts += [((1 + m) * n, K - N - 2, "grad", tay.Lf_bN[j], tay.Lg_bN[j])]
+            parts += [(n, K - N - 1, "grad", tay.values[j][-1])]
+            parts += [(m, K - i - 1, "da", Lg) for i, Lg, e in tay.Lg_levels[j] if e is None]
         if rob is not None:  # |L_g b_N| over the box, for the input error's term
-            for j, N in enumerate(tay.orders):
-                parts.append(tay.Lg_bN[j].coeffs)
-                exact += [K - N - 1] * m
-        # each polynomial is used up to the degree it is exact to: one common prefix of
-        # the basis holds them all (a few dozen monomials, not the DA's hundreds)
-        size = prefix_size(basis, max(exact))
-        polys = BoxBounds(
-            torch.cat([_fit(c, size).reshape(B, -1, size) for c in parts], 1), basis, exact
-        )
-        lo, hi = polys(w)
+            parts += [(m, K - N - 1, "da", tay.Lg_bN[j]) for j, N in enumerate(tay.orders)]
+        # each polynomial is used up to the degree it is exact to, and the graded basis up
+        # to a degree is a prefix: the polynomials of one exact degree are bounded together
+        # on that prefix (a few dozen monomials, not the DA's hundreds), and the gradients
+        # are computed on it only
+        lo_parts, hi_parts, zero_parts = ([None] * len(parts) for _ in range(3))
+        for e in sorted({p[1] for p in parts}):
+            group = [i for i, p in enumerate(parts) if p[1] == e]
+            size = prefix_size(basis, e)
+            coeffs = []
+            for i in group:
+                kind, das = parts[i][2], parts[i][3:]
+                for v in das:
+                    c = v.gradient_coeffs(size) if kind == "grad" else v.coeffs
+                    coeffs.append(_fit(c, size).reshape(B, -1, size))
+            bounds = BoxBounds(torch.cat(coeffs, 1), basis, e)
+            glo, ghi = bounds(w)
+            gzero = (bounds.coeffs == 0).all(-1)
+            k = 0
+            for i in group:
+                cnt = parts[i][0]
+                lo_parts[i], hi_parts[i] = glo[:, k : k + cnt], ghi[:, k : k + cnt]
+                zero_parts[i] = gzero[:, k : k + cnt]
+                k += cnt
+        lo, hi = torch.cat(lo_parts, 1), torch.cat(hi_parts, 1)
+        zero = torch.cat(zero_parts, 1)
         mag = torch.maximum(lo.abs(), hi.abs())
-        zero = (polys.coeffs == 0).all(-1)
         lip_f, lip_g, lip_b = [], [], []
         smooth = torch.ones(B, dtype=torch.bool, device=dev)
         k = 0

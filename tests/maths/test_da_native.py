@@ -111,3 +111,23 @@ def test_gradient_coeffs_equals_deriv():
         x = DA(torch.randn(4, 2, basis.size, dtype=torch.float64), basis)
         ref = torch.stack([x.deriv(i).coeffs for i in range(nvars)], -2)
         assert torch.equal(x.gradient_coeffs(), ref)
+
+
+def test_gradient_on_a_prefix_is_the_whole_gradient_cut():
+    """A prefix of the graded basis (the monomials up to some degree) computes exactly the
+    entries of the whole gradient it keeps; `gradient_da(order=d)` is the truncation."""
+    from safe_metarl.safety.iccbf import gradient_da, truncate_da
+
+    for order, nvars in [(5, 6), (4, 3), (2, 2)]:
+        basis = DABasis.get(order, nvars)
+        x = DA(torch.randn(3, 2, basis.size, dtype=torch.float64), basis)
+        whole = x.gradient_coeffs()
+        for size in (1, nvars + 1, basis.size // 2, basis.size, basis.size + 5):
+            part = x.gradient_coeffs(size)
+            assert part.shape == (3, 2, nvars, min(size, basis.size))
+            assert torch.equal(part, whole[..., : min(size, basis.size)])
+        inv = torch.rand(nvars, dtype=torch.float64) + 0.5
+        for d in range(1, order + 1):
+            ref = truncate_da(gradient_da(x, inv), d)
+            got = gradient_da(x, inv, d)
+            assert got.order == min(d, order) and torch.equal(got.coeffs, ref.coeffs)
