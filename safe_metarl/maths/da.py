@@ -203,6 +203,15 @@ class DABasis:
             self._mul_tables[key] = table
         return table
 
+    def power_indices(self, i: int) -> list[int]:
+        """Positions of `dx_i, dx_i**2, ..., dx_i**order` in the basis."""
+        e = [0] * self.nvars
+        out = []
+        for k in range(1, self.order + 1):
+            e[i] = k
+            out.append(self._lookup[tuple(e)])
+        return out
+
     def grad_table(self, size: int) -> tuple[torch.Tensor, torch.Tensor]:
         """The gradient's gather indices `(nvars * size,)` and factors `(nvars, size)`
         for the first `size` output monomials of every partial derivative (cached)."""
@@ -328,12 +337,46 @@ def _compose(x: DA, series: torch.Tensor) -> DA:
     basis = x.basis
     xbar = x.coeffs * basis._nonconst
     out = series[..., 0].unsqueeze(-1) * basis._e0
+    var = _one_variable(xbar, basis)
+    if var is not None:
+        # xbar = a dx_i in the whole batch (a function of one state variable, e.g. cos of
+        # an angle): xbar**k = a**k dx_i**k, one coefficient each, the kernel's product
+        # done without it (the same sums: one non-zero pair per coefficient)
+        shape = torch.broadcast_shapes(xbar.shape[:-1], series.shape[:-1])
+        a = xbar[..., 1 + var]
+        out = out.expand(*shape, basis.size).clone()
+        power = a
+        for k, idx in enumerate(basis.power_indices(var), start=1):
+            if k > 1:
+                power = power * a
+            out[..., idx] = out[..., idx] + series[..., k] * power
+        return DA(out, basis)
     power = xbar
     for k in range(1, basis.order + 1):
         if k > 1:
             power = _mul_coeffs(power, xbar, basis, k - 1, 1)
         out = out + series[..., k].unsqueeze(-1) * power
     return DA(out, basis)
+
+
+def _one_variable(xbar: torch.Tensor, basis: DABasis) -> int | None:
+    """`i` when the only non-zero coefficient of `xbar` anywhere in the batch is that of
+    `dx_i`, else `None` (also on accelerators and in traced graphs: no data-dependent
+    branch there)."""
+    if (
+        xbar.device.type != "cpu"
+        or xbar.numel() == 0
+        or torch.compiler.is_compiling()
+        or torch.compiler.is_exporting()
+        or torch.jit.is_tracing()
+        or type(xbar) is not torch.Tensor  # a FakeTensor of a traced graph
+        or torch._C._functorch.is_functorch_wrapped_tensor(xbar)  # vmap, jacfwd, grad
+    ):
+        return None
+    used = torch.nonzero((xbar.reshape(-1, xbar.shape[-1]) != 0).any(0)).flatten()
+    if used.numel() != 1 or not 1 <= int(used[0]) <= basis.nvars:
+        return None
+    return int(used[0]) - 1
 
 
 def _factorials(order: int, device: torch.device) -> torch.Tensor:

@@ -262,7 +262,7 @@ class BoxBounds:
         # DA of order 5) and, on CPU, that any coefficient actually reaches
         top = (max(exact) if isinstance(exact, Sequence) else int(exact)) if P > 0 else 0
         if coeffs.device.type == "cpu" and coeffs.numel() > 0 and not torch.compiler.is_exporting():
-            used = coeffs.reshape(-1, coeffs.shape[-1]).abs().amax(0) != 0  # NaN counts as used
+            used = (coeffs.reshape(-1, coeffs.shape[-1]) != 0).any(0)  # NaN counts as used
             top = min(top, int(deg[used].max()) if bool(used.any()) else 0)
         # the prefix (a shorter coefficient tensor holds zeros beyond its end)
         self.size = min(basis.size, coeffs.shape[-1], math.comb(top + basis.nvars, basis.nvars))
@@ -499,11 +499,13 @@ class TimeSampledMargin:
         # [grad L_f b_N, grad L_g b_N, grad b_N, L_g b_i of each exact infimum] per barrier
         # (then sup |L_g b_N| for the robust margin), each to the degree it is exact to
         nb = sys.n_barriers
-        parts = []  # (polynomial count, the degree it is exact to, "grad" or "da", its DAs)
+        # (polynomial count, the degree it is exact to, what: "grad" (of the DAs), "da", or
+        # "inf" (a DA whose zeros are checked too), the DAs)
+        parts = []
         for j, N in enumerate(tay.orders):
             parts += [((1 + m) * n, K - N - 2, "grad", tay.Lf_bN[j], tay.Lg_bN[j])]
             parts += [(n, K - N - 1, "grad", tay.values[j][-1])]
-            parts += [(m, K - i - 1, "da", Lg) for i, Lg, e in tay.Lg_levels[j] if e is None]
+            parts += [(m, K - i - 1, "inf", Lg) for i, Lg, e in tay.Lg_levels[j] if e is None]
         if rob is not None:  # |L_g b_N| over the box, for the input error's term
             parts += [(m, K - N - 1, "da", tay.Lg_bN[j]) for j, N in enumerate(tay.orders)]
         # each polynomial is used up to the degree it is exact to, and the graded basis up
@@ -522,15 +524,14 @@ class TimeSampledMargin:
                     coeffs.append(_fit(c, size).reshape(B, -1, size))
             bounds = BoxBounds(torch.cat(coeffs, 1), basis, e)
             glo, ghi = bounds(w)
-            gzero = (bounds.coeffs == 0).all(-1)
             k = 0
             for i in group:
                 cnt = parts[i][0]
                 lo_parts[i], hi_parts[i] = glo[:, k : k + cnt], ghi[:, k : k + cnt]
-                zero_parts[i] = gzero[:, k : k + cnt]
+                if parts[i][2] == "inf":  # an identically zero L_g b_i is smooth
+                    zero_parts[i] = (bounds.coeffs[:, k : k + cnt] == 0).all(-1)
                 k += cnt
         lo, hi = torch.cat(lo_parts, 1), torch.cat(hi_parts, 1)
-        zero = torch.cat(zero_parts, 1)
         mag = torch.maximum(lo.abs(), hi.abs())
         lip_f, lip_g, lip_b = [], [], []
         smooth = torch.ones(B, dtype=torch.bool, device=dev)
@@ -541,12 +542,9 @@ class TimeSampledMargin:
             lip_g.append(sys.input_set.dual_norm(g_ij, u_max))
             lip_b.append(mag[:, k + n + m * n : k + 2 * n + m * n])
             k += (2 + m) * n
-            for _, _, e in tay.Lg_levels[j]:
-                if e is None:
-                    smooth &= sys.input_set.infimum_is_smooth(
-                        lo[:, k : k + m], hi[:, k : k + m], zero[:, k : k + m]
-                    )
-                    k += m
+            k += m * sum(e is None for _, _, e in tay.Lg_levels[j])  # the exact infima's
+        for i in (i for i, p in enumerate(parts) if p[2] == "inf"):
+            smooth &= sys.input_set.infimum_is_smooth(lo_parts[i], hi_parts[i], zero_parts[i])
         lip_f = torch.stack(lip_f, 1)  # (B, nb, n)
         lip_g = torch.stack(lip_g, 1)
         lip_b = torch.stack(lip_b, 1)

@@ -131,3 +131,28 @@ def test_gradient_on_a_prefix_is_the_whole_gradient_cut():
             ref = truncate_da(gradient_da(x, inv), d)
             got = gradient_da(x, inv, d)
             assert got.order == min(d, order) and torch.equal(got.coeffs, ref.coeffs)
+
+
+@pytest.mark.parametrize("fn", ["cos", "sin", "sqrt", "exp", "reciprocal", "atan"])
+def test_function_of_one_variable_is_the_general_composition(fn, monkeypatch):
+    """An argument that moves along one DA variable only (cos of an angle state) has its
+    powers placed directly; the values are the general composition's, bit for bit."""
+    from safe_metarl.maths import da as da_mod
+
+    for order, nvars, var in [(5, 7, 6), (4, 3, 0), (2, 2, 1)]:
+        basis = DABasis.get(order, nvars)
+        c = torch.zeros(5, basis.size, dtype=torch.float64)
+        c[:, 0] = torch.rand(5, dtype=torch.float64) + 0.5  # positive: sqrt, reciprocal
+        c[:, 1 + var] = torch.randn(5, dtype=torch.float64)
+        c[2, 1 + var] = 0.0  # an env where the argument does not move
+        x = DA(c, basis)
+        assert da_mod._one_variable(x.coeffs * basis._nonconst, basis) == var
+        fast = getattr(x, fn)().coeffs
+        monkeypatch.setattr(da_mod, "_one_variable", lambda xbar, basis: None)
+        ref = getattr(x, fn)().coeffs
+        monkeypatch.undo()
+        assert torch.equal(fast, ref)
+        # a second variable anywhere in the batch: the general path
+        c2 = c.clone()
+        c2[4, 1 + (var + 1) % nvars] = 0.1
+        assert da_mod._one_variable(c2 * basis._nonconst, basis) is None
