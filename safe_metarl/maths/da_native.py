@@ -7,12 +7,17 @@ of both factors to a batch-last layout, one gather per factor, a multiply and a 
 `index_add` per chunk of environments, after a scan of the whole batch for the monomials
 present: five to six passes over memory per pair. This module does the same sum in one
 pass of C over blocks of 8 environments: each block's coefficients are transposed into
-a cache-resident buffer, the monomials present *in that block* are flagged, and every
-kept pair is one multiply and one add over the block's 8 lanes (vectorised by the
-compiler; `-ffp-contract=off` keeps them two roundings, as in PyTorch). Every sum starts
-at zero and takes its pairs in table order, as the PyTorch path's `index_add` does, and a
-skipped pair adds an exact zero: for finite coefficients the two paths agree to the last
-bit (tested with `torch.equal`). With a NaN or infinite coefficient they can differ in
+a cache-resident buffer and the monomials present *in that block* are listed, and the
+kernel visits only those: for each present left monomial $l$ (in increasing order) the
+present right ones up to degree $K - \deg l$, each pair one multiply and one add over the
+block's 8 lanes (vectorised by the compiler; `-ffp-contract=off` keeps them two
+roundings, as in PyTorch), its product monomial read from an $(M, M)$ lookup of the pair
+table ([`pair_lookup`][safe_metarl.maths.da_native.pair_lookup]; `-1` outside it). Every
+sum starts at zero and takes its pairs in increasing left monomial, the table's order, as
+the PyTorch path's `index_add` does, and a skipped pair would add an exact zero: for
+finite coefficients the two paths agree to the last bit (tested with `torch.equal`). A
+product of sparse factors (a linear model's `f_i`, a function of one angle) costs the
+pairs it has, not the table's. With a NaN or infinite coefficient they can differ in
 which other coefficients become NaN (PyTorch keeps a pair whose partner is zero in this
 block if it is non-zero elsewhere in the batch, and `inf * 0` is NaN); the margin never
 feeds them non-finite states.
@@ -42,7 +47,7 @@ from pathlib import Path
 
 import torch
 
-__all__ = ["available", "mul", "reason", "usable"]
+__all__ = ["available", "mul", "pair_lookup", "reason", "usable"]
 
 #: environments per block (one vector register pair of float64 per pair of monomials)
 _BLOCK = 8
@@ -54,49 +59,63 @@ _SOURCE = r"""
 
 #define NB @BLOCK@
 
-/* out[e, outi[p]] += a[e, left[p]] * b[e, right[p]] for every pair p and row e.
-   a, b, out: (n, M) row-major float64; out is overwritten. Returns 0, or 1 when the
-   scratch buffers cannot be allocated. */
+/* out[e, tab[l, r]] += a[e, l] * b[e, r] for every pair (l, r) of the table and row e.
+   a, b, out: (n, M) row-major float64; out is overwritten. tab: (M, M) int32, the
+   product monomial of (l, r), or -1 for a pair outside the table; deg: (M,) int32, the
+   monomials' degrees (non-decreasing: the graded basis); K: the truncation order.
+   Per block of NB rows only the monomials present in the block are visited: left ones
+   in increasing order, and for each the right ones up to degree K - deg(l), so every
+   output's sum takes its pairs in increasing left monomial, the table's order.
+   Returns 0, or 1 when the scratch buffers cannot be allocated. */
 int da_mul(const double *a, const double *b, double *out, int64_t n, int64_t M,
-           const int64_t *left, const int64_t *right, const int64_t *outi, int64_t P)
+           const int32_t *tab, const int32_t *deg, int64_t K)
 {
     double *A = (double *)aligned_alloc(64, sizeof(double) * NB * M);
     double *B = (double *)aligned_alloc(64, sizeof(double) * NB * M);
     double *C = (double *)aligned_alloc(64, sizeof(double) * NB * M);
-    unsigned char *ua = (unsigned char *)malloc(M);
-    unsigned char *ub = (unsigned char *)malloc(M);
-    if (!A || !B || !C || !ua || !ub) {
-        free(A); free(B); free(C); free(ua); free(ub);
+    int32_t *la = (int32_t *)malloc(sizeof(int32_t) * M);
+    int32_t *rb = (int32_t *)malloc(sizeof(int32_t) * M);
+    if (!A || !B || !C || !la || !rb) {
+        free(A); free(B); free(C); free(la); free(rb);
         return 1;
     }
     for (int64_t e0 = 0; e0 < n; e0 += NB) {
         int64_t nb = n - e0 < NB ? n - e0 : NB;
-        memset(ua, 0, M);
-        memset(ub, 0, M);
+        int64_t na = 0, nr = 0;
         for (int64_t i = 0; i < M; ++i) {
+            unsigned char ua = 0, ub = 0;
             for (int64_t k = 0; k < NB; ++k) {
                 double va = k < nb ? a[(e0 + k) * M + i] : 0.0;
                 double vb = k < nb ? b[(e0 + k) * M + i] : 0.0;
                 A[i * NB + k] = va;
                 B[i * NB + k] = vb;
-                ua[i] |= (va != 0.0);
-                ub[i] |= (vb != 0.0);
+                ua |= (va != 0.0);
+                ub |= (vb != 0.0);
             }
+            if (ua) la[na++] = (int32_t)i;
+            if (ub) rb[nr++] = (int32_t)i;
         }
         memset(C, 0, sizeof(double) * NB * M);
-        for (int64_t p = 0; p < P; ++p) {
-            int64_t l = left[p], r = right[p];
-            if (!(ua[l] & ub[r])) continue;
-            const double *x = A + l * NB;
-            const double *y = B + r * NB;
-            double *z = C + outi[p] * NB;
-            for (int64_t k = 0; k < NB; ++k) z[k] += x[k] * y[k];
+        for (int64_t p = 0; p < na; ++p) {
+            int32_t l = la[p];
+            int64_t lim = K - deg[l];
+            const int32_t *row = tab + (int64_t)l * M;
+            const double *x = A + (int64_t)l * NB;
+            for (int64_t q = 0; q < nr; ++q) {
+                int32_t r = rb[q];
+                if (deg[r] > lim) break;
+                int32_t o = row[r];
+                if (o < 0) continue;
+                const double *y = B + (int64_t)r * NB;
+                double *z = C + (int64_t)o * NB;
+                for (int64_t k = 0; k < NB; ++k) z[k] += x[k] * y[k];
+            }
         }
         for (int64_t k = 0; k < nb; ++k)
             for (int64_t i = 0; i < M; ++i)
                 out[(e0 + k) * M + i] = C[i * NB + k];
     }
-    free(A); free(B); free(C); free(ua); free(ub);
+    free(A); free(B); free(C); free(la); free(rb);
     return 0;
 }
 """.replace("@BLOCK@", str(_BLOCK))
@@ -165,7 +184,7 @@ def _build() -> ctypes.CDLL:
             os.replace(tmp_so, so)  # atomic: concurrent builders leave one good file
     lib = ctypes.CDLL(str(so))
     i64, ptr = ctypes.c_int64, ctypes.c_void_p
-    lib.da_mul.argtypes = [ptr, ptr, ptr, i64, i64, ptr, ptr, ptr, i64]
+    lib.da_mul.argtypes = [ptr, ptr, ptr, i64, i64, ptr, ptr, i64]
     lib.da_mul.restype = ctypes.c_int
     return lib
 
@@ -222,17 +241,30 @@ def usable(a: torch.Tensor, b: torch.Tensor) -> bool:
     )
 
 
+def pair_lookup(
+    left: torch.Tensor, right: torch.Tensor, out_index: torch.Tensor, degrees: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor, int]:
+    """A pair table (`left`, `right`, `out_index`, as `DABasis.mul_left` ...) in the
+    kernel's form: the `(M, M)` int32 lookup of the product monomial (`-1` outside the
+    table), the monomials' degrees (int32) and the truncation order. Build it once per
+    table (`DABasis` caches it)."""
+    m = degrees.numel()
+    tab = torch.full((m * m,), -1, dtype=torch.int32)
+    tab[left.to("cpu", torch.int64) * m + right.to("cpu", torch.int64)] = out_index.to(
+        "cpu", torch.int32
+    )
+    deg = degrees.to("cpu", torch.int32).contiguous()
+    return tab, deg, int(deg.max()) if m else 0
+
+
 def mul(
-    a: torch.Tensor,
-    b: torch.Tensor,
-    left: torch.Tensor,
-    right: torch.Tensor,
-    out_index: torch.Tensor,
+    a: torch.Tensor, b: torch.Tensor, lookup: tuple[torch.Tensor, torch.Tensor, int]
 ) -> torch.Tensor:
     """Truncated product of coefficient tensors `a`, `b` of one shape `(*batch, M)`.
 
-    `left`, `right`, `out_index` are the basis's pair table (int64); the result has the
-    shape of `a`. Call only where [`usable`][safe_metarl.maths.da_native.usable] holds.
+    `lookup`: the basis's pair table as [`pair_lookup`][safe_metarl.maths.da_native.pair_lookup]
+    builds it; the result has the shape of `a`. Call only where
+    [`usable`][safe_metarl.maths.da_native.usable] holds.
     """
     lib = _load()
     if a.shape != b.shape:
@@ -246,19 +278,20 @@ def mul(
     out = torch.empty_like(a2)
     if n == 0 or m == 0:
         return out.zero_().reshape(shape)
-    left, right, out_index = (
-        t.to("cpu", torch.int64).contiguous() for t in (left, right, out_index)
-    )
+    tab, deg, order = lookup
+    if tab.numel() != m * m:
+        raise ValueError(
+            f"da_native.mul: a lookup for {tab.numel()} pairs, factors of {m} monomials"
+        )
     rc = lib.da_mul(
         a2.data_ptr(),
         b2.data_ptr(),
         out.data_ptr(),
         n,
         m,
-        left.data_ptr(),
-        right.data_ptr(),
-        out_index.data_ptr(),
-        left.numel(),
+        tab.data_ptr(),
+        deg.data_ptr(),
+        order,
     )
     if rc != 0:
         raise MemoryError("da_native: could not allocate the kernel's scratch buffers")

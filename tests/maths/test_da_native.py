@@ -39,6 +39,25 @@ def test_native_product_equals_torch(order, nvars, shape, monkeypatch):
         assert torch.equal(native, ref)  # the same sums in the same order: to the last bit
 
 
+def test_native_product_of_randomly_sparse_factors_equals_torch(monkeypatch):
+    """The kernel visits only the monomials present in a block of rows: random patterns
+    of zeros (per monomial, per row, and whole monomials absent from some blocks)."""
+    g = torch.Generator().manual_seed(7)
+    for order, nvars, rows in [(5, 7, 37), (4, 3, 20), (3, 6, 9)]:
+        basis = DABasis.get(order, nvars)
+        for density in (0.05, 0.3, 0.9):
+            a = torch.randn(rows, basis.size, generator=g, dtype=torch.float64)
+            b = torch.randn(rows, basis.size, generator=g, dtype=torch.float64)
+            a *= torch.rand(rows, basis.size, generator=g) < density
+            b *= torch.rand(1, basis.size, generator=g) < density  # whole monomials absent
+            b[:8] *= torch.rand(8, basis.size, generator=g) < 0.5  # sparser first block
+            for kw in ({}, {"min_left": 1, "min_right": 1}):
+                if kw:
+                    a[..., 0], b[..., 0] = 0.0, 0.0
+                ref = _torch_path(a, b, basis, monkeypatch, **kw)
+                assert torch.equal(_mul_coeffs(a, b, basis, **kw), ref)
+
+
 def test_native_product_broadcasts_and_restricted_tables(monkeypatch):
     basis = DABasis.get(4, 3)
     g = torch.Generator().manual_seed(1)
