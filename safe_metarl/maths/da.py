@@ -203,14 +203,14 @@ class DABasis:
             self._mul_tables[key] = table
         return table
 
-    def _native_lookup(self, min_left: int = 0, min_right: int = 0):
-        """The pair table of `_mul_table` in the compiled kernel's form (cached)."""
-        key = ("native", min_left, min_right)
-        lookup = self._mul_tables.get(key)
-        if lookup is None:
-            lookup = da_native.pair_lookup(*self._mul_table(min_left, min_right), self.degrees)
-            self._mul_tables[key] = lookup
-        return lookup
+    def _native_lookup(self):
+        """The full pair table in the compiled kernel's form (built once; `None` for a
+        basis too large for it)."""
+        if "native" not in self._mul_tables:
+            self._mul_tables["native"] = da_native.pair_lookup(
+                self.mul_left, self.mul_right, self.mul_out, self.degrees
+            )
+        return self._mul_tables["native"]
 
     def power_indices(self, i: int) -> list[int]:
         """Positions of `dx_i, dx_i**2, ..., dx_i**order` in the basis."""
@@ -293,7 +293,9 @@ def _mul_coeffs(
     m = basis.size
     left, right, out_index = basis._mul_table(min_left, min_right)
     if da_native.usable(a, b):  # one pass of compiled code, same sums (da_native)
-        return da_native.mul(a, b, basis._native_lookup(min_left, min_right))
+        return da_native.mul(
+            a, b, (left, right, out_index), basis._native_lookup(), min_left, min_right
+        )
     if a.device.type == "cpu" and a.numel() > 0 and not torch.compiler.is_exporting():
         # Only the pairs of monomials present in both factors somewhere in the batch: most
         # products in a system's formulas involve few variables (cos of one angle, a drift

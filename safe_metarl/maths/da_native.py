@@ -17,7 +17,9 @@ sum starts at zero and takes its pairs in increasing left monomial, the table's 
 the PyTorch path's `index_add` does, and a skipped pair would add an exact zero: for
 finite coefficients the two paths agree to the last bit (tested with `torch.equal`). A
 product of sparse factors (a linear model's `f_i`, a function of one angle) costs the
-pairs it has, not the table's. With a NaN or infinite coefficient they can differ in
+pairs it has, not the table's. A basis of more than `LOOKUP_MAX` monomials (the lookup
+would pass 64 MiB) takes a second kernel over the pair list instead, skipping the pairs
+absent from the block, with the same sums. With a NaN or infinite coefficient they can differ in
 which other coefficients become NaN (PyTorch keeps a pair whose partner is zero in this
 block if it is non-zero elsewhere in the batch, and `inf * 0` is NaN); the margin never
 feeds them non-finite states.
@@ -66,9 +68,11 @@ _SOURCE = r"""
    Per block of NB rows only the monomials present in the block are visited: left ones
    in increasing order, and for each the right ones up to degree K - deg(l), so every
    output's sum takes its pairs in increasing left monomial, the table's order.
-   Returns 0, or 1 when the scratch buffers cannot be allocated. */
+   Only left monomials of degree >= lmin and right ones of degree >= rmin take part (the
+   restricted tables of the nilpotent powers). Returns 0, or 1 when the scratch buffers
+   cannot be allocated. */
 int da_mul(const double *a, const double *b, double *out, int64_t n, int64_t M,
-           const int32_t *tab, const int32_t *deg, int64_t K)
+           const int32_t *tab, const int32_t *deg, int64_t K, int64_t lmin, int64_t rmin)
 {
     double *A = (double *)aligned_alloc(64, sizeof(double) * NB * M);
     double *B = (double *)aligned_alloc(64, sizeof(double) * NB * M);
@@ -92,8 +96,8 @@ int da_mul(const double *a, const double *b, double *out, int64_t n, int64_t M,
                 ua |= (va != 0.0);
                 ub |= (vb != 0.0);
             }
-            if (ua) la[na++] = (int32_t)i;
-            if (ub) rb[nr++] = (int32_t)i;
+            if (ua && deg[i] >= lmin) la[na++] = (int32_t)i;
+            if (ub && deg[i] >= rmin) rb[nr++] = (int32_t)i;
         }
         memset(C, 0, sizeof(double) * NB * M);
         for (int64_t p = 0; p < na; ++p) {
@@ -116,6 +120,51 @@ int da_mul(const double *a, const double *b, double *out, int64_t n, int64_t M,
                 out[(e0 + k) * M + i] = C[i * NB + k];
     }
     free(A); free(B); free(C); free(la); free(rb);
+    return 0;
+}
+
+/* The same products from a list of pairs (left[p], right[p]) -> outi[p], in list order,
+   skipping the pairs absent from a block: for bases too large for an (M, M) lookup. */
+int da_mul_pairs(const double *a, const double *b, double *out, int64_t n, int64_t M,
+                 const int64_t *left, const int64_t *right, const int64_t *outi, int64_t P)
+{
+    double *A = (double *)aligned_alloc(64, sizeof(double) * NB * M);
+    double *B = (double *)aligned_alloc(64, sizeof(double) * NB * M);
+    double *C = (double *)aligned_alloc(64, sizeof(double) * NB * M);
+    unsigned char *ua = (unsigned char *)malloc(M);
+    unsigned char *ub = (unsigned char *)malloc(M);
+    if (!A || !B || !C || !ua || !ub) {
+        free(A); free(B); free(C); free(ua); free(ub);
+        return 1;
+    }
+    for (int64_t e0 = 0; e0 < n; e0 += NB) {
+        int64_t nb = n - e0 < NB ? n - e0 : NB;
+        memset(ua, 0, M);
+        memset(ub, 0, M);
+        for (int64_t i = 0; i < M; ++i) {
+            for (int64_t k = 0; k < NB; ++k) {
+                double va = k < nb ? a[(e0 + k) * M + i] : 0.0;
+                double vb = k < nb ? b[(e0 + k) * M + i] : 0.0;
+                A[i * NB + k] = va;
+                B[i * NB + k] = vb;
+                ua[i] |= (va != 0.0);
+                ub[i] |= (vb != 0.0);
+            }
+        }
+        memset(C, 0, sizeof(double) * NB * M);
+        for (int64_t p = 0; p < P; ++p) {
+            int64_t l = left[p], r = right[p];
+            if (!(ua[l] & ub[r])) continue;
+            const double *x = A + l * NB;
+            const double *y = B + r * NB;
+            double *z = C + outi[p] * NB;
+            for (int64_t k = 0; k < NB; ++k) z[k] += x[k] * y[k];
+        }
+        for (int64_t k = 0; k < nb; ++k)
+            for (int64_t i = 0; i < M; ++i)
+                out[(e0 + k) * M + i] = C[i * NB + k];
+    }
+    free(A); free(B); free(C); free(ua); free(ub);
     return 0;
 }
 """.replace("@BLOCK@", str(_BLOCK))
@@ -184,8 +233,10 @@ def _build() -> ctypes.CDLL:
             os.replace(tmp_so, so)  # atomic: concurrent builders leave one good file
     lib = ctypes.CDLL(str(so))
     i64, ptr = ctypes.c_int64, ctypes.c_void_p
-    lib.da_mul.argtypes = [ptr, ptr, ptr, i64, i64, ptr, ptr, i64]
+    lib.da_mul.argtypes = [ptr, ptr, ptr, i64, i64, ptr, ptr, i64, i64, i64]
     lib.da_mul.restype = ctypes.c_int
+    lib.da_mul_pairs.argtypes = [ptr, ptr, ptr, i64, i64, ptr, ptr, ptr, i64]
+    lib.da_mul_pairs.restype = ctypes.c_int
     return lib
 
 
@@ -241,14 +292,21 @@ def usable(a: torch.Tensor, b: torch.Tensor) -> bool:
     )
 
 
+#: the largest basis given an `(M, M)` int32 lookup (4096 monomials: 64 MiB); larger bases
+#: take the pair-list kernel
+LOOKUP_MAX = 4096
+
+
 def pair_lookup(
     left: torch.Tensor, right: torch.Tensor, out_index: torch.Tensor, degrees: torch.Tensor
-) -> tuple[torch.Tensor, torch.Tensor, int]:
-    """A pair table (`left`, `right`, `out_index`, as `DABasis.mul_left` ...) in the
+) -> tuple[torch.Tensor, torch.Tensor, int] | None:
+    """A basis's full pair table (`DABasis.mul_left`, `mul_right`, `mul_out`) in the
     kernel's form: the `(M, M)` int32 lookup of the product monomial (`-1` outside the
-    table), the monomials' degrees (int32) and the truncation order. Build it once per
-    table (`DABasis` caches it)."""
+    table), the monomials' degrees (int32) and the truncation order; `None` above
+    `LOOKUP_MAX` monomials. Build it once per basis (`DABasis` caches it)."""
     m = degrees.numel()
+    if m > LOOKUP_MAX:
+        return None
     tab = torch.full((m * m,), -1, dtype=torch.int32)
     tab[left.to("cpu", torch.int64) * m + right.to("cpu", torch.int64)] = out_index.to(
         "cpu", torch.int32
@@ -258,13 +316,20 @@ def pair_lookup(
 
 
 def mul(
-    a: torch.Tensor, b: torch.Tensor, lookup: tuple[torch.Tensor, torch.Tensor, int]
+    a: torch.Tensor,
+    b: torch.Tensor,
+    pairs: tuple[torch.Tensor, torch.Tensor, torch.Tensor],
+    lookup: tuple[torch.Tensor, torch.Tensor, int] | None = None,
+    min_left: int = 0,
+    min_right: int = 0,
 ) -> torch.Tensor:
     """Truncated product of coefficient tensors `a`, `b` of one shape `(*batch, M)`.
 
-    `lookup`: the basis's pair table as [`pair_lookup`][safe_metarl.maths.da_native.pair_lookup]
-    builds it; the result has the shape of `a`. Call only where
-    [`usable`][safe_metarl.maths.da_native.usable] holds.
+    `pairs`: the basis's pair table `(left, right, out_index)` restricted to
+    `deg_left >= min_left` and `deg_right >= min_right` (`DABasis._mul_table`); `lookup`:
+    the basis's full table as [`pair_lookup`][safe_metarl.maths.da_native.pair_lookup]
+    builds it (`None`: the pair-list kernel). The result has the shape of `a`. Call only
+    where [`usable`][safe_metarl.maths.da_native.usable] holds.
     """
     lib = _load()
     if a.shape != b.shape:
@@ -278,21 +343,20 @@ def mul(
     out = torch.empty_like(a2)
     if n == 0 or m == 0:
         return out.zero_().reshape(shape)
-    tab, deg, order = lookup
-    if tab.numel() != m * m:
-        raise ValueError(
-            f"da_native.mul: a lookup for {tab.numel()} pairs, factors of {m} monomials"
-        )
-    rc = lib.da_mul(
-        a2.data_ptr(),
-        b2.data_ptr(),
-        out.data_ptr(),
-        n,
-        m,
-        tab.data_ptr(),
-        deg.data_ptr(),
-        order,
-    )
+    if lookup is not None:
+        tab, deg, order = lookup
+        if tab.numel() != m * m:
+            raise ValueError(f"da_native.mul: a lookup of {tab.numel()} pairs, factors of {m}")
+        rc = lib.da_mul(
+            a2.data_ptr(), b2.data_ptr(), out.data_ptr(), n, m,
+            tab.data_ptr(), deg.data_ptr(), order, int(min_left), int(min_right),
+        )  # fmt: skip
+    else:
+        left, right, out_index = (t.to("cpu", torch.int64).contiguous() for t in pairs)
+        rc = lib.da_mul_pairs(
+            a2.data_ptr(), b2.data_ptr(), out.data_ptr(), n, m,
+            left.data_ptr(), right.data_ptr(), out_index.data_ptr(), left.numel(),
+        )  # fmt: skip
     if rc != 0:
         raise MemoryError("da_native: could not allocate the kernel's scratch buffers")
     return out.reshape(shape)

@@ -58,6 +58,30 @@ def test_native_product_of_randomly_sparse_factors_equals_torch(monkeypatch):
                 assert torch.equal(_mul_coeffs(a, b, basis, **kw), ref)
 
 
+def test_pair_list_kernel_for_large_bases(monkeypatch):
+    """Above `LOOKUP_MAX` monomials the kernel takes the pair list, with the same sums."""
+    basis = DABasis.get(4, 5)
+    g = torch.Generator().manual_seed(3)
+    a = torch.randn(11, basis.size, generator=g, dtype=torch.float64)
+    b = torch.randn(11, basis.size, generator=g, dtype=torch.float64)
+    b *= torch.rand(1, basis.size, generator=g) < 0.3
+    ref = _torch_path(a, b, basis, monkeypatch)
+    with_lookup = _mul_coeffs(a, b, basis)
+    monkeypatch.setattr(da_native, "LOOKUP_MAX", 0)
+    basis._mul_tables.pop("native", None)
+    try:
+        assert basis._native_lookup() is None
+        assert torch.equal(_mul_coeffs(a, b, basis), ref)
+        a[..., 0], b[..., 0] = 0.0, 0.0
+        kw = {"min_left": 1, "min_right": 1}
+        assert torch.equal(
+            _mul_coeffs(a, b, basis, **kw), _torch_path(a, b, basis, monkeypatch, **kw)
+        )
+    finally:
+        basis._mul_tables.pop("native", None)
+    assert torch.equal(with_lookup, ref)
+
+
 def test_native_product_broadcasts_and_restricted_tables(monkeypatch):
     basis = DABasis.get(4, 3)
     g = torch.Generator().manual_seed(1)
