@@ -204,7 +204,8 @@ class DABasis:
         return table
 
     def _native_lookup(self):
-        """The full pair table in the compiled kernel's form (built once; `None` for a
+        """The full pair table in the compiled kernel's form (built once and kept with the
+        cached basis for the process: `M**2` int32, 2.5 MB at 792 monomials; `None` for a
         basis too large for it)."""
         if "native" not in self._mul_tables:
             self._mul_tables["native"] = da_native.pair_lookup(
@@ -214,12 +215,15 @@ class DABasis:
 
     def power_indices(self, i: int) -> list[int]:
         """Positions of `dx_i, dx_i**2, ..., dx_i**order` in the basis."""
-        e = [0] * self.nvars
-        out = []
-        for k in range(1, self.order + 1):
-            e[i] = k
-            out.append(self._lookup[tuple(e)])
-        return out
+        key = ("powers", i)
+        if key not in self._mul_tables:
+            e = [0] * self.nvars
+            out = []
+            for k in range(1, self.order + 1):
+                e[i] = k
+                out.append(self._lookup[tuple(e)])
+            self._mul_tables[key] = out
+        return self._mul_tables[key]
 
     def grad_table(self, size: int) -> tuple[torch.Tensor, torch.Tensor]:
         """The gradient's gather indices `(nvars * size,)` and factors `(nvars, size)`
@@ -351,16 +355,19 @@ def _compose(x: DA, series: torch.Tensor) -> DA:
     var = _one_variable(xbar, basis)
     if var is not None:
         # xbar = a dx_i in the whole batch (a function of one state variable, e.g. cos of
-        # an angle): xbar**k = a**k dx_i**k, one coefficient each, the kernel's product
-        # done without it (the same sums: one non-zero pair per coefficient)
-        shape = torch.broadcast_shapes(xbar.shape[:-1], series.shape[:-1])
+        # an angle): xbar**k = a**k dx_i**k has one coefficient, set directly instead of
+        # by the product. It is the product's bit for bit: that coefficient's sum has one
+        # pair and starts at +0 (hence the `+ 0.0`, which turns a -0 into +0), every other
+        # coefficient stays +0; the accumulation into `out` is the general one.
+        idx = basis.power_indices(var)
         a = xbar[..., 1 + var]
-        out = out.expand(*shape, basis.size).clone()
-        power = a
-        for k, idx in enumerate(basis.power_indices(var), start=1):
+        power, top = xbar, a
+        for k in range(1, basis.order + 1):
             if k > 1:
-                power = power * a
-            out[..., idx] = out[..., idx] + series[..., k] * power
+                top = top * a + 0.0
+                power = torch.zeros_like(xbar)
+                power[..., idx[k - 1]] = top
+            out = out + series[..., k].unsqueeze(-1) * power
         return DA(out, basis)
     power = xbar
     for k in range(1, basis.order + 1):
@@ -377,6 +384,8 @@ def _one_variable(xbar: torch.Tensor, basis: DABasis) -> int | None:
     if (
         xbar.device.type != "cpu"
         or xbar.numel() == 0
+        or xbar.requires_grad  # the product's derivatives in every coefficient
+        or getattr(torch.autograd.forward_ad, "_current_level", -1) >= 0
         or torch.compiler.is_compiling()
         or torch.compiler.is_exporting()
         or torch.jit.is_tracing()
@@ -775,7 +784,7 @@ class DA:
         whole gradient it keeps, so it is the whole one cut, bit for bit.
         """
         b = self.basis
-        size = b.size if size is None else min(int(size), b.size)
+        size = b.size if size is None else max(0, min(int(size), b.size))
         src, fac = b.grad_table(size)
         c = torch.nn.functional.pad(self.coeffs, (0, 1))  # the zero column at index M
         g = c.index_select(-1, src).unflatten(-1, (b.nvars, size))

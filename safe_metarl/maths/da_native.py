@@ -307,6 +307,8 @@ def pair_lookup(
     m = degrees.numel()
     if m > LOOKUP_MAX:
         return None
+    if bool((degrees[1:] < degrees[:-1]).any()):
+        raise ValueError("pair_lookup: the degrees must not decrease (a graded basis)")
     tab = torch.full((m * m,), -1, dtype=torch.int32)
     tab[left.to("cpu", torch.int64) * m + right.to("cpu", torch.int64)] = out_index.to(
         "cpu", torch.int32
@@ -328,8 +330,10 @@ def mul(
     `pairs`: the basis's pair table `(left, right, out_index)` restricted to
     `deg_left >= min_left` and `deg_right >= min_right` (`DABasis._mul_table`); `lookup`:
     the basis's full table as [`pair_lookup`][safe_metarl.maths.da_native.pair_lookup]
-    builds it (`None`: the pair-list kernel). The result has the shape of `a`. Call only
-    where [`usable`][safe_metarl.maths.da_native.usable] holds.
+    builds it (`None`: the pair-list kernel). With a lookup the restriction comes from
+    `min_left` / `min_right` alone (`pairs` is then not read): pass the floors `pairs`
+    was restricted with. The result has the shape of `a`. Call only where
+    [`usable`][safe_metarl.maths.da_native.usable] holds.
     """
     lib = _load()
     if a.shape != b.shape:

@@ -444,7 +444,7 @@ def _drift_term(comps: list[int], bound: Tensor, inv_scale: Tensor | None, rule:
 
     def term(i: int, b):
         d = max(1, b.order - 1)  # the gradient is exact to one degree less, like L_f b_i
-        a = truncate_da(gradient_da(b, inv_scale), d)[..., comps]  # (B, |J|)
+        a = gradient_da(b, inv_scale, d)[..., comps]  # (B, |J|), on the smaller basis only
         return box.infimum(a, bound, rule(i, a))
 
     return term

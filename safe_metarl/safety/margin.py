@@ -513,6 +513,7 @@ class TimeSampledMargin:
         # on that prefix (a few dozen monomials, not the DA's hundreds), and the gradients
         # are computed on it only
         lo_parts, hi_parts, zero_parts = ([None] * len(parts) for _ in range(3))
+        common = prefix_size(basis, max(p[1] for p in parts))
         for e in sorted({p[1] for p in parts}):
             group = [i for i, p in enumerate(parts) if p[1] == e]
             size = prefix_size(basis, e)
@@ -528,8 +529,11 @@ class TimeSampledMargin:
             for i in group:
                 cnt = parts[i][0]
                 lo_parts[i], hi_parts[i] = glo[:, k : k + cnt], ghi[:, k : k + cnt]
-                if parts[i][2] == "inf":  # an identically zero L_g b_i is smooth
-                    zero_parts[i] = (bounds.coeffs[:, k : k + cnt] == 0).all(-1)
+                if parts[i][2] == "inf":  # an identically zero L_g b_i is smooth;
+                    # a non-finite coefficient up to the largest exact degree is not zero
+                    c = _fit(parts[i][3].coeffs, common).reshape(B, cnt, common)
+                    keep = (basis.degrees[:common] <= e).to(_F64)
+                    zero_parts[i] = (c * keep == 0).all(-1)
                 k += cnt
         lo, hi = torch.cat(lo_parts, 1), torch.cat(hi_parts, 1)
         mag = torch.maximum(lo.abs(), hi.abs())

@@ -186,6 +186,8 @@ def test_function_of_one_variable_is_the_general_composition(fn, monkeypatch):
         basis = DABasis.get(order, nvars)
         c = torch.zeros(5, basis.size, dtype=torch.float64)
         c[:, 0] = torch.rand(5, dtype=torch.float64) + 0.5  # positive: sqrt, reciprocal
+        if fn in ("sin", "cos"):
+            c[:, 0] = torch.tensor([-2.0, -0.5, 0.7, 2.5, 4.0], dtype=torch.float64)
         c[:, 1 + var] = torch.randn(5, dtype=torch.float64)
         c[2, 1 + var] = 0.0  # an env where the argument does not move
         x = DA(c, basis)
@@ -194,8 +196,37 @@ def test_function_of_one_variable_is_the_general_composition(fn, monkeypatch):
         monkeypatch.setattr(da_mod, "_one_variable", lambda xbar, basis: None)
         ref = getattr(x, fn)().coeffs
         monkeypatch.undo()
-        assert torch.equal(fast, ref)
+        # bit for bit, signed zeros included (sin and cos of constants of both signs)
+        assert torch.equal(fast.view(torch.int64), ref.view(torch.int64))
         # a second variable anywhere in the batch: the general path
         c2 = c.clone()
         c2[4, 1 + (var + 1) % nvars] = 0.1
         assert da_mod._one_variable(c2 * basis._nonconst, basis) is None
+
+
+def test_one_variable_composition_keeps_non_finite_series_and_gradients():
+    """sqrt at 0 (a non-finite series) and derivatives through the coefficients: the
+    general path's values (the direct placement is off under autograd)."""
+    from safe_metarl.maths import da as da_mod
+
+    basis = DABasis.get(4, 3)
+    c = torch.zeros(2, basis.size, dtype=torch.float64)
+    c[1, 0] = 1.0
+    c[:, 2] = 0.5
+    fast = DA(c, basis).sqrt().coeffs
+    ref = DA(c, basis)
+    import unittest.mock as mock
+
+    with mock.patch.object(da_mod, "_one_variable", lambda xbar, basis: None):
+        ref = ref.sqrt().coeffs
+    assert torch.equal(fast.isnan(), ref.isnan())
+    assert torch.equal(
+        torch.nan_to_num(fast).view(torch.int64), torch.nan_to_num(ref).view(torch.int64)
+    )
+    cg = c.clone().requires_grad_(True)
+    assert da_mod._one_variable(cg * basis._nonconst, basis) is None
+    DA(cg, basis).sin().coeffs.sum().backward()
+    cr = c.clone().requires_grad_(True)
+    with mock.patch.object(da_mod, "_one_variable", lambda xbar, basis: None):
+        DA(cr, basis).sin().coeffs.sum().backward()
+    assert torch.equal(cg.grad, cr.grad)

@@ -299,3 +299,27 @@ def test_monomial_weights_prefix_and_prefix_size():
             size == basis.size or basis.degrees[size] == d + 1
         )
         assert torch.equal(monomial_weights(r, basis, size), full[:, :size])
+
+
+def test_bounds_grouped_by_exact_degree_equal_one_padded_block():
+    """The margin bounds its polynomials in one group per exact degree, each on its own
+    basis prefix; the bounds are those of one block padded to the largest prefix (the
+    padding only adds zero monomials)."""
+    from safe_metarl.maths.da import DABasis
+    from safe_metarl.safety.margin import BoxBounds, monomial_weights, prefix_size
+
+    basis = DABasis.get(5, 7)
+    g = torch.Generator().manual_seed(0)
+    B = 9
+    exact = [1] * 5 + [2] * 4 + [3] * 2
+    coeffs = torch.randn(B, len(exact), basis.size, generator=g, dtype=torch.float64)
+    w = monomial_weights(torch.rand(B, 7, generator=g, dtype=torch.float64), basis)
+    big = prefix_size(basis, max(exact))
+    lo_one, hi_one = BoxBounds(coeffs[..., :big], basis, exact)(w)
+    k = 0
+    for e in sorted(set(exact)):
+        cnt = exact.count(e)
+        lo, hi = BoxBounds(coeffs[:, k : k + cnt, : prefix_size(basis, e)], basis, e)(w)
+        torch.testing.assert_close(lo, lo_one[:, k : k + cnt], rtol=1e-13, atol=0)
+        torch.testing.assert_close(hi, hi_one[:, k : k + cnt], rtol=1e-13, atol=0)
+        k += cnt
