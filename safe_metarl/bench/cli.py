@@ -194,8 +194,16 @@ def _parser() -> tuple[argparse.ArgumentParser, dict[str, argparse.ArgumentParse
 QUICK = {
     "margin": {"tasks": ["cruise", "docking"], "batches": [4], "budget": 0.0, "min_reps": 2},
     "allocator": {"tasks": ["cruise"], "batches": [4], "budget": 0.0, "min_reps": 2},
-    "env": {"batches": [1, 8], "budget": 0.0, "min_reps": 2, "loop_envs": 3},
-    "filter": {"batches": [1, 8], "budget": 0.0, "steps": 3, "loop_envs": 4},
+    # max_step_s: the skip predicts batch 8 as 8x batch 1 (an upper bound), which on a
+    # loaded machine passes 5 s for inspection's per-env Clarabel path; the tiny sizes run
+    "env": {"batches": [1, 8], "budget": 0.0, "min_reps": 2, "loop_envs": 3, "max_step_s": 60.0},
+    "filter": {
+        "batches": [1, 8],
+        "budget": 0.0,
+        "steps": 3,
+        "loop_envs": 4,
+        "max_step_s": 60.0,
+    },
     "qp": {
         "batch": 8,
         "steps": 2,
