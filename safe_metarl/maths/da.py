@@ -188,6 +188,7 @@ class DABasis:
         self._grad_fac = grad_fac.to(dev)
         self._grad_tables = {self.size: (self._grad_src, self._grad_fac)}
         self._mul_tables = {(0, 0): (self.mul_left, self.mul_right, self.mul_out)}
+        self._native = False  # the compiled kernel's lookup, built on first use
 
     def _mul_table(
         self, min_left: int = 0, min_right: int = 0
@@ -204,26 +205,14 @@ class DABasis:
         return table
 
     def _native_lookup(self):
-        """The full pair table in the compiled kernel's form (built once and kept with the
-        cached basis for the process: `M**2` int32, 2.5 MB at 792 monomials; `None` for a
-        basis too large for it)."""
-        if "native" not in self._mul_tables:
-            self._mul_tables["native"] = da_native.pair_lookup(
+        """The full pair table in the compiled kernel's form (built on first use and kept
+        with the cached basis for the process: `M**2` int32, 2.5 MB at 792 monomials;
+        `None` above `da_native.LOOKUP_MAX` monomials, which take the PyTorch path)."""
+        if self._native is False:
+            self._native = da_native.pair_lookup(
                 self.mul_left, self.mul_right, self.mul_out, self.degrees
             )
-        return self._mul_tables["native"]
-
-    def power_indices(self, i: int) -> list[int]:
-        """Positions of `dx_i, dx_i**2, ..., dx_i**order` in the basis."""
-        key = ("powers", i)
-        if key not in self._mul_tables:
-            e = [0] * self.nvars
-            out = []
-            for k in range(1, self.order + 1):
-                e[i] = k
-                out.append(self._lookup[tuple(e)])
-            self._mul_tables[key] = out
-        return self._mul_tables[key]
+        return self._native
 
     def grad_table(self, size: int) -> tuple[torch.Tensor, torch.Tensor]:
         """The gradient's gather indices `(nvars * size,)` and factors `(nvars, size)`
@@ -295,11 +284,12 @@ def _mul_coeffs(
     a, b = torch.broadcast_tensors(a, b)
     shape = a.shape
     m = basis.size
+    # the restricted table is built (and cached) here in eager mode even when the kernel
+    # runs: an export traces this function later and cannot build it (a boolean mask)
     left, right, out_index = basis._mul_table(min_left, min_right)
-    if da_native.usable(a, b):  # one pass of compiled code, same sums (da_native)
-        return da_native.mul(
-            a, b, (left, right, out_index), basis._native_lookup(), min_left, min_right
-        )
+    lookup = basis._native_lookup() if da_native.usable(a, b) else None
+    if lookup is not None:  # one pass of compiled code, same sums (da_native)
+        return da_native.mul(a, b, lookup, min_left, min_right)
     if a.device.type == "cpu" and a.numel() > 0 and not torch.compiler.is_exporting():
         # Only the pairs of monomials present in both factors somewhere in the batch: most
         # products in a system's formulas involve few variables (cos of one angle, a drift
@@ -352,51 +342,12 @@ def _compose(x: DA, series: torch.Tensor) -> DA:
     basis = x.basis
     xbar = x.coeffs * basis._nonconst
     out = series[..., 0].unsqueeze(-1) * basis._e0
-    var = _one_variable(xbar, basis)
-    if var is not None:
-        # xbar = a dx_i in the whole batch (a function of one state variable, e.g. cos of
-        # an angle): xbar**k = a**k dx_i**k has one coefficient, set directly instead of
-        # by the product. It is the product's bit for bit: that coefficient's sum has one
-        # pair and starts at +0 (hence the `+ 0.0`, which turns a -0 into +0), every other
-        # coefficient stays +0; the accumulation into `out` is the general one.
-        idx = basis.power_indices(var)
-        a = xbar[..., 1 + var]
-        power, top = xbar, a
-        for k in range(1, basis.order + 1):
-            if k > 1:
-                top = top * a + 0.0
-                power = torch.zeros_like(xbar)
-                power[..., idx[k - 1]] = top
-            out = out + series[..., k].unsqueeze(-1) * power
-        return DA(out, basis)
     power = xbar
     for k in range(1, basis.order + 1):
         if k > 1:
             power = _mul_coeffs(power, xbar, basis, k - 1, 1)
         out = out + series[..., k].unsqueeze(-1) * power
     return DA(out, basis)
-
-
-def _one_variable(xbar: torch.Tensor, basis: DABasis) -> int | None:
-    """`i` when the only non-zero coefficient of `xbar` anywhere in the batch is that of
-    `dx_i`, else `None` (also on accelerators and in traced graphs: no data-dependent
-    branch there)."""
-    if (
-        xbar.device.type != "cpu"
-        or xbar.numel() == 0
-        or xbar.requires_grad  # the product's derivatives in every coefficient
-        or getattr(torch.autograd.forward_ad, "_current_level", -1) >= 0
-        or torch.compiler.is_compiling()
-        or torch.compiler.is_exporting()
-        or torch.jit.is_tracing()
-        or type(xbar) is not torch.Tensor  # a FakeTensor of a traced graph
-        or torch._C._functorch.is_functorch_wrapped_tensor(xbar)  # vmap, jacfwd, grad
-    ):
-        return None
-    used = torch.nonzero((xbar.reshape(-1, xbar.shape[-1]) != 0).any(0)).flatten()
-    if used.numel() != 1 or not 1 <= int(used[0]) <= basis.nvars:
-        return None
-    return int(used[0]) - 1
 
 
 def _factorials(order: int, device: torch.device) -> torch.Tensor:

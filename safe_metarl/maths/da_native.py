@@ -18,8 +18,7 @@ the PyTorch path's `index_add` does, and a skipped pair would add an exact zero:
 finite coefficients the two paths agree to the last bit (tested with `torch.equal`). A
 product of sparse factors (a linear model's `f_i`, a function of one angle) costs the
 pairs it has, not the table's. A basis of more than `LOOKUP_MAX` monomials (the lookup
-would pass 64 MiB) takes a second kernel over the pair list instead, skipping the pairs
-absent from the block, with the same sums. With a NaN or infinite coefficient they can differ in
+would pass 64 MiB) takes the PyTorch path. With a NaN or infinite coefficient they can differ in
 which other coefficients become NaN (PyTorch keeps a pair whose partner is zero in this
 block if it is non-zero elsewhere in the batch, and `inf * 0` is NaN); the margin never
 feeds them non-finite states.
@@ -122,51 +121,6 @@ int da_mul(const double *a, const double *b, double *out, int64_t n, int64_t M,
     free(A); free(B); free(C); free(la); free(rb);
     return 0;
 }
-
-/* The same products from a list of pairs (left[p], right[p]) -> outi[p], in list order,
-   skipping the pairs absent from a block: for bases too large for an (M, M) lookup. */
-int da_mul_pairs(const double *a, const double *b, double *out, int64_t n, int64_t M,
-                 const int64_t *left, const int64_t *right, const int64_t *outi, int64_t P)
-{
-    double *A = (double *)aligned_alloc(64, sizeof(double) * NB * M);
-    double *B = (double *)aligned_alloc(64, sizeof(double) * NB * M);
-    double *C = (double *)aligned_alloc(64, sizeof(double) * NB * M);
-    unsigned char *ua = (unsigned char *)malloc(M);
-    unsigned char *ub = (unsigned char *)malloc(M);
-    if (!A || !B || !C || !ua || !ub) {
-        free(A); free(B); free(C); free(ua); free(ub);
-        return 1;
-    }
-    for (int64_t e0 = 0; e0 < n; e0 += NB) {
-        int64_t nb = n - e0 < NB ? n - e0 : NB;
-        memset(ua, 0, M);
-        memset(ub, 0, M);
-        for (int64_t i = 0; i < M; ++i) {
-            for (int64_t k = 0; k < NB; ++k) {
-                double va = k < nb ? a[(e0 + k) * M + i] : 0.0;
-                double vb = k < nb ? b[(e0 + k) * M + i] : 0.0;
-                A[i * NB + k] = va;
-                B[i * NB + k] = vb;
-                ua[i] |= (va != 0.0);
-                ub[i] |= (vb != 0.0);
-            }
-        }
-        memset(C, 0, sizeof(double) * NB * M);
-        for (int64_t p = 0; p < P; ++p) {
-            int64_t l = left[p], r = right[p];
-            if (!(ua[l] & ub[r])) continue;
-            const double *x = A + l * NB;
-            const double *y = B + r * NB;
-            double *z = C + outi[p] * NB;
-            for (int64_t k = 0; k < NB; ++k) z[k] += x[k] * y[k];
-        }
-        for (int64_t k = 0; k < nb; ++k)
-            for (int64_t i = 0; i < M; ++i)
-                out[(e0 + k) * M + i] = C[i * NB + k];
-    }
-    free(A); free(B); free(C); free(ua); free(ub);
-    return 0;
-}
 """.replace("@BLOCK@", str(_BLOCK))
 
 _lock = threading.Lock()
@@ -235,8 +189,6 @@ def _build() -> ctypes.CDLL:
     i64, ptr = ctypes.c_int64, ctypes.c_void_p
     lib.da_mul.argtypes = [ptr, ptr, ptr, i64, i64, ptr, ptr, i64, i64, i64]
     lib.da_mul.restype = ctypes.c_int
-    lib.da_mul_pairs.argtypes = [ptr, ptr, ptr, i64, i64, ptr, ptr, ptr, i64]
-    lib.da_mul_pairs.restype = ctypes.c_int
     return lib
 
 
@@ -293,7 +245,7 @@ def usable(a: torch.Tensor, b: torch.Tensor) -> bool:
 
 
 #: the largest basis given an `(M, M)` int32 lookup (4096 monomials: 64 MiB); larger bases
-#: take the pair-list kernel
+#: take the PyTorch path
 LOOKUP_MAX = 4096
 
 
@@ -320,20 +272,16 @@ def pair_lookup(
 def mul(
     a: torch.Tensor,
     b: torch.Tensor,
-    pairs: tuple[torch.Tensor, torch.Tensor, torch.Tensor],
-    lookup: tuple[torch.Tensor, torch.Tensor, int] | None = None,
+    lookup: tuple[torch.Tensor, torch.Tensor, int],
     min_left: int = 0,
     min_right: int = 0,
 ) -> torch.Tensor:
     """Truncated product of coefficient tensors `a`, `b` of one shape `(*batch, M)`.
 
-    `pairs`: the basis's pair table `(left, right, out_index)` restricted to
-    `deg_left >= min_left` and `deg_right >= min_right` (`DABasis._mul_table`); `lookup`:
-    the basis's full table as [`pair_lookup`][safe_metarl.maths.da_native.pair_lookup]
-    builds it (`None`: the pair-list kernel). With a lookup the restriction comes from
-    `min_left` / `min_right` alone (`pairs` is then not read): pass the floors `pairs`
-    was restricted with. The result has the shape of `a`. Call only where
-    [`usable`][safe_metarl.maths.da_native.usable] holds.
+    `lookup`: the basis's pair table as [`pair_lookup`][safe_metarl.maths.da_native.pair_lookup]
+    builds it; `min_left` / `min_right`: only the pairs with `deg_left >= min_left` and
+    `deg_right >= min_right` (`DABasis._mul_table`'s restriction). The result has the
+    shape of `a`. Call only where [`usable`][safe_metarl.maths.da_native.usable] holds.
     """
     lib = _load()
     if a.shape != b.shape:
@@ -347,20 +295,13 @@ def mul(
     out = torch.empty_like(a2)
     if n == 0 or m == 0:
         return out.zero_().reshape(shape)
-    if lookup is not None:
-        tab, deg, order = lookup
-        if tab.numel() != m * m:
-            raise ValueError(f"da_native.mul: a lookup of {tab.numel()} pairs, factors of {m}")
-        rc = lib.da_mul(
-            a2.data_ptr(), b2.data_ptr(), out.data_ptr(), n, m,
-            tab.data_ptr(), deg.data_ptr(), order, int(min_left), int(min_right),
-        )  # fmt: skip
-    else:
-        left, right, out_index = (t.to("cpu", torch.int64).contiguous() for t in pairs)
-        rc = lib.da_mul_pairs(
-            a2.data_ptr(), b2.data_ptr(), out.data_ptr(), n, m,
-            left.data_ptr(), right.data_ptr(), out_index.data_ptr(), left.numel(),
-        )  # fmt: skip
+    tab, deg, order = lookup
+    if tab.numel() != m * m:
+        raise ValueError(f"da_native.mul: a lookup of {tab.numel()} pairs, factors of {m}")
+    rc = lib.da_mul(
+        a2.data_ptr(), b2.data_ptr(), out.data_ptr(), n, m,
+        tab.data_ptr(), deg.data_ptr(), order, int(min_left), int(min_right),
+    )  # fmt: skip
     if rc != 0:
         raise MemoryError("da_native: could not allocate the kernel's scratch buffers")
     return out.reshape(shape)

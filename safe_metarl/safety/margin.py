@@ -499,59 +499,55 @@ class TimeSampledMargin:
         # [grad L_f b_N, grad L_g b_N, grad b_N, L_g b_i of each exact infimum] per barrier
         # (then sup |L_g b_N| for the robust margin), each to the degree it is exact to
         nb = sys.n_barriers
-        # (polynomial count, the degree it is exact to, what: "grad" (of the DAs), "da", or
-        # "inf" (a DA whose zeros are checked too), the DAs)
+        # (role, polynomial count, the degree it is exact to, the DAs): "grad" and "b" are
+        # bounded through their gradients, "inf" (an exact infimum's L_g b_i: its zeros
+        # are checked too) and "rob" as they are
         parts = []
         for j, N in enumerate(tay.orders):
-            parts += [((1 + m) * n, K - N - 2, "grad", tay.Lf_bN[j], tay.Lg_bN[j])]
-            parts += [(n, K - N - 1, "grad", tay.values[j][-1])]
-            parts += [(m, K - i - 1, "inf", Lg) for i, Lg, e in tay.Lg_levels[j] if e is None]
+            parts.append(("grad", (1 + m) * n, K - N - 2, (tay.Lf_bN[j], tay.Lg_bN[j])))
+            parts.append(("b", n, K - N - 1, (tay.values[j][-1],)))
+            parts += [("inf", m, K - i - 1, (Lg,)) for i, Lg, e in tay.Lg_levels[j] if e is None]
         if rob is not None:  # |L_g b_N| over the box, for the input error's term
-            parts += [(m, K - N - 1, "da", tay.Lg_bN[j]) for j, N in enumerate(tay.orders)]
+            parts += [("rob", m, K - N - 1, (tay.Lg_bN[j],)) for j, N in enumerate(tay.orders)]
         # each polynomial is used up to the degree it is exact to, and the graded basis up
         # to a degree is a prefix: the polynomials of one exact degree are bounded together
         # on that prefix (a few dozen monomials, not the DA's hundreds), and the gradients
         # are computed on it only
-        lo_parts, hi_parts, zero_parts = ([None] * len(parts) for _ in range(3))
-        common = prefix_size(basis, max(p[1] for p in parts))
-        for e in sorted({p[1] for p in parts}):
-            group = [i for i, p in enumerate(parts) if p[1] == e]
+        mag, smooth = [None] * len(parts), torch.ones(B, dtype=torch.bool, device=dev)
+        common = prefix_size(basis, max(p[2] for p in parts))
+        for e in sorted({p[2] for p in parts}):
+            group = [i for i, p in enumerate(parts) if p[2] == e]
             size = prefix_size(basis, e)
             coeffs = []
             for i in group:
-                kind, das = parts[i][2], parts[i][3:]
+                role, _, _, das = parts[i]
                 for v in das:
-                    c = v.gradient_coeffs(size) if kind == "grad" else v.coeffs
+                    c = v.gradient_coeffs(size) if role in ("grad", "b") else v.coeffs
                     coeffs.append(_fit(c, size).reshape(B, -1, size))
             bounds = BoxBounds(torch.cat(coeffs, 1), basis, e)
             glo, ghi = bounds(w)
             k = 0
             for i in group:
-                cnt = parts[i][0]
-                lo_parts[i], hi_parts[i] = glo[:, k : k + cnt], ghi[:, k : k + cnt]
-                if parts[i][2] == "inf":  # an identically zero L_g b_i is smooth;
-                    # a non-finite coefficient up to the largest exact degree is not zero
-                    c = _fit(parts[i][3].coeffs, common).reshape(B, cnt, common)
-                    keep = (basis.degrees[:common] <= e).to(_F64)
-                    zero_parts[i] = (c * keep == 0).all(-1)
+                role, cnt, _, das = parts[i]
+                lo, hi = glo[:, k : k + cnt], ghi[:, k : k + cnt]
+                mag[i] = torch.maximum(lo.abs(), hi.abs())
+                if role == "inf":  # an identically zero L_g b_i is smooth; a non-finite
+                    # coefficient up to the largest exact degree is not zero
+                    c = _fit(das[0].coeffs, common).reshape(B, cnt, common)
+                    zero = (c * (basis.degrees[:common] <= e).to(_F64) == 0).all(-1)
+                    smooth &= sys.input_set.infimum_is_smooth(lo, hi, zero)
                 k += cnt
-        lo, hi = torch.cat(lo_parts, 1), torch.cat(hi_parts, 1)
-        mag = torch.maximum(lo.abs(), hi.abs())
-        lip_f, lip_g, lip_b = [], [], []
-        smooth = torch.ones(B, dtype=torch.bool, device=dev)
-        k = 0
-        for j in range(nb):
-            lip_f.append(mag[:, k : k + n])
-            g_ij = mag[:, k + n : k + n + m * n].reshape(B, m, n).transpose(1, 2)  # (B, n, m)
-            lip_g.append(sys.input_set.dual_norm(g_ij, u_max))
-            lip_b.append(mag[:, k + n + m * n : k + 2 * n + m * n])
-            k += (2 + m) * n
-            k += m * sum(e is None for _, _, e in tay.Lg_levels[j])  # the exact infima's
-        for i in (i for i, p in enumerate(parts) if p[2] == "inf"):
-            smooth &= sys.input_set.infimum_is_smooth(lo_parts[i], hi_parts[i], zero_parts[i])
-        lip_f = torch.stack(lip_f, 1)  # (B, nb, n)
-        lip_g = torch.stack(lip_g, 1)
-        lip_b = torch.stack(lip_b, 1)
+        of = {role: [mag[i] for i, p in enumerate(parts) if p[0] == role] for role in
+              ("grad", "b", "rob")}  # fmt: skip
+        lip_f = torch.stack([g[:, :n] for g in of["grad"]], 1)  # (B, nb, n)
+        lip_g = torch.stack(
+            [
+                sys.input_set.dual_norm(g[:, n:].reshape(B, m, n).transpose(1, 2), u_max)
+                for g in of["grad"]
+            ],
+            1,
+        )  # (B, nb, n): the input set's dual norm of each row of (B, n, m)
+        lip_b = torch.stack(of["b"], 1)
 
         # ---- 3. the margin
         theta_N = theta_N.to(_F64).reshape(B, nb)
@@ -560,7 +556,7 @@ class TimeSampledMargin:
             nu = (rate * r.unsqueeze(1)).sum(-1)
         else:
             nu = (rate * (w0 + r).unsqueeze(1)).sum(-1)
-            Lg_sup = mag[:, k : k + nb * m].reshape(B, nb, m).norm(dim=-1)  # sup ||L_g b_N||_2
+            Lg_sup = torch.stack(of["rob"], 1).norm(dim=-1)  # (B, nb): sup ||L_g b_N||_2
             nu = nu + Lg_sup * rob.input_error(sys.input_set, u_max, m).unsqueeze(-1)
             if drift is not None:  # the model error's push on b_N: sup |d b_N / dx_i| drift_i
                 nu = nu + (lip_b * drift.unsqueeze(1)).sum(-1)

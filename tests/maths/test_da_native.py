@@ -58,8 +58,8 @@ def test_native_product_of_randomly_sparse_factors_equals_torch(monkeypatch):
                 assert torch.equal(_mul_coeffs(a, b, basis, **kw), ref)
 
 
-def test_pair_list_kernel_for_large_bases(monkeypatch):
-    """Above `LOOKUP_MAX` monomials the kernel takes the pair list, with the same sums."""
+def test_large_bases_take_the_pytorch_path(monkeypatch):
+    """Above `LOOKUP_MAX` monomials no lookup is built and the PyTorch path runs."""
     basis = DABasis.get(4, 5)
     g = torch.Generator().manual_seed(3)
     a = torch.randn(11, basis.size, generator=g, dtype=torch.float64)
@@ -68,7 +68,7 @@ def test_pair_list_kernel_for_large_bases(monkeypatch):
     ref = _torch_path(a, b, basis, monkeypatch)
     with_lookup = _mul_coeffs(a, b, basis)
     monkeypatch.setattr(da_native, "LOOKUP_MAX", 0)
-    basis._mul_tables.pop("native", None)
+    basis._native = False  # rebuilt under the patched limit
     try:
         assert basis._native_lookup() is None
         assert torch.equal(_mul_coeffs(a, b, basis), ref)
@@ -78,7 +78,7 @@ def test_pair_list_kernel_for_large_bases(monkeypatch):
             _mul_coeffs(a, b, basis, **kw), _torch_path(a, b, basis, monkeypatch, **kw)
         )
     finally:
-        basis._mul_tables.pop("native", None)
+        basis._native = False
     assert torch.equal(with_lookup, ref)
 
 
@@ -177,11 +177,10 @@ def test_gradient_on_a_prefix_is_the_whole_gradient_cut():
 
 
 @pytest.mark.parametrize("fn", ["cos", "sin", "sqrt", "exp", "reciprocal", "atan"])
-def test_function_of_one_variable_is_the_general_composition(fn, monkeypatch):
-    """An argument that moves along one DA variable only (cos of an angle state) has its
-    powers placed directly; the values are the general composition's, bit for bit."""
-    from safe_metarl.maths import da as da_mod
-
+def test_function_of_one_variable_native_equals_torch(fn, monkeypatch):
+    """An argument that moves along one DA variable only (cos of an angle state): its
+    powers are products of one-monomial factors, which the kernel visits alone; the
+    values are the PyTorch path's bit for bit, signed zeros included."""
     for order, nvars, var in [(5, 7, 6), (4, 3, 0), (2, 2, 1)]:
         basis = DABasis.get(order, nvars)
         c = torch.zeros(5, basis.size, dtype=torch.float64)
@@ -190,43 +189,8 @@ def test_function_of_one_variable_is_the_general_composition(fn, monkeypatch):
             c[:, 0] = torch.tensor([-2.0, -0.5, 0.7, 2.5, 4.0], dtype=torch.float64)
         c[:, 1 + var] = torch.randn(5, dtype=torch.float64)
         c[2, 1 + var] = 0.0  # an env where the argument does not move
-        x = DA(c, basis)
-        assert da_mod._one_variable(x.coeffs * basis._nonconst, basis) == var
-        fast = getattr(x, fn)().coeffs
-        monkeypatch.setattr(da_mod, "_one_variable", lambda xbar, basis: None)
-        ref = getattr(x, fn)().coeffs
-        monkeypatch.undo()
-        # bit for bit, signed zeros included (sin and cos of constants of both signs)
-        assert torch.equal(fast.view(torch.int64), ref.view(torch.int64))
-        # a second variable anywhere in the batch: the general path
-        c2 = c.clone()
-        c2[4, 1 + (var + 1) % nvars] = 0.1
-        assert da_mod._one_variable(c2 * basis._nonconst, basis) is None
-
-
-def test_one_variable_composition_keeps_non_finite_series_and_gradients():
-    """sqrt at 0 (a non-finite series) and derivatives through the coefficients: the
-    general path's values (the direct placement is off under autograd)."""
-    from safe_metarl.maths import da as da_mod
-
-    basis = DABasis.get(4, 3)
-    c = torch.zeros(2, basis.size, dtype=torch.float64)
-    c[1, 0] = 1.0
-    c[:, 2] = 0.5
-    fast = DA(c, basis).sqrt().coeffs
-    ref = DA(c, basis)
-    import unittest.mock as mock
-
-    with mock.patch.object(da_mod, "_one_variable", lambda xbar, basis: None):
-        ref = ref.sqrt().coeffs
-    assert torch.equal(fast.isnan(), ref.isnan())
-    assert torch.equal(
-        torch.nan_to_num(fast).view(torch.int64), torch.nan_to_num(ref).view(torch.int64)
-    )
-    cg = c.clone().requires_grad_(True)
-    assert da_mod._one_variable(cg * basis._nonconst, basis) is None
-    DA(cg, basis).sin().coeffs.sum().backward()
-    cr = c.clone().requires_grad_(True)
-    with mock.patch.object(da_mod, "_one_variable", lambda xbar, basis: None):
-        DA(cr, basis).sin().coeffs.sum().backward()
-    assert torch.equal(cg.grad, cr.grad)
+        native = getattr(DA(c, basis), fn)().coeffs
+        with monkeypatch.context() as m:
+            m.setattr(da_native, "usable", lambda *_: False)
+            ref = getattr(DA(c, basis), fn)().coeffs
+        assert torch.equal(native.view(torch.int64), ref.view(torch.int64))
