@@ -128,3 +128,38 @@ def test_adversarial_docking_records_the_true_rate():
     torch.testing.assert_close(h_min, env_min, rtol=1e-12, atol=1e-12)
     with pytest.raises(ValueError, match="true_params"):
         dense_violations(base, ro.exclude(keys.TRUE_PARAMS))
+
+
+def test_adversarial_inspection_push_is_reintegrated():
+    """The push is the env's `external_force` at each step's true start state, held over
+    the step's filter substeps: with it the recorded next states are reproduced and the
+    dense minimum at the env's own stages is the env's; without it they are not."""
+    over = ["task=inspection_adversarial", "task.noise=true", "progress=false"]
+    over += ["eval.episodes=3", "eval.bank_seed=5", "task.settings.horizon=6"]
+    with initialize_config_module("safe_metarl.conf", version_base=None):
+        cfg = compose("config", overrides=over)
+    _, _, ro = run_bank(cfg, fixed_policy(cfg), progress=False)
+    base = base_env_of(make_env(cfg, 1, 0))
+    k = int(cfg.filter.substeps)
+    stages = -(-base.settings.substeps // k)
+    E, T = ro.batch_size
+    x0 = ro.get(keys.STATE).reshape(E * T, -1)
+    p = {n: v.reshape(E * T) for n, v in ro.get(keys.PARAMS).items()}
+    per = ro.get(("next", keys.THRUST_SUBSTEPS))
+    rhat = x0[:, :3] / x0[:, :3].norm(dim=-1, keepdim=True)
+    push = (p["mass"] * p["push_dv_total"] / base.settings.horizon / base.settings.dt)[:, None]
+    for force, same in ((push * rhat, True), (0.0 * rhat, False)):
+        x = x0
+        for j in range(k):
+            u = per[:, :, j].reshape(E * T, -1) + force
+            x = base.integrate(x, u, p, dt=base.settings.dt / k, n_sub=stages)
+        close = torch.allclose(x.reshape(E, T, -1), ro.get(("next", keys.STATE)), rtol=1e-12,
+                               atol=1e-12)  # fmt: skip
+        assert close == same
+    _, h_min = dense_violations(base, ro, n_sub=k * stages)
+    env_h = ro.get(("next", keys.BARRIER_INTERSAMPLE))
+    env_min = torch.where(
+        first_episode_mask(ro.get(("next", keys.DONE))).unsqueeze(-1), env_h,
+        torch.full_like(env_h, float("inf")),
+    ).amin(1)  # fmt: skip
+    torch.testing.assert_close(h_min, env_min, rtol=1e-12, atol=1e-12)

@@ -11,6 +11,8 @@ no such step.
 
 from __future__ import annotations
 
+import copy
+
 import torch
 from tensordict import TensorDictBase
 
@@ -39,9 +41,12 @@ def dense_violations(
             read from the rollout (`thrust_substeps` present: its `k`; else 1); a value
             that contradicts the rollout is an error.
 
+    An external force (the adversarial inspection push) is the env's own
+    `external_force`, evaluated at each recorded step's true start state with the recorded
+    parameters and held over the step's substeps, as the env applies it.
+
     Raises:
-        ValueError: for a task with an external force (its push is not recorded), one
-            whose filter was told other parameters than the true ones without recording
+        ValueError: for a task whose filter was told other parameters than the true ones without recording
             the true ones (`keys.TRUE_PARAMS`; the adversarial chief's rate is recorded); or
             `filter_substeps > 1` without the per-substep thrusts in the rollout.
     """
@@ -57,9 +62,6 @@ def dense_violations(
         )
     B, T = rollout.batch_size[:2]
     x = rollout.get(keys.STATE).reshape(B * T, -1).to(torch.float64)
-    # the env's own state: the check must not depend on the rollout's batch size
-    if base.disturbance_bound() is not None or base.external_force(base._x) is not None:
-        raise ValueError(f"{type(base).__name__}: an external force is not recorded")
     # an env that tells the filter stale parameters records the true ones beside them
     stale = base.observed_params() is not base._params or base.tells_stale_params
     if stale and keys.TRUE_PARAMS not in rollout.keys():
@@ -69,6 +71,7 @@ def dense_violations(
         )
     told = rollout.get(keys.TRUE_PARAMS if stale else keys.PARAMS)
     p = {k_: v.reshape(B * T).to(torch.float64) for k_, v in told.items()}
+    push = _push(base, x, p)
     if k == 1:
         holds = [rollout.get(("next", keys.THRUST)).reshape(B * T, -1).to(torch.float64)]
     else:
@@ -82,9 +85,33 @@ def dense_violations(
     stages = max(1, -(-int(n_sub) // k))
     h = None
     for u in holds:
+        u = u if push is None else u + push
         x, hj = base.integrate(x, u, p, dt=base.settings.dt / k, track=True, n_sub=stages)
         h = hj if h is None else torch.minimum(h, hj)
     h = h.reshape(B, T, -1)
     valid = first_episode_mask(rollout.get(("next", keys.DONE)))
     h = torch.where(valid.unsqueeze(-1), h, torch.full_like(h, float("inf")))
     return ((h < 0).any(-1) & valid).sum(-1), h.amin(1)
+
+
+def _push(base: SafeControlEnv, x: torch.Tensor, p: dict) -> torch.Tensor | None:
+    """The env's external force `(N, m)` at the recorded step-start states `x` `(N, n)`
+    under the recorded parameters `p`, or `None` for a task without one.
+
+    The env computes its push once per step from the state at the step's start and its
+    parameters (`SafeControlEnv.external_force`, which reads them from the env); here the
+    same method runs on a shallow copy of the env whose parameters are the recorded ones,
+    so the formula has one home (the env) and the check reads no hidden state.
+    """
+    if base.external_force(base._x) is None:  # the env's own state: independent of `x`
+        return None
+    env = copy.copy(base)
+    env.__dict__["_params"] = p
+    force = env.external_force(x)
+    if force.shape != (x.shape[0], base.system.control_dim):
+        raise ValueError(
+            f"{type(base).__name__}.external_force gave {tuple(force.shape)} for {x.shape[0]} "
+            f"recorded steps: a push that does not follow the state and parameters it is "
+            f"given cannot be re-integrated"
+        )
+    return force.to(torch.float64)
