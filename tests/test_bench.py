@@ -44,6 +44,19 @@ class TestHelpers:
         t = time_adaptive(lambda: calls.append(1), budget_s=0.0, min_reps=4, warmup=2)
         assert t.reps == 4 and len(calls) == 6 and t.seconds >= 0
 
+    def test_time_adaptive_counts_cpu_not_waiting(self):
+        import time
+
+        def spin_then_sleep():
+            t0 = time.process_time()
+            while time.process_time() - t0 < 0.02:  # 20 ms of CPU
+                pass
+            time.sleep(0.05)  # 50 ms of waiting, no CPU
+
+        t = time_adaptive(spin_then_sleep, budget_s=0.0, min_reps=3, warmup=0)
+        assert t.seconds >= 0.07
+        assert 0.02 <= t.cpu_seconds < 0.05  # the CPU it used, not the time it waited
+
     def test_peak_memory_sees_a_torch_allocation(self):
         import torch
 
@@ -62,6 +75,8 @@ class TestBench:
         assert [(r["task"], r["batch"]) for r in rows] == [("cruise", 4), ("docking", 4)]
         assert all(r["ms_da"] > 0 and r["ms_none"] > 0 for r in rows)
         assert all(abs(r["ratio"] - r["ms_da"] / r["ms_none"]) < 1e-12 for r in rows)
+        assert all(r["cpu_ms_da"] > 0 and r["cpu_ms_none"] > 0 for r in rows)
+        assert all(abs(r["cpu_ratio"] - r["cpu_ms_da"] / r["cpu_ms_none"]) < 1e-12 for r in rows)
 
     def test_allocator_quick(self):
         res = main(["allocator", "--quick"])

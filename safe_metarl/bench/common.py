@@ -85,11 +85,17 @@ class Timing:
         seconds: the median seconds per call, the figure every benchmark reports (robust
             to the bursts of a machine shared with other jobs).
         mean: the mean seconds per call.
+        cpu_seconds: the median CPU seconds per call of this process (`time.process_time`,
+            all its threads): what the call cost, without the time it waited for a core.
+            On a machine shared with other jobs the wall-clock figure moves with their
+            load (up to 4x between identical runs here) and this one much less; with one
+            torch thread the two agree on a quiet machine.
     """
 
     reps: int
     seconds: float
     mean: float
+    cpu_seconds: float = math.nan
 
 
 def time_adaptive(
@@ -111,11 +117,18 @@ def time_adaptive(
     for _ in range(warmup):
         fn()
     times: list[float] = []
+    cpu: list[float] = []
     while len(times) < max_reps and (len(times) < min_reps or sum(times) < budget_s):
-        t0 = time.perf_counter()
+        c0, t0 = time.process_time(), time.perf_counter()
         fn()
         times.append(time.perf_counter() - t0)
-    return Timing(reps=len(times), seconds=statistics.median(times), mean=statistics.fmean(times))
+        cpu.append(time.process_time() - c0)
+    return Timing(
+        reps=len(times),
+        seconds=statistics.median(times),
+        mean=statistics.fmean(times),
+        cpu_seconds=statistics.median(cpu),
+    )
 
 
 class WallBudget:

@@ -133,6 +133,7 @@ def bench_env_task(
                     "reps": t.reps,
                     "ms_per_step": 1e3 * t.seconds,
                     "ms_per_step_mean": 1e3 * t.mean,
+                    "cpu_ms_per_step": 1e3 * t.cpu_seconds,
                     "us_per_env_step": 1e6 / sps,
                     "env_steps_per_s": sps,
                     "ratio": sps / loop_sps,
@@ -312,7 +313,9 @@ def bench_margin(
     is `ratio <= 2` at batch 1024.
 
     Returns:
-        `{"results": [{"task", "batch", "ms_none", "ms_da", "ratio"}, ...]}`.
+        `{"results": [{"task", "batch", "ms_none", "ms_da", "ratio", "cpu_ms_none",
+        "cpu_ms_da", "cpu_ratio"}, ...]}`: wall-clock and CPU-time medians per step (read
+        the CPU ratio where other jobs share the cores; see `Timing.cpu_seconds`).
     """
     from safe_metarl.algos.common import fixed_gain_action, make_env
 
@@ -321,13 +324,13 @@ def bench_margin(
         cfgs = {m: compose_cfg(task, qp="batched", margin=m) for m in ("none", "da")}
         action = fixed_gain_action(cfgs["da"])
         for B in batches:
-            ms = {}
+            ms, cpu = {}, {}
             for m, cfg in cfgs.items():
                 env = make_env(cfg, B, 0)
                 t = time_adaptive(
                     batched_stepper(env, action.expand(B, -1).clone()), budget_s, min_reps=min_reps
                 )
-                ms[m] = 1e3 * t.seconds
+                ms[m], cpu[m] = 1e3 * t.seconds, 1e3 * t.cpu_seconds
                 del env
             rows.append(
                 {
@@ -338,6 +341,9 @@ def bench_margin(
                     "ms_da": ms["da"],
                     "ratio": ms["da"] / ms["none"],
                     "goal_met": ms["da"] / ms["none"] <= 2.0,
+                    "cpu_ms_none": cpu["none"],
+                    "cpu_ms_da": cpu["da"],
+                    "cpu_ratio": cpu["da"] / cpu["none"],
                 }
             )
     return {"results": rows, "goal": "ratio = ms_da / ms_none <= 2 at batch 1024"}
