@@ -23,6 +23,7 @@ reward:
   w_fail: null
   w_h: null
   w_cov: null
-fixed_gains:               # the cooperative task's tuned gains (results/tune/inspection_nomargin)
+fixed_gains:               # tuned against the push too (results/tune/inspection_adversarial_nomargin, margin off,
+                           #   20 cases): the cooperative task's gains win, 100 % safe, 0 QP failures, 96.8 % coverage
   theta: [[0.003, 1.0, 0.3], [0.003, 1.0, 0.3], [0.003, 1.0, 0.3]]
   cv: null
