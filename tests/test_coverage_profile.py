@@ -1,0 +1,40 @@
+"""`tools/coverage_profile.py`: coverage and cumulative delta-v of a policy beside the fixed
+gains, at chosen times, on a cut bank."""
+
+import importlib.util
+from pathlib import Path
+
+import pytest
+from hydra import compose, initialize_config_module
+
+from safe_metarl.train import train
+from tests.tiny import TINY
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def tool():
+    spec = importlib.util.spec_from_file_location("cov", ROOT / "tools/coverage_profile.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_profile_of_a_tiny_inspection_run(tool, tmp_path, capsys):
+    over = [*TINY, "task=inspection", "filter.margin=none", "filter.substeps=1"]
+    over += ["task.settings.horizon=6", "eval.episodes=2", f"run_dir={tmp_path}", "logger=none"]
+    with initialize_config_module("safe_metarl.conf", version_base=None):
+        train(compose("config", overrides=over))
+    res = tool.main([str(tmp_path), "--episodes", "3", "--horizon", "5", "--times", "1,3,5"])
+    table = capsys.readouterr().out
+    assert "| time (s) | 10 | 30 | 50 |" in table and "fixed: coverage" in table
+    for name in ("policy", "fixed"):
+        r = res[name]
+        assert r["times"] == [1, 3, 5]
+        assert all(0.0 <= c <= 1.0 for c in r["coverage"])
+        assert r["coverage"] == sorted(r["coverage"]) and r["dv"] == sorted(r["dv"])
+        if r["safe_rate"] == 1.0:  # full episodes: the last delta-v is the bank's fuel
+            assert r["dv"][-1] == pytest.approx(r["fuel_mean"], rel=1e-9)
+    with pytest.raises(ValueError, match="outside"):
+        tool.main([str(tmp_path), "--episodes", "2", "--horizon", "3", "--times", "4"])
