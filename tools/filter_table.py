@@ -47,8 +47,12 @@ def n1_gains(theta: list[list[float]]) -> list[list[float]]:
     return [[row[0], row[-1]] if len(row) > 2 else list(row) for row in theta]
 
 
-def run(task: str, episodes: int, bank_seed: int, n1_theta=None, n1_source=None) -> dict:
-    """The four rows of `task`; `n1_theta`: `{"theta", "cv"}` for the N = 1 rows."""
+def run(
+    task: str, episodes: int, bank_seed: int, n1_theta=None, n1_source=None, orders=None
+) -> dict:
+    """The four rows of `task`; `n1_theta`: `{"theta", "cv"}` for the N = 1 rows;
+    `orders`: the orders to run (`"default"`, `"1"`; `None`: both)."""
+    orders_run = orders
     base_cfg = env_config(task, noise=True)
     default_order = base_cfg.task.iccbf_order
     if not isinstance(default_order, int):
@@ -60,6 +64,11 @@ def run(task: str, episodes: int, bank_seed: int, n1_theta=None, n1_source=None)
     )
     if g1["theta"] != gains["theta"]:
         orders.append(("1", 1, g1))
+    if orders_run is not None:
+        unknown = set(orders_run) - {"default", "1"}
+        if unknown:
+            raise ValueError(f"orders must be 'default' and/or '1', got {sorted(unknown)}")
+        orders = [o for o in orders if o[0] in orders_run]
     rows = {}
     for order_name, order, fg in orders:
         for margin in ("none", "da"):
@@ -80,6 +89,24 @@ def run(task: str, episodes: int, bank_seed: int, n1_theta=None, n1_source=None)
         "n1_gains": n1_source or "the packaged gains without the middle one",
         "rows": rows,
     }
+
+
+def write(out: Path, res: dict) -> None:
+    """Write `res` to `out`, keeping the rows of an earlier run of the same task, bank and
+    case count that `res` does not replace (a run of some orders only)."""
+    if out.exists():
+        old = json.loads(out.read_text())
+        same = all(old.get(k) == res[k] for k in ("task", "episodes", "bank_seed"))
+        if same:
+            rows = {**old["rows"], **res["rows"]}
+            n1 = (
+                res["n1_gains"]
+                if any(r["order"] == 1 for r in res["rows"].values())
+                else old.get("n1_gains", res["n1_gains"])
+            )
+            res = {**res, "rows": rows, "n1_gains": n1}
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(res, indent=1) + "\n")
 
 
 def _pct(v) -> str:
@@ -123,6 +150,12 @@ def main() -> None:
         help="a tune.json (python -m safe_metarl.tune ... task.iccbf_order=1) whose choice "
         "gives the N = 1 gains and CLF gain",
     )
+    ap.add_argument(
+        "--orders",
+        default=None,
+        help="comma-separated orders to run, 'default' and/or '1' (default: both); the "
+        "rows are merged into the task's JSON, the others kept",
+    )
     ap.add_argument("--table", action="store_true", help=f"print the docs table of {OUT}/*.json")
     a = ap.parse_args()
     configure_process({"threads": 1})  # one thread, the tuned allocator
@@ -135,10 +168,10 @@ def main() -> None:
     if a.n1_tune:
         choice = json.loads(Path(a.n1_tune).read_text())["choice"]
         n1 = {"theta": choice["theta"], "cv": choice["cv"]}
-    res = run(a.task, a.episodes, a.bank_seed, n1, a.n1_tune)
+    orders = None if a.orders is None else [o.strip() for o in a.orders.split(",") if o.strip()]
+    res = run(a.task, a.episodes, a.bank_seed, n1, a.n1_tune, orders)
     out = Path(a.out) if a.out else OUT / f"{a.task}.json"
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(res, indent=1) + "\n")
+    write(out, res)
     print(f"wrote {out}")
 
 
