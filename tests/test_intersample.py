@@ -19,6 +19,14 @@ from safe_metarl.evaluation.rollout import fixed_policy, run_bank
 DENSE = 200
 
 
+def env_min(ro):
+    """Per episode, the env's own minimum of each barrier over its substeps (first
+    episode of each row only)."""
+    env_h = ro.get(("next", keys.BARRIER_INTERSAMPLE))
+    valid = first_episode_mask(ro.get(("next", keys.DONE))).unsqueeze(-1)
+    return torch.where(valid, env_h, torch.full_like(env_h, float("inf"))).amin(1)
+
+
 def dense_count(task: str, margin: str, episodes: int, horizon: int | None = None):
     """``(violating steps, steps, episodes with a QP failure)`` of the fixed gains."""
     over = [f"task={task}", "task.noise=false", f"filter.margin={margin}", "progress=false"]
@@ -90,12 +98,7 @@ def test_substep_thrusts_are_recorded_and_reproduce_the_step():
         dense_violations(base, ro, filter_substeps=1)  # the mean as one hold: refused
     # k read from the rollout; at the env's own stage count the dense minimum is the env's
     _, h_min = dense_violations(base, ro, n_sub=k * stages)
-    env_min = torch.where(
-        first_episode_mask(ro.get(("next", keys.DONE))).unsqueeze(-1),
-        ro.get(("next", keys.BARRIER_INTERSAMPLE)),
-        torch.full_like(ro.get(("next", keys.BARRIER_INTERSAMPLE)), float("inf")),
-    ).amin(1)
-    torch.testing.assert_close(h_min, env_min, rtol=1e-12, atol=1e-12)
+    torch.testing.assert_close(h_min, env_min(ro), rtol=1e-12, atol=1e-12)
 
 
 def test_adversarial_docking_records_the_true_rate():
@@ -120,12 +123,7 @@ def test_adversarial_docking_records_the_true_rate():
         same = torch.allclose(nxt, ro.get(("next", keys.STATE)), rtol=1e-12, atol=1e-12)
         assert same != wrong
     _, h_min = dense_violations(base, ro, n_sub=base.settings.substeps)
-    env_h = ro.get(("next", keys.BARRIER_INTERSAMPLE))
-    env_min = torch.where(
-        first_episode_mask(ro.get(("next", keys.DONE))).unsqueeze(-1), env_h,
-        torch.full_like(env_h, float("inf")),
-    ).amin(1)  # fmt: skip
-    torch.testing.assert_close(h_min, env_min, rtol=1e-12, atol=1e-12)
+    torch.testing.assert_close(h_min, env_min(ro), rtol=1e-12, atol=1e-12)
     with pytest.raises(ValueError, match="true_params"):
         dense_violations(base, ro.exclude(keys.TRUE_PARAMS))
 
@@ -157,9 +155,4 @@ def test_adversarial_inspection_push_is_reintegrated():
                                atol=1e-12)  # fmt: skip
         assert close == same
     _, h_min = dense_violations(base, ro, n_sub=k * stages)
-    env_h = ro.get(("next", keys.BARRIER_INTERSAMPLE))
-    env_min = torch.where(
-        first_episode_mask(ro.get(("next", keys.DONE))).unsqueeze(-1), env_h,
-        torch.full_like(env_h, float("inf")),
-    ).amin(1)  # fmt: skip
-    torch.testing.assert_close(h_min, env_min, rtol=1e-12, atol=1e-12)
+    torch.testing.assert_close(h_min, env_min(ro), rtol=1e-12, atol=1e-12)
