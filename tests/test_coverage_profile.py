@@ -1,24 +1,17 @@
 """`tools/coverage_profile.py`: coverage and cumulative delta-v of a policy beside the fixed
 gains, at chosen times, on a cut bank."""
 
-import importlib.util
-from pathlib import Path
-
 import pytest
 from hydra import compose, initialize_config_module
 
 from safe_metarl.train import train
 from tests.tiny import TINY
-
-ROOT = Path(__file__).resolve().parents[1]
+from tests.tools_loader import load_tool
 
 
 @pytest.fixture(scope="module")
 def tool():
-    spec = importlib.util.spec_from_file_location("cov", ROOT / "tools/coverage_profile.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load_tool("coverage_profile")
 
 
 def test_profile_of_a_tiny_inspection_run(tool, tmp_path, capsys):

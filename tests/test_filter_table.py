@@ -1,30 +1,14 @@
 """`tools/filter_table.py`: the rows of some orders only, merged into the task's JSON."""
 
-import importlib.util
 import json
-import sys
-from pathlib import Path
 
 import pytest
 
-ROOT = Path(__file__).resolve().parents[1]
-
-
-def _tool():
-    sys.path.insert(0, str(ROOT / "tools"))  # it imports robust_study as a sibling
-    try:
-        spec = importlib.util.spec_from_file_location(
-            "filter_table", ROOT / "tools/filter_table.py"
-        )
-        mod = importlib.util.module_from_spec(spec)
-        spec.loader.exec_module(mod)
-    finally:
-        sys.path.remove(str(ROOT / "tools"))
-    return mod
+from tests.tools_loader import load_tool
 
 
 def test_orders_run_alone_and_merge(tmp_path):
-    ft = _tool()
+    ft = load_tool("filter_table")
     out = tmp_path / "cruise.json"
     n1 = {"theta": [[1.0, 0.3]], "cv": 0.03}
     one = ft.run("cruise", 2, 2026, n1, "a tune.json", orders=["1"])
