@@ -64,3 +64,29 @@ def test_bad_rows_and_another_studys_file_are_refused(study, tmp_path):
     (tmp_path / "b.json").write_text(json.dumps({"task": "docking", "rows": {}}))
     with pytest.raises(SystemExit, match="another study"):
         study.run("cruise", 4, 2026, None, rows=["none"], out=tmp_path / "b.json")
+
+
+def test_the_docs_table_replaces_only_its_own_block(study, tmp_path):
+    row = {"safe_rate": 0.5, "h_safe_rate_continuous": 1.0, "qp_failure_rate": 0.5,
+           "fuel_mean": 1.234, "violation_steps_total": 0, "dense_violation_steps": None}  # fmt: skip
+    for task in ("inspection_adversarial", "cruise"):
+        (tmp_path / f"{task}.json").write_text(
+            json.dumps({"task": task, "episodes": 4, "rows": {"none": row, "da": row}})
+        )
+    (tmp_path / "notes.json").write_text("{}")  # no rows: not a study file, left out
+    text = study.table(tmp_path)
+    body = text.split("\n")[2:]
+    assert [line.split(" | ")[0:2] for line in body] == [
+        ["| cruise (4)", "none"], ["| cruise (4)", "da"],
+        ["| inspection_adversarial (4)", "none"], ["| inspection_adversarial (4)", "da"],
+    ]  # fmt: skip
+    assert body[0].endswith("| 50.0 % | 100.0 % | 50.0 % | 1.23 | 0 / -- |")
+    page = tmp_path / "page.md"
+    page.write_text(f"intro\n\n{study.TABLE_MARK}\n| old |\n|---|\n| row |\n\nafter\n")
+    study.write_table(page, text)
+    assert page.read_text() == f"intro\n\n{study.TABLE_MARK}\n{text}\n\nafter\n"
+    study.write_table(page, text)  # twice: the same page
+    assert page.read_text() == f"intro\n\n{study.TABLE_MARK}\n{text}\n\nafter\n"
+    (tmp_path / "other.md").write_text("no mark\n")
+    with pytest.raises(SystemExit, match="no line"):
+        study.write_table(tmp_path / "other.md", text)

@@ -3,7 +3,7 @@ on one bank with noise on, for `filter.margin=none`, `da` and `filter.robust=k`.
 
 ```
 python tools/robust_study.py --task docking --episodes 500      # -> results/robust/docking.json
-python tools/robust_study.py --plot --table                      # -> docs/img/robust_tradeoff.png
+python tools/robust_study.py --plot --table --write-docs docs/robust.md  # figure + docs table
 python tools/robust_study.py --task docking_adversarial --uncover-model-error \
     --out results/robust/ablation/docking_adversarial_spin_uncovered.json
 python tools/robust_study.py --task inspection --rows none,da    # some rows; the rest later
@@ -37,6 +37,7 @@ import argparse
 import fcntl
 import json
 import os
+import sys
 import time
 from pathlib import Path
 
@@ -232,15 +233,19 @@ def plot(out_png: Path) -> None:
     print(f"wrote {out_png}")
 
 
-def table() -> str:
-    """The docs table of every `results/robust/*.json`."""
+TABLE_MARK = "<!-- generated: python tools/robust_study.py --table --write-docs docs/robust.md -->"
+
+
+def table(folder: Path = OUT) -> str:
+    """The docs table of every `folder/*.json`, tasks in the docs' order (rows are in
+    `SETTINGS` order in the files: `_merge`)."""
     lines = [
         "| task (cases) | margin | safe | true state safe (continuous) | QP failures | fuel "
         "| true-state dips: substeps / dense |",
         "|---|---|--:|--:|--:|--:|--:|",
     ]
-    order = {"cruise": 0, "docking": 1, "docking_adversarial": 2, "inspection": 3}
-    for f in sorted(OUT.glob("*.json"), key=lambda f: order.get(f.stem, 9)):
+    tasks = ("cruise", "docking", "docking_adversarial", "inspection", "inspection_adversarial")
+    for f in sorted(folder.glob("*.json"), key=lambda f: (*tasks, f.stem).index(f.stem)):
         d = json.loads(f.read_text())
         if "rows" not in d:
             continue
@@ -255,6 +260,19 @@ def table() -> str:
     return "\n".join(lines)
 
 
+def write_table(doc: Path, text: str) -> None:
+    """Replace the table that follows `TABLE_MARK` in `doc` (up to its first blank line)
+    with `text`; a page without the mark is refused, so nothing is appended by mistake."""
+    lines = doc.read_text().split("\n")
+    if TABLE_MARK not in lines:
+        raise SystemExit(f"{doc}: no line {TABLE_MARK!r} to put the table after")
+    start = lines.index(TABLE_MARK) + 1
+    end = start
+    while end < len(lines) and lines[end].strip():
+        end += 1
+    doc.write_text("\n".join(lines[:start] + text.split("\n") + lines[end:]))
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--task")
@@ -264,6 +282,11 @@ def main() -> None:
     ap.add_argument("--out", default=None, help=f"default: {OUT}/TASK.json")
     ap.add_argument("--plot", action="store_true", help=f"plot {OUT}/*.json")
     ap.add_argument("--table", action="store_true", help=f"print the docs table of {OUT}/*.json")
+    ap.add_argument(
+        "--write-docs",
+        metavar="PAGE",
+        help=f"with --table: put it into PAGE after the line {TABLE_MARK!r} (docs/robust.md)",
+    )
     ap.add_argument("--figure", default="docs/img/robust_tradeoff.png")
     ap.add_argument(
         "--rows",
@@ -279,10 +302,17 @@ def main() -> None:
         help="ablation: robust rows without the cover of parameters told late",
     )
     a = ap.parse_args()
-    print(configure_process({"threads": 1}), flush=True)  # one thread, the tuned allocator
+    # one thread, the tuned allocator; its line on stderr, so the table can be piped
+    print(configure_process({"threads": 1}), file=sys.stderr, flush=True)
+    if a.write_docs and not a.table:
+        ap.error("--write-docs goes with --table")
     if a.plot or a.table:
         if a.table:
-            print(table())
+            text = table()
+            print(text)
+            if a.write_docs:
+                write_table(Path(a.write_docs), text)
+                print(f"wrote the table into {a.write_docs}")
         if a.plot:
             plot(Path(a.figure))
         return
