@@ -56,9 +56,22 @@ A run with a prior (`task.prior`, residual learning) exports it inside the filte
 teacher is part of `SafetyFilter.filter`, so the graph computes the prior's action from
 `x_meas` and adds the policy's residual.
 
-Not covered: `filter.robust` (its bounds are read from the env at run time),
-`filter.substeps > 1` (the filter runs several times per policy step; export
-the filter alone for that, not done yet) and `filter.qp=clarabel` (a C library call).
+**A filter faster than the policy** (`filter.substeps = k > 1`, inspection's default: the
+policy acts every `dt`, the filter re-solves every `dt / k` on a fresh measurement with
+the policy's action held). The package then holds two models, loaded by name:
+
+```
+from torch._inductor.package import load_package
+policy = load_package("controller.pt2", "policy")
+filt = load_package("controller.pt2", "filter")
+action, *state = policy(obs, *state)                  # every dt
+control, qp_status = filt(action, x_meas, params)     # every dt / k, the first at once
+```
+
+`filter` carries the margin for its own period `dt / k`, as in training.
+
+Not covered: `filter.robust` (its bounds are read from the env at run time) and
+`filter.qp=clarabel` (a C library call).
 """
 
 from __future__ import annotations
@@ -84,8 +97,42 @@ PRECISIONS = {"float32": torch.float32, "float64": torch.float64}
 EXPORTABLE_QP = ("enumerate", "batched")
 
 
+class OnboardPolicyStep(nn.Module):
+    """The policy's step alone, tensors in and out: `action, *state = step(obs, *state)`
+    (the package's `policy` model where the filter runs several times per policy step)."""
+
+    def __init__(self, policy: OnboardPolicy, dtype: torch.dtype):
+        super().__init__()
+        self.policy, self.dtype = policy, dtype
+
+    def forward(self, obs: Tensor, *state: Tensor):
+        action, new_state = self.policy(obs.to(self.dtype), tuple(state))
+        return (action, *new_state)
+
+
+class OnboardFilter(nn.Module):
+    """The safety filter's step alone: `control, qp_status = step(action, x_meas, params)`,
+    with the margin for the filter's own period `dt / filter.substeps` (the package's
+    `filter` model, called every `dt / k` on a fresh measurement, the action held)."""
+
+    def __init__(self, filt):
+        super().__init__()
+        self.filt = filt
+        self.param_names = tuple(filt.system.params)
+
+    def forward(self, action: Tensor, x_meas: Tensor, params: Tensor):
+        p = {k: params[:, i] for i, k in enumerate(self.param_names)}
+        with torch.no_grad():
+            out = self.filt.filter(action, x_meas, p)
+        return (out[keys.CONTROL], out[keys.QP_STATUS])
+
+
 class OnboardController(nn.Module):
     """Policy + safety filter, one control step, tensors in and out (see the module doc).
+
+    With `filter.substeps = k > 1` this is the first of the `k` filter calls of a policy
+    step; the package then holds the two halves (`policy_step`, `filter_step`) as separate
+    models, since the filter runs `k` times for each policy step.
 
     Args:
         actor: the trained `ProbabilisticActor` (its parameters are shared in float32;
@@ -98,12 +145,6 @@ class OnboardController(nn.Module):
 
     def __init__(self, actor, filt, dtype: torch.dtype = torch.float32):
         super().__init__()
-        if filt.substeps > 1:
-            raise ConfigError(
-                f"export: filter.substeps={filt.substeps} runs the filter several times per "
-                "policy step, which one exported step does not cover yet; export a run "
-                "trained with filter.substeps=1"
-            )
         if dtype not in (torch.float32, torch.float64):
             raise ConfigError(f"export: precision must be float32 or float64, got {dtype}")
         if dtype == torch.float64:
@@ -112,13 +153,14 @@ class OnboardController(nn.Module):
         self.policy = OnboardPolicy(actor)
         self.filt = filt
         self.param_names = tuple(filt.system.params)
+        self.substeps = int(filt.substeps)
+        self.policy_step = OnboardPolicyStep(self.policy, dtype)
+        self.filter_step = OnboardFilter(filt)
 
     def forward(self, obs: Tensor, x_meas: Tensor, params: Tensor, *state: Tensor):
-        action, new_state = self.policy(obs.to(self.dtype), tuple(state))
-        p = {k: params[:, i] for i, k in enumerate(self.param_names)}
-        with torch.no_grad():
-            out = self.filt.filter(action, x_meas, p)
-        return (out[keys.CONTROL], out[keys.QP_STATUS], *new_state)
+        action, *new_state = self.policy_step(obs, *state)
+        control, status = self.filter_step(action, x_meas, params)
+        return (control, status, *new_state)
 
 
 def build_controller(cfg, actor, seed: int = 0, dtype: torch.dtype = torch.float32):
@@ -161,25 +203,104 @@ def export_program(ctl: OnboardController, example: tuple):
         return torch.export.export(ctl, example, strict=False)
 
 
+def filter_example(ctl: OnboardController, example: tuple) -> tuple:
+    """The `filter` model's example inputs `(action, x_meas, params)`: the policy's action
+    on the controller's example observation."""
+    obs, x, p, *state = example
+    with torch.no_grad():
+        action = ctl.policy_step(obs, *state)[0]
+    return (action, x, p)
+
+
+def export_programs(ctl: OnboardController, example: tuple) -> dict:
+    """The package's models by name, each a `torch.export.ExportedProgram`: `model` (the
+    whole step) where the filter runs once per policy step; `policy` and `filter` where it
+    runs `filter.substeps > 1` times (the flight loop calls `filter` every `dt / k` with
+    the action `policy` gave at the start of the policy step)."""
+    if ctl.substeps == 1:
+        return {"model": export_program(ctl, example)}
+    obs, _, _, *state = example
+    fex = filter_example(ctl, example)
+    with torch.no_grad():
+        ctl.filter_step(*fex)  # eager once, as above
+        return {
+            "policy": torch.export.export(ctl.policy_step, (obs, *state), strict=False),
+            "filter": torch.export.export(ctl.filter_step, fex, strict=False),
+        }
+
+
+def package_programs(programs: dict, path: Path) -> Path:
+    """AOTInductor-compile `programs` (`export_programs`) into one `.pt2` at `path`; a
+    single `model` loads with `torch._inductor.aoti_load_package(path)`, the halves with
+    `torch._inductor.package.load_package(path, name)`."""
+    if list(programs) == ["model"]:
+        torch._inductor.aoti_compile_and_package(programs["model"], package_path=str(path))
+        return path
+    from torch._inductor.package import package_aoti
+
+    files = {
+        name: torch._inductor.aot_compile(
+            ep.module(), ep.example_inputs[0], options={"aot_inductor.package": True}
+        )
+        for name, ep in programs.items()
+    }
+    package_aoti(str(path), files)
+    return path
+
+
+def _spec(names, tensors) -> list[dict]:
+    return [
+        {"name": n, "shape": list(t.shape), "dtype": str(t.dtype).replace("torch.", "")}
+        for n, t in zip(names, tensors, strict=True)
+    ]
+
+
 def layout(ctl: OnboardController, example: tuple, cfg) -> dict:
-    """The JSON sidecar: inputs, outputs and what they mean."""
-    names = ["obs", "x_meas", "params"] + [f"state{i}" for i in range(len(example) - 3)]
+    """The JSON sidecar: the package's models, their inputs and outputs and what they mean."""
+    states = [f"state{i}" for i in range(len(example) - 3)]
+    m, n_a = ctl.filt.system.control_dim, ctl.policy.action_dim
+    control = [
+        {"name": "control", "shape": [1, m], "dtype": "float64"},
+        {"name": "qp_status", "shape": [1, 1], "dtype": "int64"},
+    ]
+    action = {"name": "action", "shape": [1, n_a], "dtype": str(ctl.dtype).replace("torch.", "")}
+    if ctl.substeps == 1:
+        models = {
+            "model": {
+                "inputs": _spec(["obs", "x_meas", "params", *states], example),
+                "outputs": control + _spec(states, example[3:]),
+            }
+        }
+        call = (
+            "runner = torch._inductor.aoti_load_package(path); every dt: "
+            "control, qp_status, *state = runner(obs, x_meas, params, *state)"
+        )
+    else:
+        models = {
+            "policy": {
+                "inputs": _spec(["obs", *states], (example[0], *example[3:])),
+                "outputs": [action, *_spec(states, example[3:])],
+            },
+            "filter": {
+                "inputs": [action, *_spec(["x_meas", "params"], example[1:3])],
+                "outputs": control,
+            },
+        }
+        call = (
+            "from torch._inductor.package import load_package; "
+            "policy = load_package(path, 'policy'); filt = load_package(path, 'filter'); "
+            "every dt: action, *state = policy(obs, *state); "
+            f"every dt / {ctl.substeps} (the first at the same time, each on a fresh "
+            "measurement): control, qp_status = filt(action, x_meas, params)"
+        )
+    single = models.get("model", {})
     return {
         "task": str(cfg.task.name),
         "backbone": str(cfg.backbone.name),
         "dt": None,
-        "inputs": [
-            {"name": n, "shape": list(t.shape), "dtype": str(t.dtype).replace("torch.", "")}
-            for n, t in zip(names, example)
-        ],
-        "outputs": [
-            {"name": "control", "shape": [1, ctl.filt.system.control_dim], "dtype": "float64"},
-            {"name": "qp_status", "shape": [1, 1], "dtype": "int64"},
-            *[
-                {"name": n, "shape": list(t.shape), "dtype": str(t.dtype).replace("torch.", "")}
-                for n, t in zip(names[3:], example[3:])
-            ],
-        ],
+        "models": models,
+        # the single model's layout at the top level, as before the two-model packages
+        **({"inputs": single["inputs"], "outputs": single["outputs"]} if single else {}),
         "param_names": list(ctl.param_names),
         "state_names": list(ctl.filt.system.state_names),
         "qp_status": "0 solved; otherwise the QP or the margin failed and control is the "
@@ -191,13 +312,12 @@ def layout(ctl: OnboardController, example: tuple, cfg) -> dict:
             "orders": list(ctl.filt.codec.orders),
             "state_source": str(ctl.filt.state_source),  # "true": x_meas is the true state
             "param_source": str(ctl.filt.param_source),  # "nominal": params is ignored
-            "substeps": int(ctl.filt.substeps),
+            "substeps": ctl.substeps,
             # task.prior: the graph holds the teacher, the policy's action is its residual
             "prior": cfg.task.get("prior"),
             "prior_scale": ctl.filt.prior_scale.tolist() if ctl.filt.prior is not None else None,
         },
-        "call": "runner = torch._inductor.aoti_load_package(path); "
-        "control, qp_status, *state = runner(obs, x_meas, params, *state)",
+        "call": call,
     }
 
 
@@ -218,19 +338,26 @@ def export_run(
     meta["precision"] = str(dtype).replace("torch.", "")
     meta["dt"] = float(env.base_env.settings.dt)
     t0 = time.perf_counter()
-    ep = export_program(ctl, example)
+    programs = export_programs(ctl, example)
     meta["export_s"] = time.perf_counter() - t0
     out = Path(out) if out else run_dir / "controller.pt2"
     out.parent.mkdir(parents=True, exist_ok=True)
+    stem = out.name.removesuffix(".pt2")
     if compile_package:
         t0 = time.perf_counter()
-        torch._inductor.aoti_compile_and_package(ep, package_path=str(out))
+        package_programs(programs, out)
         meta["compile_s"] = time.perf_counter() - t0
-    else:  # the exported program alone (torch.export.load)
-        out = out.with_suffix(".ep.pt2")
-        torch.export.save(ep, str(out))
-    meta["package"] = out.name
-    side = out.with_name(out.name.removesuffix(".pt2").removesuffix(".ep") + ".json")
+        meta["package"] = out.name
+    else:  # the exported programs alone (torch.export.load), a file per model
+        files = {
+            name: f"{stem}.ep.pt2" if name == "model" else f"{stem}.{name}.ep.pt2"
+            for name in programs
+        }
+        for name, ep in programs.items():
+            torch.export.save(ep, str(out.with_name(files[name])))
+        meta["programs"] = files
+        out = out.with_name(next(iter(files.values())))
+    side = out.with_name(f"{stem}.json")
     side.write_text(json.dumps(meta, indent=1))
     return {**meta, "path": str(out), "layout": str(side)}
 

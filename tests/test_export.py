@@ -15,7 +15,7 @@ from safe_metarl import keys
 from safe_metarl.algos.common import make_env, make_models
 from safe_metarl.bench.common import compose_cfg
 from safe_metarl.errors import ConfigError
-from safe_metarl.export import build_controller, export_program, main
+from safe_metarl.export import build_controller, export_program, export_programs, layout, main
 
 
 def _record(cfg, actor, steps: int):
@@ -68,14 +68,74 @@ def test_exported_controller_matches_the_training_path(task, backbone):
     assert any(float(r[3].abs().max()) > 0 and int(r[4].item()) == 0 for r in rec)
 
 
+def _record_filter_calls(cfg, actor, steps: int):
+    """Every filter call of `steps` policy steps of a 1-env episode with `filter.substeps`
+    > 1: the policy's inputs per policy step, and per filter call (the transform's own and
+    the env's between samples) its inputs and control. Its outputs are recorded as the
+    training-time path made them."""
+    env = make_env(cfg, 1, 3, modules=(actor,))
+    filt = env.transform[0]
+    names = list(env.base_env.system.params)
+    calls, policy_steps = [], []
+    plain = type(filt).filter.__get__(filt)
+
+    def recording(action, x, params, sample_time=None):
+        out = plain(action, x, params, sample_time)
+        p = torch.stack([params[k] for k in names], -1)
+        calls.append((action.clone(), x.clone(), p, out[keys.CONTROL], out[keys.QP_STATUS]))
+        return out
+
+    filt.filter = recording  # the transform and the env call it through the instance
+    with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+        td = env.reset()
+        for _ in range(steps):
+            policy_steps.append((td.get(keys.OBS).clone(), len(calls)))
+            td = env.step(actor(td))
+            if bool(td.get("next").get(keys.DONE).any()):
+                break
+            td = env.step_mdp(td)
+    return policy_steps, calls
+
+
+def test_substeps_export_the_policy_and_the_filter_as_two_models():
+    """Inspection's filter runs ten times per policy step: the package's `policy` and
+    `filter` models, driven as a flight loop drives them, give the training path's
+    controls to 1e-9 at every one of the filter calls."""
+    torch.manual_seed(0)
+    cfg = compose_cfg("inspection", "gru", qp="enumerate", margin="da")
+    k = int(cfg.filter.substeps)
+    assert k > 1
+    actor, _ = make_models(cfg)
+    actor.eval()
+    policy_steps, calls = _record_filter_calls(cfg, actor, steps=2)
+    assert len(policy_steps) == 2 and len(calls) == 2 * k
+    ctl, example, _ = build_controller(cfg, actor)
+    programs = export_programs(ctl, example)
+    assert set(programs) == {"policy", "filter"}
+    meta = layout(ctl, example, cfg)
+    assert set(meta["models"]) == {"policy", "filter"} and "inputs" not in meta
+    assert [i["name"] for i in meta["models"]["filter"]["inputs"]] == ["action", "x_meas", "params"]
+    assert f"every dt / {k}" in meta["call"]
+    policy, filt = programs["policy"].module(), programs["filter"].module()
+    state = ctl.policy.initial_state(1)
+    solved = 0
+    for (obs, first), nxt in zip(policy_steps, [*[s for _, s in policy_steps[1:]], len(calls)]):
+        with torch.no_grad():
+            action, *state = policy(obs, *state)
+        for recorded_action, x, p, control, status in calls[first:nxt]:
+            assert torch.allclose(action, recorded_action, rtol=0, atol=1e-6)
+            with torch.no_grad():
+                c, st = filt(action, x, p)
+            assert torch.equal(st, status)
+            assert torch.allclose(c, control, rtol=0, atol=1e-9), (c, control)
+            solved += int(status.item() == 0 and float(control.abs().max()) > 0)
+    assert solved >= k  # the margin certified and the QP's answer used, not a vacuous match
+
+
 def test_export_refuses_what_one_step_does_not_cover(capsys):
     cfg = compose_cfg("cruise", "mlp", qp="clarabel")
     actor, _ = make_models(cfg)
     with pytest.raises(ConfigError, match="not a torch backend"):
-        build_controller(cfg, actor)
-    cfg = compose_cfg("cruise", "mlp", qp="enumerate", overrides=["filter.substeps=2"])
-    actor, _ = make_models(cfg)
-    with pytest.raises(ConfigError, match="substeps"):
         build_controller(cfg, actor)
     bad = (
         ([], "run_dir"),
@@ -143,5 +203,68 @@ torch.save(out, {str(outputs)!r})
     for (_, _, _, control, status), (c, st), (c64, st64) in zip(rec, got, want):
         assert torch.equal(st, st64) and torch.equal(st, status)
         assert torch.allclose(c, c64, rtol=0, atol=1e-9)
+        # the training-time path computes the policy in float32
+        assert torch.allclose(c, control, rtol=0, atol=1e-5 * u_max)
+
+
+@pytest.mark.slow
+def test_two_model_package_runs_without_the_package(tmp_path):
+    """`filter.substeps=2`: the package holds `policy` and `filter`, each loaded by name
+    with torch alone; driven as a flight loop drives them they give the training path's
+    controls at every filter call."""
+    import subprocess
+    import sys
+
+    from omegaconf import OmegaConf
+
+    from safe_metarl.evaluate import load_run
+
+    run = tmp_path / "run"
+    subprocess.run(
+        [sys.executable, "-m", "safe_metarl.train", "experiment=smoke", "task=cruise",
+         "backbone=gru", "filter.qp=enumerate", "filter.margin=da", "filter.substeps=2",
+         f"hydra.run.dir={run}"],
+        check=True,
+    )  # fmt: skip
+    res = main([f"run_dir={run}", "precision=float64"])
+    meta = json.loads((run / "controller.json").read_text())
+    assert set(meta["models"]) == {"policy", "filter"} and meta["filter"]["substeps"] == 2
+    cfg, actor = load_run(run)
+    OmegaConf.resolve(cfg)
+    policy_steps, calls = _record_filter_calls(cfg, actor, steps=10)
+    assert len(calls) == 2 * len(policy_steps) >= 10
+    inputs, outputs = tmp_path / "inputs.pt", tmp_path / "outputs.pt"
+    ctl, _, _ = build_controller(cfg, actor, dtype=torch.float64)
+    firsts = [s for _, s in policy_steps]
+    torch.save(
+        {
+            "obs": [o.double() for o, _ in policy_steps],
+            "calls": [c[1:3] for c in calls],  # (x_meas, params) of each filter call
+            "state": ctl.policy.initial_state(1),
+        },
+        inputs,
+    )
+    code = f"""
+import sys
+for name in ("safe_metarl", "torchrl", "tensordict", "hydra", "omegaconf"):
+    sys.modules[name] = None  # none of them may be needed
+import torch
+from torch._inductor.package import load_package
+policy = load_package({res["path"]!r}, "policy")
+filt = load_package({res["path"]!r}, "filter")
+d = torch.load({str(inputs)!r})
+state, out = list(d["state"]), []
+for i, (x, p) in enumerate(d["calls"]):
+    if i % 2 == 0:  # every dt the policy, every dt / 2 the filter on the held action
+        action, *state = policy(d["obs"][i // 2], *state)
+    out.append(filt(action, x, p))
+torch.save(out, {str(outputs)!r})
+"""
+    subprocess.run([sys.executable, "-c", code], check=True)
+    got = torch.load(outputs)
+    assert len(got) == len(calls) and firsts == list(range(0, len(calls), 2))
+    u_max = float(ctl.filt.system.u_max(ctl.filt.system.nominal_params(1)).max())
+    for (_, _, _, control, status), (c, st) in zip(calls, got):
+        assert torch.equal(st, status)
         # the training-time path computes the policy in float32
         assert torch.allclose(c, control, rtol=0, atol=1e-5 * u_max)

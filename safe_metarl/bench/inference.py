@@ -96,32 +96,47 @@ def bench_inference(
 
 
 def _exported_ms(cfg, actor, reps: int) -> tuple[float | None, str]:
-    """Per-step ms of the AOTInductor controller (`safe_metarl.export`), or why not."""
+    """Per-step ms of the AOTInductor controller (`safe_metarl.export`), or why not. With
+    `filter.substeps > 1` the package's `policy` then `filter` model: the first filter
+    call of a policy step, the longest of its `k` (the later ones run `filter` alone)."""
     import tempfile
+    from pathlib import Path
+
+    from torch._inductor.package import load_package
 
     from safe_metarl.errors import ConfigError
-    from safe_metarl.export import build_controller, export_program
+    from safe_metarl.export import build_controller, export_programs, package_programs
 
     try:
         ctl, example, _ = build_controller(cfg, actor)
     except ConfigError as e:
         return None, str(e)
     try:
-        ep = export_program(ctl, example)
+        programs = export_programs(ctl, example)
         with tempfile.TemporaryDirectory() as tmp:
-            path = torch._inductor.aoti_compile_and_package(ep, package_path=f"{tmp}/c.pt2")
-            runner = torch._inductor.aoti_load_package(path)
+            path = package_programs(programs, Path(tmp) / "c.pt2")
+            runners = {name: load_package(str(path), name) for name in programs}
     except Exception as e:  # one row that does not compile is a finding, not a crash
         return None, f"failed: {type(e).__name__}: {str(e).splitlines()[0][:160]}"
     obs, x, p, *state = example
     box = {"state": list(state)}
+    if "model" in runners:
+        runner, note = runners["model"], "AOTInductor package"
 
-    def step():
-        _, _, *box["state"] = runner(obs, x, p, *box["state"])
+        def step():
+            _, _, *box["state"] = runner(obs, x, p, *box["state"])
+
+    else:
+        policy, filt = runners["policy"], runners["filter"]
+        note = f"AOTInductor package: policy + the first of {ctl.substeps} filter calls"
+
+        def step():
+            action, *box["state"] = policy(obs, *box["state"])
+            filt(action, x, p)
 
     for _ in range(5):
         step()
-    return 1e3 * _seconds(step, reps), "AOTInductor package"
+    return 1e3 * _seconds(step, reps), note
 
 
 def _one(
