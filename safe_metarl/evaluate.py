@@ -34,6 +34,8 @@ from safe_metarl.algos.common import (
     write_json,
 )
 from safe_metarl.envs.registry import get_task, load_task_module
+from safe_metarl.evaluation.episodes import FILE as EPISODES_FILE
+from safe_metarl.evaluation.episodes import save_episodes
 from safe_metarl.evaluation.npz import save_trajectories, trajectory_arrays
 from safe_metarl.evaluation.paired import format_paired, paired_vs_fixed
 from safe_metarl.evaluation.rollout import fixed_policy, format_row, load_bank, run_bank
@@ -58,7 +60,8 @@ def load_run(run_dir: Path):
 def evaluate(cfg: DictConfig) -> dict:
     """The `evaluate` entry point's body (Hydra-free: pass any composed config).
 
-    Writes `eval.json` and, with `save_trajectories`, `trajectories.npz` beside it.
+    Writes `eval.json`, `eval_episodes.npz` (each case's results) and, with
+    `save_trajectories`, `trajectories.npz` beside it.
     """
     load_task_module(cfg.task.get("module"))
     check_config(cfg, training=False)
@@ -104,12 +107,15 @@ def evaluate(cfg: DictConfig) -> dict:
         )
     out.parent.mkdir(parents=True, exist_ok=True)
     write_json(out, summary)
+    src = run_cfg if cfg.get("run_dir_in") else cfg
+    meta = {"task": str(task_cfg.name), "algo": summary["algo"], "backbone": summary["backbone"],
+            "run_dir": str(cfg.get("run_dir_in") or "")}  # fmt: skip
+    save_episodes(out.parent / EPISODES_FILE, per, load_bank(src), meta)
     print(format_row(summary))
     if "vs_fixed_fuel_diff_mean" in summary:
         print(format_paired(summary))
     print(f"wrote {out}")
     if cfg.eval.get("save_bank", False):
-        src = run_cfg if cfg.get("run_dir_in") else cfg
         bank_path = out.parent / "bank.npz"
         load_bank(src).save(bank_path, task=str(task_cfg.name))
         print(f"wrote {bank_path} (reuse it with eval.bank_file={bank_path})")

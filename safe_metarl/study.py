@@ -41,6 +41,7 @@ from omegaconf import OmegaConf
 
 from safe_metarl.envs.registry import task_list
 from safe_metarl.errors import ConfigError, exits_on_config_error
+from safe_metarl.evaluation.episodes import FILE as EPISODES_FILE
 
 CONF = Path(__file__).parent / "conf" / "study.yaml"
 # `${tasks:}` / `${tasks:cooperative}` in the grid: the registered tasks, not a list by hand
@@ -260,6 +261,7 @@ def commit_cell(cell: Cell, root: Path, max_ckpt_mb: float, cache: Path | None =
         str(p)
         for p in files
         if p.suffix in (".json", ".yaml", ".csv", ".txt", ".log")
+        or p.name == EPISODES_FILE  # each case's results (tens of kB)
         or (p.name == "checkpoint.pt" and p.stat().st_size <= max_ckpt_mb * 2**20)
     ]
     if cache is not None and Path(cache).is_dir():

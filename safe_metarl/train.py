@@ -39,8 +39,10 @@ from safe_metarl.algos.common import (
 from safe_metarl.algos.loop import collector_state
 from safe_metarl.envs.base import SafeControlEnv
 from safe_metarl.envs.registry import load_task_module, task_list
+from safe_metarl.evaluation.episodes import FILE as EPISODES_FILE
+from safe_metarl.evaluation.episodes import save_episodes
 from safe_metarl.evaluation.paired import format_paired, paired_vs_fixed
-from safe_metarl.evaluation.rollout import format_row, periodic_eval, run_bank
+from safe_metarl.evaluation.rollout import format_row, load_bank, periodic_eval, run_bank
 from safe_metarl.progress import TrainingProgress, format_duration
 from safe_metarl.runtime import configure_process
 from safe_metarl.validate import budget_note, check_config, exits_on_config_error
@@ -346,6 +348,9 @@ def train(cfg: DictConfig) -> dict:
             }
         )
         write_json(run_dir / "eval.json", summary)
+        meta = {k: summary[k] for k in ("algo", "backbone", "seed", "frames")}
+        save_episodes(run_dir / EPISODES_FILE, per, load_bank(cfg),
+                      {"task": str(cfg.task.name), **meta})  # fmt: skip
         log_metrics(logger, eval_metrics(summary), algo.frames)
         log.info(format_row(summary))
         if "vs_fixed_fuel_diff_mean" in summary:

@@ -10,6 +10,7 @@ import torch
 from hydra import compose, initialize_config_module
 
 from safe_metarl.evaluate import evaluate
+from safe_metarl.evaluation.episodes import compare, load_episodes
 from safe_metarl.train import train
 from tests.tiny import TINY
 
@@ -47,8 +48,11 @@ class TestEntryPoints:
     def test_train_then_evaluate_run_dir(self, tmp_path):
         cfg = _compose([*TINY, f"run_dir={tmp_path}", "logger=csv"])
         summary = train(cfg)
-        for f in ("config.yaml", "checkpoint.pt", "eval.json"):
+        for f in ("config.yaml", "checkpoint.pt", "eval.json", "eval_episodes.npz"):
             assert (tmp_path / f).exists(), f
+        per, meta = load_episodes(tmp_path)
+        assert meta["episodes"] == 6 and meta["task"] == "cruise" and len(per["fuel"]) == 6
+        assert float(per["fuel"].mean()) == pytest.approx(summary["fuel_mean"], rel=1e-12)
         assert (tmp_path / "logs").is_dir()
         assert not list(tmp_path.glob("*partial*"))  # the rollouts' progress, removed
         ev = json.loads((tmp_path / "eval.json").read_text())
@@ -78,6 +82,10 @@ class TestEntryPoints:
         again = evaluate(ecfg)
         assert again["fuel_mean"] == pytest.approx(summary["fuel_mean"], rel=1e-9)
         assert again["safe_rate"] == summary["safe_rate"]
+        per2, meta2 = load_episodes(tmp_path)  # rewritten by evaluate: the same cases, numbers
+        assert meta2["bank_digest"] == meta["bank_digest"]
+        res = compare((per2, meta2), (per, meta))
+        assert res["bank_checked"] and res["fuel_diff_mean"] == 0 and res["safe_a_only"] == 0
         # another bank into out_dir: the run's own eval.json stays as training wrote it
         before = (tmp_path / "eval.json").read_text()
         other = tmp_path / "bank99"
@@ -95,6 +103,8 @@ class TestEntryPoints:
         assert (tmp_path / "eval.json").read_text() == before
         assert json.loads((other / "eval.json").read_text())["bank_seed"] == 99 == s99["bank_seed"]
         assert s99["fuel_mean"] != summary["fuel_mean"]  # other cases, other numbers
+        with pytest.raises(ValueError, match="digests"):  # another bank is never paired
+            compare(load_episodes(other), (per, meta))
 
     def test_evaluate_fixed_policy(self, tmp_path):
         cfg = _compose(

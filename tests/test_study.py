@@ -174,6 +174,8 @@ def test_commit_cell_commits_small_files_and_the_fixed_baselines(tmp_path, monke
     d = cell.run_dir(Path("results/study"))
     d.mkdir(parents=True)
     (d / "eval.json").write_text("{}")
+    (d / "eval_episodes.npz").write_bytes(b"3")  # each case's results: kept
+    (d / "trajectories.npz").write_bytes(b"4")  # a rollout: not kept
     (d / "checkpoint.pt").write_bytes(b"0" * (2 * 2**20))  # over the 1 MB limit below
     cache = Path("results/fixed_cache")
     cache.mkdir(parents=True)
@@ -182,5 +184,9 @@ def test_commit_cell_commits_small_files_and_the_fixed_baselines(tmp_path, monke
     (cache / "cruise-abc.partial-0123456789abcdef.pt").write_bytes(b"2")
     study.commit_cell(cell, Path("results/study"), max_ckpt_mb=1.0, cache=cache)
     files = set(git("ls-files").split())
-    assert files == {str(d / "eval.json"), "results/fixed_cache/cruise-abc.pt"}
+    assert files == {
+        str(d / "eval.json"),
+        str(d / "eval_episodes.npz"),
+        "results/fixed_cache/cruise-abc.pt",
+    }
     assert "Study: ppo/mlp/cruise/seed0 finished" in git("log", "-1", "--format=%s")
