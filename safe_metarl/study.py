@@ -15,11 +15,14 @@ at once (one thread each); each running cell holds a lock (`study.lock`: the hos
 runner's and the training process's pids), so two runners on one machine split a grid's
 cells instead of training one twice, and a lock whose processes are gone is taken over.
 `--commit` commits each finished cell's small files (JSON,
-config, logs, the checkpoint when under `--max-ckpt-mb`) as soon as it finishes.
+config, logs, the checkpoint when under `--max-ckpt-mb`) as soon as it finishes, and every
+`--progress-every-min` each running cell's checkpoint and evaluation partial: checkpoints
+are gitignored, and a session's next checkout holds only what was committed.
 
     python -m safe_metarl.study --list                 # the cells and their state
     python -m safe_metarl.study --jobs 2 --commit      # run what is left (make study)
     python -m safe_metarl.study --only 'ppo/*/docking/*' --frames 50000   # a subset, a budget
+    python -m safe_metarl.study --commit-progress      # commit running cells' checkpoints now
 """
 
 from __future__ import annotations
@@ -271,20 +274,77 @@ def commit_cell(cell: Cell, root: Path, max_ckpt_mb: float, cache: Path | None =
             # a rollout in progress (`X.partial-<key>.pt`) or a save in flight never
             if ".partial" not in p.name and p.stat().st_size <= max_ckpt_mb * 2**20
         ]
-    if not keep:
-        return
-    subprocess.run(["git", "add", "-f", *keep], check=False)
-    subprocess.run(["git", "commit", "-q", "-m", f"Study: {cell.name} finished", "--", *keep],
-                   check=False)  # fmt: skip
+    # files an in-progress commit left tracked and the run has since removed (the
+    # evaluation's partial, a checkpoint now over the limit): their removal goes in too
+    keep += [f for f in _tracked(d) if f not in keep and not Path(f).exists()]
+    _git_commit(keep, f"Study: {cell.name} finished")
+
+
+def _tracked(d: Path) -> list[str]:
+    out = subprocess.run(["git", "ls-files", "--", str(d)], capture_output=True, text=True)
+    return out.stdout.split() if out.returncode == 0 else []
+
+
+def _git_commit(paths: list[str], message: str) -> bool:
+    """Stage `paths` (additions and removals) and commit them alone (`-- paths`: whatever
+    else is staged stays out); `False`, with a line saying why, where git refused."""
+    if not paths:
+        return False
+    add = subprocess.run(["git", "add", "-f", "-A", "--", *paths], capture_output=True,
+                         text=True)  # fmt: skip
+    done = subprocess.run(["git", "commit", "-q", "-m", message, "--", *paths],
+                          capture_output=True, text=True)  # fmt: skip
+    if add.returncode or done.returncode:
+        why = (add.stderr + done.stderr + done.stdout).strip().splitlines()
+        if not any("nothing" in w and "commit" in w for w in why):
+            print(f"study: git commit '{message}' failed: {' '.join(why)[:300]}", flush=True)
+        return False
+    return True
+
+
+#: what `commit_progress` commits of a running cell: its checkpoint and the evaluation's
+#: partial rollout (each when under `--max-ckpt-mb`), config and logs
+PROGRESS_FILES = ("checkpoint.pt", "eval.partial-*.pt", "fixed.partial-*.pt")
+
+
+def commit_progress(cell: Cell, root: Path, max_ckpt_mb: float,
+                    last: dict[str, float] | None = None) -> bool:  # fmt: skip
+    """Commit a running cell's progress (`PROGRESS_FILES`, config, logs) if it changed
+    since `last` (path -> mtime, updated): the checkpoints are gitignored, so without this
+    a session that ends mid-run leaves the next checkout nothing to resume from. `True`
+    when a commit was made."""
+    d = cell.run_dir(root)
+    last = {} if last is None else last
+    big = [p for pat in PROGRESS_FILES for p in sorted(d.glob(pat)) if p.is_file()]
+    big = [p for p in big if p.stat().st_size <= max_ckpt_mb * 2**20]
+    changed = [p for p in big if last.get(str(p)) != p.stat().st_mtime]
+    if not changed:
+        return False
+    small = [
+        p for p in d.rglob("*") if p.is_file() and p.suffix in (".yaml", ".csv", ".txt", ".log")
+    ]
+    paths = [str(p) for p in (*big, *small)]
+    # a partial the run has swept since the last commit: its removal goes in too
+    paths += [f for f in _tracked(d) if f not in paths and not Path(f).exists()]
+    what = ", ".join(sorted({p.name.split("-")[0] for p in changed}))
+    if not _git_commit(paths, f"Study: {cell.name} in progress ({what})"):
+        return False
+    for p in big:
+        last[str(p)] = p.stat().st_mtime
+    return True
 
 
 def run(cells: list[Cell], root: Path, jobs: int, extra: list[str], commit: bool,
-        max_ckpt_mb: float, poll_s: float = 5.0,
-        cache: Path | None = None) -> dict[str, int]:  # fmt: skip
-    """Run the unfinished cells, `jobs` at a time; returns `{cell name: exit code}`."""
+        max_ckpt_mb: float, poll_s: float = 5.0, cache: Path | None = None,
+        progress_every_s: float = 0.0) -> dict[str, int]:  # fmt: skip
+    """Run the unfinished cells, `jobs` at a time; returns `{cell name: exit code}`.
+    With `commit`, each finished cell is committed, and every `progress_every_s` (when
+    > 0) each running cell's progress (`commit_progress`)."""
     queue = [c for c in cells if c.state(root) != "done"]
     running: dict[str, tuple[Cell, subprocess.Popen, float, object]] = {}
     codes: dict[str, int] = {}
+    seen: dict[str, float] = {}  # progress files committed: path -> mtime
+    last_progress = time.time()
     print(f"study: {len(cells) - len(queue)} of {len(cells)} cells done, {len(queue)} to run")
     try:
         while queue or running:
@@ -319,6 +379,11 @@ def run(cells: list[Cell], root: Path, jobs: int, extra: list[str], commit: bool
                       f"(exit {rc}; log {cell.run_dir(root) / 'study.log'})", flush=True)  # fmt: skip
                 if ok and commit:
                     commit_cell(cell, root, max_ckpt_mb, cache)
+            if commit and progress_every_s > 0 and time.time() - last_progress >= progress_every_s:
+                last_progress = time.time()
+                for cell, _, _, _ in running.values():
+                    if commit_progress(cell, root, max_ckpt_mb, seen):
+                        print(f"committed {cell.name}'s progress", flush=True)
     finally:  # stopped early (an error, Ctrl-C): free the cells whose training has ended;
         # a training process still running keeps its cell's lock live by itself
         for cell, proc, _, _ in running.values():
@@ -343,7 +408,21 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--config", type=Path, default=CONF, help="the study grid (YAML)")
     p.add_argument("--list", action="store_true", help="print the cells and their state")
     p.add_argument("--commit", action="store_true", help="git commit each finished cell")
+    p.add_argument(
+        "--commit-progress",
+        action="store_true",
+        help="commit the checkpoint and evaluation partial of every running or resumable "
+        "cell once, and exit (for cells another runner trains)",
+    )
     p.add_argument("--max-ckpt-mb", type=float, default=5.0, help="largest checkpoint committed")
+    p.add_argument(
+        "--progress-every-min",
+        type=float,
+        default=15.0,
+        help="with --commit: commit each running cell's checkpoint and evaluation partial "
+        "this often when they changed (0: only finished cells), so a session that ends "
+        "mid-run leaves the next checkout something to resume",
+    )
     p.add_argument(
         "--fixed-cache",
         default="results/fixed_cache",
@@ -369,11 +448,18 @@ def main(argv: list[str] | None = None) -> int:
         for c in cells:
             print(f"{c.state(args.root):<10} {c.frames:>10} {c.name}")
         return 0
+    if args.commit_progress:
+        for c in cells:
+            if c.state(args.root) in ("running", "resumable"):
+                made = commit_progress(c, args.root, args.max_ckpt_mb)
+                print(f"{'committed' if made else 'unchanged'} {c.name}")
+        return 0
     extra = ([f"eval.fixed_cache={args.fixed_cache}"] if args.fixed_cache else []) + list(
         args.overrides
     )
     cache = Path(args.fixed_cache) if args.fixed_cache else None
-    codes = run(cells, args.root, args.jobs, extra, args.commit, args.max_ckpt_mb, cache=cache)
+    codes = run(cells, args.root, args.jobs, extra, args.commit, args.max_ckpt_mb, cache=cache,
+                progress_every_s=60.0 * args.progress_every_min)  # fmt: skip
     return 0 if all(rc == 0 for rc in codes.values()) else 1
 
 

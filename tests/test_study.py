@@ -1,6 +1,7 @@
 """The study runner: the grid, skipping finished cells, resuming checkpoints (tiny budget)."""
 
 import json
+import os
 from pathlib import Path
 
 import pytest
@@ -190,3 +191,80 @@ def test_commit_cell_commits_small_files_and_the_fixed_baselines(tmp_path, monke
         "results/fixed_cache/cruise-abc.pt",
     }
     assert "Study: ppo/mlp/cruise/seed0 finished" in git("log", "-1", "--format=%s")
+
+
+def test_progress_commits_checkpoints_and_partials_then_the_finish_removes_them(
+    tmp_path, monkeypatch
+):
+    import subprocess
+
+    def git(*a):
+        return subprocess.run(["git", *a], cwd=tmp_path, check=True, capture_output=True,
+                              text=True).stdout  # fmt: skip
+
+    git("init", "-q")
+    git("config", "user.email", "t@t")
+    git("config", "user.name", "t")
+    monkeypatch.chdir(tmp_path)
+    root = Path("results/study")
+    cell = study.Cell("ppo", "gru", "inspection", 0, 240)
+    d = cell.run_dir(root)
+    (d / "logs").mkdir(parents=True)
+    (d / "config.yaml").write_text("a: 1\n")
+    (d / "study.log").write_text("frames 120\n")
+    (d / "logs" / "return.csv").write_text("1,2\n")
+    (d / "checkpoint.pt").write_bytes(b"0" * 1000)
+    (d / "eval.partial-0123456789abcdef.pt").write_bytes(b"1" * 1000)
+    (d / "trajectories.npz").write_bytes(b"4")  # never
+    (d / "eval.partial-fedcba9876543210.pt").write_bytes(b"2" * (2 * 2**20))  # over 1 MB
+    seen: dict[str, float] = {}
+    assert study.commit_progress(cell, root, 1.0, seen)
+    assert set(git("ls-files").split()) == {
+        str(d / n)
+        for n in ("config.yaml", "study.log", "logs/return.csv", "checkpoint.pt",
+                  "eval.partial-0123456789abcdef.pt")
+    }  # fmt: skip
+    assert git("log", "-1", "--format=%s").strip() == (
+        "Study: ppo/gru/inspection/seed0 in progress (checkpoint.pt, eval.partial)"
+    )
+    n = len(git("log", "--format=%H").split())
+    assert not study.commit_progress(cell, root, 1.0, seen)  # nothing changed: no commit
+    assert len(git("log", "--format=%H").split()) == n
+    # the checkpoint moves on: committed again, the partial untouched
+    (d / "checkpoint.pt").write_bytes(b"3" * 1000)
+    os.utime(d / "checkpoint.pt", (1, 1))
+    assert study.commit_progress(cell, root, 1.0, seen)
+    assert git("show", "--name-only", "--format=", "HEAD").split() == [str(d / "checkpoint.pt")]
+    # the run finishes: its evaluation removes the partial, the finish commit records it
+    (d / "eval.partial-0123456789abcdef.pt").unlink()
+    (d / "eval.json").write_text("{}")
+    study.commit_cell(cell, root, max_ckpt_mb=1.0)
+    files = set(git("ls-files").split())
+    assert str(d / "eval.json") in files and str(d / "checkpoint.pt") in files
+    assert not any("partial" in f for f in files)
+    assert git("status", "--porcelain", "--", str(d)).split() == [
+        "??",
+        str(d / "eval.partial-fedcba9876543210.pt"),
+        "??",
+        str(d / "trajectories.npz"),
+    ]
+
+
+def test_commit_progress_command_commits_resumable_cells(tmp_path, monkeypatch, capsys):
+    import subprocess
+
+    grid = tmp_path / "g.yaml"
+    grid.write_text(GRID)
+    subprocess.run(["git", "init", "-q"], cwd=tmp_path, check=True)
+    subprocess.run(["git", "config", "user.email", "t@t"], cwd=tmp_path, check=True)
+    subprocess.run(["git", "config", "user.name", "t"], cwd=tmp_path, check=True)
+    monkeypatch.chdir(tmp_path)
+    cells, _ = study.load_grid(grid)
+    d = cells[0].run_dir(Path("runs"))
+    d.mkdir(parents=True)
+    (d / "checkpoint.pt").write_bytes(b"0")
+    assert study.main(["--root", "runs", "--config", str(grid), "--commit-progress"]) == 0
+    out = capsys.readouterr().out
+    assert f"committed {cells[0].name}" in out
+    assert study.main(["--root", "runs", "--config", str(grid), "--commit-progress"]) == 0
+    assert f"unchanged {cells[0].name}" in capsys.readouterr().out
