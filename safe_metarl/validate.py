@@ -504,7 +504,46 @@ def _task_filter_errors(cfg, training: bool = True) -> list[str]:
             f"{need} gains each (one per level of the hierarchy), got rows of "
             f"{[len(r) for r in theta]}; it is read by {', '.join(used)}"
         )
+    elif "task.init_at_fixed_gains" in used and t.prior is None:
+        errs += _start_errors(t)
     return errs
+
+
+def _start_errors(t) -> list[str]:
+    """The policy starts at the fixed gains (`task.init_at_fixed_gains`) only if each lies
+    inside its range by the tanh mean's reach (`INIT_ACTION_LIMIT`): a gain at the range's
+    edge would start clipped (session 18: inspection's theta_1 = 1.0 at the top of
+    [1e-4, 1] started every policy at 0.794, which fails 5 of the 500 bank cases' first
+    QP, while the fixed gains fail none)."""
+    import math
+
+    from safe_metarl.modules.backbones import INIT_ACTION_LIMIT as lim
+
+    def action(g, rng):  # GainCodec's log-uniform map, here on plain floats
+        lo, hi = math.log(rng[0]), math.log(rng[1])
+        return 2.0 * (math.log(g) - lo) / (hi - lo) - 1.0
+
+    out = []
+    checks = [("theta_range", [float(g) for row in t.fixed_gains.theta for g in row])]
+    if t.fixed_gains.cv is not None:
+        checks.append(("cv_range", [float(t.fixed_gains.cv)]))
+    for name, gains in checks:
+        rng = [float(v) for v in getattr(t, name)]
+        bad = [g for g in gains if not g > 0 or abs(action(g, rng)) > lim + 1e-9]
+        if bad:
+            lo, hi = (math.log(v) for v in rng)
+            # the range end that puts the worst gain at |a| = lim, for the message
+            g_hi, g_lo = max(gains), min(gains)
+            need_hi = math.exp(lo + 2.0 * (math.log(g_hi) - lo) / (1.0 + lim)) if g_hi > 0 else hi
+            need_lo = math.exp(hi - 2.0 * (hi - math.log(g_lo)) / (1.0 + lim)) if g_lo > 0 else lo
+            out.append(
+                f"task.fixed_gains {bad} lie at or beyond the edge of task.{name} {rng}: the "
+                f"policy's tanh mean starts no closer than |a| = {lim} to an end, so with "
+                f"task.init_at_fixed_gains=true it would not start at the fixed gains; widen "
+                f"task.{name} (to about [{min(rng[0], need_lo):.3g}, {max(rng[1], need_hi):.3g}] "
+                f"or wider) or set task.init_at_fixed_gains=false"
+            )
+    return out
 
 
 # --------------------------------------------------------------------------- the budget

@@ -164,6 +164,26 @@ def test_per_barrier_iccbf_orders_pass_and_set_the_action_layout():
     check_config(_cfg("task=inspection", "task.iccbf_order=[2,2,1]", *off))
 
 
+def test_fixed_gains_at_the_edge_of_their_range_cannot_be_the_policys_start():
+    # session 18: inspection's theta_1 = 1.0 at the top of [1e-4, 1] started every policy
+    # clipped at 0.794, which fails 5 of the 500 bank cases' first QP
+    with pytest.raises(
+        ConfigError,
+        match=r"task.fixed_gains \[1.0, 1.0, 1.0\] lie at or beyond "
+        r"the edge of task.theta_range \[0.0001, 1.0\].*about \[0.0001, 1.27\]",
+    ):
+        check_config(_cfg("task=inspection", "task.theta_range=[1e-4,1.0]"))
+    with pytest.raises(ConfigError, match=r"task.fixed_gains \[0.01\] .* task.cv_range"):
+        check_config(_cfg("task=cruise", "task.fixed_gains.cv=0.01", "task.cv_range=[0.01,10]"))
+    # not the start: nothing to refuse (and evaluate reads old runs' configs as they are)
+    check_config(_cfg("task=inspection", "task.theta_range=[1e-4,1.0]",
+                      "task.init_at_fixed_gains=false"))  # fmt: skip
+    check_config(
+        _cfg("task=inspection", "task.theta_range=[1e-4,1.0]", "policy=fixed", name="evaluate"),
+        training=False,
+    )
+
+
 def test_a_key_of_the_other_algorithm_is_a_note_not_an_error():
     notes = check_config(_cfg("algo=sac", "+algo.rollout_len=40"))
     assert notes == ["note: algo.rollout_len is an option of algo=ppo; algo=sac ignores it"]

@@ -29,6 +29,12 @@ from torchrl.modules import MLP, ProbabilisticActor, TanhNormal, ValueOperator
 from safe_metarl import keys
 from safe_metarl.modules.registry import get_backbone
 
+#: the largest `|a|` an untrained policy's mean starts at (`init_action` is clipped to it:
+#: `atanh` of the tanh-squashed mean). A fixed gain whose action lies beyond it (a gain at
+#: the edge of `task.theta_range`) cannot be the start; `validate.check_config` refuses
+#: such a config for training with `task.init_at_fixed_gains`.
+INIT_ACTION_LIMIT = 0.95
+
 
 class BoundedNormalParams(nn.Module):
     """Split `(..., 2A)` into `loc` and a scale squashed into `(min_scale, max_scale)`.
@@ -202,7 +208,8 @@ def make_actor_critic(
         head.weight.mul_(0.01)
         head.bias.zero_()
         if init_action is not None:
-            a = torch.as_tensor(init_action, dtype=head.bias.dtype).clamp(-0.95, 0.95)
+            a = torch.as_tensor(init_action, dtype=head.bias.dtype)
+            a = a.clamp(-INIT_ACTION_LIMIT, INIT_ACTION_LIMIT)
             head.bias[:action_dim] = torch.atanh(a)
         if scales.numel() > 1:  # per-dimension stds: offsets of the scale outputs
             head.bias[action_dim:] = _scale_offsets(scales, base, max_scale).to(head.bias.dtype)

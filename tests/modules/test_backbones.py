@@ -149,3 +149,32 @@ def step_state_shape(module, key):
 
 def _kw(backbone):
     return {"d_state": 8, "headdim": 8, "chunk_size": 4} if backbone == "mamba2" else {}
+
+
+@pytest.mark.parametrize(
+    "task", ["cruise", "docking", "docking_adversarial", "inspection", "inspection_adversarial"]
+)
+def test_an_untrained_policy_starts_at_its_tasks_fixed_gains(task):
+    """With `task.init_at_fixed_gains` (every packaged task) the untrained policy's
+    deterministic action decodes to the fixed gains (session 18: inspection's started at
+    theta_1 = 0.794 instead of 1.0, clipped at the range's edge, and failed 5 of 500 bank
+    cases at the first step). The head's small weights leave a deviation of about 1 %."""
+    from hydra import compose, initialize_config_module
+    from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+    from safe_metarl.algos.common import make_codec, make_models, obs_dim
+
+    with initialize_config_module(config_module="safe_metarl.conf", version_base=None):
+        cfg = compose(config_name="config", overrides=[f"task={task}", "backbone=mlp"])
+    torch.manual_seed(0)
+    actor, _ = make_models(cfg)
+    td = TensorDict({"observation": torch.randn(16, obs_dim(cfg))}, [16])
+    with set_exploration_type(ExplorationType.DETERMINISTIC), torch.no_grad():
+        a = actor(td)["action"]
+    codec = make_codec(cfg.task)
+    thetas, cv, _ = codec.decode(a)
+    got = torch.cat([*thetas, *([cv[:, None]] if cv is not None else [])], -1)
+    fg = cfg.task.fixed_gains
+    want = torch.tensor([float(g) for row in fg.theta for g in row] + (
+        [float(fg.cv)] if fg.cv is not None else []), dtype=torch.float64)  # fmt: skip
+    assert torch.allclose(got, want.expand_as(got), rtol=0.05), (got[0], want)

@@ -9,7 +9,8 @@ defaults:
 name: inspection
 iccbf_order: 2             # N = 2 per barrier (all relative degree 2): the thrust bound enters at b_2; three gains each
 infimum_smoothing: 1.0e-9  # floor of eps in the smooth infimum -sum_j u_max sqrt((L_g b_1)_j^2 + eps^2); the margin sizes eps per step from the box
-theta_range: [1.0e-4, 1.0] # log-uniform range of every class-K gain (1/s; dt = 10 s)
+theta_range: [1.0e-4, 2.0] # log-uniform range of every class-K gain (1/s; dt = 10 s); the top is past the
+                           #   fixed theta_1 = 1.0 so that a policy can start there (session 18: with [1e-4, 1] it started at 0.794)
 nominal_control: true      # 3 more action entries: the nominal thrust fraction
 settings:                  # null keeps the scenario default (safe_metarl.envs.inspection)
   dt: null                 # control period, s (10)

@@ -8,7 +8,7 @@ defaults:
 name: inspection_adversarial
 iccbf_order: 2             # N = 2, as the cooperative task (see inspection.yaml)
 infimum_smoothing: 1.0e-9
-theta_range: [1.0e-4, 1.0]
+theta_range: [1.0e-4, 2.0] # as the cooperative task (see inspection.yaml)
 nominal_control: true
 settings:                  # null keeps the scenario default (safe_metarl.envs.inspection)
   dt: null                 # control period, s (10)
