@@ -11,6 +11,9 @@ and writes their `eval.json` files (less wall-clock fields) into
 
 Usage: `python tools/regression_values.py quick full train` (from the repository root). Run it
 on the commit whose numbers are the reference; the test then recomputes and compares.
+`--tasks T1,T2` re-records those tasks' entries only, the others kept as they are: for a
+deliberate change to one task's definition (session 18: inspection's `theta_range`, which
+moves its fixed gains by the float32 action's rounding), never to hide a refactor's drift.
 """
 
 from __future__ import annotations
@@ -61,27 +64,39 @@ def train_eval(out_dir: Path) -> dict:
     return _clean(json.loads((out_dir / "eval.json").read_text()))
 
 
-def profile_values(profile: str) -> dict:
+def profile_values(profile: str, tasks: tuple[str, ...] = TASKS) -> dict:
     with tempfile.TemporaryDirectory() as tmp:
         if profile == "train":
             return {"cruise": train_eval(Path(tmp) / "train")}
         spec = PROFILES[profile]
         return {
-            t: fixed_gain_eval(t, spec["episodes"], spec["extra"], Path(tmp) / t) for t in TASKS
+            t: fixed_gain_eval(t, spec["episodes"], spec["extra"], Path(tmp) / t) for t in tasks
         }
 
 
 def main(argv: list[str]) -> None:
     valid = (*PROFILES, "train")
+    tasks = TASKS
+    if "--tasks" in argv:
+        i = argv.index("--tasks")
+        if i + 1 >= len(argv):
+            raise SystemExit(f"--tasks needs a comma-separated list of {list(TASKS)}")
+        tasks = tuple(t for t in argv[i + 1].split(",") if t)
+        argv = argv[:i] + argv[i + 2 :]
+        if not tasks or set(tasks) - set(TASKS) or "train" in argv:
+            raise SystemExit(f"--tasks takes some of {list(TASKS)}, with the fixed-gain profiles")
     bad = [p for p in argv if p not in valid]
     if not argv or bad:
-        raise SystemExit(f"usage: regression_values.py PROFILE...; profiles: {list(valid)}")
+        raise SystemExit(
+            f"usage: regression_values.py PROFILE... [--tasks T1,T2]; profiles: {list(valid)}"
+        )
     OUT.mkdir(parents=True, exist_ok=True)
     for p in argv:
-        values = profile_values(p)
         path = OUT / f"{p}.json"
+        values = json.loads(path.read_text()) if tasks != TASKS and path.exists() else {}
+        values.update(profile_values(p, tasks))
         path.write_text(json.dumps(values, indent=1, sort_keys=True) + "\n")
-        print(f"wrote {path}")
+        print(f"wrote {path} ({', '.join(tasks) if tasks != TASKS else 'every task'})")
 
 
 if __name__ == "__main__":
