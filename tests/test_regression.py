@@ -87,3 +87,17 @@ def test_assert_same_catches_a_change():
     assert_same({**want, "h_safe_rate": 1.0}, want, "a declared new field")
     with pytest.raises(AssertionError, match="fields differ"):
         assert_same({"task": "docking", "episodes": 8}, want, "a recorded field lost")
+
+
+def test_recording_one_tasks_entries_keeps_the_others(tmp_path, monkeypatch):
+    monkeypatch.setattr(rv, "OUT", tmp_path)
+    (tmp_path / "quick.json").write_text(json.dumps({"cruise": {"a": 1}, "docking": {"b": 2}}))
+    monkeypatch.setattr(rv, "profile_values", lambda p, tasks: {t: {"new": p} for t in tasks})
+    rv.main(["quick", "--tasks", "docking"])
+    assert json.loads((tmp_path / "quick.json").read_text()) == {
+        "cruise": {"a": 1},
+        "docking": {"new": "quick"},
+    }
+    for bad in (["quick", "--tasks", "nope"], ["quick", "--tasks"], ["train", "--tasks", "cruise"]):
+        with pytest.raises(SystemExit, match="--tasks"):
+            rv.main(bad)
