@@ -16,8 +16,9 @@ runner's and the training process's pids), so two runners on one machine split a
 cells instead of training one twice, and a lock whose processes are gone is taken over.
 `--commit` commits each finished cell's small files (JSON,
 config, logs, the checkpoint when under `--max-ckpt-mb`) as soon as it finishes, and every
-`--progress-every-min` each running cell's checkpoint and evaluation partial: checkpoints
-are gitignored, and a session's next checkout holds only what was committed.
+`--progress-every-min` (30) each running cell's checkpoint and evaluation partial when
+changed and under `--max-progress-mb` (16): checkpoints are gitignored, and a session's
+next checkout holds only what was committed.
 
     python -m safe_metarl.study --list                 # the cells and their state
     python -m safe_metarl.study --jobs 2 --commit      # run what is left (make study)
@@ -254,18 +255,27 @@ def command(cell: Cell, root: Path, extra: list[str]) -> list[str]:
     ]  # fmt: skip
 
 
-def commit_cell(cell: Cell, root: Path, max_ckpt_mb: float, cache: Path | None = None) -> None:
+def commit_cell(cell: Cell, root: Path, max_ckpt_mb: float, cache: Path | None = None,
+                max_progress_mb: float = 0.0) -> None:  # fmt: skip
     """`git add` the cell's small files and commit them (nothing large, never a failure),
     with the fixed-gain baselines in `cache` (`eval.fixed_cache`: a few kB per task, so a
-    later session's cells read them instead of rerunning them; progress files stay out)."""
+    later session's cells read them instead of rerunning them; progress files stay out).
+    A checkpoint an in-progress commit made tracked is committed in its final state when
+    under `max_progress_mb`, so the committed checkpoint is the one `eval.json` measured."""
     d = cell.run_dir(root)
     files = [p for p in d.rglob("*") if p.is_file()]
+    tracked = set(_tracked(d))
+    ckpt_mb = {str(d / "checkpoint.pt"): max(max_ckpt_mb, max_progress_mb)}
     keep = [
         str(p)
         for p in files
         if p.suffix in (".json", ".yaml", ".csv", ".txt", ".log")
         or p.name == EPISODES_FILE  # each case's results (tens of kB)
-        or (p.name == "checkpoint.pt" and p.stat().st_size <= max_ckpt_mb * 2**20)
+        or (
+            p.name == "checkpoint.pt"
+            and p.stat().st_size
+            <= (ckpt_mb.get(str(p), max_ckpt_mb) if str(p) in tracked else max_ckpt_mb) * 2**20
+        )
     ]
     if cache is not None and Path(cache).is_dir():
         keep += [
@@ -303,20 +313,28 @@ def _git_commit(paths: list[str], message: str) -> bool:
 
 
 #: what `commit_progress` commits of a running cell: its checkpoint and the evaluation's
-#: partial rollout (each when under `--max-ckpt-mb`), config and logs
+#: partial rollout (each when under `--max-progress-mb`), config and logs
 PROGRESS_FILES = ("checkpoint.pt", "eval.partial-*.pt", "fixed.partial-*.pt")
+_TOO_BIG: set[str] = set()  # progress files already reported as over the limit
 
 
-def commit_progress(cell: Cell, root: Path, max_ckpt_mb: float,
+def commit_progress(cell: Cell, root: Path, max_mb: float,
                     last: dict[str, float] | None = None) -> bool:  # fmt: skip
-    """Commit a running cell's progress (`PROGRESS_FILES`, config, logs) if it changed
-    since `last` (path -> mtime, updated): the checkpoints are gitignored, so without this
-    a session that ends mid-run leaves the next checkout nothing to resume from. `True`
-    when a commit was made."""
+    """Commit a running cell's progress (`PROGRESS_FILES` under `max_mb` MB, config, logs)
+    if it changed since `last` (path -> mtime, updated): the checkpoints are gitignored, so
+    without this a session that ends mid-run leaves the next checkout nothing to resume
+    from (a recurrent PPO cell's checkpoint is about 9 MB: the networks, Adam's moments and
+    the burn-in context; an evaluation's partial of 500 envs is hundreds of MB and stays
+    out, with a line saying so). `True` when a commit was made."""
     d = cell.run_dir(root)
     last = {} if last is None else last
-    big = [p for pat in PROGRESS_FILES for p in sorted(d.glob(pat)) if p.is_file()]
-    big = [p for p in big if p.stat().st_size <= max_ckpt_mb * 2**20]
+    found = [p for pat in PROGRESS_FILES for p in sorted(d.glob(pat)) if p.is_file()]
+    big = [p for p in found if p.stat().st_size <= max_mb * 2**20]
+    for p in found:
+        if p not in big and str(p) not in _TOO_BIG:
+            _TOO_BIG.add(str(p))
+            print(f"study: {p} ({p.stat().st_size / 2**20:.0f} MB) is over --max-progress-mb "
+                  f"{max_mb:g}: not committed", flush=True)  # fmt: skip
     changed = [p for p in big if last.get(str(p)) != p.stat().st_mtime]
     if not changed:
         return False
@@ -336,7 +354,7 @@ def commit_progress(cell: Cell, root: Path, max_ckpt_mb: float,
 
 def run(cells: list[Cell], root: Path, jobs: int, extra: list[str], commit: bool,
         max_ckpt_mb: float, poll_s: float = 5.0, cache: Path | None = None,
-        progress_every_s: float = 0.0) -> dict[str, int]:  # fmt: skip
+        progress_every_s: float = 0.0, max_progress_mb: float = 16.0) -> dict[str, int]:  # fmt: skip
     """Run the unfinished cells, `jobs` at a time; returns `{cell name: exit code}`.
     With `commit`, each finished cell is committed, and every `progress_every_s` (when
     > 0) each running cell's progress (`commit_progress`)."""
@@ -378,11 +396,11 @@ def run(cells: list[Cell], root: Path, jobs: int, extra: list[str], commit: bool
                 print(f"{'done' if ok else 'FAILED'} {name} in {(time.time() - t0) / 60:.1f} min "
                       f"(exit {rc}; log {cell.run_dir(root) / 'study.log'})", flush=True)  # fmt: skip
                 if ok and commit:
-                    commit_cell(cell, root, max_ckpt_mb, cache)
+                    commit_cell(cell, root, max_ckpt_mb, cache, max_progress_mb)
             if commit and progress_every_s > 0 and time.time() - last_progress >= progress_every_s:
                 last_progress = time.time()
                 for cell, _, _, _ in running.values():
-                    if commit_progress(cell, root, max_ckpt_mb, seen):
+                    if commit_progress(cell, root, max_progress_mb, seen):
                         print(f"committed {cell.name}'s progress", flush=True)
     finally:  # stopped early (an error, Ctrl-C): free the cells whose training has ended;
         # a training process still running keeps its cell's lock live by itself
@@ -416,9 +434,16 @@ def _parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--max-ckpt-mb", type=float, default=5.0, help="largest checkpoint committed")
     p.add_argument(
+        "--max-progress-mb",
+        type=float,
+        default=16.0,
+        help="largest in-progress checkpoint or partial committed (a recurrent PPO cell's "
+        "checkpoint is about 9 MB)",
+    )
+    p.add_argument(
         "--progress-every-min",
         type=float,
-        default=15.0,
+        default=30.0,
         help="with --commit: commit each running cell's checkpoint and evaluation partial "
         "this often when they changed (0: only finished cells), so a session that ends "
         "mid-run leaves the next checkout something to resume",
@@ -451,7 +476,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.commit_progress:
         for c in cells:
             if c.state(args.root) in ("running", "resumable"):
-                made = commit_progress(c, args.root, args.max_ckpt_mb)
+                made = commit_progress(c, args.root, args.max_progress_mb)
                 print(f"{'committed' if made else 'unchanged'} {c.name}")
         return 0
     extra = ([f"eval.fixed_cache={args.fixed_cache}"] if args.fixed_cache else []) + list(
@@ -459,7 +484,8 @@ def main(argv: list[str] | None = None) -> int:
     )
     cache = Path(args.fixed_cache) if args.fixed_cache else None
     codes = run(cells, args.root, args.jobs, extra, args.commit, args.max_ckpt_mb, cache=cache,
-                progress_every_s=60.0 * args.progress_every_min)  # fmt: skip
+                progress_every_s=60.0 * args.progress_every_min,
+                max_progress_mb=args.max_progress_mb)  # fmt: skip
     return 0 if all(rc == 0 for rc in codes.values()) else 1
 
 

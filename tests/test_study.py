@@ -235,12 +235,15 @@ def test_progress_commits_checkpoints_and_partials_then_the_finish_removes_them(
     os.utime(d / "checkpoint.pt", (1, 1))
     assert study.commit_progress(cell, root, 1.0, seen)
     assert git("show", "--name-only", "--format=", "HEAD").split() == [str(d / "checkpoint.pt")]
-    # the run finishes: its evaluation removes the partial, the finish commit records it
+    # the run finishes: its evaluation removes the partial, the finish commit records it;
+    # the checkpoint, over the finish limit but tracked, is committed in its final state
     (d / "eval.partial-0123456789abcdef.pt").unlink()
     (d / "eval.json").write_text("{}")
-    study.commit_cell(cell, root, max_ckpt_mb=1.0)
+    (d / "checkpoint.pt").write_bytes(b"5" * 1000)
+    study.commit_cell(cell, root, max_ckpt_mb=0.0001, max_progress_mb=1.0)
     files = set(git("ls-files").split())
     assert str(d / "eval.json") in files and str(d / "checkpoint.pt") in files
+    assert git("show", f"HEAD:{d / 'checkpoint.pt'}") == "5" * 1000
     assert not any("partial" in f for f in files)
     assert git("status", "--porcelain", "--", str(d)).split() == [
         "??",
