@@ -16,7 +16,7 @@ runner's and the training process's pids), so two runners on one machine split a
 cells instead of training one twice, and a lock whose processes are gone is taken over.
 `--commit` commits each finished cell's small files (JSON,
 config, logs, the checkpoint when under `--max-ckpt-mb`) as soon as it finishes, and every
-`--progress-every-min` (30) each running cell's checkpoint and evaluation partial when
+`--progress-every-min` (60) each running cell's checkpoint and evaluation partial when
 changed and under `--max-progress-mb` (16): checkpoints are gitignored, and a session's
 next checkout holds only what was committed.
 
@@ -443,7 +443,7 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--progress-every-min",
         type=float,
-        default=30.0,
+        default=60.0,
         help="with --commit: commit each running cell's checkpoint and evaluation partial "
         "this often when they changed (0: only finished cells), so a session that ends "
         "mid-run leaves the next checkout something to resume",
