@@ -265,17 +265,16 @@ def commit_cell(cell: Cell, root: Path, max_ckpt_mb: float, cache: Path | None =
     d = cell.run_dir(root)
     files = [p for p in d.rglob("*") if p.is_file()]
     tracked = set(_tracked(d))
-    ckpt_mb = {str(d / "checkpoint.pt"): max(max_ckpt_mb, max_progress_mb)}
+
+    def ckpt_limit_mb(p: Path) -> float:  # a tracked checkpoint: the progress commits' limit
+        return max(max_ckpt_mb, max_progress_mb) if str(p) in tracked else max_ckpt_mb
+
     keep = [
         str(p)
         for p in files
         if p.suffix in (".json", ".yaml", ".csv", ".txt", ".log")
         or p.name == EPISODES_FILE  # each case's results (tens of kB)
-        or (
-            p.name == "checkpoint.pt"
-            and p.stat().st_size
-            <= (ckpt_mb.get(str(p), max_ckpt_mb) if str(p) in tracked else max_ckpt_mb) * 2**20
-        )
+        or (p.name == "checkpoint.pt" and p.stat().st_size <= ckpt_limit_mb(p) * 2**20)
     ]
     if cache is not None and Path(cache).is_dir():
         keep += [
