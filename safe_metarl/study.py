@@ -34,6 +34,7 @@ import fcntl
 import fnmatch
 import json
 import os
+import re
 import socket
 import subprocess
 import sys
@@ -243,6 +244,24 @@ def _matching(rules: list[dict], algo: str, backbone: str, task: str) -> tuple[s
         if all(v in r.get(k, [v]) for k, v in zip(RULE_KEYS, (algo, backbone, task))):
             ov += r["overrides"]
     return tuple(ov)
+
+
+_FRAMES = re.compile(r"frames ([\d,]+)/([\d,]+)")
+
+
+def progress_line(run_dir: Path) -> str:
+    """Where an unfinished cell stands, from its training log: `"frames 176,256/313,344,
+    evaluating"` (the last progress line; "evaluating" once training has ended), or `""`."""
+    try:
+        text = (run_dir / "train.log").read_text(errors="replace")
+    except OSError:
+        return ""
+    hits = _FRAMES.findall(text)
+    if not hits:
+        return ""
+    done, total = hits[-1]
+    trained = " - trained " in text or done == total
+    return f"frames {done}/{total}" + (", evaluating" if trained else "")
 
 
 def command(cell: Cell, root: Path, extra: list[str]) -> list[str]:
@@ -470,7 +489,9 @@ def main(argv: list[str] | None = None) -> int:
             raise ConfigError(f"--only {args.only!r} matches no cell of {args.config}")
     if args.list:
         for c in cells:
-            print(f"{c.state(args.root):<10} {c.frames:>10} {c.name}")
+            state = c.state(args.root)
+            where = progress_line(c.run_dir(args.root)) if state != "done" else ""
+            print(f"{state:<10} {c.frames:>10} {c.name}{'  (' + where + ')' if where else ''}")
         return 0
     if args.commit_progress:
         for c in cells:

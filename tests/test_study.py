@@ -159,6 +159,22 @@ class TestStudy:
         assert study.main([*argv, "--only", "*/mlp/*"]) == 0
         assert "ppo/gru" not in capsys.readouterr().out
 
+    def test_list_shows_where_an_unfinished_cell_stands(self, tmp_path, capsys):
+        grid = tmp_path / "g.yaml"
+        grid.write_text(GRID)
+        d = study.Cell("ppo", "gru", "cruise", 0, 240).run_dir(tmp_path)
+        d.mkdir(parents=True)
+        log = "[t][safe_metarl.train][INFO] - frames 120/240 (50%) | 3 fps | return 1.0\n"
+        (d / "train.log").write_text(log)
+        argv = ["--config", str(grid), "--root", str(tmp_path), "--list", "--only", "*/gru/*"]
+        assert study.main(argv) == 0
+        assert "ppo/gru/cruise/seed0  (frames 120/240)" in capsys.readouterr().out
+        (d / "train.log").write_text(log + "[t] - frames 240/240 (100%) | 3 fps\n"
+                                     "[t] - trained 240 frames in 1m (3 fps)\n")  # fmt: skip
+        assert study.main(argv) == 0
+        assert "(frames 240/240, evaluating)" in capsys.readouterr().out
+        assert study.progress_line(tmp_path / "nowhere") == ""
+
 
 def test_commit_cell_commits_small_files_and_the_fixed_baselines(tmp_path, monkeypatch):
     import subprocess
