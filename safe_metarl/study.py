@@ -482,6 +482,10 @@ def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     if args.jobs < 1:
         raise ConfigError(f"--jobs must be >= 1, got {args.jobs}")
+    for flag, v in (("--max-ckpt-mb", args.max_ckpt_mb), ("--max-progress-mb", args.max_progress_mb),
+                    ("--progress-every-min", args.progress_every_min)):  # fmt: skip
+        if not v >= 0:
+            raise ConfigError(f"{flag} must be >= 0 (0: none / never), got {v:g}")
     cells, _ = load_grid(args.config, args.frames)
     if args.only:
         cells = [c for c in cells if any(fnmatch.fnmatch(c.name, g) for g in args.only)]

@@ -518,10 +518,11 @@ def _start_errors(t) -> list[str]:
     import math
 
     from safe_metarl.modules.backbones import INIT_ACTION_LIMIT as lim
+    from safe_metarl.transforms.safety_filter import GainCodec
 
-    def action(g, rng):  # GainCodec's log-uniform map, here on plain floats
-        lo, hi = math.log(rng[0]), math.log(rng[1])
-        return 2.0 * (math.log(g) - lo) / (hi - lo) - 1.0
+    def action(g, rng):  # the action the codec encodes the gain to
+        lo_hi = (math.log(rng[0]), math.log(rng[1]))
+        return float(GainCodec._from_log(torch.tensor(g, dtype=torch.float64), lo_hi))
 
     out = []
     checks = [("theta_range", [float(g) for row in t.fixed_gains.theta for g in row])]

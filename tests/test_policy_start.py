@@ -1,21 +1,16 @@
 """`tools/policy_start.py`: the first step of a bank at the fixed gains, at an untrained
 policy's start and at one gain changed (session 18's clipped start on inspection)."""
 
-import importlib.util
 import json
-from pathlib import Path
 
 import pytest
 
-ROOT = Path(__file__).resolve().parents[1]
+from tests.tools_loader import load_tool
 
 
 @pytest.fixture(scope="module")
 def tool():
-    spec = importlib.util.spec_from_file_location("policy_start", ROOT / "tools/policy_start.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load_tool("policy_start")
 
 
 @pytest.mark.parametrize("top, start", [(1.0, 0.7947), (2.0, 1.0)])
@@ -41,5 +36,7 @@ def test_the_start_is_clipped_only_where_a_fixed_gain_sits_at_the_range_top(
 def test_a_gain_level_outside_the_hierarchy_is_refused(tool):
     with pytest.raises(SystemExit, match=r"levels 0\.\.2"):
         tool.main(["--task", "inspection", "--episodes", "2", "--gain", "3=0.5"])
+    with pytest.raises(SystemExit, match="--episodes must be >= 1"):
+        tool.main(["--task", "inspection", "--episodes", "0"])
     with pytest.raises(SystemExit, match="LEVEL=VALUE"):
         tool.main(["--task", "inspection", "--episodes", "2", "--gain", "x"])

@@ -2,6 +2,7 @@
 
 import json
 import os
+import subprocess
 from pathlib import Path
 
 import pytest
@@ -176,8 +177,9 @@ class TestStudy:
         assert study.progress_line(tmp_path / "nowhere") == ""
 
 
-def test_commit_cell_commits_small_files_and_the_fixed_baselines(tmp_path, monkeypatch):
-    import subprocess
+@pytest.fixture
+def repo(tmp_path, monkeypatch):
+    """A fresh git repository as the working directory; returns `git(*args) -> stdout`."""
 
     def git(*a):
         return subprocess.run(["git", *a], cwd=tmp_path, check=True, capture_output=True,
@@ -187,6 +189,11 @@ def test_commit_cell_commits_small_files_and_the_fixed_baselines(tmp_path, monke
     git("config", "user.email", "t@t")
     git("config", "user.name", "t")
     monkeypatch.chdir(tmp_path)
+    return git
+
+
+def test_commit_cell_commits_small_files_and_the_fixed_baselines(repo):
+    git = repo
     cell = study.Cell("ppo", "mlp", "cruise", 0, 240)
     d = cell.run_dir(Path("results/study"))
     d.mkdir(parents=True)
@@ -209,19 +216,8 @@ def test_commit_cell_commits_small_files_and_the_fixed_baselines(tmp_path, monke
     assert "Study: ppo/mlp/cruise/seed0 finished" in git("log", "-1", "--format=%s")
 
 
-def test_progress_commits_checkpoints_and_partials_then_the_finish_removes_them(
-    tmp_path, monkeypatch
-):
-    import subprocess
-
-    def git(*a):
-        return subprocess.run(["git", *a], cwd=tmp_path, check=True, capture_output=True,
-                              text=True).stdout  # fmt: skip
-
-    git("init", "-q")
-    git("config", "user.email", "t@t")
-    git("config", "user.name", "t")
-    monkeypatch.chdir(tmp_path)
+def test_progress_commits_checkpoints_and_partials_then_the_finish_removes_them(repo):
+    git = repo
     root = Path("results/study")
     cell = study.Cell("ppo", "gru", "inspection", 0, 240)
     d = cell.run_dir(root)
@@ -269,15 +265,9 @@ def test_progress_commits_checkpoints_and_partials_then_the_finish_removes_them(
     ]
 
 
-def test_commit_progress_command_commits_resumable_cells(tmp_path, monkeypatch, capsys):
-    import subprocess
-
+def test_commit_progress_command_commits_resumable_cells(repo, tmp_path, capsys):
     grid = tmp_path / "g.yaml"
     grid.write_text(GRID)
-    subprocess.run(["git", "init", "-q"], cwd=tmp_path, check=True)
-    subprocess.run(["git", "config", "user.email", "t@t"], cwd=tmp_path, check=True)
-    subprocess.run(["git", "config", "user.name", "t"], cwd=tmp_path, check=True)
-    monkeypatch.chdir(tmp_path)
     cells, _ = study.load_grid(grid)
     d = cells[0].run_dir(Path("runs"))
     d.mkdir(parents=True)
@@ -287,3 +277,8 @@ def test_commit_progress_command_commits_resumable_cells(tmp_path, monkeypatch, 
     assert f"committed {cells[0].name}" in out
     assert study.main(["--root", "runs", "--config", str(grid), "--commit-progress"]) == 0
     assert f"unchanged {cells[0].name}" in capsys.readouterr().out
+    for flag in ("--max-progress-mb", "--progress-every-min"):
+        with pytest.raises(SystemExit) as e:  # a ConfigError: one line and exit 2
+            study.main(["--root", "runs", "--config", str(grid), flag, "-1", "--list"])
+        assert e.value.code == 2
+        assert f"{flag} must be >= 0" in capsys.readouterr().err
