@@ -24,6 +24,12 @@ next checkout holds only what was committed.
     python -m safe_metarl.study --jobs 2 --commit      # run what is left (make study)
     python -m safe_metarl.study --only 'ppo/*/docking/*' --frames 50000   # a subset, a budget
     python -m safe_metarl.study --commit-progress      # commit running cells' checkpoints now
+    python -m safe_metarl.study --jobs 2 --commit --no-eval-after 02:30  # no evaluation after
+
+An evaluation's progress file (500 envs' rollout so far, hundreds of MB) is never
+committed, so a cell's final evaluation must end within the session that starts it:
+`--no-eval-after` stops a cell whose training ends past that time with its trained
+checkpoint (committed), and the next run takes it straight to the evaluation.
 """
 
 from __future__ import annotations
@@ -47,6 +53,7 @@ from omegaconf import OmegaConf
 from safe_metarl.envs.registry import task_list
 from safe_metarl.errors import ConfigError, exits_on_config_error
 from safe_metarl.evaluation.episodes import FILE as EPISODES_FILE
+from safe_metarl.train import DEFERRED, NO_EVAL_AFTER_ENV
 
 CONF = Path(__file__).parent / "conf" / "study.yaml"
 # `${tasks:}` / `${tasks:cooperative}` in the grid: the registered tasks, not a list by hand
@@ -372,11 +379,20 @@ def commit_progress(cell: Cell, root: Path, max_mb: float,
 
 def run(cells: list[Cell], root: Path, jobs: int, extra: list[str], commit: bool,
         max_ckpt_mb: float, poll_s: float = 5.0, cache: Path | None = None,
-        progress_every_s: float = 0.0, max_progress_mb: float = 16.0) -> dict[str, int]:  # fmt: skip
+        progress_every_s: float = 0.0, max_progress_mb: float = 16.0,
+        no_eval_after: float | None = None) -> dict[str, int]:  # fmt: skip
     """Run the unfinished cells, `jobs` at a time; returns `{cell name: exit code}`.
     With `commit`, each finished cell is committed, and every `progress_every_s` (when
-    > 0) each running cell's progress (`commit_progress`)."""
+    > 0) each running cell's progress (`commit_progress`). `no_eval_after` (a Unix time):
+    a cell whose training ends later does not start its final evaluation; it stops with
+    its trained checkpoint (committed with `commit`) and the next run evaluates it, so
+    an evaluation (which cannot be committed midway) is not begun too late in a session."""
     queue = [c for c in cells if c.state(root) != "done"]
+    env = dict(os.environ)
+    if no_eval_after is not None:
+        env[NO_EVAL_AFTER_ENV] = f"{no_eval_after:.0f}"
+        stamp = time.strftime("%H:%M", time.localtime(no_eval_after))
+        print(f"study: no final evaluation starts after {stamp}", flush=True)
     running: dict[str, tuple[Cell, subprocess.Popen, float, object]] = {}
     codes: dict[str, int] = {}
     seen: dict[str, float] = {}  # progress files committed: path -> mtime
@@ -391,11 +407,21 @@ def run(cells: list[Cell], root: Path, jobs: int, extra: list[str], commit: bool
                 if cell.state(root) == "done" or not take_lock(d):
                     print(f"skip {cell.name} ({cell.state(root)} elsewhere)", flush=True)
                     continue
+                if (
+                    no_eval_after is not None
+                    and time.time() > no_eval_after
+                    and progress_line(d).endswith("evaluating")
+                ):  # trained: all that is left is the evaluation, deferred
+                    release_lock(d)
+                    print(f"skip {cell.name} (trained; evaluation deferred)", flush=True)
+                    continue
                 state = "resumable" if (d / "checkpoint.pt").exists() else "todo"
                 print(f"start {cell.name} ({state}, {cell.frames} frames)", flush=True)
                 try:
                     log = open(d / "study.log", "a")  # closed when the process ends
-                    proc = subprocess.Popen(command(cell, root, extra), stdout=log, stderr=log)
+                    proc = subprocess.Popen(
+                        command(cell, root, extra), stdout=log, stderr=log, env=env
+                    )
                 except BaseException:
                     release_lock(d)
                     raise
@@ -411,10 +437,14 @@ def run(cells: list[Cell], root: Path, jobs: int, extra: list[str], commit: bool
                 del running[name]
                 codes[name] = rc
                 ok = rc == 0 and cell.state(root) == "done"
-                print(f"{'done' if ok else 'FAILED'} {name} in {(time.time() - t0) / 60:.1f} min "
+                deferred = rc == 0 and not ok and _deferred(cell.run_dir(root))
+                word = "done" if ok else "trained (evaluation deferred)" if deferred else "FAILED"
+                print(f"{word} {name} in {(time.time() - t0) / 60:.1f} min "
                       f"(exit {rc}; log {cell.run_dir(root) / 'study.log'})", flush=True)  # fmt: skip
                 if ok and commit:
                     commit_cell(cell, root, max_ckpt_mb, cache, max_progress_mb)
+                elif deferred and commit and commit_progress(cell, root, max_progress_mb, seen):
+                    print(f"committed {name}'s trained checkpoint", flush=True)
             if commit and progress_every_s > 0 and time.time() - last_progress >= progress_every_s:
                 last_progress = time.time()
                 for cell, _, _, _ in running.values():
@@ -426,6 +456,35 @@ def run(cells: list[Cell], root: Path, jobs: int, extra: list[str], commit: bool
             if proc.poll() is not None:
                 release_lock(cell.run_dir(root))
     return codes
+
+
+def _deferred(run_dir: Path) -> bool:
+    """The cell's last run stopped trained, its evaluation deferred (`--no-eval-after`)."""
+    try:
+        tail = (run_dir / "study.log").read_text(errors="replace")[-4000:]
+    except OSError:
+        return False
+    return DEFERRED in tail
+
+
+def parse_clock(text: str, now: float | None = None) -> float:
+    """`--no-eval-after`'s value as a Unix time: `HH:MM` (local; its next occurrence, so
+    `01:30` at 23:00 is tomorrow's) or `+90m` / `+1.5h` (from now)."""
+    now = time.time() if now is None else now
+    t = text.strip()
+    rel = re.fullmatch(r"\+(\d+(?:\.\d+)?)([mh])", t)
+    if rel:
+        return now + float(rel.group(1)) * (60.0 if rel.group(2) == "m" else 3600.0)
+    clock = re.fullmatch(r"(\d{1,2}):(\d{2})", t)
+    if not clock or int(clock.group(1)) > 23 or int(clock.group(2)) > 59:
+        raise ConfigError(
+            f"--no-eval-after {text!r}: give a local time HH:MM (e.g. 02:30) or a delay "
+            f"+90m / +1.5h"
+        )
+    lt = time.localtime(now)
+    day = time.mktime((lt.tm_year, lt.tm_mon, lt.tm_mday, int(clock.group(1)),
+                       int(clock.group(2)), 0, 0, 0, -1))  # fmt: skip
+    return day if day > now else day + 86400.0
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -473,6 +532,14 @@ def _parser() -> argparse.ArgumentParser:
         "task, filter and code version and committed with the cells ('' to rerun them in "
         "every cell)",
     )
+    p.add_argument(
+        "--no-eval-after",
+        default=None,
+        metavar="HH:MM|+90m",
+        help="a cell whose training ends after this time stops with its trained checkpoint "
+        "instead of starting its final evaluation (which cannot be committed midway); the "
+        "next run evaluates it. Set it to the session's end minus an evaluation's length",
+    )
     p.add_argument("overrides", nargs="*", help="extra Hydra overrides for every cell")
     return p
 
@@ -486,6 +553,7 @@ def main(argv: list[str] | None = None) -> int:
                     ("--progress-every-min", args.progress_every_min)):  # fmt: skip
         if not v >= 0:
             raise ConfigError(f"{flag} must be >= 0 (0: none / never), got {v:g}")
+    no_eval_after = None if args.no_eval_after is None else parse_clock(args.no_eval_after)
     cells, _ = load_grid(args.config, args.frames)
     if args.only:
         cells = [c for c in cells if any(fnmatch.fnmatch(c.name, g) for g in args.only)]
@@ -509,7 +577,7 @@ def main(argv: list[str] | None = None) -> int:
     cache = Path(args.fixed_cache) if args.fixed_cache else None
     codes = run(cells, args.root, args.jobs, extra, args.commit, args.max_ckpt_mb, cache=cache,
                 progress_every_s=60.0 * args.progress_every_min,
-                max_progress_mb=args.max_progress_mb)  # fmt: skip
+                max_progress_mb=args.max_progress_mb, no_eval_after=no_eval_after)  # fmt: skip
     return 0 if all(rc == 0 for rc in codes.values()) else 1
 
 

@@ -11,6 +11,7 @@ Sweeps: `python -m safe_metarl.train -m algo=ppo backbone=lstm,gru task=cruise s
 from __future__ import annotations
 
 import logging
+import os
 import signal
 import sys
 import threading
@@ -39,6 +40,7 @@ from safe_metarl.algos.common import (
 from safe_metarl.algos.loop import collector_state
 from safe_metarl.envs.base import SafeControlEnv
 from safe_metarl.envs.registry import load_task_module, task_list
+from safe_metarl.errors import ConfigError
 from safe_metarl.evaluation.episodes import FILE as EPISODES_FILE
 from safe_metarl.evaluation.episodes import save_episodes
 from safe_metarl.evaluation.paired import format_paired, paired_vs_fixed
@@ -50,6 +52,33 @@ from safe_metarl.validate import budget_note, check_config, exits_on_config_erro
 # `${tasks:}` in sweep files (conf/experiment/): the registered tasks, not a list by hand
 OmegaConf.register_new_resolver("tasks", task_list, replace=True)
 log = logging.getLogger("safe_metarl.train")
+
+#: set by `python -m safe_metarl.study --no-eval-after`: a Unix time after which a run
+#: whose training has ended does not start its final evaluation (it exits with its
+#: trained checkpoint; re-run, it goes straight to the evaluation)
+NO_EVAL_AFTER_ENV = "SAFE_METARL_NO_EVAL_AFTER"
+#: the line such a run logs (the study runner reads it)
+DEFERRED = "final evaluation deferred"
+
+
+def eval_deferred(now: float | None = None) -> str | None:
+    """Why the final evaluation is not started now (`NO_EVAL_AFTER_ENV` has passed), or
+    `None`. A value that is not a number is a configuration error."""
+    raw = os.environ.get(NO_EVAL_AFTER_ENV, "").strip()
+    if not raw:
+        return None
+    try:
+        limit = float(raw)
+    except ValueError:
+        raise ConfigError(
+            f"{NO_EVAL_AFTER_ENV}={raw!r} is not a Unix time (seconds); unset it or pass "
+            f"a number (python -m safe_metarl.study --no-eval-after HH:MM sets it)"
+        ) from None
+    now = time.time() if now is None else now
+    if now <= limit:
+        return None
+    stamp = time.strftime("%H:%M", time.localtime(limit))
+    return f"{DEFERRED}: past {stamp} ({NO_EVAL_AFTER_ENV}); re-run to evaluate"
 
 
 def _rollout_stats(
@@ -218,6 +247,7 @@ def train(cfg: DictConfig) -> dict:
     for note in check_config(cfg):
         print(note, file=sys.stderr)
     check_logger_available(cfg)  # before anything is written: a missing package says so now
+    eval_deferred(0.0)  # a malformed deadline fails now, not after the training
     algo_cls = get_algo(cfg.algo.name)
     log.info(configure_process(cfg))
     torch.manual_seed(int(cfg.seed))
@@ -332,7 +362,10 @@ def train(cfg: DictConfig) -> dict:
     )
     save_checkpoint()
     summary = {}
-    if cfg.eval.get("at_end", True):
+    deferred = eval_deferred() if cfg.eval.get("at_end", True) else None
+    if deferred:
+        log.info(f"trained at {algo.frames:,} frames; {deferred}")
+    elif cfg.eval.get("at_end", True):
         # resumable: a run stopped during its evaluation continues it when re-run
         summary, per, _ = run_bank(cfg, algo.actor.eval(), progress=bool(cfg.progress),
                                    partial=run_dir / "eval.partial.pt")  # fmt: skip

@@ -183,3 +183,16 @@ class TestBench:
         with pytest.raises(SystemExit) as e:  # a config mistake: one line, status 2
             main(["env", "--quick", "--tasks", "nope"])
         assert e.value.code == 2 and "valid choices" in capsys.readouterr().err
+
+    @pytest.mark.parametrize(
+        "argv, says",
+        [
+            (["env", "--loop-envs", "0"], "--loop-envs must be >= 1, got 0"),
+            (["margin", "--min-reps", "0"], "--min-reps must be >= 1, got 0"),
+            (["env", "--batches", "32,0"], "--batches must be >= 1 each, got [0]"),
+        ],
+    )
+    def test_a_count_below_one_is_refused_before_timing(self, capsys, argv, says):
+        with pytest.raises(SystemExit) as e:  # was a ZeroDivisionError after the timing
+            main([*argv, "--tasks", "cruise"])
+        assert e.value.code == 2 and says in capsys.readouterr().err

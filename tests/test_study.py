@@ -3,11 +3,14 @@
 import json
 import os
 import subprocess
+import time
 from pathlib import Path
 
 import pytest
 
 from safe_metarl import study
+from safe_metarl.errors import ConfigError
+from safe_metarl.train import DEFERRED, NO_EVAL_AFTER_ENV, eval_deferred
 
 GRID = """
 budgets: {cruise: 240}
@@ -98,6 +101,49 @@ class TestStudy:
         ev = json.loads((half.run_dir(root) / "eval.json").read_text())
         assert ev["task"] == "cruise" and ev["episodes"] == 8
         assert study.run(cells, root, 2, SMALL, False, 5.0, 0.5) == {}  # nothing left to run
+
+    def test_no_eval_after_defers_the_evaluation_and_the_next_run_does_it(self, tmp_path, capsys):
+        root = tmp_path / "runs"
+        cell = study.Cell("ppo", "mlp", "cruise", 0, 120)
+        past = time.time() - 60.0
+        assert study.run([cell], root, 1, SMALL, False, 5.0, 0.5, no_eval_after=past) == {
+            cell.name: 0
+        }
+        d = cell.run_dir(root)
+        assert cell.state(root) == "resumable" and not (d / "eval.json").exists()
+        assert DEFERRED in (d / "study.log").read_text()
+        out = capsys.readouterr().out
+        assert f"trained (evaluation deferred) {cell.name}" in out and "FAILED" not in out
+        # past the deadline a trained cell is not started again at all
+        assert study.run([cell], root, 1, SMALL, False, 5.0, 0.5, no_eval_after=past) == {}
+        assert f"skip {cell.name} (trained; evaluation deferred)" in capsys.readouterr().out
+        # before it (or without one) the next run resumes straight into the evaluation
+        later = time.time() + 3600.0
+        assert study.run([cell], root, 1, SMALL, False, 5.0, 0.5, no_eval_after=later) == {
+            cell.name: 0
+        }
+        assert cell.state(root) == "done"
+        log = (d / "study.log").read_text()
+        assert "at 120 frames" in log and log.count(DEFERRED) == 1
+
+    def test_parse_clock(self):
+        now = time.mktime((2026, 12, 24, 23, 0, 0, 0, 0, -1))
+        assert study.parse_clock("+90m", now) == now + 5400.0
+        assert study.parse_clock("+1.5h", now) == now + 5400.0
+        assert study.parse_clock("23:30", now) == now + 1800.0
+        assert study.parse_clock("01:30", now) == now + 2.5 * 3600.0  # the next 01:30
+        for bad in ("25:00", "12:60", "noon", "+5s", "1230"):
+            with pytest.raises(ConfigError, match="HH:MM"):
+                study.parse_clock(bad, now)
+
+    def test_a_malformed_deadline_is_refused_before_training(self, monkeypatch):
+        monkeypatch.setenv(NO_EVAL_AFTER_ENV, "soon")
+        with pytest.raises(ConfigError, match="not a Unix time"):
+            eval_deferred()
+        monkeypatch.setenv(NO_EVAL_AFTER_ENV, "100")
+        assert DEFERRED in eval_deferred(now=101.0) and eval_deferred(now=99.0) is None
+        monkeypatch.delenv(NO_EVAL_AFTER_ENV)
+        assert eval_deferred() is None
 
     def test_a_cell_another_runner_holds_is_skipped_and_a_stale_lock_is_taken(self, tmp_path):
         import os

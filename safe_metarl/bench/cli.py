@@ -314,6 +314,13 @@ def _check_choices(args) -> None:
         raise ConfigError(
             f"--backends: unknown QP backends {bad}; valid choices: {', '.join(valid['backends'])}"
         )
+    for flag in ("loop_envs", "min_reps", "reps", "steps", "batch"):  # counts: at least one
+        v = getattr(args, flag, None)
+        if v is not None and v < 1:
+            raise ConfigError(f"--{flag.replace('_', '-')} must be >= 1, got {v}")
+    bad = [b for b in getattr(args, "batches", None) or () if b < 1]
+    if bad:
+        raise ConfigError(f"--batches must be >= 1 each, got {bad}")
 
 
 @exits_on_config_error
