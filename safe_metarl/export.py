@@ -174,6 +174,13 @@ def build_controller(cfg, actor, seed: int = 0, dtype: torch.dtype = torch.float
             "export: filter.robust reads the env's noise model and disturbance at run time, "
             "which one exported step does not carry yet; export a run without filter.robust"
         )
+    if int(cfg.filter.get("margin_reuse", 1)) > 1:
+        raise ConfigError(
+            f"export: filter.margin_reuse={cfg.filter.margin_reuse} carries the margin's "
+            "expansion from one filter call to the next, which the exported filter does not "
+            "yet; export with filter.margin_reuse=1 (an expansion at every call: its controls "
+            "are those of a run with margin_reuse=1)"
+        )
     if qp not in EXPORTABLE_QP:
         raise ConfigError(
             f"export: filter.qp={qp} is not a torch backend; export with one of {EXPORTABLE_QP} "

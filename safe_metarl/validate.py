@@ -96,6 +96,13 @@ def check_config(cfg: DictConfig, training: bool = True) -> list[str]:
     errors += _prior_errors(cfg)
     if errors:
         raise ConfigError(errors, header="invalid config")
+    reuse = int(cfg.filter.get("margin_reuse", 1))
+    held = cfg.filter.get("robust") is None and cfg.task.get("prior") is None
+    if reuse > 1 and str(cfg.filter.get("margin")) == "da" and not held:
+        notes.append(
+            f"note: filter.margin_reuse={reuse} does not apply with filter.robust or task.prior "
+            f"(their bounds are not reused): the margin is expanded at every filter substep"
+        )
     return notes
 
 
@@ -474,6 +481,11 @@ def _task_filter_errors(cfg, training: bool = True) -> list[str]:
         errs.append(f"filter.slack_weight must be > 0, got {f.slack_weight:g}")
     if f.substeps < 1:
         errs.append(f"filter.substeps must be an int >= 1, got {f.substeps}")
+    if f.margin_reuse < 1:
+        errs.append(
+            f"filter.margin_reuse must be an int >= 1 (the filter substeps one margin "
+            f"expansion serves; 1: one per substep), got {f.margin_reuse}"
+        )
     if f.robust is not None and not f.robust >= 0:
         errs.append(f"filter.robust must be >= 0 (null: off), got {f.robust:g}")
     if f.robust is not None and f.margin != "da":

@@ -1,5 +1,6 @@
 """Wrong input gets a clear message that names the key and says what to do."""
 
+import re
 import subprocess
 import sys
 
@@ -298,6 +299,7 @@ def test_every_cell_of_the_paper_experiment_is_valid():
     ("override", "message"),
     [
         ("filter.substeps=0", "filter.substeps must be an int >= 1"),
+        ("filter.margin_reuse=0", "filter.margin_reuse must be an int >= 1"),
         ("task.infimum_smoothing=-1.0", "task.infimum_smoothing must be >= 0"),
     ],
 )
@@ -307,9 +309,22 @@ def test_filter_options_of_the_papers_filter_are_checked(override, message):
     from safe_metarl.validate import ConfigError, check_config
 
     with initialize_config_module("safe_metarl.conf", version_base=None):
-        cfg = compose("config", overrides=["task=docking", override])
-    with pytest.raises(ConfigError, match=message):
+        cfg = compose("config", overrides=["task=docking", *override.split()])
+    with pytest.raises(ConfigError, match=re.escape(message)):
         check_config(cfg)
+
+
+def test_margin_reuse_not_in_effect_is_noted():
+    from hydra import compose, initialize_config_module
+
+    from safe_metarl.validate import check_config
+
+    with initialize_config_module("safe_metarl.conf", version_base=None):
+        robust = compose("config", overrides=["task=inspection", "filter.robust=1"])
+        plain = compose("config", overrides=["task=inspection"])
+    assert int(plain.filter.margin_reuse) == 5  # the inspection preset's
+    assert any("margin_reuse=5 does not apply" in n for n in check_config(robust))
+    assert not any("margin_reuse" in n for n in check_config(plain))
 
 
 def test_tune_rule_is_a_config_error():

@@ -79,8 +79,8 @@ def _record_filter_calls(cfg, actor, steps: int):
     calls, policy_steps = [], []
     plain = type(filt).filter.__get__(filt)
 
-    def recording(action, x, params, sample_time=None):
-        out = plain(action, x, params, sample_time)
+    def recording(action, x, params, sample_time=None, substep=0):
+        out = plain(action, x, params, sample_time, substep)
         p = torch.stack([params[k] for k in names], -1)
         calls.append((action.clone(), x.clone(), p, out[keys.CONTROL], out[keys.QP_STATUS]))
         return out
@@ -102,7 +102,9 @@ def test_substeps_export_the_policy_and_the_filter_as_two_models():
     `filter` models, driven as a flight loop drives them, give the training path's
     controls to 1e-9 at every one of the filter calls."""
     torch.manual_seed(0)
-    cfg = compose_cfg("inspection", "gru", qp="enumerate", margin="da")
+    # the exported filter expands the margin at every call (margin_reuse=1; refused below)
+    cfg = compose_cfg("inspection", "gru", qp="enumerate", margin="da",
+                      overrides=["filter.margin_reuse=1"])  # fmt: skip
     k = int(cfg.filter.substeps)
     assert k > 1
     actor, _ = make_models(cfg)
@@ -137,6 +139,10 @@ def test_export_refuses_what_one_step_does_not_cover(capsys):
     actor, _ = make_models(cfg)
     with pytest.raises(ConfigError, match="not a torch backend"):
         build_controller(cfg, actor)
+    reuse = compose_cfg("inspection", "mlp", qp="batched", margin="da",
+                        overrides=["filter.margin_reuse=5"])  # fmt: skip
+    with pytest.raises(ConfigError, match=r"export with filter\.margin_reuse=1"):
+        build_controller(reuse, make_models(reuse)[0])
     bad = (
         ([], "run_dir"),
         (["bogus=1"], "unknown key"),

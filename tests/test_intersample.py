@@ -27,9 +27,10 @@ def env_min(ro):
     return torch.where(valid, env_h, torch.full_like(env_h, float("inf"))).amin(1)
 
 
-def dense_count(task: str, margin: str, episodes: int, horizon: int | None = None):
+def dense_count(task: str, margin: str, episodes: int, horizon: int | None = None, extra=()):
     """``(violating steps, steps, episodes with a QP failure)`` of the fixed gains."""
     over = [f"task={task}", "task.noise=false", f"filter.margin={margin}", "progress=false"]
+    over += list(extra)
     over += [f"eval.episodes={episodes}", "eval.bank_seed=99"]
     if horizon is not None:
         over.append(f"task.settings.horizon={horizon}")
@@ -52,6 +53,11 @@ class TestDenseReintegration:
         bad, steps, _ = dense_count(task, "da", episodes=episodes, horizon=horizon)
         assert steps > (500 if task != "inspection" else 31)
         assert bad == 0, f"{task}: {bad} of {steps} sample intervals leave the safe set"
+
+    def test_reused_margin_leaves_no_violation_between_samples(self):
+        # one expansion per 5 of inspection's 10 filter substeps (filter.margin_reuse)
+        bad, steps, _ = dense_count("inspection", "da", 4, 8, ["filter.margin_reuse=5"])
+        assert steps > 31 and bad == 0, f"{bad} of {steps} sample intervals leave the safe set"
 
     @pytest.mark.slow
     @pytest.mark.parametrize("task", ["cruise", "docking", "inspection"])

@@ -186,6 +186,7 @@ def make_filter(system, task_cfg, filter_cfg) -> SafetyFilter:
         robust_model_error=f.robust_model_error,
         smoothing=_smoothing(t.infimum_smoothing),
         substeps=f.substeps,
+        margin_reuse=f.margin_reuse,
         prior=make_prior(task_cfg, make_codec(task_cfg)),
         prior_scale=prior_scale(task_cfg),
     )

@@ -378,6 +378,9 @@ class FilterConfig:
     robust_model_error: bool = True
     # k: the filter re-solves every dt / k (margin for dt / k), the policy's gains held for dt
     substeps: int = 1
+    # r in [1, substeps]: one DA margin expansion serves r substeps (its box covers their r
+    # periods; the others reuse its bounds, SafetyFilter(margin_reuse)); 1: one per substep
+    margin_reuse: int = 1
 
 
 @dataclass

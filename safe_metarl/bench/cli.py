@@ -75,6 +75,13 @@ def _parser() -> tuple[argparse.ArgumentParser, dict[str, argparse.ArgumentParse
     mg.add_argument("--batches", type=_ints, default=[32, 1024])
     mg.add_argument("--budget", type=float, default=2.0, help="timing budget per cell (s)")
     mg.add_argument("--min-reps", type=int, default=3, help="fewest timed steps per cell")
+    mg.add_argument(
+        "--reuse",
+        type=_ints,
+        default=[],
+        help="also time filter.margin_reuse=R for each R (e.g. 2,5): one margin expansion "
+        "per R filter substeps (tasks with at least R substeps)",
+    )
 
     al = sub.add_parser(
         "allocator",
@@ -368,7 +375,7 @@ def _dispatch(args) -> dict:
         from safe_metarl.bench.env import bench_margin
 
         common.check_tasks(args.tasks)
-        return bench_margin(args.tasks, args.batches, args.budget, args.min_reps)
+        return bench_margin(args.tasks, args.batches, args.budget, args.min_reps, args.reuse)
     if args.cmd == "allocator":
         from safe_metarl.bench.env import bench_allocator
 

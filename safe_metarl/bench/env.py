@@ -304,46 +304,60 @@ def bench_margin(
     batches: Sequence[int] = (32, 1024),
     budget_s: float = 2.0,
     min_reps: int = 3,
+    reuse: Sequence[int] = (),
 ) -> dict:
     """The time-sampled margin's cost: filtered env steps with `filter.margin` none vs da.
 
     Both configurations of a cell run in the same process, alternately timed, with the
     task's fixed gains and its packaged filter settings (inspection: `substeps=10` on both
     sides, so the ratio is the margin's alone). The goal of the issue "The paper's filter"
-    is `ratio <= 2` at batch 1024.
+    is `ratio <= 2` at batch 1024. `reuse`: also time `filter.margin_reuse=r` for each
+    `r` (tasks with at least `r` filter substeps), one row each, against the same margin-off
+    timing.
 
     Returns:
-        `{"results": [{"task", "batch", "ms_none", "ms_da", "ratio", "cpu_ms_none",
-        "cpu_ms_da", "cpu_ratio"}, ...]}`: wall-clock and CPU-time medians per step (read
-        the CPU ratio where other jobs share the cores; see `Timing.cpu_seconds`).
+        `{"results": [{"task", "batch", "substeps", "margin_reuse", "ms_none", "ms_da",
+        "ratio", "cpu_ms_none", "cpu_ms_da", "cpu_ratio", "cpu_speedup_vs_reuse1"}, ...]}`:
+        wall-clock and CPU-time medians per step (read the CPU ratio where other jobs share
+        the cores; see `Timing.cpu_seconds`).
     """
     from safe_metarl.algos.common import fixed_gain_action, make_env
 
     rows = []
     for task in tasks:
-        cfgs = {m: compose_cfg(task, qp="batched", margin=m) for m in ("none", "da")}
-        action = fixed_gain_action(cfgs["da"])
+        cfgs = {("none", 1): compose_cfg(task, qp="batched", margin="none")}
+        cfgs[("da", 1)] = compose_cfg(task, qp="batched", margin="da")
+        substeps = int(cfgs[("da", 1)].filter.get("substeps", 1))
+        for r in sorted({int(r) for r in reuse if 1 < int(r) <= substeps}):
+            over = [f"filter.margin_reuse={r}"]
+            cfgs[("da", r)] = compose_cfg(task, qp="batched", margin="da", overrides=over)
+        action = fixed_gain_action(cfgs[("da", 1)])
         for B in batches:
             ms, cpu = {}, {}
-            for m, cfg in cfgs.items():
+            for key, cfg in cfgs.items():
                 env = make_env(cfg, B, 0)
                 t = time_adaptive(
                     batched_stepper(env, action.expand(B, -1).clone()), budget_s, min_reps=min_reps
                 )
-                ms[m], cpu[m] = 1e3 * t.seconds, 1e3 * t.cpu_seconds
+                ms[key], cpu[key] = 1e3 * t.seconds, 1e3 * t.cpu_seconds
                 del env
-            rows.append(
-                {
-                    "task": task,
-                    "batch": B,
-                    "substeps": int(cfgs["da"].filter.get("substeps", 1)),
-                    "ms_none": ms["none"],
-                    "ms_da": ms["da"],
-                    "ratio": ms["da"] / ms["none"],
-                    "goal_met": ms["da"] / ms["none"] <= 2.0,
-                    "cpu_ms_none": cpu["none"],
-                    "cpu_ms_da": cpu["da"],
-                    "cpu_ratio": cpu["da"] / cpu["none"],
-                }
-            )
+            for key in cfgs:
+                if key[0] == "none":
+                    continue
+                rows.append(
+                    {
+                        "task": task,
+                        "batch": B,
+                        "substeps": substeps,
+                        "margin_reuse": key[1],
+                        "ms_none": ms[("none", 1)],
+                        "ms_da": ms[key],
+                        "ratio": ms[key] / ms[("none", 1)],
+                        "goal_met": ms[key] / ms[("none", 1)] <= 2.0,
+                        "cpu_ms_none": cpu[("none", 1)],
+                        "cpu_ms_da": cpu[key],
+                        "cpu_ratio": cpu[key] / cpu[("none", 1)],
+                        "cpu_speedup_vs_reuse1": cpu[("da", 1)] / cpu[key],
+                    }
+                )
     return {"results": rows, "goal": "ratio = ms_da / ms_none <= 2 at batch 1024"}

@@ -77,7 +77,7 @@ from __future__ import annotations
 import enum
 import math
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, fields, replace
 
 import torch
 from torch import Tensor
@@ -125,6 +125,9 @@ class MarginResult:
             (`None`: exact).
         drift_smoothing: with `Uncertainty.drift`, per barrier, per level, the
             $\\varepsilon$ `(B, |J|)` of the roots of its worst case (`None`: no drift).
+        reused: `(B,)` bool from [`TimeSampledMargin.reuse`][safe_metarl.safety.margin.TimeSampledMargin.reuse]:
+            where the earlier expansion's bounds served (the others were expanded
+            afresh); `None` for a margin from its own expansion.
     """
 
     nu: Tensor
@@ -138,6 +141,7 @@ class MarginResult:
     hierarchy: ICCBFResult | None = None
     smoothing: list | None = None
     drift_smoothing: list | None = None
+    reused: Tensor | None = None
 
     @property
     def ok(self) -> Tensor:
@@ -582,6 +586,136 @@ class TimeSampledMargin:
             smoothing=[[e for _, _, e in lv] for lv in tay.Lg_levels],
             drift_smoothing=None if drift is None else drift_eps,
         )
+
+    def within(self, prev: MarginResult, theta_N: Tensor, sample_time: float | Tensor,
+               uncertainty: Uncertainty | None = None) -> MarginResult:  # fmt: skip
+        """The margin at `prev`'s own state for a shorter period `sample_time`, from
+        `prev`'s bounds (an expansion for a window of several periods, its first period).
+
+        The sub-box `x_k +- rho`, `rho = (1 + γ) T S`, with `S` the speed bound over
+        `prev`'s box, lies inside that box wherever `T` is at most `prev`'s period, so
+        `prev`'s gradient bounds hold over it; `nu = sum_i rate_i rho_i`. Values,
+        smoothing and status are `prev`'s.
+        """
+        if uncertainty is not None:
+            raise ValueError("a reused expansion covers the paper's margin only (robust=None)")
+        B = prev.nu.shape[0]
+        nu, rho = self._nu_in(prev, theta_N, sample_time, B)
+        return replace(prev, nu=torch.where(prev.ok[:, None], nu, torch.full_like(nu, float("inf"))),
+                       radius=rho, reused=prev.ok.clone())  # fmt: skip
+
+    def _nu_in(self, prev: MarginResult, theta_N: Tensor, sample_time, B: int):
+        """`(nu, rho)`: the margin over the sub-box of one period inside `prev`'s box."""
+        T = torch.as_tensor(sample_time, dtype=_F64, device=prev.speed.device)
+        T = T.expand(B).unsqueeze(-1)
+        rho = (1.0 + self.growth) * T * prev.speed  # (B, n)
+        theta_N = theta_N.to(_F64).reshape(B, -1)
+        rate = prev.lip_Lf + prev.lip_Lg + theta_N.unsqueeze(-1) * prev.lip_b
+        return (rate * rho.unsqueeze(1)).sum(-1), rho
+
+    def reuse(
+        self,
+        prev: MarginResult,
+        x_prev: Tensor,
+        x: Tensor,
+        params: Mapping[str, Tensor],
+        thetas: Sequence[Tensor],
+        theta_N: Tensor,
+        sample_time: float | Tensor,
+        params_prev: Mapping[str, Tensor] | None = None,
+    ) -> MarginResult:
+        r"""The margin at a later state `x` for one period, from the expansion `prev` made
+        at `x_prev` for a window of several periods (`filter.margin_reuse`).
+
+        *Why it is sound.* `prev` bounds, over its box $R = x_{prev} \pm r$, the speed
+        ($S$) and the gradients of $L_f b_N$, $L_g b_N$ and $b_N$ (the rates). Where the
+        sub-box $R' = x \pm \rho$, $\rho = (1 + \gamma) T S$, lies inside $R$, every
+        solution from $x$ with $u \in U$ stays in $R'$ for $T$ (the speed over $R'$ is
+        at most $S$, so the first-exit argument of the module doc applies), and the
+        rates bound the gradients over $R'$ (a supremum over a larger set): the module
+        doc's margin with $R'$'s radius, $\nu = \sum_i \mathrm{rate}_i \rho_i$, is
+        sound. The QP row's values are the hierarchy at $x$ with `prev`'s smoothing
+        (the same function whose gradients `prev` bounded), from a DA expansion of the
+        lowest order that gives them (`N + 1`, no bounds): much cheaper than a margin's.
+        Environments where $R'$ leaves $R$ (a fresh noisy measurement, the window's
+        end), or where `prev` was not certified, get a margin of their own at `x`
+        (`reused` is `False` there).
+
+        Args:
+            prev: the window's expansion (this object's `__call__` at `x_prev`, for a
+                period at least `sample_time`), for the same batch.
+            x_prev: `(B, n)` the state `prev` was expanded at.
+            x: `(B, n)` the state now.
+            params, thetas, theta_N: as in `__call__`, the same gains as `prev`'s (held
+                over the window).
+            sample_time: `T` of this period (s).
+            params_prev: the parameters `prev` was expanded with, where they may have
+                changed since (a parameter the filter is told late): environments whose
+                parameters differ get a margin of their own. `None`: unchanged.
+
+        Returns:
+            A `MarginResult` (`iterations` 0 where reused).
+        """
+        sys = self.system
+        B, n = x.shape
+        x = x.to(_F64)
+        if prev.nu.shape[0] != B or tuple(x_prev.shape) != (B, n):
+            raise ValueError(
+                f"reuse: the expansion is for {prev.nu.shape[0]} envs at a state of shape "
+                f"{tuple(x_prev.shape)}, got a state of shape {(B, n)}"
+            )
+        nu, rho = self._nu_in(prev, theta_N, sample_time, B)
+        inside = prev.ok & torch.isfinite(x).all(-1) & torch.isfinite(rho).all(-1)
+        inside &= ((x - x_prev.to(_F64)).abs() + rho <= prev.radius).all(-1)
+        for k, v in (params_prev or {}).items():  # the expansion's model must still hold
+            inside &= (params[k] == v).reshape(B, -1).all(-1)
+        # the values at x with the window's smoothing: a DA of the order they need
+        xs = torch.where(inside[:, None], x, torch.zeros_like(x))
+        tay = iccbf_hierarchy_da(
+            sys, ops.expand_state(xs, max(self.orders, default=0) + 1), params, thetas,
+            eps=prev.smoothing,
+        )  # fmt: skip
+        out = MarginResult(
+            nu=torch.where(inside[:, None], nu, torch.full_like(nu, float("inf"))),
+            status=torch.where(inside, prev.status, int(MarginStatus.NONFINITE)),
+            radius=rho,
+            speed=prev.speed,
+            iterations=torch.zeros(B, dtype=torch.int64, device=x.device),
+            lip_Lf=prev.lip_Lf,
+            lip_Lg=prev.lip_Lg,
+            lip_b=prev.lip_b,
+            hierarchy=_hierarchy_at_centre(tay, inside),
+            smoothing=prev.smoothing,
+            reused=inside,
+        )
+        if bool(inside.all()):
+            return out
+        idx = torch.nonzero(~inside).flatten()
+        own = self(
+            x[idx],
+            {k: v[idx] for k, v in params.items()},
+            [t[idx] for t in thetas],
+            theta_N.reshape(B, -1)[idx],
+            torch.as_tensor(sample_time, dtype=_F64, device=x.device).expand(B)[idx],
+        )
+        return _scatter(out, own, idx, B)
+
+
+def _scatter(dst, src, idx: Tensor, B: int):
+    """`dst` with the environments `idx` replaced by `src`'s (tensors, lists and
+    dataclasses of them; a batch-free entry or `None` is kept)."""
+    if isinstance(dst, Tensor):
+        if dst.ndim == 0 or dst.shape[0] != B or not isinstance(src, Tensor):
+            return dst
+        out = dst.clone()
+        out[idx] = src.to(out.dtype)
+        return out
+    if isinstance(dst, list):
+        return [_scatter(d, s, idx, B) for d, s in zip(dst, src, strict=True)]
+    if isinstance(dst, MarginResult | ICCBFResult):
+        return replace(dst, **{f.name: _scatter(getattr(dst, f.name), getattr(src, f.name),
+                                                idx, B) for f in fields(dst)})  # fmt: skip
+    return dst
 
 
 def _hierarchy_at_centre(tay, finite: Tensor) -> ICCBFResult:

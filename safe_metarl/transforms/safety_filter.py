@@ -182,6 +182,15 @@ def prior_scales(scale, action_dim: int) -> torch.Tensor:
     return s
 
 
+def reuse_in_effect(margin_reuse: int, substeps: int, margin: str, robust, prior) -> int:
+    """The substeps one margin expansion serves: `min(margin_reuse, substeps)` for the
+    paper's DA margin with held gains, else 1 (`margin="none"` has no expansion; the
+    robust margin and a prior's state-dependent gains are not reused)."""
+    if margin != "da" or robust is not None or prior is not None:
+        return 1
+    return max(1, min(int(margin_reuse), int(substeps)))
+
+
 class SafetyFilter(Transform):
     """Class-K gains in, safe control out: the ICCBF-QP filter on the inverse path.
 
@@ -225,6 +234,15 @@ class SafetyFilter(Transform):
             `dt / k`) while the policy's gains and nominal control are held for the
             whole `dt`; the base env calls back into the filter (see
             `SafeControlEnv.set_controller`).
+        margin_reuse: `r >= 1`: one DA expansion of the margin serves `r` substeps
+            (its box covers the `r` periods; the substeps in between take its bounds for
+            their own sub-box and the hierarchy at their fresh measurement,
+            [`TimeSampledMargin.reuse`][safe_metarl.safety.margin.TimeSampledMargin.reuse]):
+            about `r` times fewer expansions for a margin that is larger by what the
+            bounds over the larger box add. It applies to the paper's margin with gains
+            held over the policy step: with `margin="none"`, `robust` or a prior (whose
+            gains follow the state) every substep expands its own, as with `1` (the
+            default); it is capped at `substeps` ([`reuse_in_effect`][safe_metarl.transforms.safety_filter.reuse_in_effect]).
         prior: a module with `action(x (B, n)) -> (B, n_a)` (a teacher of
             `safe_metarl.algos.teachers`, built for this filter's action layout); the
             policy's action is then a residual on it (see the module doc). It is evaluated
@@ -264,6 +282,7 @@ class SafetyFilter(Transform):
         substeps: int = 1,
         prior: torch.nn.Module | None = None,
         prior_scale: float | Sequence[float] = 0.1,
+        margin_reuse: int = 1,
     ):
         if margin not in MARGINS:
             raise ValueError(f"unknown margin {margin!r}; valid choices: {list(MARGINS)}")
@@ -277,6 +296,8 @@ class SafetyFilter(Transform):
             raise ValueError(f"robust needs k >= 0 and margin='da', got {robust!r}, {margin!r}")
         if int(substeps) != substeps or int(substeps) < 1:
             raise ValueError(f"substeps must be an int >= 1, got {substeps}")
+        if int(margin_reuse) != margin_reuse or int(margin_reuse) < 1:
+            raise ValueError(f"margin_reuse must be an int >= 1, got {margin_reuse}")
         super().__init__(
             in_keys=[],
             out_keys=[],
@@ -302,6 +323,11 @@ class SafetyFilter(Transform):
         )
         self.smoothing = smoothing_floors(system, smoothing)
         self.substeps = int(substeps)
+        self.margin_reuse = reuse_in_effect(margin_reuse, substeps, margin, robust, prior)
+        # the window's expansion (state, MarginResult) and the substep the env calls back
+        # for: state of one policy step only (rebuilt at its first substep)
+        self._window = None
+        self._substep = 0
         self.slack_weight = float(slack_weight)
         self.param_source = param_source
         self.state_source = state_source
@@ -379,6 +405,7 @@ class SafetyFilter(Transform):
         x_meas: torch.Tensor,
         params,
         sample_time: float | None = None,
+        substep: int = 0,
     ) -> dict[str, torch.Tensor]:
         """Compute the safe control for a batch: all tensors `(B, ...)`.
 
@@ -387,6 +414,11 @@ class SafetyFilter(Transform):
             x_meas: `(B, n)` float64 measured state.
             params: mapping of `(B,)` float64 physical parameters.
             sample_time: `T` for `margin="da"` (default: see the constructor).
+            substep: which of the policy step's `substeps` this call is (0: the first).
+                With `margin_reuse = r > 1` the substeps `0, r, 2r, ...` expand the
+                margin for the window of the next `r` (or fewer, at the step's end) and
+                the others reuse it ([`TimeSampledMargin.reuse`][safe_metarl.safety.margin.TimeSampledMargin.reuse]);
+                the calls of a policy step must then come in order, with its action.
 
         Returns:
             `{"control": (B, m), "qp_status": (B, 1), "gains": (B, n_g), "iccbf": (B, n_b),
@@ -404,7 +436,17 @@ class SafetyFilter(Transform):
             # with this step's smoothing: no separate autograd pass
             T = self._sample_time() if sample_time is None else float(sample_time)
             unc = None if self.robust is None else self._uncertainty(params)
-            mres = self.margin_fn(x_meas, params, inner, theta_N, T, uncertainty=unc)
+            r = self.margin_reuse
+            if r == 1:
+                mres = self.margin_fn(x_meas, params, inner, theta_N, T, uncertainty=unc)
+            elif substep % r == 0 or self._window is None or self._window[0].shape != x_meas.shape:
+                span = max(1, min(r, self.substeps - substep))  # the window's periods
+                big = self.margin_fn(x_meas, params, inner, theta_N, span * T)
+                self._window = (x_meas, big, {k: v for k, v in params.items()})
+                mres = self.margin_fn.within(big, theta_N, T)
+            else:
+                x0, big, p0 = self._window
+                mres = self.margin_fn.reuse(big, x0, x_meas, params, inner, theta_N, T, p0)
             res = mres.hierarchy
             margin_ok = mres.ok
             margin_out = mres.nu  # +inf where nothing is certified
@@ -453,7 +495,8 @@ class SafetyFilter(Transform):
                     f"substeps={self.substeps} needs the filter attached to a SafeControlEnv "
                     f"(which calls it back between samples), got {type(base).__name__}"
                 )
-            base.set_controller(self.filter, self.substeps, state=self.state_source)
+            base.set_controller(self._next_substep, self.substeps, state=self.state_source)
+        self._substep, self._window = 0, None
         out = self.filter(
             tensordict.get(keys.ACTION),
             tensordict.get(keys.STATE if self.state_source == "true" else keys.STATE_MEASURED),
@@ -461,6 +504,12 @@ class SafetyFilter(Transform):
         )
         tensordict.update(out)
         return tensordict
+
+    def _next_substep(self, action, x, params, sample_time) -> dict[str, torch.Tensor]:
+        """The base env's call back between samples (`SafeControlEnv.set_controller`):
+        the policy step's next substep, in order."""
+        self._substep += 1
+        return self.filter(action, x, params, sample_time, substep=self._substep)
 
     def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
         present = next_tensordict.keys()

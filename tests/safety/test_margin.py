@@ -235,6 +235,85 @@ class TestTimeSampledMargin:
             m(x, sys.nominal_params(1), [torch.ones(1, 1)], torch.ones(1, 1), 0.1)
 
 
+class TestMarginReuse:
+    """One expansion for a window of periods, its bounds reused at later states."""
+
+    def _window(self, B=48, N=2, T=0.5, span=4, seed=3):
+        sys, x0, p, gains, g = random_cruise(B, N, seed=seed)
+        margin = TimeSampledMargin(sys, N)
+        th, thN = [gains[:, :-1]], gains[:, -1:]
+        big = margin(x0, p, th, thN, span * T)
+        assert big.ok.all()
+        return sys, margin, x0, p, gains, th, thN, big, g
+
+    def test_reused_margin_exceeds_the_sampled_drop_over_its_sub_box(self):
+        sys, margin, x0, p, gains, th, thN, big, g = self._window()
+        T = 0.5
+        # later states inside the window's box: up to 3/4 of the way to its edge
+        frac = (torch.rand(x0.shape, generator=g, dtype=F64) * 2 - 1) * 0.75
+        x = x0 + frac * (big.radius - 1.1 * T * big.speed).clamp(min=0.0)
+        res = margin.reuse(big, x0, x, p, th, thN, T)
+        assert res.reused.all() and res.ok.all() and (res.iterations == 0).all()
+        # the sub-box lies in the window's box, the drop over it is within the margin
+        assert ((x - x0).abs() + res.radius <= big.radius).all()
+        drop = max_sampled_drop(sys, x, p, gains, res.radius, g)
+        assert (drop <= res.nu[:, 0] * (1 + 1e-12) + 1e-12).all(), (drop / res.nu[:, 0]).max()
+        # and the reachable set of one period from x stays in the sub-box
+        umax = p["u_max"][:, None]
+        path = rk4_paths(sys, x, p, lambda k: umax * (1 - 2 * (k % 2)), T, substeps=50)
+        assert ((path - x[:, None]).abs() <= res.radius[:, None]).all()
+        # a larger box's bounds cost margin: never below the state's own expansion's
+        own = margin(x, p, th, thN, T)
+        assert (res.nu >= own.nu * (1 - 1e-9)).all()
+
+    def test_values_are_the_hierarchy_at_the_new_state(self):
+        sys, margin, x0, p, _gains, th, thN, big, _g = self._window()
+        x = x0 + 0.1 * (big.radius - 0.55 * big.speed)
+        res = margin.reuse(big, x0, x, p, th, thN, 0.5)
+        ref = iccbf_hierarchy(sys, x, p, th)
+        for a, b in ((res.hierarchy.b_N, ref.b_N), (res.hierarchy.Lf_bN, ref.Lf_bN),
+                     (res.hierarchy.Lg_bN, ref.Lg_bN)):  # fmt: skip
+            assert torch.allclose(a, b, rtol=1e-12, atol=1e-12)
+
+    def test_a_state_outside_the_box_gets_its_own_margin(self):
+        _sys, margin, x0, p, _gains, th, thN, big, _g = self._window(B=8)
+        x = x0.clone()
+        x[2:5] = x0[2:5] + 2.0 * big.radius[2:5]  # left the window's box
+        x[6, 0] = float("nan")  # a non-finite state: its own (flagged) margin
+        res = margin.reuse(big, x0, x, p, th, thN, 0.5)
+        assert res.reused.tolist() == [True, True, False, False, False, True, False, True]
+        own = margin(x[[2, 3, 4, 6]], {k: v[[2, 3, 4, 6]] for k, v in p.items()},
+                     [th[0][[2, 3, 4, 6]]], thN[[2, 3, 4, 6]], 0.5)  # fmt: skip
+        assert torch.equal(res.nu[[2, 3, 4, 6]], own.nu)
+        assert torch.equal(res.status[[2, 3, 4, 6]], own.status)
+        assert res.status[6] == MarginStatus.NONFINITE and torch.isinf(res.nu[6]).all()
+        assert torch.equal(res.hierarchy.b_N[[2, 3, 4]], own.hierarchy.b_N[:3])
+        assert (res.iterations[[2, 3, 4]] > 0).all()
+
+    def test_a_parameter_told_since_gets_its_own_margin(self):
+        _sys, margin, x0, p, _gains, th, thN, big, _g = self._window(B=6)
+        p_now = {k: v.clone() for k, v in p.items()}
+        key = next(iter(p_now))
+        p_now[key][[1, 4]] *= 1.01
+        res = margin.reuse(big, x0, x0, p_now, th, thN, 0.5, params_prev=p)
+        assert res.reused.tolist() == [True, False, True, True, False, True]
+        own = margin(x0[[1, 4]], {k: v[[1, 4]] for k, v in p_now.items()}, [th[0][[1, 4]]],
+                     thN[[1, 4]], 0.5)  # fmt: skip
+        assert torch.equal(res.nu[[1, 4]], own.nu)
+
+    def test_within_is_reuse_at_the_window_state(self):
+        _sys, margin, x0, p, _gains, th, thN, big, _g = self._window()
+        first = margin.within(big, thN, 0.5)
+        again = margin.reuse(big, x0, x0, p, th, thN, 0.5)
+        assert torch.equal(first.nu, again.nu) and first.reused.all()
+        assert (first.nu < big.nu).all()  # one period's sub-box, not the window's box
+        assert torch.allclose(first.hierarchy.b_N, again.hierarchy.b_N, rtol=1e-14, atol=0)
+        with pytest.raises(ValueError, match="covers the paper's margin only"):
+            margin.within(big, thN, 0.5, uncertainty=object())
+        with pytest.raises(ValueError, match="expansion is for 48 envs"):
+            margin.reuse(big, x0[:4], x0[:4], p, th, thN, 0.5)
+
+
 class TestSafetyFilterMargin:
     def _filters(self, **kw):
         base = CruiseEnv(4, seed=0)

@@ -97,6 +97,44 @@ class TestSubsteps:
         norm = torch.stack([t.norm(dim=-1) for t in thrusts]).mean(0)
         assert torch.allclose(out[keys.THRUST_NORM][:, 0], norm, rtol=1e-12)
 
+    @pytest.mark.parametrize("reuse, expansions", [(1, 10), (5, 2), (3, 4), (10, 1)])
+    def test_margin_reuse_expands_once_per_window(self, monkeypatch, reuse, expansions):
+        from safe_metarl.safety.margin import TimeSampledMargin
+
+        env, _, filt = _inspection(
+            num_envs=2, margin="da", smoothing=1e-9, substeps=10, margin_reuse=reuse
+        )
+        periods = []
+        orig = TimeSampledMargin.__call__
+
+        def counting(self, x, params, thetas, theta_N, sample_time, uncertainty=None):
+            periods.append(float(torch.as_tensor(sample_time).reshape(-1)[0]))
+            return orig(self, x, params, thetas, theta_N, sample_time, uncertainty)
+
+        monkeypatch.setattr(TimeSampledMargin, "__call__", counting)
+        td = env.reset()
+        td["action"] = filt.codec.encode([[0.003, 1.0, 0.3]] * 3).expand(2, -1).clone()
+        out = env.step(td)["next"]
+        # one expansion per window of `reuse` 1 s substeps (the last window may be shorter)
+        spans = [min(reuse, 10 - s) for s in range(0, 10, reuse)]
+        assert periods == [float(w) for w in spans] and len(periods) == expansions
+        if reuse <= 5:  # one expansion for the whole 10 s step asks more than 1 N can give
+            assert (out["qp_status"] == 0).all() and torch.isfinite(out["margin"]).all()
+
+    def test_margin_reuse_applies_to_the_papers_margin_with_held_gains(self):
+        from safe_metarl.transforms.safety_filter import reuse_in_effect
+
+        sys = InspectionEnv(1, inspection_settings()).system
+        with pytest.raises(ValueError, match="margin_reuse must be an int >= 1"):
+            SafetyFilter(sys, margin="da", substeps=4, margin_reuse=0)
+        assert SafetyFilter(sys, margin="da", substeps=4, margin_reuse=5).margin_reuse == 4
+        assert SafetyFilter(sys, margin="none", substeps=4, margin_reuse=2).margin_reuse == 1
+        assert (
+            SafetyFilter(sys, margin="da", robust=1.0, substeps=4, margin_reuse=2).margin_reuse == 1
+        )
+        assert reuse_in_effect(3, 10, "da", None, prior=object()) == 1
+        assert reuse_in_effect(3, 10, "da", None, None) == 3
+
     def test_substeps_need_a_safe_control_env(self):
         from safe_metarl.systems.cruise import CruiseControl
 

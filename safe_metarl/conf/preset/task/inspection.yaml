@@ -10,3 +10,8 @@ filter:
   # ending in a QP failure (docs/filter.md); the policy still acts every 10 s
   margin: da
   substeps: 10
+  # one DA expansion per 5 of those substeps (its box covers 5 s; the substeps in between
+  # reuse its bounds, SafetyFilter(margin_reuse)): 1.9x (32 envs) to 3.3x (512) cheaper
+  # env steps than an expansion per substep; first step of 100 bank cases: no barrier row
+  # infeasible, against 64 of 100 with one expansion for all 10 s (session 19, docs/filter.md)
+  margin_reuse: 5
