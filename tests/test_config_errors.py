@@ -320,9 +320,9 @@ def test_margin_reuse_not_in_effect_is_noted():
     from safe_metarl.validate import check_config
 
     with initialize_config_module("safe_metarl.conf", version_base=None):
-        robust = compose("config", overrides=["task=inspection", "filter.robust=1"])
-        plain = compose("config", overrides=["task=inspection"])
-    assert int(plain.filter.margin_reuse) == 5  # the inspection preset's
+        reuse = ["task=inspection", "filter.margin_reuse=5"]
+        robust = compose("config", overrides=[*reuse, "filter.robust=1"])
+        plain = compose("config", overrides=reuse)
     assert any("margin_reuse=5 does not apply" in n for n in check_config(robust))
     assert not any("margin_reuse" in n for n in check_config(plain))
 

@@ -10,8 +10,5 @@ filter:
   # ending in a QP failure (docs/filter.md); the policy still acts every 10 s
   margin: da
   substeps: 10
-  # one DA expansion per 5 of those substeps (its box covers 5 s; the substeps in between
-  # reuse its bounds, SafetyFilter(margin_reuse)): 1.9x (32 envs) to 3.3x (512) cheaper
-  # env steps than an expansion per substep; first step of 100 bank cases: no barrier row
-  # infeasible, against 64 of 100 with one expansion for all 10 s (session 19, docs/filter.md)
-  margin_reuse: 5
+  # filter.margin_reuse stays 1 (an expansion per substep): one expansion for 2 / 3 / 5
+  # substeps failed the first QP of 1 / 6 / 48 of the 500 bank cases (0 at 1), session 19
