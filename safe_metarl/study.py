@@ -468,8 +468,9 @@ def _deferred(run_dir: Path) -> bool:
 
 
 def parse_clock(text: str, now: float | None = None) -> float:
-    """`--no-eval-after`'s value as a Unix time: `HH:MM` (local; its next occurrence, so
-    `01:30` at 23:00 is tomorrow's) or `+90m` / `+1.5h` (from now)."""
+    """`--no-eval-after`'s value as a Unix time: `HH:MM` (local; the occurrence nearest to
+    now, so `01:30` at 23:00 is tomorrow's and `03:30` at 03:45 today's, already past) or
+    `+90m` / `+1.5h` (from now)."""
     now = time.time() if now is None else now
     t = text.strip()
     rel = re.fullmatch(r"\+(\d+(?:\.\d+)?)([mh])", t)
@@ -484,7 +485,7 @@ def parse_clock(text: str, now: float | None = None) -> float:
     lt = time.localtime(now)
     day = time.mktime((lt.tm_year, lt.tm_mon, lt.tm_mday, int(clock.group(1)),
                        int(clock.group(2)), 0, 0, 0, -1))  # fmt: skip
-    return day if day > now else day + 86400.0
+    return min((day - 86400.0, day, day + 86400.0), key=lambda t: abs(t - now))
 
 
 def _parser() -> argparse.ArgumentParser:

@@ -131,7 +131,8 @@ class TestStudy:
         assert study.parse_clock("+90m", now) == now + 5400.0
         assert study.parse_clock("+1.5h", now) == now + 5400.0
         assert study.parse_clock("23:30", now) == now + 1800.0
-        assert study.parse_clock("01:30", now) == now + 2.5 * 3600.0  # the next 01:30
+        assert study.parse_clock("01:30", now) == now + 2.5 * 3600.0  # the nearest 01:30
+        assert study.parse_clock("22:30", now) == now - 1800.0  # past: no evaluation starts
         for bad in ("25:00", "12:60", "noon", "+5s", "1230"):
             with pytest.raises(ConfigError, match="HH:MM"):
                 study.parse_clock(bad, now)
