@@ -327,6 +327,9 @@ def _git_commit(paths: list[str], message: str) -> bool:
         return False
     add = subprocess.run(["git", "add", "-f", "-A", "--", *paths], capture_output=True,
                          text=True)  # fmt: skip
+    staged = subprocess.run(["git", "diff", "--cached", "--quiet", "--", *paths])
+    if add.returncode == 0 and staged.returncode == 0:  # these paths are as committed
+        return False
     done = subprocess.run(["git", "commit", "-q", "-m", message, "--", *paths],
                           capture_output=True, text=True)  # fmt: skip
     if add.returncode or done.returncode:
