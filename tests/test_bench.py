@@ -190,6 +190,7 @@ class TestBench:
             (["env", "--loop-envs", "0"], "--loop-envs must be >= 1, got 0"),
             (["margin", "--min-reps", "0"], "--min-reps must be >= 1, got 0"),
             (["env", "--batches", "32,0"], "--batches must be >= 1 each, got [0]"),
+            (["margin", "--reuse", "0,5"], "--reuse must be >= 1 each, got [0]"),
         ],
     )
     def test_a_count_below_one_is_refused_before_timing(self, capsys, argv, says):

@@ -325,9 +325,10 @@ def _check_choices(args) -> None:
         v = getattr(args, flag, None)
         if v is not None and v < 1:
             raise ConfigError(f"--{flag.replace('_', '-')} must be >= 1, got {v}")
-    bad = [b for b in getattr(args, "batches", None) or () if b < 1]
-    if bad:
-        raise ConfigError(f"--batches must be >= 1 each, got {bad}")
+    for flag in ("batches", "reuse"):
+        bad = [b for b in getattr(args, flag, None) or () if b < 1]
+        if bad:
+            raise ConfigError(f"--{flag} must be >= 1 each, got {bad}")
 
 
 @exits_on_config_error
