@@ -15,15 +15,24 @@ the heap and freed memory is kept for the next step (the resident size stays at 
 peak, a few GB at most here). `allocator=system` leaves glibc's defaults. Where the C
 library is not glibc (macOS, musl) `tune_allocator` changes nothing and says why. The
 setting never changes a number, only where memory comes from.
+
+**A deadline for the final evaluation.** `python -m safe_metarl.study --no-eval-after`
+sets `NO_EVAL_AFTER_ENV` for the runs it starts; a run whose training ends past it exits
+with its trained checkpoint instead of starting an evaluation the session cannot finish
+(`eval_deferred`). It lives here, below both entry points, so that neither imports the other.
 """
 
 from __future__ import annotations
 
 import ctypes
 import ctypes.util
+import os
 import platform
+import time
 
 import torch
+
+from safe_metarl.errors import ConfigError
 
 ALLOCATORS = ("tuned", "system")
 
@@ -106,3 +115,31 @@ def configure_process(cfg) -> str:
     if cfg.get("threads"):
         torch.set_num_threads(int(cfg.get("threads")))
     return tune_allocator(str(cfg.get("allocator", "tuned")))
+
+
+#: set by `python -m safe_metarl.study --no-eval-after`: a Unix time after which a run
+#: whose training has ended does not start its final evaluation (it exits with its
+#: trained checkpoint; re-run, it goes straight to the evaluation)
+NO_EVAL_AFTER_ENV = "SAFE_METARL_NO_EVAL_AFTER"
+#: the line such a run logs (the study runner reads it)
+DEFERRED = "final evaluation deferred"
+
+
+def eval_deferred(now: float | None = None) -> str | None:
+    """Why the final evaluation is not started now (`NO_EVAL_AFTER_ENV` has passed), or
+    `None`. A value that is not a number is a configuration error."""
+    raw = os.environ.get(NO_EVAL_AFTER_ENV, "").strip()
+    if not raw:
+        return None
+    try:
+        limit = float(raw)
+    except ValueError:
+        raise ConfigError(
+            f"{NO_EVAL_AFTER_ENV}={raw!r} is not a Unix time (seconds); unset it or pass "
+            f"a number (python -m safe_metarl.study --no-eval-after HH:MM sets it)"
+        ) from None
+    now = time.time() if now is None else now
+    if now <= limit:
+        return None
+    stamp = time.strftime("%H:%M", time.localtime(limit))
+    return f"{DEFERRED}: past {stamp} ({NO_EVAL_AFTER_ENV}); re-run to evaluate"

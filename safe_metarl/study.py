@@ -53,7 +53,7 @@ from omegaconf import OmegaConf
 from safe_metarl.envs.registry import task_list
 from safe_metarl.errors import ConfigError, exits_on_config_error
 from safe_metarl.evaluation.episodes import FILE as EPISODES_FILE
-from safe_metarl.train import DEFERRED, NO_EVAL_AFTER_ENV
+from safe_metarl.runtime import DEFERRED, NO_EVAL_AFTER_ENV
 
 CONF = Path(__file__).parent / "conf" / "study.yaml"
 # `${tasks:}` / `${tasks:cooperative}` in the grid: the registered tasks, not a list by hand

@@ -11,7 +11,6 @@ Sweeps: `python -m safe_metarl.train -m algo=ppo backbone=lstm,gru task=cruise s
 from __future__ import annotations
 
 import logging
-import os
 import signal
 import sys
 import threading
@@ -40,45 +39,17 @@ from safe_metarl.algos.common import (
 from safe_metarl.algos.loop import collector_state
 from safe_metarl.envs.base import SafeControlEnv
 from safe_metarl.envs.registry import load_task_module, task_list
-from safe_metarl.errors import ConfigError
 from safe_metarl.evaluation.episodes import FILE as EPISODES_FILE
 from safe_metarl.evaluation.episodes import save_episodes
 from safe_metarl.evaluation.paired import format_paired, paired_vs_fixed
 from safe_metarl.evaluation.rollout import format_row, load_bank, periodic_eval, run_bank
 from safe_metarl.progress import TrainingProgress, format_duration
-from safe_metarl.runtime import configure_process
+from safe_metarl.runtime import configure_process, eval_deferred
 from safe_metarl.validate import budget_note, check_config, exits_on_config_error
 
 # `${tasks:}` in sweep files (conf/experiment/): the registered tasks, not a list by hand
 OmegaConf.register_new_resolver("tasks", task_list, replace=True)
 log = logging.getLogger("safe_metarl.train")
-
-#: set by `python -m safe_metarl.study --no-eval-after`: a Unix time after which a run
-#: whose training has ended does not start its final evaluation (it exits with its
-#: trained checkpoint; re-run, it goes straight to the evaluation)
-NO_EVAL_AFTER_ENV = "SAFE_METARL_NO_EVAL_AFTER"
-#: the line such a run logs (the study runner reads it)
-DEFERRED = "final evaluation deferred"
-
-
-def eval_deferred(now: float | None = None) -> str | None:
-    """Why the final evaluation is not started now (`NO_EVAL_AFTER_ENV` has passed), or
-    `None`. A value that is not a number is a configuration error."""
-    raw = os.environ.get(NO_EVAL_AFTER_ENV, "").strip()
-    if not raw:
-        return None
-    try:
-        limit = float(raw)
-    except ValueError:
-        raise ConfigError(
-            f"{NO_EVAL_AFTER_ENV}={raw!r} is not a Unix time (seconds); unset it or pass "
-            f"a number (python -m safe_metarl.study --no-eval-after HH:MM sets it)"
-        ) from None
-    now = time.time() if now is None else now
-    if now <= limit:
-        return None
-    stamp = time.strftime("%H:%M", time.localtime(limit))
-    return f"{DEFERRED}: past {stamp} ({NO_EVAL_AFTER_ENV}); re-run to evaluate"
 
 
 def _rollout_stats(

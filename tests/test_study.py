@@ -10,7 +10,7 @@ import pytest
 
 from safe_metarl import study
 from safe_metarl.errors import ConfigError
-from safe_metarl.train import DEFERRED, NO_EVAL_AFTER_ENV, eval_deferred
+from safe_metarl.runtime import DEFERRED, NO_EVAL_AFTER_ENV, eval_deferred
 
 GRID = """
 budgets: {cruise: 240}
