@@ -113,6 +113,7 @@ filter:
   robust: null
   robust_model_error: true
   substeps: 10
+  margin_reuse: 1
 logger:
   backend: csv
   project: safe_metarl
