@@ -85,6 +85,7 @@ class TestBench:
         assert row["ms_system"] > 0 and row["ms_tuned"] > 0
         assert abs(row["speedup"] - row["ms_system"] / row["ms_tuned"]) < 1e-12
         assert res["machine"]["allocator"].startswith("allocator:")
+        assert "2 processes per task (system, tuned)" in res["note"]  # --quick: one pair
 
     def test_filter_quick(self):
         res = main(["filter", "--quick", "--backends", "clarabel"])
@@ -191,6 +192,7 @@ class TestBench:
             (["margin", "--min-reps", "0"], "--min-reps must be >= 1, got 0"),
             (["env", "--batches", "32,0"], "--batches must be >= 1 each, got [0]"),
             (["margin", "--reuse", "0,5"], "--reuse must be >= 1 each, got [0]"),
+            (["allocator", "--pairs", "0"], "--pairs must be >= 1, got 0"),
         ],
     )
     def test_a_count_below_one_is_refused_before_timing(self, capsys, argv, says):

@@ -11,7 +11,6 @@ from pathlib import Path
 import pytest
 
 from safe_metarl.algos import algo_names
-from safe_metarl.modules.registry import backbone_names
 from safe_metarl.train import Preempted, PreemptionSignals
 
 pytest.importorskip("hydra_plugins.hydra_submitit_launcher")
@@ -33,16 +32,14 @@ def test_smoke_grid_with_submitit_local(tmp_path):
         "experiment=smoke",
         "hydra/launcher=submitit_local",
         f"hydra.sweep.dir={tmp_path}",
+        # one job per algorithm (every cell of the grid runs in test_grid, basic launcher)
+        "backbone=gru",
         "total_frames=120",
         "eval.episodes=3",
     )
     assert r.returncode == 0, r.stderr[-3000:]
     runs = sorted(p.parent.relative_to(tmp_path) for p in tmp_path.rglob("eval.json"))
-    want = sorted(
-        (tmp_path / a / b / "cruise" / "seed0").relative_to(tmp_path)
-        for a in algo_names()
-        for b in backbone_names()
-    )
+    want = sorted(Path(a, "gru", "cruise", "seed0") for a in algo_names())
     assert runs == want
     for run in runs:  # each job wrote its resolved config and checkpoint
         assert (tmp_path / run / "config.yaml").exists()
@@ -58,7 +55,7 @@ def test_local_parallel_jobs_with_joblib(tmp_path):
         "hydra.launcher.n_jobs=2",
         f"hydra.sweep.dir={tmp_path}",
         "algo=ppo",
-        "backbone=gru,mlp",
+        "backbone=gru",
         "seed=0,1",
         "total_frames=120",
         "eval.episodes=3",
@@ -68,7 +65,7 @@ def test_local_parallel_jobs_with_joblib(tmp_path):
         p.parent.relative_to(tmp_path).as_posix(): json.loads(p.read_text())
         for p in tmp_path.rglob("eval.json")
     }
-    assert set(evals) == {f"ppo/{b}/cruise/seed{s}" for b in ("gru", "mlp") for s in (0, 1)}
+    assert set(evals) == {f"ppo/gru/cruise/seed{s}" for s in (0, 1)}
     assert all(e["frames"] == 120 and e["seed"] == int(k[-1]) for k, e in evals.items())
     # each job seeds itself from its config: the basic launcher gives the same numbers
     basic = tmp_path / "basic"
@@ -107,7 +104,9 @@ def test_submitit_preemption_checkpoints_requeues_and_resumes(tmp_path):
     """USR2 to a running submitit job (what Slurm sends on preemption or before a time
     limit): training checkpoints at the next batch, submitit requeues the job and the
     requeued job resumes from the checkpoint to the full frame count."""
-    frames, every = 64_000, 6_400
+    # 8 envs x 40 steps = 320 frames a batch, a checkpoint (and a log row) every batch:
+    # ten batches, the signal after the first checkpoint
+    frames, every = 3_200, 320
     proc = subprocess.Popen(
         [
             sys.executable,
@@ -117,6 +116,13 @@ def test_submitit_preemption_checkpoints_requeues_and_resumes(tmp_path):
             "hydra/launcher=submitit_local",
             f"hydra.sweep.dir={tmp_path}",
             f"total_frames={frames}",
+            "num_envs=8",
+            "algo.rollout_len=40",
+            "algo.chunk_len=20",
+            "algo.burn_in=5",
+            "backbone.hidden_size=8",
+            "backbone.mlp_cells=[8]",
+            "task.settings.horizon=40",
             f"checkpoint_every_frames={every}",
             "eval.episodes=4",
             "progress=false",

@@ -376,7 +376,14 @@ def test_report_on_two_small_trained_runs_and_the_fixed_baseline(tmp_path):
     from tests.tiny import TINY
 
     # the scenario's own horizon (200 steps): the report's panels need whole episodes
-    tiny = [*TINY, "total_frames=240", "task.settings.horizon=null", "logger=none"]
+    # no final evaluation in training: the evaluate calls below write each eval.json
+    tiny = [
+        *TINY,
+        "total_frames=240",
+        "task.settings.horizon=null",
+        "logger=none",
+        "eval.at_end=false",
+    ]
     runs = {}
     with initialize_config_module(config_module="safe_metarl.conf", version_base=None):
         for backbone in ("gru", "mlp"):

@@ -93,6 +93,12 @@ def _parser() -> tuple[argparse.ArgumentParser, dict[str, argparse.ArgumentParse
     al.add_argument("--margin", default="da", choices=["none", "da"], help="filter.margin")
     al.add_argument("--budget", type=float, default=2.0, help="timing budget per cell (s)")
     al.add_argument("--min-reps", type=int, default=3, help="fewest timed steps per cell")
+    al.add_argument(
+        "--pairs",
+        type=int,
+        default=2,
+        help="fresh-process pairs per task, alternating (system, tuned), (tuned, system)",
+    )
 
     f = sub.add_parser(
         "filter", parents=[shared], help="`env` for one task (the original subcommand)"
@@ -200,7 +206,7 @@ def _parser() -> tuple[argparse.ArgumentParser, dict[str, argparse.ArgumentParse
 #: given on the command line still win
 QUICK = {
     "margin": {"tasks": ["cruise", "docking"], "batches": [4], "budget": 0.0, "min_reps": 2},
-    "allocator": {"tasks": ["cruise"], "batches": [4], "budget": 0.0, "min_reps": 2},
+    "allocator": {"tasks": ["cruise"], "batches": [4], "budget": 0.0, "min_reps": 2, "pairs": 1},
     # max_step_s: the skip predicts batch 8 as 8x batch 1 (an upper bound), which on a
     # loaded machine passes 5 s for inspection's per-env Clarabel path; the tiny sizes run
     "env": {"batches": [1, 8], "budget": 0.0, "min_reps": 2, "loop_envs": 3, "max_step_s": 60.0},
@@ -321,7 +327,7 @@ def _check_choices(args) -> None:
         raise ConfigError(
             f"--backends: unknown QP backends {bad}; valid choices: {', '.join(valid['backends'])}"
         )
-    for flag in ("loop_envs", "min_reps", "reps", "steps", "batch"):  # counts: at least one
+    for flag in ("loop_envs", "min_reps", "reps", "steps", "batch", "pairs"):  # counts: >= 1
         v = getattr(args, flag, None)
         if v is not None and v < 1:
             raise ConfigError(f"--{flag.replace('_', '-')} must be >= 1, got {v}")
@@ -382,7 +388,13 @@ def _dispatch(args) -> dict:
 
         common.check_tasks(args.tasks)
         return bench_allocator(
-            args.tasks, args.batches, args.budget, args.min_reps, args.margin, args.threads
+            args.tasks,
+            args.batches,
+            args.budget,
+            args.min_reps,
+            args.margin,
+            args.threads,
+            pairs=args.pairs,
         )
     if args.cmd == "filter":
         from safe_metarl.bench.env import bench_env_task

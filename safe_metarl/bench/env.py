@@ -229,13 +229,15 @@ def bench_allocator(
     min_reps: int = 3,
     margin: str = "da",
     threads: int = 1,
+    pairs: int = 2,
 ) -> dict:
     """The C allocator's share of a filtered env step: glibc's own behaviour
     (`allocator=system`: its thresholds start at 128 kB and move with the program)
     against `allocator=tuned`, each in a fresh process (a process cannot go back to
-    glibc's moving thresholds once `mallopt` has set them), four processes per task in
-    the order system, tuned, tuned, system, keeping the best of each pair (a drift of the
-    machine's load favours neither). Fixed gains, the packaged filter with
+    glibc's moving thresholds once `mallopt` has set them), `pairs` pairs of processes per
+    task in alternating order (the default two: system, tuned, tuned, system), keeping the
+    best of each setting (with an even count a drift of the machine's load favours
+    neither; `--quick` runs one pair). Fixed gains, the packaged filter with
     `filter.margin=margin`. Speed only: both give the same numbers.
 
     Returns:
@@ -244,10 +246,11 @@ def bench_allocator(
     import subprocess
     import sys
 
+    modes = [m for i in range(pairs) for m in (("system", "tuned"), ("tuned", "system"))[i % 2]]
     rows = []
     for task in tasks:
         ms: dict[str, dict[int, float]] = {"system": {}, "tuned": {}}
-        for mode in ("system", "tuned", "tuned", "system"):
+        for mode in modes:
             spec = json.dumps([task, list(batches), budget_s, min_reps, margin, mode, threads])
             code = "import sys; from safe_metarl.bench.env import _allocator_child as c; c(sys.argv[1])"
             out = subprocess.run(
@@ -273,8 +276,8 @@ def bench_allocator(
     return {
         "results": rows,
         "note": "system: glibc's own thresholds (a fresh process, no mallopt); tuned: "
-        "allocator=tuned. Four processes per task (system, tuned, tuned, system); the best "
-        "of each pair.",
+        f"allocator=tuned. {2 * pairs} processes per task ({', '.join(modes)}); the best "
+        "of each setting.",
     }
 
 

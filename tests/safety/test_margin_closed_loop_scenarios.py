@@ -74,16 +74,9 @@ DOCK = [
 
 
 def test_docking_at_the_papers_step_no_violation():
-    over = [*DOCK, "task.settings.horizon=300"]
-    off = _run("docking", "none", 24, over)
-    on = _run("docking", "da", 24, over)
-    print(
-        "docking dt=0.1 s: margin off",
-        off["certified_violations"],
-        "on",
-        on["certified_violations"],
-        f"(QP failures {on['qp_failures']})",
-    )
+    # the margin's side only (the off-side comparison with teeth is the long step's, below)
+    on = _run("docking", "da", 24, [*DOCK, "task.settings.horizon=300"])
+    print("docking dt=0.1 s: margin on", on["certified_violations"], on["qp_failures"])
     assert on["certified_violations"] == 0 and on["qp_failures"] <= 2
 
 
@@ -118,15 +111,8 @@ INSPECT = [
 
 
 def test_inspection_one_second_step_pushed_at_the_chief():
-    off = _run("inspection", "none", 8, INSPECT, nominal=[-0.6, -0.6, 0.0])
     on = _run("inspection", "da", 8, INSPECT, nominal=[-0.6, -0.6, 0.0])
-    print(
-        "inspection dt=1 s: margin off",
-        off["certified_violations"],
-        "on",
-        on["certified_violations"],
-        f"(QP failures {on['qp_failures']})",
-    )
+    print("inspection dt=1 s: margin on", on["certified_violations"], on["qp_failures"])
     assert on["certified_violations"] == 0
     assert on["qp_failures"] <= 4
 
