@@ -33,10 +33,10 @@ train: install ## train the embedded default (cruise control, PPO + GRU) and pri
 
 test: install ## run the default (fast, CPU) test suite and lint
 	$(VENV)/bin/ruff check --no-cache .
-	$(PY) -m pytest -n $(TEST_JOBS) $(ARGS)
+	$(PY) -m pytest -n $(TEST_JOBS) --dist worksteal $(ARGS)
 
 test-slow: install ## run the slow tests too (short training runs)
-	$(PY) -m pytest -n $(TEST_JOBS) -m "not gpu" $(ARGS)
+	$(PY) -m pytest -n $(TEST_JOBS) --dist worksteal -m "not gpu" $(ARGS)
 
 test-slurm: install ## the Slurm test: starts a single-node Slurm here (root; tools/slurm_local.sh) and runs the smoke grid on it
 	$(PY) -m pytest -m slurm -rs $(ARGS)

@@ -222,6 +222,7 @@ def test_bank_saved_to_a_file_and_loaded_back_gives_the_same_evaluation(tmp_path
                 "eval.episodes=6",
                 "progress=false",
                 "eval.save_bank=true",
+                "task.settings.horizon=50",  # the bank's cases, not whole episodes
                 f"output_dir={tmp_path / 'a'}",
             ],
             name="evaluate",
@@ -240,6 +241,7 @@ def test_bank_saved_to_a_file_and_loaded_back_gives_the_same_evaluation(tmp_path
                 "eval.episodes=6",
                 "progress=false",
                 "eval.bank_seed=1",
+                "task.settings.horizon=50",
                 f"eval.bank_file={path}",
                 f"output_dir={tmp_path / 'b'}",
             ],

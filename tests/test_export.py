@@ -44,7 +44,11 @@ def _replay(fn, state, rec, dtype=torch.float32):
     return out
 
 
-@pytest.mark.parametrize(("task", "backbone"), [("docking", "mlp"), ("cruise", "lstm")])
+@pytest.mark.parametrize(
+    ("task", "backbone"),
+    # docking's margin graph compiles for about a minute: `make test-slow`
+    [pytest.param("docking", "mlp", marks=pytest.mark.slow), ("cruise", "lstm")],
+)
 def test_exported_controller_matches_the_training_path(task, backbone):
     torch.manual_seed(0)
     cfg = compose_cfg(task, backbone, qp="enumerate", margin="da")

@@ -31,6 +31,7 @@ def test_cell_builds(algo, backbone, task):
     assert a.actor is not None and a.frames == 0
 
 
+@pytest.mark.slow  # ~1 min; `make test-slow`
 def test_smoke_experiment_runs_every_cell(tmp_path):
     r = subprocess.run(
         [

@@ -32,7 +32,7 @@ def test_smoke_grid_with_submitit_local(tmp_path):
         "experiment=smoke",
         "hydra/launcher=submitit_local",
         f"hydra.sweep.dir={tmp_path}",
-        # one job per algorithm (every cell of the grid runs in test_grid, basic launcher)
+        # one job per algorithm (every cell of the grid: test_grid, marked slow)
         "backbone=gru",
         "total_frames=120",
         "eval.episodes=3",

@@ -110,6 +110,7 @@ INSPECT = [
 ]
 
 
+@pytest.mark.slow  # ~1 min; `make test-slow`
 def test_inspection_one_second_step_pushed_at_the_chief():
     on = _run("inspection", "da", 8, INSPECT, nominal=[-0.6, -0.6, 0.0])
     print("inspection dt=1 s: margin on", on["certified_violations"], on["qp_failures"])
