@@ -77,6 +77,15 @@ class TestBench:
         assert all(abs(r["ratio"] - r["ms_da"] / r["ms_none"]) < 1e-12 for r in rows)
         assert all(r["cpu_ms_da"] > 0 and r["cpu_ms_none"] > 0 for r in rows)
         assert all(abs(r["cpu_ratio"] - r["cpu_ms_da"] / r["cpu_ms_none"]) < 1e-12 for r in rows)
+        assert all(r["expansion"] == "compact" and "cpu_speedup_vs_dense" not in r for r in rows)
+
+    def test_margin_quick_dense(self):
+        rows = main(["margin", "--quick", "--tasks", "docking", "--dense"])["results"]
+        assert [r["expansion"] for r in rows] == ["compact", "dense"]
+        compact, dense = rows
+        assert dense["cpu_speedup_vs_dense"] == 1.0
+        ratio = dense["cpu_ms_da"] / compact["cpu_ms_da"]
+        assert abs(compact["cpu_speedup_vs_dense"] - ratio) < 1e-12
 
     def test_allocator_quick(self):
         res = main(["allocator", "--quick"])

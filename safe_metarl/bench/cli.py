@@ -82,6 +82,12 @@ def _parser() -> tuple[argparse.ArgumentParser, dict[str, argparse.ArgumentParse
         help="also time filter.margin_reuse=R for each R (e.g. 2,5): one margin expansion "
         "per R filter substeps (tasks with at least R substeps)",
     )
+    mg.add_argument(
+        "--dense",
+        action="store_true",
+        help="also time the margin's expansion on dense DA coefficients (every monomial of "
+        "the basis; the compact default gives the same margins to the last bit)",
+    )
 
     al = sub.add_parser(
         "allocator",
@@ -382,7 +388,9 @@ def _dispatch(args) -> dict:
         from safe_metarl.bench.env import bench_margin
 
         common.check_tasks(args.tasks)
-        return bench_margin(args.tasks, args.batches, args.budget, args.min_reps, args.reuse)
+        return bench_margin(
+            args.tasks, args.batches, args.budget, args.min_reps, args.reuse, args.dense
+        )
     if args.cmd == "allocator":
         from safe_metarl.bench.env import bench_allocator
 

@@ -302,12 +302,22 @@ def _allocator_child(spec: str) -> None:
     print(json.dumps(out), flush=True)
 
 
+def _dense_margin(env) -> None:
+    """Switch every safety filter's margin in `env` to dense DA coefficients."""
+    found = [t for t in env.transform.modules() if getattr(t, "margin_fn", None) is not None]
+    if not found:
+        raise RuntimeError("bench margin --dense: the env has no margin to switch")
+    for t in found:
+        t.margin_fn.compact = False
+
+
 def bench_margin(
     tasks: Sequence[str],
     batches: Sequence[int] = (32, 1024),
     budget_s: float = 2.0,
     min_reps: int = 3,
     reuse: Sequence[int] = (),
+    dense: bool = False,
 ) -> dict:
     """The time-sampled margin's cost: filtered env steps with `filter.margin` none vs da.
 
@@ -316,11 +326,14 @@ def bench_margin(
     sides, so the ratio is the margin's alone). The goal of the issue "The paper's filter"
     is `ratio <= 2` at batch 1024. `reuse`: also time `filter.margin_reuse=r` for each
     `r` (tasks with at least `r` filter substeps), one row each, against the same margin-off
-    timing.
+    timing. `dense`: also time the margin expanded on dense DA coefficients
+    (`TimeSampledMargin(compact=False)`, the expansion before compact coefficients; the
+    same margins to the last bit), a row with `expansion: dense`.
 
     Returns:
-        `{"results": [{"task", "batch", "substeps", "margin_reuse", "ms_none", "ms_da",
-        "ratio", "cpu_ms_none", "cpu_ms_da", "cpu_ratio", "cpu_speedup_vs_reuse1"}, ...]}`:
+        `{"results": [{"task", "batch", "substeps", "margin_reuse", "expansion", "ms_none",
+        "ms_da", "ratio", "cpu_ms_none", "cpu_ms_da", "cpu_ratio", "cpu_speedup_vs_reuse1",
+        "cpu_speedup_vs_dense"}, ...]}` (the last where `dense` ran):
         wall-clock and CPU-time medians per step (read the CPU ratio where other jobs share
         the cores; see `Timing.cpu_seconds`).
     """
@@ -330,6 +343,8 @@ def bench_margin(
     for task in tasks:
         cfgs = {("none", 1): compose_cfg(task, qp="batched", margin="none")}
         cfgs[("da", 1)] = compose_cfg(task, qp="batched", margin="da")
+        if dense:
+            cfgs[("dense", 1)] = cfgs[("da", 1)]
         substeps = int(cfgs[("da", 1)].filter.get("substeps", 1))
         for r in sorted({int(r) for r in reuse if 1 < int(r) <= substeps}):
             over = [f"filter.margin_reuse={r}"]
@@ -339,6 +354,8 @@ def bench_margin(
             ms, cpu = {}, {}
             for key, cfg in cfgs.items():
                 env = make_env(cfg, B, 0)
+                if key[0] == "dense":
+                    _dense_margin(env)
                 t = time_adaptive(
                     batched_stepper(env, action.expand(B, -1).clone()), budget_s, min_reps=min_reps
                 )
@@ -353,6 +370,7 @@ def bench_margin(
                         "batch": B,
                         "substeps": substeps,
                         "margin_reuse": key[1],
+                        "expansion": "dense" if key[0] == "dense" else "compact",
                         "ms_none": ms[("none", 1)],
                         "ms_da": ms[key],
                         "ratio": ms[key] / ms[("none", 1)],
@@ -361,6 +379,7 @@ def bench_margin(
                         "cpu_ms_da": cpu[key],
                         "cpu_ratio": cpu[key] / cpu[("none", 1)],
                         "cpu_speedup_vs_reuse1": cpu[("da", 1)] / cpu[key],
+                        **({"cpu_speedup_vs_dense": cpu[("dense", 1)] / cpu[key]} if dense else {}),
                     }
                 )
     return {"results": rows, "goal": "ratio = ms_da / ms_none <= 2 at batch 1024"}

@@ -41,6 +41,26 @@ bound linear coefficient`), and module functions of the same names (`sqrt exp lo
 cos atan atan2 abs` also accept tensors and numbers), the reductions [`sum`][safe_metarl.maths.da.sum]
 and [`norm`][safe_metarl.maths.da.norm] (DA or tensor) and [`stack`][safe_metarl.maths.da.stack].
 
+**Compact coefficients.** A DA of order 5 in 7 variables has 792 coefficients, but the
+quantities of a system's formulas have far fewer: a state component `x_i` has two (the
+constant and $\delta_i$), a barrier of the position alone none in the velocities, a product
+of such factors only the monomials of the variables it involves. [`DA.compact`][safe_metarl.maths.da.DA.compact]
+stores only the columns of a [`Support`][safe_metarl.maths.da.Support] (a sorted set of
+monomial indices, interned per basis); [`ops.expand_state(..., compact=True)`][safe_metarl.systems.ops.expand_state]
+builds a compact state, and every operation on compact operands stays compact: sums on
+the union of the supports, products on the pairs of the two supports (their output
+support and kernel plan computed once and cached), the elementary functions through the
+same series, batch indexing dropping the columns that are zero in its result, and the
+gradient, truncation and reductions on the support. The arithmetic is the dense one with
+the absent (exactly zero) terms left out: products visit the non-zero pairs in the same
+order (`da_native.mul_compact`), and [`sum`][safe_metarl.maths.da.sum] adds batch terms one
+after the other on either storage, so compact and dense coefficients agree to the last
+bit (`tests/maths/test_da_compact.py`). `coeffs` always returns the dense coefficients (a
+compact DA scatters them: a copy), `values` what is stored. Any operation without a
+compact path (`deriv`, `evaluate`, `bound`, mixing with a dense DA) runs on the dense
+coefficients, so compactness is a speed property only. The time-sampled margin expands on
+compact coefficients on CPU (`TimeSampledMargin(compact=True)`, the default).
+
 Conventions follow DACE (the C library behind `daceypy`, used as the test oracle), except
 that variables are numbered from 0 (DACE numbers them from 1) and [`abs`][safe_metarl.maths.da.DA.abs] is the
 sign-flip $a \operatorname{sign}(a_0)$ (DACE's `abs` is a norm).
@@ -55,12 +75,14 @@ from collections.abc import Sequence
 from typing import Any
 
 import torch
+from torch import Tensor
 
 from safe_metarl.maths import da_native
 
 __all__ = [
     "DA",
     "DABasis",
+    "Support",
     "abs",
     "atan",
     "atan2",
@@ -75,6 +97,7 @@ __all__ = [
     "sqrt",
     "stack",
     "sum",
+    "support",
 ]
 
 _DTYPE = torch.float64
@@ -189,6 +212,9 @@ class DABasis:
         self._grad_tables = {self.size: (self._grad_src, self._grad_fac)}
         self._mul_tables = {(0, 0): (self.mul_left, self.mul_right, self.mul_out)}
         self._native = False  # the compiled kernel's lookup, built on first use
+        self._pairs = None  # (M, M) product monomial or -1, for compact product plans
+        self._supports: dict[tuple[int, ...], Support] = {}  # interned compact supports
+        self._plans: dict[tuple, Any] = {}  # compact unions, products, gradients
 
     def _mul_table(
         self, min_left: int = 0, min_right: int = 0
@@ -197,10 +223,15 @@ class DABasis:
         key = (min_left, min_right)
         table = self._mul_tables.get(key)
         if table is None:
-            keep = (self.degrees[self.mul_left] >= min_left) & (
-                self.degrees[self.mul_right] >= min_right
-            )
-            table = (self.mul_left[keep], self.mul_right[keep], self.mul_out[keep])
+            # built from Python lists, not tensor ops: a table first needed while a graph
+            # is traced (torch.export) must be a constant, not a data-dependent mask
+            deg = self.degrees.tolist()
+            lefts, rights = self.mul_left.tolist(), self.mul_right.tolist()
+            keep = [k for k, (lo, r) in enumerate(zip(lefts, rights, strict=True))
+                    if deg[lo] >= min_left and deg[r] >= min_right]  # fmt: skip
+            index = torch.tensor(keep, dtype=torch.long, device=self.device)
+            table = tuple(t.index_select(0, index) for t in (self.mul_left, self.mul_right,
+                                                             self.mul_out))  # fmt: skip
             self._mul_tables[key] = table
         return table
 
@@ -339,6 +370,8 @@ def _compose(x: DA, series: torch.Tensor) -> DA:
         series: Taylor coefficients `f^(k)(x0) / k!`, shape `(*batch, order + 1)`
             broadcastable with `x`'s batch (or `(order + 1,)`).
     """
+    if x.support is not None:
+        return _compose_compact(x, series)
     basis = x.basis
     xbar = x.coeffs * basis._nonconst
     out = series[..., 0].unsqueeze(-1) * basis._e0
@@ -367,6 +400,254 @@ def _atan_nilpotent(z: DA) -> DA:
     order = z.basis.order
     series = [0.0 if k % 2 == 0 else (-1.0) ** ((k - 1) // 2) / k for k in range(order + 1)]
     return _compose(z, torch.tensor(series, dtype=_DTYPE, device=z.coeffs.device))
+
+
+# ---------------------------------------------------------------------------------------------
+# Compact coefficients
+# ---------------------------------------------------------------------------------------------
+
+
+class Support:
+    """A sorted set of monomial indices of one basis: the columns a compact DA stores.
+
+    Interned per basis ([`support`][safe_metarl.maths.da.support]), so plans can be cached
+    by identity.
+
+    Attributes:
+        idx: LongTensor `(S,)`, increasing monomial indices (on the basis's device).
+        size: `S`.
+        has_const: whether the constant monomial (index 0) is among them.
+        deg32: int32 `(S,)` on CPU, their degrees (non-decreasing), for the kernel.
+    """
+
+    __slots__ = ("deg32", "has_const", "idx", "key", "size")
+
+    def __init__(self, key: tuple[int, ...], basis: DABasis):
+        self.key = key
+        self.idx = torch.tensor(key, dtype=torch.long, device=basis.device)
+        self.size = len(key)
+        self.has_const = bool(key) and key[0] == 0
+        self.deg32 = basis.degrees[self.idx].to("cpu", torch.int32).contiguous()
+
+    def __repr__(self) -> str:
+        return f"Support(size={self.size})"
+
+
+def support(basis: DABasis, indices: torch.Tensor | Sequence[int]) -> Support:
+    """The interned [`Support`][safe_metarl.maths.da.Support] of `basis` holding `indices`
+    (any order, repeats allowed)."""
+    if isinstance(indices, torch.Tensor):
+        indices = indices.reshape(-1).tolist()
+    key = tuple(sorted({int(i) for i in indices}))
+    if key and not (0 <= key[0] and key[-1] < basis.size):
+        raise IndexError(f"monomial indices must lie in [0, {basis.size}), got {key[0]}..{key[-1]}")
+    out = basis._supports.get(key)
+    if out is None:
+        out = Support(key, basis)
+        basis._supports[key] = out
+    return out
+
+
+def _pruned(values: torch.Tensor, basis: DABasis, supp: Support) -> DA:
+    """A compact DA without the columns that are zero throughout `values`."""
+    if values.numel() == 0:
+        return DA.compact(values, basis, supp)
+    used = (values.reshape(-1, supp.size) != 0).any(0).tolist()
+    if all(used):
+        return DA.compact(values, basis, supp)
+    keep = [k for k, u in enumerate(used) if u]
+    out = support(basis, [supp.key[k] for k in keep])
+    index = torch.tensor(keep, dtype=torch.long, device=values.device)
+    return DA.compact(values.index_select(-1, index), basis, out)
+
+
+def _union(basis: DABasis, a: Support, b: Support) -> tuple[Support, Tensor | None, Tensor | None]:
+    """`(a | b, positions of a's columns in it, positions of b's)`; `None`: the same set."""
+    key = ("union", id(a), id(b))
+    plan = basis._plans.get(key)
+    if plan is None:
+        u = a if a is b else support(basis, a.key + b.key)
+        pos = {m: k for k, m in enumerate(u.key)}
+        dev = basis.device
+
+        def where(s: Support):
+            if s is u:
+                return None
+            return torch.tensor([pos[m] for m in s.key], dtype=torch.long, device=dev)
+
+        plan = (u, where(a), where(b))
+        basis._plans[key] = plan
+    return plan
+
+
+def _embed(values: Tensor, size: int, pos: Tensor | None) -> Tensor:
+    """`values` in the columns `pos` of `size` columns (zeros elsewhere)."""
+    if pos is None:
+        return values
+    return values.new_zeros(*values.shape[:-1], size).index_copy(-1, pos, values)
+
+
+def _add_compact(a: DA, b: DA, sign: float) -> DA:
+    """`a + sign * b` on the union of the supports (the dense sums, column by column)."""
+    u, pa, pb = _union(a.basis, a.support, b.support)
+    if a._c.shape[:-1] == b._c.shape[:-1] and pb is not None:
+        # b's columns added into a's embedding: the same one addition per column as the
+        # dense sum (a column b lacks keeps a's value, which `+ 0` would not change)
+        out = a._c.clone() if pa is None else _embed(a._c, u.size, pa)
+        return DA.compact(out.index_add_(-1, pb, b._c, alpha=sign), a.basis, u)
+    ca, cb = _embed(a._c, u.size, pa), _embed(b._c, u.size, pb)
+    return DA.compact(ca + cb if sign > 0 else ca - cb, a.basis, u)
+
+
+def _with_const(x: DA) -> DA:
+    """A compact `x` whose support holds the constant monomial."""
+    if x.support.has_const:
+        return x
+    u, px, _ = _union(x.basis, x.support, support(x.basis, (0,)))
+    return DA.compact(_embed(x._c, u.size, px), x.basis, u)
+
+
+def _add_const_compact(x: DA, value: Tensor | float) -> DA:
+    """`x + value` (a number or a batch tensor) on a compact `x`, as `_add_const`."""
+    x = _with_const(x)
+    e0 = (torch.arange(x.support.size, device=x._c.device) == 0).to(_DTYPE)
+    if isinstance(value, torch.Tensor):
+        return DA.compact(x._c + value.unsqueeze(-1) * e0, x.basis, x.support)
+    return DA.compact(x._c + value * e0, x.basis, x.support)
+
+
+def _common_support(xs: Sequence[DA]) -> tuple[list[Tensor], Support]:
+    """The stored values of compact `xs` on the union of their supports."""
+    basis, u = xs[0].basis, xs[0].support
+    for x in xs[1:]:
+        u = _union(basis, u, x.support)[0]
+    return [_embed(x._c, u.size, _union(basis, x.support, u)[1]) for x in xs], u
+
+
+def _pair_table(basis: DABasis) -> Tensor:
+    """`(M, M)` long: the product monomial of each pair of monomials, `-1` outside."""
+    if basis._pairs is None:
+        m = basis.size
+        tab = torch.full((m * m,), -1, dtype=torch.long, device=basis.device)
+        tab[basis.mul_left * m + basis.mul_right] = basis.mul_out
+        basis._pairs = tab.reshape(m, m)
+    return basis._pairs
+
+
+def _mul_plan(basis: DABasis, a: Support, b: Support, min_left: int, min_right: int):
+    """The product of supports `a`, `b`: `(out support, kernel plan, (left, right, out))`.
+
+    The kernel plan is `da_native.mul_compact`'s; the triple lists the pairs in the dense
+    table's order (increasing left monomial, then right) for the PyTorch path.
+    """
+    key = ("mul", id(a), id(b), min_left, min_right)
+    plan = basis._plans.get(key)
+    if plan is None:
+        sub = _pair_table(basis)[a.idx][:, b.idx]  # (Sa, Sb)
+        deg = basis.degrees
+        valid = (sub >= 0) & (deg[a.idx][:, None] >= min_left) & (deg[b.idx][None, :] >= min_right)
+        out = support(basis, sub[valid])
+        pos = torch.searchsorted(out.idx, sub.clamp(min=0))
+        tab = torch.where(valid, pos, torch.full_like(pos, -1))
+        left, right = torch.nonzero(valid, as_tuple=True)
+        kernel = (tab.to("cpu", torch.int32).contiguous(), a.deg32, b.deg32, out.size, basis.order)
+        plan = (out, kernel, (left, right, tab[left, right]))
+        basis._plans[key] = plan
+    return plan
+
+
+def _mul_compact(a: DA, b: DA, min_left: int = 0, min_right: int = 0) -> DA:
+    """The truncated product of compact DAs: `_mul_coeffs`'s sums on the supports only."""
+    basis = a.basis
+    out, kernel, (left, right, index) = _mul_plan(basis, a.support, b.support, min_left, min_right)
+    sa, sb = a._c.shape[:-1], b._c.shape[:-1]
+    shape = sa if sa == sb else torch.broadcast_shapes(sa, sb)
+    ca = a._c if sa == shape else a._c.expand(*shape, a.support.size)
+    cb = b._c if sb == shape else b._c.expand(*shape, b.support.size)
+    if out.size == 0 or ca.numel() == 0 or cb.numel() == 0:  # a factor with no columns
+        return DA.compact(ca.new_zeros(*shape, out.size), basis, out)
+    if da_native.usable(ca, cb):
+        return DA.compact(da_native.mul_compact(ca, cb, kernel, min_left, min_right), basis, out)
+    a_t = ca.reshape(-1, a.support.size).t()
+    b_t = cb.reshape(-1, b.support.size).t()
+    n = a_t.shape[1]
+    chunk = n if ca.device.type != "cpu" else max(64, _CPU_CHUNK_ELEMS // max(1, left.numel()))
+    outs = []
+    for start in range(0, max(n, 1), chunk):
+        a_c, b_c = a_t[:, start : start + chunk], b_t[:, start : start + chunk]
+        zeros = torch.zeros(out.size, a_c.shape[1], dtype=_DTYPE, device=ca.device)
+        outs.append(zeros.index_add(0, index, a_c[left] * b_c[right]))
+    res = outs[0] if len(outs) == 1 else torch.cat(outs, 1)
+    return DA.compact(res.t().reshape(*shape, out.size), basis, out)
+
+
+def _int_pow_compact(x: DA, p: int) -> DA:
+    """`x ** p` for `p >= 1`, the dense path's sequence of products."""
+    base, result = x, None
+    while True:
+        if p & 1:
+            result = base if result is None else _mul_compact(result, base)
+        p >>= 1
+        if not p:
+            break
+        base = _mul_compact(base, base)
+    return result
+
+
+def _compose_compact(x: DA, series: Tensor) -> DA:
+    """`_compose` on a compact DA (the same products and sums, on supports)."""
+    basis = x.basis
+    if x.support.has_const:  # xbar: x without its constant
+        xbar = DA.compact(x._c[..., 1:], basis, support(basis, x.support.key[1:]))
+    else:
+        xbar = x
+    const = support(basis, (0,))
+    out = DA.compact(series[..., 0].unsqueeze(-1) * torch.ones(1, dtype=_DTYPE, device=x._c.device),
+                     basis, const)  # fmt: skip
+    power = xbar
+    for k in range(1, basis.order + 1):
+        if k > 1:
+            power = _mul_compact(power, xbar, k - 1, 1)
+        out = out + power * series[..., k]
+    return out
+
+
+def gradient_compact(b: DA, size: int, basis: DABasis, inv_scale: Tensor | None = None) -> DA:
+    """`∇ b` of a compact DA as a compact DA of batch `(*batch, nvars)` in `basis` (a
+    prefix of `b`'s, `size` its monomial count): `gradient_coeffs` on the support only."""
+    src_b = b.basis
+    key = ("grad", id(b.support), size)
+    plan = src_b._plans.get(key)
+    if plan is None:
+        n, S = src_b.nvars, b.support.size
+        pos = torch.full((src_b.size + 1,), S, dtype=torch.long, device=src_b.device)
+        pos[b.support.idx] = torch.arange(S, device=src_b.device)
+        src = src_b._grad_src.reshape(n, src_b.size)[:, :size]  # (n, size), M = no source
+        gather = pos[src]  # (n, size): column of b, or S (a zero column)
+        present = (gather < S).any(0)
+        out = support(basis, torch.nonzero(present).flatten())
+        gather = gather[:, out.idx].reshape(-1).contiguous()
+        fac = src_b._grad_fac[:, :size][:, out.idx].contiguous()
+        plan = (out, gather, fac)
+        src_b._plans[key] = plan
+    out, gather, fac = plan
+    c = torch.nn.functional.pad(b._c, (0, 1))
+    g = c.index_select(-1, gather).unflatten(-1, (src_b.nvars, out.size)) * fac
+    if inv_scale is not None:
+        g = g * inv_scale.unsqueeze(-1)
+    return DA.compact(g, basis, out)
+
+
+def truncate_compact(v: DA, basis: DABasis) -> DA:
+    """A compact `v` in the lower-order `basis` (a prefix): its columns below `basis.size`."""
+    key = ("trunc", id(v.support), basis.size)
+    plan = v.basis._plans.get(key)
+    if plan is None:
+        keep = [k for k, m in enumerate(v.support.key) if m < basis.size]
+        plan = (support(basis, [v.support.key[k] for k in keep]), len(keep))
+        v.basis._plans[key] = plan
+    out, k = plan
+    return DA.compact(v._c[..., :k], basis, out)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -405,7 +686,7 @@ class DA:
         basis: the monomial basis.
     """
 
-    __slots__ = ("basis", "coeffs")
+    __slots__ = ("_c", "basis", "support")
     # Let numpy scalars/arrays defer to our reflected operators.
     __array_ufunc__ = None
 
@@ -415,8 +696,36 @@ class DA:
             raise ValueError(
                 f"coeffs must have shape (*batch, {basis.size}), got {tuple(coeffs.shape)}"
             )
-        self.coeffs = coeffs
+        self._c = coeffs
         self.basis = basis
+        self.support = None
+
+    @classmethod
+    def compact(cls, values: torch.Tensor, basis: DABasis, support: Support) -> DA:
+        """A DA that stores only the columns `support` of its coefficients (see
+        "Compact coefficients" in the module doc): `values (*batch, support.size)`."""
+        if values.shape[-1] != support.size:
+            raise ValueError(f"values (*batch, {support.size}) needed, got {tuple(values.shape)}")
+        obj = cls.__new__(cls)
+        obj._c, obj.basis, obj.support = values, basis, support
+        return obj
+
+    @property
+    def coeffs(self) -> torch.Tensor:
+        """The coefficients `(*batch, basis.size)` (a compact DA's, scattered: a copy)."""
+        if self.support is None:
+            return self._c
+        out = self._c.new_zeros(*self._c.shape[:-1], self.basis.size)
+        return out.index_copy(-1, self.support.idx, self._c)
+
+    @property
+    def values(self) -> torch.Tensor:
+        """The stored coefficients: `coeffs`, or a compact DA's `(*batch, support.size)`."""
+        return self._c
+
+    def dense(self) -> DA:
+        """The same polynomial with all `basis.size` coefficients stored."""
+        return self if self.support is None else DA(self.coeffs, self.basis)
 
     # -- constructors ---------------------------------------------------------------------------
 
@@ -472,7 +781,9 @@ class DA:
     @property
     def const(self) -> torch.Tensor:
         """Constant part, shape `(*batch,)` (the value at `dx = 0`)."""
-        return self.coeffs[..., 0]
+        if self.support is not None and not self.support.has_const:
+            return self._c.new_zeros(self._c.shape[:-1])
+        return self._c[..., 0]
 
     def linear(self) -> torch.Tensor:
         """Coefficients of `dx_0 .. dx_{n-1}` (the gradient at `dx = 0`), `(*batch, nvars)`."""
@@ -485,7 +796,7 @@ class DA:
     @property
     def shape(self) -> torch.Size:
         """Batch shape (`coeffs.shape[:-1]`)."""
-        return self.coeffs.shape[:-1]
+        return self._c.shape[:-1]
 
     @property
     def order(self) -> int:
@@ -504,13 +815,24 @@ class DA:
 
     def detach(self) -> DA:
         """The same polynomial, detached from the autograd graph."""
-        return DA(self.coeffs.detach(), self.basis)
+        return self._like(self._c.detach())
 
     def __getitem__(self, index: Any) -> DA:
-        """Index the batch dimensions (`x[0]`, `x[..., 1]`, `x[mask]`)."""
+        """Index the batch dimensions (`x[0]`, `x[..., 1]`, `x[mask]`).
+
+        On a compact DA the columns that are zero in the whole result are dropped (a
+        state's component `x[..., i]` keeps its constant and `dx_i` only)."""
         if not isinstance(index, tuple):
             index = (index,)
-        return DA(self.coeffs[(*index, slice(None))], self.basis)
+        if self.support is None:
+            return DA(self._c[(*index, slice(None))], self.basis)
+        return _pruned(self._c[(*index, slice(None))], self.basis, self.support)
+
+    def _like(self, values: torch.Tensor) -> DA:
+        """A DA of this one's basis and storage (compact or not) from `values`."""
+        if self.support is None:
+            return DA(values, self.basis)
+        return DA.compact(values, self.basis, self.support)
 
     def __repr__(self) -> str:
         return f"DA(batch={tuple(self.shape)}, order={self.order}, nvars={self.nvars})"
@@ -533,7 +855,7 @@ class DA:
     # -- arithmetic -----------------------------------------------------------------------------
 
     def __neg__(self) -> DA:
-        return DA(-self.coeffs, self.basis)
+        return self._like(-self._c)
 
     def __pos__(self) -> DA:
         return self
@@ -543,7 +865,11 @@ class DA:
         if o is None:
             return NotImplemented
         if isinstance(o, DA):
+            if self.support is not None and o.support is not None:
+                return _add_compact(self, o, 1.0)
             return DA(self.coeffs + o.coeffs, self.basis)
+        if self.support is not None:
+            return _add_const_compact(self, o)
         return DA(_add_const(self.coeffs, o, self.basis), self.basis)
 
     __radd__ = __add__
@@ -553,13 +879,19 @@ class DA:
         if o is None:
             return NotImplemented
         if isinstance(o, DA):
+            if self.support is not None and o.support is not None:
+                return _add_compact(self, o, -1.0)
             return DA(self.coeffs - o.coeffs, self.basis)
+        if self.support is not None:
+            return _add_const_compact(self, -o)
         return DA(_add_const(self.coeffs, -o, self.basis), self.basis)
 
     def __rsub__(self, other: Any) -> DA:
         o = self._coerce(other)
         if o is None:
             return NotImplemented
+        if self.support is not None:
+            return _add_const_compact(-self, o)
         return DA(_add_const(-self.coeffs, o, self.basis), self.basis)
 
     def __mul__(self, other: Any) -> DA:
@@ -567,10 +899,12 @@ class DA:
         if o is None:
             return NotImplemented
         if isinstance(o, DA):
+            if self.support is not None and o.support is not None:
+                return _mul_compact(self, o)
             return DA(_mul_coeffs(self.coeffs, o.coeffs, self.basis), self.basis)
         if isinstance(o, torch.Tensor):
-            return DA(self.coeffs * o.unsqueeze(-1), self.basis)
-        return DA(self.coeffs * o, self.basis)
+            return self._like(self._c * o.unsqueeze(-1))
+        return self._like(self._c * o)
 
     __rmul__ = __mul__
 
@@ -581,8 +915,8 @@ class DA:
         if isinstance(o, DA):
             return self * o.reciprocal()
         if isinstance(o, torch.Tensor):
-            return DA(self.coeffs / o.unsqueeze(-1), self.basis)
-        return DA(self.coeffs / o, self.basis)
+            return self._like(self._c / o.unsqueeze(-1))
+        return self._like(self._c / o)
 
     def __rtruediv__(self, other: Any) -> DA:
         o = self._coerce(other)
@@ -621,6 +955,8 @@ class DA:
         return (self * log_b).exp()
 
     def _int_pow(self, p: int) -> DA:
+        if self.support is not None:
+            return self.dense()._int_pow(p) if p <= 0 else _int_pow_compact(self, p)
         if p == 0:
             return DA(torch.ones_like(self.coeffs) * self.basis._e0, self.basis)
         base = self.coeffs if p > 0 else self.reciprocal().coeffs
@@ -706,7 +1042,7 @@ class DA:
     def abs(self) -> DA:
         """`x * sign(x0)`, with `sign(0) = +1` (a DA of `|x|` away from `x0 = 0`)."""
         sign = torch.where(self.const >= 0, 1.0, -1.0).to(_DTYPE)
-        return DA(self.coeffs * sign.unsqueeze(-1), self.basis)
+        return self._like(self._c * sign.unsqueeze(-1))
 
     __abs__ = abs
 
@@ -854,9 +1190,21 @@ def bound(x: DA) -> tuple[torch.Tensor, torch.Tensor]:
 
 
 def sum(x: Any, dim: int = -1) -> Any:
-    """Sum over batch dimension `dim` of a DA or a tensor (as `torch.sum`; shadows the builtin)."""
+    """Sum over batch dimension `dim` of a DA or a tensor (as `torch.sum`; shadows the builtin).
+
+    On a DA the terms are added in index order, one after the other (`torch.sum`'s order
+    depends on the tensor's shape, and a compact DA's coefficients must sum to the same
+    bits as the dense ones).
+    """
     if isinstance(x, DA):
-        return DA(x.coeffs.sum(dim if dim >= 0 else dim - 1), x.basis)
+        v = x._c
+        cd = dim if dim >= 0 else dim - 1
+        if v.shape[cd] == 0:
+            return x._like(v.sum(cd))
+        out = v.select(cd, 0)
+        for i in range(1, v.shape[cd]):
+            out = out + v.select(cd, i)
+        return x._like(out)
     return x.sum(dim)
 
 
@@ -877,6 +1225,12 @@ def norm(x: Any, dim: int = -1) -> Any:
         root = torch.sqrt(torch.where(pos, sq, torch.ones_like(sq)))
         return torch.where(pos, root, torch.zeros_like(sq))
     s = sum(x * x, dim)
+    if s.support is not None:
+        s = _with_const(s)  # the constant's column, for the zero vector's stand-in below
+        zero = (s._c == 0).all(-1, keepdim=True)
+        one = (torch.arange(s.support.size, device=s._c.device) == 0).to(_DTYPE)
+        root = DA.compact(torch.where(zero, one, s._c), s.basis, s.support).sqrt()
+        return root._like(torch.where(zero, torch.zeros_like(root._c), root._c))
     zero = (s.coeffs == 0).all(-1, keepdim=True)
     safe = torch.where(zero, s.basis._e0, s.coeffs)
     root = DA(safe, s.basis).sqrt().coeffs
@@ -899,8 +1253,11 @@ def stack(xs: Sequence[DA], dim: int = 0) -> DA:
     for x in xs[1:]:
         if not basis.same_algebra(x.basis):
             raise ValueError(f"DA algebras differ: {basis!r} vs {x.basis!r}")
-    nbatch = xs[0].coeffs.ndim - 1
+    nbatch = len(xs[0].shape)
     if not -(nbatch + 1) <= dim <= nbatch:
         raise IndexError(f"dim {dim} out of range for batch ndim {nbatch}")
     coeff_dim = dim if dim >= 0 else dim - 1
+    if all(x.support is not None for x in xs):
+        values, support = _common_support(xs)
+        return DA.compact(torch.stack(values, coeff_dim), basis, support)
     return DA(torch.stack([x.coeffs for x in xs], coeff_dim), basis)

@@ -48,7 +48,7 @@ from pathlib import Path
 
 import torch
 
-__all__ = ["available", "mul", "pair_lookup", "reason", "usable"]
+__all__ = ["available", "mul", "mul_compact", "pair_lookup", "reason", "usable"]
 
 #: environments per block (one vector register pair of float64 per pair of monomials)
 _BLOCK = 8
@@ -121,6 +121,72 @@ int da_mul(const double *a, const double *b, double *out, int64_t n, int64_t M,
     free(A); free(B); free(C); free(la); free(rb);
     return 0;
 }
+
+/* The same sum on compact coefficients: a (n, Sa), b (n, Sb), out (n, So) hold the
+   columns of supports sa, sb, so (increasing monomial indices, so non-decreasing
+   degrees dega, degb); tab (Sa, Sb) int32 is the column of out of each pair's product,
+   or -1 (outside the table, or a pair the caller's degree limits exclude). The visiting
+   order is da_mul's (present left columns in increasing order, for each the present
+   right ones up to degree K - deg(l)), so the two kernels add the same non-zero terms
+   in the same order. */
+int da_mul_compact(const double *a, const double *b, double *out, int64_t n, int64_t Sa,
+                   int64_t Sb, int64_t So, const int32_t *tab, const int32_t *dega,
+                   const int32_t *degb, int64_t K, int64_t lmin, int64_t rmin)
+{
+    int64_t W = Sa > Sb ? Sa : Sb;
+    double *A = (double *)aligned_alloc(64, sizeof(double) * NB * (Sa > 0 ? Sa : 1));
+    double *B = (double *)aligned_alloc(64, sizeof(double) * NB * (Sb > 0 ? Sb : 1));
+    double *C = (double *)aligned_alloc(64, sizeof(double) * NB * (So > 0 ? So : 1));
+    int32_t *la = (int32_t *)malloc(sizeof(int32_t) * (W > 0 ? W : 1));
+    int32_t *rb = (int32_t *)malloc(sizeof(int32_t) * (W > 0 ? W : 1));
+    if (!A || !B || !C || !la || !rb) {
+        free(A); free(B); free(C); free(la); free(rb);
+        return 1;
+    }
+    for (int64_t e0 = 0; e0 < n; e0 += NB) {
+        int64_t nb = n - e0 < NB ? n - e0 : NB;
+        int64_t na = 0, nr = 0;
+        for (int64_t i = 0; i < Sa; ++i) {
+            unsigned char ua = 0;
+            for (int64_t k = 0; k < NB; ++k) {
+                double va = k < nb ? a[(e0 + k) * Sa + i] : 0.0;
+                A[i * NB + k] = va;
+                ua |= (va != 0.0);
+            }
+            if (ua && dega[i] >= lmin) la[na++] = (int32_t)i;
+        }
+        for (int64_t i = 0; i < Sb; ++i) {
+            unsigned char ub = 0;
+            for (int64_t k = 0; k < NB; ++k) {
+                double vb = k < nb ? b[(e0 + k) * Sb + i] : 0.0;
+                B[i * NB + k] = vb;
+                ub |= (vb != 0.0);
+            }
+            if (ub && degb[i] >= rmin) rb[nr++] = (int32_t)i;
+        }
+        memset(C, 0, sizeof(double) * NB * (So > 0 ? So : 1));
+        for (int64_t p = 0; p < na; ++p) {
+            int32_t l = la[p];
+            int64_t lim = K - dega[l];
+            const int32_t *row = tab + (int64_t)l * Sb;
+            const double *x = A + (int64_t)l * NB;
+            for (int64_t q = 0; q < nr; ++q) {
+                int32_t r = rb[q];
+                if (degb[r] > lim) break;
+                int32_t o = row[r];
+                if (o < 0) continue;
+                const double *y = B + (int64_t)r * NB;
+                double *z = C + (int64_t)o * NB;
+                for (int64_t k = 0; k < NB; ++k) z[k] += x[k] * y[k];
+            }
+        }
+        for (int64_t k = 0; k < nb; ++k)
+            for (int64_t i = 0; i < So; ++i)
+                out[(e0 + k) * So + i] = C[i * NB + k];
+    }
+    free(A); free(B); free(C); free(la); free(rb);
+    return 0;
+}
 """.replace("@BLOCK@", str(_BLOCK))
 
 _lock = threading.Lock()
@@ -189,6 +255,8 @@ def _build() -> ctypes.CDLL:
     i64, ptr = ctypes.c_int64, ctypes.c_void_p
     lib.da_mul.argtypes = [ptr, ptr, ptr, i64, i64, ptr, ptr, i64, i64, i64]
     lib.da_mul.restype = ctypes.c_int
+    lib.da_mul_compact.argtypes = [ptr, ptr, ptr, i64, i64, i64, i64, ptr, ptr, ptr, i64, i64, i64]
+    lib.da_mul_compact.restype = ctypes.c_int
     return lib
 
 
@@ -305,3 +373,42 @@ def mul(
     if rc != 0:
         raise MemoryError("da_native: could not allocate the kernel's scratch buffers")
     return out.reshape(shape)
+
+
+def mul_compact(
+    a: torch.Tensor,
+    b: torch.Tensor,
+    plan: tuple[torch.Tensor, torch.Tensor, torch.Tensor, int, int],
+    min_left: int = 0,
+    min_right: int = 0,
+) -> torch.Tensor:
+    """Truncated product of compact coefficients `a (*batch, Sa)`, `b (*batch, Sb)` (one
+    batch shape) into `(*batch, So)`.
+
+    `plan`: `(tab, deg_a, deg_b, So, K)` from the DA's product plan (`tab (Sa, Sb)` int32,
+    the output column of each pair or `-1`; the degrees of the two supports). The same
+    non-zero terms in the same order as [`mul`][safe_metarl.maths.da_native.mul] on the
+    dense coefficients, so the results agree to the last bit. Call only where
+    [`usable`][safe_metarl.maths.da_native.usable] holds.
+    """
+    lib = _load()
+    tab, deg_a, deg_b, so, order = plan
+    sa, sb = a.shape[-1], b.shape[-1]
+    if a.shape[:-1] != b.shape[:-1] or tab.numel() != sa * sb:
+        raise ValueError(
+            f"da_native.mul_compact: factors {tuple(a.shape)}, {tuple(b.shape)} do not match "
+            f"a plan of {tab.numel()} pairs"
+        )
+    a2 = a.reshape(-1, sa).resolve_neg().contiguous()
+    b2 = b.reshape(-1, sb).resolve_neg().contiguous()
+    n = a2.shape[0]
+    out = torch.empty(n, so, dtype=torch.float64)
+    if n == 0 or so == 0:
+        return out.zero_().reshape(*a.shape[:-1], so)
+    rc = lib.da_mul_compact(
+        a2.data_ptr(), b2.data_ptr(), out.data_ptr(), n, sa, sb, so,
+        tab.data_ptr(), deg_a.data_ptr(), deg_b.data_ptr(), order, int(min_left), int(min_right),
+    )  # fmt: skip
+    if rc != 0:
+        raise MemoryError("da_native: could not allocate the kernel's scratch buffers")
+    return out.reshape(*a.shape[:-1], so)

@@ -49,7 +49,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from safe_metarl.maths.da import DA, DABasis
+from safe_metarl.maths.da import DA, DABasis, gradient_compact, truncate_compact
 from safe_metarl.maths.sets import Box, InputSet
 from safe_metarl.systems import ops
 from safe_metarl.systems.base import ControlAffineSystem
@@ -129,8 +129,9 @@ def da_order(max_recursion: int, gradient_degree: int = 1) -> int:
     return max_recursion + 2 + gradient_degree
 
 
-#: ``lie(b, last) -> (L_f b, L_g b)``: one differentiation backend.
-LieFn = Callable[[object, bool], tuple[object, object]]
+#: ``lie(b, last, with_g) -> (L_f b, L_g b)``: one differentiation backend (`L_g b` is
+#: `None` unless `with_g`).
+LieFn = Callable[[object, bool, bool], tuple[object, object]]
 #: ``eps_fn(level, L_g b_level) -> eps or None``: the smoothing of one level's infimum.
 EpsFn = Callable[[int, object], object]
 
@@ -168,7 +169,8 @@ def _recursion(
     b, level, lg_levels = b0, [b0], []
     for i in range(order + 1):
         last = i == order
-        Lf, Lg = lie(b, last)
+        # L_g b_i is read at the last level and by the levels with an infimum only
+        Lf, Lg = lie(b, last, last or i >= first_input)
         if last:
             break
         worst = None if disturbance is None else disturbance(i, b)
@@ -257,13 +259,14 @@ def iccbf_hierarchy(
         g = system.g(xg, params)  # (B, n, m)
         h = system.barriers(xg, params)  # (B, n_barriers)
 
-        def lie(b, last):
+        def lie(b, last, with_g):
             # create_graph below the top level: b_{i+1} is differentiated again
             # retain_graph: f, g and h are shared by every barrier of the system
             (grad,) = torch.autograd.grad(
                 b.sum(), xg, create_graph=differentiable or not last, retain_graph=True
             )
-            return (grad * f).sum(-1), (grad.unsqueeze(-1) * g).sum(-2)
+            Lg = (grad.unsqueeze(-1) * g).sum(-2) if with_g else None
+            return (grad * f).sum(-1), Lg
 
         values, b_N, Lf_N, Lg_N = [], [], [], []
         for j, theta in enumerate(thetas):
@@ -302,6 +305,8 @@ def gradient_da(b: DA, inv_scale: Tensor | None = None, order: int | None = None
     basis = b.basis
     if order is not None and order < basis.order:
         basis = DABasis.get(order, b.nvars, b.basis.device)
+    if b.support is not None:
+        return gradient_compact(b, basis.size, basis, inv_scale)
     coeffs = b.gradient_coeffs(basis.size)
     if inv_scale is not None:
         coeffs = coeffs * inv_scale.unsqueeze(-1)
@@ -316,6 +321,8 @@ def truncate_da(v, order: int):
     if not isinstance(v, DA) or v.order <= order:
         return v
     basis = DABasis.get(order, v.nvars, v.basis.device)
+    if v.support is not None:
+        return truncate_compact(v, basis)
     return DA(v.coeffs[..., : basis.size], basis)
 
 
@@ -389,14 +396,13 @@ def iccbf_hierarchy_da(
     h = system.barriers(x, params)
     eps_rule = eps if callable(eps) else (lambda j: _fixed_eps(eps, j, rd[j] - 1))
 
-    def lie(b, last):
+    def lie(b, last, with_g):
         # b is exact to its own order; its derivatives to one less: compute them in the
         # smaller basis (a prefix of the larger one), which is most of the DA's saving
         d = max(1, b.order - 1)
         grad = gradient_da(b, inv_scale, d)  # (B, n), computed in the smaller basis only
-        return ops.sum(grad * truncate_da(f, d), -1), ops.sum(
-            grad[..., None] * truncate_da(g, d), -2
-        )
+        Lf = ops.sum(grad * truncate_da(f, d), -1)
+        return Lf, ops.sum(grad[..., None] * truncate_da(g, d), -2) if with_g else None
 
     disturbances = [None] * len(thetas)
     if drift is not None:

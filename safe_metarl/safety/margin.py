@@ -82,7 +82,7 @@ from dataclasses import dataclass, fields, replace
 import torch
 from torch import Tensor
 
-from safe_metarl.maths.da import DA, DABasis
+from safe_metarl.maths.da import DA, DABasis, gradient_compact
 from safe_metarl.maths.sets import Box, InputSet
 from safe_metarl.safety.iccbf import (
     ICCBFResult,
@@ -215,10 +215,21 @@ def monomial_weights(r: Tensor, basis: DABasis, size: int | None = None) -> Tens
     for _ in range(top):
         powers.append(powers[-1] * r)
     pw = torch.stack(powers, -1)  # (B, n, top + 1)
-    w = pw[:, 0, exps[:, 0]]
+    # one gather of every variable's power, then the product in variable order
+    flat = _POWER_INDEX.get((id(basis), size))
+    if flat is None:
+        var = torch.arange(basis.nvars, device=exps.device)[:, None]
+        flat = (var * (top + 1) + exps[:, :].t()).reshape(-1).contiguous()
+        _POWER_INDEX[(id(basis), size)] = flat
+    g = pw.reshape(pw.shape[0], -1).index_select(1, flat).view(pw.shape[0], basis.nvars, size)
+    w = g[:, 0]
     for i in range(1, basis.nvars):
-        w = w * pw[:, i, exps[:, i]]
+        w = w * g[:, i]
     return w
+
+
+# monomial_weights' gather indices per (basis, prefix size); bases are cached for the process
+_POWER_INDEX: dict[tuple[int, int], Tensor] = {}
 
 
 def prefix_size(basis: DABasis, degree: int) -> int:
@@ -231,6 +242,39 @@ def _fit(c: Tensor, size: int) -> Tensor:
     if c.shape[-1] >= size:
         return c[..., :size]
     return torch.nn.functional.pad(c, (0, size - c.shape[-1]))
+
+
+def _upto(v: DA, exact: int) -> Tensor:
+    """`v`'s dense coefficients on the prefix `BoxBounds` reads for degree `exact`.
+
+    The prefix up to `exact` (coefficients above it are dropped by the bound), cut on CPU
+    to the highest degree any coefficient reaches, as `BoxBounds` cuts it: the bound of
+    the cut tensor is the bound of the whole one, bit for bit. A compact DA is scattered
+    on that prefix only (never on the whole basis).
+    """
+    basis = v.basis
+    top = max(int(exact), 0)
+    c = v.values
+    cpu = c.device.type == "cpu" and not torch.compiler.is_exporting()
+    if cpu and c.numel() > 0:
+        used = (c.reshape(-1, c.shape[-1]) != 0).any(0)  # NaN counts as used
+        idx = torch.arange(c.shape[-1]) if v.support is None else v.support.idx
+        deg = basis.degrees[idx[used]]
+        top = min(top, int(deg.max())) if deg.numel() else 0
+    size = prefix_size(basis, top)
+    if v.support is None:
+        return _fit(c, size)
+    k = int(torch.searchsorted(v.support.idx, torch.tensor(size)))
+    return c.new_zeros(*c.shape[:-1], size).index_copy(-1, v.support.idx[:k], c[..., :k])
+
+
+def _gradient_upto(v: DA, size: int) -> Tensor:
+    """`v.gradient_coeffs(size)` (dense `(*batch, n, size)`), from a compact DA's support."""
+    if v.support is None:
+        return v.gradient_coeffs(size)
+    g = gradient_compact(v, size, v.basis)
+    out = g.values.new_zeros(*g.shape, size)
+    return out.index_copy(-1, g.support.idx, g.values)
 
 
 def _coeffs(v: DA | Tensor, basis: DABasis) -> Tensor:
@@ -315,6 +359,9 @@ class TimeSampledMargin:
             `convergence` (see "The smooth infimum" in `docs/concepts.md`).
         convergence: $\rho \in (0, 1)$: the variation of $\|L_g b_i\|^2$ over the box is
             at most $\rho (\|L_g b_i(x_k)\|^2 + \varepsilon^2)$.
+        compact: expand on compact DA coefficients (`DA.compact`: only the monomials each
+            quantity can have; the same margins to the last bit, several times faster);
+            `False`: every monomial of the basis (the reference the tests compare with).
 
     Examples:
         >>> import torch
@@ -339,6 +386,7 @@ class TimeSampledMargin:
         growth: float = 0.1,
         smoothing: float | Sequence[float | None] | None = None,
         convergence: float = 0.5,
+        compact: bool = True,
     ):
         nb = system.n_barriers
         self.orders = [int(orders)] * nb if isinstance(orders, int) else [int(o) for o in orders]
@@ -361,7 +409,18 @@ class TimeSampledMargin:
         self.growth = float(growth)
         self.smoothing = smoothing_floors(system, smoothing)
         self.convergence = float(convergence)
+        self.compact = bool(compact)
         self.order = da_order(max(self.orders, default=0), self.gradient_degree)
+
+    def _compact_on(self, x: Tensor) -> bool:
+        """Compact coefficients where they pay and can run: eager CPU code (their columns
+        are chosen from the data, which an exported or compiled graph cannot do)."""
+        return (
+            self.compact
+            and x.device.type == "cpu"
+            and not torch.compiler.is_exporting()
+            and not torch.compiler.is_compiling()
+        )
 
     def __call__(
         self,
@@ -408,13 +467,16 @@ class TimeSampledMargin:
         basis = DABasis.get(self.order, n, dev)
         K = self.order
         m = sys.control_dim
-        X = ops.expand_state(xs, K)
+        X = ops.expand_state(xs, K, compact=self._compact_on(xs))
         f_dyn, g_dyn = sys.f(X, params), sys.g(X, params)
         # |f_i| and |g_ij| over boxes; a state-independent f or g (a tensor) is its own bound
         f_da, g_da = isinstance(f_dyn, DA), isinstance(g_dyn, DA)
-        state_dep = [f_dyn.coeffs] if f_da else []
+        state_dep = [_upto(f_dyn, K)] if f_da else []
         if g_da:
-            state_dep.append(g_dyn.coeffs.expand(B, n, m, -1).reshape(B, n * m, -1))
+            gc = _upto(g_dyn, K)
+            state_dep.append(gc.expand(B, n, m, -1).reshape(B, n * m, -1))
+        width = max((c.shape[-1] for c in state_dep), default=0)
+        state_dep = [_fit(c, width) for c in state_dep]
         fg = BoxBounds(torch.cat(state_dep, 1), basis, K) if state_dep else None  # exact to K
         f_abs = None if f_da else f_dyn.abs().expand(B, n)
         g_abs = None if g_da else g_dyn.abs().expand(B, n, m)
@@ -476,7 +538,7 @@ class TimeSampledMargin:
                 return lambda i, Lg: None
 
             def rule(i: int, Lg: DA) -> Tensor:
-                lo, hi = BoxBounds(Lg.coeffs, basis, K - i - 1)(w)  # (B, m)
+                lo, hi = BoxBounds(_upto(Lg, K - i - 1), basis, K - i - 1)(w)  # (B, m)
                 return _smoothing_for_box(Lg.const, lo, hi, floor, self.convergence, sys.input_set)
 
             return rule
@@ -487,7 +549,7 @@ class TimeSampledMargin:
             floor = self.smoothing[j]
 
             def rule(i: int, grad: DA) -> Tensor:  # the roots of |d b_i / dx_J|, per component
-                lo, hi = BoxBounds(grad.coeffs, basis, K - i - 1)(w)
+                lo, hi = BoxBounds(_upto(grad, K - i - 1), basis, K - i - 1)(w)
                 eps = _smoothing_for_box(grad.const, lo, hi, floor, self.convergence, Box())
                 drift_eps[j].append(eps)
                 return eps
@@ -526,7 +588,7 @@ class TimeSampledMargin:
             for i in group:
                 role, _, _, das = parts[i]
                 for v in das:
-                    c = v.gradient_coeffs(size) if role in ("grad", "b") else v.coeffs
+                    c = _gradient_upto(v, size) if role in ("grad", "b") else _upto(v, e)
                     coeffs.append(_fit(c, size).reshape(B, -1, size))
             bounds = BoxBounds(torch.cat(coeffs, 1), basis, e)
             glo, ghi = bounds(w)
@@ -537,7 +599,7 @@ class TimeSampledMargin:
                 mag[i] = torch.maximum(lo.abs(), hi.abs())
                 if role == "inf":  # an identically zero L_g b_i is smooth; a non-finite
                     # coefficient up to the largest exact degree is not zero
-                    c = _fit(das[0].coeffs, common).reshape(B, cnt, common)
+                    c = _fit(_upto(das[0], e), common).reshape(B, cnt, common)
                     zero = (c * (basis.degrees[:common] <= e).to(_F64) == 0).all(-1)
                     smooth &= sys.input_set.infimum_is_smooth(lo, hi, zero)
                 k += cnt
@@ -672,7 +734,8 @@ class TimeSampledMargin:
         # the values at x with the window's smoothing: a DA of the order they need
         xs = torch.where(inside[:, None], x, torch.zeros_like(x))
         tay = iccbf_hierarchy_da(
-            sys, ops.expand_state(xs, max(self.orders, default=0) + 1), params, thetas,
+            sys, ops.expand_state(xs, max(self.orders, default=0) + 1, compact=self._compact_on(xs)),
+            params, thetas,
             eps=prev.smoothing,
         )  # fmt: skip
         out = MarginResult(

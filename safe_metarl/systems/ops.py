@@ -47,6 +47,8 @@ import torch
 from torch import Tensor
 
 from safe_metarl.maths.da import DA, DABasis, norm, sum
+from safe_metarl.maths.da import stack as da_stack
+from safe_metarl.maths.da import support as da_support
 
 __all__ = [
     "DA",
@@ -82,13 +84,18 @@ def is_da(x: Any) -> bool:
     return isinstance(x, DA)
 
 
-def expand_state(center: Tensor, order: int, scale: Tensor | float | None = None) -> DA:
+def expand_state(
+    center: Tensor, order: int, scale: Tensor | float | None = None, compact: bool = False
+) -> DA:
     """The DA state `x = center + scale * dx` of batch shape `(B, n)`.
 
     Args:
         center: `(B, n)` expansion point.
         order: truncation order of the DA.
         scale: `(B, n)`, `(n,)` or a number (default 1: `dx` in physical units).
+        compact: store only the coefficients each quantity can have (`DA.compact`: the
+            same numbers, bit for bit, with far fewer columns; the time-sampled margin's
+            path). Default: all `basis.size` of them.
 
     Returns:
         A DA with `n` variables whose `[..., i]` is `center_i + scale_i dx_i`.
@@ -96,6 +103,14 @@ def expand_state(center: Tensor, order: int, scale: Tensor | float | None = None
     n = center.shape[-1]
     basis = DABasis.get(order, n, center.device)
     center = center.to(_F64)
+    if compact:  # the constant and the n linear monomials (indices 0 .. n)
+        s = torch.ones(n, dtype=_F64, device=center.device) if scale is None else scale
+        s = torch.as_tensor(s, dtype=_F64, device=center.device).expand(center.shape)
+        idx = torch.arange(n, device=center.device)
+        vals = torch.zeros(*center.shape, n + 1, dtype=_F64, device=center.device)
+        vals[..., 0] = center
+        vals[..., idx, 1 + idx] = s
+        return DA.compact(vals, basis, da_support(basis, range(n + 1)))
     coeffs = torch.zeros(*center.shape, basis.size, dtype=_F64, device=center.device)
     coeffs[..., 0] = center
     s = torch.ones(n, dtype=_F64, device=center.device) if scale is None else scale
@@ -201,10 +216,20 @@ def _promote(value, like: DA, shape: torch.Size | None = None) -> DA:
     shape = like.shape if shape is None else shape
     if isinstance(value, DA):
         if value.shape != shape:
-            return DA(value.coeffs.expand(*shape, value.basis.size), value.basis)
+            return value._like(value.values.expand(*shape, value.values.shape[-1]))
         return value
     t = torch.as_tensor(value, dtype=_F64, device=like.basis.device).expand(shape)
+    if like.support is not None:  # a compact constant: the constant's column only
+        return DA.compact(t.unsqueeze(-1) * 1.0, like.basis, da_support(like.basis, (0,)))
     return DA.constant(t, like.basis)
+
+
+def _stacked(entries: Sequence[DA], dim: int) -> DA:
+    """`torch.stack` of DA entries of one batch shape (compact when all are)."""
+    basis = entries[0].basis
+    if all(e.support is not None for e in entries):
+        return da_stack(list(entries), dim)
+    return DA(torch.stack([e.coeffs for e in entries], dim if dim >= 0 else dim - 1), basis)
 
 
 def stack(xs: Sequence[Any], dim: int = -1):
@@ -224,8 +249,7 @@ def stack(xs: Sequence[Any], dim: int = -1):
     nbatch = len(shape)
     if not -(nbatch + 1) <= dim <= nbatch:
         raise IndexError(f"dim {dim} out of range for batch ndim {nbatch}")
-    coeffs = [_promote(e, first, shape).coeffs for e in xs]
-    return DA(torch.stack(coeffs, dim if dim >= 0 else dim - 1), first.basis)
+    return _stacked([_promote(e, first, shape) for e in xs], dim)
 
 
 def matrix(rows: Sequence[Sequence[Any]], like) -> Tensor | DA:
@@ -259,8 +283,9 @@ def matrix(rows: Sequence[Sequence[Any]], like) -> Tensor | DA:
         ts = [torch.as_tensor(e, dtype=_F64, device=device).expand(shape) for e in flat]
         return torch.stack(ts, -1).reshape(*shape, len(rows), ncols)
     shape = torch.broadcast_shapes(shape, like.shape)
-    coeffs = torch.stack([_promote(e, first, shape).coeffs for e in flat], -2)
-    return DA(coeffs.reshape(*shape, len(rows), ncols, first.basis.size), first.basis)
+    out = _stacked([_promote(e, first, shape) for e in flat], -1)
+    vals = out.values.reshape(*shape, len(rows), ncols, out.values.shape[-1])
+    return out._like(vals)
 
 
 def zeros_like(x) -> Tensor:

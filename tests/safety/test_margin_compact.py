@@ -1,0 +1,105 @@
+"""The time-sampled margin on compact DA coefficients equals the dense expansion to the
+last bit, on the states the filtered envs of every task reach (the margin's default)."""
+
+import dataclasses
+
+import pytest
+import torch
+
+from safe_metarl.algos.common import fixed_gain_action, make_env
+from safe_metarl.bench.common import compose_cfg
+from safe_metarl.envs.registry import task_names
+from safe_metarl.safety import margin as margin_mod
+from safe_metarl.safety.margin import TimeSampledMargin, Uncertainty
+
+
+def _flat(r, pre=""):
+    if isinstance(r, torch.Tensor):
+        return {pre: r}
+    out = {}
+    if isinstance(r, list | tuple):
+        for i, v in enumerate(r):
+            out.update(_flat(v, f"{pre}[{i}]"))
+    elif dataclasses.is_dataclass(r):
+        for f in dataclasses.fields(r):
+            out.update(_flat(getattr(r, f.name), f"{pre}.{f.name}"))
+    return out
+
+
+def _assert_same(a, b):
+    fa, fb = _flat(a), _flat(b)
+    assert fa.keys() == fb.keys()
+    for k in fa:
+        x, y = fa[k], fb[k]
+        assert x.shape == y.shape, k
+        assert torch.equal(torch.nan_to_num(x, nan=7.0), torch.nan_to_num(y, nan=7.0)), k
+
+
+def _captured(task: str, B: int = 6, steps: int = 2):
+    """The margin object and the arguments of its last call in a filtered env."""
+    cfg = compose_cfg(task, qp="batched", margin="da")
+    env = make_env(cfg, B, 0)
+    calls = []
+    orig = TimeSampledMargin.__call__
+
+    def record(self, *args, **kw):
+        calls.append((self, args, kw))
+        return orig(self, *args, **kw)
+
+    td = env.reset()
+    td["action"] = fixed_gain_action(cfg).expand(B, -1).clone()
+    TimeSampledMargin.__call__ = record
+    try:
+        for _ in range(steps):
+            env.step(td)
+    finally:
+        TimeSampledMargin.__call__ = orig
+    assert calls, f"{task}: the filter never called the margin"
+    return calls[-1]
+
+
+@pytest.mark.parametrize("task", task_names())
+def test_compact_margin_equals_dense(task):
+    m, args, kw = _captured(task)
+    assert m.compact  # the default
+    compact = m(*args, **kw)
+    m.compact = False
+    try:
+        dense = m(*args, **kw)
+    finally:
+        m.compact = True
+    assert bool(compact.ok.any())  # certified steps, not only failures
+    _assert_same(compact, dense)
+
+
+def test_compact_robust_and_reuse_equal_dense(monkeypatch):
+    m, (x, params, thetas, theta_N, T), _ = _captured("docking_adversarial")
+    B, n = x.shape
+    rob = Uncertainty(
+        state=torch.full((n,), 1e-3, dtype=torch.float64),
+        thrust_rel=0.02,
+        thrust_angle=0.01,
+        force=torch.full((B,), 0.01, dtype=torch.float64),
+        drift=torch.full((n,), 1e-5, dtype=torch.float64),
+    )
+    if None in m.smoothing:
+        monkeypatch.setattr(m, "smoothing", [1e-9] * len(m.smoothing))
+    outs = []
+    for compact in (True, False):
+        m.compact = compact
+        full = m(x, params, thetas, theta_N, 2.0 * T)
+        robust = m(x, params, thetas, theta_N, T, uncertainty=rob)
+        x_next = x + 0.01 * full.radius  # inside the window's box
+        reused = m.reuse(full, x, x_next, params, thetas, theta_N, T)
+        outs.append((full, robust, reused))
+    m.compact = True
+    assert bool(outs[0][2].reused.any())
+    for a, b in zip(*outs, strict=True):
+        _assert_same(a, b)
+
+
+def test_compact_is_off_where_it_cannot_run(monkeypatch):
+    m, (x, *_), _ = _captured("cruise", B=2, steps=1)
+    assert m._compact_on(x)
+    monkeypatch.setattr(margin_mod.torch.compiler, "is_exporting", lambda: True)
+    assert not m._compact_on(x)
