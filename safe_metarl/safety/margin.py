@@ -228,6 +228,10 @@ def monomial_weights(r: Tensor, basis: DABasis, size: int | None = None) -> Tens
     return w
 
 
+#: the smallest DA basis the margin expands on compact coefficients (`bench margin --dense`:
+#: cruise control's 21 monomials ran 0.8x compact, docking's and inspection's hundreds 1.6-1.9x)
+COMPACT_MIN_MONOMIALS = 64
+
 # monomial_weights' gather indices per (basis, prefix size); bases are cached for the process
 _POWER_INDEX: dict[tuple[int, int], Tensor] = {}
 
@@ -412,11 +416,15 @@ class TimeSampledMargin:
         self.compact = bool(compact)
         self.order = da_order(max(self.orders, default=0), self.gradient_degree)
 
-    def _compact_on(self, x: Tensor) -> bool:
-        """Compact coefficients where they pay and can run: eager CPU code (their columns
-        are chosen from the data, which an exported or compiled graph cannot do)."""
+    def _compact_on(self, x: Tensor, order: int | None = None) -> bool:
+        """Compact coefficients where they pay and can run: a basis of at least
+        `COMPACT_MIN_MONOMIALS` monomials (below it the bookkeeping costs more than the
+        columns it saves: cruise control's 21), in eager CPU code (their columns are chosen
+        from the data, which an exported or compiled graph cannot do)."""
+        order = self.order if order is None else int(order)
         return (
             self.compact
+            and math.comb(order + x.shape[-1], x.shape[-1]) >= COMPACT_MIN_MONOMIALS
             and x.device.type == "cpu"
             and not torch.compiler.is_exporting()
             and not torch.compiler.is_compiling()
@@ -733,11 +741,9 @@ class TimeSampledMargin:
             inside &= (params[k] == v).reshape(B, -1).all(-1)
         # the values at x with the window's smoothing: a DA of the order they need
         xs = torch.where(inside[:, None], x, torch.zeros_like(x))
-        tay = iccbf_hierarchy_da(
-            sys, ops.expand_state(xs, max(self.orders, default=0) + 1, compact=self._compact_on(xs)),
-            params, thetas,
-            eps=prev.smoothing,
-        )  # fmt: skip
+        low = max(self.orders, default=0) + 1  # the order the values need
+        X = ops.expand_state(xs, low, compact=self._compact_on(xs, low))
+        tay = iccbf_hierarchy_da(sys, X, params, thetas, eps=prev.smoothing)
         out = MarginResult(
             nu=torch.where(inside[:, None], nu, torch.full_like(nu, float("inf"))),
             status=torch.where(inside, prev.status, int(MarginStatus.NONFINITE)),

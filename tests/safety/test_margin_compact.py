@@ -61,7 +61,8 @@ def _captured(task: str, B: int = 6, steps: int = 2):
 @pytest.mark.parametrize("task", task_names())
 def test_compact_margin_equals_dense(task):
     m, args, kw = _captured(task)
-    assert m.compact  # the default
+    assert m.compact  # the default, in effect from 64 monomials (cruise control has 21)
+    assert m._compact_on(args[0]) == (task != "cruise")
     compact = m(*args, **kw)
     m.compact = False
     try:
@@ -99,7 +100,8 @@ def test_compact_robust_and_reuse_equal_dense(monkeypatch):
 
 
 def test_compact_is_off_where_it_cannot_run(monkeypatch):
-    m, (x, *_), _ = _captured("cruise", B=2, steps=1)
+    m, (x, *_), _ = _captured("docking", B=2, steps=1)
     assert m._compact_on(x)
+    assert not m._compact_on(x, order=1)  # 8 monomials: not worth it
     monkeypatch.setattr(margin_mod.torch.compiler, "is_exporting", lambda: True)
     assert not m._compact_on(x)
