@@ -58,8 +58,11 @@ after the other on either storage, so compact and dense coefficients agree to th
 bit (`tests/maths/test_da_compact.py`). `coeffs` always returns the dense coefficients (a
 compact DA scatters them: a copy), `values` what is stored. Any operation without a
 compact path (`deriv`, `evaluate`, `bound`, mixing with a dense DA) runs on the dense
-coefficients, so compactness is a speed property only. The time-sampled margin expands on
-compact coefficients on CPU (`TimeSampledMargin(compact=True)`, the default).
+coefficients, so compactness is a speed property only. Supports and plans are built from
+structure with NumPy (never by reading tensor values, except that eager batch indexing
+drops all-zero columns), so a traced graph (`torch.export`) runs compact coefficients
+too. The time-sampled margin expands on compact coefficients on CPU
+(`TimeSampledMargin(compact=True)`, the default, from 64 monomials).
 
 Conventions follow DACE (the C library behind `daceypy`, used as the test oracle), except
 that variables are numbered from 0 (DACE numbers them from 1) and [`abs`][safe_metarl.maths.da.DA.abs] is the
@@ -74,6 +77,7 @@ import numbers
 from collections.abc import Sequence
 from typing import Any
 
+import numpy as np
 import torch
 from torch import Tensor
 
@@ -193,6 +197,15 @@ class DABasis:
         e0 = torch.zeros(self.size, dtype=_DTYPE)
         e0[0] = 1.0
 
+        # host copies for the compact plans (`Support`, products, gradients): built from
+        # these with NumPy only, so a plan first needed while a graph is traced (torch.export)
+        # is a constant of the graph, never a traced, data-dependent computation
+        self._host = {
+            "degrees": degrees.numpy().copy(),
+            "pairs": (left.numpy().copy(), right.numpy().copy(), out.numpy().copy()),
+            "grad_src": grad_src.numpy().copy(),
+            "grad_fac": grad_fac.numpy().copy(),
+        }
         dev = self.device
         self.exponents = exponents.to(dev)
         self.degrees = degrees.to(dev)
@@ -420,14 +433,15 @@ class Support:
         deg32: int32 `(S,)` on CPU, their degrees (non-decreasing), for the kernel.
     """
 
-    __slots__ = ("deg32", "has_const", "idx", "key", "size")
+    __slots__ = ("deg", "deg32", "has_const", "idx", "key", "size")
 
     def __init__(self, key: tuple[int, ...], basis: DABasis):
         self.key = key
         self.idx = torch.tensor(key, dtype=torch.long, device=basis.device)
         self.size = len(key)
         self.has_const = bool(key) and key[0] == 0
-        self.deg32 = basis.degrees[self.idx].to("cpu", torch.int32).contiguous()
+        self.deg = basis._host["degrees"][list(key)]  # NumPy int64
+        self.deg32 = torch.from_numpy(self.deg.astype(np.int32))
 
     def __repr__(self) -> str:
         return f"Support(size={self.size})"
@@ -437,6 +451,8 @@ def support(basis: DABasis, indices: torch.Tensor | Sequence[int]) -> Support:
     """The interned [`Support`][safe_metarl.maths.da.Support] of `basis` holding `indices`
     (any order, repeats allowed)."""
     if isinstance(indices, torch.Tensor):
+        indices = indices.reshape(-1).tolist()
+    elif isinstance(indices, np.ndarray):
         indices = indices.reshape(-1).tolist()
     key = tuple(sorted({int(i) for i in indices}))
     if key and not (0 <= key[0] and key[-1] < basis.size):
@@ -448,9 +464,15 @@ def support(basis: DABasis, indices: torch.Tensor | Sequence[int]) -> Support:
     return out
 
 
+def _tracing() -> bool:
+    """A graph is being traced or compiled: no decision may read tensor values."""
+    return torch.compiler.is_exporting() or torch.compiler.is_compiling() or torch.jit.is_tracing()
+
+
 def _pruned(values: torch.Tensor, basis: DABasis, supp: Support) -> DA:
-    """A compact DA without the columns that are zero throughout `values`."""
-    if values.numel() == 0:
+    """A compact DA without the columns that are zero throughout `values` (in eager mode;
+    a traced graph keeps them all: its shapes cannot depend on the data)."""
+    if values.numel() == 0 or _tracing():
         return DA.compact(values, basis, supp)
     used = (values.reshape(-1, supp.size) != 0).any(0).tolist()
     if all(used):
@@ -459,6 +481,39 @@ def _pruned(values: torch.Tensor, basis: DABasis, supp: Support) -> DA:
     out = support(basis, [supp.key[k] for k in keep])
     index = torch.tensor(keep, dtype=torch.long, device=values.device)
     return DA.compact(values.index_select(-1, index), basis, out)
+
+
+def _state_component(x: DA, index: tuple) -> DA | None:
+    """`x[..., i]` (or `x[:, i]` of a `(B, n)` state) of a compact state from
+    `ops.expand_state`: component `i` stores the constant and `dx_i` only (a structural
+    support, the same in eager mode and in a traced graph); `None` for other indexing."""
+    n = x.basis.nvars
+    if not x._state or x.support.key != tuple(range(n + 1)) or x.shape[-1:] != (n,):
+        return None
+    if len(index) == 2 and index[0] is Ellipsis and isinstance(index[1], int):
+        i = index[1]
+    elif (
+        len(x.shape) == 2
+        and len(index) == 2
+        and index[0] == slice(None)
+        and isinstance(index[1], int)
+    ):
+        i = index[1]
+    else:
+        return None
+    if not -n <= i < n:
+        return None
+    i %= n
+    basis = x.basis
+    key = ("component", i)
+    plan = basis._plans.get(key)
+    if plan is None:
+        cols = torch.tensor([0, 1 + i], dtype=torch.long, device=basis.device)
+        plan = (support(basis, (0, 1 + i)), cols)
+        basis._plans[key] = plan
+    out, cols = plan
+    # a component of a state is zero in every other variable's column (expand_state)
+    return DA.compact(x._c[..., i, :].index_select(-1, cols), basis, out)
 
 
 def _union(basis: DABasis, a: Support, b: Support) -> tuple[Support, Tensor | None, Tensor | None]:
@@ -524,12 +579,13 @@ def _common_support(xs: Sequence[DA]) -> tuple[list[Tensor], Support]:
     return [_embed(x._c, u.size, _union(basis, x.support, u)[1]) for x in xs], u
 
 
-def _pair_table(basis: DABasis) -> Tensor:
-    """`(M, M)` long: the product monomial of each pair of monomials, `-1` outside."""
+def _pair_table(basis: DABasis) -> np.ndarray:
+    """`(M, M)` int64 (NumPy): the product monomial of each pair of monomials, `-1` outside."""
     if basis._pairs is None:
         m = basis.size
-        tab = torch.full((m * m,), -1, dtype=torch.long, device=basis.device)
-        tab[basis.mul_left * m + basis.mul_right] = basis.mul_out
+        left, right, out = basis._host["pairs"]
+        tab = np.full(m * m, -1, dtype=np.int64)
+        tab[left * m + right] = out
         basis._pairs = tab.reshape(m, m)
     return basis._pairs
 
@@ -543,15 +599,20 @@ def _mul_plan(basis: DABasis, a: Support, b: Support, min_left: int, min_right: 
     key = ("mul", id(a), id(b), min_left, min_right)
     plan = basis._plans.get(key)
     if plan is None:
-        sub = _pair_table(basis)[a.idx][:, b.idx]  # (Sa, Sb)
-        deg = basis.degrees
-        valid = (sub >= 0) & (deg[a.idx][:, None] >= min_left) & (deg[b.idx][None, :] >= min_right)
+        sub = _pair_table(basis)[np.ix_(list(a.key), list(b.key))]  # (Sa, Sb)
+        valid = (sub >= 0) & (a.deg[:, None] >= min_left) & (b.deg[None, :] >= min_right)
         out = support(basis, sub[valid])
-        pos = torch.searchsorted(out.idx, sub.clamp(min=0))
-        tab = torch.where(valid, pos, torch.full_like(pos, -1))
-        left, right = torch.nonzero(valid, as_tuple=True)
-        kernel = (tab.to("cpu", torch.int32).contiguous(), a.deg32, b.deg32, out.size, basis.order)
-        plan = (out, kernel, (left, right, tab[left, right]))
+        pos = np.searchsorted(np.asarray(out.key, dtype=np.int64), np.maximum(sub, 0))
+        tab = np.where(valid, pos, -1)
+        left, right = np.nonzero(valid)  # row-major: increasing left, then right
+        dev = basis.device
+
+        def const(v):
+            return torch.as_tensor(np.ascontiguousarray(v), dtype=torch.long, device=dev)
+
+        kernel = (torch.from_numpy(tab.astype(np.int32)), a.deg32, b.deg32, out.size,
+                  basis.order)  # fmt: skip
+        plan = (out, kernel, (const(left), const(right), const(tab[left, right])))
         basis._plans[key] = plan
     return plan
 
@@ -619,15 +680,17 @@ def gradient_compact(b: DA, size: int, basis: DABasis, inv_scale: Tensor | None 
     key = ("grad", id(b.support), size)
     plan = src_b._plans.get(key)
     if plan is None:
-        n, S = src_b.nvars, b.support.size
-        pos = torch.full((src_b.size + 1,), S, dtype=torch.long, device=src_b.device)
-        pos[b.support.idx] = torch.arange(S, device=src_b.device)
-        src = src_b._grad_src.reshape(n, src_b.size)[:, :size]  # (n, size), M = no source
+        S = b.support.size
+        pos = np.full(src_b.size + 1, S, dtype=np.int64)
+        pos[list(b.support.key)] = np.arange(S)
+        src = src_b._host["grad_src"][:, :size]  # (n, size), M = no source
         gather = pos[src]  # (n, size): column of b, or S (a zero column)
-        present = (gather < S).any(0)
-        out = support(basis, torch.nonzero(present).flatten())
-        gather = gather[:, out.idx].reshape(-1).contiguous()
-        fac = src_b._grad_fac[:, :size][:, out.idx].contiguous()
+        cols = np.nonzero((gather < S).any(0))[0]
+        out = support(basis, cols)
+        dev = src_b.device
+        gather = torch.as_tensor(np.ascontiguousarray(gather[:, cols].reshape(-1)), device=dev)
+        fac = torch.as_tensor(np.ascontiguousarray(src_b._host["grad_fac"][:, :size][:, cols]),
+                              dtype=_DTYPE, device=dev)  # fmt: skip
         plan = (out, gather, fac)
         src_b._plans[key] = plan
     out, gather, fac = plan
@@ -686,7 +749,7 @@ class DA:
         basis: the monomial basis.
     """
 
-    __slots__ = ("_c", "basis", "support")
+    __slots__ = ("_c", "_state", "basis", "support")
     # Let numpy scalars/arrays defer to our reflected operators.
     __array_ufunc__ = None
 
@@ -699,15 +762,23 @@ class DA:
         self._c = coeffs
         self.basis = basis
         self.support = None
+        self._state = False
 
     @classmethod
-    def compact(cls, values: torch.Tensor, basis: DABasis, support: Support) -> DA:
+    def compact(
+        cls, values: torch.Tensor, basis: DABasis, support: Support, state: bool = False
+    ) -> DA:
         """A DA that stores only the columns `support` of its coefficients (see
-        "Compact coefficients" in the module doc): `values (*batch, support.size)`."""
+        "Compact coefficients" in the module doc): `values (*batch, support.size)`.
+
+        `state`: `values` is a state `x_i = c_i + s_i dx_i` of batch `(*B, nvars)` on the
+        support of the constant and the linear monomials (`ops.expand_state`), so that
+        `x[..., i]` can keep the constant and `dx_i` by structure, not by reading values.
+        """
         if values.shape[-1] != support.size:
             raise ValueError(f"values (*batch, {support.size}) needed, got {tuple(values.shape)}")
         obj = cls.__new__(cls)
-        obj._c, obj.basis, obj.support = values, basis, support
+        obj._c, obj.basis, obj.support, obj._state = values, basis, support, bool(state)
         return obj
 
     @property
@@ -826,6 +897,9 @@ class DA:
             index = (index,)
         if self.support is None:
             return DA(self._c[(*index, slice(None))], self.basis)
+        one = _state_component(self, index)
+        if one is not None:  # x[..., i] of a compact state: its constant and dx_i
+            return one
         return _pruned(self._c[(*index, slice(None))], self.basis, self.support)
 
     def _like(self, values: torch.Tensor) -> DA:

@@ -417,17 +417,16 @@ class TimeSampledMargin:
         self.order = da_order(max(self.orders, default=0), self.gradient_degree)
 
     def _compact_on(self, x: Tensor, order: int | None = None) -> bool:
-        """Compact coefficients where they pay and can run: a basis of at least
-        `COMPACT_MIN_MONOMIALS` monomials (below it the bookkeeping costs more than the
-        columns it saves: cruise control's 21), in eager CPU code (their columns are chosen
-        from the data, which an exported or compiled graph cannot do)."""
+        """Compact coefficients where they pay: a basis of at least `COMPACT_MIN_MONOMIALS`
+        monomials (below it the bookkeeping costs more than the columns it saves: cruise
+        control's 21), on CPU. A traced graph (`export`) gets them too: their plans are
+        built from structure only, and the columns dropped by reading values in eager mode
+        stay (zeros) there."""
         order = self.order if order is None else int(order)
         return (
             self.compact
             and math.comb(order + x.shape[-1], x.shape[-1]) >= COMPACT_MIN_MONOMIALS
             and x.device.type == "cpu"
-            and not torch.compiler.is_exporting()
-            and not torch.compiler.is_compiling()
         )
 
     def __call__(

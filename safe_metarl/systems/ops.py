@@ -110,7 +110,7 @@ def expand_state(
         vals = torch.zeros(*center.shape, n + 1, dtype=_F64, device=center.device)
         vals[..., 0] = center
         vals[..., idx, 1 + idx] = s
-        return DA.compact(vals, basis, da_support(basis, range(n + 1)))
+        return DA.compact(vals, basis, da_support(basis, range(n + 1)), state=True)
     coeffs = torch.zeros(*center.shape, basis.size, dtype=_F64, device=center.device)
     coeffs[..., 0] = center
     s = torch.ones(n, dtype=_F64, device=center.device) if scale is None else scale

@@ -54,6 +54,21 @@ def test_compact_component_keeps_its_own_columns():
     assert y.support.size == 6
 
 
+def test_state_components_by_structure_under_tracing(monkeypatch):
+    """`x[..., i]` of a compact state keeps the constant and dx_i by structure (a zero
+    centre keeps its column), other indexing drops zero columns only in eager mode."""
+    x = torch.tensor([[0.0, 2.0, 3.0], [0.0, -1.0, 4.0]], dtype=torch.float64)
+    X = ops.expand_state(x, 3, compact=True)
+    assert X[..., 0].support.key == (0, 1) and X[:, 2].support.key == (0, 3)
+    y = X * 1.0  # no longer the state: its components are found by value
+    assert y[..., 0].support.key == (1,)  # the zero constant dropped
+    monkeypatch.setattr(dam.torch.compiler, "is_exporting", lambda: True)
+    assert y[..., 0].support.key == (0, 1, 2, 3)  # traced: nothing read, nothing dropped
+    dense = ops.expand_state(x, 3)
+    f = ops.sin(X[..., 0]) * X[..., 2] + ops.norm(X)
+    assert torch.equal(f.coeffs, (ops.sin(dense[..., 0]) * dense[..., 2] + ops.norm(dense)).coeffs)
+
+
 def test_compact_product_torch_path_equals_native(monkeypatch):
     if not da_native.available():
         pytest.skip(f"no compiled DA kernel: {da_native.reason()}")

@@ -99,9 +99,20 @@ def test_compact_robust_and_reuse_equal_dense(monkeypatch):
         _assert_same(a, b)
 
 
-def test_compact_is_off_where_it_cannot_run(monkeypatch):
-    m, (x, *_), _ = _captured("docking", B=2, steps=1)
+def test_compact_where_it_pays_and_traced(monkeypatch):
+    """On from 64 monomials; while a graph is traced the columns are chosen by structure
+    only (no value is read), and the margin is still the dense one to the last bit."""
+    m, args, kw = _captured("docking", B=3, steps=1)
+    x = args[0]
     assert m._compact_on(x)
     assert not m._compact_on(x, order=1)  # 8 monomials: not worth it
+    eager = m(*args, **kw)
     monkeypatch.setattr(margin_mod.torch.compiler, "is_exporting", lambda: True)
-    assert not m._compact_on(x)
+    traced = m(*args, **kw)  # eager code that takes the traced graph's decisions
+    m.compact = False
+    try:
+        dense = m(*args, **kw)
+    finally:
+        m.compact = True
+    _assert_same(eager, traced)
+    _assert_same(traced, dense)
