@@ -97,6 +97,7 @@ __all__ = [
     "exp",
     "log",
     "norm",
+    "plan_tensor",
     "sin",
     "sqrt",
     "stack",
@@ -111,6 +112,31 @@ _BASES: dict[tuple[int, int, torch.device], DABasis] = {}
 
 # Largest (pairs x batch) temporary of one truncated product on CPU, in elements (8 MB).
 _CPU_CHUNK_ELEMS = 1 << 20
+
+
+def _untraced(fn):
+    """`fn()` outside any graph being traced: the tensors it makes are real."""
+    from torch._subclasses.fake_tensor import unset_fake_temporarily
+    from torch.fx.experimental.proxy_tensor import disable_proxy_modes_tracing
+
+    with unset_fake_temporarily(), disable_proxy_modes_tracing():
+        return fn()
+
+
+def plan_tensor(data, dtype: torch.dtype, device) -> torch.Tensor:
+    """A real tensor of cached plan data, also while a graph is traced.
+
+    Index tables are built once and cached (on the basis): one first needed inside
+    `torch.export` must not be the tracer's fake tensor, which a later call (eager, or
+    another export) could not use. The tracer sees it as a constant of the graph.
+    """
+
+    def make():
+        if isinstance(data, np.ndarray):
+            return torch.as_tensor(np.ascontiguousarray(data), dtype=dtype, device=device).clone()
+        return torch.tensor(data, dtype=dtype, device=device)
+
+    return _untraced(make)
 
 
 def _graded_exponents(order: int, nvars: int) -> list[tuple[int, ...]]:
@@ -201,6 +227,7 @@ class DABasis:
         # these with NumPy only, so a plan first needed while a graph is traced (torch.export)
         # is a constant of the graph, never a traced, data-dependent computation
         self._host = {
+            "exponents": exponents.numpy().copy(),
             "degrees": degrees.numpy().copy(),
             "pairs": (left.numpy().copy(), right.numpy().copy(), out.numpy().copy()),
             "grad_src": grad_src.numpy().copy(),
@@ -238,13 +265,11 @@ class DABasis:
         if table is None:
             # built from Python lists, not tensor ops: a table first needed while a graph
             # is traced (torch.export) must be a constant, not a data-dependent mask
-            deg = self.degrees.tolist()
-            lefts, rights = self.mul_left.tolist(), self.mul_right.tolist()
-            keep = [k for k, (lo, r) in enumerate(zip(lefts, rights, strict=True))
-                    if deg[lo] >= min_left and deg[r] >= min_right]  # fmt: skip
-            index = torch.tensor(keep, dtype=torch.long, device=self.device)
-            table = tuple(t.index_select(0, index) for t in (self.mul_left, self.mul_right,
-                                                             self.mul_out))  # fmt: skip
+            deg = self._host["degrees"]
+            lefts, rights, _ = self._host["pairs"]
+            keep = np.nonzero((deg[lefts] >= min_left) & (deg[rights] >= min_right))[0]
+            left, right, out = (v[keep] for v in self._host["pairs"])
+            table = tuple(plan_tensor(v, torch.long, self.device) for v in (left, right, out))
             self._mul_tables[key] = table
         return table
 
@@ -286,7 +311,7 @@ class DABasis:
         key = (int(order), int(nvars), dev)
         basis = _BASES.get(key)
         if basis is None:
-            basis = cls(order, nvars, dev)
+            basis = _untraced(lambda: cls(order, nvars, dev))  # real tables, also in export
             _BASES[key] = basis
         return basis
 
@@ -437,11 +462,11 @@ class Support:
 
     def __init__(self, key: tuple[int, ...], basis: DABasis):
         self.key = key
-        self.idx = torch.tensor(key, dtype=torch.long, device=basis.device)
+        self.idx = plan_tensor(list(key), torch.long, basis.device)
         self.size = len(key)
         self.has_const = bool(key) and key[0] == 0
         self.deg = basis._host["degrees"][list(key)]  # NumPy int64
-        self.deg32 = torch.from_numpy(self.deg.astype(np.int32))
+        self.deg32 = plan_tensor(self.deg.astype(np.int32), torch.int32, "cpu")
 
     def __repr__(self) -> str:
         return f"Support(size={self.size})"
@@ -508,7 +533,7 @@ def _state_component(x: DA, index: tuple) -> DA | None:
     key = ("component", i)
     plan = basis._plans.get(key)
     if plan is None:
-        cols = torch.tensor([0, 1 + i], dtype=torch.long, device=basis.device)
+        cols = plan_tensor([0, 1 + i], torch.long, basis.device)
         plan = (support(basis, (0, 1 + i)), cols)
         basis._plans[key] = plan
     out, cols = plan
@@ -528,7 +553,7 @@ def _union(basis: DABasis, a: Support, b: Support) -> tuple[Support, Tensor | No
         def where(s: Support):
             if s is u:
                 return None
-            return torch.tensor([pos[m] for m in s.key], dtype=torch.long, device=dev)
+            return plan_tensor([pos[m] for m in s.key], torch.long, dev)
 
         plan = (u, where(a), where(b))
         basis._plans[key] = plan
@@ -608,10 +633,10 @@ def _mul_plan(basis: DABasis, a: Support, b: Support, min_left: int, min_right: 
         dev = basis.device
 
         def const(v):
-            return torch.as_tensor(np.ascontiguousarray(v), dtype=torch.long, device=dev)
+            return plan_tensor(v, torch.long, dev)
 
-        kernel = (torch.from_numpy(tab.astype(np.int32)), a.deg32, b.deg32, out.size,
-                  basis.order)  # fmt: skip
+        kernel = (plan_tensor(tab.astype(np.int32), torch.int32, "cpu"), a.deg32, b.deg32,
+                  out.size, basis.order)  # fmt: skip
         plan = (out, kernel, (const(left), const(right), const(tab[left, right])))
         basis._plans[key] = plan
     return plan
@@ -688,9 +713,8 @@ def gradient_compact(b: DA, size: int, basis: DABasis, inv_scale: Tensor | None 
         cols = np.nonzero((gather < S).any(0))[0]
         out = support(basis, cols)
         dev = src_b.device
-        gather = torch.as_tensor(np.ascontiguousarray(gather[:, cols].reshape(-1)), device=dev)
-        fac = torch.as_tensor(np.ascontiguousarray(src_b._host["grad_fac"][:, :size][:, cols]),
-                              dtype=_DTYPE, device=dev)  # fmt: skip
+        gather = plan_tensor(gather[:, cols].reshape(-1), torch.long, dev)
+        fac = plan_tensor(src_b._host["grad_fac"][:, :size][:, cols], _DTYPE, dev)
         plan = (out, gather, fac)
         src_b._plans[key] = plan
     out, gather, fac = plan

@@ -79,10 +79,11 @@ import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, fields, replace
 
+import numpy as np
 import torch
 from torch import Tensor
 
-from safe_metarl.maths.da import DA, DABasis, gradient_compact
+from safe_metarl.maths.da import DA, DABasis, gradient_compact, plan_tensor
 from safe_metarl.maths.sets import Box, InputSet
 from safe_metarl.safety.iccbf import (
     ICCBFResult,
@@ -217,9 +218,10 @@ def monomial_weights(r: Tensor, basis: DABasis, size: int | None = None) -> Tens
     pw = torch.stack(powers, -1)  # (B, n, top + 1)
     # one gather of every variable's power, then the product in variable order
     flat = _POWER_INDEX.get((id(basis), size))
-    if flat is None:
-        var = torch.arange(basis.nvars, device=exps.device)[:, None]
-        flat = (var * (top + 1) + exps[:, :].t()).reshape(-1).contiguous()
+    if flat is None:  # from the basis's host tables: a constant, also while exporting
+        host = basis._host["exponents"][:size]
+        var = np.arange(basis.nvars)[:, None]
+        flat = plan_tensor((var * (top + 1) + host.T).reshape(-1), torch.long, exps.device)
         _POWER_INDEX[(id(basis), size)] = flat
     g = pw.reshape(pw.shape[0], -1).index_select(1, flat).view(pw.shape[0], basis.nvars, size)
     w = g[:, 0]

@@ -116,3 +116,27 @@ def test_compact_where_it_pays_and_traced(monkeypatch):
         m.compact = True
     _assert_same(eager, traced)
     _assert_same(traced, dense)
+
+
+def test_plans_first_built_while_exporting_serve_later_calls(monkeypatch):
+    """Plans and supports first needed inside `torch.export` are real constants: a second
+    export and an eager call after it run (a cached fake tensor would fail them), and the
+    exported margin equals the eager one."""
+    from safe_metarl.maths import da as dam
+
+    m, (x, params, thetas, theta_N, T), _ = _captured("docking", B=2, steps=1)
+    names = sorted(params.keys())
+
+    class Margin(torch.nn.Module):
+        def forward(self, x, p, th0, thN):
+            res = m(x, dict(zip(names, p.unbind(-1), strict=True)), [th0], thN, T)
+            return res.nu, res.lip_Lf
+
+    args = (x, torch.stack([params[k] for k in names], -1), thetas[0], theta_N)
+    monkeypatch.setattr(dam, "_BASES", {})  # every basis, support and plan built anew...
+    monkeypatch.setattr(margin_mod, "_POWER_INDEX", {})
+    outs = [torch.export.export(Margin(), args, strict=False).module()(*args) for _ in range(2)]
+    eager = Margin()(*args)  # ...the first time inside the export above
+    for out in outs:
+        for a, b in zip(out, eager, strict=True):
+            assert torch.equal(a, b)
