@@ -79,10 +79,11 @@ import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, fields, replace
 
+import numpy as np
 import torch
 from torch import Tensor
 
-from safe_metarl.maths.da import DA, DABasis, gradient_compact
+from safe_metarl.maths.da import DA, DABasis, gradient_compact, plan_tensor
 from safe_metarl.maths.sets import Box, InputSet
 from safe_metarl.safety.iccbf import (
     ICCBFResult,
@@ -217,9 +218,10 @@ def monomial_weights(r: Tensor, basis: DABasis, size: int | None = None) -> Tens
     pw = torch.stack(powers, -1)  # (B, n, top + 1)
     # one gather of every variable's power, then the product in variable order
     flat = _POWER_INDEX.get((id(basis), size))
-    if flat is None:
-        var = torch.arange(basis.nvars, device=exps.device)[:, None]
-        flat = (var * (top + 1) + exps[:, :].t()).reshape(-1).contiguous()
+    if flat is None:  # from the basis's host tables: a constant, also while exporting
+        host = basis._host["exponents"][:size]
+        var = np.arange(basis.nvars)[:, None]
+        flat = plan_tensor((var * (top + 1) + host.T).reshape(-1), torch.long, exps.device)
         _POWER_INDEX[(id(basis), size)] = flat
     g = pw.reshape(pw.shape[0], -1).index_select(1, flat).view(pw.shape[0], basis.nvars, size)
     w = g[:, 0]
@@ -417,17 +419,16 @@ class TimeSampledMargin:
         self.order = da_order(max(self.orders, default=0), self.gradient_degree)
 
     def _compact_on(self, x: Tensor, order: int | None = None) -> bool:
-        """Compact coefficients where they pay and can run: a basis of at least
-        `COMPACT_MIN_MONOMIALS` monomials (below it the bookkeeping costs more than the
-        columns it saves: cruise control's 21), in eager CPU code (their columns are chosen
-        from the data, which an exported or compiled graph cannot do)."""
+        """Compact coefficients where they pay: a basis of at least `COMPACT_MIN_MONOMIALS`
+        monomials (below it the bookkeeping costs more than the columns it saves: cruise
+        control's 21), on CPU. A traced graph (`export`) gets them too: their plans are
+        built from structure only, and the columns dropped by reading values in eager mode
+        stay (zeros) there."""
         order = self.order if order is None else int(order)
         return (
             self.compact
             and math.comb(order + x.shape[-1], x.shape[-1]) >= COMPACT_MIN_MONOMIALS
             and x.device.type == "cpu"
-            and not torch.compiler.is_exporting()
-            and not torch.compiler.is_compiling()
         )
 
     def __call__(

@@ -99,9 +99,44 @@ def test_compact_robust_and_reuse_equal_dense(monkeypatch):
         _assert_same(a, b)
 
 
-def test_compact_is_off_where_it_cannot_run(monkeypatch):
-    m, (x, *_), _ = _captured("docking", B=2, steps=1)
+def test_compact_where_it_pays_and_traced(monkeypatch):
+    """On from 64 monomials; while a graph is traced the columns are chosen by structure
+    only (no value is read), and the margin is still the dense one to the last bit."""
+    m, args, kw = _captured("docking", B=3, steps=1)
+    x = args[0]
     assert m._compact_on(x)
     assert not m._compact_on(x, order=1)  # 8 monomials: not worth it
+    eager = m(*args, **kw)
     monkeypatch.setattr(margin_mod.torch.compiler, "is_exporting", lambda: True)
-    assert not m._compact_on(x)
+    traced = m(*args, **kw)  # eager code that takes the traced graph's decisions
+    m.compact = False
+    try:
+        dense = m(*args, **kw)
+    finally:
+        m.compact = True
+    _assert_same(eager, traced)
+    _assert_same(traced, dense)
+
+
+def test_plans_first_built_while_exporting_serve_later_calls(monkeypatch):
+    """Plans and supports first needed inside `torch.export` are real constants: a second
+    export and an eager call after it run (a cached fake tensor would fail them), and the
+    exported margin equals the eager one."""
+    from safe_metarl.maths import da as dam
+
+    m, (x, params, thetas, theta_N, T), _ = _captured("docking", B=2, steps=1)
+    names = sorted(params.keys())
+
+    class Margin(torch.nn.Module):
+        def forward(self, x, p, th0, thN):
+            res = m(x, dict(zip(names, p.unbind(-1), strict=True)), [th0], thN, T)
+            return res.nu, res.lip_Lf
+
+    args = (x, torch.stack([params[k] for k in names], -1), thetas[0], theta_N)
+    monkeypatch.setattr(dam, "_BASES", {})  # every basis, support and plan built anew...
+    monkeypatch.setattr(margin_mod, "_POWER_INDEX", {})
+    outs = [torch.export.export(Margin(), args, strict=False).module()(*args) for _ in range(2)]
+    eager = Margin()(*args)  # ...the first time inside the export above
+    for out in outs:
+        for a, b in zip(out, eager, strict=True):
+            assert torch.equal(a, b)
