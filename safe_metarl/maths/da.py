@@ -46,8 +46,8 @@ quantities of a system's formulas have far fewer: a state component `x_i` has tw
 constant and $\delta_i$), a barrier of the position alone none in the velocities, a product
 of such factors only the monomials of the variables it involves. [`DA.compact`][safe_metarl.maths.da.DA.compact]
 stores only the columns of a [`Support`][safe_metarl.maths.da.Support] (a sorted set of
-monomial indices, interned per basis); `safe_metarl.systems.ops.expand_state(...,
-compact=True)` builds a compact state, and every operation on compact operands stays compact: sums on
+monomial indices, interned per basis); [`ops.expand_state(..., compact=True)`][safe_metarl.systems.ops.expand_state]
+builds a compact state, and every operation on compact operands stays compact: sums on
 the union of the supports, products on the pairs of the two supports (their output
 support and kernel plan computed once and cached), the elementary functions through the
 same series, batch indexing dropping the columns that are zero in its result, and the
