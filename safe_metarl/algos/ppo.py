@@ -264,7 +264,8 @@ class RecurrentPPO:
             "frames": self.frames,
             "updates": self.updates,
             # the last K steps of the previous rollout (Algorithm 1's context C)
-            "context": None if self.windows.tail is None else self.windows.tail.to_dict(),
+            # (the recurrent states only at the steps that start a window)
+            "context": self.windows.state_dict(sparse=(*self.actor_rs, *self.critic_rs)),
         }
 
     def load_state_dict(self, sd: dict) -> None:
@@ -273,5 +274,4 @@ class RecurrentPPO:
         self.optim.load_state_dict(sd["optim"])
         self.frames = sd["frames"]
         self.updates = sd["updates"]
-        ctx = sd.get("context")
-        self.windows.tail = None if ctx is None else TensorDict.from_dict(ctx, batch_dims=2)
+        self.windows.load_state_dict(sd.get("context"))

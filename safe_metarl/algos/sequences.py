@@ -24,7 +24,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 
 import torch
-from tensordict import TensorDictBase
+from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
 from safe_metarl import keys
@@ -68,6 +68,43 @@ class SequenceWindows:
     def reset(self) -> None:
         """Forget the tail (a new collector starts new episodes)."""
         self.tail = None
+
+    def state_dict(self, sparse: Sequence = ()) -> dict | None:
+        """The tail for a checkpoint (`None` when there is none).
+
+        The entries `sparse` (recurrent states) are kept only at the tail's steps that can
+        start a window, every `stride`-th from its first: a recurrent module reads the
+        state of a sequence's first step only (the burn-in replaces the state at step `K`),
+        so the others are never read. On a Mamba2 actor and critic this takes the
+        checkpoint from 125 MB to a few; `load_state_dict` writes zeros at the steps
+        left out, which gives the same updates to the last bit.
+        """
+        if self.tail is None:
+            return None
+        sparse = [k for k in sparse if k in self.tail.keys(True)]
+        return {
+            "tail": self.tail.exclude(*sparse).to_dict(),
+            "steps": self.tail.shape[1],
+            "starts": [(k, self.tail.get(k)[:, :: self.stride].clone()) for k in sparse],
+        }
+
+    def load_state_dict(self, state: dict | None) -> None:
+        """Restore `state_dict`'s tail (also a plain `tail.to_dict()`, every step kept)."""
+        if state is None:
+            self.tail = None
+            return
+        if "starts" not in state:  # a checkpoint that kept every step
+            self.tail = TensorDict.from_dict(state, batch_dims=2)
+            return
+        tail = TensorDict.from_dict(state["tail"], batch_dims=2)
+        steps = int(state["steps"])
+        if tail.shape[1] != steps:
+            raise ValueError(f"checkpoint context of {tail.shape[1]} steps, expected {steps}")
+        for k, starts in state["starts"]:
+            full = starts.new_zeros((starts.shape[0], steps, *starts.shape[2:]))
+            full[:, :: self.stride] = starts
+            tail.set(k, full)
+        self.tail = tail
 
     def _reset_context(self, data: TensorDictBase) -> TensorDictBase:
         ctx = data[:, :1].expand(data.shape[0], self.length - self.stride).clone()

@@ -1,6 +1,8 @@
 """The shared training loop: a run stopped between batches and resumed from its checkpoint
 state (models + `collector_state`) ends exactly where an uninterrupted run ends."""
 
+import io
+
 import pytest
 import torch
 from hydra import compose, initialize_config_module
@@ -12,6 +14,19 @@ from tests.tiny import TINY
 
 CELLS = {
     "ppo": [*TINY, "total_frames=360", "task.settings.horizon=50"],
+    # the states of a long memory, the rollout's own burn-in: the checkpoint keeps the
+    # context's states only where a window starts
+    "ppo-mamba2": [
+        *TINY,
+        "total_frames=360",
+        "task.settings.horizon=50",
+        "backbone=mamba2",
+        "backbone.kwargs.headdim=8",
+        "backbone.kwargs.d_state=4",
+        "backbone.kwargs.chunk_size=8",
+        "algo.burn_in_state=stored",
+        "algo.privileged_critic=true",
+    ],
     "sac": [
         *[o for o in TINY if not o.startswith("algo.rollout_len")],
         "algo=sac",
@@ -24,6 +39,13 @@ CELLS = {
 }
 
 
+def _saved(obj):
+    buf = io.BytesIO()
+    torch.save(obj, buf)
+    buf.seek(0)
+    return buf
+
+
 class Stop(Exception):
     pass
 
@@ -33,6 +55,25 @@ def _build(overrides):
         cfg = compose(config_name="config", overrides=overrides)
     torch.manual_seed(int(cfg.seed))
     return get_algo(cfg.algo.name).from_config(cfg)
+
+
+def test_mamba2_context_checkpoint_keeps_window_starts_only():
+    algo = _build(CELLS["ppo-mamba2"])
+    saved = {}
+
+    def stop(algo, data, metrics):
+        saved["ctx"] = algo.state_dict()["context"]
+        raise Stop
+
+    with pytest.raises(Stop):
+        algo.train(stop)
+    tail = algo.windows.tail
+    K, L = algo.s.burn_in, algo.s.chunk_len
+    assert tail.shape[1] == K  # rollout 40, windows of 25 steps 20 apart
+    kept = dict(saved["ctx"]["starts"])
+    assert sorted(kept) == sorted((*algo.actor_rs, *algo.critic_rs)) and len(kept) == 4
+    for k, v in kept.items():
+        assert v.shape[1] == len(range(0, K, L)) and torch.equal(v, tail.get(k)[:, ::L])
 
 
 def _params(algo):
@@ -56,6 +97,7 @@ def test_resume_from_collector_state_is_exact(algo_name):
     with pytest.raises(Stop):
         first.train(stop_after_first)
     assert saved["algo"]["frames"] == 120
+    saved = torch.load(_saved(saved), weights_only=False)  # through a checkpoint file
 
     def resumed(runtime):
         algo = _build(overrides)

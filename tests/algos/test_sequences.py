@@ -1,11 +1,20 @@
 """The sequence helpers both algorithms share: windows across batches, burn-in."""
 
+import io
+
 import pytest
 import torch
 from tensordict import TensorDict
 from torchrl.modules import GRUModule, set_recurrent_mode
 
 from safe_metarl.algos.sequences import SequenceWindows, split_burn_in, zero_first_states
+
+
+def _saved(obj):
+    buf = io.BytesIO()
+    torch.save(obj, buf)
+    buf.seek(0)
+    return buf
 
 
 def _stream(n_env=2, T=6, start=0):
@@ -35,6 +44,38 @@ class TestSequenceWindows:
             assert w.tail is None
         else:
             assert torch.equal(w.tail["t"][0, :, 0], torch.arange(n * stride, 4 * T).float())
+
+    @pytest.mark.parametrize("length, stride, T", [(7, 3, 4), (9, 2, 5), (5, 3, 6)])
+    def test_checkpointed_tail_keeps_the_states_at_window_starts(self, length, stride, T):
+        w = SequenceWindows(length, stride)
+        w(_stream(T=T))
+        w.tail.set("rs", torch.randn(*w.tail.shape, 3, 2))
+        steps = w.tail.shape[1]
+        sd = w.state_dict(sparse=("rs", "absent"))
+        (key, starts), = sd["starts"]
+        assert key == "rs" and starts.shape[1] == len(range(0, steps, stride))
+        back = SequenceWindows(length, stride)
+        back.load_state_dict(torch.load(_saved(sd), weights_only=False))
+        assert torch.equal(back.tail["t"], w.tail["t"])
+        mask = torch.zeros(steps, dtype=torch.bool)
+        mask[::stride] = True
+        assert torch.equal(back.tail["rs"][:, mask], w.tail["rs"][:, mask])
+        assert not back.tail["rs"][:, ~mask].any()
+        # every window the next batch completes starts at a kept step with the same state
+        nxt = _stream(T=T, start=T)
+        nxt.set("rs", torch.randn(*nxt.shape, 3, 2))
+        a, b = w(nxt.clone()), back(nxt.clone())
+        assert torch.equal(a["rs"][:, 0], b["rs"][:, 0]) and torch.equal(a["t"], b["t"])
+
+    def test_checkpointed_tail_reads_the_dense_format_and_none(self):
+        w = SequenceWindows(5, 3)
+        assert w.state_dict(sparse=("t",)) is None
+        w(_stream(T=6))
+        back = SequenceWindows(5, 3)
+        back.load_state_dict(w.tail.to_dict())  # what checkpoints kept before
+        assert torch.equal(back.tail["t"], w.tail["t"])
+        back.load_state_dict(None)
+        assert back.tail is None
 
     def test_first_batch_padded_with_a_context_of_resets(self):
         K, L = 2, 3
