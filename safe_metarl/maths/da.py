@@ -456,9 +456,11 @@ class Support:
         size: `S`.
         has_const: whether the constant monomial (index 0) is among them.
         deg32: int32 `(S,)` on CPU, their degrees (non-decreasing), for the kernel.
+        e0: float64 `(S,)` on the basis's device: 1 at the constant's column (if any),
+            0 elsewhere (adding a constant, the norm's stand-in for a zero vector).
     """
 
-    __slots__ = ("deg", "deg32", "has_const", "idx", "key", "size")
+    __slots__ = ("deg", "deg32", "e0", "has_const", "idx", "key", "size")
 
     def __init__(self, key: tuple[int, ...], basis: DABasis):
         self.key = key
@@ -467,6 +469,9 @@ class Support:
         self.has_const = bool(key) and key[0] == 0
         self.deg = basis._host["degrees"][list(key)]  # NumPy int64
         self.deg32 = plan_tensor(self.deg.astype(np.int32), torch.int32, "cpu")
+        e0 = np.zeros(self.size)
+        e0[: int(self.has_const)] = 1.0
+        self.e0 = plan_tensor(e0, _DTYPE, basis.device)
 
     def __repr__(self) -> str:
         return f"Support(size={self.size})"
@@ -590,7 +595,7 @@ def _with_const(x: DA) -> DA:
 def _add_const_compact(x: DA, value: Tensor | float) -> DA:
     """`x + value` (a number or a batch tensor) on a compact `x`, as `_add_const`."""
     x = _with_const(x)
-    e0 = (torch.arange(x.support.size, device=x._c.device) == 0).to(_DTYPE)
+    e0 = x.support.e0
     if isinstance(value, torch.Tensor):
         return DA.compact(x._c + value.unsqueeze(-1) * e0, x.basis, x.support)
     return DA.compact(x._c + value * e0, x.basis, x.support)
@@ -1326,8 +1331,7 @@ def norm(x: Any, dim: int = -1) -> Any:
     if s.support is not None:
         s = _with_const(s)  # the constant's column, for the zero vector's stand-in below
         zero = (s._c == 0).all(-1, keepdim=True)
-        one = (torch.arange(s.support.size, device=s._c.device) == 0).to(_DTYPE)
-        root = DA.compact(torch.where(zero, one, s._c), s.basis, s.support).sqrt()
+        root = DA.compact(torch.where(zero, s.support.e0, s._c), s.basis, s.support).sqrt()
         return root._like(torch.where(zero, torch.zeros_like(root._c), root._c))
     zero = (s.coeffs == 0).all(-1, keepdim=True)
     safe = torch.where(zero, s.basis._e0, s.coeffs)

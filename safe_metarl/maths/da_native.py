@@ -60,75 +60,17 @@ _SOURCE = r"""
 
 #define NB @BLOCK@
 
-/* out[e, tab[l, r]] += a[e, l] * b[e, r] for every pair (l, r) of the table and row e.
-   a, b, out: (n, M) row-major float64; out is overwritten. tab: (M, M) int32, the
-   product monomial of (l, r), or -1 for a pair outside the table; deg: (M,) int32, the
-   monomials' degrees (non-decreasing: the graded basis); K: the truncation order.
-   Per block of NB rows only the monomials present in the block are visited: left ones
+/* out[e, tab[l, r]] += a[e, l] * b[e, r] on compact coefficients: a (n, Sa), b (n, Sb),
+   out (n, So) hold the columns of supports sa, sb, so (increasing monomial indices, so
+   non-decreasing degrees dega, degb); out is overwritten; tab (Sa, Sb) int32 is the
+   column of out of each pair's product, or -1 (outside the table, or a pair the caller's
+   degree limits exclude); K: the truncation order; only left columns of degree >= lmin
+   and right ones of degree >= rmin take part.
+   Per block of NB rows only the columns present in the block are visited: left ones
    in increasing order, and for each the right ones up to degree K - deg(l), so every
-   output's sum takes its pairs in increasing left monomial, the table's order.
-   Only left monomials of degree >= lmin and right ones of degree >= rmin take part (the
-   restricted tables of the nilpotent powers). Returns 0, or 1 when the scratch buffers
-   cannot be allocated. */
-int da_mul(const double *a, const double *b, double *out, int64_t n, int64_t M,
-           const int32_t *tab, const int32_t *deg, int64_t K, int64_t lmin, int64_t rmin)
-{
-    double *A = (double *)aligned_alloc(64, sizeof(double) * NB * M);
-    double *B = (double *)aligned_alloc(64, sizeof(double) * NB * M);
-    double *C = (double *)aligned_alloc(64, sizeof(double) * NB * M);
-    int32_t *la = (int32_t *)malloc(sizeof(int32_t) * M);
-    int32_t *rb = (int32_t *)malloc(sizeof(int32_t) * M);
-    if (!A || !B || !C || !la || !rb) {
-        free(A); free(B); free(C); free(la); free(rb);
-        return 1;
-    }
-    for (int64_t e0 = 0; e0 < n; e0 += NB) {
-        int64_t nb = n - e0 < NB ? n - e0 : NB;
-        int64_t na = 0, nr = 0;
-        for (int64_t i = 0; i < M; ++i) {
-            unsigned char ua = 0, ub = 0;
-            for (int64_t k = 0; k < NB; ++k) {
-                double va = k < nb ? a[(e0 + k) * M + i] : 0.0;
-                double vb = k < nb ? b[(e0 + k) * M + i] : 0.0;
-                A[i * NB + k] = va;
-                B[i * NB + k] = vb;
-                ua |= (va != 0.0);
-                ub |= (vb != 0.0);
-            }
-            if (ua && deg[i] >= lmin) la[na++] = (int32_t)i;
-            if (ub && deg[i] >= rmin) rb[nr++] = (int32_t)i;
-        }
-        memset(C, 0, sizeof(double) * NB * M);
-        for (int64_t p = 0; p < na; ++p) {
-            int32_t l = la[p];
-            int64_t lim = K - deg[l];
-            const int32_t *row = tab + (int64_t)l * M;
-            const double *x = A + (int64_t)l * NB;
-            for (int64_t q = 0; q < nr; ++q) {
-                int32_t r = rb[q];
-                if (deg[r] > lim) break;
-                int32_t o = row[r];
-                if (o < 0) continue;
-                const double *y = B + (int64_t)r * NB;
-                double *z = C + (int64_t)o * NB;
-                for (int64_t k = 0; k < NB; ++k) z[k] += x[k] * y[k];
-            }
-        }
-        for (int64_t k = 0; k < nb; ++k)
-            for (int64_t i = 0; i < M; ++i)
-                out[(e0 + k) * M + i] = C[i * NB + k];
-    }
-    free(A); free(B); free(C); free(la); free(rb);
-    return 0;
-}
-
-/* The same sum on compact coefficients: a (n, Sa), b (n, Sb), out (n, So) hold the
-   columns of supports sa, sb, so (increasing monomial indices, so non-decreasing
-   degrees dega, degb); tab (Sa, Sb) int32 is the column of out of each pair's product,
-   or -1 (outside the table, or a pair the caller's degree limits exclude). The visiting
-   order is da_mul's (present left columns in increasing order, for each the present
-   right ones up to degree K - deg(l)), so the two kernels add the same non-zero terms
-   in the same order. */
+   output's sum takes its pairs in increasing left monomial, the table's order, whatever
+   the supports (dense or compact factors add the same non-zero terms in the same order).
+   Returns 0, or 1 when the scratch buffers cannot be allocated. */
 int da_mul_compact(const double *a, const double *b, double *out, int64_t n, int64_t Sa,
                    int64_t Sb, int64_t So, const int32_t *tab, const int32_t *dega,
                    const int32_t *degb, int64_t K, int64_t lmin, int64_t rmin)
@@ -186,6 +128,20 @@ int da_mul_compact(const double *a, const double *b, double *out, int64_t n, int
     }
     free(A); free(B); free(C); free(la); free(rb);
     return 0;
+}
+
+/* out[e, tab[l, r]] += a[e, l] * b[e, r] for every pair (l, r) of the table and row e.
+   a, b, out: (n, M) row-major float64; out is overwritten. tab: (M, M) int32, the
+   product monomial of (l, r), or -1 for a pair outside the table; deg: (M,) int32, the
+   monomials' degrees (non-decreasing: the graded basis); K: the truncation order.
+   Only left monomials of degree >= lmin and right ones of degree >= rmin take part (the
+   restricted tables of the nilpotent powers). The compact kernel with every monomial
+   in both supports and the output. Returns 0, or 1 when the scratch buffers cannot be
+   allocated. */
+int da_mul(const double *a, const double *b, double *out, int64_t n, int64_t M,
+           const int32_t *tab, const int32_t *deg, int64_t K, int64_t lmin, int64_t rmin)
+{
+    return da_mul_compact(a, b, out, n, M, M, M, tab, deg, deg, K, lmin, rmin);
 }
 """.replace("@BLOCK@", str(_BLOCK))
 
