@@ -105,7 +105,29 @@ class DockingScheduleOptions:
             raise ConfigError(f"the docking schedule needs d_near < d_far, got {self}")
 
 
-class DockingSchedule(TensorDictModuleBase):
+class StateTeacher(TensorDictModuleBase):
+    """A teacher that reads one state key and writes the action: subclasses give
+    `action(x) -> (B, n_a)` for states `x` `(B, n)`; any leading batch shape is flattened
+    around it."""
+
+    def __init__(self, codec: GainCodec, state_key=keys.STATE_MEASURED):
+        super().__init__()
+        # the measured state (what the policy has); the true state only for probes of the filter
+        self.state_key = state_key
+        self.in_keys, self.out_keys = [state_key], [keys.ACTION]
+        self.codec = codec
+
+    def action(self, x: torch.Tensor) -> torch.Tensor:
+        raise NotImplementedError
+
+    def forward(self, td):
+        x = td.get(self.state_key)
+        a = self.action(x.reshape(-1, x.shape[-1]))
+        td.set(keys.ACTION, a.reshape(*x.shape[:-1], -1))
+        return td
+
+
+class DockingSchedule(StateTeacher):
     """Gains from the measured distance to the chief, speed and cross-line-of-sight speed.
 
     Each step, with `r` the chaser's position and `v` its velocity (measured):
@@ -117,16 +139,13 @@ class DockingSchedule(TensorDictModuleBase):
     """
 
     def __init__(self, codec: GainCodec, o: DockingScheduleOptions, state_key=keys.STATE_MEASURED):
-        super().__init__()
         if set(codec.orders) != {2} or not codec.has_clf or codec.nominal_control:
             raise ConfigError(
                 "the docking schedule writes 3 class-K gains and a CLF gain: it needs "
                 f"task.iccbf_order=2 with the CLF, got a codec of {codec.gain_dim} gains"
             )
-        # the measured state (what the policy has); the true state only for probes of the filter
-        self.state_key = state_key
-        self.in_keys, self.out_keys = [state_key], [keys.ACTION]
-        self.codec, self.o = codec, o
+        super().__init__(codec, state_key)
+        self.o = o
         self.register_buffer("log_far", torch.tensor(o.far, dtype=torch.float64).log())
         self.register_buffer("log_near", torch.tensor(o.near, dtype=torch.float64).log())
 
@@ -148,12 +167,6 @@ class DockingSchedule(TensorDictModuleBase):
         theta, cv = self.gains(x)
         theta = theta.repeat(1, len(self.codec.orders))  # the same schedule on every barrier
         return self.codec.encode_batch(theta, cv)
-
-    def forward(self, td):
-        x = td.get(self.state_key)
-        a = self.action(x.reshape(-1, x.shape[-1]))
-        td.set(keys.ACTION, a.reshape(*x.shape[:-1], -1))
-        return td
 
 
 register_teacher(
@@ -206,7 +219,7 @@ class DockingGuidanceOptions:
             raise ConfigError(f"the docking guidance needs positive {bad or 's_final, d_final'}")
 
 
-class DockingGuidance(TensorDictModuleBase):
+class DockingGuidance(StateTeacher):
     r"""A nominal thrust that flies the rotating approach axis, for `task.nominal_control=true`.
 
     With the port's axis $\hat e = [\cos\phi, \sin\phi]$, its normal $\hat t = [-\sin\phi,
@@ -230,15 +243,13 @@ class DockingGuidance(TensorDictModuleBase):
     """
 
     def __init__(self, codec: GainCodec, o: DockingGuidanceOptions, state_key=keys.STATE_MEASURED):
-        super().__init__()
         if set(codec.orders) != {2} or not codec.has_clf or not codec.nominal_control:
             raise ConfigError(
                 "the docking guidance writes 3 class-K gains per barrier, a CLF gain and a "
                 "nominal thrust: it needs task.iccbf_order=2 and task.nominal_control=true"
             )
-        self.state_key = state_key
-        self.in_keys, self.out_keys = [state_key], [keys.ACTION]
-        self.codec, self.o = codec, o
+        super().__init__(codec, state_key)
+        self.o = o
         nominal = codec.system.nominal_params(1)
         #: the parameters the law uses: the options', else the system's nominal ones
         self.p = {
@@ -277,12 +288,6 @@ class DockingGuidance(TensorDictModuleBase):
         return self.codec.encode_batch(
             self.theta.expand(B, -1), self.cv.expand(B), self.thrust(x) / self.p["u_max"]
         )
-
-    def forward(self, td):
-        x = td.get(self.state_key)
-        a = self.action(x.reshape(-1, x.shape[-1]))
-        td.set(keys.ACTION, a.reshape(*x.shape[:-1], -1))
-        return td
 
 
 register_teacher(

@@ -52,7 +52,7 @@ class TestSequenceWindows:
         w.tail.set("rs", torch.randn(*w.tail.shape, 3, 2))
         steps = w.tail.shape[1]
         sd = w.state_dict(sparse=("rs", "absent"))
-        (key, starts), = sd["starts"]
+        ((key, starts),) = sd["starts"]
         assert key == "rs" and starts.shape[1] == len(range(0, steps, stride))
         back = SequenceWindows(length, stride)
         back.load_state_dict(torch.load(_saved(sd), weights_only=False))
