@@ -60,6 +60,25 @@ _SOURCE = r"""
 
 #define NB @BLOCK@
 
+/* Transposes rows [e0, e0 + nb) of x (n, S) into the block buffer X (S, NB), zero past
+   nb, and lists in idx the columns non-zero in the block whose degree is >= dmin, in
+   increasing order; returns how many. */
+static int64_t load_block(const double *x, int64_t S, int64_t e0, int64_t nb,
+                          const int32_t *deg, int64_t dmin, double *X, int32_t *idx)
+{
+    int64_t count = 0;
+    for (int64_t i = 0; i < S; ++i) {
+        unsigned char nz = 0;
+        for (int64_t k = 0; k < NB; ++k) {
+            double v = k < nb ? x[(e0 + k) * S + i] : 0.0;
+            X[i * NB + k] = v;
+            nz |= (v != 0.0);
+        }
+        if (nz && deg[i] >= dmin) idx[count++] = (int32_t)i;
+    }
+    return count;
+}
+
 /* out[e, tab[l, r]] += a[e, l] * b[e, r] on compact coefficients: a (n, Sa), b (n, Sb),
    out (n, So) hold the columns of supports sa, sb, so (increasing monomial indices, so
    non-decreasing degrees dega, degb); out is overwritten; tab (Sa, Sb) int32 is the
@@ -87,25 +106,8 @@ int da_mul_compact(const double *a, const double *b, double *out, int64_t n, int
     }
     for (int64_t e0 = 0; e0 < n; e0 += NB) {
         int64_t nb = n - e0 < NB ? n - e0 : NB;
-        int64_t na = 0, nr = 0;
-        for (int64_t i = 0; i < Sa; ++i) {
-            unsigned char ua = 0;
-            for (int64_t k = 0; k < NB; ++k) {
-                double va = k < nb ? a[(e0 + k) * Sa + i] : 0.0;
-                A[i * NB + k] = va;
-                ua |= (va != 0.0);
-            }
-            if (ua && dega[i] >= lmin) la[na++] = (int32_t)i;
-        }
-        for (int64_t i = 0; i < Sb; ++i) {
-            unsigned char ub = 0;
-            for (int64_t k = 0; k < NB; ++k) {
-                double vb = k < nb ? b[(e0 + k) * Sb + i] : 0.0;
-                B[i * NB + k] = vb;
-                ub |= (vb != 0.0);
-            }
-            if (ub && degb[i] >= rmin) rb[nr++] = (int32_t)i;
-        }
+        int64_t na = load_block(a, Sa, e0, nb, dega, lmin, A, la);
+        int64_t nr = load_block(b, Sb, e0, nb, degb, rmin, B, rb);
         memset(C, 0, sizeof(double) * NB * (So > 0 ? So : 1));
         for (int64_t p = 0; p < na; ++p) {
             int32_t l = la[p];
