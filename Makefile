@@ -77,6 +77,7 @@ $(KATEX_DIR)/katex.min.js: $(ASSETS_NPM)/package-lock.json
 	cp $(ASSETS_NPM)/node_modules/katex/dist/katex.min.js $@
 
 docs: install-docs $(KATEX_DIR)/katex.min.js ## build the docs site with --strict, then fail on unrendered markup (tools/check_site.py)
+	rm -rf docs/img/report && mkdir -p docs/img/report && cp results/report/*.png docs/img/report/
 	$(VENV)/bin/mkdocs build --strict
 	DOCS_CHECK_ALLOW='$(DOCS_CHECK_ALLOW)' $(PY) tools/check_site.py site
 

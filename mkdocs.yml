@@ -10,6 +10,10 @@ markdown_extensions:
   - pymdownx.arithmatex:
       generic: true
   - pymdownx.superfences
+  # docs/table3.md includes the report's generated tables (results/report/)
+  - pymdownx.snippets:
+      base_path: ["."]
+      check_paths: true
   - toc:
       permalink: true
 # KaTeX is copied from its npm package into docs/assets/vendor by `make docs` (not committed):
@@ -57,6 +61,7 @@ nav:
   - Evaluation: evaluation.md
   - Reproducing the paper: reproduce.md
   - Results (the CPU study): results.md
+  - Table 3, generated: table3.md
   - Sweeps and checkpoints: sweeps.md
   - Benchmarks: benchmarks.md
   - API:
