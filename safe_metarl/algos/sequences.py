@@ -76,7 +76,7 @@ class SequenceWindows:
         start a window, every `stride`-th from its first: a recurrent module reads the
         state of a sequence's first step only (the burn-in replaces the state at step `K`),
         so the others are never read (inspection's Mamba2 actor and critic: 125 MB of
-        context down to 1.3 MB). `load_state_dict` writes zeros at the steps left out,
+        context down to 1.6 MB). `load_state_dict` writes zeros at the steps left out,
         which gives the same updates to the last bit.
         """
         if self.tail is None:
