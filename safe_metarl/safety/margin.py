@@ -298,8 +298,8 @@ class BoxBounds:
     `+-|c_a| r^a` for monomials with an odd exponent, plus `[min(c_a, 0), max(c_a, 0)]
     r^a` for the other non-constant ones. Coefficients above degree `exact` are dropped
     (incomplete after derivatives) and the degree-`exact` part is added once more as the
-    estimate of the truncated tail. Built once per step; each box then costs one batched
-    product with the monomial weights.
+    estimate of the truncated tail. Built once per step; each box then costs two batched
+    products with the monomial weights (the bound's midpoint and radius).
 
     Args:
         coeffs: `(B, P, M)` Taylor coefficients at `x_k` of `P` polynomials.
@@ -322,27 +322,42 @@ class BoxBounds:
         self.size = min(basis.size, coeffs.shape[-1], math.comb(top + basis.nvars, basis.nvars))
         deg = deg[: self.size]
         coeffs = coeffs[..., : self.size]
-        e = e[:, None]
-        c = coeffs * (deg <= e).to(_F64)
-        tail = ((deg == e) & (deg > 0)).to(_F64)
-        spread = c.abs() * (basis.odd_mask[: self.size] + tail)
-        even = c * basis.even_mask[: self.size]
+        even = basis.even_mask[: self.size]
+        odd = basis.odd_mask[: self.size]
+        # an interval [min(c, 0), max(c, 0)] r^a is its midpoint c r^a / 2 plus or minus
+        # |c| r^a / 2, and +-|c| r^a (odd monomials, the tail) has midpoint 0: the bound is
+        # mid +- rad, two batched products with the weights (no (B, M, 2P) slope tensor)
+        if isinstance(exact, Sequence) and len({int(v) for v in exact}) > 1:
+            e = e[:, None]  # one exact degree per polynomial: (P, M) masks
+            c = coeffs * (deg <= e).to(_F64)
+            tail = ((deg == e) & (deg > 0)).to(_F64)
+            self._abs = c.abs() * (0.5 * even + odd + tail)
+            self._rad_w = None
+        else:  # one exact degree for all: the masks are (M,) and go into the weights
+            e0 = int(exact[0] if isinstance(exact, Sequence) else exact) if P > 0 else 0
+            c = coeffs  # the prefix ends at degree top <= e0: nothing above it to drop
+            self._abs = c.abs()
+            self._rad_w = 0.5 * even + odd + ((deg == e0) & (deg > 0)).to(_F64)
+        self._mid_w = 0.5 * even
+        self._c = c
         self.const = c[..., 0]  # (B, P)
-        # (B, M, 2P): lower and upper slopes in the monomial weights
-        self._slopes = torch.cat([even.clamp(max=0.0) - spread, even.clamp(min=0.0) + spread], 1)
-        self._slopes = self._slopes.transpose(1, 2).contiguous()
-        self.coeffs = c
+
+    def _mid_rad(self, w: Tensor) -> tuple[Tensor, Tensor]:
+        w = w[:, : self.size]
+        mid = torch.bmm(self._c, (w * self._mid_w).unsqueeze(-1)).squeeze(-1)
+        rw = w if self._rad_w is None else w * self._rad_w
+        rad = torch.bmm(self._abs, rw.unsqueeze(-1)).squeeze(-1)
+        return self.const + mid, rad
 
     def __call__(self, w: Tensor) -> tuple[Tensor, Tensor]:
         """`(lower, upper)`, each `(B, P)`, over the box with weights `w (B, M)`."""
-        lin = torch.bmm(w[:, : self.size].unsqueeze(1), self._slopes).squeeze(1)  # (B, 2P)
-        P = self.const.shape[-1]
-        return self.const + lin[:, :P], self.const + lin[:, P:]
+        mid, rad = self._mid_rad(w)
+        return mid - rad, mid + rad
 
     def abs(self, w: Tensor) -> Tensor:
         """Upper bound of `|p|` over the box: `(B, P)`."""
-        lo, hi = self(w)
-        return torch.maximum(lo.abs(), hi.abs())
+        mid, rad = self._mid_rad(w)
+        return mid.abs() + rad
 
 
 # ---------------------------------------------------------------------------- the margin

@@ -402,3 +402,47 @@ def test_bounds_grouped_by_exact_degree_equal_one_padded_block():
         torch.testing.assert_close(lo, lo_one[:, k : k + cnt], rtol=1e-13, atol=0)
         torch.testing.assert_close(hi, hi_one[:, k : k + cnt], rtol=1e-13, atol=0)
         k += cnt
+
+
+@pytest.mark.parametrize("exact", [2, 3, [1, 2, 3, 3]], ids=["deg2", "deg3", "mixed"])
+def test_box_bounds_match_the_definition_monomial_by_monomial(exact):
+    """`BoxBounds` against DACE's bound written out term by term: the constant, `+-|c| r^a`
+    for a monomial with an odd exponent, `[min(c, 0), max(c, 0)] r^a` for the other
+    non-constant ones, nothing above the exact degree, and the exact degree's terms once
+    more as `+-|c| r^a` (the tail); `abs` is the larger magnitude of the two ends."""
+    from safe_metarl.maths.da import DABasis
+    from safe_metarl.safety.margin import BoxBounds, monomial_weights
+
+    basis = DABasis.get(4, 3)
+    g = torch.Generator().manual_seed(3)
+    B, P = 5, 4
+    coeffs = torch.randn(B, P, basis.size, generator=g, dtype=F64)
+    coeffs[0, 1, 4:9] = 0.0  # some exact zeros
+    r = torch.rand(B, 3, generator=g, dtype=F64) * 2.0
+    r[1, 2] = 0.0  # a flat direction
+    w = monomial_weights(r, basis)
+    ex = [exact] * P if isinstance(exact, int) else exact
+    lo_ref = torch.empty(B, P, dtype=F64)
+    hi_ref = torch.empty(B, P, dtype=F64)
+    for b in range(B):
+        for p in range(P):
+            lo = hi = float(coeffs[b, p, 0])
+            for a in range(1, basis.size):
+                d = int(basis.degrees[a])
+                if d > ex[p]:
+                    continue
+                c, wa = float(coeffs[b, p, a]), float(w[b, a])
+                if bool(basis.odd_mask[a]):
+                    lo, hi = lo - abs(c) * wa, hi + abs(c) * wa
+                else:
+                    lo, hi = lo + min(c, 0.0) * wa, hi + max(c, 0.0) * wa
+                if d == ex[p]:  # the tail estimate
+                    lo, hi = lo - abs(c) * wa, hi + abs(c) * wa
+            lo_ref[b, p], hi_ref[b, p] = lo, hi
+    bounds = BoxBounds(coeffs, basis, exact)
+    lo, hi = bounds(w)
+    torch.testing.assert_close(lo, lo_ref, rtol=1e-12, atol=1e-12)
+    torch.testing.assert_close(hi, hi_ref, rtol=1e-12, atol=1e-12)
+    torch.testing.assert_close(
+        bounds.abs(w), torch.maximum(lo_ref.abs(), hi_ref.abs()), rtol=1e-12, atol=1e-12
+    )
