@@ -212,10 +212,13 @@ def monomial_weights(r: Tensor, basis: DABasis, size: int | None = None) -> Tens
     top = 0  # the degree of the prefix's last monomial, from the counts (no tensor read)
     while math.comb(top + basis.nvars, basis.nvars) < size:
         top += 1
+    B = r.shape[0]
     powers = [torch.ones_like(r)]
     for _ in range(top):
         powers.append(powers[-1] * r)
-    pw = torch.stack(powers, -1)  # (B, n, top + 1)
+    # (n * (top + 1), B), variable-major: the gather below copies whole rows of B (a
+    # gather along a short last dimension costs several times more per element)
+    pw = torch.stack(powers, 0).permute(2, 0, 1).reshape(basis.nvars * (top + 1), B)
     # one gather of every variable's power, then the product in variable order
     flat = _POWER_INDEX.get((id(basis), size))
     if flat is None:  # from the basis's host tables: a constant, also while exporting
@@ -223,11 +226,11 @@ def monomial_weights(r: Tensor, basis: DABasis, size: int | None = None) -> Tens
         var = np.arange(basis.nvars)[:, None]
         flat = plan_tensor((var * (top + 1) + host.T).reshape(-1), torch.long, exps.device)
         _POWER_INDEX[(id(basis), size)] = flat
-    g = pw.reshape(pw.shape[0], -1).index_select(1, flat).view(pw.shape[0], basis.nvars, size)
-    w = g[:, 0]
+    g = pw.index_select(0, flat).view(basis.nvars, size, B)
+    w = g[0]
     for i in range(1, basis.nvars):
-        w = w * g[:, i]
-    return w
+        w = w * g[i]
+    return w.t().contiguous()
 
 
 #: the smallest DA basis the margin expands on compact coefficients (`bench margin --dense`:

@@ -378,6 +378,10 @@ def test_monomial_weights_prefix_and_prefix_size():
             size == basis.size or basis.degrees[size] == d + 1
         )
         assert torch.equal(monomial_weights(r, basis, size), full[:, :size])
+    # the values: r^alpha, monomial by monomial (0^0 = 1)
+    r[1, 2] = 0.0
+    ref = torch.prod(r[:, None, :] ** basis.exponents[None].to(r), -1)
+    torch.testing.assert_close(monomial_weights(r, basis), ref, rtol=1e-14, atol=0)
 
 
 def test_bounds_grouped_by_exact_degree_equal_one_padded_block():
