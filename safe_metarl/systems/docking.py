@@ -167,7 +167,8 @@ class Docking(ControlAffineSystem):
         if self.barrier == "scaled":
             h = ops.dot(r_cp, e) - ops.norm(r_cp) * torch.cos(p["gamma"])
         else:
-            h = ops.dot(r_cp, e) / ops.norm(r_cp) - torch.cos(p["gamma"])
+            # dot(r, e) / |r| with one composition on a DA: |r|^-1 = (r . r)^-1/2
+            h = ops.dot(r_cp, e) * ops.rsqrt(ops.dot(r_cp, r_cp)) - torch.cos(p["gamma"])
         return ops.stack((h,), dim=-1)
 
     def clf(self, x: Num, p: Mapping[str, Tensor]) -> Num:

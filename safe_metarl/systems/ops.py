@@ -126,6 +126,12 @@ def sqrt(x):
     return x.sqrt() if isinstance(x, DA) else torch.sqrt(x)
 
 
+def rsqrt(x):
+    """`1 / sqrt(x)` (DA: constant part > 0), one composition on a DA (`sqrt` then a
+    reciprocal would be two)."""
+    return x**-0.5 if isinstance(x, DA) else torch.rsqrt(x)
+
+
 def exp(x):
     """Exponential."""
     return x.exp() if isinstance(x, DA) else torch.exp(x)

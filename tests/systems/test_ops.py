@@ -21,6 +21,7 @@ def _grad(fn, x):
 
 UNARY = {
     "sqrt": (ops.sqrt, lambda x: x[..., 0] * x[..., 1] + 2.0),
+    "rsqrt": (ops.rsqrt, lambda x: x[..., 0] * x[..., 1] + 2.0),
     "exp": (ops.exp, lambda x: 0.3 * x[..., 0] - x[..., 1]),
     "log": (ops.log, lambda x: x[..., 0] * x[..., 0] + x[..., 1] + 3.0),
     "sin": (ops.sin, lambda x: x[..., 0] - 2.0 * x[..., 1]),
@@ -130,3 +131,14 @@ class TestCruiseOnDA:
         ref = torch.stack((p["v0"] - v, -(0.1 + 5 * v + 0.25 * v * v) / p["mass"] + 9.81 * 0.1), -1)
         assert torch.allclose(sys.dynamics(x, u, p), ref, rtol=1e-14)
         assert math.isclose(float(sys.drag(torch.tensor(2.0, dtype=F64))), 0.1 + 10 + 1.0)
+
+
+def test_rsqrt_is_the_reciprocal_of_sqrt_to_every_order():
+    """`ops.rsqrt` (one composition) against `1 / ops.sqrt` (two): the same Taylor
+    polynomial to rounding, on a compact DA of order 5 in 3 variables."""
+    g = torch.Generator().manual_seed(1)
+    x = torch.rand(8, 3, generator=g, dtype=F64) + 0.5
+    X = ops.expand_state(x, order=5, compact=True)
+    s = X[..., 0] * X[..., 0] + X[..., 1] * X[..., 2] + 1.0
+    torch.testing.assert_close(ops.rsqrt(s).coeffs, (1.0 / ops.sqrt(s)).coeffs, rtol=1e-12, atol=1e-14)
+    torch.testing.assert_close(ops.rsqrt(x), 1.0 / torch.sqrt(x), rtol=1e-15, atol=0)
