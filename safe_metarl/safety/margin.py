@@ -525,15 +525,22 @@ class TimeSampledMargin:
                 "is a smoothed |d b_i / dx|): set smoothing, e.g. task.infimum_smoothing=1e-9"
             )
 
-        def speed(r: Tensor) -> Tensor:
-            a = fg.abs(monomial_weights(w0 + r, basis, fg.size)) if fg is not None else None
-            fa = a[:, :n] if f_da else f_abs
-            ga = a[:, -n * m :].reshape(B, n, m) if g_da else g_abs
+        def input_speed(ga: Tensor) -> Tensor:  # sup |g_i u| over the input set (+ errors)
             out = sys.input_set.dual_norm(ga, u_max)
             if sat is not None:  # the executed command lies in the ball of radius rho
                 out = torch.maximum(out, ga.norm(dim=-1) * sat.to(out)[:, None])
             if push is not None:
                 out = out + ga.norm(dim=-1) * push.to(out)[:, None]
+            return out
+
+        # a state-independent g (docking, inspection: a constant pattern over the mass)
+        # gives the same input term for every box: once, not per iteration
+        g_speed = None if g_da else input_speed(g_abs)
+
+        def speed(r: Tensor) -> Tensor:
+            a = fg.abs(monomial_weights(w0 + r, basis, fg.size)) if fg is not None else None
+            fa = a[:, :n] if f_da else f_abs
+            out = input_speed(a[:, -n * m :].reshape(B, n, m)) if g_da else g_speed
             return fa + out if drift is None else fa + out + drift
 
         # ---- 1. the reachable box, closed self-consistently
