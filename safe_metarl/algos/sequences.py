@@ -85,6 +85,7 @@ class SequenceWindows:
         return {
             "tail": self.tail.exclude(*sparse).to_dict(),
             "steps": self.tail.shape[1],
+            "stride": self.stride,
             "starts": [(k, self.tail.get(k)[:, :: self.stride].clone()) for k in sparse],
         }
 
@@ -100,7 +101,18 @@ class SequenceWindows:
         steps = int(state["steps"])
         if tail.shape[1] != steps:
             raise ValueError(f"checkpoint context of {tail.shape[1]} steps, expected {steps}")
+        # the kept steps are every `stride`-th of the run that saved it (older checkpoints
+        # do not say which stride: their kept-step count must match this one's)
+        saved = int(state.get("stride", self.stride))
+        kept = len(range(0, steps, self.stride))
         for k, starts in state["starts"]:
+            if saved != self.stride or starts.shape[1] != kept:
+                raise ValueError(
+                    f"checkpoint context kept the recurrent state {k!r} every {saved} steps "
+                    f"({starts.shape[1]} of {steps}), but these sequences start every "
+                    f"{self.stride}: resume with the run's own sequence settings (its "
+                    "config.yaml), or start the run afresh"
+                )
             full = starts.new_zeros((starts.shape[0], steps, *starts.shape[2:]))
             full[:, :: self.stride] = starts
             tail.set(k, full)

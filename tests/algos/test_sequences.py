@@ -77,6 +77,23 @@ class TestSequenceWindows:
         back.load_state_dict(None)
         assert back.tail is None
 
+    def test_checkpointed_tail_of_another_stride_is_refused(self):
+        """A context saved with one stride cannot be read with another: its states sit
+        at other steps (also for a checkpoint that does not record its stride)."""
+        w = SequenceWindows(9, 2)
+        w(_stream(T=5))
+        w.tail.set("rs", torch.randn(*w.tail.shape, 3))
+        sd = w.state_dict(sparse=("rs",))
+        assert sd["stride"] == 2
+        with pytest.raises(ValueError, match="every 2 steps.*start every 3"):
+            SequenceWindows(9, 3).load_state_dict(sd)
+        old = {k: v for k, v in sd.items() if k != "stride"}  # session 22's format
+        with pytest.raises(ValueError, match="start every 3"):
+            SequenceWindows(9, 3).load_state_dict(old)
+        back = SequenceWindows(9, 2)
+        back.load_state_dict(old)
+        assert torch.equal(back.tail["t"], w.tail["t"])
+
     def test_first_batch_padded_with_a_context_of_resets(self):
         K, L = 2, 3
         w = SequenceWindows(K + L, L, pad_first=True)
