@@ -85,7 +85,7 @@ class TestSequenceWindows:
         w.tail.set("rs", torch.randn(*w.tail.shape, 3))
         sd = w.state_dict(sparse=("rs",))
         assert sd["stride"] == 2
-        with pytest.raises(ValueError, match="every 2 steps.*start every 3"):
+        with pytest.raises(ValueError, match=r"every 2 steps.*start every 3"):
             SequenceWindows(9, 3).load_state_dict(sd)
         old = {k: v for k, v in sd.items() if k != "stride"}  # session 22's format
         with pytest.raises(ValueError, match="start every 3"):

@@ -140,5 +140,7 @@ def test_rsqrt_is_the_reciprocal_of_sqrt_to_every_order():
     x = torch.rand(8, 3, generator=g, dtype=F64) + 0.5
     X = ops.expand_state(x, order=5, compact=True)
     s = X[..., 0] * X[..., 0] + X[..., 1] * X[..., 2] + 1.0
-    torch.testing.assert_close(ops.rsqrt(s).coeffs, (1.0 / ops.sqrt(s)).coeffs, rtol=1e-12, atol=1e-14)
+    torch.testing.assert_close(
+        ops.rsqrt(s).coeffs, (1.0 / ops.sqrt(s)).coeffs, rtol=1e-12, atol=1e-14
+    )
     torch.testing.assert_close(ops.rsqrt(x), 1.0 / torch.sqrt(x), rtol=1e-15, atol=0)
