@@ -1,0 +1,4 @@
+- experiment=docking_residual
+- seed=3
+- threads=1
+- progress=false
