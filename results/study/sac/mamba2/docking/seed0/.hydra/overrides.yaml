@@ -1,0 +1,13 @@
+- algo=sac
+- backbone=mamba2
+- task=docking
+- seed=0
+- total_frames=1000000
+- threads=1
+- progress=false
+- resume=true
+- filter.slack_weight=1e6
+- task.fixed_gains.cv=0.03
+- task.reward.w_goal=10
+- task.reward.w_progress=0.05
+- eval.fixed_cache=results/fixed_cache
