@@ -356,6 +356,7 @@ def test_report_on_a_real_evaluation(tmp_path):
         "table3.md",
         "table3.tex",
         "table3_vs_paper.md",
+        "seeds.md",
         "traj_cruise_fixed.png",
         "scatter_cruise.png",
         "scatter_cooperative.png",
@@ -438,7 +439,7 @@ def test_report_on_two_small_trained_runs_and_the_fixed_baseline(tmp_path):
         assert cells[3].strip("*") == fmt(100 * s["safe_rate"])
     best = min(fuels, key=fuels.get)  # lowest fuel in bold
     assert rows[("Cruise Control (g0·s)", best)][1].startswith("**")
-    for png in written - {"table3.md", "table3.tex", "table3_vs_paper.md"}:
+    for png in {p for p in written if p.endswith(".png")}:
         assert (out / png).stat().st_size > 5_000
 
 
@@ -569,3 +570,72 @@ class TestFigureOptions:
             if cmd in body:
                 assert pkg in listed, (cmd, pkg)
         assert r"\multirow" in body and r"\boldsymbol" in body
+
+
+class TestSeedStudy:
+    """`seeds.md`: per-seed values, their spread, and Welch's comparison with Mamba2."""
+
+    def test_welch_against_scipy_and_by_hand(self):
+        from scipy import stats
+
+        from safe_metarl.report.seeds import welch
+
+        a, b = np.array([40.8, 44.0, 37.4]), np.array([33.0, 35.8, 32.6])
+        w = welch(a, b)
+        ref = stats.ttest_ind(a, b, equal_var=False)
+        assert w.diff == pytest.approx(a.mean() - b.mean(), rel=1e-12)
+        assert w.t == pytest.approx(ref.statistic, rel=1e-12)
+        assert w.p == pytest.approx(ref.pvalue, rel=1e-10)
+        va, vb = a.var(ddof=1), b.var(ddof=1)
+        dof = (va / 3 + vb / 3) ** 2 / ((va / 3) ** 2 / 2 + (vb / 3) ** 2 / 2)
+        assert w.dof == pytest.approx(dof, rel=1e-12)
+        assert w.in_spread == pytest.approx(w.diff / math.sqrt((va + vb) / 2), rel=1e-12)
+        # NaNs (a seed without the metric) are dropped, not propagated
+        w2 = welch(np.append(a, np.nan), b)
+        assert w2.t == pytest.approx(w.t, rel=1e-12)
+
+    def test_welch_degenerate_spreads(self):
+        from safe_metarl.report.seeds import welch
+
+        same = welch(np.array([1.0, 1.0]), np.array([1.0, 1.0]))
+        assert (same.diff, same.t, same.p) == (0.0, 0.0, 1.0)
+        assert math.isnan(same.in_spread)
+        apart = welch(np.array([1.0, 1.0]), np.array([0.5, 0.5]))
+        assert apart.diff == 0.5 and math.isnan(apart.t) and math.isnan(apart.p)
+        one = welch(np.array([1.0]), np.array([0.5, 0.7]))
+        assert one.diff == pytest.approx(0.4) and math.isnan(one.t)
+        assert math.isnan(welch(np.array([]), np.array([1.0, 2.0])).diff)
+
+    @staticmethod
+    def _seeds(root, backbone, completions, fuels, task="docking"):
+        for s, (c, f) in enumerate(zip(completions, fuels, strict=True)):
+            summ = _summary(task, "ppo", backbone, f, 0.1, (f, f, f), c, c, 1 - c, c)
+            _run(root, "ppo", backbone, task, s, summ)
+
+    def test_table_values_and_comparison(self, tmp_path):
+        from safe_metarl.report.seeds import seeds_markdown
+
+        root = tmp_path / "out"
+        self._seeds(root, "mamba2", [0.408, 0.440, 0.374], [5.12, 5.32, 5.70])
+        self._seeds(root, "gru", [0.330, 0.358, 0.326], [5.34, 5.26, 5.18])
+        self._seeds(root, "mlp", [0.5], [4.0])  # one seed: not in the seed study
+        text = seeds_markdown(group(collect([root])))
+        assert "### Cooperative Docking, PPO" in text
+        first = text.split("against each other backbone")[0]
+        rows = {r.split("|")[1].strip(): r for r in first.splitlines() if r.startswith("| ")}
+        assert "40.8, 44.0, 37.4 (**40.7 ± 3.30**)" in rows["Mamba2"]
+        assert "5.34, 5.26, 5.18 (**5.26 ± 0.0800**)" in rows["GRU"]
+        assert "MLP" not in rows
+        comp = [r for r in text.splitlines() if r.startswith("| GRU | Compl.")]
+        assert len(comp) == 1
+        cells = [c.strip() for c in comp[0].split("|")[1:-1]]
+        assert cells[4] == "+6.93"  # 40.73 - 33.80 points
+        assert cells[5].startswith("+3.22 (")  # Welch's t, session 7's hand computation
+        fuel = next(r for r in text.splitlines() if r.startswith("| GRU | Fuel"))
+        assert "| +0.120 |" in fuel
+
+    def test_no_seed_study_yet_still_writes_the_page(self, runs, tmp_path):
+        # `runs` has one task with two seeds of a single backbone: no comparison to make
+        report([runs], tmp_path / "rep", figures=False, log=lambda s: None)
+        text = (tmp_path / "rep" / "seeds.md").read_text()
+        assert "No task has two backbones with two or more seeds yet." in text

@@ -22,6 +22,11 @@ Written into `--out` (default `report/`):
   the per-seed values (quartiles: their mean across seeds) and `Seeds` counts them. The
   best value of each column within a task (lowest fuel and QP-failure %, highest safe and
   completion %), compared as displayed, is in bold where a task has two or more cases.
+* `seeds.md`: the seed study ([`safe_metarl.report.seeds`][safe_metarl.report.seeds]):
+  for every task and algorithm where two or more backbones have two or more seeds, the
+  seeds' completion, continuous safety and fuel with their mean ± std, and Mamba2 against
+  each other backbone (difference of the means, Welch's t, its p, the difference in seed
+  spreads).
 * `traj_<task>_<algo>.<format>`: the paper's trajectory panels from `trajectories.npz`
   (`python -m safe_metarl.evaluate ... save_trajectories=true`), one column per backbone
   (the lowest seed that has trajectories): cruise control: the `(d, v)` phase plane
@@ -64,6 +69,7 @@ from safe_metarl.report.plots import (
     plot_scatter,
     plot_trajectories,
 )
+from safe_metarl.report.seeds import seeds_markdown
 from safe_metarl.report.tables import table_latex, table_markdown, table_vs_paper
 
 
@@ -112,6 +118,7 @@ def report(
         ("table3.md", table_markdown(groups)),
         ("table3.tex", table_latex(groups)),
         ("table3_vs_paper.md", table_vs_paper(groups)),
+        ("seeds.md", seeds_markdown(groups)),
     )
     for name, text in tables:
         (out / name).write_text(text)
