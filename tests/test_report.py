@@ -626,6 +626,7 @@ class TestSeedStudy:
         assert "40.8, 44.0, 37.4 (**40.7 ± 3.30**)" in rows["Mamba2"]
         assert "5.34, 5.26, 5.18 (**5.26 ± 0.0800**)" in rows["GRU"]
         assert "MLP" not in rows
+        assert rows["Mamba2"].split("|")[2].strip() == "0, 1, 2"  # the seeds, in order
         comp = [r for r in text.splitlines() if r.startswith("| GRU | Compl.")]
         assert len(comp) == 1
         cells = [c.strip() for c in comp[0].split("|")[1:-1]]

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import argparse
 import json
+from pathlib import Path
 
 from omegaconf import OmegaConf
 
@@ -72,6 +73,8 @@ def main() -> None:
     )
     ap.add_argument("--json", default=None, help="also write the summary here")
     a = ap.parse_args()
+    if a.json:  # before the rollout: a missing folder must not cost a finished run
+        Path(a.json).parent.mkdir(parents=True, exist_ok=True)
     configure_process({"threads": 1})  # one thread, the tuned allocator
     extra = {"horizon": a.horizon} if a.horizon else {}
     guidance = a.teacher == "docking_guidance"

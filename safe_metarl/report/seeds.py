@@ -162,15 +162,16 @@ def seed_table(task: str, algo: str, cases: list[Case]) -> str:
     lines = [
         f"### {task_label(task)}, {ALGO_LABELS.get(algo, algo.upper())}",
         "",
-        f"Seeds {', '.join(map(str, seeds))}: each cell lists the seeds' values in seed "
-        "order, then their mean ± sample std.",
+        f"Seeds {', '.join(map(str, seeds))}: each cell lists the seeds' values in the "
+        "order of the Seeds column, then their mean ± sample std.",
         "",
         "| Backbone | Seeds | " + " | ".join(labels) + " |",
         "|---|--:|" + "---|" * len(metrics),
     ]
     for c in cases:
         cells = [f"{_per_seed(c, m)} (**{_mean_std(_values(c, m))}**)" for m in metrics]
-        lines.append(f"| {_backbone(c)} | {c.n_seeds} | " + " | ".join(cells) + " |")
+        its = ", ".join(str(r.seed) for r in c.records)
+        lines.append(f"| {_backbone(c)} | {its} | " + " | ".join(cells) + " |")
     ref = next((c for c in cases if c.backbone == REFERENCE), None)
     if ref is not None and len(cases) > 1:
         name = _backbone(ref)
