@@ -1,0 +1,9 @@
+- algo=sac
+- backbone=mamba2
+- task=inspection
+- seed=0
+- total_frames=300000
+- threads=1
+- progress=false
+- resume=true
+- eval.fixed_cache=results/fixed_cache
