@@ -27,19 +27,18 @@ REFERENCE = "mamba2"
 
 @dataclass(frozen=True)
 class Metric:
-    """A compared quantity: `key` of `eval.json`, its label, `scale` to display (100 for
-    a rate shown in %), and whether higher is better."""
+    """A compared quantity: `key` of `eval.json`, its label, and `scale` to display (100
+    for a rate shown in %)."""
 
     key: str
     label: str
     scale: float = 1.0
-    higher_better: bool = True
 
 
 METRICS = (
     Metric("completion_rate", "Compl. (%)", 100.0),
     Metric("safe_rate_continuous", "Safe cont. (%)", 100.0),
-    Metric("fuel_mean", "Fuel", 1.0, higher_better=False),
+    Metric("fuel_mean", "Fuel"),
 )
 
 
@@ -113,18 +112,16 @@ def _values(case: Case, m: Metric) -> np.ndarray:
     return case.values(m.key) * m.scale
 
 
-def _mean_std(v: np.ndarray) -> str:
-    v = _finite(v)
-    if v.size == 0:
+def _mean_std(case: Case, m: Metric) -> str:
+    """The seeds' mean ± sample std as the table shows it (`Case.stat`, scaled)."""
+    mean, std = case.stat(m.key)
+    if not math.isfinite(mean):
         return "--"
-    return (
-        f"{fmt(float(v.mean()))} ± {fmt(float(v.std(ddof=1)))}" if v.size > 1 else fmt(float(v[0]))
-    )
+    return fmt(mean * m.scale) + ("" if std is None else f" ± {fmt(std * m.scale)}")
 
 
-def _per_seed(case: Case, m: Metric) -> str:
-    v = _values(case, m)
-    return ", ".join(fmt(float(x)) for x in v)
+def _seed_values(case: Case, m: Metric) -> str:
+    return ", ".join(fmt(float(x)) for x in _values(case, m))
 
 
 def _num(x: float, digits: int = 2) -> str:
@@ -158,18 +155,17 @@ def seed_table(task: str, algo: str, cases: list[Case]) -> str:
     units = sorted({str(r.summary.get("fuel_unit", "")) for c in cases for r in c.records} - {""})
     fuel = f"Fuel ({' / '.join(units)})" if units else "Fuel"
     labels = [fuel if m.key == "fuel_mean" else m.label for m in metrics]
-    seeds = sorted({r.seed for c in cases for r in c.records if r.seed is not None})
     lines = [
         f"### {task_label(task)}, {ALGO_LABELS.get(algo, algo.upper())}",
         "",
-        f"Seeds {', '.join(map(str, seeds))}: each cell lists the seeds' values in the "
-        "order of the Seeds column, then their mean ± sample std.",
+        "Each cell lists the seeds' values in the order of the Seeds column, then their "
+        "mean ± sample std.",
         "",
         "| Backbone | Seeds | " + " | ".join(labels) + " |",
-        "|---|--:|" + "---|" * len(metrics),
+        "|---|---|" + "---|" * len(metrics),
     ]
     for c in cases:
-        cells = [f"{_per_seed(c, m)} (**{_mean_std(_values(c, m))}**)" for m in metrics]
+        cells = [f"{_seed_values(c, m)} (**{_mean_std(c, m)}**)" for m in metrics]
         its = ", ".join(str(r.seed) for r in c.records)
         lines.append(f"| {_backbone(c)} | {its} | " + " | ".join(cells) + " |")
     ref = next((c for c in cases if c.backbone == REFERENCE), None)
@@ -191,8 +187,8 @@ def seed_table(task: str, algo: str, cases: list[Case]) -> str:
                 w = welch(_values(ref, m), _values(c, m))
                 dof = "" if not math.isfinite(w.dof) else f" ({w.dof:.1f})"
                 lines.append(
-                    f"| {_backbone(c)} | {lab} | {_mean_std(_values(ref, m))} "
-                    f"| {_mean_std(_values(c, m))} | {_signed(w.diff)} | {_num(w.t)}{dof} "
+                    f"| {_backbone(c)} | {lab} | {_mean_std(ref, m)} "
+                    f"| {_mean_std(c, m)} | {_signed(w.diff)} | {_num(w.t)}{dof} "
                     f"| {_p(w.p)} | {_num(w.in_spread)} |"
                 )
     return "\n".join(lines) + "\n"
