@@ -640,3 +640,47 @@ class TestSeedStudy:
         report([runs], tmp_path / "rep", figures=False, log=lambda s: None)
         text = (tmp_path / "rep" / "seeds.md").read_text()
         assert "No task has two backbones with two or more seeds yet." in text
+
+    def test_figure_draws_every_seed_and_the_spread(self, tmp_path):
+        import matplotlib
+
+        matplotlib.use("Agg")
+        from safe_metarl.report import plots as rep
+
+        root = tmp_path / "out"
+        self._seeds(root, "mamba2", [0.408, 0.440, 0.374], [5.12, 5.32, 5.70])
+        self._seeds(root, "gru", [0.330, 0.358, 0.326], [5.34, 5.26, 5.18])
+        self._seeds(root, "mlp", [0.5], [4.0])  # one seed: not in the figure
+        saved = []
+        real = rep._save
+        rep._save = lambda fig, *a: (saved.append(fig), real(fig, *a))[1]
+        try:
+            path = rep.plot_seeds(group(collect([root])), tmp_path)
+        finally:
+            rep._save = real
+        assert path == tmp_path / "seeds.png" and path.stat().st_size > 0
+        (fig,) = saved
+        axes = [ax for ax in fig.axes if ax.axison]
+        assert len(axes) == 3  # one task and algorithm x (completion, safe, fuel)
+        comp, fuel = axes[0], axes[2]
+        assert [t.get_text() for t in comp.get_xticklabels()] == ["GRU", "Mamba2"]
+        dots = [ln.get_ydata() for ln in comp.get_lines() if ln.get_marker() == "o"]
+        np.testing.assert_allclose(dots[1], [40.8, 44.0, 37.4])  # Mamba2, in %
+        bars = fuel.containers  # one errorbar per backbone with two or more seeds
+        assert len(bars) == 2
+        gru = np.array([5.34, 5.26, 5.18])
+        line, _caps, (cols,) = bars[0]
+        np.testing.assert_allclose(np.asarray(line.get_ydata(), float), [gru.mean()])
+        seg = cols.get_segments()[0]
+        want = gru.mean() + np.array([-1.0, 1.0]) * gru.std(ddof=1)
+        np.testing.assert_allclose(np.sort(seg[:, 1]), want)
+        assert "m/s" in fuel.get_ylabel()
+        fig.canvas.draw()
+        box = fig.legends[0].get_window_extent()
+        assert not any(box.overlaps(ax.get_window_extent()) for ax in axes)
+
+    def test_no_seed_study_no_figure(self, runs, tmp_path):
+        from safe_metarl.report.plots import plot_seeds
+
+        assert plot_seeds(group(collect([runs])), tmp_path) is None
+        assert not (tmp_path / "seeds.png").exists()

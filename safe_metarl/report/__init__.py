@@ -26,11 +26,12 @@ Written into `--out` (default `report/`):
   for every task and algorithm where two or more backbones have two or more seeds, the
   seeds' completion, continuous safety and fuel with their mean ± std, and Mamba2 against
   each other backbone (difference of the means, Welch's t, its p, the difference in seed
-  spreads).
+  spreads); `seeds.<format>` draws it: one row per task and algorithm, one column per
+  metric, every seed a dot and the seeds' mean ± std a bar per backbone.
 * `traj_<task>_<algo>.<format>`: the paper's trajectory panels from `trajectories.npz`
   (`python -m safe_metarl.evaluate ... save_trajectories=true`), one column per backbone
-  (the lowest seed that has trajectories): cruise control: the `(d, v)` phase plane
-  coloured by thrust, the headway margin $h(t)$, the CLF $V(t)$; docking: the `XY` path
+  (the lowest seed that has trajectories; a single case's panels wrap into two columns):
+  cruise control: the `(d, v)` phase plane coloured by thrust, the headway margin $h(t)$, the CLF $V(t)$; docking: the `XY` path
   with the line-of-sight cone at the start and the end, $h(t)$, $V(t)$; inspection: the
   `XY` path over the keep-in annulus, the three barriers over time, coverage over time.
   Cases without trajectories are skipped with a printed note.
@@ -67,6 +68,7 @@ from safe_metarl.report.plots import (
     FORMATS,
     plot_meta_scatter,
     plot_scatter,
+    plot_seeds,
     plot_trajectories,
 )
 from safe_metarl.report.seeds import seeds_markdown
@@ -141,6 +143,9 @@ def report(
             path = plot_meta_scatter(groups, task_names(name), out, name, format, dpi)
             if path is not None:
                 written.append(path)
+        path = plot_seeds(groups, out, format, dpi)
+        if path is not None:
+            written.append(path)
     for p in written:
         log(f"wrote {p}")
     return written

@@ -37,7 +37,7 @@ BARRIER_LABELS = {
     "keep_out": ("keep-out distance", "m"),
     "keep_in": ("keep-in distance", "m"),
     "sun": ("Sun-exclusion angle", "rad"),
-    "sun_cos": ("Sun-exclusion margin, cos(FOV/2) - cos(θ_b)", "-"),
+    "sun_cos": ("Sun-exclusion margin\ncos(FOV/2) - cos(θ_b),", "-"),  # two lines: long
 }
 
 
@@ -140,8 +140,8 @@ def trajectory_panels(task: str, z) -> list[tuple[str, Callable]]:
 def plot_trajectories(
     task: str, cases: list[Case], out: Path, n_traj: int, format: str = "png", dpi: int = 200
 ) -> Path | None:
-    """One figure of `cases` (one algorithm of a task), one column per backbone; `None`
-    when no case saved trajectories.
+    """One figure of `cases` (one algorithm of a task), one column per backbone (a single
+    case's panels wrap into two columns); `None` when no case saved trajectories.
 
     Panels are lettered (a), (b), ... row by row; one legend below the panels explains
     every line and marker (safe and unsafe episodes, initial positions, the barrier
@@ -156,7 +156,15 @@ def plot_trajectories(
         return None
     panels = [trajectory_panels(task, z) for _, _, z in cols]
     nrows = max(len(p) for p in panels)
-    fig, axes = _figure(nrows, len(cols))
+    # one case: its panels wrap into two columns (a single column is too narrow for the
+    # labels and the legend); several: one column per case, a panel per row
+    wrap = 2 if len(cols) == 1 and nrows > 1 else 1
+    grid_rows, grid_cols = -(-nrows // wrap), len(cols) * wrap
+    fig, axes = _figure(grid_rows, grid_cols)
+
+    def at(i: int, j: int):
+        return axes[i // wrap, j * wrap + i % wrap]
+
     n = min([n_traj, *(z["state"].shape[0] for _, _, z in cols)])
     sel = list(range(n))
     from matplotlib.lines import Line2D
@@ -164,21 +172,21 @@ def plot_trajectories(
     handles: dict[str, object] = {}
     for j, ((c, rec, z), rows) in enumerate(zip(cols, panels)):
         seed = "" if rec.seed is None else f" (seed {rec.seed})"
-        axes[0, j].set_title(f"{c.label}{seed}", fontsize=10)
+        at(0, j).set_title(f"{c.label}{seed}", fontsize=10)
         for h in _episode_handles(z, sel):
             handles.setdefault(h.get_label(), h)
-        for i in range(nrows):
+        for i in range(grid_rows * wrap):
             if i < len(rows):
-                rows[i][1](axes[i, j], z, sel)
-                for h, lab in zip(*axes[i, j].get_legend_handles_labels()):
+                rows[i][1](at(i, j), z, sel)
+                for h, lab in zip(*at(i, j).get_legend_handles_labels()):
                     handles.setdefault(lab, h)
             else:
-                axes[i, j].set_axis_off()
+                at(i, j).set_axis_off()
     if any(r[0].startswith("h_") for rows in panels for r in rows):
         handles["barrier boundary $h = 0$"] = Line2D([], [], color="k", ls="--", lw=0.8)
     k = 0
-    for i in range(nrows):
-        for j in range(len(cols)):
+    for i in range(grid_rows):
+        for j in range(grid_cols):
             if axes[i, j].axison:
                 _letter(axes[i, j], k)
                 k += 1
@@ -186,7 +194,7 @@ def plot_trajectories(
         list(handles.values()),
         list(handles),
         loc="outside lower center",
-        ncols=min(2 * len(cols), len(handles)),  # about two entries per panel's width
+        ncols=min(2 * grid_cols, len(handles)),  # about two entries per panel's width
         fontsize=8,
         frameon=False,
     )
@@ -332,3 +340,48 @@ def plot_meta_scatter(
         frameon=False,
     )
     return _save(fig, out, f"scatter_{name}", format, dpi)
+
+
+def plot_seeds(
+    groups: dict[str, list[Case]], out: Path, format: str = "png", dpi: int = 200
+) -> Path | None:
+    """The seed study as a figure (`seeds.md`'s tables): one row per task and algorithm
+    with a seed study ([`seed_groups`][safe_metarl.report.seeds.seed_groups]), one
+    column per metric; per backbone every seed's value as a dot and the seeds' mean ± one
+    sample std as a bar. `None` when no task has a seed study yet."""
+    from matplotlib.lines import Line2D
+
+    from safe_metarl.report.seeds import metrics_of, seed_groups, seed_values
+
+    found = seed_groups(groups)
+    if not found:
+        return None
+    metrics = metrics_of([c for _, _, cases in found for c in cases])
+    fig, axes = _figure(len(found), len(metrics), width=3.0, height=2.3)
+    k = 0
+    for i, (task, algo, cases) in enumerate(found):
+        unit = next((str(r.summary.get("fuel_unit", "")) for c in cases for r in c.records), "")
+        for j, m in enumerate(metrics):
+            ax = axes[i, j]
+            for x, c in enumerate(cases):
+                v = seed_values(c, m)
+                ok = v[np.isfinite(v)]
+                ax.plot(np.full(ok.size, x), ok, ls="", marker="o", ms=4, color="C0", alpha=0.8)
+                if ok.size > 1:
+                    ax.errorbar(x + 0.18, ok.mean(), yerr=ok.std(ddof=1), fmt="_", ms=12,
+                                color="k", capsize=3, lw=1.2)  # fmt: skip
+            ax.set_xticks(range(len(cases)), [backbone_display(c.backbone)[1] for c in cases])
+            ax.set_xlim(-0.5, len(cases) - 0.5)
+            fuel = f"fuel per episode ({_unit(unit, False)})" if unit else "fuel per episode"
+            ax.set_ylabel(fuel if m.key == "fuel_mean" else m.label.replace("Compl.", "completion")
+                          .replace("Safe cont.", "safe, continuous"))  # fmt: skip
+            ax.margins(y=0.15)
+            ax.set_title(f"{task_label(task)}, {ALGO_LABELS.get(algo, algo.upper())}", fontsize=9)
+            _letter(ax, k)
+            k += 1
+    handles = [
+        Line2D([], [], ls="", marker="o", ms=4, color="C0", label="one training seed"),
+        Line2D([], [], ls="", marker="_", ms=12, color="k", label="mean ± 1 std across seeds"),
+    ]
+    fig.legend(handles=handles, loc="outside lower center", ncols=2, fontsize=8, frameon=False)
+    return _save(fig, out, "seeds", format, dpi)

@@ -108,7 +108,8 @@ def seed_groups(groups: dict[str, list[Case]]) -> list[tuple[str, str, list[Case
     return out
 
 
-def _values(case: Case, m: Metric) -> np.ndarray:
+def seed_values(case: Case, m: Metric) -> np.ndarray:
+    """`(n_seeds,)` the seeds' values of `m` in display units (NaN where missing)."""
     return case.values(m.key) * m.scale
 
 
@@ -120,8 +121,8 @@ def _mean_std(case: Case, m: Metric) -> str:
     return fmt(mean * m.scale) + ("" if std is None else f" ± {fmt(std * m.scale)}")
 
 
-def _seed_values(case: Case, m: Metric) -> str:
-    return ", ".join(fmt(float(x)) for x in _values(case, m))
+def _seed_list(case: Case, m: Metric) -> str:
+    return ", ".join(fmt(float(x)) for x in seed_values(case, m))
 
 
 def _num(x: float, digits: int = 2) -> str:
@@ -143,7 +144,7 @@ def _backbone(case: Case) -> str:
     return backbone_display(case.backbone)[1]
 
 
-def _metrics(cases: list[Case]) -> list[Metric]:
+def metrics_of(cases: list[Case]) -> list[Metric]:
     """The metrics some case reports (inspection and docking have completion; cruise not)."""
     return [m for m in METRICS if any(np.isfinite(c.values(m.key)).any() for c in cases)]
 
@@ -151,7 +152,7 @@ def _metrics(cases: list[Case]) -> list[Metric]:
 def seed_table(task: str, algo: str, cases: list[Case]) -> str:
     """One task and algorithm: per-seed values, mean ± std, and the comparison with
     `REFERENCE` (where it is among `cases`)."""
-    metrics = _metrics(cases)
+    metrics = metrics_of(cases)
     units = sorted({str(r.summary.get("fuel_unit", "")) for c in cases for r in c.records} - {""})
     fuel = f"Fuel ({' / '.join(units)})" if units else "Fuel"
     labels = [fuel if m.key == "fuel_mean" else m.label for m in metrics]
@@ -165,7 +166,7 @@ def seed_table(task: str, algo: str, cases: list[Case]) -> str:
         "|---|---|" + "---|" * len(metrics),
     ]
     for c in cases:
-        cells = [f"{_seed_values(c, m)} (**{_mean_std(c, m)}**)" for m in metrics]
+        cells = [f"{_seed_list(c, m)} (**{_mean_std(c, m)}**)" for m in metrics]
         its = ", ".join(str(r.seed) for r in c.records)
         lines.append(f"| {_backbone(c)} | {its} | " + " | ".join(cells) + " |")
     ref = next((c for c in cases if c.backbone == REFERENCE), None)
@@ -184,7 +185,7 @@ def seed_table(task: str, algo: str, cases: list[Case]) -> str:
             if c is ref:
                 continue
             for m, lab in zip(metrics, labels, strict=True):
-                w = welch(_values(ref, m), _values(c, m))
+                w = welch(seed_values(ref, m), seed_values(c, m))
                 dof = "" if not math.isfinite(w.dof) else f" ({w.dof:.1f})"
                 lines.append(
                     f"| {_backbone(c)} | {lab} | {_mean_std(ref, m)} "
