@@ -1,0 +1,72 @@
+"""`tools/coast_after_coverage.py`: an inspection policy with zero nominal thrust once every
+surface point is inspected."""
+
+import json
+
+import pytest
+import torch
+from hydra import compose, initialize_config_module
+from tensordict import TensorDict
+from tensordict.nn import TensorDictModule
+
+from safe_metarl.train import train
+from tests.tiny import TINY
+from tests.tools_loader import load_tool
+
+
+@pytest.fixture(scope="module")
+def tool():
+    return load_tool("coast_after_coverage")
+
+
+def test_the_rule_zeroes_the_nominal_thrust_of_covered_envs_only(tool):
+    policy = TensorDictModule(
+        lambda obs: torch.full((obs.shape[0], 9), 0.5), ["observation"], ["action"]
+    )
+    coast = tool.CoastAfterCoverage(policy, n_points=100, control_dim=3)
+    td = TensorDict(
+        {"observation": torch.zeros(3, 11), "points_inspected": torch.tensor([[100], [99], [100]])},
+        [3],
+    )
+    a = coast(td).get("action")
+    assert torch.equal(a[1], torch.full((9,), 0.5))  # not yet covered: the policy's action
+    for i in (0, 2):
+        assert torch.equal(a[i, :6], torch.full((6,), 0.5))  # the gains are kept
+        assert torch.equal(a[i, 6:], torch.zeros(3))
+    with pytest.raises(ValueError, match="n_points"):
+        tool.CoastAfterCoverage(policy, n_points=0, control_dim=3)
+
+
+def test_on_a_tiny_run_uncovered_episodes_match_its_evaluation(tool, tmp_path):
+    over = [*TINY, "task=inspection", "filter.margin=none", "filter.substeps=1"]
+    over += [
+        "task.settings.horizon=6",
+        "eval.episodes=2",
+        f"run_dir={tmp_path / 'run'}",
+        "logger=none",
+    ]
+    with initialize_config_module("safe_metarl.conf", version_base=None):
+        train(compose("config", overrides=over))
+    plain = json.loads((tmp_path / "run" / "eval.json").read_text())
+    out = tmp_path / "coast"
+    res = tool.main([str(tmp_path / "run"), "--out", str(out), "--fixed-cache", ""])
+    written = json.loads((out / "eval.json").read_text())
+    assert written["policy_rule"] == tool.RULE and (out / "eval_episodes.npz").exists()
+    assert plain["completion_rate"] < 1.0  # 6 steps cover a few points: the rule never acts
+    for k in ("fuel_mean", "fuel_std", "completion_rate", "safe_rate", "return_mean"):
+        assert res[k] == pytest.approx(plain[k], rel=1e-12), k
+    assert "vs_fixed_fuel_diff_mean" in written
+
+
+def test_refuses_a_task_without_surface_points(tool, tmp_path):
+    over = [
+        *TINY,
+        "task.settings.horizon=4",
+        "eval.episodes=1",
+        f"run_dir={tmp_path}",
+        "logger=none",
+    ]
+    with initialize_config_module("safe_metarl.conf", version_base=None):
+        train(compose("config", overrides=over))
+    with pytest.raises(ValueError, match="no surface points"):
+        tool.main([str(tmp_path), "--out", str(tmp_path / "c")])
