@@ -368,13 +368,12 @@ def plot_seeds(
                 ok = v[np.isfinite(v)]
                 ax.plot(np.full(ok.size, x), ok, ls="", marker="o", ms=4, color="C0", alpha=0.8)
                 if ok.size > 1:
-                    ax.errorbar(x + 0.18, ok.mean(), yerr=ok.std(ddof=1), fmt="_", ms=12,
-                                color="k", capsize=3, lw=1.2)  # fmt: skip
+                    mean, std = ok.mean(), ok.std(ddof=1)  # as the table's (Case.stat)
+                    ax.errorbar(x + 0.18, mean, yerr=std, fmt="_", ms=12, color="k", capsize=3)
             ax.set_xticks(range(len(cases)), [backbone_display(c.backbone)[1] for c in cases])
             ax.set_xlim(-0.5, len(cases) - 0.5)
-            fuel = f"fuel per episode ({_unit(unit, False)})" if unit else "fuel per episode"
-            ax.set_ylabel(fuel if m.key == "fuel_mean" else m.label.replace("Compl.", "completion")
-                          .replace("Safe cont.", "safe, continuous"))  # fmt: skip
+            fuel = m.key == "fuel_mean" and unit
+            ax.set_ylabel(f"{m.axis} ({_unit(unit, False)})" if fuel else m.axis)
             ax.margins(y=0.15)
             ax.set_title(f"{task_label(task)}, {ALGO_LABELS.get(algo, algo.upper())}", fontsize=9)
             _letter(ax, k)

@@ -27,18 +27,19 @@ REFERENCE = "mamba2"
 
 @dataclass(frozen=True)
 class Metric:
-    """A compared quantity: `key` of `eval.json`, its label, and `scale` to display (100
-    for a rate shown in %)."""
+    """A compared quantity: `key` of `eval.json`, its table label, its axis label in the
+    figure (fuel's unit is the task's), and `scale` to display (100 for a rate in %)."""
 
     key: str
     label: str
+    axis: str
     scale: float = 1.0
 
 
 METRICS = (
-    Metric("completion_rate", "Compl. (%)", 100.0),
-    Metric("safe_rate_continuous", "Safe cont. (%)", 100.0),
-    Metric("fuel_mean", "Fuel"),
+    Metric("completion_rate", "Compl. (%)", "completion (%)", 100.0),
+    Metric("safe_rate_continuous", "Safe cont. (%)", "safe, continuous (%)", 100.0),
+    Metric("fuel_mean", "Fuel", "fuel per episode"),
 )
 
 
