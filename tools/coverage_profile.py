@@ -6,8 +6,9 @@ the run's evaluation bank (noise and filter as the run was trained with).
         --episodes 16 --horizon 400 --times 50,100,200,300,400
 
 `--horizon` cuts the episodes (policy steps) to keep the probe short; the bank's cases,
-the noise stream and the filter are those of a full evaluation. Prints a markdown table
-and writes `--out` (JSON) when given.
+the noise stream and the filter are those of a full evaluation. Prints a markdown table,
+then for each side the cases that inspect every point, when, and the delta-v spent after
+that (the episode runs on to its horizon); writes `--out` (JSON) when given.
 """
 
 from __future__ import annotations
@@ -25,10 +26,36 @@ from safe_metarl.evaluation.rollout import fixed_policy, run_bank
 from safe_metarl.runtime import tune_allocator
 
 
+def after_full_coverage(cov: torch.Tensor, dv: torch.Tensor, n_points: int, dt: float) -> dict:
+    """The cases that inspect every point, when, and the delta-v they spend after that.
+
+    `cov` `(E, T)`: points inspected after each step; `dv` `(E, T)`: cumulative delta-v
+    after each step. Returns `full_coverage_rate`, `full_coverage_time_s` (per case, the
+    time after the step that completed the coverage, `None` where it never did),
+    `dv_after_full` (mean over every case, 0 where never full) and `dv_after_full_share`
+    (its share of all the delta-v)."""
+    E, T = cov.shape
+    steps = torch.arange(T).expand(E, T)
+    first = torch.where(cov >= n_points, steps, torch.full_like(steps, T)).min(1).values
+    full = first < T
+    total = dv[:, -1]
+    before = torch.gather(dv, 1, first.clamp(max=T - 1)[:, None])[:, 0]
+    after = torch.where(full, total - before, torch.zeros_like(total))
+    return {
+        "full_coverage_rate": float(full.to(torch.float64).mean()),
+        "full_coverage_time_s": [
+            float((f + 1) * dt) if ok else None for f, ok in zip(first.tolist(), full.tolist())
+        ],
+        "dv_after_full": float(after.mean()),
+        "dv_after_full_share": float(after.sum() / total.sum()) if float(total.sum()) > 0 else 0.0,
+    }
+
+
 def profile(run_cfg, policy, times: list[int]) -> dict:
     """`{"coverage": [...], "dv": [...], "safe_rate", "fuel_mean"}` at the step counts
     `times` (1-based: after that many policy steps), means over the bank's cases; an
-    episode that ended earlier keeps its last values."""
+    episode that ended earlier keeps its last values. Also `after_full_coverage`'s
+    entries over the whole (cut) episodes."""
     summary, _, ro = run_bank(run_cfg, policy, progress=False)
     valid = first_episode_mask(ro.get(("next", keys.DONE)))
     pts = ro.get(("next", "points_inspected")).to(torch.float64)
@@ -48,6 +75,7 @@ def profile(run_cfg, policy, times: list[int]) -> dict:
         out["times"].append(t)
         out["coverage"].append(float(cov[:, t - 1].mean()) / n_points)
         out["dv"].append(float(dv[:, t - 1].mean()))
+    out.update(after_full_coverage(cov, dv, n_points, dt))
     out["safe_rate"] = float(summary["safe_rate"])
     out["fuel_mean"] = float(summary["fuel_mean"])
     return out
@@ -88,6 +116,13 @@ def main(argv=None) -> dict:
         r = res[name]
         cells = " | ".join(f"{c:.0%} / {d:.2f}" for c, d in zip(r["coverage"], r["dv"]))
         print(f"| {name}: coverage / delta-v (m/s) | {cells} |")
+    for name in ("policy", "fixed"):
+        r = res[name]
+        times_full = [t for t in r["full_coverage_time_s"] if t is not None]
+        when = f", at {min(times_full):,.0f}-{max(times_full):,.0f} s" if times_full else ""
+        print(f"{name}: every point inspected in {r['full_coverage_rate']:.0%} of the cases{when}; "
+              f"delta-v after that {r['dv_after_full']:.2f} m/s per case, "
+              f"{r['dv_after_full_share']:.0%} of all")  # fmt: skip
     if args.out:
         args.out.parent.mkdir(parents=True, exist_ok=True)
         args.out.write_text(json.dumps(res, indent=1))
