@@ -1,0 +1,11 @@
+- algo=ppo
+- backbone=mamba2
+- task=inspection
+- seed=2
+- total_frames=300000
+- threads=1
+- progress=false
+- resume=true
+- algo.init_scale=0.05
+- algo.entropy_coef=0
+- eval.fixed_cache=results/fixed_cache
