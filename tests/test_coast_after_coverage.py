@@ -53,16 +53,17 @@ def test_the_fixed_rule_hands_covered_envs_the_given_action(tool):
         wrong(td)
 
 
-def test_on_a_tiny_run_uncovered_episodes_match_its_evaluation(tool, tmp_path):
-    over = [*TINY, "task=inspection", "filter.margin=none", "filter.substeps=1"]
-    over += [
-        "task.settings.horizon=6",
-        "eval.episodes=2",
-        f"run_dir={tmp_path / 'run'}",
-        "logger=none",
-    ]
+def _tiny_run(run_dir, *overrides, horizon: int, episodes: int) -> None:
+    """Train a tiny run (`TINY` plus `overrides`) into `run_dir`."""
+    over = [*TINY, *overrides, f"task.settings.horizon={horizon}", f"eval.episodes={episodes}"]
+    over += [f"run_dir={run_dir}", "logger=none"]
     with initialize_config_module("safe_metarl.conf", version_base=None):
         train(compose("config", overrides=over))
+
+
+def test_on_a_tiny_run_uncovered_episodes_match_its_evaluation(tool, tmp_path):
+    inspection = ("task=inspection", "filter.margin=none", "filter.substeps=1")
+    _tiny_run(tmp_path / "run", *inspection, horizon=6, episodes=2)
     plain = json.loads((tmp_path / "run" / "eval.json").read_text())
     assert plain["completion_rate"] < 1.0  # 6 steps cover a few points: the rule never acts
     for then in ("coast", "fixed"):
@@ -78,14 +79,6 @@ def test_on_a_tiny_run_uncovered_episodes_match_its_evaluation(tool, tmp_path):
 
 
 def test_refuses_a_task_without_surface_points(tool, tmp_path):
-    over = [
-        *TINY,
-        "task.settings.horizon=4",
-        "eval.episodes=1",
-        f"run_dir={tmp_path}",
-        "logger=none",
-    ]
-    with initialize_config_module("safe_metarl.conf", version_base=None):
-        train(compose("config", overrides=over))
+    _tiny_run(tmp_path, horizon=4, episodes=1)
     with pytest.raises(ValueError, match="no surface points"):
         tool.main([str(tmp_path), "--out", str(tmp_path / "c")])
