@@ -368,8 +368,9 @@ def plot_seeds(
                 ok = v[np.isfinite(v)]
                 ax.plot(np.full(ok.size, x), ok, ls="", marker="o", ms=4, color="C0", alpha=0.8)
                 if ok.size > 1:
-                    mean, std = ok.mean(), ok.std(ddof=1)  # as the table's (Case.stat)
-                    ax.errorbar(x + 0.18, mean, yerr=std, fmt="_", ms=12, color="k", capsize=3)
+                    mean, std = c.stat(m.key)  # the table's mean ± sample std
+                    ax.errorbar(x + 0.18, mean * m.scale, yerr=std * m.scale, fmt="_", ms=12,
+                                color="k", capsize=3)  # fmt: skip
             ax.set_xticks(range(len(cases)), [backbone_display(c.backbone)[1] for c in cases])
             ax.set_xlim(-0.5, len(cases) - 0.5)
             fuel = m.key == "fuel_mean" and unit
